@@ -1,0 +1,8 @@
+"""tdarc-hil: a 1 kHz time-delayed adaptive-robust (TDARC) torque-control daemon.
+
+The control laws live in :mod:`tdarc_hil.control`, the academic example of the paper in
+:mod:`tdarc_hil.paper`, configuration in :mod:`tdarc_hil.config`; the CAN protocol is in the
+sibling package :mod:`drivers` and the cCub joint emulator in :mod:`sim_joints`.
+"""
+
+__version__ = "0.1.0"
