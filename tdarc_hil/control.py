@@ -1,0 +1,419 @@
+"""The three control laws: conventional TDC, ARTDC and TDARC, for ``n`` joints at once.
+
+All equations refer to Roy, Lee and Baldi, "A New Adaptive-Robust Design for Time Delay Control
+under State-dependent Stability Condition".
+
+Conventional TDC, eqs. (5)-(7)::
+
+    tau = tau_L - Mbar qdd_L + Mbar (qdd_d + KD de + KP e),     e = q_d - q
+
+TDARC, eqs. (13)-(17), (32), (33) adds an adaptive-robust term::
+
+    tau += alpha Mbar c sig(s, eps),   sig(s, eps) = s / sqrt(||s||^2 + eps)
+    s = B^T P xi,  xi = [e; de],  A^T P + P A = -Q,  A = [[0, I], [-KP, -KD]],  B = [0; I]
+    c = beta0_hat + beta1_hat ||xi||
+    d(beta_j_hat)/dt = +gamma_j ||xi||^j ||s||  if any beta_j_hat <= beta_lower_j or s^T ds > 0
+                       -gamma_j ||xi||^j ||s||  otherwise
+
+ARTDC, eq. (49), adapts a single gain ``c`` on the change of ``||s||``::
+
+    dc/dt = +gamma_0 ||s||  if c <= beta_lower_0 or ||s|| - ||s_L|| > 0
+            -gamma_0 ||s||  otherwise
+
+Discretisation (the controller runs once per sample with the measured period ``dt``):
+``ds`` is the backward difference of ``s`` over ``dt``; the adaptive gains are integrated by
+explicit Euler with the rate of the current sample and then used in this sample's torque; a
+decreasing step that would cross a lower bound stops on it (the continuous law never goes below
+it, eq. (33)), so ``beta_j_hat >= beta_lower_j`` holds at every sample.
+
+The step function :func:`control_step` is pure apart from the state object it is handed:
+no globals, no I/O, no logging. :class:`JointController` combines it with the time-delay
+estimation of :mod:`tdarc_hil.estimation` into what the daemon runs per leg.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from tdarc_hil.errors import ParameterError
+from tdarc_hil.estimation import DelayEstimator
+
+FloatArray = NDArray[np.float64]
+
+
+class ControllerKind(enum.Enum):
+    """Which control law a leg runs."""
+
+    TDC = "tdc"
+    ARTDC = "artdc"
+    TDARC = "tdarc"
+
+
+class Branch(enum.IntEnum):
+    """Which branch of the adaptive law (33) or (49) was taken in the last sample."""
+
+    NONE = 0  # TDC, or no adaptation yet (first sample of s)
+    INCREASE = 1
+    DECREASE = 2
+
+
+def _as_matrix(name: str, value: ArrayLike, size: int) -> FloatArray:
+    """Accept a scalar (times I), a vector (diagonal) or a full matrix of ``size``."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        mat = float(arr) * np.eye(size)
+    elif arr.ndim == 1:
+        if arr.shape != (size,):
+            raise ParameterError(f"{name} has {arr.shape[0]} diagonal entries, expected {size}")
+        mat = np.diag(arr)
+    elif arr.ndim == 2:
+        if arr.shape != (size, size):
+            raise ParameterError(
+                f"{name} has shape {arr.shape[0]}x{arr.shape[1]}, expected {size}x{size}"
+            )
+        mat = arr.copy()
+    else:
+        raise ParameterError(f"{name} must be a scalar, a vector or a matrix, got {arr.ndim}-D")
+    if not np.all(np.isfinite(mat)):
+        raise ParameterError(f"{name} has non-finite entries: {mat.tolist()}")
+    return mat
+
+
+def _require_positive_definite(name: str, mat: FloatArray) -> None:
+    if not np.allclose(mat, mat.T, rtol=1e-12, atol=1e-12):
+        raise ParameterError(f"{name} must be symmetric positive definite, got {mat.tolist()}")
+    eig_min = float(np.linalg.eigvalsh(mat).min())
+    if eig_min <= 0.0:
+        raise ParameterError(
+            f"{name} must be positive definite: smallest eigenvalue {eig_min:.6g} <= 0"
+            f" (value {mat.tolist()})"
+        )
+
+
+def _pair(name: str, value: ArrayLike) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(2, float(arr))
+    if arr.shape != (2,):
+        raise ParameterError(f"{name} needs 2 values (for j = 0, 1), got {arr.tolist()}")
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(f"{name} has non-finite values: {arr.tolist()}")
+    return arr
+
+
+def _positive_scalar(name: str, value: float) -> float:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+        raise ParameterError(f"{name} = {value!r} must be a finite number > 0")
+    return float(value)
+
+
+def solve_lyapunov(kp: FloatArray, kd: FloatArray, q: FloatArray) -> FloatArray:
+    """Return ``P`` solving ``A^T P + P A = -Q`` for the error dynamics of ``KP``, ``KD``."""
+    n = kp.shape[0]
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-kp, -kd]])
+    P = scipy.linalg.solve_continuous_lyapunov(A.T, -q)
+    P = 0.5 * (P + P.T)
+    return np.asarray(P, dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class ControlParams:
+    """Validated parameters of one controller over ``n`` joints (build with :meth:`build`)."""
+
+    kind: ControllerKind
+    n: int
+    mbar: FloatArray  # (n,) diagonal of Mbar, kg m^2
+    kp: FloatArray  # (n, n)
+    kd: FloatArray  # (n, n)
+    q: FloatArray  # (2n, 2n)
+    eps: float
+    alpha: float
+    gamma: FloatArray  # (2,) gamma_0, gamma_1
+    beta_lower: FloatArray  # (2,)
+    beta_init: FloatArray  # (2,) beta0_hat(0), beta1_hat(0); ARTDC: c(0) = beta_init[0]
+    p: FloatArray = field(repr=False)  # (2n, 2n) Lyapunov solution
+    btp: FloatArray = field(repr=False)  # (n, 2n) B^T P
+
+    @classmethod
+    def build(
+        cls,
+        kind: ControllerKind | str,
+        n: int,
+        *,
+        mbar: ArrayLike,
+        kp: ArrayLike,
+        kd: ArrayLike,
+        q: ArrayLike = 1.0,
+        eps: float = 5e-5,
+        alpha: float = 4.0,
+        gamma: ArrayLike = (1.0, 1.0),
+        beta_lower: ArrayLike = (0.0, 0.0),
+        beta_init: ArrayLike = (0.0, 0.0),
+    ) -> ControlParams:
+        """Validate the parameters and solve the Lyapunov equation.
+
+        Scalars mean a multiple of the identity, vectors a diagonal matrix. Raises
+        :class:`~tdarc_hil.errors.ParameterError` naming the parameter and its bad value;
+        warns (``UserWarning``) when ``alpha <= 1``, which Theorem 1 excludes.
+        """
+        try:
+            kind = ControllerKind(kind)
+        except ValueError as err:
+            known = ", ".join(k.value for k in ControllerKind)
+            raise ParameterError(f"controller kind {kind!r} is not one of {known}") from err
+        if not (isinstance(n, int) and n >= 1):
+            raise ParameterError(f"number of joints n = {n!r} must be an integer >= 1")
+        mbar_arr = np.asarray(mbar, dtype=np.float64)
+        if mbar_arr.ndim == 2:
+            if mbar_arr.shape != (n, n) or np.count_nonzero(mbar_arr - np.diag(np.diag(mbar_arr))):
+                raise ParameterError(
+                    f"Mbar must be a diagonal {n}x{n} matrix, got {mbar_arr.tolist()}"
+                )
+            mbar_arr = np.diag(mbar_arr).copy()
+        elif mbar_arr.ndim == 0:
+            mbar_arr = np.full(n, float(mbar_arr))
+        if mbar_arr.shape != (n,):
+            raise ParameterError(f"Mbar has {mbar_arr.size} diagonal entries, expected {n}")
+        if not np.all(np.isfinite(mbar_arr)) or np.any(mbar_arr <= 0.0):
+            raise ParameterError(f"Mbar diagonal must be finite and > 0, got {mbar_arr.tolist()}")
+        kp_m = _as_matrix("KP", kp, n)
+        kd_m = _as_matrix("KD", kd, n)
+        q_m = _as_matrix("Q", q, 2 * n)
+        for name, mat in (("KP", kp_m), ("KD", kd_m), ("Q", q_m)):
+            _require_positive_definite(name, mat)
+        eps_f = _positive_scalar("eps", eps)
+        alpha_f = _positive_scalar("alpha", alpha)
+        gamma_a = _pair("gamma", gamma)
+        if np.any(gamma_a <= 0.0):
+            raise ParameterError(f"gamma must be > 0, got {gamma_a.tolist()}")
+        lower_a = _pair("beta_lower", beta_lower)
+        if np.any(lower_a < 0.0):
+            raise ParameterError(f"beta_lower must be >= 0, got {lower_a.tolist()}")
+        init_a = _pair("beta_init", beta_init)
+        if np.any(init_a < lower_a):
+            raise ParameterError(
+                f"beta_init {init_a.tolist()} must be >= beta_lower {lower_a.tolist()}"
+            )
+        if alpha_f <= 1.0 and kind is not ControllerKind.TDC:
+            warnings.warn(
+                f"alpha = {alpha_f:g} <= 1: Theorem 1 needs alpha > 1 for the ultimate bound",
+                UserWarning,
+                stacklevel=2,
+            )
+        P = solve_lyapunov(kp_m, kd_m, q_m)
+        btp = np.ascontiguousarray(P[n:, :])
+        return cls(
+            kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q=q_m, eps=eps_f, alpha=alpha_f,
+            gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, p=P, btp=btp,
+        )
+
+
+@dataclass(slots=True)
+class ControlState:
+    """Mutable state of one controller: adaptive gains, ``s`` history and diagnostics."""
+
+    beta: FloatArray  # (2,) TDARC: beta0_hat, beta1_hat; ARTDC: beta[0] is c
+    s: FloatArray  # (n,) sliding variable of the last sample
+    s_prev: FloatArray  # (n,)
+    xi: FloatArray  # (2n,) work buffer [e; de]
+    tau: FloatArray  # (n,) output torque of the last sample
+    has_s_prev: bool = False
+    c: float = 0.0  # overall switching gain used in the last sample
+    s_norm: float = 0.0
+    xi_norm: float = 0.0
+    branch: Branch = Branch.NONE
+
+    @classmethod
+    def initial(cls, params: ControlParams) -> ControlState:
+        n = params.n
+        return cls(
+            beta=params.beta_init.copy(), s=np.zeros(n), s_prev=np.zeros(n),
+            xi=np.zeros(2 * n), tau=np.zeros(n),
+        )
+
+    def reset(self, params: ControlParams) -> None:
+        """Back to the initial gains and no ``s`` history (used on a fault)."""
+        self.beta[:] = params.beta_init
+        self.s.fill(0.0)
+        self.s_prev.fill(0.0)
+        self.tau.fill(0.0)
+        self.has_s_prev = False
+        self.c = 0.0
+        self.s_norm = 0.0
+        self.xi_norm = 0.0
+        self.branch = Branch.NONE
+
+
+def _adapt_tdarc(params: ControlParams, st: ControlState, dt_s: float) -> None:
+    """Eq. (33), explicit Euler over ``dt_s``, never below the lower bounds."""
+    beta, lower = st.beta, params.beta_lower
+    ds_positive = float(np.dot(st.s, st.s - st.s_prev)) > 0.0  # s^T ds > 0 (dt > 0)
+    rate0 = params.gamma[0] * st.s_norm
+    rate1 = params.gamma[1] * st.xi_norm * st.s_norm
+    if beta[0] <= lower[0] or beta[1] <= lower[1] or ds_positive:
+        st.branch = Branch.INCREASE
+        beta[0] += dt_s * rate0
+        beta[1] += dt_s * rate1
+    else:
+        st.branch = Branch.DECREASE
+        beta[0] = max(lower[0], beta[0] - dt_s * rate0)
+        beta[1] = max(lower[1], beta[1] - dt_s * rate1)
+    st.c = beta[0] + beta[1] * st.xi_norm
+
+
+def _adapt_artdc(params: ControlParams, st: ControlState, dt_s: float) -> None:
+    """Eq. (49), explicit Euler over ``dt_s``, never below the lower bound."""
+    c, lower = st.beta[0], params.beta_lower[0]
+    rate = params.gamma[0] * st.s_norm
+    s_prev_norm = math.sqrt(float(np.dot(st.s_prev, st.s_prev)))
+    if c <= lower or st.s_norm - s_prev_norm > 0.0:
+        st.branch = Branch.INCREASE
+        st.beta[0] = c + dt_s * rate
+    else:
+        st.branch = Branch.DECREASE
+        st.beta[0] = max(lower, c - dt_s * rate)
+    st.c = float(st.beta[0])
+
+
+def control_step(
+    params: ControlParams,
+    st: ControlState,
+    e: FloatArray,
+    de: FloatArray,
+    qdd_d: FloatArray,
+    qdd_delayed: FloatArray,
+    tau_delayed: FloatArray,
+    dt_s: float,
+) -> FloatArray:
+    """One sample of the control law chosen by ``params.kind``; returns ``st.tau``.
+
+    Parameters
+    ----------
+    e, de : (n,) arrays
+        Tracking error ``q_d - q`` (rad) and its rate (rad/s).
+    qdd_d : (n,) array
+        Desired acceleration (rad/s^2).
+    qdd_delayed : (n,) array
+        ``qdd_L``, the estimated acceleration one period ago (rad/s^2).
+    tau_delayed : (n,) array
+        ``tau_L``, the torque actually applied in the previous period (N m).
+    dt_s : float
+        Measured period since the previous sample (s), > 0.
+
+    The returned array is the state's own buffer: copy it to keep it past the next call.
+    """
+    n = params.n
+    # Desired dynamics injection and TDE: tau = tau_L - Mbar qdd_L + Mbar u0.
+    u = st.tau
+    np.matmul(params.kp, e, out=u)
+    u += params.kd @ de
+    u += qdd_d
+    if params.kind is not ControllerKind.TDC:
+        xi = st.xi
+        xi[:n] = e
+        xi[n:] = de
+        st.s_prev[:] = st.s
+        np.matmul(params.btp, xi, out=st.s)
+        st.s_norm = math.sqrt(float(np.dot(st.s, st.s)))
+        st.xi_norm = math.sqrt(float(np.dot(xi, xi)))
+        if st.has_s_prev:
+            if params.kind is ControllerKind.TDARC:
+                _adapt_tdarc(params, st, dt_s)
+            else:
+                _adapt_artdc(params, st, dt_s)
+        else:
+            # First sample: no ds yet, so no adaptation; use the initial gains.
+            st.branch = Branch.NONE
+            st.c = (
+                st.beta[0] + st.beta[1] * st.xi_norm
+                if params.kind is ControllerKind.TDARC
+                else float(st.beta[0])
+            )
+            st.has_s_prev = True
+        # Delta u = alpha c sig(s, eps)
+        u += (params.alpha * st.c / math.sqrt(st.s_norm * st.s_norm + params.eps)) * st.s
+    u -= qdd_delayed
+    u *= params.mbar
+    u += tau_delayed
+    return u
+
+
+class JointController:
+    """A control law together with its time-delay estimation: what runs per leg.
+
+    Each sample, :meth:`update` takes the measured positions (and the velocity used for the
+    error, measured or estimated), the desired state and the measured period, and returns the
+    torque to command. After the safety layer, :meth:`applied` must be told the torque that was
+    actually sent, which becomes ``tau_L`` of the next sample.
+
+    Before the estimator has the history for ``qdd_L`` (the first two samples after start or
+    :meth:`reset`) the law is not evaluated: the command is the last applied torque (zero after
+    a reset), so there is no torque kick from an empty history.
+    """
+
+    __slots__ = ("_de", "_e", "_tau_applied", "estimator", "params", "state")
+
+    def __init__(self, params: ControlParams, estimator: DelayEstimator | None = None):
+        self.params = params
+        self.state = ControlState.initial(params)
+        self.estimator = estimator if estimator is not None else DelayEstimator(params.n)
+        if self.estimator.n != params.n:
+            raise ParameterError(
+                f"estimator has {self.estimator.n} joints, controller has {params.n}"
+            )
+        self._tau_applied = np.zeros(params.n)
+        self._e = np.zeros(params.n)
+        self._de = np.zeros(params.n)
+
+    @property
+    def ready(self) -> bool:
+        """True once the control law is running (delay-estimation history exists)."""
+        return self.estimator.ready
+
+    @property
+    def tau_applied(self) -> FloatArray:
+        """``tau_L``: the torque applied in the previous period."""
+        return self._tau_applied
+
+    def reset(self) -> None:
+        """Forget adaptive gains, ``s`` history, estimation history and ``tau_L``."""
+        self.state.reset(self.params)
+        self.estimator.reset()
+        self._tau_applied.fill(0.0)
+
+    def update(
+        self,
+        q_rad: FloatArray,
+        dq_rad_s: FloatArray | None,
+        q_d: FloatArray,
+        dq_d: FloatArray,
+        ddq_d: FloatArray,
+        dt_s: float,
+    ) -> FloatArray:
+        """Return the commanded torque for this sample (the state's buffer; copy to keep).
+
+        ``dq_rad_s`` is the velocity for the error ``de``; ``None`` uses the estimator's
+        backward-difference velocity.
+        """
+        est = self.estimator
+        est.update(q_rad, dt_s)
+        if not est.ready:
+            self.state.tau[:] = self._tau_applied
+            return self.state.tau
+        np.subtract(q_d, q_rad, out=self._e)
+        np.subtract(dq_d, est.velocity if dq_rad_s is None else dq_rad_s, out=self._de)
+        return control_step(
+            self.params, self.state, self._e, self._de, ddq_d, est.accel_delayed,
+            self._tau_applied, dt_s,
+        )
+
+    def applied(self, tau_nm: FloatArray) -> None:
+        """Record the torque actually applied this period (after saturation)."""
+        self._tau_applied[:] = tau_nm
