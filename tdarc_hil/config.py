@@ -11,6 +11,7 @@ description such as ``configs/ccub.toml`` into a :class:`RobotConfig`.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import tomllib
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from tdarc_hil.control import ControlParams, ControllerKind
+from tdarc_hil.control import ControllerKind, ControlParams
 from tdarc_hil.errors import ConfigError, ParameterError
 
 E = TypeVar("E", bound=enum.Enum)
@@ -87,13 +88,10 @@ class Section:
         v = float(value)
         if not math.isfinite(v):
             raise self.error(key, f"= {value!r} must be finite")
-        for bound, ok, text in (
-            (gt, lambda b: v > b, ">"),
-            (ge, lambda b: v >= b, ">="),
-            (le, lambda b: v <= b, "<="),
-            (lt, lambda b: v < b, "<"),
-        ):
-            if bound is not None and not ok(bound):
+        for bound, text in ((gt, ">"), (ge, ">="), (le, "<="), (lt, "<")):
+            if bound is None:
+                continue
+            if not {">": v > bound, ">=": v >= bound, "<=": v <= bound, "<": v < bound}[text]:
                 raise self.error(key, f"= {value!r} must be {text} {bound:g}")
         return v
 
@@ -289,7 +287,7 @@ class RobotConfig:
         return _replace(self, legs=legs)
 
     def with_interface(self, interface: BusInterface) -> RobotConfig:
-        return _replace(self, bus=_replace_bus(self.bus, interface))
+        return _replace(self, bus=dataclasses.replace(self.bus, interface=interface))
 
     def with_controller(self, kind: ControllerKind) -> RobotConfig:
         """Every leg on one control law (``--controller``), other parameters unchanged."""
@@ -298,13 +296,7 @@ class RobotConfig:
 
 
 def _replace(cfg: RobotConfig, **changes: Any) -> RobotConfig:
-    fields = {k: getattr(cfg, k) for k in RobotConfig.__slots__}  # type: ignore[attr-defined]
-    fields.update(changes)
-    return RobotConfig(**fields)
-
-
-def _replace_bus(bus: BusConfig, interface: BusInterface) -> BusConfig:
-    return BusConfig(interface, bus.bitrate, bus.load_limit_percent, bus.reply_deadline_s)
+    return dataclasses.replace(cfg, **changes)
 
 
 def _load_joint(sec: Section) -> JointConfig:
@@ -320,7 +312,7 @@ def _load_joint(sec: Section) -> JointConfig:
     return JointConfig(name, node_id, tau_max, q_min, q_max, dq_max)
 
 
-def load_robot(path: str | Path) -> RobotConfig:
+def load_robot(path: str | Path) -> RobotConfig:  # noqa: PLR0915 - one key after another
     """Load and validate a robot config; raises ConfigError naming file, key and value."""
     file = str(path)
     top = Section(read_toml(path), file)
@@ -339,7 +331,8 @@ def load_robot(path: str | Path) -> RobotConfig:
     )
     if bus.reply_deadline_s >= period_s:
         raise b.error(
-            "reply_deadline_s", f"= {bus.reply_deadline_s!r} must be < robot.period_s = {period_s!r}"
+            "reply_deadline_s",
+            f"= {bus.reply_deadline_s!r} must be < robot.period_s = {period_s!r}",
         )
     b.done()
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from tdarc_hil.control import ControlParams, ControllerKind, JointController
+from tdarc_hil.control import ControllerKind, ControlParams, JointController
 from tdarc_hil.errors import ParameterError
 
 #: |q| beyond this (or a non-finite q) counts as diverged.
@@ -81,9 +81,10 @@ def _accel(t: float, q: float, dq: float, tau: float, b: float) -> float:
 
 
 def _rk4(t: float, q: float, dq: float, tau: float, b: float, h: float) -> tuple[float, float]:
+    half = 0.5 * h
     k1q, k1v = dq, _accel(t, q, dq, tau, b)
-    k2q, k2v = dq + 0.5 * h * k1v, _accel(t + 0.5 * h, q + 0.5 * h * k1q, dq + 0.5 * h * k1v, tau, b)
-    k3q, k3v = dq + 0.5 * h * k2v, _accel(t + 0.5 * h, q + 0.5 * h * k2q, dq + 0.5 * h * k2v, tau, b)
+    k2q, k2v = dq + half * k1v, _accel(t + half, q + half * k1q, dq + half * k1v, tau, b)
+    k3q, k3v = dq + half * k2v, _accel(t + half, q + half * k2q, dq + half * k2v, tau, b)
     k4q, k4v = dq + h * k3v, _accel(t + h, q + h * k3q, dq + h * k3v, tau, b)
     return (
         q + h / 6.0 * (k1q + 2.0 * k2q + 2.0 * k3q + k4q),
@@ -126,7 +127,7 @@ def simulate(
     if substeps < 1:
         raise ParameterError(f"substeps = {substeps!r} must be >= 1")
     ctrl = make_controller(controller, kp, kd, adaptive)
-    steps = int(round(T / L))
+    steps = round(T / L)
     t_log = np.zeros(steps)
     q_log = np.zeros(steps)
     e_log = np.zeros(steps)

@@ -1,0 +1,109 @@
+"""Robot config loading: the shipped file, and bad inputs with their exact messages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tdarc_hil.config import BusInterface, FaultTorque, load_robot
+from tdarc_hil.control import ControllerKind
+from tdarc_hil.errors import ConfigError
+from tdarc_hil.resources import config_path, resolve_named
+
+CCUB = config_path("ccub.toml")
+
+
+def test_shipped_ccub_config_has_the_papers_parameters() -> None:
+    cfg = load_robot(CCUB)
+    assert cfg.name == "ccub" and cfg.period_s == 0.001
+    assert [leg.name for leg in cfg.legs] == ["right", "left"]
+    assert cfg.channels == ("can0", "can1")
+    assert [j.name for j in cfg.legs[0].joints] == ["r_hip_pitch", "r_knee", "r_ankle_pitch"]
+    c = cfg.controller
+    assert (c.mbar, c.kp, c.kd, c.q, c.eps, c.alpha) == (0.037, 144.0, 24.0, 1.0, 5e-5, 4.0)
+    assert c.gamma == (1.0, 1.0) and c.beta_lower == (0.0, 0.0) and c.beta_init == (0.0, 0.0)
+    assert all(leg.controller is ControllerKind.TDARC for leg in cfg.legs)
+    assert cfg.safety.fault_torque is FaultTorque.DAMPING
+    assert cfg.boards.watchdog_s == 0.020
+    params = c.params(ControllerKind.TDARC, 3)
+    assert params.kp[0, 0] == 144.0 and params.mbar.tolist() == [0.037] * 3
+
+
+def test_channel_and_interface_overrides() -> None:
+    cfg = load_robot(CCUB).with_channels(["vcan0", "vcan1"]).with_interface(BusInterface.VIRTUAL)
+    assert cfg.channels == ("vcan0", "vcan1")
+    assert cfg.bus.interface is BusInterface.VIRTUAL
+    assert cfg.with_controller(ControllerKind.TDC).legs[1].controller is ControllerKind.TDC
+    with pytest.raises(ConfigError, match=r"--channel gives 1 channel\(s\) \(vcan0\) for 2 legs"):
+        load_robot(CCUB).with_channels(["vcan0"])
+    with pytest.raises(ConfigError, match="--channel names a channel twice: vcan0,vcan0"):
+        load_robot(CCUB).with_channels(["vcan0", "vcan0"])
+
+
+def _variant(tmp_path: Path, old: str, new: str) -> Path:
+    text = CCUB.read_text()
+    assert old in text, old
+    path = tmp_path / "robot.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+BAD_INPUTS = [
+    ("unknown-key", "[robot]\n", "[robot]\nspeed = 3\n", "unknown key robot.speed"),
+    ("wrong-type", 'name = "ccub"', "name = 3", "robot.name = 3 must be a non-empty string"),
+    ("negative-gain", "kp = 144.0", "kp = -144.0", "controller.kp = -144.0 must be > 0"),
+    ("bool-is-no-number", "kd = 24.0", "kd = true", "controller.kd = True must be a number"),
+    ("bad-kind", 'kind = "tdarc"', 'kind = "pid"',
+     "controller.kind = 'pid' is not one of 'tdc', 'artdc', 'tdarc'"),
+    ("period-range", "period_s = 0.001", "period_s = 1.0", "robot.period_s = 1.0 must be <= 0.1"),
+    ("deadline-after-period", "reply_deadline_s = 0.0006", "reply_deadline_s = 0.002",
+     "bus.reply_deadline_s = 0.002 must be < robot.period_s = 0.001"),
+    ("duplicate-node", "node_id = 2", "node_id = 1",
+     "legs[0].joints[1].node_id = 1 duplicates joint 'r_hip_pitch' on channel 'can0'"),
+    ("node-range", "node_id = 3", "node_id = 200",
+     "legs[0].joints[2].node_id = 200 must be <= 127"),
+    ("duplicate-channel", 'channel = "can1"', 'channel = "can0"',
+     "legs[1].channel = 'can0' is already the channel of leg 'right'"),
+    ("limits-inverted", "q_max_rad = 1.9", "q_max_rad = -0.8",
+     "legs[0].joints[0].q_max_rad = -0.8 must be > q_min_rad = -0.7"),
+    ("gamma-zero", "gamma = [1.0, 1.0]", "gamma = [1.0, 0.0]",
+     "controller.gamma = [1.0, 0.0] must be > 0"),
+    ("gamma-length", "gamma = [1.0, 1.0]", "gamma = [1.0]",
+     "controller.gamma = [1.0] must be a list of 2 numbers"),
+    ("fault-torque", 'fault_torque = "damping"', 'fault_torque = "brake"',
+     "safety.fault_torque = 'brake' is not one of 'zero', 'damping'"),
+    ("non-finite", "eps = 5e-5", "eps = nan", "controller.eps = nan must be finite"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), [b[1:] for b in BAD_INPUTS],
+                         ids=[b[0] for b in BAD_INPUTS])
+def test_bad_inputs_name_file_key_and_value(tmp_path: Path, old: str, new: str,
+                                            message: str) -> None:
+    path = _variant(tmp_path, old, new)
+    with pytest.raises(ConfigError) as info:
+        load_robot(path)
+    assert str(info.value) == f"{path}: {message}"
+
+
+def test_missing_and_broken_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"nope.toml: no such config file"):
+        load_robot(tmp_path / "nope.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[robot\n")
+    with pytest.raises(ConfigError, match=r"broken.toml: not valid TOML"):
+        load_robot(broken)
+    missing = _variant(tmp_path, 'name = "ccub"\n', "")
+    with pytest.raises(ConfigError, match=r"robot.toml: missing key robot.name$"):
+        load_robot(missing)
+
+
+def test_named_scenarios_resolve_in_the_shipped_folder(tmp_path: Path) -> None:
+    f = tmp_path / "mine.toml"
+    f.write_text("")
+    assert resolve_named(str(f), "paper") == f
+    assert resolve_named("fig1", "paper").name == "fig1.toml"
+    with pytest.raises(ConfigError, match="paper 'fig9' is neither a file nor a shipped name;"
+                                          " shipped: fig1, fig2"):
+        resolve_named("fig9", "paper")

@@ -1,0 +1,288 @@
+"""The control laws: Lyapunov solution, adaptive-law branches, nominal error dynamics."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from tdarc_hil.control import (
+    Branch,
+    ControllerKind,
+    ControlParams,
+    ControlState,
+    JointController,
+    control_step,
+)
+from tdarc_hil.errors import ParameterError
+
+F = NDArray[np.float64]
+N = 3
+
+
+def ccub_params(kind: str = "tdarc", **overrides: object) -> ControlParams:
+    kw: dict[str, object] = {
+        "mbar": 0.037, "kp": 144.0, "kd": 24.0, "q": 1.0, "eps": 5e-5, "alpha": 4.0,
+        "gamma": (1.0, 1.0), "beta_lower": (0.0, 0.0), "beta_init": (0.0, 0.0),
+    }
+    kw.update(overrides)
+    return ControlParams.build(kind, N, **kw)  # type: ignore[arg-type]
+
+
+def step(p: ControlParams, s: ControlState, e: F, de: F, dt: float = 1e-3) -> F:
+    zeros = np.zeros(p.n)
+    return control_step(p, s, e, de, zeros, zeros, zeros, dt).copy()
+
+
+def branch(s: ControlState) -> Branch:
+    """The branch taken in the last sample (a call, so that type narrowing does not stick)."""
+    return s.branch
+
+
+@pytest.mark.parametrize(
+    ("kp", "kd", "q"),
+    [(144.0, 24.0, 1.0), ([100.0, 144.0, 400.0], [20.0, 24.0, 40.0], 2.0), (4.0, 4.0, 1.0)],
+    ids=["ccub", "diagonal-gains", "paper-sim"],
+)
+def test_lyapunov_equation_holds_for_p(kp: object, kd: object, q: float) -> None:
+    p = ControlParams.build("tdarc", N, mbar=0.037, kp=kp, kd=kd, q=q)  # type: ignore[arg-type]
+    A = np.block([[np.zeros((N, N)), np.eye(N)], [-p.kp, -p.kd]])
+    residual = A.T @ p.p + p.p @ A + p.q
+    assert np.max(np.abs(residual)) < 1e-9 * np.max(np.abs(p.p))
+    assert np.all(np.linalg.eigvalsh(p.p) > 0.0)
+    np.testing.assert_allclose(p.btp, p.p[N:, :])
+
+
+def test_tdarc_increases_gains_while_s_grows_and_decreases_them_while_it_shrinks() -> None:
+    p = ccub_params(beta_init=(0.5, 0.5))
+    s = ControlState.initial(p)
+    e = np.array([0.01, -0.02, 0.005])
+    step(p, s, e, np.zeros(N))  # first sample: no ds, no adaptation
+    assert branch(s) is Branch.NONE
+    np.testing.assert_array_equal(s.beta, [0.5, 0.5])
+    step(p, s, 2 * e, np.zeros(N))  # s grows: s^T ds > 0
+    assert branch(s) is Branch.INCREASE
+    assert s.beta[0] > 0.5 and s.beta[1] > 0.5
+    grown = s.beta.copy()
+    step(p, s, 1.5 * e, np.zeros(N))  # s shrinks, gains above their bounds
+    assert branch(s) is Branch.DECREASE
+    assert s.beta[0] < grown[0] and s.beta[1] < grown[1]
+
+
+def test_tdarc_rates_follow_eq_33() -> None:
+    p = ccub_params(gamma=(2.0, 3.0), beta_init=(0.5, 0.5))
+    s = ControlState.initial(p)
+    dt = 1e-3
+    e1, e2 = np.array([0.01, 0.0, 0.0]), np.array([0.02, 0.01, 0.0])
+    step(p, s, e1, np.zeros(N), dt)
+    step(p, s, e2, np.zeros(N), dt)
+    xi = np.concatenate([e2, np.zeros(N)])
+    s_vec = p.btp @ xi
+    s_norm, xi_norm = np.linalg.norm(s_vec), np.linalg.norm(xi)
+    assert s.beta[0] == pytest.approx(0.5 + dt * 2.0 * s_norm, rel=1e-12)
+    assert s.beta[1] == pytest.approx(0.5 + dt * 3.0 * xi_norm * s_norm, rel=1e-12)
+    assert s.c == pytest.approx(s.beta[0] + s.beta[1] * xi_norm, rel=1e-12)
+
+
+def test_tdarc_increases_when_any_gain_is_at_its_lower_bound_even_if_s_shrinks() -> None:
+    p = ccub_params(beta_lower=(0.1, 0.0), beta_init=(0.1, 1.0))
+    s = ControlState.initial(p)
+    e = np.array([0.02, 0.01, 0.0])
+    step(p, s, e, np.zeros(N))
+    step(p, s, 0.5 * e, np.zeros(N))  # s shrinks, but beta0 == its lower bound
+    assert branch(s) is Branch.INCREASE
+    assert s.beta[0] > 0.1 and s.beta[1] > 1.0
+
+
+def test_artdc_branches_follow_eq_49() -> None:
+    p = ccub_params("artdc", beta_init=(0.5, 0.0), gamma=(2.0, 1.0))
+    s = ControlState.initial(p)
+    e = np.array([0.01, -0.02, 0.005])
+    step(p, s, e, np.zeros(N))
+    step(p, s, 2 * e, np.zeros(N))  # ||s|| - ||s_L|| > 0
+    assert branch(s) is Branch.INCREASE
+    s_norm = np.linalg.norm(p.btp @ np.concatenate([2 * e, np.zeros(N)]))
+    assert s.c == pytest.approx(0.5 + 1e-3 * 2.0 * s_norm, rel=1e-12)
+    c_high = s.c
+    step(p, s, 1.5 * e, np.zeros(N))  # ||s|| - ||s_L|| <= 0, c above its bound
+    assert branch(s) is Branch.DECREASE
+    assert s.c < c_high
+    # At the lower bound the gain increases whatever ||s|| does.
+    p0 = ccub_params("artdc", beta_lower=(0.2, 0.0), beta_init=(0.2, 0.0))
+    s0 = ControlState.initial(p0)
+    step(p0, s0, e, np.zeros(N))
+    step(p0, s0, 0.5 * e, np.zeros(N))
+    assert branch(s0) is Branch.INCREASE
+    assert s0.c > 0.2
+
+
+def test_tdarc_equals_tdc_when_the_adaptive_robust_term_is_zero() -> None:
+    tdc, tdarc = ccub_params("tdc"), ccub_params("tdarc")
+    st_tdc, st_tdarc = ControlState.initial(tdc), ControlState.initial(tdarc)
+    rng = np.random.default_rng(1)
+    e, de = rng.normal(0, 0.01, N), rng.normal(0, 0.1, N)
+    qdd_d, qdd_l, tau_l = rng.normal(0, 1, N), rng.normal(0, 1, N), rng.normal(0, 3, N)
+    a = control_step(tdc, st_tdc, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    b = control_step(tdarc, st_tdarc, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    assert st_tdarc.c == 0.0  # beta_hat(0) = 0: no robust term in the first sample
+    np.testing.assert_array_equal(a, b)
+    # Later samples differ from TDC by exactly alpha Mbar c sig(s, eps).
+    e2 = 2 * e
+    a = control_step(tdc, st_tdc, e2, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    b = control_step(tdarc, st_tdarc, e2, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    s_vec = st_tdarc.s
+    assert st_tdarc.c > 0.0
+    expected = tdarc.alpha * tdarc.mbar * st_tdarc.c * s_vec / math.sqrt(
+        float(s_vec @ s_vec) + tdarc.eps
+    )
+    np.testing.assert_allclose(b - a, expected, rtol=1e-9, atol=1e-15)
+
+
+def test_tdc_torque_is_eq_5_to_7() -> None:
+    p = ccub_params("tdc")
+    s = ControlState.initial(p)
+    e, de = np.array([0.01, 0.02, -0.03]), np.array([0.1, -0.2, 0.0])
+    qdd_d, qdd_l, tau_l = np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.5, -1.0]), np.ones(N)
+    tau = control_step(p, s, e, de, qdd_d, qdd_l, tau_l, 1e-3)
+    expected = tau_l - 0.037 * qdd_l + 0.037 * (qdd_d + 24.0 * de + 144.0 * e)
+    np.testing.assert_allclose(tau, expected, rtol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-10.0, 10.0),
+            st.floats(1e-4, 0.05),
+        ),
+        min_size=2,
+        max_size=60,
+    ),
+    st.sampled_from(["tdarc", "artdc"]),
+)
+def test_gains_never_drop_below_their_lower_bounds(
+    samples: list[tuple[float, float, float, float]], kind: str
+) -> None:
+    lower = (0.05, 0.02)
+    p = ccub_params(kind, beta_lower=lower, beta_init=lower, gamma=(50.0, 50.0))
+    s = ControlState.initial(p)
+    for e0, e1, de0, dt in samples:
+        step(p, s, np.array([e0, e1, 0.0]), np.array([de0, 0.0, 0.0]), dt)
+        assert s.beta[0] >= lower[0]
+        if kind == "tdarc":
+            assert s.beta[1] >= lower[1]
+            assert s.c >= lower[0]
+
+
+def test_closed_loop_with_perfect_estimation_follows_the_nominal_error_dynamics() -> None:
+    """Plant Mbar qdd + H = tau with slowly varying H: TDE is then nearly exact, and the
+    tracking error must obey e'' + KD e' + KP e = 0 (eq. (8) with sigma -> 0)."""
+    kp, kd, mbar, L = 144.0, 24.0, 0.037, 1e-4
+    p = ControlParams.build("tdc", 1, mbar=mbar, kp=kp, kd=kd)
+    ctrl = JointController(p)
+    q, dq = np.array([0.05]), np.array([0.0])  # start off the (constant) desired pose
+    zero = np.zeros(1)
+    # Let the estimator fill its history at rest, holding the gravity torque 0.3 N m.
+    h_const = 0.3
+    ctrl.applied(np.array([h_const]))
+    t_end, t = 1.0, 0.0
+    errors = []
+    while t < t_end:
+        tau = ctrl.update(q, dq, zero, zero, zero, L).copy()
+        ctrl.applied(tau)
+        qdd = (tau - h_const) / mbar
+        # exact integration of a constant acceleration over L
+        q = q + dq * L + 0.5 * qdd * L * L
+        dq = dq + qdd * L
+        t += L
+        errors.append((t, -q[0]))
+    # Nominal response from the state at the time the law started (third sample).
+    t0, e0 = errors[1]
+    _, e1 = errors[2]
+    de0 = (e1 - e0) / L
+    wn, zeta = math.sqrt(kp), kd / (2 * math.sqrt(kp))  # zeta = 1: critically damped
+    assert zeta == pytest.approx(1.0)
+    worst = 0.0
+    for t, e in errors[2:]:
+        tau_ = t - t0
+        nominal = (e0 + (de0 + wn * e0) * tau_) * math.exp(-wn * tau_)
+        worst = max(worst, abs(e - nominal))
+    assert worst < 0.02 * 0.05  # within 2 % of the initial error over the whole response
+
+
+def test_first_samples_hold_the_applied_torque_without_a_kick() -> None:
+    p = ccub_params("tdarc")
+    ctrl = JointController(p)
+    q = np.array([0.1, -0.2, 0.1])
+    zero = np.zeros(N)
+    outs = [ctrl.update(q, zero, q, zero, zero, 1e-3).copy() for _ in range(3)]
+    np.testing.assert_array_equal(outs[0], zero)
+    np.testing.assert_array_equal(outs[1], zero)
+    assert ctrl.ready is True
+    # A robot at rest on its desired pose: the law starts from zero, no step.
+    np.testing.assert_allclose(outs[2], zero, atol=1e-12)
+    # After a reset the history is gone again and tau_L is zero.
+    ctrl.applied(np.array([1.0, 2.0, 3.0]))
+    ctrl.reset()
+    assert ctrl.estimator.samples == 0
+    np.testing.assert_array_equal(ctrl.update(q, zero, q, zero, zero, 1e-3), zero)
+    np.testing.assert_array_equal(ctrl.state.beta, p.beta_init)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"kp": -1.0}, "KP must be positive definite: smallest eigenvalue -1 <= 0"),
+        ({"kd": [24.0, 0.0, 24.0]}, "KD must be positive definite: smallest eigenvalue 0 <= 0"),
+        ({"q": [[1.0, 2.0], [0.0, 1.0]]}, "Q has shape 2x2, expected 6x6"),
+        ({"eps": 0.0}, "eps = 0.0 must be a finite number > 0"),
+        ({"alpha": -4.0}, "alpha = -4.0 must be a finite number > 0"),
+        ({"gamma": (1.0, 0.0)}, "gamma must be > 0, got [1.0, 0.0]"),
+        ({"mbar": [0.037, -0.01, 0.037]}, "Mbar diagonal must be finite and > 0"),
+        ({"mbar": [[0.037, 0.001, 0], [0, 0.037, 0], [0, 0, 0.037]]}, "Mbar must be a diagonal"),
+        ({"mbar": [0.037, 0.037]}, "Mbar has 2 diagonal entries, expected 3"),
+        ({"beta_init": (0.0, 0.0), "beta_lower": (0.1, 0.0)}, "beta_init [0.0, 0.0] must be >="),
+    ],
+    ids=lambda v: str(v) if isinstance(v, str) else "",
+)
+def test_invalid_parameters_are_named(overrides: dict[str, object], message: str) -> None:
+    with pytest.raises(ParameterError) as info:
+        ccub_params("tdarc", **overrides)
+    assert message in str(info.value)
+
+
+def test_unknown_kind_is_named() -> None:
+    with pytest.raises(ParameterError, match="controller kind 'pid' is not one of tdc, artdc"):
+        ControlParams.build("pid", 1, mbar=1.0, kp=1.0, kd=1.0)
+
+
+def test_alpha_at_most_one_warns_that_theorem_1_needs_more() -> None:
+    with pytest.warns(UserWarning, match="alpha = 1 <= 1: Theorem 1 needs alpha > 1"):
+        ccub_params("tdarc", alpha=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ccub_params("tdc", alpha=1.0)  # TDC has no robust term: nothing to warn about
+        ccub_params("tdarc", alpha=4.0)
+
+
+def test_kind_enum_values_are_the_config_names() -> None:
+    assert [k.value for k in ControllerKind] == ["tdc", "artdc", "tdarc"]
+
+
+@pytest.mark.parametrize("kind", ["tdarc", "artdc"])
+def test_a_large_decreasing_step_stops_on_the_lower_bound(kind: str) -> None:
+    lower = (0.05, 0.02)
+    p = ccub_params(kind, beta_lower=lower, beta_init=(0.0501, 0.0201), gamma=(50.0, 50.0))
+    s = ControlState.initial(p)
+    e = np.array([0.5, 0.5, 0.5])
+    step(p, s, e, np.zeros(N))
+    step(p, s, 0.9 * e, np.zeros(N), dt=0.05)  # shrinking s, a step far past the bound
+    assert branch(s) is Branch.DECREASE
+    assert s.beta[0] == lower[0]
+    if kind == "tdarc":
+        assert s.beta[1] == lower[1]
