@@ -1,0 +1,464 @@
+"""Scenario files: phases, desired trajectories, smooth start, faults and strict loading."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tdarc_hil.errors import ConfigError
+from tdarc_hil.scenario import (
+    JOINT_NAMES,
+    Fault,
+    FaultKind,
+    Mode,
+    Scenario,
+    SmoothStart,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "configs" / "scenarios"
+CONFIG = tomllib.loads((ROOT / "configs" / "ccub.toml").read_text())
+JOINTS = [j for leg in CONFIG["legs"] for j in leg["joints"]]
+Q_MIN = np.array([j["q_min_rad"] for j in JOINTS])
+Q_MAX = np.array([j["q_max_rad"] for j in JOINTS])
+
+BASE = """\
+[scenario]
+name = "test"
+duration_s = 10.0
+
+[trajectory]
+period_s = 2.0
+home_rad = [0.2, -0.4, 0.2]
+amplitude_rad = [0.3, -0.6, 0.3]
+
+[[phases]]
+name = "hung"
+t0_s = 0.0
+mode = "hung"
+"""
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "scn.toml"
+    path.write_text(text)
+    return path
+
+
+def _load(name: str) -> Scenario:
+    return Scenario.load(SCENARIOS / f"{name}.toml", q_min_rad=Q_MIN, q_max_rad=Q_MAX)
+
+
+# -- the shipped scenarios --------------------------------------------------------------
+
+
+def test_joint_order_is_that_of_ccub_toml() -> None:
+    assert tuple(j["name"] for j in JOINTS) == JOINT_NAMES
+
+
+@pytest.mark.parametrize("name", ["s1-slow", "s1-fast", "s2"])
+def test_shipped_scenarios_load_within_the_joint_limits(name: str) -> None:
+    s = _load(name)
+    assert s.name == name
+    q, _, _ = s.sample(np.linspace(0.0, s.duration_s, 20001))
+    assert np.all(q >= Q_MIN) and np.all(q <= Q_MAX)
+    assert np.ptp(q[:, 1]) > np.radians(20)  # tens of degrees at the knee
+
+
+def test_s1_is_hung_throughout_at_two_speeds() -> None:
+    slow, fast = _load("s1-slow"), _load("s1-fast")
+    for s in (slow, fast):
+        assert [(p.mode, p.payload) for p in s.phases] == [(Mode.HUNG, False)]
+        assert s.phase_at(s.duration_s - 0.001).mode is Mode.HUNG
+    assert slow.period_s == 2.0 * fast.period_s == 4.0
+    # the same squat, twice as fast
+    assert slow.home_q_rad == pytest.approx(fast.home_q_rad)
+    assert slow.amplitude_rad == pytest.approx(fast.amplitude_rad)
+
+
+def test_s2_has_the_five_phases_of_the_paper() -> None:
+    s = _load("s2")
+    rows = [(p.name, p.t0_s, p.t1_s, p.mode, p.payload) for p in s.phases]
+    assert rows == [
+        ("hung", 0.0, 20.0, Mode.HUNG, False),
+        ("ground", 20.0, 36.0, Mode.GROUND, False),
+        ("payload", 36.0, 50.0, Mode.GROUND, True),
+        ("payload-removed", 50.0, 67.0, Mode.GROUND, False),
+        ("lifted", 67.0, 80.0, Mode.HUNG, False),
+    ]
+    assert s.duration_s == 80.0
+    assert s.period_s == _load("s1-slow").period_s  # S2 follows the slower trajectory
+    assert s.phase_at(19.999).name == "hung"
+    assert s.phase_at(20.0).name == "ground"
+    assert s.phase_at(49.999).payload and not s.phase_at(50.0).payload
+    assert s.phase_at(-1.0).name == "hung"
+    assert s.phase_at(1e6).name == "lifted"
+
+
+def test_squat_is_plus_a_minus_two_a_plus_a_for_both_legs() -> None:
+    s = _load("s1-slow")
+    a = s.amplitude_rad
+    assert a[1] == pytest.approx(-2 * a[0]) and a[2] == pytest.approx(a[0])
+    assert a[:3] == pytest.approx(a[3:]) and s.home_q_rad[:3] == pytest.approx(s.home_q_rad[3:])
+
+
+# -- the trajectory ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["s1-slow", "s1-fast"])
+def test_derivatives_agree_with_finite_differences(name: str) -> None:
+    s = _load(name)
+    h = 1e-5
+    for t in np.linspace(0.0, 3.0 * s.period_s, 37):  # through the ramp and beyond
+        q, dq, ddq = s.desired(t)
+        qp, dqp, _ = s.desired(t + h)
+        qm, dqm, _ = s.desired(t - h)
+        if t > h:  # central differences (the hold before 0 is not smooth to O(h^2))
+            assert dq == pytest.approx((qp - qm) / (2 * h), abs=1e-7)
+            assert ddq == pytest.approx((dqp - dqm) / (2 * h), abs=1e-6)
+        assert q == pytest.approx(s.home_q_rad + (q - s.home_q_rad))
+
+
+def test_trajectory_starts_at_home_at_rest() -> None:
+    s = _load("s1-fast")
+    q, dq, ddq = s.desired(0.0)
+    assert q == pytest.approx(s.home_q_rad, abs=0.0)
+    assert np.all(dq == 0.0) and np.all(ddq == 0.0)
+    # just after 0 the acceleration grows smoothly (C2 start, jerk also starts at 0)
+    _, _, ddq_1ms = s.desired(0.001)
+    _, _, ddq_peak = s.sample(np.linspace(0, s.duration_s, 3001))
+    assert np.abs(ddq_1ms).max() < 1e-4 * np.abs(ddq_peak).max()
+    # before 0 the trajectory holds home
+    q_neg, dq_neg, _ = s.desired(-1.0)
+    assert q_neg == pytest.approx(s.home_q_rad) and np.all(dq_neg == 0.0)
+
+
+def test_trajectory_is_periodic_after_the_ramp() -> None:
+    s = _load("s1-slow")
+    t = np.linspace(s.ramp_s, s.ramp_s + s.period_s, 50)
+    for a, b in zip(s.sample(t), s.sample(t + s.period_s), strict=True):
+        assert a == pytest.approx(b, abs=1e-12)
+    q, _, _ = s.sample(t)
+    assert q.min(axis=0) == pytest.approx(s.home_q_rad + np.minimum(s.amplitude_rad, 0), abs=1e-3)
+    assert q.max(axis=0) == pytest.approx(s.home_q_rad + np.maximum(s.amplitude_rad, 0), abs=1e-3)
+
+
+def test_sample_agrees_with_desired_and_out_is_reused() -> None:
+    s = _load("s2")
+    t = np.array([-0.5, 0.0, 0.3, 2.7, 4.0, 11.1])
+    qs, dqs, ddqs = s.sample(t)
+    out = (np.empty(6), np.empty(6), np.empty(6))
+    for i, ti in enumerate(t):
+        got = s.desired(float(ti), out)
+        assert all(g is o for g, o in zip(got, out, strict=True))
+        assert got[0] == pytest.approx(qs[i]) and got[1] == pytest.approx(dqs[i])
+        assert got[2] == pytest.approx(ddqs[i])
+
+
+# -- arming from the measured pose ------------------------------------------------------
+
+
+def test_smooth_start_begins_at_the_measured_pose_at_rest_and_joins_the_trajectory() -> None:
+    s = _load("s1-fast")
+    q_meas = np.array([0.05, -0.1, 0.0, 0.3, -0.7, 0.35])
+    t_arm = 3.3  # armed mid-trajectory: the trajectory is moving there
+    blend = s.smooth_start(q_meas, t_arm, blend_s=1.5)
+    q, dq, ddq = blend.desired(t_arm)
+    assert q == pytest.approx(q_meas, abs=1e-15)
+    assert np.all(dq == 0.0) and np.all(ddq == 0.0)
+    assert np.abs(s.desired(t_arm)[1]).max() > 0.1  # a plain switch would step the velocity
+    q_before, _, _ = blend.desired(t_arm - 1.0)
+    assert q_before == pytest.approx(q_meas)
+    # at and after the end of the blend: exactly the trajectory, q/dq/ddq continuous
+    for t in (t_arm + 1.5 - 1e-9, t_arm + 1.5, t_arm + 4.0):
+        got = [a.copy() for a in blend.desired(t)]
+        want = s.desired(t)
+        for g, w in zip(got, want, strict=True):
+            assert g == pytest.approx(w, abs=1e-5)
+
+
+def test_smooth_start_derivatives_agree_with_finite_differences() -> None:
+    s = _load("s1-slow")
+    q_meas = np.array([0.0, 0.0, 0.0, 0.5, -1.0, 0.5])
+    h = 1e-5
+    for t in np.linspace(0.01, 2.5, 23):
+        _, dq, ddq = s.desired_from(t, q_meas, 0.0, 2.0)
+        qp, dqp, _ = s.desired_from(t + h, q_meas, 0.0, 2.0)
+        qm, dqm, _ = s.desired_from(t - h, q_meas, 0.0, 2.0)
+        assert dq == pytest.approx((qp - qm) / (2 * h), abs=1e-7)
+        assert ddq == pytest.approx((dqp - dqm) / (2 * h), abs=1e-6)
+
+
+def test_smooth_start_defaults_to_the_files_blend_time() -> None:
+    s = _load("s2")
+    blend = SmoothStart(s, np.zeros(6), 0.0)
+    assert blend.blend_s == s.start_blend_s == 2.0
+    with pytest.raises(ValueError, match="q_start_rad must be 6 finite angles"):
+        SmoothStart(s, np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="blend_s must be >= 0 s"):
+        SmoothStart(s, np.zeros(6), 0.0, blend_s=-1.0)
+
+
+# -- faults -----------------------------------------------------------------------------
+
+
+FAULTS = """
+[[faults]]
+kind = "drop_state"
+target = "r_knee"
+t_start_s = 2.0
+t_end_s = 3.0
+fraction = 0.25
+
+[[faults]]
+kind = "delay_reply"
+target = "left"
+t_start_s = 4.0
+delay_s = 0.0005
+
+[[faults]]
+kind = "fault_frame"
+target = "l_ankle_pitch"
+t_start_s = 5.0
+t_end_s = 5.5
+code = 3
+
+[[faults]]
+kind = "stop_answering"
+t_start_s = 8.0
+"""
+
+
+def test_faults_parse_into_frozen_records(tmp_path: Path) -> None:
+    s = Scenario.load(_write(tmp_path, BASE + FAULTS))
+    assert s.faults == (
+        Fault(FaultKind.DROP_STATE, 2.0, 3.0, "r_knee", (1,), fraction=0.25),
+        Fault(FaultKind.DELAY_REPLY, 4.0, 10.0, "left", (3, 4, 5), delay_s=0.0005),
+        Fault(FaultKind.FAULT_FRAME, 5.0, 5.5, "l_ankle_pitch", (5,), code=3),
+        Fault(FaultKind.STOP_ANSWERING, 8.0, 10.0, "all", (0, 1, 2, 3, 4, 5)),
+    )
+    assert [f.kind for f in s.faults_at(5.2)] == [FaultKind.DELAY_REPLY, FaultKind.FAULT_FRAME]
+    assert s.faults[0].active(2.0) and not s.faults[0].active(3.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.faults[0].fraction = 0.5  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    "kind",
+    ["corrupt", "duplicate", "reorder"],
+)
+def test_fraction_kinds(kind: str, tmp_path: Path) -> None:
+    text = f'[[faults]]\nkind = "{kind}"\nt_start_s = 1.0\nfraction = 1.0\n'
+    (fault,) = Scenario.load(_write(tmp_path, BASE + text)).faults
+    assert (
+        fault.kind is FaultKind(kind) and fault.fraction == 1.0 and fault.joints == tuple(range(6))
+    )
+
+
+def test_silence_board_takes_one_joint(tmp_path: Path) -> None:
+    text = '[[faults]]\nkind = "silence_board"\ntarget = "r_hip_pitch"\nt_start_s = 1.0\n'
+    (fault,) = Scenario.load(_write(tmp_path, BASE + text)).faults
+    assert fault.joints == (0,)
+    assert (fault.fraction, fault.delay_s, fault.code) == (None, None, None)
+
+
+# -- strict loading ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        (
+            "period_s = 2.0",
+            "perid_s = 2.0",
+            "trajectory.perid_s = 2.0: unknown key (known: amplitude_rad, home_rad, period_s,"
+            " ramp_s, start_blend_s)",
+        ),
+        (
+            "period_s = 2.0",
+            "period_s = -1.0",
+            "trajectory.period_s = -1.0: out of range [0.1, 600] s",
+        ),
+        ("period_s = 2.0", 'period_s = "2"', 'trajectory.period_s = "2": must be a number'),
+        ("period_s = 2.0", "period_s = true", "trajectory.period_s = true: must be a number"),
+        ("period_s = 2.0\n", "", "trajectory.period_s: missing; the squat period in seconds"),
+        (
+            "home_rad = [0.2, -0.4, 0.2]",
+            "home_rad = [0.2, -0.4]",
+            "trajectory.home_rad = [0.2, -0.4]: must be a list of 3 (hip, knee, ankle) or 6"
+            " (right, left) numbers",
+        ),
+        (
+            "home_rad = [0.2, -0.4, 0.2]",
+            "home_rad = [0.2, -4.0, 0.2]",
+            "trajectory.home_rad[1] = -4.0: out of range [-3.14159, 3.14159] rad",
+        ),
+        (
+            'mode = "hung"',
+            'mode = "flying"',
+            'phases[0].mode = "flying": must be one of hung, ground',
+        ),
+        ("t0_s = 0.0", "t0_s = 1.0", "phases[0].t0_s = 1.0: the first phase must start at 0"),
+        ('name = "test"', "name = 3", "scenario.name = 3: must be a string"),
+        (
+            "duration_s = 10.0",
+            "duration_s = 0",
+            "scenario.duration_s = 0: out of range (0, 86400] s",
+        ),
+        (
+            'mode = "hung"',
+            'mode = "hung"\npayload = 1',
+            "phases[0].payload = 1: must be true or false",
+        ),
+        (
+            "[scenario]",
+            "[extra]\nx = 1\n[scenario]",
+            "extra = {...}: unknown key (known: faults, phases, scenario, trajectory)",
+        ),
+    ],
+    ids=[
+        "unknown-key",
+        "out-of-range",
+        "string-for-number",
+        "bool-for-number",
+        "missing-key",
+        "wrong-length",
+        "angle-too-large",
+        "unknown-mode",
+        "first-phase-late",
+        "wrong-type",
+        "zero-duration",
+        "int-for-bool",
+        "unknown-table",
+    ],
+)
+def test_bad_values_name_file_key_and_value(
+    old: str, new: str, message: str, tmp_path: Path
+) -> None:
+    assert old in BASE
+    path = _write(tmp_path, BASE.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        Scenario.load(path)
+    assert str(info.value) == f"{path}: {message}"
+
+
+PHASE2 = '\n[[phases]]\nname = "{name}"\nt0_s = {t0}\nmode = "ground"\n'
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (
+            PHASE2.format(name="g", t0="0.0"),
+            "phases[1].t0_s = 0.0: must be later than the previous phase's start 0 s",
+        ),
+        (PHASE2.format(name="hung", t0="5.0"), 'phases[1].name = "hung": duplicate phase name'),
+        (PHASE2.format(name="g", t0="10.0"), "phases[1].t0_s = 10.0: out of range [0, 10) s"),
+        (
+            '[[faults]]\nkind = "drop_state"\nt_start_s = 1.0\nfraction = 1.5\n',
+            "faults[0].fraction = 1.5: out of range (0, 1]",
+        ),
+        (
+            '[[faults]]\nkind = "drop_state"\nt_start_s = 1.0\n',
+            "faults[0].fraction: missing; for drop_state",
+        ),
+        (
+            '[[faults]]\nkind = "stop_answering"\nt_start_s = 1.0\nfraction = 0.5\n',
+            "faults[0].fraction = 0.5: not a parameter of stop_answering (it takes: none)",
+        ),
+        (
+            '[[faults]]\nkind = "silence_board"\nt_start_s = 1.0\n',
+            "faults[0].target: missing; silence_board needs the joint of one board",
+        ),
+        (
+            '[[faults]]\nkind = "silence_board"\ntarget = "right"\nt_start_s = 1.0\n',
+            'faults[0].target = "right": must be one of ' + ", ".join(JOINT_NAMES),
+        ),
+        (
+            '[[faults]]\nkind = "corrupt"\ntarget = "r_elbow"\nt_start_s = 1.0\nfraction = 0.1\n',
+            'faults[0].target = "r_elbow": must be one of all, right, left, '
+            + ", ".join(JOINT_NAMES),
+        ),
+        (
+            '[[faults]]\nkind = "fault_frame"\ntarget = "r_knee"\nt_start_s = 1.0\ncode = 256\n',
+            "faults[0].code = 256: out of range [1, 255]",
+        ),
+        (
+            '[[faults]]\nkind = "delay_reply"\nt_start_s = 3.0\nt_end_s = 2.0\ndelay_s = 0.001\n',
+            "faults[0].t_end_s = 2.0: out of range (3, 10] s",
+        ),
+        (
+            '[[faults]]\nkind = "jam"\nt_start_s = 1.0\n',
+            'faults[0].kind = "jam": must be one of drop_state, delay_reply, corrupt, duplicate,'
+            " reorder, silence_board, stop_answering, fault_frame",
+        ),
+        (
+            '[[faults]]\nkind = "reorder"\nt_start_s = 1.0\nfraction = 0.1\nseed = 4\n',
+            "faults[0].seed = 4: unknown key (known: fraction, kind, t_end_s, t_start_s, target)",
+        ),
+    ],
+    ids=[
+        "phase-not-later",
+        "duplicate-phase",
+        "phase-after-end",
+        "fraction-too-large",
+        "missing-parameter",
+        "parameter-of-another-kind",
+        "silence-needs-joint",
+        "silence-not-a-leg",
+        "unknown-target",
+        "code-too-large",
+        "ends-before-start",
+        "unknown-kind",
+        "unknown-fault-key",
+    ],
+)
+def test_bad_phases_and_faults(extra: str, message: str, tmp_path: Path) -> None:
+    path = _write(tmp_path, BASE + extra)
+    with pytest.raises(ConfigError) as info:
+        Scenario.load(path)
+    assert str(info.value) == f"{path}: {message}"
+
+
+def test_trajectory_outside_the_joint_limits_is_refused(tmp_path: Path) -> None:
+    path = _write(tmp_path, BASE.replace("[0.3, -0.6, 0.3]", "[0.3, -0.6, 0.6]"))
+    with pytest.raises(ConfigError) as info:
+        Scenario.load(path, q_min_rad=Q_MIN, q_max_rad=Q_MAX)
+    assert str(info.value) == (
+        f"{path}: trajectory.amplitude_rad = [0.3, -0.6, 0.6]: joint r_ankle_pitch reaches"
+        " 0.800 rad, outside its limits [-0.7, 0.7] rad"
+    )
+    Scenario.load(path)  # without limits it is a valid file
+
+
+def test_a_missing_table_is_named(tmp_path: Path) -> None:
+    path = _write(tmp_path, BASE.split("[[phases]]", maxsplit=1)[0])
+    with pytest.raises(ConfigError) as info:
+        Scenario.load(path)
+    assert (
+        str(info.value) == f"{path}: phases: missing; the file needs at least one [[phases]] entry"
+    )
+
+
+def test_unreadable_and_invalid_files(tmp_path: Path) -> None:
+    missing = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError, match=r"nope\.toml: cannot read scenario file"):
+        Scenario.load(missing)
+    bad = _write(tmp_path, "[scenario\n")
+    with pytest.raises(ConfigError, match=r"scn\.toml: not valid TOML") as info:
+        Scenario.load(bad)
+    assert isinstance(info.value.__cause__, tomllib.TOMLDecodeError)
+    assert isinstance(info.value, ValueError)  # ConfigError is also a ValueError
+
+
+def test_six_values_give_each_leg_its_own_trajectory(tmp_path: Path) -> None:
+    text = BASE.replace("[0.3, -0.6, 0.3]", "[0.3, -0.6, 0.3, 0.1, -0.2, 0.1]")
+    s = Scenario.load(_write(tmp_path, text))
+    assert s.amplitude_rad == pytest.approx([0.3, -0.6, 0.3, 0.1, -0.2, 0.1])
+    assert s.ramp_s == s.period_s == 2.0  # the default ramp is one period
+    with pytest.raises(ValueError, match="read-only"):
+        s.home_q_rad[0] = 1.0
