@@ -1,0 +1,45 @@
+"""Arguments and loading shared by the commands that run a robot (run, demo, compare)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tdarc_hil.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.control import ControllerKind
+from tdarc_hil.resources import config_path, resolve_named
+from tdarc_hil.runner import parse_channels
+from tdarc_hil.scenario import JOINT_NAMES, Scenario
+
+
+def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: str) -> None:
+    parser.add_argument("--config", type=Path, default=None,
+                        help="robot config (default: the shipped configs/ccub.toml)")
+    parser.add_argument("--scenario", default=scenario_default,
+                        help="scenario name in configs/scenarios (s1-slow, s1-fast, s2) or a"
+                             f" path (default {scenario_default})")
+    parser.add_argument("--controller", choices=[k.value for k in ControllerKind],
+                        default=None, help="control law of every leg (default: from config)")
+
+
+def load_robot_and_scenario(
+    args: argparse.Namespace,
+    *,
+    interface: str | None = None,
+    channels: str | None = None,
+) -> tuple[RobotConfig, Scenario]:
+    """The validated robot config (with CLI overrides) and scenario; nothing opened yet."""
+    cfg = load_robot(args.config or config_path("ccub.toml"))
+    if interface is not None:
+        cfg = cfg.with_interface(BusInterface(interface))
+    chans = parse_channels(channels)
+    if chans is not None:
+        cfg = cfg.with_channels(chans)
+    if args.controller is not None:
+        cfg = cfg.with_controller(ControllerKind(args.controller))
+    by_name = {j.name: j for j in cfg.joints}
+    q_min = [by_name[n].q_min_rad if n in by_name else -3.14 for n in JOINT_NAMES]
+    q_max = [by_name[n].q_max_rad if n in by_name else 3.14 for n in JOINT_NAMES]
+    scenario = Scenario.load(resolve_named(args.scenario, "scenarios"),
+                             q_min_rad=q_min, q_max_rad=q_max)
+    return cfg, scenario

@@ -1,0 +1,64 @@
+"""``tdarc-hil run``: the daemon (systemd ``Type=notify``), over SocketCAN or a virtual bus."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tdarc_hil import runner
+from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
+from tdarc_hil.ctlsocket import default_socket_path
+from tdarc_hil.errors import TdarcError
+
+NAME = "run"
+HELP = "run the 1 kHz control daemon"
+
+
+def _cpus(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"--cpus {text!r}: expected e.g. 1 or 0,1") from err
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_robot_arguments(parser, scenario_default="s1-slow")
+    parser.add_argument("--interface", choices=["socketcan", "virtual"], default=None,
+                        help="bus interface (default: from config)")
+    parser.add_argument("--channel", default=None,
+                        help="CAN channels, one per leg, e.g. vcan0,vcan1 (default: config)")
+    parser.add_argument("--arm", action="store_true",
+                        help="arm automatically once every board is heard and healthy")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="run cycles back to back on simulated time (emulator in lock-step)")
+    parser.add_argument("--seconds", type=float, default=None,
+                        help="stop after this much (loop) time; default: until SIGTERM")
+    parser.add_argument("--control-socket", type=Path, default=None,
+                        help="UNIX socket for `tdarc-hil ctl` (default: in the runtime dir)")
+    parser.add_argument("--no-control-socket", action="store_true",
+                        help="do not listen for `tdarc-hil ctl`")
+    parser.add_argument("--summary", type=Path, default=None,
+                        help="write a JSON summary (state, faults, counters, timing) at exit")
+    parser.add_argument("--rt-priority", type=int, default=0,
+                        help="SCHED_FIFO priority 1-99 (0: normal scheduling)")
+    parser.add_argument("--mlockall", action="store_true", help="lock the process in memory")
+    parser.add_argument("--cpus", type=_cpus, default=(), help="CPU affinity, e.g. 1")
+    parser.add_argument("--spin-us", type=int, default=0,
+                        help="busy-wait this long before each deadline (lower lateness)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg, scenario = load_robot_and_scenario(args, interface=args.interface,
+                                            channels=args.channel)
+    if args.seconds is not None and not args.seconds > 0:
+        raise TdarcError(f"--seconds {args.seconds} must be > 0")
+    if not 0 <= args.rt_priority <= 99:
+        raise TdarcError(f"--rt-priority {args.rt_priority} must be in 0..99")
+    sock = None if args.no_control_socket else (
+        args.control_socket or default_socket_path(cfg.name))
+    opts = runner.RunOptions(
+        seconds=args.seconds, arm=args.arm, lockstep=args.lockstep, control_socket=sock,
+        summary_path=args.summary, rt_priority=args.rt_priority, lock_memory=args.mlockall,
+        cpus=args.cpus, spin_us=args.spin_us,
+    )
+    return runner.run(cfg, scenario, opts)

@@ -1,0 +1,686 @@
+"""The 1 kHz control loop: per leg SYNC, state frames, estimation, control law, safety, torque.
+
+One :class:`Daemon` drives every leg of a robot, each on its own CAN bus, on absolute deadlines
+of one clock (:mod:`tdarc_hil.timing`): CLOCK_MONOTONIC in real time, simulated time in
+lock-step. A cycle ``k`` at deadline ``t_k``:
+
+1. wake at ``t_k`` (lateness = wake - deadline), send SYNC(k) on every bus;
+2. collect the state frames answering SYNC(k) until every joint has replied or the reply
+   deadline ``t_k + reply_deadline_s`` passes (lock-step: until all replied, or a wall-clock
+   timeout); heartbeats and EMCY frames are handled as they come;
+3. check freshness: a joint whose last valid state is older than ``stale_periods`` periods
+   (stamped on the loop's clock at receipt) is a fault;
+4. per leg whose three joints answered this cycle: estimation, the control law with the
+   measured ``dt`` since that leg's previous sample, and the safety layer; a leg with a
+   missing reply holds its previous command for this cycle;
+5. one TORQUE frame per leg (zero and disabled unless RUNNING, safe torque in FAULT);
+6. the next deadline is ``t_k + period``; a cycle that ends past it is an overrun and the
+   schedule skips the missed periods instead of bursting.
+
+States (:class:`DaemonState`): DISARMED at start (zero torque, boards disabled); ARMED after an
+explicit arm once every board has been heard and is healthy (an ARM command is sent and the
+daemon waits for every board to report itself enabled); RUNNING once they have, with the
+trajectory blended from the measured pose; FAULT, latched, on any :class:`FaultReason`. A fault
+commands safe torque (zero and disabled, or damping), resets the adaptive gains and the
+estimation history, and is left only by an explicit clear (to DISARMED, boards cleared).
+Nothing received over the bus or the control socket can re-enable a faulted daemon by itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import math
+import select
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers import protocol as p
+from drivers.bus import BusState, CanBus, RxFrame
+from tdarc_hil.config import FaultTorque, LegConfig, RobotConfig
+from tdarc_hil.control import JointController
+from tdarc_hil.errors import BusError, DecodeError, InterfaceDownError
+from tdarc_hil.estimation import DelayEstimator
+from tdarc_hil.safety import JointLimits, first_non_finite, limit_torque
+from tdarc_hil.scenario import JOINT_NAMES, Scenario, SmoothStart
+from tdarc_hil.timing import Clock, Window
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+#: Cycles to wait in ARMED for every board to report itself enabled before faulting.
+ARM_TIMEOUT_CYCLES = 100
+#: Wall-clock wait for replies in lock-step before a joint counts as missing this cycle.
+LOCKSTEP_REPLY_TIMEOUT_S = 0.1
+_BAD_STATUS = p.StatusBits.FAULT | p.StatusBits.WATCHDOG
+#: Overruns tolerated within one second of cycles before the loop faults.
+_OVERRUN_WINDOW_CYCLES = 1000
+
+
+class DaemonState(enum.IntEnum):
+    DISARMED = 0
+    ARMED = 1
+    RUNNING = 2
+    FAULT = 3
+
+
+class FaultReason(enum.IntEnum):
+    NONE = 0
+    STALE_FEEDBACK = 1
+    BOARD_FAULT = 2
+    BOARD_WATCHDOG = 3
+    BUS_ERROR = 4
+    INTERFACE_DOWN = 5
+    OVERRUNS = 6
+    NON_FINITE = 7
+    ARM_TIMEOUT = 8
+    BOARD_NOT_READY = 9
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    reason: FaultReason
+    message: str
+    cycle: int
+    t_ns: int
+
+
+@dataclass(slots=True)
+class FrameCounters:
+    """What arrived on one leg's bus, for accounting and telemetry."""
+
+    state_frames: int = 0
+    heartbeats: int = 0
+    emcy_frames: int = 0
+    decode_errors: int = 0
+    late_frames: int = 0  # a state frame answering an earlier SYNC
+    duplicate_frames: int = 0  # a second state frame for the same SYNC and joint
+    unexpected_frames: int = 0  # decoded, but nothing the daemon listens to
+    missed_replies: int = 0  # joint-cycles with no reply by the deadline
+    held_cycles: int = 0  # cycles the leg held its previous command
+    tx_failed: int = 0  # frames the bus refused (full queue) or could not send
+
+
+@dataclass(slots=True)
+class Leg:
+    """Runtime of one leg: its bus, joints, controller, latest feedback and command."""
+
+    cfg: LegConfig
+    bus: CanBus
+    index: tuple[int, ...]  # positions of this leg's joints in the scenario's joint order
+    limits: JointLimits
+    controller: JointController
+    node_slot: dict[int, int]
+    q: FloatArray
+    dq: FloatArray
+    stamp_ns: NDArray[np.int64]
+    status: list[p.StatusBits]
+    fresh: NDArray[np.bool_]  # replied to this cycle's SYNC
+    heard: NDArray[np.bool_]  # any state frame ever
+    board_state: list[p.BoardState | None]
+    tau_cmd: FloatArray
+    tau_raw: FloatArray
+    last_sample_ns: int = -1
+    counters: FrameCounters = field(default_factory=FrameCounters)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.limits.names
+
+
+@dataclass(slots=True)
+class CycleSample:
+    """What one cycle did, handed to the optional sink (recorder, demo, tests)."""
+
+    cycle: int
+    t_ns: int
+    state: DaemonState
+    q: FloatArray  # (n,) all joints, scenario order
+    q_d: FloatArray
+    dq: FloatArray
+    dq_d: FloatArray
+    tau: FloatArray
+    gains: FloatArray  # (legs, 5): beta0_hat, beta1_hat, c, ||s||, ||xi||
+    lateness_ns: int
+    compute_ns: int
+
+
+Sink = Callable[[CycleSample], None]
+
+
+class Daemon:
+    """The control loop of one robot (see the module docstring)."""
+
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        scenario: Scenario,
+        buses: Sequence[CanBus],
+        clock: Clock,
+        *,
+        auto_arm: bool = False,
+        sink: Sink | None = None,
+        lockstep_reply_timeout_s: float = LOCKSTEP_REPLY_TIMEOUT_S,
+    ):
+        if len(buses) != len(cfg.legs):
+            raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
+        self.cfg = cfg
+        self.scenario = scenario
+        self.clock = clock
+        self.lockstep = clock.simulated
+        self.auto_arm = auto_arm
+        self.sink = sink
+        self.period_ns = round(cfg.period_s * 1e9)
+        self.reply_deadline_ns = round(cfg.bus.reply_deadline_s * 1e9)
+        self.stale_ns = cfg.safety.stale_periods * self.period_ns
+        self._lockstep_timeout_s = lockstep_reply_timeout_s
+        self.legs = [self._make_leg(leg, bus) for leg, bus in zip(cfg.legs, buses, strict=True)]
+        n = len(JOINT_NAMES)
+        self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
+        self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
+        self._gains = np.zeros((len(self.legs), 5))
+        self._use_select = all(hasattr(b, "fileno") for b in buses)
+        self.state = DaemonState.DISARMED
+        self.fault: Fault | None = None
+        self.faults: list[Fault] = []
+        self.cycle = 0
+        self.t_start_ns = 0
+        self.deadline_ns = 0
+        self.overruns = 0
+        self.skipped_periods = 0
+        self._overruns_window: list[int] = []
+        self._arm_requested = False
+        self._armed_at_cycle = 0
+        self._trajectory: SmoothStart | None = None
+        self._t_run_ns = 0
+        self.lateness = Window()
+        self.compute = Window()
+        self.reply_latency = Window()
+        self.state_changes: list[tuple[int, DaemonState, str]] = []
+        self._bus_error_reported: set[str] = set()
+
+    # -- construction -------------------------------------------------------------------
+
+    def _make_leg(self, leg: LegConfig, bus: CanBus) -> Leg:
+        names = tuple(j.name for j in leg.joints)
+        unknown = [name for name in names if name not in JOINT_NAMES]
+        if unknown:
+            raise ValueError(f"joint {unknown[0]!r} is not one of {', '.join(JOINT_NAMES)}")
+        n = len(names)
+        c = self.cfg.controller
+        params = c.params(leg.controller, n)
+        estimator = DelayEstimator(n, self.cfg.safety.velocity_cutoff_hz, c.accel_cutoff_hz)
+        limits = JointLimits(
+            names=names,
+            tau_max_nm=np.array([j.tau_max_nm for j in leg.joints]),
+            q_min_rad=np.array([j.q_min_rad for j in leg.joints]),
+            q_max_rad=np.array([j.q_max_rad for j in leg.joints]),
+            dq_max_rad_s=np.array([j.dq_max_rad_s for j in leg.joints]),
+        )
+        return Leg(
+            cfg=leg, bus=bus, index=tuple(JOINT_NAMES.index(name) for name in names),
+            limits=limits, controller=JointController(params, estimator),
+            node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
+            q=np.zeros(n), dq=np.zeros(n), stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
+            status=[p.StatusBits(0)] * n, fresh=np.zeros(n, dtype=bool),
+            heard=np.zeros(n, dtype=bool), board_state=[None] * n,
+            tau_cmd=np.zeros(n), tau_raw=np.zeros(n),
+        )
+
+    # -- commands (control socket, CLI, tests) --------------------------------------------
+
+    def request(self, command: str) -> dict[str, Any]:
+        """Handle ``arm``, ``disarm``, ``clear`` or ``status``; returns the JSON reply."""
+        ok, message = True, ""
+        if command == "arm":
+            ok, message = self._request_arm()
+        elif command == "disarm":
+            if self.state in (DaemonState.ARMED, DaemonState.RUNNING):
+                self._disarm("disarm requested")
+            elif self.state is DaemonState.FAULT:
+                ok, message = False, "faulted: clear the fault first"
+        elif command == "clear":
+            if self.state is DaemonState.FAULT:
+                self._clear()
+            else:
+                message = "no fault to clear"
+        elif command != "status":
+            ok, message = False, f"unknown command {command!r}"
+        reply = self.status()
+        reply["ok"] = ok
+        if message:
+            reply["message"] = message
+        return reply
+
+    def _request_arm(self) -> tuple[bool, str]:
+        if self.state is DaemonState.FAULT:
+            return False, f"faulted ({self.fault.message if self.fault else ''}): clear first"
+        if self.state is not DaemonState.DISARMED:
+            return True, f"already {self.state.name}"
+        problem = self._not_ready()
+        if problem:
+            return False, problem
+        self._arm()
+        return True, ""
+
+    def status(self) -> dict[str, Any]:
+        lat, comp, rep = (w.percentiles() for w in (self.lateness, self.compute,
+                                                     self.reply_latency))
+        return {
+            "robot": self.cfg.name,
+            "state": self.state.name,
+            "cycle": self.cycle,
+            "fault": None if self.fault is None else {
+                "reason": self.fault.reason.name, "message": self.fault.message,
+                "cycle": self.fault.cycle},
+            "overruns": self.overruns,
+            "skipped_periods": self.skipped_periods,
+            "lateness": lat.as_dict(),
+            "compute": comp.as_dict(),
+            "reply_latency": rep.as_dict(),
+            "legs": {
+                leg.cfg.name: {
+                    "channel": leg.cfg.channel,
+                    "controller": leg.cfg.controller.value,
+                    "boards": {
+                        name: (bs.name if bs is not None else "UNHEARD")
+                        for name, bs in zip(leg.names, leg.board_state, strict=True)
+                    },
+                    "counters": _counters_dict(leg.counters),
+                    "bus": {"state": leg.bus.state.name, "tx_dropped": leg.bus.stats.tx_dropped,
+                            "error_frames": leg.bus.stats.error_frames},
+                }
+                for leg in self.legs
+            },
+        }
+
+    # -- state machine --------------------------------------------------------------------
+
+    def _set_state(self, new: DaemonState, why: str) -> None:
+        if new is not self.state:
+            log.info("state %s -> %s: %s", self.state.name, new.name, why)
+            self.state_changes.append((self.cycle, new, why))
+            self.state = new
+
+    def _not_ready(self) -> str:
+        for leg in self.legs:
+            for i, name in enumerate(leg.names):
+                if not leg.heard[i]:
+                    return f"joint {name!r} (node {leg.cfg.joints[i].node_id} on" \
+                           f" {leg.cfg.channel}) not heard yet"
+                bits = leg.status[i]
+                if bits & _BAD_STATUS:
+                    return f"board of joint {name!r} reports {bits!r}: clear it first"
+        return ""
+
+    def _command_all(self, command: p.Command) -> None:
+        for leg in self.legs:
+            self._send(leg, *p.make_command_frame(command, 0))
+
+    def _arm(self) -> None:
+        self.auto_arm = False  # one shot: after a fault, re-arming is always explicit
+        self._command_all(p.Command.ARM)
+        self._armed_at_cycle = self.cycle
+        self._set_state(DaemonState.ARMED, "arm: boards heard and healthy, ARM sent")
+
+    def _start_running(self, now_ns: int) -> None:
+        for leg in self.legs:
+            leg.controller.reset()
+            leg.tau_cmd.fill(0.0)
+            leg.last_sample_ns = -1
+            self._q_all[list(leg.index)] = leg.q
+        self._t_run_ns = now_ns
+        self._trajectory = self.scenario.smooth_start(self._q_all.copy(), 0.0)
+        self._set_state(DaemonState.RUNNING, "every board enabled")
+
+    def _disarm(self, why: str) -> None:
+        self._command_all(p.Command.DISARM)
+        for leg in self.legs:
+            leg.tau_cmd.fill(0.0)
+        self._set_state(DaemonState.DISARMED, why)
+
+    def raise_fault(self, reason: FaultReason, message: str) -> None:
+        """Latch a fault: safe torque from this cycle on, gains and history reset."""
+        if self.state is DaemonState.FAULT:
+            return
+        f = Fault(reason, message, self.cycle, self.clock.now_ns())
+        self.fault = f
+        self.faults.append(f)
+        log.error("FAULT %s: %s", reason.name, message)
+        for leg in self.legs:
+            leg.controller.reset()
+            leg.tau_cmd.fill(0.0)
+            leg.last_sample_ns = -1
+        self._trajectory = None
+        if self.cfg.safety.fault_torque is FaultTorque.ZERO:
+            self._command_all(p.Command.DISARM)
+        self._set_state(DaemonState.FAULT, f"{reason.name}: {message}")
+
+    def _clear(self) -> None:
+        self._command_all(p.Command.CLEAR_FAULT)
+        self._command_all(p.Command.DISARM)
+        self.fault = None
+        self._set_state(DaemonState.DISARMED, "fault cleared")
+
+    # -- I/O ------------------------------------------------------------------------------
+
+    def _send(self, leg: Leg, can_id: int, data: bytes) -> None:
+        try:
+            if not leg.bus.send(can_id, data):
+                leg.counters.tx_failed += 1
+        except InterfaceDownError as err:
+            leg.counters.tx_failed += 1
+            self._bus_fault(leg, FaultReason.INTERFACE_DOWN, err)
+        except BusError as err:
+            leg.counters.tx_failed += 1
+            self._bus_fault(leg, FaultReason.BUS_ERROR, err)
+
+    def _bus_fault(self, leg: Leg, reason: FaultReason, err: Exception) -> None:
+        key = f"{leg.cfg.channel}:{reason.name}"
+        if key not in self._bus_error_reported:
+            self._bus_error_reported.add(key)
+            log.error("bus %s: %s", leg.cfg.channel, err)
+        self.raise_fault(reason, f"leg {leg.cfg.name!r}: {err}")
+
+    def _handle(self, leg: Leg, frame: RxFrame, counter: int, now_ns: int) -> None:
+        try:
+            msg = p.decode(frame.can_id, frame.data)
+        except DecodeError:
+            leg.counters.decode_errors += 1
+            return
+        slot = leg.node_slot.get(getattr(msg, "node_id", -1))
+        if slot is None or not isinstance(msg, p.StateFrame | p.HeartbeatFrame | p.EmcyFrame):
+            leg.counters.unexpected_frames += 1
+        elif isinstance(msg, p.StateFrame):
+            self._on_state(leg, slot, msg, counter, now_ns)
+        elif isinstance(msg, p.HeartbeatFrame):
+            self._on_heartbeat(leg, slot, msg)
+        else:
+            self._on_emcy(leg, slot, msg)
+
+    def _on_state(
+        self, leg: Leg, slot: int, msg: p.StateFrame, counter: int, now_ns: int
+    ) -> None:
+        leg.counters.state_frames += 1
+        leg.heard[slot] = True
+        leg.status[slot] = msg.status
+        if msg.status & _BAD_STATUS and self._board_should_run():
+            watchdog = bool(msg.status & p.StatusBits.WATCHDOG)
+            self.raise_fault(
+                FaultReason.BOARD_WATCHDOG if watchdog else FaultReason.BOARD_FAULT,
+                f"board of joint {leg.names[slot]!r} reports"
+                f" {'watchdog timeout' if watchdog else 'a fault'} in its state frame",
+            )
+        if msg.counter != counter:
+            leg.counters.late_frames += 1
+        elif leg.fresh[slot]:
+            leg.counters.duplicate_frames += 1
+        else:
+            leg.fresh[slot] = True
+            leg.q[slot] = msg.q_rad
+            leg.dq[slot] = msg.dq_rad_s
+            leg.stamp_ns[slot] = now_ns
+
+    def _on_heartbeat(self, leg: Leg, slot: int, msg: p.HeartbeatFrame) -> None:
+        leg.counters.heartbeats += 1
+        leg.board_state[slot] = msg.state
+        if not self._board_should_run():
+            return
+        if msg.state is p.BoardState.WATCHDOG_TIMEOUT:
+            self.raise_fault(FaultReason.BOARD_WATCHDOG,
+                             f"board of joint {leg.names[slot]!r} reports watchdog timeout")
+        elif msg.state is p.BoardState.FAULT:
+            self.raise_fault(FaultReason.BOARD_FAULT,
+                             f"board of joint {leg.names[slot]!r} reports fault {msg.fault.name}")
+
+    def _on_emcy(self, leg: Leg, slot: int, msg: p.EmcyFrame) -> None:
+        leg.counters.emcy_frames += 1
+        reason = (FaultReason.BOARD_WATCHDOG if msg.fault is p.FaultCode.WATCHDOG_TIMEOUT
+                  else FaultReason.BOARD_FAULT)
+        self.raise_fault(reason, f"board of joint {leg.names[slot]!r} sent EMCY"
+                                 f" {msg.fault.name} (detail {msg.detail})")
+
+    def _board_should_run(self) -> bool:
+        return self.state in (DaemonState.ARMED, DaemonState.RUNNING)
+
+    def _collect(self, counter: int, sync_ns: int) -> None:
+        """Gather this cycle's state frames (see the module docstring, step 2)."""
+        legs = self.legs
+        for leg in legs:
+            leg.fresh.fill(False)
+        total = sum(len(leg.names) for leg in legs)
+        last_rx = sync_ns
+        wall_deadline = time.monotonic() + self._lockstep_timeout_s
+        deadline_ns = sync_ns + self.reply_deadline_ns
+        while True:
+            rx_ns = self._drain_all(counter)
+            if rx_ns is not None:
+                last_rx = rx_ns
+            if sum(int(leg.fresh.sum()) for leg in legs) >= total:
+                break
+            if self.lockstep:
+                if time.monotonic() > wall_deadline:
+                    break
+            elif self.clock.now_ns() >= deadline_ns:
+                break
+            if rx_ns is None:
+                self._wait_rx(deadline_ns)
+        self.reply_latency.add(last_rx - sync_ns)
+        for leg in legs:
+            leg.counters.missed_replies += int(len(leg.names) - leg.fresh.sum())
+
+    def _drain_all(self, counter: int) -> int | None:
+        """Handle every frame already queued on every bus; return the receipt time if any."""
+        rx_ns = None
+        for leg in self.legs:
+            try:
+                frames = leg.bus.drain()
+            except InterfaceDownError as err:
+                self._bus_fault(leg, FaultReason.INTERFACE_DOWN, err)
+                continue
+            except BusError as err:
+                self._bus_fault(leg, FaultReason.BUS_ERROR, err)
+                continue
+            if frames:
+                rx_ns = self.clock.now_ns()
+                for fr in frames:
+                    self._handle(leg, fr, counter, rx_ns)
+        return rx_ns
+
+    def _wait_rx(self, deadline_ns: int) -> None:
+        """Block until a bus has something or a short while passes."""
+        if self.lockstep:
+            timeout_s = 0.0005
+        else:
+            timeout_s = max(0.0, (deadline_ns - self.clock.now_ns()) * 1e-9)
+        if self._use_select:
+            fds = [leg.bus.fileno() for leg in self.legs]  # type: ignore[attr-defined]
+            select.select(fds, [], [], timeout_s)
+        else:
+            # python-can's virtual bus has no file descriptor: wait on the first bus.
+            frame = self.legs[0].bus.recv(min(timeout_s, 0.0002))
+            if frame is not None:
+                self._handle(self.legs[0], frame, self._counter16, self.clock.now_ns())
+
+    # -- the cycle ------------------------------------------------------------------------
+
+    @property
+    def _counter16(self) -> int:
+        return self.cycle & p.COUNTER_MASK
+
+    def step(self) -> None:
+        """Run one cycle at the current deadline (sleeping until it in real time)."""
+        if self.cycle == 0 and self.deadline_ns == 0:
+            self.t_start_ns = self.deadline_ns = self.clock.now_ns()
+        wake = self.clock.sleep_until(self.deadline_ns)
+        self.lateness.add(wake - self.deadline_ns)
+        counter = self._counter16
+        for leg in self.legs:
+            self._send(leg, *p.make_sync_frame(counter))
+            if leg.bus.state is BusState.BUS_OFF:
+                self._bus_fault(leg, FaultReason.BUS_ERROR,
+                                BusError(f"{leg.cfg.channel} is bus-off"))
+        self._collect(counter, wake)
+        now = self.clock.now_ns()
+        self._check_fresh(now)
+        self._control(wake)
+        for leg in self.legs:
+            enable = self.state is DaemonState.RUNNING or (
+                self.state is DaemonState.FAULT
+                and self.cfg.safety.fault_torque is FaultTorque.DAMPING
+            )
+            self._send(leg, *p.make_torque_frame(0, leg.tau_cmd.tolist(), counter, enable=enable))
+        done = self.clock.now_ns()
+        self.compute.add(done - wake)
+        self._emit(wake, done)
+        self._advance(self.clock.now_ns())
+
+    def _check_fresh(self, now_ns: int) -> None:
+        if self.state is DaemonState.FAULT:
+            return
+        for leg in self.legs:
+            for i in range(len(leg.names)):
+                if not leg.heard[i]:
+                    continue
+                age = now_ns - int(leg.stamp_ns[i])
+                if age > self.stale_ns and self.state is not DaemonState.DISARMED:
+                    node = leg.cfg.joints[i].node_id
+                    self.raise_fault(
+                        FaultReason.STALE_FEEDBACK,
+                        f"joint {leg.names[i]!r} feedback stale: {age / 1e6:.1f} ms old,"
+                        f" limit {self.stale_ns / 1e6:.1f} ms (board {node} on"
+                        f" {leg.cfg.channel} silent?)",
+                    )
+                    return
+
+    def _control(self, sample_ns: int) -> None:
+        state = self.state
+        if state is DaemonState.DISARMED:
+            if self.auto_arm and not self._not_ready():
+                self._arm()
+            return
+        if state is DaemonState.ARMED:
+            if all(bool(leg.fresh.all()) and all(s & p.StatusBits.ENABLED for s in leg.status)
+                   for leg in self.legs):
+                self._start_running(sample_ns)
+            elif self.cycle - self._armed_at_cycle > ARM_TIMEOUT_CYCLES:
+                self.raise_fault(FaultReason.ARM_TIMEOUT,
+                                 f"boards did not report enabled within {ARM_TIMEOUT_CYCLES}"
+                                 " cycles of ARM")
+            return
+        if state is DaemonState.FAULT:
+            self._safe_torque()
+            return
+        assert self._trajectory is not None
+        t_s = (sample_ns - self._t_run_ns) * 1e-9
+        q_d, dq_d, ddq_d = self._trajectory.desired(t_s)
+        for li, leg in enumerate(self.legs):
+            idx = list(leg.index)
+            if not leg.fresh.all():
+                leg.counters.held_cycles += 1
+                continue
+            bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
+            if bad:
+                self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
+                return
+            dt_s = (self.period_ns if leg.last_sample_ns < 0
+                    else sample_ns - leg.last_sample_ns) * 1e-9
+            leg.last_sample_ns = sample_ns
+            tau = leg.controller.update(leg.q, None, q_d[idx], dq_d[idx], ddq_d[idx], dt_s)
+            bad = first_non_finite(leg.names, torque=tau)
+            if bad:
+                self.raise_fault(FaultReason.NON_FINITE,
+                                 f"leg {leg.cfg.name!r}: control law gave {bad}")
+                return
+            leg.tau_raw[:] = tau
+            limit_torque(leg.limits, tau, leg.q, leg.dq, leg.tau_cmd)
+            leg.controller.applied(leg.tau_cmd)
+            st = leg.controller.state
+            self._gains[li] = (st.beta[0], st.beta[1], st.c, st.s_norm, st.xi_norm)
+        self._qd_all[:] = q_d
+        self._dqd_all[:] = dq_d
+
+    def _safe_torque(self) -> None:
+        damping = self.cfg.safety.fault_torque is FaultTorque.DAMPING
+        d = self.cfg.safety.fault_damping_nms
+        for leg in self.legs:
+            if damping:
+                np.multiply(leg.dq, -d, out=leg.tau_cmd)
+                # no damping from a joint without fresh, finite feedback
+                leg.tau_cmd[~(leg.fresh & np.isfinite(leg.dq))] = 0.0
+                np.clip(leg.tau_cmd, -leg.limits.tau_max_nm, leg.limits.tau_max_nm,
+                        out=leg.tau_cmd)
+            else:
+                leg.tau_cmd.fill(0.0)
+
+    def _emit(self, wake_ns: int, done_ns: int) -> None:
+        if self.sink is None:
+            return
+        for leg in self.legs:
+            idx = list(leg.index)
+            self._q_all[idx] = leg.q
+            self._dq_all[idx] = leg.dq
+            self._tau_all[idx] = leg.tau_cmd
+        if self.state is not DaemonState.RUNNING:
+            self._qd_all[:] = self._q_all
+            self._dqd_all.fill(0.0)
+        self.sink(CycleSample(
+            cycle=self.cycle, t_ns=wake_ns - self.t_start_ns, state=self.state,
+            q=self._q_all, q_d=self._qd_all, dq=self._dq_all, dq_d=self._dqd_all,
+            tau=self._tau_all, gains=self._gains, lateness_ns=wake_ns - self.deadline_ns,
+            compute_ns=done_ns - wake_ns,
+        ))
+
+    def _advance(self, done_ns: int) -> None:
+        self.cycle += 1
+        nxt = self.deadline_ns + self.period_ns
+        if done_ns > nxt and not self.lockstep:
+            missed = (done_ns - self.deadline_ns) // self.period_ns
+            self.overruns += 1
+            self.skipped_periods += int(missed)
+            nxt = self.deadline_ns + (missed + 1) * self.period_ns
+            self.cycle += int(missed)  # the counter follows the schedule
+            self._overruns_window.append(self.cycle)
+            horizon = self.cycle - _OVERRUN_WINDOW_CYCLES
+            self._overruns_window = [c for c in self._overruns_window if c > horizon]
+            if len(self._overruns_window) > self.cfg.safety.max_overruns:
+                self.raise_fault(
+                    FaultReason.OVERRUNS,
+                    f"{len(self._overruns_window)} overruns within {_OVERRUN_WINDOW_CYCLES}"
+                    f" cycles, limit {self.cfg.safety.max_overruns}",
+                )
+        self.deadline_ns = nxt
+
+    # -- shutdown ---------------------------------------------------------------------------
+
+    def shutdown(self) -> None:
+        """Leave the robot safe: zero, disabled torque frames, then DISARM, on every bus."""
+        counter = self._counter16
+        for leg in self.legs:
+            leg.tau_cmd.fill(0.0)
+            frame = p.make_torque_frame(0, leg.tau_cmd.tolist(), counter, enable=False)
+            self._send_quiet(leg, *frame)
+            self._send_quiet(leg, *p.make_command_frame(p.Command.DISARM, 0))
+        if self.state is not DaemonState.FAULT:
+            self._set_state(DaemonState.DISARMED, "shutdown")
+
+    def _send_quiet(self, leg: Leg, can_id: int, data: bytes) -> None:
+        try:
+            leg.bus.send(can_id, data)
+        except BusError as err:
+            log.warning("could not send the shutdown frames on %s: %s", leg.cfg.channel, err)
+
+
+def _counters_dict(c: FrameCounters) -> dict[str, int]:
+    return dataclasses.asdict(c)
+
+
+def rms(x: FloatArray) -> float:
+    return math.sqrt(float(np.mean(np.square(x)))) if x.size else math.nan

@@ -1,0 +1,59 @@
+"""The safety layer between the control law and the CAN frames: pure functions, no I/O.
+
+Per joint, in this order:
+
+1. every input (position, velocity) and every commanded torque must be finite; anything else
+   is a fault (:func:`first_non_finite` names it) and nothing non-finite is ever framed;
+2. the torque is saturated to ``+-tau_max_nm``;
+3. envelopes: at or beyond a position limit, or beyond the velocity limit, the torque
+   component that pushes further out is removed (the component pushing back in stays).
+
+The result is always finite and within ``+-tau_max_nm``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class JointLimits:
+    """The limits of ``n`` joints as arrays (built once from the robot config)."""
+
+    names: tuple[str, ...]
+    tau_max_nm: FloatArray
+    q_min_rad: FloatArray
+    q_max_rad: FloatArray
+    dq_max_rad_s: FloatArray
+
+
+def first_non_finite(names: tuple[str, ...], **arrays: FloatArray) -> str | None:
+    """Describe the first non-finite entry among ``arrays`` (``"tau of r_knee = nan"``)."""
+    for label, arr in arrays.items():
+        if not np.all(np.isfinite(arr)):
+            i = int(np.flatnonzero(~np.isfinite(arr))[0])
+            return f"{label} of {names[i]} = {float(arr[i])!r}"
+    return None
+
+
+def limit_torque(
+    limits: JointLimits, tau_nm: FloatArray, q_rad: FloatArray, dq_rad_s: FloatArray,
+    out: FloatArray,
+) -> FloatArray:
+    """Saturate ``tau_nm`` and apply the position and velocity envelopes into ``out``.
+
+    The inputs must be finite (check with :func:`first_non_finite` first).
+    """
+    np.clip(tau_nm, -limits.tau_max_nm, limits.tau_max_nm, out=out)
+    outward_pos = (q_rad >= limits.q_max_rad) | (dq_rad_s >= limits.dq_max_rad_s)
+    outward_neg = (q_rad <= limits.q_min_rad) | (dq_rad_s <= -limits.dq_max_rad_s)
+    if outward_pos.any():
+        np.minimum(out, 0.0, out=out, where=outward_pos)
+    if outward_neg.any():
+        np.maximum(out, 0.0, out=out, where=outward_neg)
+    return out

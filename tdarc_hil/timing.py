@@ -1,0 +1,109 @@
+"""Loop timing: the clocks the loop runs on and windowed statistics of its timing.
+
+Time is integer nanoseconds on CLOCK_MONOTONIC. :class:`MonotonicClock` sleeps to absolute
+deadlines (``time.sleep`` to shortly before the deadline, then an optional spin);
+:class:`SimulatedClock` is the lock-step clock: "sleeping" just advances simulated time, so the
+same loop code runs back to back on simulated time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+class MonotonicClock:
+    """CLOCK_MONOTONIC with absolute-deadline sleeps.
+
+    Parameters
+    ----------
+    spin_ns : int
+        Sleep until this long before a deadline, then busy-wait the rest (0: sleep only).
+    """
+
+    simulated = False
+
+    def __init__(self, spin_ns: int = 0):
+        self.spin_ns = spin_ns
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        """Return the wake-up time, as close after ``deadline_ns`` as the kernel allows."""
+        remaining = deadline_ns - time.monotonic_ns() - self.spin_ns
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+        now = time.monotonic_ns()
+        while now < deadline_ns:
+            now = time.monotonic_ns()
+        return now
+
+
+class SimulatedClock:
+    """Lock-step time: starts at 0 and jumps to each deadline when the loop "sleeps"."""
+
+    simulated = True
+
+    def __init__(self) -> None:
+        self._now_ns = 0
+
+    def now_ns(self) -> int:
+        return self._now_ns
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        self._now_ns = max(self._now_ns, deadline_ns)
+        return self._now_ns
+
+
+Clock = MonotonicClock | SimulatedClock
+
+
+@dataclass(frozen=True, slots=True)
+class Percentiles:
+    """p50/p99/p99.9/max of a window, in microseconds."""
+
+    count: int
+    p50_us: float
+    p99_us: float
+    p999_us: float
+    max_us: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"count": self.count, "p50_us": self.p50_us, "p99_us": self.p99_us,
+                "p999_us": self.p999_us, "max_us": self.max_us}
+
+
+class Window:
+    """The last ``size`` samples of one timing quantity (ns), kept without allocation."""
+
+    __slots__ = ("_buf", "_i", "count")
+
+    def __init__(self, size: int = 10_000):
+        self._buf: NDArray[np.int64] = np.zeros(size, dtype=np.int64)
+        self._i = 0
+        self.count = 0
+
+    def add(self, value_ns: int) -> None:
+        self._buf[self._i] = value_ns
+        self._i = (self._i + 1) % self._buf.size
+        self.count += 1
+
+    def values_ns(self) -> NDArray[np.int64]:
+        n = min(self.count, self._buf.size)
+        return self._buf[:n] if self.count <= self._buf.size else self._buf.copy()
+
+    def percentiles(self) -> Percentiles:
+        v = self.values_ns()
+        if v.size == 0:
+            return Percentiles(0, 0.0, 0.0, 0.0, 0.0)
+        p = np.percentile(v, [50.0, 99.0, 99.9]) / 1e3
+        return Percentiles(int(v.size), float(p[0]), float(p[1]), float(p[2]),
+                           float(v.max()) / 1e3)
+
+    def reset(self) -> None:
+        self._i = 0
+        self.count = 0

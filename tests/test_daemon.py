@@ -1,0 +1,268 @@
+"""The daemon's state machine and fault triggers, driven by scripted board frames."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from drivers import protocol as p
+from tdarc_hil.config import FaultTorque
+from tdarc_hil.control import JointController
+from tdarc_hil.daemon import DaemonState, FaultReason
+from tdarc_hil.timing import SimulatedClock
+from tests.scripted import Rig, rig, virtual_robot
+
+
+@pytest.fixture
+def r() -> Iterator[Rig]:
+    yield from rig()
+
+
+def state(rg: Rig) -> DaemonState:
+    """The daemon's state (a call, so that mypy's narrowing does not outlive a cycle)."""
+    return rg.daemon.state
+
+
+def sent_commands(frames: list[list[p.DecodedFrame]]) -> list[p.Command]:
+    return [f.command for leg in frames for f in leg if isinstance(f, p.CommandFrame)]
+
+
+def torque_frames(frames: list[list[p.DecodedFrame]]) -> list[p.TorqueFrame]:
+    return [f for leg in frames for f in leg if isinstance(f, p.TorqueFrame)]
+
+
+def test_starts_disarmed_sending_sync_and_zero_disabled_torque(r: Rig) -> None:
+    frames = r.cycle()
+    assert state(r) is DaemonState.DISARMED
+    for leg in frames:
+        assert isinstance(leg[0], p.SyncFrame) and leg[0].counter == 0
+        assert isinstance(leg[-1], p.TorqueFrame)
+        assert leg[-1].tau_nm == (0.0, 0.0, 0.0) and not leg[-1].enable
+
+
+def test_arm_is_refused_until_every_board_is_heard(r: Rig) -> None:
+    r.cycle(skip=["l_knee"])
+    reply = r.daemon.request("arm")
+    assert not reply["ok"]
+    assert reply["message"] == "joint 'l_knee' (node 2 on test" + \
+        r.cfg.legs[1].channel.removeprefix("test") + ") not heard yet"
+    assert state(r) is DaemonState.DISARMED
+
+
+def test_arm_refused_while_a_board_reports_a_watchdog_timeout(r: Rig) -> None:
+    r.cycle(status=p.StatusBits.WATCHDOG)
+    reply = r.daemon.request("arm")
+    assert not reply["ok"] and "clear it first" in reply["message"]
+
+
+def test_arm_then_running_once_every_board_reports_enabled(r: Rig) -> None:
+    r.cycle()
+    assert r.daemon.request("arm")["ok"]
+    frames = r.boards.drain()
+    assert sent_commands(frames) == [p.Command.ARM, p.Command.ARM]
+    assert state(r) is DaemonState.ARMED
+    r.cycle()  # boards not yet enabled
+    assert state(r) is DaemonState.ARMED
+    r.boards.status = p.StatusBits.ENABLED
+    r.cycle()
+    assert state(r) is DaemonState.RUNNING
+    frames = r.cycle()
+    assert all(t.enable for t in torque_frames(frames))
+
+
+def test_auto_arm_arms_once_and_not_again_after_a_clear() -> None:
+    for rg in rig(auto_arm=True):
+        rg.cycle()
+        assert state(rg) is DaemonState.ARMED
+        rg.daemon.raise_fault(FaultReason.BUS_ERROR, "test")
+        rg.daemon.request("clear")
+        rg.cycle()
+        rg.cycle()
+        assert state(rg) is DaemonState.DISARMED
+
+
+def test_arm_timeout_when_boards_never_enable(r: Rig) -> None:
+    r.cycle()
+    r.daemon.request("arm")
+    for _ in range(105):
+        r.cycle()
+    assert state(r) is DaemonState.FAULT
+    assert r.daemon.fault is not None and r.daemon.fault.reason is FaultReason.ARM_TIMEOUT
+
+
+def test_stale_feedback_faults_within_the_configured_periods_naming_the_joint(r: Rig) -> None:
+    r.run_to_running()
+    stale = r.cfg.safety.stale_periods
+    faulted_after = None
+    for k in range(1, 10):
+        r.cycle(skip=["r_knee"])
+        if state(r) is DaemonState.FAULT:
+            faulted_after = k
+            break
+    assert faulted_after == stale + 1  # older than `stale` periods
+    f = r.daemon.fault
+    assert f is not None and f.reason is FaultReason.STALE_FEEDBACK
+    assert f.message.startswith("joint 'r_knee' feedback stale: 4.0 ms old, limit 3.0 ms"
+                                " (board 2 on")
+
+
+def test_isolated_losses_below_the_threshold_do_not_trip(r: Rig) -> None:
+    r.run_to_running()
+    for k in range(60):
+        r.cycle(skip=["l_ankle_pitch"] if k % 3 == 0 else [])
+    assert state(r) is DaemonState.RUNNING
+    leg = r.daemon.legs[1]
+    assert leg.counters.missed_replies == 20
+    assert leg.counters.held_cycles == 20
+
+
+@pytest.mark.parametrize(
+    ("frame", "reason", "text"),
+    [
+        (p.make_emcy_frame(2, p.FaultCode.OVER_CURRENT), FaultReason.BOARD_FAULT,
+         "board of joint 'r_knee' sent EMCY OVER_CURRENT"),
+        (p.make_heartbeat_frame(3, p.BoardState.WATCHDOG_TIMEOUT, 0,
+                                p.FaultCode.WATCHDOG_TIMEOUT),
+         FaultReason.BOARD_WATCHDOG, "board of joint 'r_ankle_pitch' reports watchdog timeout"),
+        (p.make_heartbeat_frame(1, p.BoardState.FAULT, 0, p.FaultCode.ENCODER),
+         FaultReason.BOARD_FAULT, "board of joint 'r_hip_pitch' reports fault ENCODER"),
+    ],
+    ids=["emcy", "heartbeat-watchdog", "heartbeat-fault"],
+)
+def test_board_faults_latch_the_daemon(r: Rig, frame: tuple[int, bytes], reason: FaultReason,
+                                       text: str) -> None:
+    r.run_to_running()
+    r.boards.send(0, frame)
+    frames = r.cycle()
+    assert state(r) is DaemonState.FAULT
+    assert r.daemon.fault is not None and r.daemon.fault.reason is reason
+    assert text in r.daemon.fault.message
+    # damping is the configured fault torque: boards stay enabled, torque opposes motion
+    assert r.cfg.safety.fault_torque is FaultTorque.DAMPING
+    assert all(t.tau_nm == (0.0, 0.0, 0.0) for t in torque_frames(frames))
+
+
+def test_fault_resets_gains_and_history_and_needs_an_explicit_clear(r: Rig) -> None:
+    r.run_to_running()
+    for _ in range(50):
+        r.cycle(q_rad=0.01)
+    ctrl = r.daemon.legs[0].controller
+    assert ctrl.estimator.samples > 3 and ctrl.state.beta[0] > 0.0
+    r.daemon.raise_fault(FaultReason.BUS_ERROR, "scripted")
+    assert ctrl.estimator.samples == 0 and ctrl.state.beta[0] == 0.0
+    assert not r.daemon.request("arm")["ok"]
+    for _ in range(20):
+        r.cycle()
+    assert state(r) is DaemonState.FAULT
+    r.boards.drain()
+    assert r.daemon.request("clear")["ok"]
+    assert sent_commands(r.boards.drain()) == [p.Command.CLEAR_FAULT, p.Command.DISARM] * 2
+    assert state(r) is DaemonState.DISARMED
+
+
+def test_rearming_after_a_clear_is_bumpless(r: Rig) -> None:
+    r.boards.status = p.StatusBits(0)
+    r.cycle(q_rad=0.2)
+    r.daemon.request("arm")
+    r.boards.status = p.StatusBits.ENABLED
+    r.cycle(q_rad=0.2)
+    assert state(r) is DaemonState.RUNNING
+    first = [torque_frames(r.cycle(q_rad=0.2)) for _ in range(5)]
+    # robot at rest at its measured pose: the trajectory starts there, no step in torque
+    assert all(abs(x) < 0.05 for ts in first for t in ts for x in t.tau_nm)
+
+
+def test_non_finite_torque_is_a_fault_and_is_never_framed(
+    r: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    r.run_to_running()
+    bad = np.array([0.0, np.nan, 0.0])
+    monkeypatch.setattr(JointController, "update", lambda *a, **k: bad)
+    frames = r.cycle()
+    assert state(r) is DaemonState.FAULT
+    assert r.daemon.fault is not None and r.daemon.fault.reason is FaultReason.NON_FINITE
+    assert "control law gave torque of r_knee = nan" in r.daemon.fault.message
+    for t in torque_frames(frames):
+        assert all(np.isfinite(t.tau_nm))
+
+
+def test_interface_errors_fault_with_the_bus_named(r: Rig) -> None:
+    r.run_to_running()
+    r.daemon.legs[1].bus.close()  # any use is now a BusError
+    r.cycle()
+    assert state(r) is DaemonState.FAULT
+    f = r.daemon.fault
+    assert f is not None and f.reason is FaultReason.BUS_ERROR
+    assert "leg 'left'" in f.message
+
+
+def test_late_duplicate_and_corrupt_frames_are_counted(r: Rig) -> None:
+    r.run_to_running()
+    counter = r.daemon.cycle
+    r.boards.send(0, p.make_state_frame(1, 0.0, 0.0, (counter - 5) & 0xFFFF, 0))  # late
+    r.boards.send(0, p.make_state_frame(2, 0.0, 0.0, counter, p.StatusBits.ENABLED))  # dup
+    r.boards.send(0, (p.STATE_BASE + 3, b"\x00\x01"))  # too short
+    r.cycle()
+    c = r.daemon.legs[0].counters
+    assert (c.late_frames, c.duplicate_frames, c.decode_errors) == (1, 1, 1)
+    assert state(r) is DaemonState.RUNNING
+
+
+def test_shutdown_leaves_zero_disabled_torque_then_disarm_last(r: Rig) -> None:
+    r.run_to_running()
+    r.cycle(q_rad=0.05)
+    r.daemon.shutdown()
+    for leg in r.boards.drain():
+        assert isinstance(leg[-2], p.TorqueFrame)
+        assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
+        assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
+
+
+class WorkClock(SimulatedClock):
+    """A real-time (not lock-step) clock under test control: sleeping jumps to the deadline,
+    and each cycle's work takes ``work_ns``, added when the cycle reports its sample."""
+
+    simulated = False
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.work_ns = 100_000
+
+    def work(self, _sample: object) -> None:
+        self._now_ns += self.work_ns
+
+
+def test_overruns_are_counted_and_missed_periods_skipped() -> None:
+    clock = WorkClock()
+    for rg in rig(virtual_robot(), clock, sink=clock.work):
+        for _ in range(5):
+            rg.cycle()
+        assert rg.daemon.overruns == 0
+        clock.work_ns = 3_500_000  # a cycle of 3.5 ms: the next three deadlines are missed
+        rg.boards.reply(rg.daemon.cycle)
+        start, deadline = rg.daemon.cycle, rg.daemon.deadline_ns
+        rg.daemon.step()
+        assert rg.daemon.overruns == 1
+        assert rg.daemon.skipped_periods == 3
+        assert rg.daemon.cycle == start + 4  # the counter follows the schedule
+        assert rg.daemon.deadline_ns == deadline + 4 * rg.daemon.period_ns  # no burst
+
+
+def test_overruns_beyond_the_threshold_fault() -> None:
+    clock = WorkClock()
+    for rg in rig(virtual_robot(), clock, sink=clock.work):
+        rg.run_to_running()
+        clock.work_ns = 1_500_000
+        limit = rg.cfg.safety.max_overruns
+        for _ in range(limit):
+            rg.boards.reply(rg.daemon.cycle)
+            rg.daemon.step()
+        assert state(rg) is DaemonState.RUNNING and rg.daemon.overruns == limit
+        rg.boards.reply(rg.daemon.cycle)
+        rg.daemon.step()
+        assert state(rg) is DaemonState.FAULT
+        assert rg.daemon.fault is not None
+        assert rg.daemon.fault.reason is FaultReason.OVERRUNS
+        assert rg.daemon.fault.message == f"{limit + 1} overruns within 1000 cycles, limit {limit}"
