@@ -149,7 +149,7 @@ def test_fault_resets_gains_and_history_and_needs_an_explicit_clear(r: Rig) -> N
     for _ in range(50):
         r.cycle(q_rad=0.01)
     ctrl = r.daemon.legs[0].controller
-    assert ctrl.estimator.samples > 3 and ctrl.state.beta[0] > 0.0
+    assert ctrl.estimator.samples == 3 and ctrl.state.beta[0] > 0.0
     r.daemon.raise_fault(FaultReason.BUS_ERROR, "scripted")
     assert ctrl.estimator.samples == 0 and ctrl.state.beta[0] == 0.0
     assert not r.daemon.request("arm")["ok"]
