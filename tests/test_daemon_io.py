@@ -1,0 +1,130 @@
+"""The daemon's process interfaces on real sockets: systemd notify and the control socket."""
+
+from __future__ import annotations
+
+import os
+import socket
+import stat
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tdarc_hil.cli import main
+from tdarc_hil.ctlsocket import ControlServer, request
+from tdarc_hil.errors import ConfigError, TdarcError
+from tdarc_hil.sdnotify import Notifier
+
+
+@pytest.fixture
+def notify_socket(tmp_path: Path) -> Iterator[socket.socket]:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify"))
+    sock.settimeout(2.0)
+    yield sock
+    sock.close()
+
+
+def test_notifier_sends_ready_watchdog_status_stopping(
+    notify_socket: socket.socket, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("NOTIFY_SOCKET", notify_socket.getsockname())
+    monkeypatch.setenv("WATCHDOG_USEC", "1000000")
+    with Notifier() as n:
+        assert n.enabled and n.watchdog_usec == 1_000_000
+        n.ready("DISARMED, boards heard")
+        n.watchdog()
+        n.status("RUNNING cycle 1000")
+        n.stopping()
+    got = [notify_socket.recv(4096).decode() for _ in range(4)]
+    assert got == ["READY=1\nSTATUS=DISARMED, boards heard", "WATCHDOG=1",
+                   "STATUS=RUNNING cycle 1000", "STOPPING=1"]
+
+
+def test_notifier_supports_the_abstract_namespace() -> None:
+    name = f"tdarc-test-{os.getpid()}"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind("\0" + name)
+    sock.settimeout(2.0)
+    try:
+        with Notifier("@" + name) as n:
+            assert n.ready()
+        assert sock.recv(100) == b"READY=1"
+    finally:
+        sock.close()
+
+
+def test_notifier_is_a_no_op_outside_systemd(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+    n = Notifier()
+    assert not n.enabled and not n.ready() and not n.watchdog()
+
+
+class Served:
+    """A control server polled by a thread, as the loop would."""
+
+    def __init__(self, path: Path) -> None:
+        self.calls: list[str] = []
+        self.server = ControlServer(path, self.handle)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._poll, daemon=True)
+        self.thread.start()
+
+    def handle(self, command: str) -> dict[str, object]:
+        self.calls.append(command)
+        return {"ok": command != "arm", "state": "DISARMED"}
+
+    def _poll(self) -> None:
+        while not self.stop.wait(0.001):
+            self.server.poll(0)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.server.close()
+
+
+def test_control_socket_round_trip_and_mode(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "run" / "ccub.sock"
+    served = Served(path)
+    try:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o660
+        assert request(path, "status") == {"ok": True, "state": "DISARMED"}
+        assert main(["ctl", "arm", "--socket", str(path)]) == 1  # refused -> exit 1
+        assert '"ok": false' in capsys.readouterr().out
+        assert main(["ctl", "clear", "--socket", str(path)]) == 0
+        assert served.calls == ["status", "arm", "clear"]
+    finally:
+        served.close()
+    assert not path.exists()
+
+
+def test_unknown_request_is_answered_with_an_error(tmp_path: Path) -> None:
+    path = tmp_path / "c.sock"
+    served = Served(path)
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(path))
+            s.sendall(b"reboot\n")
+            s.settimeout(2.0)
+            assert b"unknown command 'reboot'" in s.recv(1000)
+        assert served.calls == []
+    finally:
+        served.close()
+
+
+def test_a_second_daemon_cannot_take_a_live_socket(tmp_path: Path) -> None:
+    path = tmp_path / "c.sock"
+    served = Served(path)
+    try:
+        with pytest.raises(ConfigError, match="is in use: is another daemon running"):
+            ControlServer(path, served.handle)
+    finally:
+        served.close()
+
+
+def test_ctl_without_a_daemon_says_so(tmp_path: Path) -> None:
+    with pytest.raises(TdarcError, match="no daemon listening on"):
+        request(tmp_path / "none.sock", "status")
