@@ -461,20 +461,21 @@ class RawSocketBus(CanBus):
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         if self._closed:
             raise self._closed_error()
-        deadline_ns = 0
+        sock = self._sock
+        left_s = timeout_s
+        deadline_ns = time.monotonic_ns() + int(timeout_s * 1e9) if timeout_s > 0.0 else 0
         while True:
+            # With a timeout, wait first: select + recv whether or not the frame is queued.
+            if deadline_ns and (
+                left_s <= 0.0 or not select.select((self._fileno,), (), (), left_s)[0]
+            ):
+                return None
             try:
-                raw = self._sock.recv(_CAN_FRAME_SIZE)
+                raw = sock.recv(_CAN_FRAME_SIZE)
             except BlockingIOError:
-                if timeout_s <= 0.0:
-                    return None
-                now_ns = time.monotonic_ns()
                 if not deadline_ns:
-                    deadline_ns = now_ns + int(timeout_s * 1e9)
-                left_ns = deadline_ns - now_ns
-                if left_ns <= 0:
                     return None
-                select.select((self._fileno,), (), (), left_ns * 1e-9)
+                left_s = (deadline_ns - time.monotonic_ns()) * 1e-9
                 continue
             except OSError as err:
                 raise self._os_error("recv", err) from err
@@ -482,6 +483,9 @@ class RawSocketBus(CanBus):
             can_id, length, payload = _CAN_FRAME.unpack(raw)
             if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG | CAN_EFF_FLAG):
                 self._other_frame(can_id, payload)
+                if not deadline_ns:
+                    continue
+                left_s = (deadline_ns - stamp_ns) * 1e-9
                 continue
             self.stats.rx_frames += 1
             return RxFrame(can_id, payload[:length], stamp_ns)
