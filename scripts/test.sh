@@ -1,0 +1,137 @@
+#!/usr/bin/env bash
+# The project's test command (the README's, and what .ci/run runs):
+#
+#   1. scripts/setup.sh --vcan    venv + project, and what the vcan tests need
+#   2. ruff check .
+#   3. mypy                       (files and strictness from pyproject.toml)
+#   4. pytest -m "not vcan"       on this machine
+#   5. the vcan-marked tests      through tests/vcan_harness.py: natively where vcan interfaces
+#                                 exist or can be created, otherwise inside User-Mode Linux
+#
+# Every step runs even if an earlier one failed (except after a failed set-up); the exit status
+# is non-zero if any failed.  pytest's "no tests collected" (exit 5) counts as a failure.  When
+# neither native vcan nor UML is available the vcan step is SKIPPED, loudly, and with CI=true
+# that is a failure.
+#
+# Options: --no-setup (skip step 1), --no-vcan (skip step 5); further arguments go to both
+# pytest runs (e.g. -x, -k expr).
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+PY="$ROOT/.venv/bin/python"
+
+run_setup=1
+run_vcan=1
+pytest_extra=()
+for arg in "$@"; do
+    case "$arg" in
+        --no-setup) run_setup=0 ;;
+        --no-vcan) run_vcan=0 ;;
+        -h | --help)
+            sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+            exit 0
+            ;;
+        *) pytest_extra+=("$arg") ;;
+    esac
+done
+
+in_ci=0
+[[ "${CI:-}" == "true" || "${CI:-}" == "1" ]] && in_ci=1
+
+names=()
+results=()
+notes=()
+failed=0
+started_all=$SECONDS
+
+record() { # record NAME RESULT NOTE
+    names+=("$1")
+    results+=("$2")
+    notes+=("$3")
+    if [[ "$2" == FAIL ]]; then failed=1; fi
+}
+
+banner() { printf '\n===== %s =====\n' "$*"; }
+
+# run_step NAME CMD...: run CMD, record PASS or FAIL with its exit status and duration.
+# Sets $step_rc.  Exit 5 from pytest ("no tests collected") is a failure, said as such.
+run_step() {
+    local name="$1"
+    shift
+    banner "$name: $*"
+    local start=$SECONDS
+    step_rc=0
+    "$@" || step_rc=$?
+    local took=$((SECONDS - start))
+    if [[ "$step_rc" == 0 ]]; then
+        record "$name" PASS "${took}s"
+    elif [[ "$step_rc" == 5 && "$name" == pytest* ]]; then
+        record "$name" FAIL "${took}s, no tests were collected (pytest exit 5)"
+    else
+        record "$name" FAIL "${took}s, exit status $step_rc"
+    fi
+}
+
+summary() {
+    banner "summary (${CI:+CI, }$((SECONDS - started_all))s in all)"
+    local i
+    for i in "${!names[@]}"; do
+        printf '  %-6s %-14s %s\n' "${results[$i]}" "${names[$i]}" "${notes[$i]}"
+    done
+    if [[ "$failed" == 0 ]]; then
+        printf 'scripts/test.sh: all steps passed\n'
+    else
+        printf 'scripts/test.sh: FAILED\n'
+    fi
+}
+
+# 1. set-up
+if [[ "$run_setup" == 1 ]]; then
+    run_step setup bash "$ROOT/scripts/setup.sh" --vcan
+    if [[ "$step_rc" != 0 ]]; then
+        summary
+        exit 1
+    fi
+else
+    record setup SKIP "--no-setup"
+fi
+if [[ ! -x "$PY" ]]; then
+    echo "scripts/test.sh: $PY missing: run scripts/setup.sh first" >&2
+    exit 1
+fi
+
+# 2.-4. lint, types, host tests
+run_step ruff "$ROOT/.venv/bin/ruff" check .
+run_step mypy "$ROOT/.venv/bin/mypy"
+run_step pytest "$PY" -m pytest -m "not vcan" ${pytest_extra[@]+"${pytest_extra[@]}"}
+
+# 5. vcan tests through the harness
+if [[ "$run_vcan" == 1 ]]; then
+    banner "pytest-vcan: $PY -m tests.vcan_harness -m vcan"
+    start=$SECONDS
+    rc=0
+    "$PY" -m tests.vcan_harness -- -m vcan ${pytest_extra[@]+"${pytest_extra[@]}"} || rc=$?
+    took=$((SECONDS - start))
+    case "$rc" in
+        0) record pytest-vcan PASS "${took}s" ;;
+        5) record pytest-vcan FAIL "${took}s, no vcan tests were collected (pytest exit 5)" ;;
+        77)
+            if [[ "$in_ci" == 1 ]]; then
+                record pytest-vcan FAIL "no vcan available (see the harness's SKIPPED reason), and CI=true"
+            else
+                record pytest-vcan SKIP "no native vcan and no User-Mode Linux: see the harness's reason above"
+            fi
+            ;;
+        70) record pytest-vcan FAIL "${took}s, the harness could not run the tests (exit 70)" ;;
+        124) record pytest-vcan FAIL "${took}s, timed out inside UML (exit 124)" ;;
+        *) record pytest-vcan FAIL "${took}s, exit status $rc" ;;
+    esac
+elif [[ "$in_ci" == 1 ]]; then
+    record pytest-vcan FAIL "--no-vcan given, but CI=true requires the vcan tests"
+else
+    record pytest-vcan SKIP "--no-vcan"
+fi
+
+summary
+exit "$failed"
