@@ -1,0 +1,61 @@
+"""``tdarc-hil demo``: daemon and emulator in one process, lock-step, over a virtual bus."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
+from tdarc_hil.errors import ConfigError
+from tdarc_hil.inprocess import progress_bar, run_in_process
+from tdarc_hil.plots import plot_run
+from tdarc_hil.record import metrics_table, phase_metrics
+
+NAME = "demo"
+HELP = "run daemon + cCub emulator in one process (virtual bus, lock-step) and report"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_robot_arguments(parser, scenario_default="s1-slow")
+    parser.add_argument("--seconds", type=float, default=None,
+                        help="simulated seconds (default: the scenario's duration)")
+    parser.add_argument("--out", type=Path, default=Path("out/demo"),
+                        help="folder for the report and plots (default out/demo)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the emulator")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg, scenario = load_robot_and_scenario(args)
+    seconds = scenario.duration_s if args.seconds is None else args.seconds
+    if not seconds > 0:
+        raise ConfigError(f"--seconds {seconds} must be > 0")
+    out: Path = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+    kinds = sorted({leg.controller.value for leg in cfg.legs})
+    label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
+    result = run_in_process(cfg, scenario, seconds, seed=args.seed,
+                            progress=progress_bar(label))
+    phases = phase_metrics(result.recorder, scenario)
+    table = metrics_table(phases)
+    d = result.daemon
+    fault = f"fault: {d.fault.message}" if d.fault else "no fault"
+    header = (f"# {label}: {seconds:g} s simulated in {result.wall_s:.1f} s"
+              f" ({result.realtime_factor:.1f}x real time), {d.cycle} cycles, {fault}\n")
+    pngs = plot_run(result.recorder, scenario, out, label)
+    (out / "report.md").write_text(header + "\n" + table + "\n"
+                                   + "".join(f"![{p.stem}]({p.name})\n" for p in pngs))
+    (out / "report.json").write_text(json.dumps({
+        "scenario": scenario.name, "controllers": kinds, "seconds": seconds,
+        "wall_s": result.wall_s, "cycles": d.cycle,
+        "fault": None if d.fault is None else d.fault.message,
+        "phases": [ph.as_dict() for ph in phases],
+    }, indent=1))
+    print(header)
+    print(table)
+    print(f"wrote {out / 'report.md'}, {out / 'report.json'} and"
+          f" {', '.join(p.name for p in pngs)}")
+    return 0 if d.fault is None else 1

@@ -1,0 +1,100 @@
+"""The daemon and the emulator together in one process, on python-can's virtual bus.
+
+Used by ``tdarc-hil demo`` and ``compare`` and by the tests: no CAN hardware, no vcan, no root.
+The emulator runs in a thread in lock-step; the daemon runs the same loop code as on the
+robot, on simulated time, in the calling thread.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from tdarc_hil.config import BusInterface, RobotConfig
+from tdarc_hil.daemon import CycleSample, Daemon
+from tdarc_hil.record import RunRecorder
+from tdarc_hil.runner import open_buses
+from tdarc_hil.scenario import Scenario
+from tdarc_hil.timing import SimulatedClock
+
+_runs = itertools.count()
+
+Progress = Callable[[float, float], None]
+
+
+@dataclass
+class InProcessRun:
+    daemon: Daemon
+    recorder: RunRecorder
+    wall_s: float
+    sim_s: float
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def run_in_process(
+    cfg: RobotConfig,
+    scenario: Scenario,
+    seconds: float,
+    *,
+    seed: int = 0,
+    noise_rad: float = 0.0,
+    progress: Progress | None = None,
+) -> InProcessRun:
+    """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed."""
+    from sim_joints.emulator import Emulator
+
+    tag = f"inproc{os.getpid()}-{next(_runs)}"
+    cfg = cfg.with_interface(BusInterface.VIRTUAL).with_channels(
+        [f"{tag}-{leg.name}" for leg in cfg.legs])
+    cycles = round(seconds / cfg.period_s)
+    rec = RunRecorder(cycles + 8, n_legs=len(cfg.legs))
+    every = max(1, cycles // 200)
+
+    def sink(sample: CycleSample) -> None:
+        rec(sample)
+        if progress is not None and sample.cycle % every == 0:
+            progress(sample.t_ns * 1e-9, seconds)
+
+    t0 = time.perf_counter()
+    with Emulator(cfg, scenario, lockstep=True, seed=seed, noise_rad=noise_rad):
+        buses = open_buses(cfg)
+        try:
+            daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True, sink=sink)
+            while daemon.cycle < cycles:
+                daemon.step()
+            daemon.shutdown()
+        finally:
+            for bus in buses:
+                bus.close()
+    wall = time.perf_counter() - t0
+    if progress is not None:
+        progress(seconds, seconds)
+    return InProcessRun(daemon, rec, wall, seconds)
+
+
+def progress_bar(label: str) -> Progress:
+    """A one-line progress bar on stderr (redrawn at most 10 times a second)."""
+    t_start = time.perf_counter()
+    last = [0.0]
+
+    def show(done_s: float, total_s: float) -> None:
+        now = time.perf_counter()
+        if now - last[0] < 0.1 and done_s < total_s:
+            return
+        last[0] = now
+        frac = min(1.0, done_s / total_s) if total_s > 0 else 1.0
+        bar = "#" * round(30 * frac) + "." * (30 - round(30 * frac))
+        rtf = done_s / (now - t_start) if now > t_start else 0.0
+        end = "\n" if done_s >= total_s else ""
+        sys.stderr.write(f"\r{label} [{bar}] {done_s:6.1f}/{total_s:.1f} s simulated,"
+                         f" {rtf:4.1f}x real time{end}")
+        sys.stderr.flush()
+
+    return show

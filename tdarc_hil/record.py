@@ -1,0 +1,141 @@
+"""In-memory record of a run and the metrics of the paper's Tables I and II.
+
+:class:`RunRecorder` is a daemon sink that keeps every cycle in preallocated arrays (it grows
+by doubling, rarely); :func:`phase_metrics` computes, per scenario phase and joint, the RMS
+tracking error and the maximum absolute error in degrees and the RMS torque in N m, over the
+cycles in which the daemon was RUNNING.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tdarc_hil.daemon import CycleSample, DaemonState
+from tdarc_hil.scenario import JOINT_NAMES, Scenario
+
+FloatArray = NDArray[np.float64]
+
+#: The columns of :attr:`RunRecorder.gains`, per leg.
+GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm")
+
+
+class RunRecorder:
+    """Keeps every cycle of a run; pass it as the daemon's ``sink``."""
+
+    def __init__(self, expected_cycles: int = 1024, n_joints: int = len(JOINT_NAMES),
+                 n_legs: int = 2):
+        cap = max(16, expected_cycles)
+        self.n = 0
+        self.t_s = np.zeros(cap)
+        self.state = np.zeros(cap, dtype=np.int8)
+        self.q = np.zeros((cap, n_joints))
+        self.q_d = np.zeros((cap, n_joints))
+        self.tau = np.zeros((cap, n_joints))
+        self.gains = np.zeros((cap, n_legs, len(GAIN_NAMES)))
+        self.lateness_ns = np.zeros(cap, dtype=np.int64)
+        self.compute_ns = np.zeros(cap, dtype=np.int64)
+
+    def _grow(self) -> None:
+        for name in ("t_s", "state", "q", "q_d", "tau", "gains", "lateness_ns", "compute_ns"):
+            old = getattr(self, name)
+            new = np.zeros((old.shape[0] * 2, *old.shape[1:]), dtype=old.dtype)
+            new[: old.shape[0]] = old
+            setattr(self, name, new)
+
+    def __call__(self, s: CycleSample) -> None:
+        i = self.n
+        if i == self.t_s.shape[0]:
+            self._grow()
+        self.t_s[i] = s.t_ns * 1e-9
+        self.state[i] = s.state
+        self.q[i] = s.q
+        self.q_d[i] = s.q_d
+        self.tau[i] = s.tau
+        self.gains[i] = s.gains
+        self.lateness_ns[i] = s.lateness_ns
+        self.compute_ns[i] = s.compute_ns
+        self.n = i + 1
+
+    def view(self, name: str) -> NDArray[Any]:
+        """The recorded part of one array."""
+        arr: NDArray[Any] = getattr(self, name)[: self.n]
+        return arr
+
+
+@dataclass(frozen=True, slots=True)
+class JointMetrics:
+    rms_error_deg: float
+    mae_deg: float
+    rms_tau_nm: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"rms_error_deg": self.rms_error_deg, "mae_deg": self.mae_deg,
+                "rms_tau_nm": self.rms_tau_nm}
+
+
+@dataclass(frozen=True, slots=True)
+class PhaseMetrics:
+    name: str
+    t0: float
+    t1: float
+    samples: int
+    joints: dict[str, JointMetrics]
+
+    def as_dict(self) -> dict[str, object]:
+        return {"name": self.name, "t0": self.t0, "t1": self.t1, "samples": self.samples,
+                "joints": {k: v.as_dict() for k, v in self.joints.items()}}
+
+
+def joint_metrics(e_rad: FloatArray, tau_nm: FloatArray) -> JointMetrics:
+    if e_rad.size == 0:
+        return JointMetrics(math.nan, math.nan, math.nan)
+    e_deg = np.degrees(e_rad)
+    return JointMetrics(
+        rms_error_deg=float(np.sqrt(np.mean(e_deg**2))),
+        mae_deg=float(np.max(np.abs(e_deg))),
+        rms_tau_nm=float(np.sqrt(np.mean(tau_nm**2))),
+    )
+
+
+def phase_metrics(
+    rec: RunRecorder, scenario: Scenario, *, skip_s: float = 0.0,
+    joint_names: tuple[str, ...] = JOINT_NAMES,
+) -> list[PhaseMetrics]:
+    """Metrics per scenario phase (RUNNING cycles only, after ``skip_s`` of running)."""
+    t = rec.view("t_s").astype(np.float64)
+    running = rec.view("state") == DaemonState.RUNNING
+    if running.any():
+        t_run0 = float(t[np.argmax(running)])
+        running &= t >= t_run0 + skip_s
+    e = rec.view("q_d").astype(np.float64) - rec.view("q").astype(np.float64)
+    tau = rec.view("tau").astype(np.float64)
+    t_end = float(t[-1]) if t.size else 0.0
+    out = []
+    phases = scenario.phases
+    for k, ph in enumerate(phases):
+        t0 = ph.t0_s
+        t1 = phases[k + 1].t0_s if k + 1 < len(phases) else max(t_end, t0)
+        sel = running & (t >= t0) & (t < t1 if k + 1 < len(phases) else t <= t1)
+        if not sel.any():
+            continue
+        joints = {name: joint_metrics(e[sel, j], tau[sel, j])
+                  for j, name in enumerate(joint_names)}
+        out.append(PhaseMetrics(ph.name, t0, min(t1, t_end), int(sel.sum()), joints))
+    return out
+
+
+def metrics_table(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOINT_NAMES) -> str:
+    """A Markdown table in the manner of Tables I and II."""
+    lines = ["| phase | joint | RMS error (deg) | MAE (deg) | RMS tau (N m) |",
+             "|---|---|---|---|---|"]
+    for ph in phases:
+        for name in joint_names:
+            m = ph.joints[name]
+            lines.append(f"| {ph.name} ({ph.t0:g}-{ph.t1:.1f} s) | {name} |"
+                         f" {m.rms_error_deg:.4f} | {m.mae_deg:.4f} | {m.rms_tau_nm:.3f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,49 @@
+"""End to end over the virtual bus: the daemon against the emulator, and the demo command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tdarc_hil.cli import main
+from tdarc_hil.config import load_robot
+from tdarc_hil.daemon import DaemonState
+from tdarc_hil.inprocess import run_in_process
+from tdarc_hil.record import phase_metrics
+from tdarc_hil.resources import config_path
+from tdarc_hil.scenario import JOINT_NAMES, Scenario
+
+
+@pytest.mark.slow
+def test_s1_slow_tracks_to_the_papers_order_with_every_frame_present() -> None:
+    cfg = load_robot(config_path("ccub.toml"))
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    run = run_in_process(cfg, sc, 6.0)
+    d = run.daemon
+    assert d.fault is None
+    assert [s for _, s, _ in d.state_changes] == [DaemonState.ARMED, DaemonState.RUNNING,
+                                                 DaemonState.DISARMED]
+    for leg in d.legs:
+        c = leg.counters
+        assert c.state_frames == 3 * 6000  # every cycle, every joint
+        assert (c.missed_replies, c.late_frames, c.decode_errors, c.held_cycles) == (0, 0, 0, 0)
+    (hung,) = phase_metrics(run.recorder, sc)
+    for name in JOINT_NAMES:
+        m = hung.joints[name]
+        assert m.rms_error_deg < 0.1, (name, m)  # the paper: 0.02-0.07 deg
+        assert m.mae_deg < 0.5, (name, m)
+        assert 0.5 < m.rms_tau_nm < 20.0, (name, m)  # it is really holding the legs up
+
+
+@pytest.mark.slow
+def test_demo_writes_report_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--seconds", "2", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["scenario"] == "s1-slow" and report["fault"] is None
+    (phase,) = report["phases"]
+    assert set(phase["joints"]) == set(JOINT_NAMES)
+    for name in ("tracking_error.png", "torque.png", "gains.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+    assert "| hung (0-2.0 s) | r_knee |" in capsys.readouterr().out
