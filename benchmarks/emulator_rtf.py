@@ -1,0 +1,135 @@
+"""Real-time factor of the joint emulator in lock-step, alone (no daemon, no control law).
+
+Three figures, each the simulated time divided by the wall time it took:
+
+``core``
+    Physics and boards without any bus: per period, the boards take a TORQUE frame and a
+    SYNC (pure :class:`~sim_joints.boards.JointBoard` calls), the physics steps, the STATE
+    frames are built. The ceiling of everything else.
+``step``
+    :meth:`Emulator.step_lockstep` on python-can virtual buses: the same plus the sends of
+    the six STATE frames (nobody reads them but a discarding peer).
+``bus``
+    The emulator's own loop in a background thread, driven through python-can virtual
+    buses by a minimal master in this thread that plays the daemon's frames per period:
+    SYNC on both buses, wait for the six STATE frames, one TORQUE frame per leg. This
+    includes the master's own Python cost and the thread hand-offs, so it is a lower bound
+    of the emulator's own speed.
+
+Usage: ``python benchmarks/emulator_rtf.py [--seconds 5]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import uuid
+
+from drivers import protocol as p
+from drivers.bus import daemon_filters, open_bus
+from sim_joints.boards import JointBoard
+from sim_joints.emulator import Emulator
+from sim_joints.physics import CcubPhysics
+from tdarc_hil.config import load_robot
+from tdarc_hil.resources import config_path, resolve_named
+from tdarc_hil.scenario import Scenario
+
+
+def _core(robot_seconds: float) -> float:
+    robot = load_robot(config_path("ccub.toml"))
+    phys = CcubPhysics()
+    phys.reset([0.2, -0.4, 0.2] * 2)
+    boards = [
+        JointBoard(j.node_id, 0, k, j.tau_max_nm, 0.02, 0.1, 0.5, 1 << 19)
+        for leg in robot.legs
+        for k, j in enumerate(leg.joints)
+    ]
+    now = 0
+    for b in boards:
+        b.receive(p.CommandFrame(p.Command.ARM, 0), now)
+    n = round(robot_seconds / robot.period_s)
+    tau = [0.0] * 6
+    t0 = time.perf_counter()
+    for k in range(n):
+        torque = p.TorqueFrame(0, (1.0, -1.0, 0.5), k & 0xFF, True)
+        for j, b in enumerate(boards):
+            b.receive(torque, now)
+            b.tick(now)
+            tau[j] = b.applied_torque()
+        phys.step(tau)
+        now += 1_000_000
+        q, dq = phys.q_rad.tolist(), phys.dq_rad_s.tolist()
+        for j, b in enumerate(boards):
+            b.set_joint_state(q[j], dq[j])
+            b.sync(k & 0xFFFF, now)
+    return robot_seconds / (time.perf_counter() - t0)
+
+
+def _robot_on_fresh_channels():  # type: ignore[no-untyped-def]
+    tag = uuid.uuid4().hex[:6]
+    robot = load_robot(config_path("ccub.toml"))
+    robot = robot.with_channels([f"rtf-{tag}-0", f"rtf-{tag}-1"])
+    from tdarc_hil.config import BusInterface
+
+    return robot.with_interface(BusInterface.VIRTUAL)
+
+
+def _step(seconds: float) -> float:
+    robot = _robot_on_fresh_channels()
+    scen = Scenario.load(resolve_named("s1-slow", "scenarios"))
+    emu = Emulator(robot, scen, lockstep=True)
+    n = round(seconds / robot.period_s)
+    t0 = time.perf_counter()
+    for k in range(n):
+        emu.step_lockstep(k & 0xFFFF)
+    rtf = seconds / (time.perf_counter() - t0)
+    emu.close()
+    return rtf
+
+
+def _bus(seconds: float) -> float:
+    robot = _robot_on_fresh_channels()
+    scen = Scenario.load(resolve_named("s1-slow", "scenarios"))
+    masters = [open_bus("virtual", ch, filters=daemon_filters([1, 2, 3])) for ch in robot.channels]
+    n = round(seconds / robot.period_s)
+    try:
+        with Emulator(robot, scen, lockstep=True) as emu:
+            for m in masters:
+                m.send(*p.make_command_frame(p.Command.ARM))
+            t0 = time.perf_counter()
+            for k in range(n):
+                c = k & 0xFFFF
+                for m in masters:
+                    m.send(*p.make_sync_frame(c))
+                for m in masters:
+                    got = 0
+                    while got < 3:
+                        rx = m.recv(1.0)
+                        if rx is None:
+                            raise TimeoutError(f"no STATE reply to SYNC {c}")
+                        if p.STATE_BASE < rx.can_id < p.STATE_BASE + 0x80:
+                            got += 1
+                for m in masters:
+                    m.send(*p.make_torque_frame(0, (0.5, -0.5, 0.2), c, enable=True))
+            elapsed = time.perf_counter() - t0
+    finally:
+        for m in masters:
+            m.close()
+    print(
+        f"      the emulator thread's CPU time: {emu.stats.cpu_s / n * 1e6:.1f} us per period"
+        f" ({seconds / emu.stats.cpu_s:.1f}x real time on its own)"
+    )
+    return seconds / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per run")
+    args = parser.parse_args()
+    for name, fn in (("core", _core), ("step", _step), ("bus", _bus)):
+        rtf = fn(args.seconds)
+        print(f"{name:5s} {rtf:6.1f}x real time  ({1e6 / (rtf * 1000):6.1f} us per 1 ms period)")
+
+
+if __name__ == "__main__":
+    main()

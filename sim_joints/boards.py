@@ -1,0 +1,358 @@
+"""The joint board, as a pure state machine: decoded frames in, frames to send out.
+
+One :class:`JointBoard` plays the micro-controller of one joint. It does no I/O and reads no
+clock: the caller (:mod:`sim_joints.emulator`, or a unit test) hands it decoded frames with
+the board's own time in integer nanoseconds and the joint's measured state, and sends the
+frames it returns. Every frame is built by :mod:`drivers.protocol`, the one copy of the wire
+format.
+
+States (:class:`~drivers.protocol.BoardState`) and what the motor applies in each::
+
+    DISABLED ──ARM──▶ ENABLED ──no valid TORQUE for watchdog_s──▶ WATCHDOG_TIMEOUT
+       ▲  ◀──DISARM──┘   │                                         (torque -d * dq,
+       │                 └──injected fault──▶ FAULT (zero torque)   EMCY once)
+       └────────────────────CLEAR_FAULT────────┴───────────────────────────┘
+
+* DISABLED: zero torque, waiting for ARM.
+* ENABLED: the latest TORQUE setpoint of the board's leg slot and joint index, applied only
+  when that frame carries the ENABLE flag, clipped at ``+-tau_max_nm`` (status SATURATED).
+* WATCHDOG_TIMEOUT: latched; the motor brakes with joint damping ``-damping_nms * dq``
+  (clipped at ``tau_max_nm``). ARM and DISARM are refused; only CLEAR_FAULT leaves it, to
+  DISABLED. (The protocol module lets DISARM leave every state but FAULT; the board treats
+  the latched timeout like a fault, as the emulator issue asks: "it leaves that state only
+  on an explicit clear".)
+* FAULT: latched (an injected fault, :meth:`JointBoard.inject_fault`); zero torque; ARM and
+  DISARM refused; CLEAR_FAULT -> DISABLED (the injected cause is momentary, so it is gone).
+
+The board sends an EMCY frame once on entering WATCHDOG_TIMEOUT or FAULT, a HEARTBEAT every
+``heartbeat_period_s`` (the first one on the first :meth:`JointBoard.tick`) and, in reply to
+each SYNC, a STATE frame echoing the SYNC's counter. The reported position is the joint angle
+plus optional Gaussian noise, quantised to the encoder's ``encoder_counts_per_rev``; the
+velocity is reported as measured (the protocol's 2 mrad/s LSB quantises it). Both are held
+inside the protocol's ranges, as a board's fixed-point fields would saturate.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final
+
+import numpy as np
+
+from drivers import protocol as p
+
+__all__ = ["DEFAULT_DAMPING_NMS", "JointBoard"]
+
+#: Fall-back damping of a board whose watchdog expired, N m s/rad (the value of
+#: ``safety.fault_damping_nms`` in ``configs/ccub.toml``, the daemon's own fault damping).
+DEFAULT_DAMPING_NMS: Final = 0.5
+
+_TWO_PI: Final = 2.0 * math.pi
+_Q_LIMIT_RAD: Final = p.SCALES["Position"].maximum
+_DQ_MIN: Final = p.SCALES["Velocity"].minimum
+_DQ_MAX: Final = p.SCALES["Velocity"].maximum
+_LATCHED: Final = frozenset({p.BoardState.FAULT, p.BoardState.WATCHDOG_TIMEOUT})
+# status bits of each state, and the two flags, as plain ints (the 1 kHz path)
+_STATE_BITS: Final = {
+    p.BoardState.DISABLED: 0,
+    p.BoardState.ENABLED: int(p.StatusBits.ENABLED),
+    p.BoardState.FAULT: int(p.StatusBits.FAULT),
+    p.BoardState.WATCHDOG_TIMEOUT: int(p.StatusBits.WATCHDOG),
+}
+_SATURATED: Final = int(p.StatusBits.SATURATED)
+_STALE: Final = int(p.StatusBits.STALE_SETPOINT)
+
+
+class JointBoard:
+    """The board of one joint: state machine, watchdog, saturation, encoder and heartbeat.
+
+    Parameters
+    ----------
+    node_id:
+        The board's node id (1..127) on its bus.
+    leg_slot:
+        The slot of its leg's TORQUE frame (``TORQUE_BASE + leg_slot``).
+    slot_index:
+        Which of the three setpoints of that frame is this joint's (0 hip, 1 knee, 2 ankle).
+    tau_max_nm:
+        Board-side torque limit, N m (> 0).
+    watchdog_s:
+        Time without a valid TORQUE frame, while ENABLED, after which the board latches
+        WATCHDOG_TIMEOUT, s.
+    heartbeat_period_s:
+        HEARTBEAT period, s.
+    damping_nms:
+        Joint damping applied in WATCHDOG_TIMEOUT, N m s/rad (>= 0).
+    encoder_counts_per_rev:
+        Encoder resolution (2^19 on the cCub config).
+    noise_rad:
+        Standard deviation of Gaussian position noise added before quantisation, rad.
+    rng:
+        Random generator of the noise (required for reproducible noise; a fresh unseeded
+        one is made when noise is on and none is given).
+    """
+
+    __slots__ = (
+        "_counts_per_rad",
+        "_damping",
+        "_dq_rad_s",
+        "_emcy_pending",
+        "_hb_next_ns",
+        "_hb_seq",
+        "_heartbeat_ns",
+        "_last_sync8",
+        "_last_torque_ns",
+        "_noise",
+        "_q_rad",
+        "_rad_per_count",
+        "_rng",
+        "_setpoint_enable",
+        "_setpoint_nm",
+        "_watchdog_ns",
+        "fault",
+        "leg_slot",
+        "node_id",
+        "saturated",
+        "slot_index",
+        "stale_setpoint",
+        "state",
+        "tau_max_nm",
+    )
+
+    def __init__(
+        self,
+        node_id: int,
+        leg_slot: int,
+        slot_index: int,
+        tau_max_nm: float,
+        watchdog_s: float,
+        heartbeat_period_s: float,
+        damping_nms: float,
+        encoder_counts_per_rev: int,
+        noise_rad: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        if not p.NODE_ID_MIN <= node_id <= p.NODE_ID_MAX:
+            raise ValueError(f"node_id = {node_id!r} out of range [1, 127]")
+        if not 0 <= leg_slot < p.MAX_LEG_SLOTS:
+            raise ValueError(f"leg_slot = {leg_slot!r} out of range [0, {p.MAX_LEG_SLOTS - 1}]")
+        if not 0 <= slot_index < p.JOINTS_PER_LEG:
+            raise ValueError(f"slot_index = {slot_index!r} out of range [0, 2]")
+        for name, value in (
+            ("tau_max_nm", tau_max_nm),
+            ("watchdog_s", watchdog_s),
+            ("heartbeat_period_s", heartbeat_period_s),
+        ):
+            if not value > 0.0:
+                raise ValueError(f"{name} = {value!r} must be > 0")
+        if not damping_nms >= 0.0:
+            raise ValueError(f"damping_nms = {damping_nms!r} must be >= 0")
+        if not noise_rad >= 0.0:
+            raise ValueError(f"noise_rad = {noise_rad!r} must be >= 0")
+        if encoder_counts_per_rev < 1:
+            raise ValueError(f"encoder_counts_per_rev = {encoder_counts_per_rev!r} must be >= 1")
+        self.node_id = node_id
+        self.leg_slot = leg_slot
+        self.slot_index = slot_index
+        self.tau_max_nm = float(tau_max_nm)
+        self._watchdog_ns = round(watchdog_s * 1e9)
+        self._heartbeat_ns = round(heartbeat_period_s * 1e9)
+        self._damping = float(damping_nms)
+        self._counts_per_rad = encoder_counts_per_rev / _TWO_PI
+        self._rad_per_count = _TWO_PI / encoder_counts_per_rev
+        self._noise = float(noise_rad)
+        self._rng = rng if rng is not None or noise_rad == 0.0 else np.random.default_rng()
+        #: The board's state (:class:`~drivers.protocol.BoardState`).
+        self.state = p.BoardState.DISABLED
+        #: The latched fault code (NONE unless FAULT or WATCHDOG_TIMEOUT).
+        self.fault = p.FaultCode.NONE
+        #: Whether the last applied setpoint was clipped at ``tau_max_nm``.
+        self.saturated = False
+        #: Whether the last TORQUE frame's counter did not match the last SYNC.
+        self.stale_setpoint = False
+        self._setpoint_nm = 0.0
+        self._setpoint_enable = False
+        self._last_torque_ns = 0
+        self._last_sync8: int | None = None
+        self._hb_next_ns: int | None = None
+        self._hb_seq = 0
+        self._emcy_pending: list[p.Frame] = []
+        self._q_rad = 0.0
+        self._dq_rad_s = 0.0
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def set_joint_state(self, q_rad: float, dq_rad_s: float) -> None:
+        """Give the board the joint's true angle and velocity (after each physics step)."""
+        self._q_rad = q_rad
+        self._dq_rad_s = dq_rad_s
+
+    def receive(self, frame: p.DecodedFrame, now_ns: int) -> list[p.Frame]:
+        """Handle one decoded frame received at board time ``now_ns``; return frames to send.
+
+        A SYNC is answered with this board's STATE frame (its counter echoed); COMMAND and
+        TORQUE frames change the state and the setpoint. Frames addressed to other boards or
+        legs, and frames a board does not receive (STATE, HEARTBEAT, EMCY), are ignored.
+        """
+        if isinstance(frame, p.TorqueFrame):
+            if frame.leg_slot == self.leg_slot:
+                self._torque(frame, now_ns)
+            return self._take_emcy()
+        if isinstance(frame, p.SyncFrame):
+            out, state = self.sync(frame.counter, now_ns)
+            out.append(state)
+            return out
+        if isinstance(frame, p.CommandFrame):
+            if frame.node_id in (0, self.node_id):
+                self._command(frame.command, now_ns)
+            return self._take_emcy()
+        return []
+
+    def sync(self, counter: int, now_ns: int) -> tuple[list[p.Frame], p.Frame]:
+        """Handle SYNC ``counter`` at ``now_ns``: (frames due first, e.g. EMCY; STATE reply).
+
+        The STATE frame samples the encoder now, so call :meth:`set_joint_state` first.
+        """
+        self._last_sync8 = counter & p.COUNTER8_MASK
+        self._check_watchdog(now_ns)
+        return self._take_emcy(), self.state_frame(counter)
+
+    def tick(self, now_ns: int) -> list[p.Frame]:
+        """Advance the board's timers to ``now_ns``: watchdog, heartbeat; frames to send."""
+        self._check_watchdog(now_ns)
+        out = self._take_emcy()
+        if self._hb_next_ns is None:
+            self._hb_next_ns = now_ns
+        if now_ns >= self._hb_next_ns:
+            out.append(p.make_heartbeat_frame(self.node_id, self.state, self._hb_seq, self.fault))
+            self._hb_seq = (self._hb_seq + 1) & 0xFF
+            self._hb_next_ns += self._heartbeat_ns
+            if self._hb_next_ns <= now_ns:  # a long gap: do not send a burst of heartbeats
+                self._hb_next_ns = now_ns + self._heartbeat_ns
+        return out
+
+    def inject_fault(self, fault: p.FaultCode, detail: int = 0) -> list[p.Frame]:
+        """Enter FAULT with ``fault`` (zero torque) and return the EMCY frame, sent once.
+
+        A board already in FAULT keeps its first fault and sends nothing.
+        """
+        if self.state is p.BoardState.FAULT:
+            return []
+        self._enter(p.BoardState.FAULT, fault, detail)
+        return self._take_emcy()
+
+    # -- outputs --------------------------------------------------------------------------
+
+    def applied_torque(self, dq_rad_s: float | None = None) -> float:
+        """The torque the motor applies now, N m, given the joint velocity ``dq_rad_s``.
+
+        ``dq_rad_s`` defaults to the velocity last given to :meth:`set_joint_state`; it
+        matters only in WATCHDOG_TIMEOUT, where the board brakes with joint damping.
+        """
+        state = self.state
+        if state is p.BoardState.ENABLED:
+            if not self._setpoint_enable:
+                return 0.0
+            tau = self._setpoint_nm
+            lim = self.tau_max_nm
+            return lim if tau > lim else -lim if tau < -lim else tau
+        if state is p.BoardState.WATCHDOG_TIMEOUT:
+            dq = self._dq_rad_s if dq_rad_s is None else dq_rad_s
+            tau = -self._damping * dq
+            lim = self.tau_max_nm
+            return lim if tau > lim else -lim if tau < -lim else tau
+        return 0.0
+
+    def status(self) -> p.StatusBits:
+        """The STATUS byte of the next STATE frame."""
+        return p.StatusBits(self._status_raw())
+
+    def _status_raw(self) -> int:
+        bits = _STATE_BITS[self.state]
+        if self.saturated:
+            bits |= _SATURATED
+        if self.stale_setpoint:
+            bits |= _STALE
+        return bits
+
+    def measured_q_rad(self) -> float:
+        """The encoder reading now: angle plus noise, quantised to whole counts, rad."""
+        q = self._q_rad
+        if self._noise:
+            assert self._rng is not None
+            q += self._noise * float(self._rng.standard_normal())
+        q = round(q * self._counts_per_rad) * self._rad_per_count
+        return q if -_Q_LIMIT_RAD <= q <= _Q_LIMIT_RAD else math.copysign(_Q_LIMIT_RAD, q)
+
+    def state_frame(self, counter: int) -> p.Frame:
+        """The STATE frame answering SYNC ``counter`` (samples the encoder now)."""
+        dq = self._dq_rad_s
+        dq = _DQ_MIN if dq < _DQ_MIN else _DQ_MAX if dq > _DQ_MAX else dq
+        return p.make_state_frame(
+            self.node_id, self.measured_q_rad(), dq, counter, self._status_raw()
+        )
+
+    @property
+    def setpoint_nm(self) -> float:
+        """The latest received setpoint of this joint, before saturation, N m."""
+        return self._setpoint_nm
+
+    @property
+    def latched(self) -> bool:
+        """Whether the board is in FAULT or WATCHDOG_TIMEOUT (needs CLEAR_FAULT)."""
+        return self.state in _LATCHED
+
+    def __repr__(self) -> str:
+        return (
+            f"JointBoard(node_id={self.node_id}, slot={self.leg_slot}.{self.slot_index},"
+            f" {self.state.name}, fault={self.fault.name})"
+        )
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _torque(self, frame: p.TorqueFrame, now_ns: int) -> None:
+        self._last_torque_ns = now_ns
+        tau = frame.tau_nm[self.slot_index]
+        self._setpoint_nm = tau
+        self._setpoint_enable = frame.enable
+        self.stale_setpoint = self._last_sync8 is not None and frame.counter8 != self._last_sync8
+        if self.state is p.BoardState.ENABLED:
+            self.saturated = frame.enable and abs(tau) > self.tau_max_nm
+
+    def _command(self, command: p.Command, now_ns: int) -> None:
+        state = self.state
+        if command is p.Command.ARM:
+            if state is p.BoardState.DISABLED:
+                self.state = p.BoardState.ENABLED
+                self._last_torque_ns = now_ns  # the watchdog starts at arming
+                self._setpoint_nm = 0.0
+                self._setpoint_enable = False
+                self.saturated = False
+        elif command is p.Command.DISARM:
+            if state is p.BoardState.ENABLED:
+                self.state = p.BoardState.DISABLED
+                self.saturated = False
+        elif command is p.Command.CLEAR_FAULT and state in _LATCHED:
+            self.state = p.BoardState.DISABLED
+            self.fault = p.FaultCode.NONE
+            self.saturated = False
+
+    def _check_watchdog(self, now_ns: int) -> None:
+        if (
+            self.state is p.BoardState.ENABLED
+            and now_ns - self._last_torque_ns >= self._watchdog_ns
+        ):
+            self._enter(p.BoardState.WATCHDOG_TIMEOUT, p.FaultCode.WATCHDOG_TIMEOUT, 0)
+
+    def _enter(self, state: p.BoardState, fault: p.FaultCode, detail: int) -> None:
+        self.state = state
+        self.fault = fault
+        self.saturated = False
+        self._emcy_pending.append(p.make_emcy_frame(self.node_id, fault, state, detail))
+
+    def _take_emcy(self) -> list[p.Frame]:
+        if not self._emcy_pending:
+            return []
+        out = self._emcy_pending
+        self._emcy_pending = []
+        return out

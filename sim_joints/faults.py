@@ -1,0 +1,366 @@
+"""Fault injection on the board side: what the emulator does to the frames it sends.
+
+:class:`FaultInjector` holds the fault entries of a scenario (``[[faults]]``, parsed by
+:mod:`tdarc_hil.scenario` into :class:`~tdarc_hil.scenario.Fault`) and those a test adds
+through :meth:`FaultInjector.add` (:func:`make_fault` builds one). It is pure apart from its
+seeded random generator: the emulator tells it the scenario time (:meth:`update`) and passes
+every outgoing frame through it. What each kind does, while its entry is active:
+
+==================  ===================================================================
+kind                effect (on the boards its ``target`` names)
+==================  ===================================================================
+``drop_state``      each STATE frame is dropped with probability ``fraction``
+``delay_reply``     each STATE frame is sent ``delay_s`` later (lock-step: rounded up to
+                    whole periods of simulated time)
+``corrupt``         each STATE frame, with probability ``fraction``, is truncated to 0..7
+                    bytes or gets reserved status bits set: it fails to decode
+                    (:class:`~tdarc_hil.errors.DecodeError`) either way
+``duplicate``       each STATE frame is, with probability ``fraction``, sent twice
+``reorder``         each STATE frame is, with probability ``fraction``, swapped with its
+                    neighbour among the replies to the same SYNC on the same bus
+``silence_board``   the board sends nothing at all (STATE, HEARTBEAT, EMCY) but keeps
+                    running: it still receives, applies torque and runs its watchdog
+``stop_answering``  the same for every targeted board (default all): the emulator goes
+                    quiet altogether
+``fault_frame``     once, at ``t_start_s``: the board enters FAULT (zero torque) and sends
+                    its EMCY frame with the entry's ``code`` (a :class:`FaultCode` value,
+                    otherwise ``INTERNAL``; the code is also in the EMCY detail byte)
+==================  ===================================================================
+
+Only STATE frames are dropped, delayed, corrupted, duplicated or reordered; HEARTBEAT and
+EMCY frames are touched only by silence and stop. Every injected event is counted in
+:attr:`FaultInjector.injected`, a :class:`collections.Counter` keyed by
+``(FaultKind, joint name)``: one per dropped, delayed, corrupted or reordered frame, per extra
+copy, per frame withheld by a silence or a stop (whatever its type), per fault frame.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from drivers import protocol as p
+from tdarc_hil.errors import ConfigError
+from tdarc_hil.scenario import JOINT_NAMES, LEG_JOINTS, Fault, FaultKind
+
+__all__ = ["FaultInjector", "FaultTrigger", "Outgoing", "make_fault"]
+
+_FRACTION_KINDS: Final = frozenset(
+    {FaultKind.DROP_STATE, FaultKind.CORRUPT, FaultKind.DUPLICATE, FaultKind.REORDER}
+)
+_JOINT_KINDS: Final = frozenset({FaultKind.SILENCE_BOARD, FaultKind.FAULT_FRAME})
+_FAULT_CODES: Final = {int(c): c for c in p.FaultCode}
+# STATE frame byte 7, bits 5-7: reserved, must be zero (the protocol rejects a frame with one)
+_STATUS_RESERVED_SHIFT: Final = 5
+
+#: An outgoing frame after injection: (delay in s, the frame).
+Outgoing = tuple[float, p.Frame]
+
+
+@dataclass(frozen=True, slots=True)
+class FaultTrigger:
+    """A ``fault_frame`` entry that fell due: board ``joint`` enters FAULT with ``fault``."""
+
+    joint: int
+    fault: p.FaultCode
+    detail: int
+
+
+def make_fault(
+    kind: FaultKind | str,
+    target: str = "all",
+    *,
+    t_start_s: float = 0.0,
+    t_end_s: float = math.inf,
+    fraction: float | None = None,
+    delay_s: float | None = None,
+    code: int | None = None,
+    joint_names: Sequence[str] = JOINT_NAMES,
+) -> Fault:
+    """Build and check a :class:`~tdarc_hil.scenario.Fault` (the API tests inject with).
+
+    ``target`` is ``"all"``, a leg (``"right"``, ``"left"``) or a joint name; the parameters
+    follow the scenario file's rules (``fraction`` in (0, 1], ``delay_s`` > 0, ``code`` in
+    [1, 255]).
+
+    Raises
+    ------
+    ConfigError
+        An unknown kind or target, a missing or misplaced parameter, a value out of range.
+    """
+    try:
+        kind = FaultKind(kind)
+    except ValueError as err:
+        known = ", ".join(k.value for k in FaultKind)
+        raise ConfigError(f"fault kind {kind!r} unknown; known: {known}") from err
+    joints = _target_joints(kind, target, tuple(joint_names))
+    given = {"fraction": fraction, "delay_s": delay_s, "code": code}
+    wanted = {
+        "fraction": kind in _FRACTION_KINDS,
+        "delay_s": kind is FaultKind.DELAY_REPLY,
+        "code": kind is FaultKind.FAULT_FRAME,
+    }
+    for key, value in given.items():
+        if wanted[key] and value is None:
+            raise ConfigError(f"fault {kind.value} needs {key}")
+        if not wanted[key] and value is not None:
+            raise ConfigError(f"fault {kind.value} takes no {key} (got {value!r})")
+    if fraction is not None and not 0.0 < fraction <= 1.0:
+        raise ConfigError(f"fault {kind.value}: fraction = {fraction!r} out of range (0, 1]")
+    if delay_s is not None and not 0.0 < delay_s <= 10.0:
+        raise ConfigError(f"fault {kind.value}: delay_s = {delay_s!r} out of range (0, 10] s")
+    if code is not None and not 1 <= code <= 0xFF:
+        raise ConfigError(f"fault {kind.value}: code = {code!r} out of range [1, 255]")
+    if not t_end_s > t_start_s:
+        raise ConfigError(f"fault {kind.value}: t_end_s = {t_end_s!r} must be > t_start_s")
+    return Fault(
+        kind=kind,
+        t_start_s=t_start_s,
+        t_end_s=t_end_s,
+        target=target,
+        joints=joints,
+        fraction=fraction,
+        delay_s=delay_s,
+        code=code,
+    )
+
+
+@dataclass(slots=True)
+class _Entry:
+    fault: Fault
+    fired: bool = False  # for fault_frame entries, which act once
+
+
+def _target_joints(kind: FaultKind, target: str, names: tuple[str, ...]) -> tuple[int, ...]:
+    if target == "all":
+        if kind in _JOINT_KINDS:
+            raise ConfigError(f"fault {kind.value} needs one joint as target, not 'all'")
+        return tuple(range(len(names)))
+    if target in LEG_JOINTS and kind not in _JOINT_KINDS:
+        return LEG_JOINTS[target]
+    if target in names:
+        return (names.index(target),)
+    raise ConfigError(
+        f"fault {kind.value}: target {target!r} unknown; use 'all', a leg"
+        f" ({', '.join(LEG_JOINTS)}) or a joint ({', '.join(names)})"
+    )
+
+
+class FaultInjector:
+    """Applies fault entries to outgoing frames, and counts every event it injects.
+
+    Parameters
+    ----------
+    faults:
+        The scenario's entries (more can be added with :meth:`add`).
+    seed:
+        Seed of the generator behind the ``fraction`` draws and the corruption patterns.
+    joint_names:
+        Names of the joints whose indices the entries hold (the counter's keys).
+
+    :meth:`add` and :meth:`clear` may be called from another thread; the rest belongs to the
+    thread that sends the frames.
+    """
+
+    def __init__(
+        self,
+        faults: Iterable[Fault] = (),
+        *,
+        seed: int | np.random.SeedSequence = 0,
+        joint_names: Sequence[str] = JOINT_NAMES,
+    ) -> None:
+        self._names = tuple(joint_names)
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._entries: list[_Entry] = []
+        self._changed = True
+        #: Events injected so far, keyed by (kind, joint name).
+        self.injected: Counter[tuple[FaultKind, str]] = Counter()
+        # the active set, rebuilt by update()
+        self._quiet: dict[int, FaultKind] = {}
+        self._fractions: tuple[tuple[FaultKind, dict[int, float]], ...] = ()
+        self._delay: dict[int, float] = {}
+        self._any_state = False
+        self._t_s = -math.inf
+        for fault in faults:
+            self.add(fault)
+
+    # -- entries --------------------------------------------------------------------------
+
+    def add(self, fault: Fault) -> None:
+        """Add an entry; it acts from the next :meth:`update` on."""
+        for j in fault.joints:
+            if not 0 <= j < len(self._names):
+                raise ConfigError(f"fault {fault.kind.value}: joint index {j} out of range")
+        with self._lock:
+            self._entries.append(_Entry(fault))
+            self._changed = True
+
+    def clear(self) -> None:
+        """Remove every entry (the counts are kept)."""
+        with self._lock:
+            self._entries.clear()
+            self._changed = True
+
+    @property
+    def faults(self) -> tuple[Fault, ...]:
+        """The entries, scenario's and added ones."""
+        with self._lock:
+            return tuple(e.fault for e in self._entries)
+
+    def total(self, kind: FaultKind | None = None, joint: str | None = None) -> int:
+        """Events injected, optionally of one kind and/or of one joint."""
+        return sum(
+            n
+            for (k, j), n in list(self.injected.items())
+            if (kind is None or k is kind) and (joint is None or j == joint)
+        )
+
+    # -- time -----------------------------------------------------------------------------
+
+    def update(self, t_s: float) -> list[FaultTrigger]:
+        """Bring the active set to scenario time ``t_s``; return the fault frames now due."""
+        if not self._entries and not self._changed:
+            return []
+        triggers: list[FaultTrigger] = []
+        quiet: dict[int, FaultKind] = {}
+        fractions: dict[FaultKind, dict[int, float]] = {}
+        delay: dict[int, float] = {}
+        with self._lock:
+            self._changed = False
+            for entry in self._entries:
+                fault = entry.fault
+                if fault.kind is FaultKind.FAULT_FRAME:
+                    triggers += self._due(entry, t_s)
+                    continue
+                if not fault.active(t_s):
+                    continue
+                if fault.kind in (FaultKind.SILENCE_BOARD, FaultKind.STOP_ANSWERING):
+                    for j in fault.joints:
+                        # a stop outranks a silence when both hold
+                        if quiet.get(j) is not FaultKind.STOP_ANSWERING:
+                            quiet[j] = fault.kind
+                elif fault.kind is FaultKind.DELAY_REPLY:
+                    for j in fault.joints:
+                        delay[j] = max(delay.get(j, 0.0), fault.delay_s or 0.0)
+                else:
+                    table = fractions.setdefault(fault.kind, {})
+                    for j in fault.joints:
+                        table[j] = max(table.get(j, 0.0), fault.fraction or 0.0)
+        for trig in triggers:
+            self.injected[FaultKind.FAULT_FRAME, self._names[trig.joint]] += 1
+        self._t_s = t_s
+        self._quiet = quiet
+        order = (FaultKind.DROP_STATE, FaultKind.CORRUPT, FaultKind.DUPLICATE, FaultKind.REORDER)
+        self._fractions = tuple((k, fractions[k]) for k in order if k in fractions)
+        self._delay = delay
+        self._any_state = bool(quiet or fractions or delay)
+        return triggers
+
+    @staticmethod
+    def _due(entry: _Entry, t_s: float) -> list[FaultTrigger]:
+        fault = entry.fault
+        if entry.fired or t_s < fault.t_start_s:
+            return []
+        entry.fired = True
+        if t_s >= fault.t_end_s:  # the window passed while nobody was looking
+            return []
+        code = fault.code or 0
+        fault_code = _FAULT_CODES.get(code, p.FaultCode.INTERNAL)
+        return [FaultTrigger(j, fault_code, code) for j in fault.joints]
+
+    # -- frames ---------------------------------------------------------------------------
+
+    def quiet(self, joint: int) -> bool:
+        """Whether board ``joint`` is silenced or stopped now."""
+        return joint in self._quiet
+
+    def other_frame(self, joint: int) -> bool:
+        """Whether a HEARTBEAT or EMCY frame of board ``joint`` may go out (else counted)."""
+        kind = self._quiet.get(joint)
+        if kind is None:
+            return True
+        self.injected[kind, self._names[joint]] += 1
+        return False
+
+    def state_frames(self, batch: Sequence[tuple[int, p.Frame]]) -> list[Outgoing]:
+        """Apply the active faults to the STATE replies of one bus to one SYNC.
+
+        ``batch`` holds ``(joint index, frame)`` in sending order; the result holds
+        ``(delay_s, frame)`` in the order to send them.
+        """
+        if not self._any_state:
+            return [(0.0, frame) for _, frame in batch]
+        names = self._names
+        count = self.injected
+        rows: list[tuple[int, p.Frame]] = []
+        for joint, frame in batch:
+            kind = self._quiet.get(joint)
+            if kind is not None:
+                count[kind, names[joint]] += 1
+            else:
+                rows.append((joint, frame))
+        for kind, table in self._fractions:
+            rows = self._apply(kind, table, rows)
+        delay = self._delay
+        out: list[Outgoing] = []
+        for joint, frame in rows:
+            d = delay.get(joint, 0.0)
+            if d:
+                count[FaultKind.DELAY_REPLY, names[joint]] += 1
+            out.append((d, frame))
+        return out
+
+    def _hit(self, table: dict[int, float], joint: int) -> bool:
+        return joint in table and self._rng.random() < table[joint]
+
+    def _apply(
+        self, kind: FaultKind, table: dict[int, float], rows: list[tuple[int, p.Frame]]
+    ) -> list[tuple[int, p.Frame]]:
+        """One fraction kind over the frames of a batch, in order."""
+        count = self.injected
+        names = self._names
+        out: list[tuple[int, p.Frame]] = []
+        if kind is FaultKind.REORDER:
+            return self._reorder(table, rows)
+        for joint, frame in rows:
+            if not self._hit(table, joint):
+                out.append((joint, frame))
+                continue
+            count[kind, names[joint]] += 1
+            if kind is FaultKind.CORRUPT:
+                out.append((joint, self._corrupt(frame)))
+            elif kind is FaultKind.DUPLICATE:
+                out += [(joint, frame), (joint, frame)]
+            # DROP_STATE: nothing goes out
+        return out
+
+    def _reorder(
+        self, table: dict[int, float], rows: list[tuple[int, p.Frame]]
+    ) -> list[tuple[int, p.Frame]]:
+        """Swap a hit frame with the next one (the last one with the previous)."""
+        out = list(rows)
+        i = 0
+        while i < len(out) and len(out) > 1:
+            joint = out[i][0]
+            if self._hit(table, joint):
+                k = i + 1 if i + 1 < len(out) else i - 1
+                self.injected[FaultKind.REORDER, self._names[joint]] += 1
+                out[i], out[k] = out[k], out[i]
+                i += 2  # the swapped pair is settled
+            else:
+                i += 1
+        return out
+
+    def _corrupt(self, frame: p.Frame) -> p.Frame:
+        can_id, data = frame
+        if self._rng.random() < 0.5:
+            return can_id, data[: int(self._rng.integers(0, len(data)))]
+        bits = int(self._rng.integers(1, 8)) << _STATUS_RESERVED_SHIFT
+        return can_id, data[:7] + bytes([data[7] ^ bits])
