@@ -57,8 +57,10 @@ FloatArray = NDArray[np.float64]
 
 #: Cycles to wait in ARMED for every board to report itself enabled before faulting.
 ARM_TIMEOUT_CYCLES = 100
-#: Wall-clock wait for replies in lock-step before a joint counts as missing this cycle.
-LOCKSTEP_REPLY_TIMEOUT_S = 0.1
+#: Wall-clock wait for replies in lock-step before a joint counts as missing this cycle. Long,
+#: so that a loaded machine does not turn a slow emulator into lost frames (a lock-step run
+#: must depend on the frames only); runs that inject losses on purpose pass a shorter one.
+LOCKSTEP_REPLY_TIMEOUT_S = 2.0
 _BAD_STATUS = p.StatusBits.FAULT | p.StatusBits.WATCHDOG
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,7 +11,7 @@ from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenar
 from tdarc_hil.errors import ConfigError
 from tdarc_hil.inprocess import progress_bar, run_in_process
 from tdarc_hil.plots import plot_run
-from tdarc_hil.record import metrics_table, phase_metrics
+from tdarc_hil.record import GAIN_NAMES, metrics_table, phase_metrics
 
 NAME = "demo"
 HELP = "run daemon + cCub emulator in one process (virtual bus, lock-step) and report"
@@ -45,6 +46,16 @@ def run(args: argparse.Namespace) -> int:
     fault = f"fault: {d.fault.message}" if d.fault else "no fault"
     header = (f"# {label}: {seconds:g} s simulated in {result.wall_s:.1f} s"
               f" ({result.realtime_factor:.1f}x real time), {d.cycle} cycles, {fault}\n")
+    gains = result.recorder.view("gains")
+    gains_max = {leg.cfg.name: dict(zip(GAIN_NAMES, gains[:, i, :].max(axis=0).tolist(),
+                                        strict=True))
+                 for i, leg in enumerate(d.legs)} if gains.size else {}
+    frames = {leg.cfg.name: dataclasses.asdict(leg.counters) for leg in d.legs}
+    header += "".join(
+        f"{name} leg: max c = {g['c']:.3g}, max beta0_hat = {g['beta0_hat']:.3g},"
+        f" max beta1_hat = {g['beta1_hat']:.3g}; state frames {frames[name]['state_frames']},"
+        f" missed {frames[name]['missed_replies']}\n"
+        for name, g in gains_max.items())
     pngs = plot_run(result.recorder, scenario, out, label)
     (out / "report.md").write_text(header + "\n" + table + "\n"
                                    + "".join(f"![{p.stem}]({p.name})\n" for p in pngs))
@@ -53,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": result.wall_s, "cycles": d.cycle,
         "fault": None if d.fault is None else d.fault.message,
         "phases": [ph.as_dict() for ph in phases],
+        "gains_max": gains_max, "frames": frames,
     }, indent=1))
     print(header)
     print(table)
