@@ -42,6 +42,9 @@ The guest mounts private tmpfs file systems on ``/tmp``, ``/run`` and ``/dev/shm
 else it writes goes to the host's real files (pytest's cache, ``__pycache__``).  The guest is
 uniprocessor and its timers are coarse (``time.sleep(0.001)`` overshoots by about 0.2 ms at the
 median and by milliseconds at the tail), so tests must not assert hard real-time figures there.
+Every guest system call costs about 7-10 us (0.1-0.2 us on the host): compute runs at native
+speed, I/O and clock reads do not.  Root in the guest may use SCHED_FIFO, but a busy-waiting
+real-time process starves every other guest process: there is only one CPU.
 
 Debian's UML 6.1 cannot restore FPU state on hosts whose XSAVE area is larger than the one it
 was built for (CPUs with AMX): every guest process dies with ``ptrace set fp regs failed,
@@ -480,6 +483,7 @@ mount -t devpts devpts /dev/pts || true
 mount -t tmpfs -o mode=1777 tmpfs /tmp || fail "mount /tmp failed"
 mount -t tmpfs -o mode=755 tmpfs /run || fail "mount /run failed"
 mkdir -p /tmp/home
+echo tdarc-uml > /proc/sys/kernel/hostname || true
 {optional} || echo "{MARKER} note: no IPv6 module: the guest has no ::1"
 {ipt} link set lo up || fail "ip link set lo up failed"
 
