@@ -22,12 +22,13 @@ from pathlib import Path
 from drivers.bus import CanBus, daemon_filters, open_bus
 from tdarc_hil.config import RobotConfig
 from tdarc_hil.ctlsocket import ControlServer
-from tdarc_hil.daemon import Daemon, DaemonState, Sink
+from tdarc_hil.daemon import CycleSample, Daemon, DaemonState, Sink
 from tdarc_hil.errors import TdarcError
 from tdarc_hil.rt import RealtimeReport, setup_realtime
 from tdarc_hil.scenario import Scenario
 from tdarc_hil.sdnotify import Notifier
 from tdarc_hil.timing import MonotonicClock, SimulatedClock
+from tdarc_hil.tracking import TrackingStats
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +111,9 @@ def run(
     server: ControlServer | None = None
     try:
         clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
-        daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm, sink=sink)
+        tracking = TrackingStats() if opts.summary_path is not None else None
+        daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm,
+                        sink=_fan_out(sink, tracking))
         if opts.control_socket is not None:
             server = ControlServer(opts.control_socket, daemon.request)
         rt = (RealtimeReport() if opts.lockstep else
@@ -126,6 +129,9 @@ def run(
                                   "cycle": f.cycle} for f in daemon.faults]
             summary["state_changes"] = [{"cycle": c, "state": s.name, "why": w}
                                         for c, s, w in daemon.state_changes]
+            if tracking is not None:
+                summary["tracking"] = {"running_cycles": tracking.samples,
+                                       "joints": tracking.as_dict()}
             opts.summary_path.write_text(json.dumps(summary, indent=1))
         return code
     finally:
@@ -136,6 +142,21 @@ def run(
         if own_buses:
             for bus in bus_list:
                 bus.close()
+
+
+def _fan_out(*sinks: Sink | None) -> Sink | None:
+    """One sink calling every given one (None when there is none)."""
+    active = [s for s in sinks if s is not None]
+    if not active:
+        return None
+    if len(active) == 1:
+        return active[0]
+
+    def both(sample: CycleSample) -> None:
+        for s in active:
+            s(sample)
+
+    return both
 
 
 def _loop(
