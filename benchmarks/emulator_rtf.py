@@ -30,7 +30,7 @@ from drivers.bus import daemon_filters, open_bus
 from sim_joints.boards import JointBoard
 from sim_joints.emulator import Emulator
 from sim_joints.physics import CcubPhysics
-from tdarc_hil.config import load_robot
+from tdarc_hil.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.resources import config_path, resolve_named
 from tdarc_hil.scenario import Scenario
 
@@ -65,12 +65,10 @@ def _core(robot_seconds: float) -> float:
     return robot_seconds / (time.perf_counter() - t0)
 
 
-def _robot_on_fresh_channels():  # type: ignore[no-untyped-def]
+def _robot_on_fresh_channels() -> RobotConfig:
     tag = uuid.uuid4().hex[:6]
     robot = load_robot(config_path("ccub.toml"))
     robot = robot.with_channels([f"rtf-{tag}-0", f"rtf-{tag}-1"])
-    from tdarc_hil.config import BusInterface
-
     return robot.with_interface(BusInterface.VIRTUAL)
 
 

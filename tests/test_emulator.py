@@ -538,8 +538,9 @@ def test_real_time_answers_after_the_reply_latency(robot: RobotConfig, s1: Scena
         assert {p.decode(rx.can_id, rx.data).counter for rx in got} == {12}  # type: ignore[union-attr]
         assert min(rx.stamp_ns for rx in got) - sent_ns >= 2_000_000
         # the physics follows the wall clock (within the sub-step and the test's slack)
-        assert 0.09 < sim <= elapsed + 0.001
-        assert emu.stats.physics_steps >= 180  # 0.5 ms sub-steps
+        # (loose: a stalled host makes the emulator drop time, counted as overruns)
+        assert 0.05 < sim <= elapsed + 0.001
+        assert emu.stats.physics_steps == round(sim / 0.0005)  # 0.5 ms sub-steps
     finally:
         master.close()
 
@@ -569,7 +570,10 @@ def test_a_failing_thread_hands_its_error_to_stop(robot: RobotConfig, s1: Scenar
     emu = Emulator(robot, s1, buses, lockstep=True)
     emu.start()
     buses[0].close()  # the emulator's next read fails
-    assert emu.wait(lambda e: not e.running, TIMEOUT_S) or True
+    deadline = time.monotonic() + TIMEOUT_S
+    while emu.running and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert not emu.running
     with pytest.raises(BusError, match="is closed"):
         emu.stop()
     emu.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import select
 import signal
 import subprocess
@@ -58,23 +59,26 @@ def test_signal_stops_the_process_cleanly(sig: signal.Signals, lockstep: bool) -
     cmd += ["--channel", f"p-{tag}-0,p-{tag}-1", "--scenario", "s2"]
     if lockstep:
         cmd.append("--lockstep")
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, bufsize=0)
     try:
         assert proc.stderr is not None
-        lines: list[str] = []
+        fd = proc.stderr.fileno()
+        head = b""  # read unbuffered: select() must see what readline() would hide
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while not any("emulating 6 boards" in line for line in lines):
-            ready, _, _ = select.select([proc.stderr], [], [], max(deadline - time.monotonic(), 0))
-            assert ready, f"sim-joints did not start: {lines}"
-            line = proc.stderr.readline()
-            assert line, f"sim-joints exited early ({proc.poll()}): {lines}"
-            lines.append(line)
+        while b"emulating 6 boards" not in head:
+            ready, _, _ = select.select([fd], [], [], max(deadline - time.monotonic(), 0))
+            assert ready, f"sim-joints did not start: {head.decode()}"
+            chunk = os.read(fd, 4096)
+            assert chunk, f"sim-joints exited early ({proc.poll()}): {head.decode()}"
+            head += chunk
         proc.send_signal(sig)
-        _, rest = proc.communicate(timeout=10)
+        _, tail = proc.communicate(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    rest = tail.decode()
+    lines = [head.decode()]
     assert proc.returncode == 0, "".join(lines) + rest
     assert f"{sig.name}: stopping" in rest
     assert "emulator stopped at" in rest
