@@ -176,7 +176,7 @@ class Command(IntEnum):
     """COMMAND frame byte 0."""
 
     ARM = 1  #: DISABLED -> ENABLED: the board applies TORQUE setpoints that carry ENABLE.
-    DISARM = 2  #: any state but FAULT -> DISABLED: zero torque.
+    DISARM = 2  #: ENABLED -> DISABLED: zero torque. FAULT and WATCHDOG_TIMEOUT stay latched.
     CLEAR_FAULT = 3  #: FAULT or WATCHDOG_TIMEOUT -> DISABLED, if the cause is gone.
 
 

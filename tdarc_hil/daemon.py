@@ -411,7 +411,9 @@ class Daemon:
         self, leg: Leg, slot: int, msg: p.StateFrame, counter: int, now_ns: int
     ) -> None:
         leg.counters.state_frames += 1
-        leg.heard[slot] = True
+        if not leg.heard[slot]:
+            leg.heard[slot] = True
+            leg.stamp_ns[slot] = now_ns  # its age counts from the first frame heard
         leg.status[slot] = msg.status
         if msg.status & _BAD_STATUS and self._board_should_run():
             watchdog = bool(msg.status & p.StatusBits.WATCHDOG)

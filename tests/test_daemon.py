@@ -266,3 +266,19 @@ def test_overruns_beyond_the_threshold_fault() -> None:
         assert rg.daemon.fault is not None
         assert rg.daemon.fault.reason is FaultReason.OVERRUNS
         assert rg.daemon.fault.message == f"{limit + 1} overruns within 1000 cycles, limit {limit}"
+
+
+def test_a_joint_heard_only_through_late_frames_goes_stale_from_when_it_was_first_heard(
+    r: Rig,
+) -> None:
+    for _ in range(5):  # every reply answers the previous SYNC: heard, never fresh
+        r.boards.reply(r.daemon.cycle - 1)
+        r.daemon.step()
+    assert state(r) is DaemonState.DISARMED  # nothing to be stale for while disarmed
+    assert r.daemon.legs[0].counters.late_frames == 3 * 5
+    assert r.daemon.request("arm")["ok"]
+    r.boards.reply(r.daemon.cycle - 1)
+    r.daemon.step()
+    f = r.daemon.fault
+    assert f is not None and f.reason is FaultReason.STALE_FEEDBACK
+    assert "feedback stale: 5.0 ms old, limit 3.0 ms" in f.message

@@ -1,0 +1,7 @@
+"""``python -m tdarc_hil``: the same as the ``tdarc-hil`` command."""
+
+import sys
+
+from tdarc_hil.cli import main
+
+sys.exit(main())

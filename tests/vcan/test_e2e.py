@@ -1,0 +1,312 @@
+"""End to end over real SocketCAN: ``tdarc-hil run`` and ``sim-joints`` as separate processes on
+two vcan buses, one per leg, with the traffic captured by ``candump`` and read through the DBC.
+
+Run with ``python -m tests.vcan_harness`` (User-Mode Linux where the kernel has no CAN). Timing
+inside UML is coarse (one CPU, millisecond wake-ups), so the real-time tests use a config with
+relaxed overrun and staleness limits and report, rather than assert, the loop's timing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cantools
+import pytest
+
+from drivers import protocol as p
+from tdarc_hil.ctlsocket import request
+from tdarc_hil.errors import TdarcError
+from tdarc_hil.resources import config_path
+
+pytestmark = [pytest.mark.vcan, pytest.mark.slow]
+
+VCAN0 = os.environ.get("TDARC_VCAN0") or "vcan0"
+VCAN1 = os.environ.get("TDARC_VCAN1") or "vcan1"
+CHANNELS = f"{VCAN0},{VCAN1}"
+DBC = Path(__file__).resolve().parents[2] / "drivers" / "joint_board.dbc"
+START_TIMEOUT_S = 60.0
+
+
+def relaxed_config(tmp_path: Path) -> Path:
+    """ccub.toml with limits for a slow single-CPU guest: the loop's timing is reported, and a
+    scheduling hiccup of the guest must not look like a robot fault."""
+    text = config_path("ccub.toml").read_text()
+    text = text.replace("stale_periods = 3 ", "stale_periods = 50 ")
+    text = text.replace("max_overruns = 20 ", "max_overruns = 100000 ")
+    text = text.replace("reply_deadline_s = 0.0006 ", "reply_deadline_s = 0.0009 ")
+    path = tmp_path / "ccub-relaxed.toml"
+    path.write_text(text)
+    return path
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen[str]
+    log: Path
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait_for(self, pattern: str, timeout_s: float = START_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if re.search(pattern, self.text()):
+                return
+            if self.popen.poll() is not None:
+                pytest.fail(f"{self.name} exited {self.popen.returncode}:\n{self.text()}")
+            time.sleep(0.05)
+        pytest.fail(f"{self.name}: no {pattern!r} within {timeout_s} s:\n{self.text()}")
+
+    def wait(self, timeout_s: float = 120.0) -> int:
+        try:
+            return self.popen.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait()
+            pytest.fail(f"{self.name} did not exit within {timeout_s} s:\n{self.text()}")
+
+
+class Procs:
+    """Child processes of a test, all killed and reaped at its end."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.tmp_path = tmp_path
+        self.procs: list[Proc] = []
+
+    def start(self, name: str, *args: str) -> Proc:
+        log = self.tmp_path / f"{name}.log"
+        f = log.open("w")
+        popen = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, text=True,
+                                 start_new_session=True)
+        f.close()
+        proc = Proc(name, popen, log)
+        self.procs.append(proc)
+        return proc
+
+    def emulator(self, *extra: str) -> Proc:
+        proc = self.start("sim-joints", sys.executable, "-m", "sim_joints", "--interface",
+                          "socketcan", "--channel", CHANNELS, *extra)
+        proc.wait_for(r"scenario \S+, socketcan on")
+        return proc
+
+    def daemon(self, *extra: str) -> Proc:
+        return self.start("tdarc-hil", sys.executable, "-m", "tdarc_hil", "run", "--interface",
+                          "socketcan", "--channel", CHANNELS, *extra)
+
+    def candump(self) -> Proc:
+        proc = self.start("candump", "candump", "-L", VCAN0, VCAN1)
+        time.sleep(0.3)  # candump binds its sockets at once; give it a moment
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.popen.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.popen.pid, signal.SIGKILL)
+            proc.popen.wait()
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    ps = Procs(tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.close()
+
+
+@dataclass(frozen=True)
+class Captured:
+    t_s: float
+    channel: str
+    can_id: int
+    data: bytes
+
+
+def read_candump(path: Path) -> list[Captured]:
+    """``candump -L`` lines: ``(1700000000.123456) vcan0 123#DEADBEEF``."""
+    out = []
+    for line in path.read_text().splitlines():
+        m = re.match(r"\((\d+\.\d+)\) (\S+) ([0-9A-Fa-f]+)#([0-9A-Fa-f]*)$", line.strip())
+        if m:
+            out.append(Captured(float(m[1]), m[2], int(m[3], 16), bytes.fromhex(m[4])))
+    return out
+
+
+def stop_candump(proc: Proc) -> list[Captured]:
+    time.sleep(0.2)
+    proc.popen.send_signal(signal.SIGINT)
+    proc.wait(10)
+    return read_candump(proc.log)
+
+
+def wait_state(sock: Path, state: str, timeout_s: float = START_TIMEOUT_S) -> dict[str, object]:
+    deadline = time.monotonic() + timeout_s
+    last: dict[str, object] = {}
+    while time.monotonic() < deadline:
+        with contextlib.suppress(TdarcError):
+            last = request(sock, "status")
+            if last.get("state") == state:
+                return last
+        time.sleep(0.1)
+    pytest.fail(f"daemon not {state} within {timeout_s} s; last status {last}")
+
+
+def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
+    procs: Procs, tmp_path: Path
+) -> None:
+    seconds = 10.0
+    cycles = round(seconds * 1000)
+    dump = procs.candump()
+    procs.emulator("--lockstep")
+    summary_path = tmp_path / "summary.json"
+    daemon = procs.daemon("--lockstep", "--arm", "--seconds", str(seconds), "--summary",
+                          str(summary_path), "--control-socket", str(tmp_path / "ctl.sock"))
+    assert daemon.wait(600) == 0, daemon.text()
+    frames = stop_candump(dump)
+    summary = json.loads(summary_path.read_text())
+
+    assert summary["faults"] == []
+    assert [c["state"] for c in summary["state_changes"]] == ["ARMED", "RUNNING", "DISARMED"]
+    tracking = summary["tracking"]
+    assert tracking["running_cycles"] >= cycles - 5
+    for joint, m in tracking["joints"].items():
+        assert m["rms_error_deg"] < 0.1, (joint, m)
+        assert m["mae_deg"] < 0.5, (joint, m)
+
+    db: Any = cantools.database.load_file(str(DBC))
+    for channel in (VCAN0, VCAN1):
+        on_bus = [f for f in frames if f.channel == channel]
+        ids = [f.can_id for f in on_bus]
+        assert ids.count(p.SYNC_ID) == cycles
+        assert ids.count(p.TORQUE_BASE) == cycles + 1  # + the shutdown frame
+        for node in (1, 2, 3):
+            assert ids.count(p.STATE_BASE + node) == cycles
+        counters = summary["legs"]["right" if channel == VCAN0 else "left"]["counters"]
+        assert counters["state_frames"] == 3 * cycles
+        assert counters["missed_replies"] == 0 and counters["decode_errors"] == 0
+        # every frame on the wire is one of the contract's, and the DBC reads it as the codec
+        for f in on_bus:
+            decoded = db.decode_message(f.can_id, f.data, decode_choices=False)
+            ours = p.decode(f.can_id, f.data)
+            if isinstance(ours, p.TorqueFrame):
+                for i, tau in enumerate(ours.tau_nm):
+                    assert abs(float(decoded[f"Torque{i}"]) - tau) < 0.0051, (decoded, ours)
+            elif isinstance(ours, p.SyncFrame):
+                assert decoded["Counter"] == ours.counter
+        # every cycle's SYNC counter, in order, then that cycle's torque frame
+        syncs = [p.parse_sync(f.can_id, f.data).counter for f in on_bus if f.can_id == p.SYNC_ID]
+        assert syncs == [k & 0xFFFF for k in range(cycles)]
+
+
+def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_path: Path) -> None:
+    cfg = relaxed_config(tmp_path)
+    procs.emulator("--config", str(cfg))
+    summary_path = tmp_path / "summary.json"
+    daemon = procs.daemon("--config", str(cfg), "--arm", "--seconds", "3", "--summary",
+                          str(summary_path), "--control-socket", str(tmp_path / "ctl.sock"))
+    assert daemon.wait(120) == 0, daemon.text()
+    s = json.loads(summary_path.read_text())
+    print(f"\nreal-time loop over vcan ({'UML' if os.environ.get('TDARC_IN_UML') else 'native'}):"
+          f" {s['cycle']} cycles, {s['overruns']} overruns, {s['skipped_periods']} skipped,"
+          f" lateness {s['lateness']}, reply latency {s['reply_latency']}")
+    # the schedule: cycle numbers follow the wall clock, overruns skip periods, no burst
+    assert 2900 <= s["cycle"] <= 3001
+    assert s["cycle"] == s["lateness"]["count"] + s["skipped_periods"]
+    assert s["faults"] == [] and "RUNNING" in [c["state"] for c in s["state_changes"]]
+
+
+def test_sigterm_leaves_zero_disabled_torque_and_disarm_last(procs: Procs,
+                                                             tmp_path: Path) -> None:
+    cfg = relaxed_config(tmp_path)
+    dump = procs.candump()
+    procs.emulator("--config", str(cfg))
+    sock = tmp_path / "ctl.sock"
+    daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
+    wait_state(sock, "RUNNING")
+    time.sleep(1.0)
+    daemon.popen.send_signal(signal.SIGTERM)
+    assert daemon.wait(30) == 0, daemon.text()
+    frames = stop_candump(dump)
+    for channel in (VCAN0, VCAN1):
+        sent = [p.decode(f.can_id, f.data) for f in frames
+                if f.channel == channel and f.can_id in (p.TORQUE_BASE, p.COMMAND_ID)]
+        torques = [f for f in sent if isinstance(f, p.TorqueFrame)]
+        assert any(t.enable and any(t.tau_nm) for t in torques)  # it was really running
+        assert isinstance(sent[-2], p.TorqueFrame)
+        assert sent[-2].tau_nm == (0.0, 0.0, 0.0) and not sent[-2].enable
+        assert isinstance(sent[-1], p.CommandFrame) and sent[-1].command is p.Command.DISARM
+
+
+def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(
+    procs: Procs, tmp_path: Path
+) -> None:
+    cfg = relaxed_config(tmp_path)
+    dump = procs.candump()
+    procs.emulator("--config", str(cfg))
+    sock = tmp_path / "ctl.sock"
+    daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
+    wait_state(sock, "RUNNING")
+    time.sleep(1.0)
+    os.killpg(daemon.popen.pid, signal.SIGKILL)
+    daemon.popen.wait()
+    time.sleep(0.5)  # several watchdog times and a heartbeat period
+    frames = stop_candump(dump)
+    watchdog_s = 0.020
+    for channel in (VCAN0, VCAN1):
+        on_bus = [f for f in frames if f.channel == channel]
+        last_torque = max(f.t_s for f in on_bus if f.can_id == p.TORQUE_BASE)
+        for node in (1, 2, 3):
+            emcy = [f for f in on_bus if f.can_id == p.EMCY_BASE + node]
+            assert emcy, f"board {node} on {channel} sent no EMCY"
+            e = p.parse_emcy(emcy[0].can_id, emcy[0].data)
+            assert e.fault is p.FaultCode.WATCHDOG_TIMEOUT
+            latency = emcy[0].t_s - last_torque
+            print(f"\n{channel} board {node}: watchdog EMCY {latency * 1e3:.1f} ms after the"
+                  " last torque frame")
+            # the watchdog time plus the board's polling and the guest's scheduling
+            assert watchdog_s <= latency + 0.002 and latency < watchdog_s + 0.1
+            beats = [p.parse_heartbeat(f.can_id, f.data) for f in on_bus
+                     if f.can_id == p.HEARTBEAT_BASE + node and f.t_s > emcy[0].t_s]
+            assert beats and all(b.state is p.BoardState.WATCHDOG_TIMEOUT for b in beats)
+
+
+def test_interface_down_faults_and_does_not_rearm_when_it_comes_back(
+    procs: Procs, tmp_path: Path
+) -> None:
+    if os.geteuid() != 0:
+        pytest.skip("ip link set ... down needs root")
+    cfg = relaxed_config(tmp_path)
+    procs.emulator("--config", str(cfg))
+    sock = tmp_path / "ctl.sock"
+    summary_path = tmp_path / "summary.json"
+    daemon = procs.daemon("--config", str(cfg), "--arm", "--seconds", "8", "--control-socket",
+                          str(sock), "--summary", str(summary_path))
+    wait_state(sock, "RUNNING")
+    subprocess.run(["ip", "link", "set", VCAN0, "down"], check=True)
+    try:
+        status = wait_state(sock, "FAULT", 10)
+    finally:
+        subprocess.run(["ip", "link", "set", VCAN0, "up"], check=True)
+    fault = status["fault"]
+    assert isinstance(fault, dict)
+    assert fault["reason"] == "INTERFACE_DOWN"
+    assert f"{VCAN0} is down" in fault["message"]
+    time.sleep(1.0)
+    assert request(sock, "status")["state"] == "FAULT"  # the link is back: still faulted
+    assert daemon.wait(60) == 3  # the run ended with a latched safety fault
+    summary = json.loads(summary_path.read_text())
+    assert [c["state"] for c in summary["state_changes"]][-1] == "FAULT"
+    assert "is down" in daemon.text()
