@@ -150,8 +150,9 @@ class CycleSample:
     dq_d: FloatArray
     tau: FloatArray
     gains: FloatArray  # (legs, 5): beta0_hat, beta1_hat, c, ||s||, ||xi||
-    lateness_ns: int
-    compute_ns: int
+    lateness_ns: int  # wake-up - deadline
+    compute_ns: int  # replies in -> torque frames out: estimation, law, safety, codec
+    end_to_end_ns: int  # SYNC sent -> torque frames sent
 
 
 Sink = Callable[[CycleSample], None]
@@ -170,6 +171,7 @@ class Daemon:
         auto_arm: bool = False,
         sink: Sink | None = None,
         lockstep_reply_timeout_s: float = LOCKSTEP_REPLY_TIMEOUT_S,
+        bypass_law: bool = False,
     ):
         if len(buses) != len(cfg.legs):
             raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
@@ -179,6 +181,9 @@ class Daemon:
         self.lockstep = clock.simulated
         self.auto_arm = auto_arm
         self.sink = sink
+        #: Benchmarks only: RUNNING commands zero torque without estimation, law or safety,
+        #: so that the bare frame exchange can be timed on the same loop.
+        self.bypass_law = bypass_law
         self.period_ns = round(cfg.period_s * 1e9)
         self.reply_deadline_ns = round(cfg.bus.reply_deadline_s * 1e9)
         self.stale_ns = cfg.safety.stale_periods * self.period_ns
@@ -202,9 +207,12 @@ class Daemon:
         self._armed_at_cycle = 0
         self._trajectory: SmoothStart | None = None
         self._t_run_ns = 0
+        #: Timing windows (ns): wake-up lateness; SYNC sent -> last reply received; replies
+        #: collected -> torque frames sent (the cycle's compute); SYNC sent -> torque sent.
         self.lateness = Window()
-        self.compute = Window()
         self.reply_latency = Window()
+        self.compute = Window()
+        self.end_to_end = Window()
         self.state_changes: list[tuple[int, DaemonState, str]] = []
         self._bus_error_reported: set[str] = set()
 
@@ -273,8 +281,8 @@ class Daemon:
         return True, ""
 
     def status(self) -> dict[str, Any]:
-        lat, comp, rep = (w.percentiles() for w in (self.lateness, self.compute,
-                                                     self.reply_latency))
+        lat, comp, rep, e2e = (w.percentiles() for w in (
+            self.lateness, self.compute, self.reply_latency, self.end_to_end))
         return {
             "robot": self.cfg.name,
             "state": self.state.name,
@@ -287,6 +295,7 @@ class Daemon:
             "lateness": lat.as_dict(),
             "compute": comp.as_dict(),
             "reply_latency": rep.as_dict(),
+            "end_to_end": e2e.as_dict(),
             "legs": {
                 leg.cfg.name: {
                     "channel": leg.cfg.channel,
@@ -476,7 +485,7 @@ class Daemon:
                 break
             if rx_ns is None:
                 self._wait_rx(deadline_ns)
-        self.reply_latency.add(last_rx - sync_ns)
+        self.reply_latency.add(last_rx - sync_ns)  # SYNC sent -> last frame received
         for leg in legs:
             leg.counters.missed_replies += int(len(leg.names) - leg.fresh.sum())
 
@@ -542,8 +551,9 @@ class Daemon:
             )
             self._send(leg, *p.make_torque_frame(0, leg.tau_cmd.tolist(), counter, enable=enable))
         done = self.clock.now_ns()
-        self.compute.add(done - wake)
-        self._emit(wake, done)
+        self.compute.add(done - now)
+        self.end_to_end.add(done - wake)
+        self._emit(wake, done, done - now)
         self._advance(self.clock.now_ns())
 
     def _check_fresh(self, now_ns: int) -> None:
@@ -581,6 +591,8 @@ class Daemon:
             return
         if state is DaemonState.FAULT:
             self._safe_torque()
+            return
+        if self.bypass_law:
             return
         assert self._trajectory is not None
         t_s = (sample_ns - self._t_run_ns) * 1e-9
@@ -624,7 +636,7 @@ class Daemon:
             else:
                 leg.tau_cmd.fill(0.0)
 
-    def _emit(self, wake_ns: int, done_ns: int) -> None:
+    def _emit(self, wake_ns: int, done_ns: int, compute_ns: int) -> None:
         if self.sink is None:
             return
         for leg in self.legs:
@@ -639,7 +651,7 @@ class Daemon:
             cycle=self.cycle, t_ns=wake_ns - self.t_start_ns, state=self.state,
             q=self._q_all, q_d=self._qd_all, dq=self._dq_all, dq_d=self._dqd_all,
             tau=self._tau_all, gains=self._gains, lateness_ns=wake_ns - self.deadline_ns,
-            compute_ns=done_ns - wake_ns,
+            compute_ns=compute_ns, end_to_end_ns=done_ns - wake_ns,
         ))
 
     def _advance(self, done_ns: int) -> None:
