@@ -117,11 +117,13 @@ class Leg:
     cfg: LegConfig
     bus: CanBus
     index: tuple[int, ...]  # positions of this leg's joints in the scenario's joint order
+    sel: slice | NDArray[np.intp]  # the same, as a slice where contiguous (no copy)
     limits: JointLimits
     controller: JointController
     node_slot: dict[int, int]
-    q: FloatArray
-    dq: FloatArray
+    feedback: FloatArray  # (2n,): q then dq, one buffer so one finiteness check covers both
+    q: FloatArray  # view of feedback[:n]
+    dq: FloatArray  # view of feedback[n:]
     stamp_ns: NDArray[np.int64]
     status: list[p.StatusBits]
     fresh: NDArray[np.bool_]  # replied to this cycle's SYNC
@@ -234,11 +236,16 @@ class Daemon:
             q_max_rad=np.array([j.q_max_rad for j in leg.joints]),
             dq_max_rad_s=np.array([j.dq_max_rad_s for j in leg.joints]),
         )
+        index = tuple(JOINT_NAMES.index(name) for name in names)
+        contiguous = index == tuple(range(index[0], index[0] + n))
+        feedback = np.zeros(2 * n)
         return Leg(
-            cfg=leg, bus=bus, index=tuple(JOINT_NAMES.index(name) for name in names),
+            cfg=leg, bus=bus, index=index,
+            sel=slice(index[0], index[0] + n) if contiguous else np.array(index, dtype=np.intp),
             limits=limits, controller=JointController(params, estimator),
             node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
-            q=np.zeros(n), dq=np.zeros(n), stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
+            feedback=feedback, q=feedback[:n], dq=feedback[n:],
+            stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
             status=[p.StatusBits(0)] * n, fresh=np.zeros(n, dtype=bool),
             heard=np.zeros(n, dtype=bool), board_state=[None] * n,
             tau_cmd=np.zeros(n), tau_raw=np.zeros(n),
@@ -346,7 +353,7 @@ class Daemon:
             leg.controller.reset()
             leg.tau_cmd.fill(0.0)
             leg.last_sample_ns = -1
-            self._q_all[list(leg.index)] = leg.q
+            self._q_all[leg.sel] = leg.q
         self._t_run_ns = now_ns
         self._trajectory = self.scenario.smooth_start(self._q_all.copy(), 0.0)
         self._set_state(DaemonState.RUNNING, "every board enabled")
@@ -598,20 +605,20 @@ class Daemon:
         t_s = (sample_ns - self._t_run_ns) * 1e-9
         q_d, dq_d, ddq_d = self._trajectory.desired(t_s)
         for li, leg in enumerate(self.legs):
-            idx = list(leg.index)
             if not leg.fresh.all():
                 leg.counters.held_cycles += 1
                 continue
-            bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
-            if bad:
+            if not np.isfinite(leg.feedback).all():
+                bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
                 self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
                 return
             dt_s = (self.period_ns if leg.last_sample_ns < 0
                     else sample_ns - leg.last_sample_ns) * 1e-9
             leg.last_sample_ns = sample_ns
-            tau = leg.controller.update(leg.q, None, q_d[idx], dq_d[idx], ddq_d[idx], dt_s)
-            bad = first_non_finite(leg.names, torque=tau)
-            if bad:
+            sel = leg.sel
+            tau = leg.controller.update(leg.q, None, q_d[sel], dq_d[sel], ddq_d[sel], dt_s)
+            if not np.isfinite(tau).all():
+                bad = first_non_finite(leg.names, torque=tau)
                 self.raise_fault(FaultReason.NON_FINITE,
                                  f"leg {leg.cfg.name!r}: control law gave {bad}")
                 return
@@ -640,10 +647,9 @@ class Daemon:
         if self.sink is None:
             return
         for leg in self.legs:
-            idx = list(leg.index)
-            self._q_all[idx] = leg.q
-            self._dq_all[idx] = leg.dq
-            self._tau_all[idx] = leg.tau_cmd
+            self._q_all[leg.sel] = leg.q
+            self._dq_all[leg.sel] = leg.dq
+            self._tau_all[leg.sel] = leg.tau_cmd
         if self.state is not DaemonState.RUNNING:
             self._qd_all[:] = self._q_all
             self._dqd_all.fill(0.0)

@@ -31,6 +31,10 @@ class JointLimits:
     q_max_rad: FloatArray
     dq_max_rad_s: FloatArray
 
+    @property
+    def tau_min_nm(self) -> FloatArray:
+        return -self.tau_max_nm
+
 
 def first_non_finite(names: tuple[str, ...], **arrays: FloatArray) -> str | None:
     """Describe the first non-finite entry among ``arrays`` (``"tau of r_knee = nan"``)."""
@@ -49,11 +53,16 @@ def limit_torque(
 
     The inputs must be finite (check with :func:`first_non_finite` first).
     """
-    np.clip(tau_nm, -limits.tau_max_nm, limits.tau_max_nm, out=out)
+    np.minimum(tau_nm, limits.tau_max_nm, out=out)
+    np.maximum(out, -limits.tau_max_nm, out=out)
+    # The envelope checks cost nothing while every joint is well inside its limits.
+    if (
+        (q_rad < limits.q_max_rad).all() and (q_rad > limits.q_min_rad).all()
+        and (np.abs(dq_rad_s) < limits.dq_max_rad_s).all()
+    ):
+        return out
     outward_pos = (q_rad >= limits.q_max_rad) | (dq_rad_s >= limits.dq_max_rad_s)
     outward_neg = (q_rad <= limits.q_min_rad) | (dq_rad_s <= -limits.dq_max_rad_s)
-    if outward_pos.any():
-        np.minimum(out, 0.0, out=out, where=outward_pos)
-    if outward_neg.any():
-        np.maximum(out, 0.0, out=out, where=outward_neg)
+    np.minimum(out, 0.0, out=out, where=outward_pos)
+    np.maximum(out, 0.0, out=out, where=outward_neg)
     return out
