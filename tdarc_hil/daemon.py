@@ -476,13 +476,10 @@ class Daemon:
         for leg in legs:
             leg.fresh.fill(False)
         total = sum(len(leg.names) for leg in legs)
-        last_rx = sync_ns
         wall_deadline = time.monotonic() + self._lockstep_timeout_s
         deadline_ns = sync_ns + self.reply_deadline_ns
         while True:
             rx_ns = self._drain_all(counter)
-            if rx_ns is not None:
-                last_rx = rx_ns
             if sum(int(leg.fresh.sum()) for leg in legs) >= total:
                 break
             if self.lockstep:
@@ -492,7 +489,10 @@ class Daemon:
                 break
             if rx_ns is None:
                 self._wait_rx(deadline_ns)
-        self.reply_latency.add(last_rx - sync_ns)  # SYNC sent -> last frame received
+        if all(bool(leg.fresh.all()) for leg in legs):
+            # SYNC sent -> the last reply received (cycles with a missing reply are counted
+            # in missed_replies instead)
+            self.reply_latency.add(max(int(leg.stamp_ns.max()) for leg in legs) - sync_ns)
         for leg in legs:
             leg.counters.missed_replies += int(len(leg.names) - leg.fresh.sum())
 
