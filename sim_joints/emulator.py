@@ -120,6 +120,7 @@ class EmulatorStats:
     tx_frames: int = 0  #: frames the buses accepted
     tx_dropped: int = 0  #: frames refused by a full transmit queue
     physics_steps: int = 0  #: calls of the physics step (periods, or real-time sub-steps)
+    lockstep_periods: int = 0  #: lock-step periods simulated and answered on every bus
     overruns: int = 0  #: real time: times the physics fell behind and dropped time
     cpu_s: float = 0.0  #: CPU time of the thread(s) that ran :meth:`Emulator.run`, s
     rx_by_kind: Counter[str] = field(default_factory=Counter)  #: frames received, by type
@@ -785,6 +786,7 @@ class Emulator:
             assert port.sync is not None
             self._reply(port, port.sync, now, now, 0.0)
             port.sync = None
+        self.stats.lockstep_periods += 1  # after every reply of the period has been sent
 
     def step_lockstep(self, counters: Sequence[int] | int) -> None:
         """Simulate one lock-step period as if SYNC ``counters`` (one per bus) had arrived.

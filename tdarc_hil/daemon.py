@@ -174,6 +174,7 @@ class Daemon:
         sink: Sink | None = None,
         lockstep_reply_timeout_s: float = LOCKSTEP_REPLY_TIMEOUT_S,
         bypass_law: bool = False,
+        lockstep_peer_done: Callable[[int], bool] | None = None,
     ):
         if len(buses) != len(cfg.legs):
             raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
@@ -186,6 +187,10 @@ class Daemon:
         #: Benchmarks only: RUNNING commands zero torque without estimation, law or safety,
         #: so that the bare frame exchange can be timed on the same loop.
         self.bypass_law = bypass_law
+        #: In-process lock-step only: tells whether the emulator has sent every reply to SYNC
+        #: number ``cycle``, so that a reply it did not send (an injected loss) is known to be
+        #: missing at once, without waiting for the wall-clock timeout.
+        self.lockstep_peer_done = lockstep_peer_done
         self.period_ns = round(cfg.period_s * 1e9)
         self.reply_deadline_ns = round(cfg.bus.reply_deadline_s * 1e9)
         self.stale_ns = cfg.safety.stale_periods * self.period_ns
@@ -484,6 +489,9 @@ class Daemon:
                 break
             if self.lockstep:
                 if time.monotonic() > wall_deadline:
+                    break
+                if self.lockstep_peer_done is not None and self.lockstep_peer_done(self.cycle):
+                    self._drain_all(counter)  # what it sent is queued: take it, then stop
                     break
             elif self.clock.now_ns() >= deadline_ns:
                 break

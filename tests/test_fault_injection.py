@@ -1,0 +1,148 @@
+"""Faults injected on the emulator: every injected event is accounted for on the daemon side.
+
+The daemon and the emulator run in one process over the virtual bus, in lock-step; the daemon
+learns from the emulator when it has sent every reply of a period, so that an injected loss is
+known at once and the counts are exact.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import pytest
+
+from sim_joints.emulator import Emulator
+from tdarc_hil.config import BusInterface, load_robot
+from tdarc_hil.daemon import Daemon, DaemonState, FaultReason
+from tdarc_hil.resources import config_path
+from tdarc_hil.runner import open_buses
+from tdarc_hil.scenario import FaultKind, Scenario
+from tdarc_hil.timing import SimulatedClock
+
+_n = itertools.count()
+
+
+@dataclass
+class Rig:
+    daemon: Daemon
+    emu: Emulator
+
+    def run(self, cycles: int) -> None:
+        end = self.daemon.cycle + cycles
+        while self.daemon.cycle < end:
+            self.daemon.step()
+
+    def run_to_running(self) -> None:
+        for _ in range(20):
+            self.daemon.step()
+        assert self.daemon.state is DaemonState.RUNNING
+
+    def injected(self, kind: FaultKind) -> int:
+        return sum(n for (k, _), n in self.emu.injected.items() if k is kind)
+
+    def counter(self, name: str) -> int:
+        return sum(getattr(leg.counters, name) for leg in self.daemon.legs)
+
+
+@contextmanager
+def rig(seed: int = 1) -> Iterator[Rig]:
+    tag = f"faults{next(_n)}"
+    cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
+    cfg = cfg.with_channels([f"{tag}-right", f"{tag}-left"])
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    with Emulator(cfg, sc, lockstep=True, seed=seed) as emu:
+        buses = open_buses(cfg)
+        try:
+            daemon = Daemon(cfg, sc, buses, SimulatedClock(), auto_arm=True,
+                            lockstep_peer_done=lambda k: emu.stats.lockstep_periods > k)
+            yield Rig(daemon, emu)
+        finally:
+            for bus in buses:
+                bus.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fraction", [0.001, 0.01, 0.1], ids=["0.1%", "1%", "10%"])
+def test_dropped_state_frames_are_all_counted_and_isolated_ones_do_not_trip(
+    fraction: float,
+) -> None:
+    with rig() as r:
+        r.run_to_running()
+        r.emu.inject(FaultKind.DROP_STATE, fraction=fraction, duration_s=1.5)
+        r.run(1500)
+        dropped = r.injected(FaultKind.DROP_STATE)
+        assert dropped > 0
+        assert r.counter("missed_replies") == dropped
+        if fraction < 0.1:
+            # isolated losses, far below stale_periods = 3 consecutive ones
+            assert r.daemon.state is DaemonState.RUNNING, r.daemon.fault
+        held = r.counter("held_cycles")
+        assert 0 < held <= dropped  # a leg with a missing reply holds its command that cycle
+
+
+@pytest.mark.slow
+def test_corrupt_duplicate_and_reordered_frames_are_accounted_for() -> None:
+    with rig() as r:
+        r.run_to_running()
+        r.emu.inject(FaultKind.CORRUPT, fraction=0.01, duration_s=1.0)
+        r.emu.inject(FaultKind.DUPLICATE, fraction=0.02, duration_s=1.0)
+        r.emu.inject(FaultKind.REORDER, fraction=0.05, duration_s=1.0)
+        r.run(1200)
+        assert r.counter("decode_errors") == r.injected(FaultKind.CORRUPT) > 0
+        assert r.counter("duplicate_frames") == r.injected(FaultKind.DUPLICATE) > 0
+        assert r.injected(FaultKind.REORDER) > 0
+        # a corrupt frame is a lost reply; a reordered or duplicated one is not
+        assert r.counter("missed_replies") == r.injected(FaultKind.CORRUPT)
+        assert r.daemon.state is DaemonState.RUNNING, r.daemon.fault
+
+
+@pytest.mark.slow
+def test_delayed_replies_arrive_late_and_are_not_used() -> None:
+    with rig() as r:
+        r.run_to_running()
+        r.emu.inject(FaultKind.DELAY_REPLY, "r_knee", delay_s=0.001, duration_s=0.002)
+        r.run(20)
+        delayed = r.injected(FaultKind.DELAY_REPLY)
+        assert delayed >= 1
+        assert r.counter("late_frames") == delayed
+        assert r.counter("missed_replies") == delayed
+        assert r.daemon.state is DaemonState.RUNNING
+
+
+@pytest.mark.slow
+def test_a_silent_board_trips_within_the_stale_periods_naming_its_joint() -> None:
+    with rig() as r:
+        r.run_to_running()
+        r.emu.inject(FaultKind.SILENCE_BOARD, "l_ankle_pitch")
+        start = r.daemon.cycle
+        r.run(10)
+        f = r.daemon.fault
+        assert f is not None and f.reason is FaultReason.STALE_FEEDBACK
+        assert f.message.startswith("joint 'l_ankle_pitch' feedback stale")
+        assert f.cycle - start <= r.daemon.cfg.safety.stale_periods + 1
+
+
+@pytest.mark.slow
+def test_a_board_fault_frame_trips_naming_its_joint_and_boards_stay_safe() -> None:
+    with rig() as r:
+        r.run_to_running()
+        r.emu.inject(FaultKind.FAULT_FRAME, "r_hip_pitch", code=0x10)
+        r.run(3)
+        f = r.daemon.fault
+        assert f is not None and f.reason is FaultReason.BOARD_FAULT
+        assert "board of joint 'r_hip_pitch' sent EMCY OVER_CURRENT" in f.message
+        r.run(5)
+        assert r.daemon.state is DaemonState.FAULT  # latched
+
+
+@pytest.mark.slow
+def test_an_emulator_that_stops_answering_trips_stale() -> None:
+    with rig() as r:
+        r.run_to_running()
+        r.emu.inject(FaultKind.STOP_ANSWERING)
+        r.run(6)
+        f = r.daemon.fault
+        assert f is not None and f.reason is FaultReason.STALE_FEEDBACK
