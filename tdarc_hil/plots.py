@@ -35,39 +35,26 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
     gains = rec.view("gains")
     written = []
 
-    fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
-    for j, name in enumerate(JOINT_NAMES):
-        ax = axes[j % 3, j // 3]
-        ax.plot(t, e_deg[:, j], lw=0.6)
-        ax.set_title(name, fontsize=9)
-        ax.set_ylabel("e (deg)")
-        ax.grid(True, alpha=0.3)
-        _phase_lines(ax, scenario)
-    for ax in axes[-1]:
-        ax.set_xlabel("t (s)")
-    fig.suptitle(f"{title}: tracking error")
-    fig.tight_layout()
-    path = out / "tracking_error.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    written.append(path)
-
-    fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
-    for j, name in enumerate(JOINT_NAMES):
-        ax = axes[j % 3, j // 3]
-        ax.plot(t, tau[:, j], lw=0.6, color="tab:orange")
-        ax.set_title(name, fontsize=9)
-        ax.set_ylabel("tau (N m)")
-        ax.grid(True, alpha=0.3)
-        _phase_lines(ax, scenario)
-    for ax in axes[-1]:
-        ax.set_xlabel("t (s)")
-    fig.suptitle(f"{title}: commanded torque")
-    fig.tight_layout()
-    path = out / "torque.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    written.append(path)
+    for values, ylabel, color, what, fname in (
+        (e_deg, "e (deg)", "tab:blue", "tracking error", "tracking_error.png"),
+        (tau, "tau (N m)", "tab:orange", "commanded torque", "torque.png"),
+    ):
+        fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
+        for j, name in enumerate(JOINT_NAMES):
+            ax = axes[j % 3, j // 3]
+            ax.plot(t, values[:, j], lw=0.6, color=color)
+            ax.set_title(name, fontsize=9)
+            ax.set_ylabel(ylabel)
+            ax.grid(True, alpha=0.3)
+            _phase_lines(ax, scenario)
+        for ax in axes[-1]:
+            ax.set_xlabel("t (s)")
+        fig.suptitle(f"{title}: {what}")
+        fig.tight_layout()
+        path = out / fname
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
 
     fig, axes = plt.subplots(3, len(leg_names), figsize=(11, 7), sharex=True, squeeze=False)
     for li, leg in enumerate(leg_names[: gains.shape[1]]):
