@@ -1,14 +1,18 @@
-"""Scripted boards for daemon tests: the test plays the boards' side of a virtual bus by hand."""
+"""Scripted peers for daemon tests: the boards' side of a virtual bus played by hand, and a
+control socket served the way the loop serves it."""
 
 from __future__ import annotations
 
 import itertools
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from drivers import protocol as p
 from drivers.bus import CanBus, board_filters, open_bus
 from tdarc_hil.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.ctlsocket import ControlServer
 from tdarc_hil.daemon import Daemon
 from tdarc_hil.resources import config_path
 from tdarc_hil.runner import open_buses
@@ -106,3 +110,27 @@ def rig(cfg: RobotConfig | None = None, clock: Clock | None = None,
         for bus in buses:
             bus.close()
         boards.close()
+
+
+class Served:
+    """A control server polled by a thread, as the loop would; it refuses ``arm``."""
+
+    def __init__(self, path: Path) -> None:
+        self.calls: list[str] = []
+        self.server = ControlServer(path, self.handle)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._poll, daemon=True)
+        self.thread.start()
+
+    def handle(self, command: str) -> dict[str, object]:
+        self.calls.append(command)
+        return {"ok": command != "arm", "state": "DISARMED"}
+
+    def _poll(self) -> None:
+        while not self.stop.wait(0.001):
+            self.server.poll(0)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.server.close()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import socket
 import stat
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from tdarc_hil.cli import main
 from tdarc_hil.ctlsocket import ControlServer, request
 from tdarc_hil.errors import ConfigError, TdarcError
 from tdarc_hil.sdnotify import Notifier
+from tests.scripted import Served
 
 
 @pytest.fixture
@@ -59,30 +59,6 @@ def test_notifier_is_a_no_op_outside_systemd(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
     n = Notifier()
     assert not n.enabled and not n.ready() and not n.watchdog()
-
-
-class Served:
-    """A control server polled by a thread, as the loop would."""
-
-    def __init__(self, path: Path) -> None:
-        self.calls: list[str] = []
-        self.server = ControlServer(path, self.handle)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._poll, daemon=True)
-        self.thread.start()
-
-    def handle(self, command: str) -> dict[str, object]:
-        self.calls.append(command)
-        return {"ok": command != "arm", "state": "DISARMED"}
-
-    def _poll(self) -> None:
-        while not self.stop.wait(0.001):
-            self.server.poll(0)
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join()
-        self.server.close()
 
 
 def test_control_socket_round_trip_and_mode(tmp_path: Path,
