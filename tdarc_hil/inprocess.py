@@ -12,7 +12,8 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from tdarc_hil.config import BusInterface, RobotConfig
 from tdarc_hil.daemon import CycleSample, Daemon
@@ -20,6 +21,9 @@ from tdarc_hil.record import RunRecorder
 from tdarc_hil.runner import open_buses
 from tdarc_hil.scenario import Scenario
 from tdarc_hil.timing import SimulatedClock
+
+if TYPE_CHECKING:
+    from tdarc_hil.telemetry import TelemetryOptions
 
 _runs = itertools.count()
 
@@ -32,6 +36,8 @@ class InProcessRun:
     recorder: RunRecorder
     wall_s: float
     sim_s: float
+    #: The telemetry worker's final statistics (empty without telemetry).
+    telemetry: dict[str, Any] = field(default_factory=dict)
 
     @property
     def realtime_factor(self) -> float:
@@ -46,8 +52,13 @@ def run_in_process(
     seed: int = 0,
     noise_rad: float = 0.0,
     progress: Progress | None = None,
+    telemetry: TelemetryOptions | None = None,
 ) -> InProcessRun:
-    """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed."""
+    """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
+
+    With ``telemetry``, a :class:`~tdarc_hil.telemetry.TelemetrySink` publishes and records
+    the run from its worker process, exactly as in ``tdarc-hil run``.
+    """
     from sim_joints.emulator import Emulator
 
     tag = f"inproc{os.getpid()}-{next(_runs)}"
@@ -62,21 +73,34 @@ def run_in_process(
         if progress is not None and sample.cycle % every == 0:
             progress(sample.t_ns * 1e-9, seconds)
 
+    tele = None
+    if telemetry is not None and telemetry.enabled:
+        from tdarc_hil.telemetry import TelemetrySink, tee
+
+        tele = TelemetrySink.start(cfg, scenario, telemetry, lockstep=True)
+    stats: dict[str, Any] = {}
     t0 = time.perf_counter()
-    with Emulator(cfg, scenario, lockstep=True, seed=seed, noise_rad=noise_rad):
-        buses = open_buses(cfg)
-        try:
-            daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True, sink=sink)
-            while daemon.cycle < cycles:
-                daemon.step()
-            daemon.shutdown()
-        finally:
-            for bus in buses:
-                bus.close()
-    wall = time.perf_counter() - t0
+    try:
+        with Emulator(cfg, scenario, lockstep=True, seed=seed, noise_rad=noise_rad):
+            buses = open_buses(cfg)
+            try:
+                daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
+                                sink=sink if tele is None else tee(sink, tele))
+                if tele is not None:
+                    tele.attach(daemon)
+                while daemon.cycle < cycles:
+                    daemon.step()
+                daemon.shutdown()
+            finally:
+                for bus in buses:
+                    bus.close()
+        wall = time.perf_counter() - t0
+    finally:
+        if tele is not None:
+            stats = {**tele.close(), "sink": tele.status()}
     if progress is not None:
         progress(seconds, seconds)
-    return InProcessRun(daemon, rec, wall, seconds)
+    return InProcessRun(daemon, rec, wall, seconds, stats)
 
 
 def progress_bar(label: str) -> Progress:

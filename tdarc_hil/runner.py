@@ -15,9 +15,10 @@ import json
 import logging
 import signal
 import types
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from drivers.bus import CanBus, daemon_filters, open_bus
 from tdarc_hil.config import RobotConfig
@@ -29,6 +30,9 @@ from tdarc_hil.scenario import Scenario
 from tdarc_hil.sdnotify import Notifier
 from tdarc_hil.timing import MonotonicClock, SimulatedClock
 from tdarc_hil.tracking import TrackingStats
+
+if TYPE_CHECKING:
+    from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +54,8 @@ class RunOptions:
     lock_memory: bool = False
     cpus: tuple[int, ...] = ()
     spin_us: int = 0
+    #: Zenoh telemetry and/or MCAP recording from a worker process (None: neither).
+    telemetry: TelemetryOptions | None = None
 
 
 def check_startup(cfg: RobotConfig) -> None:
@@ -109,19 +115,30 @@ def run(
     bus_list = list(buses) if buses is not None else open_buses(cfg)
     notifier = Notifier()
     server: ControlServer | None = None
+    tele: TelemetrySink | None = None
     try:
         clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
         tracking = TrackingStats() if opts.summary_path is not None else None
+        if opts.telemetry is not None and opts.telemetry.enabled:
+            from tdarc_hil.telemetry import TelemetrySink
+
+            # before setup_realtime: the worker must not start out with SCHED_FIFO
+            tele = TelemetrySink.start(cfg, scenario, opts.telemetry, lockstep=opts.lockstep,
+                                       avoid_cpus=opts.cpus)
         daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm,
-                        sink=_fan_out(sink, tracking))
+                        sink=_fan_out(sink, tracking, tele))
+        if tele is not None:
+            tele.attach(daemon)
         if opts.control_socket is not None:
-            server = ControlServer(opts.control_socket, daemon.request)
+            server = ControlServer(opts.control_socket, _with_telemetry(daemon.request, tele))
         rt = (RealtimeReport() if opts.lockstep else
               setup_realtime(priority=opts.rt_priority, lock_memory=opts.lock_memory,
                              cpus=opts.cpus))
         stop = _Stop()
         with _signals(stop):
             code = _loop(daemon, opts, notifier, server, stop, rt)
+        if tele is not None:
+            tele.close()
         if opts.summary_path is not None:
             summary = daemon.status()
             summary["realtime"] = rt.as_dict()
@@ -132,6 +149,8 @@ def run(
             if tracking is not None:
                 summary["tracking"] = {"running_cycles": tracking.samples,
                                        "joints": tracking.as_dict()}
+            if tele is not None:
+                summary["telemetry"] = tele.status()
             opts.summary_path.write_text(json.dumps(summary, indent=1))
         return code
     finally:
@@ -139,6 +158,8 @@ def run(
         notifier.close()
         if server is not None:
             server.close()
+        if tele is not None:
+            tele.close()
         if own_buses:
             for bus in bus_list:
                 bus.close()
@@ -157,6 +178,21 @@ def _fan_out(*sinks: Sink | None) -> Sink | None:
             s(sample)
 
     return both
+
+
+def _with_telemetry(
+    request: Callable[[str], dict[str, Any]], tele: TelemetrySink | None
+) -> Callable[[str], dict[str, Any]]:
+    """The control socket's handler, its replies extended by the telemetry worker's status."""
+    if tele is None:
+        return request
+
+    def handle(command: str) -> dict[str, Any]:
+        reply = request(command)
+        reply["telemetry"] = tele.status()
+        return reply
+
+    return handle
 
 
 def _loop(

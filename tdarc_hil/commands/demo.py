@@ -7,6 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+from tdarc_hil import telemetry
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.errors import ConfigError
 from tdarc_hil.inprocess import progress_bar, run_in_process
@@ -24,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"),
                         help="folder for the report and plots (default out/demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the emulator")
+    parser.add_argument("--no-record", action="store_true",
+                        help="do not record the run to <out>/run.mcap")
+    telemetry.add_cli_arguments(parser, record=False)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,8 +42,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
     kinds = sorted({leg.controller.value for leg in cfg.legs})
     label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
+    mcap = None if args.no_record else out / "run.mcap"
     result = run_in_process(cfg, scenario, seconds, seed=args.seed,
-                            progress=progress_bar(label))
+                            progress=progress_bar(label),
+                            telemetry=telemetry.options_from_args(args, record=mcap))
     phases = phase_metrics(result.recorder, scenario)
     table = metrics_table(phases)
     d = result.daemon
@@ -56,6 +62,11 @@ def run(args: argparse.Namespace) -> int:
         f" max beta1_hat = {g['beta1_hat']:.3g}; state frames {frames[name]['state_frames']},"
         f" missed {frames[name]['missed_replies']}\n"
         for name, g in gains_max.items())
+    if mcap is not None:
+        counts = result.telemetry.get("mcap_counts", {})
+        header += (f"recorded {sum(counts.values())} messages on {len(counts)} channels to"
+                   f" {mcap.name} ({mcap.stat().st_size / 1e6:.1f} MB);"
+                   f" `tdarc-hil report {mcap}` reads it back\n")
     pngs = plot_run(result.recorder, scenario, out, label)
     (out / "report.md").write_text(header + "\n" + table + "\n"
                                    + "".join(f"![{p.stem}]({p.name})\n" for p in pngs))
@@ -65,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
         "fault": None if d.fault is None else d.fault.message,
         "phases": [ph.as_dict() for ph in phases],
         "gains_max": gains_max, "frames": frames,
+        "mcap": None if mcap is None else {
+            "path": mcap.name, "bytes": mcap.stat().st_size,
+            "messages": result.telemetry.get("mcap_counts", {}),
+            "cycles_dropped": result.telemetry.get("ring_dropped", 0)},
     }, indent=1))
     print(header)
     print(table)

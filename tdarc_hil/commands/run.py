@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tdarc_hil import runner
+from tdarc_hil import runner, telemetry
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.ctlsocket import default_socket_path
 from tdarc_hil.errors import TdarcError
@@ -45,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpus", type=_cpus, default=(), help="CPU affinity, e.g. 1")
     parser.add_argument("--spin-us", type=int, default=0,
                         help="busy-wait this long before each deadline (lower lateness)")
+    telemetry.add_cli_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,6 +60,6 @@ def run(args: argparse.Namespace) -> int:
     opts = runner.RunOptions(
         seconds=args.seconds, arm=args.arm, lockstep=args.lockstep, control_socket=sock,
         summary_path=args.summary, rt_priority=args.rt_priority, lock_memory=args.mlockall,
-        cpus=args.cpus, spin_us=args.spin_us,
+        cpus=args.cpus, spin_us=args.spin_us, telemetry=telemetry.options_from_args(args),
     )
     return runner.run(cfg, scenario, opts)

@@ -1,0 +1,80 @@
+"""``tdarc-hil report RUN.mcap``: the Table I/II metrics and Figs. 5-7, 9-10 of a recording."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from tdarc_hil.errors import TdarcError
+from tdarc_hil.plots import plot_run
+from tdarc_hil.record import PhaseMetrics, metrics_table, phase_metrics
+from tdarc_hil.recording import RecordedRun, read_run
+
+NAME = "report"
+HELP = "per-phase tracking metrics and plots of an MCAP recording"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mcap", type=Path, metavar="RUN.mcap", help="a recorded run")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for the PNG plots (default: <RUN>-report next to the file)")
+    parser.add_argument("--json", action="store_true",
+                        help='print {"phases": [{"name", "t0", "t1", "joints": {...}}]} only')
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+
+def phases_json(phases: list[PhaseMetrics]) -> dict[str, Any]:
+    """The ``--json`` document: per phase, per joint RMS error, MAE (deg), RMS torque (N m)."""
+    return {"phases": [{"name": ph.name, "t0": ph.t0, "t1": ph.t1,
+                        "joints": {k: m.as_dict() for k, m in ph.joints.items()}}
+                       for ph in phases]}
+
+
+def analyse(run: RecordedRun) -> list[PhaseMetrics]:
+    if run.scenario is None:
+        raise TdarcError(f"{run.path}: the recording holds no scenario, so no phases"
+                         f" ({run.lost or 'tdarc.run metadata without one'})")
+    names = tuple(run.meta["joint_names"])
+    return phase_metrics(run.recorder, run.scenario, joint_names=names)
+
+
+def run(args: argparse.Namespace) -> int:
+    rec = read_run(args.mcap)
+    if rec.lost:
+        print(f"tdarc-hil report: warning: {args.mcap}: {rec.lost}", file=sys.stderr)
+    phases = analyse(rec)
+    pngs: list[Path] = []
+    if not args.no_plots and rec.recorder.n and rec.scenario is not None:
+        out: Path = args.out or args.mcap.with_name(args.mcap.stem + "-report")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise TdarcError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+        kinds = sorted({leg["controller"] for leg in rec.meta["legs"]})
+        label = f"{rec.scenario.name} {'/'.join(k.upper() for k in kinds)}"
+        pngs = plot_run(rec.recorder, rec.scenario, out, label, leg_names=rec.leg_names)
+    if args.json:
+        print(json.dumps(phases_json(phases), indent=1))
+        return 0
+    t = rec.recorder.view("t_s")
+    span = f"{t[0]:.3f}-{t[-1]:.3f} s" if t.size else "no cycles"
+    legs = ", ".join(f"{leg['name']}={leg['controller']}" for leg in rec.meta["legs"])
+    print(f"# {rec.path.name}: robot {rec.robot}, scenario"
+          f" {rec.scenario.name if rec.scenario else '?'}, {legs},"
+          f" {'lock-step' if rec.meta.get('lockstep') else 'real time'}")
+    print(f"{rec.recorder.n} cycles ({span}),"
+          f" {sum(rec.counts.values())} messages on {len(rec.counts)} channels,"
+          f" {'complete' if rec.complete and not rec.lost else 'INCOMPLETE: ' + rec.lost}")
+    for ch in rec.state_changes:
+        print(f"  cycle {ch['cycle']}: -> {ch['state']} ({ch['why']})")
+    for f in rec.faults:
+        print(f"  cycle {f['cycle']}: FAULT {f['reason']}: {f['message']}")
+    print()
+    print(metrics_table(phases, tuple(rec.meta["joint_names"])) if phases
+          else "no RUNNING cycles: nothing to tabulate")
+    if pngs:
+        print(f"wrote {', '.join(str(p) for p in pngs)}")
+    return 0
