@@ -114,6 +114,12 @@ def _positive_scalar(name: str, value: float) -> float:
     return float(value)
 
 
+def _diagonal_or_none(mat: FloatArray) -> FloatArray | None:
+    """The diagonal of a diagonal matrix (a cheaper product in the loop), else None."""
+    diag = np.diag(mat).copy()
+    return diag if np.array_equal(mat, np.diag(diag)) else None
+
+
 def solve_lyapunov(kp: FloatArray, kd: FloatArray, q: FloatArray) -> FloatArray:
     """Return ``P`` solving ``A^T P + P A = -Q`` for the error dynamics of ``KP``, ``KD``."""
     n = kp.shape[0]
@@ -140,6 +146,8 @@ class ControlParams:
     beta_init: FloatArray  # (2,) beta0_hat(0), beta1_hat(0); ARTDC: c(0) = beta_init[0]
     p: FloatArray = field(repr=False)  # (2n, 2n) Lyapunov solution
     btp: FloatArray = field(repr=False)  # (n, 2n) B^T P
+    kp_diag: FloatArray | None = field(default=None, repr=False)  # KP's diagonal if diagonal
+    kd_diag: FloatArray | None = field(default=None, repr=False)
 
     @classmethod
     def build(
@@ -212,6 +220,7 @@ class ControlParams:
         return cls(
             kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q=q_m, eps=eps_f, alpha=alpha_f,
             gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, p=P, btp=btp,
+            kp_diag=_diagonal_or_none(kp_m), kd_diag=_diagonal_or_none(kd_m),
         )
 
 
@@ -224,6 +233,7 @@ class ControlState:
     s_prev: FloatArray  # (n,)
     xi: FloatArray  # (2n,) work buffer [e; de]
     tau: FloatArray  # (n,) output torque of the last sample
+    scratch: FloatArray  # (n,) work buffer
     has_s_prev: bool = False
     c: float = 0.0  # overall switching gain used in the last sample
     s_norm: float = 0.0
@@ -235,7 +245,7 @@ class ControlState:
         n = params.n
         return cls(
             beta=params.beta_init.copy(), s=np.zeros(n), s_prev=np.zeros(n),
-            xi=np.zeros(2 * n), tau=np.zeros(n),
+            xi=np.zeros(2 * n), tau=np.zeros(n), scratch=np.zeros(n),
         )
 
     def reset(self, params: ControlParams) -> None:
@@ -254,7 +264,8 @@ class ControlState:
 def _adapt_tdarc(params: ControlParams, st: ControlState, dt_s: float) -> None:
     """Eq. (33), explicit Euler over ``dt_s``, never below the lower bounds."""
     beta, lower = st.beta, params.beta_lower
-    ds_positive = float(np.dot(st.s, st.s - st.s_prev)) > 0.0  # s^T ds > 0 (dt > 0)
+    # s^T ds > 0 with ds = (s - s_L) / dt, dt > 0
+    ds_positive = st.s_norm * st.s_norm - float(np.dot(st.s, st.s_prev)) > 0.0
     rate0 = params.gamma[0] * st.s_norm
     rate1 = params.gamma[1] * st.xi_norm * st.s_norm
     if beta[0] <= lower[0] or beta[1] <= lower[1] or ds_positive:
@@ -311,9 +322,16 @@ def control_step(
     """
     n = params.n
     # Desired dynamics injection and TDE: tau = tau_L - Mbar qdd_L + Mbar u0.
-    u = st.tau
-    np.matmul(params.kp, e, out=u)
-    u += params.kd @ de
+    u, tmp = st.tau, st.scratch
+    if params.kp_diag is not None:
+        np.multiply(params.kp_diag, e, out=u)
+    else:
+        np.matmul(params.kp, e, out=u)
+    if params.kd_diag is not None:
+        np.multiply(params.kd_diag, de, out=tmp)
+    else:
+        np.matmul(params.kd, de, out=tmp)
+    u += tmp
     u += qdd_d
     if params.kind is not ControllerKind.TDC:
         xi = st.xi
@@ -338,7 +356,9 @@ def control_step(
             )
             st.has_s_prev = True
         # Delta u = alpha c sig(s, eps)
-        u += (params.alpha * st.c / math.sqrt(st.s_norm * st.s_norm + params.eps)) * st.s
+        np.multiply(st.s, params.alpha * st.c / math.sqrt(st.s_norm * st.s_norm + params.eps),
+                    out=tmp)
+        u += tmp
     u -= qdd_delayed
     u *= params.mbar
     u += tau_delayed

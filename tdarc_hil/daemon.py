@@ -130,7 +130,6 @@ class Leg:
     heard: NDArray[np.bool_]  # any state frame ever
     board_state: list[p.BoardState | None]
     tau_cmd: FloatArray
-    tau_raw: FloatArray
     last_sample_ns: int = -1
     counters: FrameCounters = field(default_factory=FrameCounters)
 
@@ -200,6 +199,7 @@ class Daemon:
         self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
         self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
         self._gains = np.zeros((len(self.legs), 5))
+        self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
         self._use_select = all(hasattr(b, "fileno") for b in buses)
         self.state = DaemonState.DISARMED
         self.fault: Fault | None = None
@@ -253,7 +253,7 @@ class Daemon:
             stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
             status=[p.StatusBits(0)] * n, fresh=np.zeros(n, dtype=bool),
             heard=np.zeros(n, dtype=bool), board_state=[None] * n,
-            tau_cmd=np.zeros(n), tau_raw=np.zeros(n),
+            tau_cmd=np.zeros(n),
         )
 
     # -- commands (control socket, CLI, tests) --------------------------------------------
@@ -612,7 +612,7 @@ class Daemon:
         assert self._trajectory is not None
         t_s = (sample_ns - self._t_run_ns) * 1e-9
         q_d, dq_d, ddq_d = self._trajectory.desired(t_s)
-        for li, leg in enumerate(self.legs):
+        for leg in self.legs:
             if not leg.fresh.all():
                 leg.counters.held_cycles += 1
                 continue
@@ -630,13 +630,9 @@ class Daemon:
                 self.raise_fault(FaultReason.NON_FINITE,
                                  f"leg {leg.cfg.name!r}: control law gave {bad}")
                 return
-            leg.tau_raw[:] = tau
             limit_torque(leg.limits, tau, leg.q, leg.dq, leg.tau_cmd)
             leg.controller.applied(leg.tau_cmd)
-            st = leg.controller.state
-            self._gains[li] = (st.beta[0], st.beta[1], st.c, st.s_norm, st.xi_norm)
-        self._qd_all[:] = q_d
-        self._dqd_all[:] = dq_d
+        self._desired = (q_d, dq_d)
 
     def _safe_torque(self) -> None:
         damping = self.cfg.safety.fault_torque is FaultTorque.DAMPING
@@ -654,11 +650,15 @@ class Daemon:
     def _emit(self, wake_ns: int, done_ns: int, compute_ns: int) -> None:
         if self.sink is None:
             return
-        for leg in self.legs:
+        for li, leg in enumerate(self.legs):
             self._q_all[leg.sel] = leg.q
             self._dq_all[leg.sel] = leg.dq
             self._tau_all[leg.sel] = leg.tau_cmd
-        if self.state is not DaemonState.RUNNING:
+            st = leg.controller.state
+            self._gains[li] = (st.beta[0], st.beta[1], st.c, st.s_norm, st.xi_norm)
+        if self.state is DaemonState.RUNNING:
+            self._qd_all[:], self._dqd_all[:] = self._desired
+        else:
             self._qd_all[:] = self._q_all
             self._dqd_all.fill(0.0)
         self.sink(CycleSample(

@@ -119,14 +119,22 @@ class DelayEstimator:
             self._v[:] = raw
             self.samples = 2
             return False
-        g = lowpass_gain(dt_s, self._velocity_cutoff_hz)
-        self._v += g * (raw - self._v)
+        _smooth(self._v, raw, lowpass_gain(dt_s, self._velocity_cutoff_hz))
         np.subtract(self._v, self._v_prev, out=raw)
         raw /= dt_s
         if self.samples == 2:
             self._a[:] = raw
             self.samples = 3
             return True
-        g = lowpass_gain(dt_s, self._accel_cutoff_hz)
-        self._a += g * (raw - self._a)
+        _smooth(self._a, raw, lowpass_gain(dt_s, self._accel_cutoff_hz))
         return True
+
+
+def _smooth(y: FloatArray, x: FloatArray, g: float) -> None:
+    """``y += g (x - y)`` in place; ``x`` is overwritten."""
+    if g >= 1.0:
+        y[:] = x
+        return
+    x -= y
+    x *= g
+    y += x
