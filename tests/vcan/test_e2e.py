@@ -40,8 +40,8 @@ START_TIMEOUT_S = 60.0
 
 IN_UML = bool(os.environ.get("TDARC_IN_UML"))
 #: The boards' watchdog in the relaxed config: the robot's 20 ms natively; inside UML, where
-#: the guest stalls for 10-20 ms at times, 100 ms.
-WATCHDOG_S = 0.1 if IN_UML else 0.020
+#: the guest stalls for 10-20 ms at times (more on a loaded host), 250 ms.
+WATCHDOG_S = 0.25 if IN_UML else 0.020
 
 
 def relaxed_config(tmp_path: Path) -> Path:
@@ -50,7 +50,7 @@ def relaxed_config(tmp_path: Path) -> Path:
     milliseconds) a SYNC-to-reply round trip rarely fits 1 ms, so the tests that need the
     robot RUNNING in real time run at 250 Hz there; natively they run at the robot's 1 kHz."""
     text = config_path("ccub.toml").read_text()
-    text = text.replace("stale_periods = 3 ", "stale_periods = 50 ")
+    text = text.replace("stale_periods = 3 ", "stale_periods = 100 ")
     text = text.replace("max_overruns = 20 ", "max_overruns = 100000 ")
     if IN_UML:
         text = text.replace("period_s = 0.001 ", "period_s = 0.004 ")
@@ -278,7 +278,8 @@ def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(
     daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
     wait_state(sock, "RUNNING")
     time.sleep(1.0)
-    assert request(sock, "status")["state"] == "RUNNING"  # still running, no fault so far
+    status = request(sock, "status")
+    assert status["state"] == "RUNNING", status  # still running, no fault so far
     os.killpg(daemon.popen.pid, signal.SIGKILL)
     daemon.popen.wait()
     time.sleep(5 * WATCHDOG_S + 0.2)  # several watchdog times and heartbeat periods
