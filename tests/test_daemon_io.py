@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import stat
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from sim_joints.emulator import Emulator
+from tdarc_hil import runner
 from tdarc_hil.cli import main
 from tdarc_hil.ctlsocket import ControlServer, request
 from tdarc_hil.errors import ConfigError, TdarcError
 from tdarc_hil.sdnotify import Notifier
-from tests.scripted import Served
+from tests.scripted import Served, scenario, virtual_robot
 
 
 @pytest.fixture
@@ -104,3 +109,36 @@ def test_a_second_daemon_cannot_take_a_live_socket(tmp_path: Path) -> None:
 def test_ctl_without_a_daemon_says_so(tmp_path: Path) -> None:
     with pytest.raises(TdarcError, match="no daemon listening on"):
         request(tmp_path / "none.sock", "status")
+
+
+def test_the_daemon_tells_systemd_ready_watchdog_status_and_stopping(
+    notify_socket: socket.socket, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("NOTIFY_SOCKET", notify_socket.getsockname())
+    monkeypatch.setenv("WATCHDOG_USEC", "20000")  # a ping every 10 cycles of 1 ms
+    got: list[str] = []
+    stop = threading.Event()
+
+    def read() -> None:
+        notify_socket.settimeout(0.05)
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                got.append(notify_socket.recv(4096).decode())
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    cfg, sc = virtual_robot(), scenario()
+    try:
+        with Emulator(cfg, sc, lockstep=True):
+            rc = runner.run(cfg, sc, runner.RunOptions(seconds=2.0, arm=True, lockstep=True,
+                                                       control_socket=tmp_path / "c.sock"))
+    finally:
+        time.sleep(0.2)
+        stop.set()
+        reader.join()
+    assert rc == 0
+    assert got[0].startswith("READY=1\nSTATUS=")
+    assert got[-1] == "STOPPING=1"
+    assert 190 <= got.count("WATCHDOG=1") <= 200  # 2000 cycles / 10, from the loop itself
+    statuses = [m for m in got if m.startswith("STATUS=")]
+    assert any(m.startswith("STATUS=RUNNING cycle ") and "lateness p99" in m for m in statuses)
