@@ -3,7 +3,8 @@
 The plant is ``m(t) qdd + b qd^2 |q| + k q = tau`` with ``m = 2 + 0.5 sin t``, ``k = 10``,
 ``q(0) = 0.1``, tracking ``q_d = sin 3t``. The controller (nominal ``mbar = 2``) samples the
 plant every ``L`` seconds and holds its torque in between (zero-order hold); the plant is
-integrated between samples by classical RK4 in ``substeps`` steps. The controller sees what a
+integrated between samples by classical RK4 in steps of at most :data:`MAX_STEP_S` (0.5 ms;
+``substeps`` overrides the count). The controller sees what a
 robot's controller sees: the sampled position and velocity; ``qdd_L`` comes from backward
 differences of the sampled positions over ``L`` (:class:`tdarc_hil.estimation.DelayEstimator`).
 
@@ -26,6 +27,9 @@ from tdarc_hil.errors import ParameterError
 
 #: |q| beyond this (or a non-finite q) counts as diverged.
 DIVERGENCE_LIMIT = 1e3
+
+#: The longest RK4 step of the plant between two controller samples (s).
+MAX_STEP_S = 0.0005
 
 M_NOMINAL = 2.0  # mbar
 K_SPRING = 10.0
@@ -115,7 +119,7 @@ def simulate(
     L: float = 0.001,
     b: float = 1.0,
     T: float = 10.0,
-    substeps: int = 4,
+    substeps: int | None = None,
     adaptive: AdaptiveSettings | None = None,
 ) -> RunResult:
     """Simulate system (12) for ``T`` seconds under one controller sampled every ``L``."""
@@ -124,6 +128,8 @@ def simulate(
             raise ParameterError(f"{name} = {value!r} must be a finite number > 0")
     if not (math.isfinite(b) and b >= 0.0):
         raise ParameterError(f"b = {b!r} must be a finite number >= 0")
+    if substeps is None:
+        substeps = max(1, math.ceil(L / MAX_STEP_S - 1e-9))
     if substeps < 1:
         raise ParameterError(f"substeps = {substeps!r} must be >= 1")
     ctrl = make_controller(controller, kp, kd, adaptive)
@@ -158,11 +164,11 @@ def simulate(
             q, dq = _rk4(t + i * h, q, dq, tau, b, h)
     if bounded and not (math.isfinite(q) and abs(q) <= DIVERGENCE_LIMIT):
         bounded = False
-    e_valid = e_log[:done]
-    finite = np.isfinite(e_valid)
-    # Over the samples up to the stop: finite even for a diverged run (|q| <= the limit there).
-    rms = float(np.sqrt(np.mean(e_valid[finite] ** 2))) if finite.any() else math.nan
-    mae = float(np.max(np.abs(e_valid[finite]))) if finite.any() else math.nan
+    # Over the samples within the divergence limit: finite even for a diverged run.
+    inside = np.abs(q_log[:done]) <= DIVERGENCE_LIMIT
+    e_valid = e_log[:done][inside]
+    rms = float(np.sqrt(np.mean(e_valid**2))) if e_valid.size else math.nan
+    mae = float(np.max(np.abs(e_valid))) if e_valid.size else math.nan
     return RunResult(
         controller=ControllerKind(controller).value, kp=kp, kd=kd, L=L, b=b, T=T,
         bounded=bounded, rms_error=rms, max_abs_error=mae, steps=done,
@@ -254,7 +260,9 @@ def plot_figure(
             ax.plot(r.t, r.e, lw=0.8)
             ax.set_ylabel("e (rad)")
         else:
-            ax.semilogy(r.t, np.maximum(np.abs(r.e), 1e-12), lw=0.8, color="tab:red")
+            inside = np.abs(r.q) <= DIVERGENCE_LIMIT  # up to where the run was stopped
+            ax.semilogy(r.t[inside], np.maximum(np.abs(r.e[inside]), 1e-12), lw=0.8,
+                        color="tab:red")
             ax.set_ylabel("|e| (rad)")
         state = "bounded" if r.bounded else "diverged"
         ax.set_title(

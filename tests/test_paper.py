@@ -97,15 +97,21 @@ def test_run_json_has_the_documented_fields(capsys: pytest.CaptureFixture[str]) 
     assert 0.0 < out["rms_error"] <= out["max_abs_error"]
 
 
-def test_figure_command_writes_plot_and_table(tmp_path: Path,
+@pytest.mark.parametrize(("fig", "rows"), [
+    ("fig1", ["| (i) | TDC | 1 | 1 | 0.001 | 300 | diverged at t =",
+              "| (iii) | TDC | 25 | 25 | 0.001 | 300 | bounded |"]),
+    ("fig2", ["| (a) | ARTDC | 200 | 200 | 0.005 | 1 | diverged at t =",
+              "| (b) | TDARC | 4 | 4 | 0.005 | 1 | bounded |"]),
+])
+def test_figure_command_writes_plot_and_table(tmp_path: Path, fig: str, rows: list[str],
                                               capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["paper", "fig2", "--out", str(tmp_path)]) == 0
-    png = tmp_path / "fig2.png"
+    assert main(["paper", fig, "--out", str(tmp_path)]) == 0
+    png = tmp_path / f"{fig}.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    table = (tmp_path / "fig2.md").read_text()
-    assert "| (a) | ARTDC | 200 | 200 | 0.005 | 1 | diverged at t =" in table
-    assert "| (b) | TDARC | 4 | 4 | 0.005 | 1 | bounded |" in table
-    assert "(a)" in capsys.readouterr().out
+    table = (tmp_path / f"{fig}.md").read_text()
+    for row in rows:
+        assert row in table
+    assert rows[0][:8] in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
