@@ -23,7 +23,7 @@ from tdarc_hil.scenario import Scenario
 from tdarc_hil.timing import SimulatedClock
 
 if TYPE_CHECKING:
-    from tdarc_hil.telemetry import TelemetryOptions
+    from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink
 
 _runs = itertools.count()
 
@@ -52,12 +52,13 @@ def run_in_process(
     seed: int = 0,
     noise_rad: float = 0.0,
     progress: Progress | None = None,
-    telemetry: TelemetryOptions | None = None,
+    telemetry: TelemetryOptions | TelemetrySink | None = None,
 ) -> InProcessRun:
     """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
 
     With ``telemetry``, a :class:`~tdarc_hil.telemetry.TelemetrySink` publishes and records
-    the run from its worker process, exactly as in ``tdarc-hil run``.
+    the run from its worker process, exactly as in ``tdarc-hil run``: options to start one, or
+    one already started (tests connect their subscribers first), which this run then closes.
     """
     from sim_joints.emulator import Emulator
 
@@ -73,10 +74,12 @@ def run_in_process(
         if progress is not None and sample.cycle % every == 0:
             progress(sample.t_ns * 1e-9, seconds)
 
-    tele = None
-    if telemetry is not None and telemetry.enabled:
-        from tdarc_hil.telemetry import TelemetrySink, tee
+    from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink, tee
 
+    tele = None
+    if isinstance(telemetry, TelemetrySink):
+        tele = telemetry
+    elif isinstance(telemetry, TelemetryOptions) and telemetry.enabled:
         tele = TelemetrySink.start(cfg, scenario, telemetry, lockstep=True)
     stats: dict[str, Any] = {}
     t0 = time.perf_counter()
@@ -85,7 +88,7 @@ def run_in_process(
             buses = open_buses(cfg)
             try:
                 daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
-                                sink=sink if tele is None else tee(sink, tele))
+                                sink=tee(sink, tele))
                 if tele is not None:
                     tele.attach(daemon)
                 while daemon.cycle < cycles:

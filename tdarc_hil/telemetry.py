@@ -70,6 +70,8 @@ STATE_FIELDS = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "tau_nm")
 COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
 #: Bytes of JSON one event slot carries (longer payloads are cut, and say so).
 EVENT_PAYLOAD_BYTES = 984
+#: Zenoh transmission queue of the data priority, in batches of up to 64 KiB.
+TX_QUEUE_BATCHES = 16
 #: Wall-clock seconds :meth:`TelemetrySink.start` waits for the worker to report ready.
 START_TIMEOUT_S = 30.0
 
@@ -132,6 +134,9 @@ def zenoh_config_json(
         "connect/endpoints": list(connect),
         "scouting/multicast/enabled": False,
         "scouting/gossip/enabled": False,
+        # room for a scheduling hiccup of the sending thread before DROP drops a batch
+        # (zenoh's default is 2 batches): a subscriber that keeps up gets every sample
+        "transport/link/tx/queue/size/data": TX_QUEUE_BATCHES,
     }
 
 

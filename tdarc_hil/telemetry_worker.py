@@ -167,8 +167,7 @@ class Worker:
             keys += [state_key(self.robot, leg), gains_key(self.robot, leg)]
         for key in keys:
             self.pubs[key] = self.session.declare_publisher(
-                key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=drop,
-                express=True)
+                key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=drop)
 
     # -- the loop ---------------------------------------------------------------------------
 

@@ -87,12 +87,13 @@ class View:
                 self.gains[parts[2]] = msg
 
     def complete(self) -> bool:
-        """Status, loop, and state and gains of every leg the status names, all heard."""
+        """Status with frame counters, loop, and state and gains of every leg, all heard."""
         with self._lock:
             if self.status is None or self.loop is None:
                 return False
-            legs = list(self.status.get("legs", {}))
-            return bool(legs) and all(leg in self.state and leg in self.gains for leg in legs)
+            legs = self.status.get("legs", {})
+            return bool(legs) and all(leg in self.state and leg in self.gains
+                                      and info.get("counters") for leg, info in legs.items())
 
     def render(self) -> str:
         with self._lock:

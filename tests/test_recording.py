@@ -1,0 +1,151 @@
+"""MCAP recording: counts per channel, schemas Foxglove reads, truncated files."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from tdarc_hil.config import RobotConfig, load_robot
+from tdarc_hil.daemon import DaemonState
+from tdarc_hil.inprocess import InProcessRun, run_in_process
+from tdarc_hil.recording import McapRunWriter, RecordingError, read_run
+from tdarc_hil.resources import config_path
+from tdarc_hil.scenario import Scenario
+from tdarc_hil.telemetry import TelemetryOptions, cycle_dtype, run_meta
+
+TOPICS = {"/tdarc/ccub/right/state", "/tdarc/ccub/right/gains", "/tdarc/ccub/left/state",
+          "/tdarc/ccub/left/gains", "/tdarc/ccub/timing", "/tdarc/ccub/state_changes",
+          "/tdarc/ccub/faults", "/tdarc/ccub/status"}
+
+
+@pytest.fixture(scope="module")
+def robot() -> tuple[RobotConfig, Scenario]:
+    return (load_robot(config_path("ccub.toml")),
+            Scenario.load(config_path("scenarios/s1-slow.toml")))
+
+
+@pytest.fixture(scope="module")
+def recorded(robot: tuple[RobotConfig, Scenario],
+             tmp_path_factory: pytest.TempPathFactory) -> tuple[InProcessRun, Path]:
+    cfg, sc = robot
+    path = tmp_path_factory.mktemp("rec") / "run.mcap"
+    run = run_in_process(cfg, sc, 1.0, telemetry=TelemetryOptions(publish=False,
+                                                                 record_path=path))
+    return run, path
+
+
+def test_clean_stop_reads_back_every_message_per_channel(
+        recorded: tuple[InProcessRun, Path]) -> None:
+    run, path = recorded
+    written = run.telemetry["mcap_counts"]
+    assert set(written) == TOPICS
+    assert written["/tdarc/ccub/timing"] == 1000 and written["/tdarc/ccub/state_changes"] == 3
+    rec = read_run(path)
+    assert rec.complete and rec.lost == ""
+    assert rec.counts == written == rec.summary_counts
+    assert rec.end is not None and rec.end["messages"] == written
+    assert [c["state"] for c in rec.state_changes] == ["ARMED", "RUNNING", "DISARMED"]
+    # the recording holds what the loop did, cycle for cycle
+    np.testing.assert_array_equal(rec.recorder.view("tau"), run.recorder.view("tau"))
+    np.testing.assert_array_equal(rec.recorder.view("q"), run.recorder.view("q"))
+    np.testing.assert_array_equal(rec.recorder.view("gains"), run.recorder.view("gains"))
+    np.testing.assert_array_equal(rec.recorder.view("state"), run.recorder.view("state"))
+    assert rec.scenario is not None and rec.scenario.phases == run.daemon.scenario.phases
+
+
+def test_every_channel_has_a_json_schema_and_log_time_is_loop_time(
+        recorded: tuple[InProcessRun, Path]) -> None:
+    _, path = recorded
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "json"
+            schema = summary.schemas[ch.schema_id]
+            assert schema.encoding == "jsonschema"
+            props = json.loads(schema.data)["properties"]
+            assert {"cycle", "t_ns"} <= set(props)
+        seen: dict[str, dict[str, Any]] = {}
+        for _, channel, message in reader.iter_messages():
+            msg = json.loads(message.data)
+            assert message.log_time == message.publish_time == msg["t_ns"]
+            seen.setdefault(channel.topic, msg)
+    joint = seen["/tdarc/ccub/right/state"]["joints"]["r_knee"]
+    assert set(joint) == {"q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "e_deg",
+                          "tau_nm"}
+    assert set(seen["/tdarc/ccub/left/gains"]) >= {"beta0_hat", "beta1_hat", "c", "s_norm",
+                                                   "xi_norm"}
+
+
+def _synthetic(path: Path, cycles: int, robot: tuple[RobotConfig, Scenario], *,
+               flush_every: int = 100, finish: bool = True) -> None:
+    cfg, sc = robot
+    w = McapRunWriter(path, run_meta(cfg, sc, lockstep=True))
+    recs = np.zeros(cycles, dtype=cycle_dtype(6, 2))
+    recs["cycle"] = np.arange(cycles)
+    recs["t_ns"] = recs["cycle"] * 1_000_000
+    recs["state"] = int(DaemonState.RUNNING)
+    recs["q"] = np.linspace(0, 1, cycles)[:, None]
+    for start in range(0, cycles, flush_every):
+        w.write_cycles(recs[start:start + flush_every])
+        w.flush()
+    if finish:
+        w.close()
+    else:
+        w.abandon()
+
+
+@pytest.mark.parametrize("keep", [0.3, 0.6, -10], ids=["30pc", "60pc", "summary-cut"])
+def test_a_truncated_file_reads_up_to_the_damage(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path, keep: float) -> None:
+    path = tmp_path / "full.mcap"
+    _synthetic(path, 1000, robot)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * keep)] if keep > 0 else data[: int(keep)])
+    rec = read_run(cut)
+    assert not rec.complete and "truncated" in rec.lost
+    n = rec.recorder.n
+    assert n % 100 == 0  # whole flushed chunks, nothing half
+    assert (0 < n < 1000) if keep > 0 else n == 1000
+    assert rec.cycles.tolist() == list(range(n))
+
+
+def test_a_file_never_finished_is_readable(robot: tuple[RobotConfig, Scenario],
+                                            tmp_path: Path) -> None:
+    path = tmp_path / "open.mcap"
+    _synthetic(path, 500, robot, finish=False)
+    rec = read_run(path)
+    assert rec.recorder.n == 500 and not rec.complete and rec.lost
+
+
+def test_non_finite_values_are_null_in_json_and_nan_back(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    path = tmp_path / "nan.mcap"
+    w = McapRunWriter(path, run_meta(cfg, sc, lockstep=True))
+    recs = np.zeros(3, dtype=cycle_dtype(6, 2))
+    recs["cycle"] = [0, 1, 2]
+    recs["tau"][1, 0] = math.nan
+    recs["gains"][2, 1, 2] = math.inf
+    w.write_cycles(recs)
+    w.close()
+    rec = read_run(path)
+    assert math.isnan(rec.recorder.tau[1, 0]) and rec.recorder.tau[0, 0] == 0.0
+    assert math.isnan(rec.recorder.gains[2, 1, 2])
+
+
+def test_not_a_recording_is_an_error(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello, not mcap" * 10)
+    with pytest.raises(RecordingError, match="not a tdarc-hil recording"):
+        read_run(junk)
+    with pytest.raises(RecordingError, match="cannot read"):
+        read_run(tmp_path / "missing.mcap")

@@ -1,0 +1,73 @@
+"""``tdarc-hil report``: the Table I/II metrics and plots from an MCAP recording."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tdarc_hil.cli import main
+from tdarc_hil.config import load_robot
+from tdarc_hil.inprocess import InProcessRun, run_in_process
+from tdarc_hil.record import phase_metrics
+from tdarc_hil.resources import config_path
+from tdarc_hil.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.telemetry import TelemetryOptions
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[InProcessRun, Path]:
+    cfg = load_robot(config_path("ccub.toml"))
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    path = tmp_path_factory.mktemp("report") / "run.mcap"
+    run = run_in_process(cfg, sc, 1.0, telemetry=TelemetryOptions(publish=False,
+                                                                 record_path=path))
+    return run, path
+
+
+def test_report_json_has_the_tables_columns_and_matches_the_loop(
+        recorded: tuple[InProcessRun, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    run, path = recorded
+    assert main(["report", str(path), "--json", "--out", str(tmp_path)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc) == ["phases"]
+    (phase,) = doc["phases"]
+    assert list(phase) == ["name", "t0", "t1", "joints"]
+    assert phase["name"] == "hung" and phase["t0"] == 0.0
+    assert list(phase["joints"]) == list(JOINT_NAMES)
+    (expected,) = phase_metrics(run.recorder, run.daemon.scenario)
+    for name, m in phase["joints"].items():
+        assert list(m) == ["rms_error_deg", "mae_deg", "rms_tau_nm"]
+        assert m == expected.joints[name].as_dict()
+    for png in ("tracking_error.png", "torque.png", "gains.png"):
+        assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_report_text_names_the_run_and_prints_the_table(
+        recorded: tuple[InProcessRun, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    _, path = recorded
+    assert main(["report", str(path), "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert "robot ccub, scenario s1-slow, right=tdarc, left=tdarc, lock-step" in out
+    assert "1000 cycles" in out and "complete" in out
+    assert "| hung (0-1.0 s) | r_knee |" in out
+
+
+def test_report_of_a_truncated_file_warns_and_reports_what_is_there(
+        recorded: tuple[InProcessRun, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    _, path = recorded
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert main(["report", str(cut), "--json", "--no-plots"]) == 0
+    captured = capsys.readouterr()
+    assert "warning" in captured.err and "truncated" in captured.err
+    assert json.loads(captured.out)["phases"][0]["t1"] < 1.0
+
+
+def test_report_of_a_missing_file_is_a_usage_error(capsys: pytest.CaptureFixture[str],
+                                                   tmp_path: Path) -> None:
+    assert main(["report", str(tmp_path / "nope.mcap")]) == 2
+    assert "cannot read" in capsys.readouterr().err

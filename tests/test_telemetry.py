@@ -1,0 +1,339 @@
+"""Telemetry: the shared-memory ring, the worker process, Zenoh delivery, safe defaults.
+
+Real Zenoh sessions on 127.0.0.1 with scouting off and free ports; real worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from tdarc_hil.config import RobotConfig, load_robot
+from tdarc_hil.inprocess import run_in_process
+from tdarc_hil.recording import read_run
+from tdarc_hil.resources import config_path
+from tdarc_hil.scenario import Scenario
+from tdarc_hil.shm import RingError, ShmRing
+from tdarc_hil.telemetry import (
+    SCHEMA_GAINS,
+    SCHEMA_LOOP,
+    SCHEMA_STATE,
+    SCHEMA_STATUS,
+    TelemetryError,
+    TelemetryOptions,
+    TelemetrySink,
+    free_loopback_port,
+    zenoh_config,
+)
+
+LEGS = ("right", "left")
+
+
+@pytest.fixture(scope="module")
+def robot() -> tuple[RobotConfig, Scenario]:
+    return (load_robot(config_path("ccub.toml")),
+            Scenario.load(config_path("scenarios/s1-slow.toml")))
+
+
+class Collector:
+    """A user's subscriber: everything on tdarc/**, by key, decoded."""
+
+    def __init__(self, port: int, *, delay_s: float = 0.0, host: str = "127.0.0.1"):
+        self.delay_s = delay_s
+        self.closing = threading.Event()
+        self.by_key: dict[str, list[dict[str, Any]]] = {}
+        self.lock = threading.Lock()
+        self.session = zenoh.open(zenoh_config(mode="client",
+                                               connect=[f"tcp/{host}:{port}"]))
+        self.sub = self.session.declare_subscriber("tdarc/**", self._on)
+
+    def _on(self, sample: Any) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        with self.lock:
+            self.by_key.setdefault(str(sample.key_expr), []).append(msg)
+        if self.delay_s:
+            self.closing.wait(self.delay_s)  # slow, until the test is done with it
+
+    def get(self, key: str) -> list[dict[str, Any]]:
+        with self.lock:
+            return list(self.by_key.get(key, []))
+
+    def wait_for(self, key: str, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.get(key):
+            assert time.monotonic() < deadline, f"nothing on {key} within {timeout_s} s"
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self.closing.set()
+        self.sub.undeclare()  # type: ignore[no-untyped-call]
+        self.session.close()  # type: ignore[no-untyped-call]
+
+
+@pytest.fixture
+def port() -> int:
+    return free_loopback_port()
+
+
+def _samples(col: Collector, key: str) -> list[list[Any]]:
+    return [row for msg in col.get(key) for row in msg["samples"]]
+
+
+# -- the ring ---------------------------------------------------------------------------------
+
+RING_DTYPE = np.dtype([("seq", "<u8"), ("x", "<f8")])
+
+
+def test_ring_keeps_order_across_the_wrap_and_drops_when_full() -> None:
+    with ShmRing(RING_DTYPE, 8) as prod:
+        cons = ShmRing(RING_DTYPE, name=prod.name)
+        try:
+            got: list[float] = []
+            for i in range(20):
+                assert prod.push((0, float(i)))
+                if i % 3 == 2:
+                    got += cons.pop(100)["x"].tolist()
+            got += cons.pop(100)["x"].tolist()
+            assert got == [float(i) for i in range(20)]
+            for i in range(10):  # nobody reads: 8 fit, 2 are refused and counted
+                prod.push((0, float(i)))
+            assert (prod.pending(), prod.dropped) == (8, 2)
+            assert cons.pop(3)["seq"].tolist() == [20, 21, 22]
+        finally:
+            cons.close()
+
+
+def test_ring_refuses_a_bad_capacity_and_a_mismatched_segment() -> None:
+    with pytest.raises(RingError, match="power of two"):
+        ShmRing(RING_DTYPE, 12)
+    wrong = r"not a ring of 24-byte records \(record size 16\)"
+    with ShmRing(RING_DTYPE, 8) as prod, pytest.raises(RingError, match=wrong):
+        ShmRing(np.dtype([("seq", "<u8"), ("x", "<f8"), ("y", "<f8")]), name=prod.name)
+    with pytest.raises(RingError, match="does not exist"):
+        ShmRing(RING_DTYPE, name="tdarc-no-such-ring")
+
+
+def test_options_are_checked() -> None:
+    with pytest.raises(TelemetryError, match="batch_cycles = 0"):
+        TelemetryOptions(batch_cycles=0)
+    with pytest.raises(TelemetryError, match="flush_s = 2"):
+        TelemetryOptions(flush_s=2)
+    with pytest.raises(TelemetryError, match="ring_cycles = 1000"):
+        TelemetryOptions(ring_cycles=1000)
+
+
+# -- the worker over Zenoh ----------------------------------------------------------------------
+
+@pytest.fixture
+def started(robot: tuple[RobotConfig, Scenario], port: int,
+            tmp_path: Path) -> Iterator[tuple[TelemetrySink, Collector]]:
+    """A started sink (publishing on ``port``, recording) and a subscriber that hears it."""
+    cfg, sc = robot
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(
+        port, record_path=tmp_path / "run.mcap"), lockstep=True)
+    col = None
+    try:
+        col = Collector(port)
+        col.wait_for("tdarc/ccub/status")  # connected: the worker publishes status at 2 Hz
+        yield sink, col
+    finally:
+        if col is not None:
+            col.close()
+        sink.close()
+
+
+def test_every_control_sample_reaches_a_subscriber_in_order(
+        robot: tuple[RobotConfig, Scenario],
+        started: tuple[TelemetrySink, Collector]) -> None:
+    cfg, sc = robot
+    sink, col = started
+    run = run_in_process(cfg, sc, 1.5, telemetry=sink)
+    n = run.daemon.cycle
+    assert n == 1500 and run.telemetry["ring_dropped"] == 0
+    deadline = time.monotonic() + 5.0
+    while (len(_samples(col, "tdarc/ccub/left/gains")) < n and time.monotonic() < deadline):
+        time.sleep(0.05)
+    for leg in LEGS:
+        for kind, schema in (("state", SCHEMA_STATE), ("gains", SCHEMA_GAINS)):
+            key = f"tdarc/ccub/{leg}/{kind}"
+            msgs = col.get(key)
+            assert {m["schema"] for m in msgs} == {schema}
+            cycles = [row[0] for row in _samples(col, key)]
+            assert cycles == list(range(n)), f"{key}: {len(cycles)} samples of {n}"
+            assert max(len(m["samples"]) for m in msgs) == 20  # batched
+    state = col.get("tdarc/ccub/right/state")[-1]
+    assert state["fields"] == ["cycle", "t_ns", "q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s",
+                               "e_rad", "tau_nm"]
+    assert state["joints"] == ["r_hip_pitch", "r_knee", "r_ankle_pitch"]
+    row = state["samples"][-1]
+    np.testing.assert_allclose(row[6], np.subtract(row[4], row[2]))  # e = q_d - q
+    # the recorder and the subscriber saw the same torques
+    np.testing.assert_array_equal(row[7], run.recorder.view("tau")[row[0], :3])
+    loop = col.get("tdarc/ccub/loop")[-1]
+    assert loop["schema"] == SCHEMA_LOOP and loop["telemetry"]["ring_dropped"] == 0
+    status = col.get("tdarc/ccub/status")[-1]
+    assert status["schema"] == SCHEMA_STATUS and status["state"] == "DISARMED"
+    assert [c["state"] for c in status["state_changes"]] == ["ARMED", "RUNNING", "DISARMED"]
+    assert status["legs"]["right"]["counters"]["state_frames"] == 3 * n
+
+
+def test_a_slow_subscriber_does_not_stall_the_loop_or_the_worker(
+        robot: tuple[RobotConfig, Scenario], port: int) -> None:
+    cfg, sc = robot
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port), lockstep=True)
+    col = Collector(port, delay_s=0.05)  # 50 ms per message: 20 messages/s at best
+    try:
+        col.wait_for("tdarc/ccub/status")
+        t0 = time.monotonic()
+        run = run_in_process(cfg, sc, 1.5, telemetry=sink)
+        wall = time.monotonic() - t0
+    finally:
+        col.close()
+    assert run.daemon.cycle == 1500
+    assert run.telemetry["cycles_read"] == 1500 and run.telemetry["ring_dropped"] == 0
+    assert run.telemetry["zenoh_puts"] > 300  # published at full rate, whatever was taken
+    assert wall < 15.0
+
+
+def test_a_stalled_worker_costs_samples_not_cycles(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    path = tmp_path / "run.mcap"
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions(publish=False, record_path=path,
+                                                         ring_cycles=256), lockstep=True)
+    pid = sink.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)  # the worker stops reading: the 256-cycle ring fills up
+    stopped = [True]
+
+    def resume_near_the_end(done_s: float, total_s: float) -> None:
+        if stopped[0] and done_s >= 0.99 * total_s:
+            os.kill(pid, signal.SIGCONT)
+            stopped[0] = False
+
+    try:
+        run = run_in_process(cfg, sc, 1.0, telemetry=sink, progress=resume_near_the_end)
+    finally:
+        if stopped[0]:
+            os.kill(pid, signal.SIGCONT)
+    assert run.daemon.cycle == 1000
+    assert sink.written + sink.dropped == 1000 and sink.dropped >= 700
+    rec = read_run(path)
+    assert rec.recorder.n == sink.written
+    assert rec.cycles.tolist()[:256] == list(range(256))
+    assert f"{sink.dropped} cycles were dropped by the telemetry ring" in rec.lost
+
+
+def test_a_killed_worker_is_reported_and_the_loop_carries_on(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path,
+        caplog: pytest.LogCaptureFixture) -> None:
+    cfg, sc = robot
+    path = tmp_path / "run.mcap"
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions(publish=False, record_path=path,
+                                                         flush_s=0.2), lockstep=True)
+    pid = sink.pid
+    assert pid is not None
+    killer = threading.Timer(1.2, os.kill, (pid, signal.SIGKILL))
+    killer.start()
+    try:
+        run = run_in_process(cfg, sc, 3.0, telemetry=sink)
+    finally:
+        killer.cancel()
+        killer.join()
+    assert run.daemon.cycle == 3000 and run.daemon.fault is None
+    st = run.telemetry["sink"]
+    assert st["worker_alive"] is False and st["cycles_written"] < 3000
+    assert "telemetry worker pid" in caplog.text and "died" in caplog.text
+    t0 = time.monotonic()
+    rec = read_run(path)
+    assert time.monotonic() - t0 < 5.0
+    assert not rec.complete and "truncated" in rec.lost
+    assert 0 < rec.recorder.n < 3000
+    assert rec.cycles.tolist() == list(range(rec.recorder.n))  # a prefix, nothing in between
+
+
+def test_a_bad_zenoh_config_fails_at_start(robot: tuple[RobotConfig, Scenario],
+                                           tmp_path: Path) -> None:
+    cfg, sc = robot
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: 'nonsense' }")
+    with pytest.raises(TelemetryError, match="telemetry worker failed to start"):
+        TelemetrySink.start(cfg, sc, TelemetryOptions(zenoh_config=bad), lockstep=True)
+
+
+# -- safe defaults ------------------------------------------------------------------------------
+
+def _sockets(pid: int) -> dict[str, list[tuple[str, str]]]:
+    """The worker's sockets by /proc/net table: (local address, state) in kernel hex."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out: dict[str, list[tuple[str, str]]] = {}
+    for table in ("tcp", "tcp6", "udp", "udp6"):
+        with open(f"/proc/{pid}/net/{table}") as f:
+            rows = [line.split() for line in f.readlines()[1:]]
+        out[table] = [(r[1], r[3]) for r in rows if r[9] in inodes]
+    return out
+
+
+def test_default_config_listens_on_loopback_only_without_scouting(
+        robot: tuple[RobotConfig, Scenario], port: int) -> None:
+    cfg, sc = robot
+    with TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port), lockstep=True) as sink:
+        assert sink.pid is not None
+        socks = _sockets(sink.pid)
+        listening = [addr for addr, st in socks["tcp"] + socks["tcp6"] if st == "0A"]
+        assert listening == [f"0100007F:{port:04X}"]  # 127.0.0.1:port, nothing else
+        assert socks["udp"] == [] and socks["udp6"] == []  # no multicast scouting
+        # bound to 127.0.0.1 exactly: another loopback address is refused
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.2:{port}"]))
+        col = Collector(port)
+        try:
+            col.wait_for("tdarc/ccub/status")
+        finally:
+            col.close()
+
+
+def test_nothing_received_over_zenoh_changes_a_torque(
+        robot: tuple[RobotConfig, Scenario], port: int) -> None:
+    cfg, sc = robot
+    baseline = run_in_process(cfg, sc, 1.0).recorder.view("tau").copy()
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port), lockstep=True)
+    session = zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+    stop = threading.Event()
+    keys = ["tdarc/ccub/right/state", "tdarc/ccub/status", "tdarc/ccub/right/cmd",
+            "tdarc/ccub/arm", "tdarc/**"]
+
+    def spam() -> None:
+        payload = json.dumps({"schema": SCHEMA_STATE, "tau_nm": [40.0] * 3, "command": "arm"})
+        while not stop.is_set():
+            for key in keys[:-1]:
+                session.put(key, payload)
+            time.sleep(0.001)
+
+    spammer = threading.Thread(target=spam)
+    spammer.start()
+    try:
+        attacked = run_in_process(cfg, sc, 1.0, telemetry=sink)
+    finally:
+        stop.set()
+        spammer.join()
+        session.close()  # type: ignore[no-untyped-call]
+    np.testing.assert_array_equal(attacked.recorder.view("tau"), baseline)
+    assert attacked.daemon.cycle == 1000
