@@ -152,8 +152,9 @@ def simulate(
         t = k * L
         q_meas[0], dq_meas[0] = q, dq
         qd[0], dqd[0], ddqd[0] = math.sin(3 * t), 3 * math.cos(3 * t), -9 * math.sin(3 * t)
-        tau = float(ctrl.update(q_meas, dq_meas, qd, dqd, ddqd, L)[0])
-        ctrl.applied(np.array([tau]))
+        tau_arr = ctrl.update(q_meas, dq_meas, qd, dqd, ddqd, L)
+        ctrl.applied(tau_arr)  # no saturation in the example: applied = commanded
+        tau = float(tau_arr[0])
         t_log[k], q_log[k], e_log[k], tau_log[k] = t, q, qd[0] - q, tau
         c_log[k] = ctrl.state.c
         done = k + 1
