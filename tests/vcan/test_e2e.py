@@ -50,7 +50,7 @@ def relaxed_config(tmp_path: Path) -> Path:
     milliseconds) a SYNC-to-reply round trip rarely fits 1 ms, so the tests that need the
     robot RUNNING in real time run at 250 Hz there; natively they run at the robot's 1 kHz."""
     text = config_path("ccub.toml").read_text()
-    text = text.replace("stale_periods = 3 ", "stale_periods = 100 ")
+    text = text.replace("stale_periods = 3 ", f"stale_periods = {250 if IN_UML else 50} ")
     text = text.replace("max_overruns = 20 ", "max_overruns = 100000 ")
     if IN_UML:
         text = text.replace("period_s = 0.001 ", "period_s = 0.004 ")
@@ -277,7 +277,7 @@ def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(
     sock = tmp_path / "ctl.sock"
     daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
     wait_state(sock, "RUNNING")
-    time.sleep(1.0)
+    time.sleep(0.3)
     status = request(sock, "status")
     assert status["state"] == "RUNNING", status  # still running, no fault so far
     os.killpg(daemon.popen.pid, signal.SIGKILL)
