@@ -159,6 +159,19 @@ class CycleSample:
 Sink = Callable[[CycleSample], None]
 
 
+def combine_sinks(*sinks: Sink | None) -> Sink | None:
+    """One sink calling each of ``sinks`` in order (``None`` entries skipped; None if none)."""
+    live = [s for s in sinks if s is not None]
+    if len(live) <= 1:
+        return live[0] if live else None
+
+    def each(sample: CycleSample) -> None:
+        for sink in live:
+            sink(sample)
+
+    return each
+
+
 class Daemon:
     """The control loop of one robot (see the module docstring)."""
 

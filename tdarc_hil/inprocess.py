@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from tdarc_hil.config import BusInterface, RobotConfig
-from tdarc_hil.daemon import CycleSample, Daemon
+from tdarc_hil.daemon import CycleSample, Daemon, combine_sinks
 from tdarc_hil.record import RunRecorder
 from tdarc_hil.runner import open_buses
 from tdarc_hil.scenario import Scenario
@@ -74,7 +74,7 @@ def run_in_process(
         if progress is not None and sample.cycle % every == 0:
             progress(sample.t_ns * 1e-9, seconds)
 
-    from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink, tee
+    from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink
 
     tele = None
     if isinstance(telemetry, TelemetrySink):
@@ -88,7 +88,7 @@ def run_in_process(
             buses = open_buses(cfg)
             try:
                 daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
-                                sink=tee(sink, tele))
+                                sink=combine_sinks(sink, tele))
                 if tele is not None:
                     tele.attach(daemon)
                 while daemon.cycle < cycles:

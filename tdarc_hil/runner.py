@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 from drivers.bus import CanBus, daemon_filters, open_bus
 from tdarc_hil.config import RobotConfig
 from tdarc_hil.ctlsocket import ControlServer
-from tdarc_hil.daemon import CycleSample, Daemon, DaemonState, Sink
+from tdarc_hil.daemon import Daemon, DaemonState, Sink, combine_sinks
 from tdarc_hil.errors import TdarcError
 from tdarc_hil.rt import RealtimeReport, setup_realtime
 from tdarc_hil.scenario import Scenario
@@ -126,7 +126,7 @@ def run(
             tele = TelemetrySink.start(cfg, scenario, opts.telemetry, lockstep=opts.lockstep,
                                        avoid_cpus=opts.cpus)
         daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm,
-                        sink=_fan_out(sink, tracking, tele))
+                        sink=combine_sinks(sink, tracking, tele))
         if tele is not None:
             tele.attach(daemon)
         if opts.control_socket is not None:
@@ -163,21 +163,6 @@ def run(
         if own_buses:
             for bus in bus_list:
                 bus.close()
-
-
-def _fan_out(*sinks: Sink | None) -> Sink | None:
-    """One sink calling every given one (None when there is none)."""
-    active = [s for s in sinks if s is not None]
-    if not active:
-        return None
-    if len(active) == 1:
-        return active[0]
-
-    def both(sample: CycleSample) -> None:
-        for s in active:
-            s(sample)
-
-    return both
 
 
 def _with_telemetry(

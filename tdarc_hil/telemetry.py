@@ -285,21 +285,6 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
     )
 
 
-def tee(*sinks: Sink | None) -> Sink | None:
-    """One sink calling each of ``sinks`` (``None`` entries skipped) in order."""
-    live = [s for s in sinks if s is not None]
-    if not live:
-        return None
-    if len(live) == 1:
-        return live[0]
-
-    def both(sample: CycleSample) -> None:
-        for s in live:
-            s(sample)
-
-    return both
-
-
 @dataclass(slots=True)
 class _WorkerState:
     alive: bool = True
