@@ -149,3 +149,25 @@ def test_not_a_recording_is_an_error(tmp_path: Path) -> None:
         read_run(junk)
     with pytest.raises(RecordingError, match="cannot read"):
         read_run(tmp_path / "missing.mcap")
+
+
+def test_the_foxglove_layout_plots_recorded_fields(
+        recorded: tuple[InProcessRun, Path]) -> None:
+    _, path = recorded
+    layout = json.loads(config_path("foxglove/tdarc.json").read_text())
+    first: dict[str, Any] = {}
+    with path.open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            first.setdefault(channel.topic, json.loads(message.data))
+    paths = [p["value"] for panel in layout["configById"].values()
+             for p in panel.get("paths", [])]
+    paths += [panel["topicPath"] for panel in layout["configById"].values()
+              if "topicPath" in panel]
+    assert len(paths) > 20
+    for p in paths:
+        topic, _, field_path = p.partition(".")
+        assert topic in first or topic in ("/tdarc/ccub/faults",), p  # no fault in this run
+        node: Any = first.get(topic, {})
+        for part in filter(None, field_path.split(".")):
+            assert part in node, p
+            node = node[part]
