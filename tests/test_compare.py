@@ -45,6 +45,7 @@ def test_improvements_are_relative_to_the_other_law() -> None:
 def test_the_verdict_says_whether_the_papers_ordering_holds() -> None:
     assert verdict(_results(0.067, 0.053, 0.031)).startswith("TDARC < ARTDC < TDC")
     assert "does not hold" in verdict(_results(0.05, 0.05, 0.05))
+    assert "practically identically" in verdict(_results(0.05003, 0.05002, 0.05001))
 
 
 def test_compare_refuses_an_unknown_scenario(capsys: pytest.CaptureFixture[str]) -> None:

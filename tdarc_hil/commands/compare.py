@@ -28,6 +28,8 @@ NAME = "compare"
 HELP = "run TDC, ARTDC and TDARC on one scenario (lock-step) and print the Table I analogue"
 KINDS = ("tdc", "artdc", "tdarc")
 SCENARIOS = ("s1-slow", "s1-fast", "s2")
+#: Differences in RMS error below this (percent) are called negligible by the verdict.
+NEGLIGIBLE_PCT = 1.0
 METRICS = (("rms_error_deg", "RMS error (deg)"), ("mae_deg", "MAE (deg)"),
            ("rms_tau_nm", "RMS tau (N m)"))
 
@@ -180,9 +182,14 @@ def verdict(results: dict[str, dict[str, Any]]) -> str:
     order = all((rms["tdarc"] < rms["artdc"]) & (rms["artdc"] < rms["tdc"]))
     spread = float(np.max(np.abs(rms["tdarc"] - rms["tdc"]) / rms["tdc"])) * 100.0
     c_max = results["tdarc"]["gains_max"].get("c", math.nan)
-    if order:
+    if order and spread >= NEGLIGIBLE_PCT:
         return (f"TDARC < ARTDC < TDC in RMS error on every joint (the paper's ordering);"
                 f" largest TDARC/TDC difference {spread:.2f} %; max c (TDARC) {c_max:.3g}.")
+    if order:
+        return (f"TDARC < ARTDC < TDC in RMS error on every joint, but by at most"
+                f" {spread:.2f} %: the three laws track practically identically here (max c"
+                f" of TDARC {c_max:.3g}: the adaptive-robust term stays small on this"
+                " emulator).")
     return (f"the paper's ordering TDARC < ARTDC < TDC does not hold on every joint here;"
             f" the laws differ by at most {spread:.2f} % in RMS error (max c of TDARC"
             f" {c_max:.3g}: the adaptive-robust term stays small on this emulator).")
