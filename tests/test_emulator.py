@@ -520,8 +520,8 @@ def test_real_time_answers_after_the_reply_latency(robot: RobotConfig, s1: Scena
     emu = Emulator(robot, s1, lockstep=False, reply_latency_s=0.002)
     master = Master(robot, emu)
     try:
+        t0 = time.monotonic()  # before the emulator's clock starts, so that sim <= elapsed
         with emu:
-            t0 = time.monotonic()
             time.sleep(0.1)
             sent_ns = time.monotonic_ns()
             master.sync(12)
@@ -532,15 +532,16 @@ def test_real_time_answers_after_the_reply_latency(robot: RobotConfig, s1: Scena
                     rx = bus.recv(0.01)
                     if rx is not None and p.frame_name(rx.can_id) == "STATE":
                         got.append(rx)
-            elapsed = time.monotonic() - t0
             sim = emu.time_s
+            steps = emu.stats.physics_steps
+            elapsed = time.monotonic() - t0
         assert len(got) == 6
         assert {p.decode(rx.can_id, rx.data).counter for rx in got} == {12}  # type: ignore[union-attr]
         assert min(rx.stamp_ns for rx in got) - sent_ns >= 2_000_000
         # the physics follows the wall clock (within the sub-step and the test's slack)
         # (loose: a stalled host makes the emulator drop time, counted as overruns)
         assert 0.05 < sim <= elapsed + 0.001
-        assert emu.stats.physics_steps == round(sim / 0.0005)  # 0.5 ms sub-steps
+        assert abs(steps - round(sim / 0.0005)) <= 1  # 0.5 ms sub-steps (read a moment apart)
     finally:
         master.close()
 
