@@ -192,6 +192,9 @@ class Options:
     keep: bool
     verbose: bool
     pytest_args: tuple[str, ...]
+    #: The module run as ``python -m MODULE`` with the arguments: pytest, or e.g. ``tdarc_hil``
+    #: to run a benchmark (``--module tdarc_hil -- bench --interface socketcan``).
+    module: str = "pytest"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -442,6 +445,7 @@ def render_init_script(
     env: Mapping[str, str],
     python: Path,
     pytest_args: Sequence[str],
+    module: str = "pytest",
 ) -> str:
     """The guest's /sbin/init: set up, run pytest, record its status, power off.
 
@@ -460,7 +464,7 @@ def render_init_script(
         for n in interfaces
     )
     exports = "\n".join(f"export {k}={q(v)}" for k, v in sorted(env.items()))
-    argv = " ".join(q(a) for a in [str(python), "-m", "pytest", *pytest_args])
+    argv = " ".join(q(a) for a in [str(python), "-m", module, *pytest_args])
     return f"""#!/bin/sh
 # PID 1 of a User-Mode Linux guest, written by tests/vcan_harness.py. Never exits.
 STATUS={q(str(status_file))}
@@ -591,7 +595,7 @@ def run_native(plan: Plan, options: Options, facts: HostFacts, env: Mapping[str,
     )
     try:
         done = subprocess.run(
-            [sys.executable, "-m", "pytest", *options.pytest_args],
+            [sys.executable, "-m", options.module, *options.pytest_args],
             cwd=REPO_ROOT,
             env=child_env,
             check=False,
@@ -661,6 +665,7 @@ def run_uml(options: Options, facts: HostFacts, env: Mapping[str, str]) -> int:
             env=guest_env(env, python=python, interfaces=interfaces, shared_dir=shared),
             python=python,
             pytest_args=options.pytest_args,
+            module=options.module,
         )
     )
     init.chmod(0o755)
@@ -792,6 +797,8 @@ def parse_args(argv: Sequence[str], env: Mapping[str, str]) -> Options:
     parser.add_argument("--mem", default=env.get("TDARC_UML_MEM") or DEFAULT_MEM)
     parser.add_argument("--keep", action="store_true")
     parser.add_argument("--verbose", action="store_true")
+    parser.add_argument("--module", default="pytest",
+                        help="run python -m MODULE with the arguments instead of pytest")
     try:
         parsed = parser.parse_args(ours)
     except argparse.ArgumentError as err:
@@ -807,6 +814,7 @@ def parse_args(argv: Sequence[str], env: Mapping[str, str]) -> Options:
         keep=bool(parsed.keep),
         verbose=bool(parsed.verbose),
         pytest_args=tuple(theirs) or DEFAULT_PYTEST_ARGS,
+        module=str(parsed.module),
     )
 
 
