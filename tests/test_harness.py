@@ -521,3 +521,10 @@ def test_memory_sizes_as_uml_takes_them(size: str, expected: int) -> None:
 def test_a_bad_memory_size_is_a_harness_error() -> None:
     with pytest.raises(h.HarnessError, match='memory size "1 GB" is not like 1G'):
         h.size_bytes("1 GB")
+
+
+def test_module_option_runs_another_module_with_the_arguments() -> None:
+    opts = h.parse_args(["--module", "tdarc_hil", "--", "bench", "--seconds", "1"], {})
+    assert opts.module == "tdarc_hil"
+    assert opts.pytest_args == ("bench", "--seconds", "1")
+    assert h.parse_args(["-k", "x"], {}).module == "pytest"

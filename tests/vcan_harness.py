@@ -762,7 +762,7 @@ def _kill_group(proc: subprocess.Popen[bytes]) -> None:
     proc.wait()
 
 
-_VALUE_OPTIONS = ("--mode", "--timeout", "--mem")
+_VALUE_OPTIONS = ("--mode", "--timeout", "--mem", "--module")
 _FLAG_OPTIONS = ("--keep", "--verbose", "-h", "--help")
 
 
