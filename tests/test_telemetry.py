@@ -243,13 +243,14 @@ def test_a_killed_worker_is_reported_and_the_loop_carries_on(
                                                          flush_s=0.2), lockstep=True)
     pid = sink.pid
     assert pid is not None
-    killer = threading.Timer(1.2, os.kill, (pid, signal.SIGKILL))
-    killer.start()
-    try:
-        run = run_in_process(cfg, sc, 3.0, telemetry=sink)
-    finally:
-        killer.cancel()
-        killer.join()
+    killed = [False]
+
+    def kill_at_40_percent(done_s: float, total_s: float) -> None:
+        if not killed[0] and done_s >= 0.4 * total_s:
+            os.kill(pid, signal.SIGKILL)
+            killed[0] = True
+
+    run = run_in_process(cfg, sc, 3.0, telemetry=sink, progress=kill_at_40_percent)
     assert run.daemon.cycle == 3000 and run.daemon.fault is None
     st = run.telemetry["sink"]
     assert st["worker_alive"] is False and st["cycles_written"] < 3000
