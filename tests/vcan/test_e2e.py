@@ -27,6 +27,7 @@ import pytest
 from drivers import protocol as p
 from tdarc_hil.ctlsocket import request
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.recording import read_run
 from tdarc_hil.resources import config_path
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]
@@ -117,7 +118,10 @@ class Procs:
                           "socketcan", "--channel", CHANNELS, *extra)
 
     def candump(self) -> Proc:
-        proc = self.start("candump", "candump", "-L", VCAN0, VCAN1)
+        # a 16 MiB receive buffer: on a single-CPU guest candump is not scheduled while the
+        # daemon and the emulator run back to back, and must not lose frames meanwhile;
+        # -D: keep capturing through an interface that goes down and up
+        proc = self.start("candump", "candump", "-L", "-D", "-r", str(16 << 20), VCAN0, VCAN1)
         time.sleep(0.3)  # candump binds its sockets at once; give it a moment
         return proc
 
@@ -183,11 +187,15 @@ def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
     dump = procs.candump()
     procs.emulator("--lockstep")
     summary_path = tmp_path / "summary.json"
+    mcap = tmp_path / "run.mcap"
     daemon = procs.daemon("--lockstep", "--arm", "--seconds", str(seconds), "--summary",
-                          str(summary_path), "--control-socket", str(tmp_path / "ctl.sock"))
+                          str(summary_path), "--control-socket", str(tmp_path / "ctl.sock"),
+                          "--record", str(mcap))
     assert daemon.wait(600) == 0, daemon.text()
     frames = stop_candump(dump)
     summary = json.loads(summary_path.read_text())
+    recorded = read_run(mcap)
+    assert recorded.complete, recorded.lost
 
     assert summary["faults"] == []
     assert [c["state"] for c in summary["state_changes"]] == ["ARMED", "RUNNING", "DISARMED"]
@@ -220,6 +228,25 @@ def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
         # every cycle's SYNC counter, in order, then that cycle's torque frame
         syncs = [p.parse_sync(f.can_id, f.data).counter for f in on_bus if f.can_id == p.SYNC_ID]
         assert syncs == [k & 0xFFFF for k in range(cycles)]
+        # the wire, read through the DBC, is what the daemon recorded, cycle by cycle
+        leg = 0 if channel == VCAN0 else 1
+        cols = slice(3 * leg, 3 * leg + 3)
+        rec_cycles = recorded.cycles.tolist()
+        assert rec_cycles == list(range(cycles))
+        tau_rec = recorded.recorder.view("tau")[:, cols]
+        q_rec = recorded.recorder.view("q")[:, cols]
+        torque = [db.decode_message(f.can_id, f.data, decode_choices=False)
+                  for f in on_bus if f.can_id == p.TORQUE_BASE][:cycles]
+        for k, msg in enumerate(torque):
+            assert msg["Counter8"] == k & 0xFF
+            for i in range(3):
+                assert abs(float(msg[f"Torque{i}"]) - tau_rec[k, i]) <= 0.0025 + 1e-9, (k, i)
+        for node in (1, 2, 3):
+            states = [db.decode_message(f.can_id, f.data, decode_choices=False)
+                      for f in on_bus if f.can_id == p.STATE_BASE + node]
+            for k, msg in enumerate(states):
+                assert msg["Counter"] == k & 0xFFFF
+                assert abs(float(msg["Position"]) - q_rec[k, node - 1]) <= 5e-7 + 1e-12, (k, node)
 
 
 def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_path: Path) -> None:
