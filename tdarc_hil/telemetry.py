@@ -440,7 +440,7 @@ class TelemetrySink:
             d = self._daemon
             overruns, skipped = (d.overruns, d.skipped_periods) if d is not None else (0, 0)
             self._ints[j] = (head, s.cycle, s.t_ns, s.lateness_ns, s.compute_ns,
-                             getattr(s, "end_to_end_ns", s.compute_ns), overruns, skipped,
+                             s.end_to_end_ns, overruns, skipped,
                              s.state)
             f = self._f
             f[0][j] = s.q
