@@ -284,8 +284,13 @@ class Daemon:
         elif command == "clear":
             if self.state is DaemonState.FAULT:
                 self._clear()
+            elif self.state is DaemonState.DISARMED:
+                # the boards may hold a latched fault or watchdog timeout of their own (after a
+                # restart of the daemon, say): clearing them is what lets an arm through
+                self._command_all(p.Command.CLEAR_FAULT)
+                message = "no daemon fault; CLEAR_FAULT sent to the boards"
             else:
-                message = "no fault to clear"
+                ok, message = False, f"{self.state.name}: disarm first"
         elif command != "status":
             ok, message = False, f"unknown command {command!r}"
         reply = self.status()

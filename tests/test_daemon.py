@@ -282,3 +282,21 @@ def test_a_joint_heard_only_through_late_frames_goes_stale_from_when_it_was_firs
     f = r.daemon.fault
     assert f is not None and f.reason is FaultReason.STALE_FEEDBACK
     assert "feedback stale: 5.0 ms old, limit 3.0 ms" in f.message
+
+
+def test_clear_while_disarmed_clears_boards_latched_after_a_restart(r: Rig) -> None:
+    # a daemon restarted after a crash: its boards still report their watchdog timeout
+    r.cycle(status=p.StatusBits.WATCHDOG)
+    assert not r.daemon.request("arm")["ok"]
+    reply = r.daemon.request("clear")
+    assert reply["ok"] and reply["message"] == "no daemon fault; CLEAR_FAULT sent to the boards"
+    assert sent_commands(r.boards.drain()) == [p.Command.CLEAR_FAULT] * 2
+    r.cycle(status=p.StatusBits(0))  # the boards are cleared: disabled and healthy
+    assert r.daemon.request("arm")["ok"]
+
+
+def test_clear_is_refused_while_armed_or_running(r: Rig) -> None:
+    r.run_to_running()
+    reply = r.daemon.request("clear")
+    assert not reply["ok"] and reply["message"] == "RUNNING: disarm first"
+    assert sent_commands(r.boards.drain()) == []
