@@ -404,7 +404,7 @@ def test_guest_env_marks_uml_names_the_interfaces_and_passes_ci_settings_through
     assert (env["TDARC_VCAN0"], env["TDARC_VCAN1"]) == ("vcan0", "vcan1")
     assert env["PATH"].startswith("/work/main/.venv/bin:")
     assert env["VIRTUAL_ENV"] == "/work/main/.venv"
-    assert env["HOME"].startswith("/tmp/") and env["TMPDIR"] == "/tmp"
+    assert env["HOME"] == "/run/home" and env["TMPDIR"] == "/run/tmp"  # guest-private tmpfs
     assert env["TDARC_UML_SHARED"] == "/var/tmp/w/shared"
     for passed in ("CI", "PYTEST_ADDOPTS", "HYPOTHESIS_PROFILE", "TDARC_SOMETHING"):
         assert env[passed] == host[passed]
@@ -528,3 +528,17 @@ def test_module_option_runs_another_module_with_the_arguments() -> None:
     assert opts.module == "tdarc_hil"
     assert opts.pytest_args == ("bench", "--seconds", "1")
     assert h.parse_args(["-k", "x"], {}).module == "pytest"
+
+
+def _init_script(python: Path) -> str:
+    return h.render_init_script(
+        status_file=Path("/var/tmp/x/status"), modules=Path("/m"), required_modules=["can.ko"],
+        optional_modules=[], insmod=Path("/sbin/insmod"), ip=Path("/sbin/ip"),
+        interfaces=["vcan0"], env={}, python=python, pytest_args=["-q"],
+    )
+
+
+def test_the_guest_keeps_the_hosts_tmp_when_the_project_lives_there() -> None:
+    assert 'mount -t tmpfs -o mode=1777 tmpfs /tmp ||' in _init_script(Path("/opt/v/bin/python"))
+    under_tmp = _init_script(Path("/tmp/ciclone/.venv/bin/python"))
+    assert "tmpfs /tmp" not in under_tmp and "/tmp is the host's" in under_tmp

@@ -399,6 +399,10 @@ def _run_quiet(argv: list[str]) -> str | None:
 # The guest
 
 
+#: The guest's home and scratch folders, on its private tmpfs /run.
+GUEST_HOME = "/run/home"
+GUEST_TMP = "/run/tmp"
+
 def guest_env(
     host_env: Mapping[str, str],
     *,
@@ -415,8 +419,8 @@ def guest_env(
     venv = python.parent.parent
     env.update(
         PATH=f"{python.parent}:{SYSTEM_PATH}",
-        HOME="/tmp/home",
-        TMPDIR="/tmp",
+        HOME=GUEST_HOME,
+        TMPDIR=GUEST_TMP,
         LANG="C.UTF-8",
         TERM="dumb",
         VIRTUAL_ENV=str(venv),
@@ -465,6 +469,17 @@ def render_init_script(
     )
     exports = "\n".join(f"export {k}={q(v)}" for k, v in sorted(env.items()))
     argv = " ".join(q(a) for a in [str(python), "-m", module, *pytest_args])
+    # A private /tmp keeps the guest's scratch files off the host, unless the project itself
+    # (a CI clone, its venv) lives under /tmp: the guest must see it there.
+    host_tmp = Path("/tmp")
+    needs_host_tmp = any(
+        path == host_tmp or host_tmp in path.parents for path in (REPO_ROOT, python)
+    )
+    tmp_mount = (
+        "true  # /tmp is the host's: the project lives there"
+        if needs_host_tmp
+        else 'mount -t tmpfs -o mode=1777 tmpfs /tmp || fail "mount /tmp failed"'
+    )
     return f"""#!/bin/sh
 # PID 1 of a User-Mode Linux guest, written by tests/vcan_harness.py. Never exits.
 STATUS={q(str(status_file))}
@@ -484,9 +499,9 @@ mount -t sysfs sysfs /sys || fail "mount /sys failed"
 mkdir -p /dev/shm /dev/pts
 mount -t tmpfs -o mode=1777 tmpfs /dev/shm || fail "mount /dev/shm failed"
 mount -t devpts devpts /dev/pts || true
-mount -t tmpfs -o mode=1777 tmpfs /tmp || fail "mount /tmp failed"
+{tmp_mount}
 mount -t tmpfs -o mode=755 tmpfs /run || fail "mount /run failed"
-mkdir -p /tmp/home
+mkdir -p {GUEST_HOME} {GUEST_TMP} && chmod 1777 {GUEST_TMP}
 echo tdarc-uml > /proc/sys/kernel/hostname || true
 {optional} || echo "{MARKER} note: no IPv6 module: the guest has no ::1"
 {ipt} link set lo up || fail "ip link set lo up failed"
