@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -107,3 +110,27 @@ def test_named_scenarios_resolve_in_the_shipped_folder(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="paper 'fig9' is neither a file nor a shipped name;"
                                           " shipped: fig1, fig2"):
         resolve_named("fig9", "paper")
+
+
+def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> None:
+    """Built as a user installs it: the defaults are found outside a checkout."""
+    done = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+         "-w", str(tmp_path), str(config_path("ccub.toml").parents[1])],
+        capture_output=True, text=True, check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    (wheel,) = tmp_path.glob("tdarc_hil-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for needed in ("tdarc_hil/_configs/ccub.toml", "tdarc_hil/_configs/scenarios/s2.toml",
+                   "tdarc_hil/_configs/paper/fig1.toml", "drivers/joint_board.dbc",
+                   "sim_joints/model/ccub_lower_body.xml", "tdarc_hil/py.typed"):
+        assert needed in names
+    unpacked = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(unpacked)
+    out = subprocess.run(
+        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]);"
+         " import tdarc_hil.resources as r; print(r.configs_dir())", str(unpacked)],
+        capture_output=True, text=True, check=True, cwd=tmp_path,
+    ).stdout.strip()
+    assert out == str(unpacked / "tdarc_hil" / "_configs")
