@@ -319,6 +319,7 @@ def render(pytest_args: Sequence[str] = ("-m", "vcan"), env: Mapping[str, str] =
         env=dict(env),
         python=Path("/work/main/.venv/bin/python"),
         pytest_args=pytest_args,
+        repo_root=Path("/work/main"),
     )
 
 
@@ -530,15 +531,21 @@ def test_module_option_runs_another_module_with_the_arguments() -> None:
     assert h.parse_args(["-k", "x"], {}).module == "pytest"
 
 
-def _init_script(python: Path) -> str:
+def _init_script(repo: Path, python: Path) -> str:
     return h.render_init_script(
         status_file=Path("/var/tmp/x/status"), modules=Path("/m"), required_modules=["can.ko"],
         optional_modules=[], insmod=Path("/sbin/insmod"), ip=Path("/sbin/ip"),
-        interfaces=["vcan0"], env={}, python=python, pytest_args=["-q"],
+        interfaces=["vcan0"], env={}, python=python, pytest_args=["-q"], repo_root=repo,
     )
 
 
-def test_the_guest_keeps_the_hosts_tmp_when_the_project_lives_there() -> None:
-    assert 'mount -t tmpfs -o mode=1777 tmpfs /tmp ||' in _init_script(Path("/opt/v/bin/python"))
-    under_tmp = _init_script(Path("/tmp/ciclone/.venv/bin/python"))
+@pytest.mark.parametrize(("repo", "python"), [
+    ("/tmp/ciclone", "/tmp/ciclone/.venv/bin/python"),  # a CI clone under /tmp
+    ("/work/main", "/tmp/venv/bin/python"),  # only the interpreter there
+])
+def test_the_guest_keeps_the_hosts_tmp_when_the_project_lives_there(repo: str,
+                                                                   python: str) -> None:
+    assert "mount -t tmpfs -o mode=1777 tmpfs /tmp ||" in _init_script(
+        Path("/srv/repo"), Path("/opt/v/bin/python"))
+    under_tmp = _init_script(Path(repo), Path(python))
     assert "tmpfs /tmp" not in under_tmp and "/tmp is the host's" in under_tmp

@@ -450,6 +450,7 @@ def render_init_script(
     python: Path,
     pytest_args: Sequence[str],
     module: str = "pytest",
+    repo_root: Path = REPO_ROOT,
 ) -> str:
     """The guest's /sbin/init: set up, run pytest, record its status, power off.
 
@@ -473,7 +474,7 @@ def render_init_script(
     # (a CI clone, its venv) lives under /tmp: the guest must see it there.
     host_tmp = Path("/tmp")
     needs_host_tmp = any(
-        path == host_tmp or host_tmp in path.parents for path in (REPO_ROOT, python)
+        path == host_tmp or host_tmp in path.parents for path in (repo_root, python)
     )
     tmp_mount = (
         "true  # /tmp is the host's: the project lives there"
