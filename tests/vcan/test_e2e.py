@@ -273,14 +273,20 @@ def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_pat
         assert s["faults"] == [] and "RUNNING" in [c["state"] for c in s["state_changes"]]
 
 
-def test_sigterm_leaves_zero_disabled_torque_and_disarm_last(procs: Procs,
-                                                             tmp_path: Path) -> None:
+def start_running(procs: Procs, tmp_path: Path) -> tuple[Proc, Proc, Path]:
+    """candump, the emulator and an armed daemon in real time: (candump, daemon, socket)."""
     cfg = relaxed_config(tmp_path)
     dump = procs.candump()
     procs.emulator("--config", str(cfg))
     sock = tmp_path / "ctl.sock"
     daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
     wait_state(sock, "RUNNING")
+    return dump, daemon, sock
+
+
+def test_sigterm_leaves_zero_disabled_torque_and_disarm_last(procs: Procs,
+                                                             tmp_path: Path) -> None:
+    dump, daemon, _ = start_running(procs, tmp_path)
     time.sleep(1.0)
     daemon.popen.send_signal(signal.SIGTERM)
     assert daemon.wait(30) == 0, daemon.text()
@@ -298,12 +304,7 @@ def test_sigterm_leaves_zero_disabled_torque_and_disarm_last(procs: Procs,
 def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(
     procs: Procs, tmp_path: Path
 ) -> None:
-    cfg = relaxed_config(tmp_path)
-    dump = procs.candump()
-    procs.emulator("--config", str(cfg))
-    sock = tmp_path / "ctl.sock"
-    daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
-    wait_state(sock, "RUNNING")
+    dump, daemon, sock = start_running(procs, tmp_path)
     time.sleep(0.3)
     status = request(sock, "status")
     assert status["state"] == "RUNNING", status  # still running, no fault so far
