@@ -30,7 +30,7 @@ from tdarc_hil.errors import TdarcError
 from tdarc_hil.recording import read_run
 from tdarc_hil.resources import config_path
 
-pytestmark = [pytest.mark.vcan, pytest.mark.slow]
+pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
 
 VCAN0 = os.environ.get("TDARC_VCAN0") or "vcan0"
 VCAN1 = os.environ.get("TDARC_VCAN1") or "vcan1"
