@@ -237,6 +237,7 @@ class ControllerConfig:
 class SafetyConfig:
     stale_periods: int
     max_overruns: int
+    arm_timeout_s: float
     fault_torque: FaultTorque
     fault_damping_nms: float
     velocity_cutoff_hz: float
@@ -358,6 +359,7 @@ def load_robot(path: str | Path) -> RobotConfig:  # noqa: PLR0915 - one key afte
     safety = SafetyConfig(
         stale_periods=s.integer("stale_periods", 3, ge=1, le=1000),
         max_overruns=s.integer("max_overruns", 20, ge=1),
+        arm_timeout_s=s.number("arm_timeout_s", 0.1, gt=0.0, le=60.0),
         fault_torque=s.choice("fault_torque", FaultTorque, "damping"),
         fault_damping_nms=s.number("fault_damping_nms", 0.5, ge=0.0, le=50.0),
         velocity_cutoff_hz=s.number("velocity_cutoff_hz", 0.0, ge=0.0),

@@ -55,8 +55,6 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: Cycles to wait in ARMED for every board to report itself enabled before faulting.
-ARM_TIMEOUT_CYCLES = 100
 #: Wall-clock wait for replies in lock-step before a joint counts as missing this cycle. Long,
 #: so that a loaded machine does not turn a slow emulator into lost frames (a lock-step run
 #: must depend on the frames only); runs that inject losses on purpose pass a shorter one.
@@ -206,6 +204,7 @@ class Daemon:
         self.period_ns = round(cfg.period_s * 1e9)
         self.reply_deadline_ns = round(cfg.bus.reply_deadline_s * 1e9)
         self.stale_ns = cfg.safety.stale_periods * self.period_ns
+        self.arm_timeout_ns = round(cfg.safety.arm_timeout_s * 1e9)
         self._lockstep_timeout_s = lockstep_reply_timeout_s
         self.legs = [self._make_leg(leg, bus) for leg, bus in zip(cfg.legs, buses, strict=True)]
         n = len(JOINT_NAMES)
@@ -617,10 +616,15 @@ class Daemon:
             if all(bool(leg.fresh.all()) and all(s & p.StatusBits.ENABLED for s in leg.status)
                    for leg in self.legs):
                 self._start_running(sample_ns)
-            elif self.cycle - self._armed_at_cycle > ARM_TIMEOUT_CYCLES:
-                self.raise_fault(FaultReason.ARM_TIMEOUT,
-                                 f"boards did not report enabled within {ARM_TIMEOUT_CYCLES}"
-                                 " cycles of ARM")
+            elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
+                waiting = [name for leg in self.legs
+                           for name, bits in zip(leg.names, leg.status, strict=True)
+                           if not bits & p.StatusBits.ENABLED]
+                self.raise_fault(
+                    FaultReason.ARM_TIMEOUT,
+                    f"boards did not report enabled within {self.cfg.safety.arm_timeout_s:g} s"
+                    f" of ARM (not enabled: {', '.join(waiting) or 'none; replies missing'})",
+                )
             return
         if state is DaemonState.FAULT:
             self._safe_torque()

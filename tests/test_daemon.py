@@ -90,6 +90,9 @@ def test_arm_timeout_when_boards_never_enable(r: Rig) -> None:
         r.cycle()
     assert state(r) is DaemonState.FAULT
     assert r.daemon.fault is not None and r.daemon.fault.reason is FaultReason.ARM_TIMEOUT
+    assert r.daemon.fault.message == (
+        "boards did not report enabled within 0.1 s of ARM (not enabled: r_hip_pitch, r_knee,"
+        " r_ankle_pitch, l_hip_pitch, l_knee, l_ankle_pitch)")
 
 
 def test_stale_feedback_faults_within_the_configured_periods_naming_the_joint(r: Rig) -> None:

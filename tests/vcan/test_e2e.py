@@ -53,6 +53,7 @@ def relaxed_config(tmp_path: Path) -> Path:
     text = config_path("ccub.toml").read_text()
     text = text.replace("stale_periods = 3 ", f"stale_periods = {250 if IN_UML else 50} ")
     text = text.replace("max_overruns = 20 ", "max_overruns = 100000 ")
+    text = text.replace("arm_timeout_s = 0.1 ", "arm_timeout_s = 10.0 ")
     if IN_UML:
         text = text.replace("period_s = 0.001 ", "period_s = 0.004 ")
         text = text.replace("reply_deadline_s = 0.0006 ", "reply_deadline_s = 0.0035 ")
