@@ -9,10 +9,12 @@ also inherit the matching built-in so that callers may catch either::
     ├── ProtocolError(TdarcError, ValueError)       wire-format problems
     │   ├── EncodeError(ProtocolError)              a value does not fit its signal
     │   └── DecodeError(ProtocolError)              a frame is not one of ours or is malformed
-    ├── BusError(TdarcError, OSError)               CAN interface problems
-    │   └── InterfaceDownError(BusError)            "vcan0 is down"
-    ├── SafetyFault(TdarcError, RuntimeError)       the safety layer latched a fault
-    └── BoardTimeoutError(TdarcError, TimeoutError) a board stopped answering
+    └── BusError(TdarcError, OSError)               CAN interface problems
+        └── InterfaceDownError(BusError)            "vcan0 is down"
+
+Modules add leaves of their own (``RecordingError``, ``TelemetryError``, ``EmulatorError``...).
+A latched safety fault is not an exception: it is a state of the daemon
+(:class:`tdarc_hil.daemon.DaemonState`), with its :class:`tdarc_hil.daemon.FaultReason`.
 
 Messages name the object, the value and the limit, and give a hint where one helps.
 """
@@ -50,11 +52,3 @@ class BusError(TdarcError, OSError):
 
 class InterfaceDownError(BusError):
     """The CAN network interface is administratively or operationally down."""
-
-
-class SafetyFault(TdarcError, RuntimeError):
-    """The safety layer latched a fault; torque is safe until an explicit clear."""
-
-
-class BoardTimeoutError(TdarcError, TimeoutError):
-    """A joint board did not answer within its deadline."""
