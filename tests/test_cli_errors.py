@@ -50,6 +50,10 @@ CASES = [
     ("one-channel-for-two-legs", lambda t: ["--channel", "vcan0"],
      "--channel gives 1 channel(s) (vcan0) for 2 legs (right, left)"),
     ("non-positive-seconds", lambda t: ["--seconds", "0"], "--seconds 0.0 must be > 0"),
+    ("bus-over-its-load-budget",
+     lambda t: ["--config", variant(t, "bitrate = 1_000_000", "bitrate = 500_000")],
+     "CAN bus load over the limit: bus {ch}: 123.6 % > limit 80 % (618 bits = 1236 us of"
+     " 1000 us per cycle at 500000 bit/s, 3 boards, 1 torque frame(s)); bus {ch}-l:"),
 ]
 
 
@@ -67,7 +71,7 @@ def test_bad_input_is_named_and_nothing_starts(
             *make_args(tmp_path)]  # type: ignore[operator]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert f"tdarc-hil: error: {message.format(t=tmp_path)}" in err
+    assert f"tdarc-hil: error: {message.format(t=tmp_path, ch=channel)}" in err
     assert bus.drain() == []  # no SYNC, no torque frame
     assert not summary.exists()
     assert not sock.exists()
