@@ -11,13 +11,19 @@ against the same responder, one after the other in one process:
 ``bare``
     the controller replaced by a constant (zero) torque: the bare frame exchange.
 
-The responder plays the boards as cheaply as possible (a state frame per joint per SYNC, from
-pre-encoded frames), so that the figures are the daemon's: a thread on python-can's virtual
-bus (it shares the GIL, which the figures then include), a separate process on SocketCAN.
+``--interface echo`` replaces the bus by :class:`EchoBus`, which answers inside ``send``: the
+daemon's own cost without any transport (this machine kind has no CAN in its kernel, and
+python-can's virtual bus costs more than the loop it would measure).
+
+The responder plays the boards as cheaply as possible (a state frame per joint per SYNC), so that
+the figures are the daemon's: one thread per bus on python-can's virtual bus (they share the
+daemon's process and GIL, which the figures then include; python-can's virtual bus also
+deep-copies every frame it delivers), one process per bus on SocketCAN.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import multiprocessing
 import os
@@ -29,7 +35,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers import protocol as p
-from drivers.bus import CanBus, board_filters, open_bus
+from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.config import BusInterface, RobotConfig
 from tdarc_hil.daemon import Daemon, DaemonState, Sink
 from tdarc_hil.errors import TdarcError
@@ -42,61 +48,103 @@ from tdarc_hil.timing import MonotonicClock
 WARMUP_S = 0.3
 
 
-def _respond(interface: str, channels: list[tuple[str, tuple[int, ...]]],
-             stop: Any, ready: Any) -> None:
-    """Answer SYNC with one STATE frame per node, ENABLED once armed, until ``stop`` is set."""
-    buses = [open_bus(interface, ch, filters=board_filters()) for ch, _ in channels]
-    try:
+def _respond(interface: str, channel: str, nodes: tuple[int, ...], stop: Any,
+             ready: Any) -> None:
+    """Answer SYNC on one bus with a STATE frame per node, ENABLED once armed.
+
+    It blocks in ``recv`` between frames: a polling responder would hold the GIL of the
+    daemon's process (on the virtual bus they share it) and distort what is measured.
+    """
+    filters = [CanFilter(p.SYNC_ID), CanFilter(p.COMMAND_ID)]
+    with open_bus(interface, channel, filters=filters) as bus:
         enabled = False
         ready.set()
         while not stop.is_set():
-            idle = True
-            for bus, (_, nodes) in zip(buses, channels, strict=True):
-                frame = bus.recv(0.0005 if len(buses) == 1 else 0.0)
-                if frame is None:
-                    continue
-                idle = False
-                if frame.can_id == p.SYNC_ID:
-                    counter = p.parse_sync(frame.can_id, frame.data).counter
-                    status = p.StatusBits.ENABLED if enabled else p.StatusBits(0)
-                    for node in nodes:
-                        bus.send(*p.make_state_frame(node, 0.1, 0.0, counter, status))
-                elif frame.can_id == p.COMMAND_ID:
-                    cmd = p.parse_command(frame.can_id, frame.data).command
-                    enabled = cmd is p.Command.ARM or (enabled and cmd is not p.Command.DISARM)
-            if idle and len(buses) > 1:
-                time.sleep(0.00005)
-    finally:
-        for bus in buses:
-            bus.close()
+            frame = bus.recv(0.05)
+            if frame is None:
+                continue
+            if frame.can_id == p.SYNC_ID:
+                counter = p.parse_sync(frame.can_id, frame.data).counter
+                status = p.StatusBits.ENABLED if enabled else p.StatusBits(0)
+                for node in nodes:
+                    bus.send(*p.make_state_frame(node, 0.1, 0.0, counter, status))
+            elif frame.can_id == p.COMMAND_ID:
+                cmd = p.parse_command(frame.can_id, frame.data).command
+                enabled = cmd is p.Command.ARM or (enabled and cmd is not p.Command.DISARM)
 
 
 class Responder:
-    """The board side for a benchmark: a thread (virtual bus) or a process (SocketCAN)."""
+    """The board side for a benchmark, one worker per bus: threads on the virtual bus (they
+    share the daemon's process), processes on SocketCAN."""
 
     def __init__(self, cfg: RobotConfig):
-        channels = [(leg.channel, leg.node_ids) for leg in cfg.legs]
         interface = cfg.bus.interface.value
-        self._worker: threading.Thread | multiprocessing.process.BaseProcess
+        self._workers: list[threading.Thread | multiprocessing.process.BaseProcess] = []
+        ready: list[Any] = []
         if cfg.bus.interface is BusInterface.VIRTUAL:
             self._stop: Any = threading.Event()
-            ready: Any = threading.Event()
-            self._worker = threading.Thread(target=_respond, name="bench-responder",
-                                            args=(interface, channels, self._stop, ready))
+            for leg in cfg.legs:
+                ready.append(threading.Event())
+                self._workers.append(threading.Thread(
+                    target=_respond, name=f"bench-responder-{leg.channel}",
+                    args=(interface, leg.channel, leg.node_ids, self._stop, ready[-1])))
         else:
             ctx = multiprocessing.get_context("spawn")
             self._stop = ctx.Event()
-            ready = ctx.Event()
-            self._worker = ctx.Process(target=_respond, name="bench-responder",
-                                       args=(interface, channels, self._stop, ready))
-        self._worker.start()
-        if not ready.wait(30.0):
+            for leg in cfg.legs:
+                ready.append(ctx.Event())
+                self._workers.append(ctx.Process(
+                    target=_respond, name=f"bench-responder-{leg.channel}",
+                    args=(interface, leg.channel, leg.node_ids, self._stop, ready[-1])))
+        for worker in self._workers:
+            worker.start()
+        if not all(r.wait(30.0) for r in ready):
             self.close()
-            raise TdarcError("the benchmark's board responder did not start within 30 s")
+            raise TdarcError("the benchmark's board responders did not start within 30 s")
 
     def close(self) -> None:
         self._stop.set()
-        self._worker.join(10.0)
+        for worker in self._workers:
+            worker.join(10.0)
+
+
+class EchoBus(CanBus):
+    """``--interface echo``: the boards answered inside ``send``, without any transport.
+
+    Sending a SYNC queues one pre-encoded STATE frame per node (ENABLED once an ARM command
+    was sent), ``recv`` hands them back. No thread, no copy, no system call: what remains is
+    the daemon's own cost (estimation, law, safety, codec, bookkeeping) and the precision of
+    its sleeps: the figures the loop would show over a bus that costs nothing.
+    """
+
+    def __init__(self, channel: str, nodes: tuple[int, ...]):
+        super().__init__("echo", channel)
+        self._nodes = nodes
+        self._enabled = False
+        self._queue: collections.deque[RxFrame] = collections.deque()
+
+    def send(self, can_id: int, data: bytes) -> bool:
+        self.stats.tx_frames += 1
+        if can_id == p.SYNC_ID:
+            counter = p.parse_sync(can_id, data).counter
+            status = p.StatusBits.ENABLED if self._enabled else p.StatusBits(0)
+            now = time.monotonic_ns()
+            for node in self._nodes:
+                self._queue.append(RxFrame(*p.make_state_frame(node, 0.1, 0.0, counter, status),
+                                           now))
+        elif can_id == p.COMMAND_ID:
+            cmd = p.parse_command(can_id, data).command
+            self._enabled = cmd is p.Command.ARM or (self._enabled and cmd is not p.Command.DISARM)
+        return True
+
+    def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
+        if self._queue:
+            self.stats.rx_frames += 1
+            return self._queue.popleft()
+        return None
+
+    def _close(self) -> None:
+        self._queue.clear()
 
 
 @dataclass
@@ -123,10 +171,11 @@ SinkFactory = Callable[[RobotConfig, Scenario], tuple[Sink, Callable[[], None]]]
 
 def run_variant(
     cfg: RobotConfig, scenario: Scenario, name: str, seconds: float, *,
-    bypass_law: bool = False, sink: Sink | None = None, spin_ns: int = 0,
+    bypass_law: bool = False, sink: Sink | None = None, spin_ns: int = 0, echo: bool = False,
 ) -> VariantResult:
     """Run one variant for ``seconds`` after the warm-up; figures from the measured part."""
-    buses: list[CanBus] = open_buses(cfg)
+    buses: list[CanBus] = ([EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs] if echo
+                           else open_buses(cfg))
     try:
         daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_ns), auto_arm=True,
                         sink=sink, bypass_law=bypass_law)
@@ -168,7 +217,7 @@ def _ratio(a: float, b: float) -> float | None:
 def bench(
     cfg: RobotConfig, scenario: Scenario, seconds: float, *,
     rt_priority: int = 0, lock_memory: bool = False, cpus: tuple[int, ...] = (),
-    spin_us: int = 0, telemetry: SinkFactory | None = None,
+    spin_us: int = 0, telemetry: SinkFactory | None = None, echo: bool = False,
 ) -> dict[str, Any]:
     """All variants, their ratios and the machine's configuration, as one JSON-able dict.
 
@@ -176,22 +225,23 @@ def bench(
     """
     cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
         cfg.safety, max_overruns=1 << 30, stale_periods=1000))
-    responder = Responder(cfg)  # started first: it keeps normal scheduling
+    responder = None if echo else Responder(cfg)  # started first: normal scheduling
+    common: dict[str, Any] = {"spin_ns": spin_us * 1000, "echo": echo}
     try:
         rt: RealtimeReport = setup_realtime(priority=rt_priority, lock_memory=lock_memory,
                                             cpus=cpus)
-        variants = {"tdarc": run_variant(cfg, scenario, "tdarc", seconds, spin_ns=spin_us * 1000)}
+        variants = {"tdarc": run_variant(cfg, scenario, "tdarc", seconds, **common)}
         if telemetry is not None:
             sink, close = telemetry(cfg, scenario)
             try:
                 variants["tdarc+telemetry"] = run_variant(
-                    cfg, scenario, "tdarc+telemetry", seconds, sink=sink, spin_ns=spin_us * 1000)
+                    cfg, scenario, "tdarc+telemetry", seconds, sink=sink, **common)
             finally:
                 close()
-        variants["bare"] = run_variant(cfg, scenario, "bare", seconds, bypass_law=True,
-                                       spin_ns=spin_us * 1000)
+        variants["bare"] = run_variant(cfg, scenario, "bare", seconds, bypass_law=True, **common)
     finally:
-        responder.close()
+        if responder is not None:
+            responder.close()
     t, b = variants["tdarc"], variants["bare"]
     ratios: dict[str, float | None] = {
         "compute_p50_tdarc_over_bare": _ratio(t.compute["p50_us"], b.compute["p50_us"]),
@@ -207,7 +257,8 @@ def bench(
         "variants": {k: v.as_dict() for k, v in variants.items()},
         "ratios": ratios,
         "machine": {
-            "interface": cfg.bus.interface.value, "channels": list(cfg.channels),
+            "interface": "echo" if echo else cfg.bus.interface.value,
+            "channels": list(cfg.channels),
             "cpus_online": os.cpu_count(), "python": platform.python_version(),
             "kernel": platform.release(), "in_uml": bool(os.environ.get("TDARC_IN_UML")),
             "spin_us": spin_us, "telemetry": telemetry is not None, **rt.as_dict(),

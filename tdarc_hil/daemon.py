@@ -59,7 +59,10 @@ FloatArray = NDArray[np.float64]
 #: so that a loaded machine does not turn a slow emulator into lost frames (a lock-step run
 #: must depend on the frames only); runs that inject losses on purpose pass a shorter one.
 LOCKSTEP_REPLY_TIMEOUT_S = 2.0
-_BAD_STATUS = p.StatusBits.FAULT | p.StatusBits.WATCHDOG
+# Status bits as plain ints: IntFlag's operators cost microseconds each in the 1 kHz path.
+_BAD_STATUS = int(p.StatusBits.FAULT | p.StatusBits.WATCHDOG)
+_WATCHDOG = int(p.StatusBits.WATCHDOG)
+_ENABLED = int(p.StatusBits.ENABLED)
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
 
@@ -123,7 +126,7 @@ class Leg:
     q: FloatArray  # view of feedback[:n]
     dq: FloatArray  # view of feedback[n:]
     stamp_ns: NDArray[np.int64]
-    status: list[p.StatusBits]
+    status: list[int]  # the last StatusBits of each joint, as an int
     fresh: NDArray[np.bool_]  # replied to this cycle's SYNC
     heard: NDArray[np.bool_]  # any state frame ever
     board_state: list[p.BoardState | None]
@@ -263,7 +266,7 @@ class Daemon:
             node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
             feedback=feedback, q=feedback[:n], dq=feedback[n:],
             stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
-            status=[p.StatusBits(0)] * n, fresh=np.zeros(n, dtype=bool),
+            status=[0] * n, fresh=np.zeros(n, dtype=bool),
             heard=np.zeros(n, dtype=bool), board_state=[None] * n,
             tau_cmd=np.zeros(n),
         )
@@ -357,7 +360,8 @@ class Daemon:
                            f" {leg.cfg.channel}) not heard yet"
                 bits = leg.status[i]
                 if bits & _BAD_STATUS:
-                    return f"board of joint {name!r} reports {bits!r}: clear it first"
+                    return (f"board of joint {name!r} reports {p.StatusBits(bits)!r}:"
+                            " clear it first")
         return ""
 
     def _command_all(self, command: p.Command) -> None:
@@ -452,9 +456,9 @@ class Daemon:
         if not leg.heard[slot]:
             leg.heard[slot] = True
             leg.stamp_ns[slot] = now_ns  # its age counts from the first frame heard
-        leg.status[slot] = msg.status
-        if msg.status & _BAD_STATUS and self._board_should_run():
-            watchdog = bool(msg.status & p.StatusBits.WATCHDOG)
+        bits = leg.status[slot] = int(msg.status)
+        if bits & _BAD_STATUS and self._board_should_run():
+            watchdog = bool(bits & _WATCHDOG)
             self.raise_fault(
                 FaultReason.BOARD_WATCHDOG if watchdog else FaultReason.BOARD_FAULT,
                 f"board of joint {leg.names[slot]!r} reports"
@@ -613,13 +617,13 @@ class Daemon:
                 self._arm()
             return
         if state is DaemonState.ARMED:
-            if all(bool(leg.fresh.all()) and all(s & p.StatusBits.ENABLED for s in leg.status)
+            if all(bool(leg.fresh.all()) and all(s & _ENABLED for s in leg.status)
                    for leg in self.legs):
                 self._start_running(sample_ns)
             elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
                 waiting = [name for leg in self.legs
                            for name, bits in zip(leg.names, leg.status, strict=True)
-                           if not bits & p.StatusBits.ENABLED]
+                           if not bits & _ENABLED]
                 self.raise_fault(
                     FaultReason.ARM_TIMEOUT,
                     f"boards did not report enabled within {self.cfg.safety.arm_timeout_s:g} s"

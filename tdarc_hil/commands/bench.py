@@ -20,7 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_robot_arguments(parser, scenario_default="s1-slow")
     parser.add_argument("--seconds", type=float, default=10.0,
                         help="measured seconds per variant (default 10)")
-    parser.add_argument("--interface", choices=["virtual", "socketcan"], default="virtual")
+    parser.add_argument("--interface", choices=["virtual", "socketcan", "echo"], default="virtual",
+                        help="virtual (python-can, in-process responders), socketcan (responder"
+                             " processes), or echo (no transport: the daemon's own cost)")
     parser.add_argument("--channel", default=None,
                         help="channels, one per leg (default: private virtual ones, or the"
                              " config's for socketcan)")
@@ -48,13 +50,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.seconds > 0:
         raise ConfigError(f"--seconds {args.seconds} must be > 0")
     channels = args.channel
-    if channels is None and args.interface == "virtual":
+    if channels is None and args.interface in ("virtual", "echo"):
         channels = f"bench{os.getpid()}-right,bench{os.getpid()}-left"
-    cfg, scenario = load_robot_and_scenario(args, interface=args.interface, channels=channels)
+    interface = "virtual" if args.interface == "echo" else args.interface
+    cfg, scenario = load_robot_and_scenario(args, interface=interface, channels=channels)
     factory = None if args.no_telemetry else _telemetry_factory()
     result = bench(cfg, scenario, args.seconds, rt_priority=args.rt_priority,
                    lock_memory=args.mlockall, cpus=args.cpus, spin_us=args.spin_us,
-                   telemetry=factory)
+                   telemetry=factory, echo=args.interface == "echo")
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
