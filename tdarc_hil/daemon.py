@@ -128,6 +128,7 @@ class Leg:
     stamp_ns: NDArray[np.int64]
     status: list[int]  # the last StatusBits of each joint, as an int
     fresh: NDArray[np.bool_]  # replied to this cycle's SYNC
+    n_fresh: int  # how many have (a plain count: cheaper than reducing the array each time)
     heard: NDArray[np.bool_]  # any state frame ever
     board_state: list[p.BoardState | None]
     tau_cmd: FloatArray
@@ -266,7 +267,7 @@ class Daemon:
             node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
             feedback=feedback, q=feedback[:n], dq=feedback[n:],
             stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
-            status=[0] * n, fresh=np.zeros(n, dtype=bool),
+            status=[0] * n, fresh=np.zeros(n, dtype=bool), n_fresh=0,
             heard=np.zeros(n, dtype=bool), board_state=[None] * n,
             tau_cmd=np.zeros(n),
         )
@@ -470,6 +471,7 @@ class Daemon:
             leg.counters.duplicate_frames += 1
         else:
             leg.fresh[slot] = True
+            leg.n_fresh += 1
             leg.q[slot] = msg.q_rad
             leg.dq[slot] = msg.dq_rad_s
             leg.stamp_ns[slot] = now_ns
@@ -501,12 +503,13 @@ class Daemon:
         legs = self.legs
         for leg in legs:
             leg.fresh.fill(False)
+            leg.n_fresh = 0
         total = sum(len(leg.names) for leg in legs)
         wall_deadline = time.monotonic() + self._lockstep_timeout_s
         deadline_ns = sync_ns + self.reply_deadline_ns
         while True:
             rx_ns = self._drain_all(counter)
-            if sum(int(leg.fresh.sum()) for leg in legs) >= total:
+            if sum(leg.n_fresh for leg in legs) >= total:
                 break
             if self.lockstep:
                 if time.monotonic() > wall_deadline:
@@ -518,12 +521,12 @@ class Daemon:
                 break
             if rx_ns is None:
                 self._wait_rx(deadline_ns)
-        if all(bool(leg.fresh.all()) for leg in legs):
+        if all(leg.n_fresh == len(leg.names) for leg in legs):
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
             # in missed_replies instead)
             self.reply_latency.add(max(int(leg.stamp_ns.max()) for leg in legs) - sync_ns)
         for leg in legs:
-            leg.counters.missed_replies += int(len(leg.names) - leg.fresh.sum())
+            leg.counters.missed_replies += len(leg.names) - leg.n_fresh
 
     def _drain_all(self, counter: int) -> int | None:
         """Handle every frame already queued on every bus; return the receipt time if any."""
@@ -617,7 +620,7 @@ class Daemon:
                 self._arm()
             return
         if state is DaemonState.ARMED:
-            if all(bool(leg.fresh.all()) and all(s & _ENABLED for s in leg.status)
+            if all(leg.n_fresh == len(leg.names) and all(s & _ENABLED for s in leg.status)
                    for leg in self.legs):
                 self._start_running(sample_ns)
             elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
@@ -639,10 +642,11 @@ class Daemon:
         t_s = (sample_ns - self._t_run_ns) * 1e-9
         q_d, dq_d, ddq_d = self._trajectory.desired(t_s)
         for leg in self.legs:
-            if not leg.fresh.all():
+            if leg.n_fresh < len(leg.names):
                 leg.counters.held_cycles += 1
                 continue
-            if not np.isfinite(leg.feedback).all():
+            # a sum is finite only if every term is (decoded feedback is far from overflow)
+            if not math.isfinite(float(leg.feedback.sum())):
                 bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
                 self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
                 return
@@ -651,8 +655,11 @@ class Daemon:
             leg.last_sample_ns = sample_ns
             sel = leg.sel
             tau = leg.controller.update(leg.q, None, q_d[sel], dq_d[sel], ddq_d[sel], dt_s)
-            if not np.isfinite(tau).all():
-                bad = first_non_finite(leg.names, torque=tau)
+            if not math.isfinite(float(tau.sum())):
+                # a non-finite entry, or finite ones so huge that they overflow: either way
+                # no command to send
+                bad = (first_non_finite(leg.names, torque=tau)
+                       or f"torques {tau.tolist()} beyond any sane range")
                 self.raise_fault(FaultReason.NON_FINITE,
                                  f"leg {leg.cfg.name!r}: control law gave {bad}")
                 return

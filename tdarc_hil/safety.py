@@ -13,7 +13,7 @@ The result is always finite and within ``+-tau_max_nm``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,10 +30,21 @@ class JointLimits:
     q_min_rad: FloatArray
     q_max_rad: FloatArray
     dq_max_rad_s: FloatArray
+    #: (q_min, q_max, dq_max) per joint as Python floats: the cheap in-range test
+    inside: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
 
-    @property
-    def tau_min_nm(self) -> FloatArray:
-        return -self.tau_max_nm
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "inside", tuple(zip(
+            self.q_min_rad.tolist(), self.q_max_rad.tolist(), self.dq_max_rad_s.tolist(),
+            strict=True)))
+
+    def well_inside(self, q_rad: FloatArray, dq_rad_s: FloatArray) -> bool:
+        """True when every joint is strictly inside its position and velocity limits."""
+        for q, dq, (lo, hi, dq_max) in zip(q_rad.tolist(), dq_rad_s.tolist(), self.inside,
+                                           strict=True):
+            if not (lo < q < hi and -dq_max < dq < dq_max):
+                return False
+        return True
 
 
 def first_non_finite(names: tuple[str, ...], **arrays: FloatArray) -> str | None:
@@ -55,11 +66,8 @@ def limit_torque(
     """
     np.minimum(tau_nm, limits.tau_max_nm, out=out)
     np.maximum(out, -limits.tau_max_nm, out=out)
-    # The envelope checks cost nothing while every joint is well inside its limits.
-    if (
-        (q_rad < limits.q_max_rad).all() and (q_rad > limits.q_min_rad).all()
-        and (np.abs(dq_rad_s) < limits.dq_max_rad_s).all()
-    ):
+    # The envelope costs next to nothing while every joint is well inside its limits.
+    if limits.well_inside(q_rad, dq_rad_s):
         return out
     outward_pos = (q_rad >= limits.q_max_rad) | (dq_rad_s >= limits.dq_max_rad_s)
     outward_neg = (q_rad <= limits.q_min_rad) | (dq_rad_s <= -limits.dq_max_rad_s)
