@@ -226,7 +226,6 @@ class Daemon:
         self.overruns = 0
         self.skipped_periods = 0
         self._overruns_window: list[int] = []
-        self._arm_requested = False
         self._armed_at_cycle = 0
         self._trajectory: SmoothStart | None = None
         self._t_run_ns = 0
@@ -743,7 +742,3 @@ class Daemon:
 
 def _counters_dict(c: FrameCounters) -> dict[str, int]:
     return dataclasses.asdict(c)
-
-
-def rms(x: FloatArray) -> float:
-    return math.sqrt(float(np.mean(np.square(x)))) if x.size else math.nan
