@@ -398,6 +398,8 @@ class Daemon:
         self.fault = f
         self.faults.append(f)
         log.error("FAULT %s: %s", reason.name, message)
+        # FAULT first: a send that fails below must not latch a second, later fault over it
+        self._set_state(DaemonState.FAULT, f"{reason.name}: {message}")
         for leg in self.legs:
             leg.controller.reset()
             leg.tau_cmd.fill(0.0)
@@ -405,7 +407,6 @@ class Daemon:
         self._trajectory = None
         if self.cfg.safety.fault_torque is FaultTorque.ZERO:
             self._command_all(p.Command.DISARM)
-        self._set_state(DaemonState.FAULT, f"{reason.name}: {message}")
 
     def _clear(self) -> None:
         self._command_all(p.Command.CLEAR_FAULT)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 
 import numpy as np
@@ -303,3 +304,15 @@ def test_clear_is_refused_while_armed_or_running(r: Rig) -> None:
     reply = r.daemon.request("clear")
     assert not reply["ok"] and reply["message"] == "RUNNING: disarm first"
     assert sent_commands(r.boards.drain()) == []
+
+
+def test_the_first_fault_stays_the_reported_one_when_the_disarm_send_fails_too() -> None:
+    cfg = virtual_robot()
+    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety,
+                                                              fault_torque=FaultTorque.ZERO))
+    for rg in rig(cfg):
+        rg.run_to_running()
+        rg.daemon.legs[0].bus.close()  # the DISARM that a zero-torque fault sends will fail
+        rg.daemon.raise_fault(FaultReason.OVERRUNS, "first")
+        assert rg.daemon.fault is not None and rg.daemon.fault.reason is FaultReason.OVERRUNS
+        assert [f.reason for f in rg.daemon.faults] == [FaultReason.OVERRUNS]
