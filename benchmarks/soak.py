@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing
 import os
 import platform
 import shutil
@@ -35,6 +36,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -146,27 +148,34 @@ def stop_stress(proc: subprocess.Popen[bytes] | None) -> int | None:
     return proc.returncode
 
 
-def responder_realtime(responder: Responder, priority: int) -> str:
-    """Put the responder (thread or process) under SCHED_FIFO ``priority``; what was done.
+def responder_realtime(priority: int) -> str:
+    """Put the running board responders (threads or processes) under SCHED_FIFO ``priority``.
 
     The boards of a robot are micro-controllers that the host's load does not slow down; a
     responder left under normal scheduling next to ``stress-ng`` would measure itself (and, as
-    a thread, hold the GIL while preempted, which the loop would then wait for).
+    a thread, hold the GIL while preempted, which the loop would then wait for). The
+    responders of :class:`tdarc_hil.bench.Responder` are found by their names.
     """
-    worker = responder._worker  # the thread or process started by tdarc_hil.bench
-    tid = getattr(worker, "native_id", None) or getattr(worker, "pid", None)
-    if priority <= 0 or tid is None:
-        return "SCHED_OTHER"
+    ids = [t.native_id for t in threading.enumerate()
+           if t.name.startswith("bench-responder") and t.native_id is not None]
+    ids += [pr.pid for pr in multiprocessing.active_children()
+            if pr.name.startswith("bench-responder") and pr.pid is not None]
+    if priority <= 0:
+        return f"SCHED_OTHER ({len(ids)} responders)"
+    if not ids:
+        return "SCHED_OTHER (no responder found by name)"
     try:
-        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        for tid in ids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as err:
         return f"SCHED_OTHER (SCHED_FIFO {priority} refused: {err.strerror})"
-    return f"SCHED_FIFO {priority}"
+    return f"SCHED_FIFO {priority} ({len(ids)} responders)"
 
 
 def measure(daemon: Daemon, log: CycleLog, cycles: int) -> dict[str, Any]:
     """Run ``cycles`` periods, logging every cycle; every overrun, listed."""
     overruns: list[dict[str, Any]] = []
+    skipped_hist: dict[int, int] = {}
     n_overruns = 0
     biggest_excess_ns = 0
     period_ns = daemon.period_ns
@@ -179,6 +188,7 @@ def measure(daemon: Daemon, log: CycleLog, cycles: int) -> dict[str, Any]:
         jump = daemon.cycle - before
         if jump > 1:
             n_overruns += 1
+            skipped_hist[jump - 1] = skipped_hist.get(jump - 1, 0) + 1
             i = log.n - 1
             excess = int(log.lateness_ns[i] + log.end_to_end_ns[i]) - period_ns
             biggest_excess_ns = max(biggest_excess_ns, excess)
@@ -187,12 +197,15 @@ def measure(daemon: Daemon, log: CycleLog, cycles: int) -> dict[str, Any]:
                     "cycle": int(before), "t_s": round((before - cycle0) * period_ns * 1e-9, 3),
                     "lateness_us": round(int(log.lateness_ns[i]) / 1e3, 1),
                     "cycle_us": round(int(log.end_to_end_ns[i]) / 1e3, 1),
+                    # wake-up lateness + SYNC-to-torque - period: the cycle's end past the
+                    # next deadline, without the sink's few microseconds after the torque
                     "past_next_deadline_us": round(excess / 1e3, 1),
                     "skipped_periods": jump - 1})
     log.recording = False
     return {"counted_here": n_overruns,
             "largest_past_next_deadline_us": round(biggest_excess_ns / 1e3, 1),
-            "max_skipped_in_one": max((o["skipped_periods"] for o in overruns), default=0),
+            "max_skipped_in_one": max(skipped_hist, default=0),
+            "by_periods_skipped": {str(k): skipped_hist[k] for k in sorted(skipped_hist)},
             "listed": overruns}
 
 
@@ -228,7 +241,7 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
     tele_dir: Path | None = None
     responder = Responder(cfg)  # started before the loop's real time
     try:
-        responder_sched = responder_realtime(responder, responder_priority)
+        responder_sched = responder_realtime(responder_priority)
         if telemetry:
             tele_dir = Path(tempfile.mkdtemp(prefix="tdarc-soak-"))
             tele_close = start_recording(cfg, scenario, tele_dir / "soak.mcap", cpus)
