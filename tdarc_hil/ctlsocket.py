@@ -39,9 +39,10 @@ def default_socket_path(robot: str) -> Path:
 class ControlServer:
     """The daemon's end: a non-blocking listening socket served from the control loop."""
 
-    def __init__(self, path: str | Path, handler: Handler):
+    def __init__(self, path: str | Path, handler: Handler | None = None):
         self.path = Path(path)
-        self._handler = handler
+        #: Answers one command; None until the daemon behind it exists ("starting").
+        self.handler = handler
         self._pending: list[tuple[socket.socket, bytearray, int]] = []
         self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o750)
         if self.path.exists() or self.path.is_symlink():
@@ -98,8 +99,10 @@ class ControlServer:
 
     def _answer(self, conn: socket.socket, raw: bytes) -> None:
         command = raw.decode("utf-8", "replace").strip()
-        if command in COMMANDS:
-            reply = self._handler(command)
+        if command in COMMANDS and self.handler is not None:
+            reply = self.handler(command)
+        elif command in COMMANDS:
+            reply = {"ok": False, "error": "the daemon is starting"}
         else:
             reply = {"ok": False, "error": f"unknown command {command!r}; one of "
                      + ", ".join(COMMANDS)}

@@ -119,6 +119,10 @@ def run(
     try:
         clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
         tracking = TrackingStats() if opts.summary_path is not None else None
+        if opts.control_socket is not None:
+            # bound before anything else starts: a socket in use stops start-up before any
+            # recording begins (it is served from the loop only, once the daemon exists)
+            server = ControlServer(opts.control_socket)
         if opts.telemetry is not None and opts.telemetry.enabled:
             from tdarc_hil.telemetry import TelemetrySink
 
@@ -129,8 +133,8 @@ def run(
                         sink=combine_sinks(sink, tracking, tele))
         if tele is not None:
             tele.attach(daemon)
-        if opts.control_socket is not None:
-            server = ControlServer(opts.control_socket, _with_telemetry(daemon.request, tele))
+        if server is not None:
+            server.handler = _with_telemetry(daemon.request, tele)
         rt = (RealtimeReport() if opts.lockstep else
               setup_realtime(priority=opts.rt_priority, lock_memory=opts.lock_memory,
                              cpus=opts.cpus))
