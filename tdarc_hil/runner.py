@@ -144,18 +144,7 @@ def run(
         if tele is not None:
             tele.close()
         if opts.summary_path is not None:
-            summary = daemon.status()
-            summary["realtime"] = rt.as_dict()
-            summary["faults"] = [{"reason": f.reason.name, "message": f.message,
-                                  "cycle": f.cycle} for f in daemon.faults]
-            summary["state_changes"] = [{"cycle": c, "state": s.name, "why": w}
-                                        for c, s, w in daemon.state_changes]
-            if tracking is not None:
-                summary["tracking"] = {"running_cycles": tracking.samples,
-                                       "joints": tracking.as_dict()}
-            if tele is not None:
-                summary["telemetry"] = tele.status()
-            opts.summary_path.write_text(json.dumps(summary, indent=1))
+            _write_summary(opts.summary_path, daemon, rt, tracking, tele)
         return code
     finally:
         notifier.stopping()
@@ -167,6 +156,22 @@ def run(
         if own_buses:
             for bus in bus_list:
                 bus.close()
+
+
+def _write_summary(path: Path, daemon: Daemon, rt: RealtimeReport,
+                   tracking: TrackingStats | None, tele: TelemetrySink | None) -> None:
+    """``--summary``: status, real-time set-up, faults, state changes, tracking, telemetry."""
+    summary = daemon.status()
+    summary["realtime"] = rt.as_dict()
+    summary["faults"] = [{"reason": f.reason.name, "message": f.message, "cycle": f.cycle}
+                         for f in daemon.faults]
+    summary["state_changes"] = [{"cycle": c, "state": s.name, "why": w}
+                                for c, s, w in daemon.state_changes]
+    if tracking is not None:
+        summary["tracking"] = {"running_cycles": tracking.samples, "joints": tracking.as_dict()}
+    if tele is not None:
+        summary["telemetry"] = tele.status()
+    path.write_text(json.dumps(summary, indent=1))
 
 
 def _with_telemetry(
