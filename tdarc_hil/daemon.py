@@ -84,7 +84,7 @@ class FaultReason(enum.IntEnum):
     OVERRUNS = 6
     NON_FINITE = 7
     ARM_TIMEOUT = 8
-    BOARD_NOT_READY = 9
+    CLOCK = 9
 
 
 @dataclass(frozen=True, slots=True)
@@ -614,58 +614,87 @@ class Daemon:
                     return
 
     def _control(self, sample_ns: int) -> None:
+        """This cycle's command of every leg, by state."""
         state = self.state
         if state is DaemonState.DISARMED:
-            if self.auto_arm and not self._not_ready():
-                self._arm()
-            return
-        if state is DaemonState.ARMED:
-            if all(leg.n_fresh == len(leg.names) and all(s & _ENABLED for s in leg.status)
-                   for leg in self.legs):
-                self._start_running(sample_ns)
-            elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
-                waiting = [name for leg in self.legs
-                           for name, bits in zip(leg.names, leg.status, strict=True)
-                           if not bits & _ENABLED]
-                self.raise_fault(
-                    FaultReason.ARM_TIMEOUT,
-                    f"boards did not report enabled within {self.cfg.safety.arm_timeout_s:g} s"
-                    f" of ARM (not enabled: {', '.join(waiting) or 'none; replies missing'})",
-                )
-            return
-        if state is DaemonState.FAULT:
+            self._maybe_auto_arm()
+        elif state is DaemonState.ARMED:
+            self._check_armed(sample_ns)
+        elif state is DaemonState.FAULT:
             self._safe_torque()
+        elif not self.bypass_law:
+            self._run_laws(sample_ns)
+
+    def _maybe_auto_arm(self) -> None:
+        if not self.auto_arm:
             return
-        if self.bypass_law:
-            return
+        problem = self._not_ready()
+        if not problem:
+            self._arm()
+        elif all(bool(leg.heard.all()) for leg in self.legs):
+            # every board heard, one latched: --arm is for a clean start only
+            self.auto_arm = False
+            log.warning("--arm cancelled: %s; arm explicitly once it is cleared", problem)
+
+    def _check_armed(self, sample_ns: int) -> None:
+        if all(leg.n_fresh == len(leg.names) and all(s & _ENABLED for s in leg.status)
+               for leg in self.legs):
+            self._start_running(sample_ns)
+        elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
+            waiting = [name for leg in self.legs
+                       for name, bits in zip(leg.names, leg.status, strict=True)
+                       if not bits & _ENABLED]
+            self.raise_fault(
+                FaultReason.ARM_TIMEOUT,
+                f"boards did not report enabled within {self.cfg.safety.arm_timeout_s:g} s"
+                f" of ARM (not enabled: {', '.join(waiting) or 'none; replies missing'})",
+            )
+
+    def _run_laws(self, sample_ns: int) -> None:
+        """RUNNING: trajectory, then per leg estimation, law and safety (or hold)."""
         assert self._trajectory is not None
-        t_s = (sample_ns - self._t_run_ns) * 1e-9
-        q_d, dq_d, ddq_d = self._trajectory.desired(t_s)
+        q_d, dq_d, ddq_d = self._trajectory.desired((sample_ns - self._t_run_ns) * 1e-9)
+        if not math.isfinite(float(q_d.sum() + dq_d.sum() + ddq_d.sum())):
+            bad = first_non_finite(JOINT_NAMES, **{"desired position": q_d,
+                                                   "desired velocity": dq_d,
+                                                   "desired acceleration": ddq_d})
+            self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")
+            return
         for leg in self.legs:
             if leg.n_fresh < len(leg.names):
                 leg.counters.held_cycles += 1
-                continue
-            # a sum is finite only if every term is (decoded feedback is far from overflow)
-            if not math.isfinite(float(leg.feedback.sum())):
-                bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
-                self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
+            elif not self._run_leg(leg, sample_ns, q_d, dq_d, ddq_d):
                 return
-            dt_s = (self.period_ns if leg.last_sample_ns < 0
-                    else sample_ns - leg.last_sample_ns) * 1e-9
-            leg.last_sample_ns = sample_ns
-            sel = leg.sel
-            tau = leg.controller.update(leg.q, None, q_d[sel], dq_d[sel], ddq_d[sel], dt_s)
-            if not math.isfinite(float(tau.sum())):
-                # a non-finite entry, or finite ones so huge that they overflow: either way
-                # no command to send
-                bad = (first_non_finite(leg.names, torque=tau)
-                       or f"torques {tau.tolist()} beyond any sane range")
-                self.raise_fault(FaultReason.NON_FINITE,
-                                 f"leg {leg.cfg.name!r}: control law gave {bad}")
-                return
-            limit_torque(leg.limits, tau, leg.q, leg.dq, leg.tau_cmd)
-            leg.controller.applied(leg.tau_cmd)
         self._desired = (q_d, dq_d)
+
+    def _run_leg(self, leg: Leg, sample_ns: int, q_d: FloatArray, dq_d: FloatArray,
+                 ddq_d: FloatArray) -> bool:
+        """One leg's command into ``leg.tau_cmd``; False once it had to fault."""
+        # a sum is finite only if every term is (decoded feedback is far from overflow)
+        if not math.isfinite(float(leg.feedback.sum())):
+            bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
+            self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
+            return False
+        dt_s = (self.period_ns if leg.last_sample_ns < 0
+                else sample_ns - leg.last_sample_ns) * 1e-9
+        if not dt_s > 0.0:
+            self.raise_fault(FaultReason.CLOCK,
+                             f"leg {leg.cfg.name!r}: sample interval {dt_s!r} s: the clock"
+                             " did not advance between two samples")
+            return False
+        leg.last_sample_ns = sample_ns
+        sel = leg.sel
+        tau = leg.controller.update(leg.q, None, q_d[sel], dq_d[sel], ddq_d[sel], dt_s)
+        if not math.isfinite(float(tau.sum())):
+            # a non-finite entry, or finite ones so huge that they overflow: no command
+            bad = (first_non_finite(leg.names, torque=tau)
+                   or f"torques {tau.tolist()} beyond any sane range")
+            self.raise_fault(FaultReason.NON_FINITE,
+                             f"leg {leg.cfg.name!r}: control law gave {bad}")
+            return False
+        limit_torque(leg.limits, tau, leg.q, leg.dq, leg.tau_cmd)
+        leg.controller.applied(leg.tau_cmd)
+        return True
 
     def _safe_torque(self) -> None:
         damping = self.cfg.safety.fault_torque is FaultTorque.DAMPING

@@ -210,30 +210,33 @@ def _loop(
         ", ".join(f"{leg.cfg.name}={leg.cfg.controller.value}" for leg in daemon.legs),
     )
     overruns_seen = 0
-    while stop.signal is None and (end_cycle is None or daemon.cycle < end_cycle):
-        daemon.step()
-        cycle = daemon.cycle
-        if server is not None and cycle % CONTROL_POLL_CYCLES == 0:
-            server.poll(daemon.clock.now_ns())
-        if not ready_sent and all(bool(leg.heard.all()) for leg in daemon.legs):
-            ready_sent = True
-            log.info("every board heard after %d cycles", cycle)
-            notifier.ready(f"{daemon.state.name}, boards heard")
-        if watchdog_every and cycle % watchdog_every == 0:
-            # healthy: the loop keeps its schedule (no new overrun since the last ping)
-            if daemon.overruns == overruns_seen:
-                notifier.watchdog()
-            overruns_seen = daemon.overruns
-        if cycle % cycles_per_s == 0 and notifier.enabled:
-            lat = daemon.lateness.percentiles()
-            notifier.status(
-                f"{daemon.state.name} cycle {cycle} lateness p99 {lat.p99_us:.0f} us"
-                f" overruns {daemon.overruns}"
-                + (f" fault: {daemon.fault.message}" if daemon.fault else "")
-            )
+    try:
+        while stop.signal is None and (end_cycle is None or daemon.cycle < end_cycle):
+            daemon.step()
+            cycle = daemon.cycle
+            if server is not None and cycle % CONTROL_POLL_CYCLES == 0:
+                server.poll(daemon.clock.now_ns())
+            if not ready_sent and all(bool(leg.heard.all()) for leg in daemon.legs):
+                ready_sent = True
+                log.info("every board heard after %d cycles", cycle)
+                notifier.ready(f"{daemon.state.name}, boards heard")
+            if watchdog_every and cycle % watchdog_every == 0:
+                # healthy: the loop keeps its schedule (no new overrun since the last ping)
+                if daemon.overruns == overruns_seen:
+                    notifier.watchdog()
+                overruns_seen = daemon.overruns
+            if cycle % cycles_per_s == 0 and notifier.enabled:
+                lat = daemon.lateness.percentiles()
+                notifier.status(
+                    f"{daemon.state.name} cycle {cycle} lateness p99 {lat.p99_us:.0f} us"
+                    f" overruns {daemon.overruns}"
+                    + (f" fault: {daemon.fault.message}" if daemon.fault else "")
+                )
+    finally:
+        # whatever ends the loop, an exception included: zero, disabled torque, DISARM
+        daemon.shutdown()
     if stop.signal is not None:
-        log.info("signal %d: disarming and stopping", stop.signal)
-    daemon.shutdown()
+        log.info("signal %d: disarmed and stopping", stop.signal)
     log.info("stopped after %d cycles, %d overruns, state %s", daemon.cycle, daemon.overruns,
              daemon.state.name)
     if stop.signal is None and daemon.state is DaemonState.FAULT:

@@ -126,10 +126,9 @@ def test_a_bad_desired_trajectory_faults_or_is_limited_and_nothing_non_finite_is
         assert state(r) is DaemonState.FAULT
         f = r.daemon.fault
         assert f is not None and f.reason is FaultReason.NON_FINITE
-        # the law couples the joints of a leg (s = B^T P xi): the first non-finite torque
-        # named need not be the knee's (see the next test)
-        assert re.fullmatch(r"leg 'right': control law gave torque of r_\w+ = (nan|-?inf)",
-                            f.message), f.message
+        # the trajectory is checked before the law: the bad input itself is named
+        assert re.fullmatch(r"trajectory: desired (position|velocity|acceleration) of r_knee"
+                            r" = (nan|-?inf)", f.message), f.message
     elif value == "subnormal":
         assert state(r) is DaemonState.RUNNING
     else:  # huge: saturated, or an overflow to inf that faults
@@ -144,9 +143,6 @@ def test_a_bad_desired_trajectory_faults_or_is_limited_and_nothing_non_finite_is
         assert state(r) is DaemonState.FAULT
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="gap: the desired trajectory is not checked itself; the fault names the"
-                          " first non-finite torque (r_hip_pitch), not the bad input (r_knee)")
 def test_a_non_finite_desired_value_is_named_as_such(
     r: Rig, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -176,9 +172,6 @@ class FrozenClock(SimulatedClock):
         return super().sleep_until(deadline_ns)
 
 
-@pytest.mark.xfail(strict=True, raises=ParameterError,
-                   reason="gap: the estimator's ParameterError for dt <= 0 escapes "
-                          "Daemon.step instead of latching a fault (see docs/reliability.md)")
 def test_a_clock_that_stands_still_is_a_fault_not_an_exception() -> None:
     """dt is the one input of the chain that comes from the clock: with CLOCK_MONOTONIC it is
     always > 0, but a clock that stands still (dt = 0) must fault, not raise out of the loop
@@ -259,10 +252,6 @@ def test_fuzz_the_chain_in_the_daemons_order(samples: list[Sample]) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True,
-                   reason="gap: runner._loop calls daemon.shutdown() only on a normal exit; an "
-                          "exception out of Daemon.step leaves the boards without the zero, "
-                          "disabled torque frame and DISARM (see docs/reliability.md)")
 def test_an_exception_in_the_loop_still_sends_zero_torque_and_disarm_last(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -342,10 +331,6 @@ def test_clear_while_disarmed_reaches_latched_boards_and_arming_stays_explicit(r
     assert r.daemon.request("arm")["ok"]
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="gap: --arm stays pending while the boards are latched, so a `clear`"
-                          " given minutes later arms the robot at once, without an `arm`,"
-                          " although --arm is documented as a start-up one-shot")
 def test_auto_arm_does_not_fire_long_after_start_when_latched_boards_are_cleared() -> None:
     for rg in rig(auto_arm=True):
         latched_after_a_crash(rg)
