@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import os
 import select
 import signal
@@ -48,7 +49,10 @@ def test_runs_for_the_given_simulated_time(caplog: pytest.LogCaptureFixture) -> 
     argv = ["--interface", "virtual", "--channel", f"c-{tag}-0,c-{tag}-1", "--seconds", "0.05"]
     with caplog.at_level(logging.INFO):
         assert main([*argv, "--scenario", "s1-fast"]) == 0
-    assert "emulator stopped at t = 0.050 s" in caplog.text
+    # real time: it stops at the first sub-step past 0.05 s, later if the host stalled it
+    stopped = re.search(r"emulator stopped at t = (\d+\.\d+) s", caplog.text)
+    assert stopped is not None, caplog.text
+    assert 0.050 <= float(stopped[1]) <= 0.060
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
