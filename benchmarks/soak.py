@@ -61,6 +61,8 @@ if TYPE_CHECKING:
 WARMUP_S = 1.0
 #: Overruns listed one by one in the JSON (all are counted).
 MAX_LISTED_OVERRUNS = 2000
+#: The largest overruns kept apart, whenever they happen.
+LARGEST_KEPT = 10
 
 
 class CycleLog:
@@ -176,6 +178,7 @@ def measure(daemon: Daemon, log: CycleLog, cycles: int) -> dict[str, Any]:
     """Run ``cycles`` periods, logging every cycle; every overrun, listed."""
     overruns: list[dict[str, Any]] = []
     skipped_hist: dict[int, int] = {}
+    largest: list[dict[str, Any]] = []
     n_overruns = 0
     biggest_excess_ns = 0
     period_ns = daemon.period_ns
@@ -192,20 +195,26 @@ def measure(daemon: Daemon, log: CycleLog, cycles: int) -> dict[str, Any]:
             i = log.n - 1
             excess = int(log.lateness_ns[i] + log.end_to_end_ns[i]) - period_ns
             biggest_excess_ns = max(biggest_excess_ns, excess)
+            entry = {
+                "cycle": int(before), "t_s": round((before - cycle0) * period_ns * 1e-9, 3),
+                "lateness_us": round(int(log.lateness_ns[i]) / 1e3, 1),
+                "cycle_us": round(int(log.end_to_end_ns[i]) / 1e3, 1),
+                # wake-up lateness + SYNC-to-torque - period: the cycle's end past the
+                # next deadline, without the sink's few microseconds after the torque
+                "past_next_deadline_us": round(excess / 1e3, 1),
+                "skipped_periods": jump - 1}
             if len(overruns) < MAX_LISTED_OVERRUNS:
-                overruns.append({
-                    "cycle": int(before), "t_s": round((before - cycle0) * period_ns * 1e-9, 3),
-                    "lateness_us": round(int(log.lateness_ns[i]) / 1e3, 1),
-                    "cycle_us": round(int(log.end_to_end_ns[i]) / 1e3, 1),
-                    # wake-up lateness + SYNC-to-torque - period: the cycle's end past the
-                    # next deadline, without the sink's few microseconds after the torque
-                    "past_next_deadline_us": round(excess / 1e3, 1),
-                    "skipped_periods": jump - 1})
+                overruns.append(entry)
+            largest.append(entry)
+            if len(largest) > 2 * LARGEST_KEPT:
+                largest.sort(key=lambda o: -o["past_next_deadline_us"])
+                del largest[LARGEST_KEPT:]
     log.recording = False
     return {"counted_here": n_overruns,
             "largest_past_next_deadline_us": round(biggest_excess_ns / 1e3, 1),
             "max_skipped_in_one": max(skipped_hist, default=0),
             "by_periods_skipped": {str(k): skipped_hist[k] for k in sorted(skipped_hist)},
+            "largest": sorted(largest, key=lambda o: -o["past_next_deadline_us"])[:LARGEST_KEPT],
             "listed": overruns}
 
 
