@@ -311,7 +311,7 @@ def test_sigstop_past_the_watchdog_latches_the_boards_and_faults_for_good_until_
         "ARMED", "RUNNING", "FAULT", "DISARMED", "ARMED", "RUNNING", "DISARMED"]
 
 
-def test_a_restart_after_a_crash_comes_up_disarmed_and_does_not_arm_on_latched_boards(
+def test_a_restart_after_a_crash_comes_up_disarmed_and_arms_only_when_cleared_and_asked(
     procs: Procs, tmp_path: Path
 ) -> None:
     cfg = config(tmp_path)
@@ -346,11 +346,15 @@ def test_a_restart_after_a_crash_comes_up_disarmed_and_does_not_arm_on_latched_b
             break
         time.sleep(0.1)
     assert "WATCHDOG_TIMEOUT" not in boards.values(), boards
-    time.sleep(1.0)
-    st = status(sock)
+    for _ in range(5):  # cleared is not armed: --arm gave up on the latched boards
+        st = status(sock)
+        assert st["state"] == "DISARMED", st
+        time.sleep(0.2)
     print(f"\nrestart with latched boards and --arm: arm -> {arm['message']!r};"
           f" clear -> {clear.get('message')!r}; boards then {sorted(set(boards.values()))};"
-          f" the daemon 1 s later {st['state']} (the pending --arm)")
+          f" the daemon {st['state']} until an explicit arm")
+    assert request(sock, "arm")["ok"]
+    wait_state(sock, "RUNNING", 20)
     second.popen.send_signal(signal.SIGTERM)
     assert second.wait(60) == 0, second.text()
     s = json.loads(summary.read_text())
