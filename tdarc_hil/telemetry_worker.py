@@ -451,6 +451,15 @@ def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
                                 "listen": list(spec.options.listen) if worker.session else [],
                                 "record": str(spec.options.record_path or "")})
         stats = worker.run(stdin.fileno())
+    except OSError as err:
+        # the environment, not a bug (a full disk, say): one line for the daemon's status and
+        # log, the traceback in the worker's own log
+        where = f" {err.filename}" if err.filename else ""
+        _send(stdout, "error", f"recording or publishing stopped:{where} {err.strerror or err}"
+                               f" ({type(err).__name__})")
+        log.exception("telemetry worker stopped")
+        worker.close(finish=False)
+        return 1
     except Exception:
         _send(stdout, "error", traceback.format_exc())
         log.exception("telemetry worker failed")

@@ -383,6 +383,9 @@ def test_a_full_disk_stops_the_recording_with_a_clear_error_and_not_the_loop(
     sink = run.telemetry["sink"]
     assert sink["worker_alive"] is False
     assert "No space left on device" in str(sink["worker_error"])
+    # one line naming what stopped, not a traceback (that stays in the worker's own log)
+    assert str(sink["worker_error"]).startswith("recording or publishing stopped:")
+    assert "\n" not in str(sink["worker_error"]).strip()
     assert "telemetry worker pid" in caplog.text and "No space left on device" in caplog.text
     # what reached the disk is readable: a prefix of the run, the damage named
     assert 0 < size <= 48 * 1024
