@@ -154,8 +154,9 @@ def test_enobufs_bursts_are_counted_short_ones_ride_through_long_ones_fault_for_
     procs: Procs, tmp_path: Path
 ) -> None:
     need_root("tc qdisc")
-    # the boards' watchdog (1 s) and the staleness limit (0.5 s) far from the short burst
-    cfg = config(tmp_path, stale_s=0.5, watchdog_s=1.0)
+    # the staleness limit (0.95 s) and the boards' watchdog (1 s, the config's maximum) far
+    # from the short burst: its two `tc` calls alone take a few hundred ms inside UML
+    cfg = config(tmp_path, stale_s=0.95, watchdog_s=1.0)
     daemon, sock, summary = start(procs, cfg, tmp_path)
     before = status(sock)
     with tx_queue_refusing(VCAN0):
