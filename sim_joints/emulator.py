@@ -94,6 +94,8 @@ BusFactory = Callable[[str, str, Sequence[CanFilter]], CanBus]
 
 #: Real time: sub-steps the emulator catches up at most before it drops the lost time.
 MAX_CATCHUP_SUBSTEPS: Final = 20
+#: Frames the real-time loop handles in a row before it looks at the physics clock again.
+MAX_FRAMES_PER_WAKE: Final = 64
 #: Longest single wait for a frame, s: how quickly the loop notices its stop event.
 IDLE_WAIT_S: Final = 0.05
 #: With several buses without a kernel socket to select on (python-can ``virtual``): the
@@ -851,15 +853,21 @@ class Emulator:
                     self._flush_due(now)
             wake = next_ns if not self._pending else min(next_ns, self._pending[0][0])
             got = self._next_frame(ports, max(wake - now, 0) * 1e-9)
-            if got is None:
-                continue
-            port, data, can_id, stamp_ns = got
-            with lock:
-                frame = self._receive(port, can_id, data)
-                if frame is None:
-                    continue
-                board_ns = stamp_ns - self._wall0_ns - self._lag_ns
-                if isinstance(frame, p.SyncFrame):
-                    self._reply(port, frame.counter, board_ns, stamp_ns, latency_ns)
-                else:
-                    self._deliver(port, frame, board_ns)
+            # what has arrived is answered before the physics steps again (up to a bound, so a
+            # flood cannot stop the physics): on a host too slow for real time, stepping between
+            # single frames would let them pile up and every reply come late
+            handled = 0
+            while got is not None:
+                port, data, can_id, stamp_ns = got
+                with lock:
+                    frame = self._receive(port, can_id, data)
+                    if frame is not None:
+                        board_ns = stamp_ns - self._wall0_ns - self._lag_ns
+                        if isinstance(frame, p.SyncFrame):
+                            self._reply(port, frame.counter, board_ns, stamp_ns, latency_ns)
+                        else:
+                            self._deliver(port, frame, board_ns)
+                handled += 1
+                if handled == MAX_FRAMES_PER_WAKE:
+                    break  # the rest after the physics has had its turn
+                got = self._next_frame(ports, 0.0)
