@@ -50,15 +50,6 @@ pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
 _CAN_FRAME = struct.Struct("=IB3x8s")
 
 
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    ps = Procs(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
-
-
 def need_root(what: str) -> None:
     if os.geteuid() != 0:
         pytest.skip(f"{what} needs root (it does inside User-Mode Linux)")
