@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from tdarc_hil.control import ControllerKind, ControlParams
+from tdarc_hil.control import AdaptiveUnits, ControllerKind, ControlParams
 from tdarc_hil.errors import ConfigError, ParameterError
 
 E = TypeVar("E", bound=enum.Enum)
@@ -129,9 +129,8 @@ class Section:
             known = ", ".join(repr(m.value) for m in enum_type)
             raise self.error(key, f"= {value!r} is not one of {known}") from err
 
-    def numbers(self, key: str, count: int, default: object = _MISSING, *, ge: float) -> tuple[
-        float, ...
-    ]:
+    def numbers(self, key: str, count: int, default: object = _MISSING, *, ge: float,
+                allow_inf: bool = False) -> tuple[float, ...]:
         value = self._get(key, default)
         if (
             not isinstance(value, list | tuple)
@@ -140,7 +139,9 @@ class Section:
         ):
             raise self.error(key, f"= {value!r} must be a list of {count} numbers")
         out = tuple(float(x) for x in value)
-        if not all(math.isfinite(x) and x >= ge for x in out):
+        if allow_inf and not all(x == math.inf or (math.isfinite(x) and x >= ge) for x in out):
+            raise self.error(key, f"= {value!r} must be >= {ge:g} (or inf)")
+        if not allow_inf and not all(math.isfinite(x) and x >= ge for x in out):
             raise self.error(key, f"= {value!r} must be finite and >= {ge:g}")
         return out
 
@@ -223,14 +224,24 @@ class ControllerConfig:
     beta_lower: tuple[float, float]
     beta_init: tuple[float, float]
     accel_cutoff_hz: float
+    adaptive_units: AdaptiveUnits = AdaptiveUnits.RAD
+    deadzone: float = 0.0
+    leakage: tuple[float, float] = (0.0, 0.0)
+    beta_max: tuple[float, float] = (math.inf, math.inf)
 
     def params(self, kind: ControllerKind, n: int) -> ControlParams:
         """Build the validated :class:`ControlParams` for one leg of ``n`` joints."""
         return ControlParams.build(
             kind, n, mbar=self.mbar, kp=self.kp, kd=self.kd, q=self.q, eps=self.eps,
             alpha=self.alpha, gamma=self.gamma, beta_lower=self.beta_lower,
-            beta_init=self.beta_init,
+            beta_init=self.beta_init, adaptive_units=self.adaptive_units,
+            deadzone=self.deadzone, leakage=self.leakage, beta_max=self.beta_max,
         )
+
+    def literal(self) -> ControllerConfig:
+        """The paper's literal law: SI units, no dead zone, no leakage, no upper bound."""
+        return dataclasses.replace(self, adaptive_units=AdaptiveUnits.RAD, deadzone=0.0,
+                                   leakage=(0.0, 0.0), beta_max=(math.inf, math.inf))
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,6 +300,15 @@ class RobotConfig:
 
     def with_interface(self, interface: BusInterface) -> RobotConfig:
         return _replace(self, bus=dataclasses.replace(self.bus, interface=interface))
+
+    def with_adaptive_units(self, units: AdaptiveUnits) -> RobotConfig:
+        """The same robot with the adaptive laws in other error units (``--adaptive-units``)."""
+        return _replace(self, controller=dataclasses.replace(self.controller,
+                                                             adaptive_units=units))
+
+    def with_literal_law(self) -> RobotConfig:
+        """The same robot running the paper's literal law (``--literal``)."""
+        return _replace(self, controller=self.controller.literal())
 
     def with_controller(self, kind: ControllerKind) -> RobotConfig:
         """Every leg on one control law (``--controller``), other parameters unchanged."""
@@ -350,6 +370,11 @@ def load_robot(path: str | Path) -> RobotConfig:  # noqa: PLR0915 - one key afte
         beta_lower=c.numbers("beta_lower", 2, (0.0, 0.0), ge=0.0),  # type: ignore[arg-type]
         beta_init=c.numbers("beta_init", 2, (0.0, 0.0), ge=0.0),  # type: ignore[arg-type]
         accel_cutoff_hz=c.number("accel_cutoff_hz", 0.0, ge=0.0),
+        adaptive_units=c.choice("adaptive_units", AdaptiveUnits, "rad"),
+        deadzone=c.number("deadzone", 0.0, ge=0.0),
+        leakage=c.numbers("leakage", 2, (0.0, 0.0), ge=0.0),  # type: ignore[arg-type]
+        beta_max=c.numbers("beta_max", 2, (math.inf, math.inf), ge=0.0,  # type: ignore[arg-type]
+                           allow_inf=True),
     )
     if min(controller.gamma) <= 0.0:
         raise c.error("gamma", f"= {list(controller.gamma)!r} must be > 0")

@@ -20,6 +20,21 @@ ARTDC, eq. (49), adapts a single gain ``c`` on the change of ``||s||``::
     dc/dt = +gamma_0 ||s||  if c <= beta_lower_0 or ||s|| - ||s_L|| > 0
             -gamma_0 ||s||  otherwise
 
+Safeguards and units (:meth:`ControlParams.build`; the defaults give exactly the law above):
+
+- ``adaptive_units``: ``"rad"`` or ``"deg"``, the unit of ``e`` and ``de`` inside ``xi``, ``s``,
+  ``sig`` and the adaptive laws (33), (49): both are multiplied by ``error_scale`` (1 or
+  180/pi) before forming ``xi`` and ``s``. The time-delay estimation, ``Mbar``, the PD part and
+  the torque stay in SI; ``alpha c sig(s, eps)`` is added to ``u`` in rad/s^2.
+- ``deadzone`` ``phi`` (in the units of ``||s||``): while ``||s|| < phi`` the gains are held
+  (branch ``HOLD``), so that measurement noise alone cannot drive them.
+- ``leakage`` ``sigma_j`` (1/s): both branches add ``-sigma_j (beta_j_hat - beta_lower_j)`` to the
+  rate, which bounds a gain by ``beta_lower_j + gamma_j sup(||xi||^j ||s||) / sigma_j``.
+- ``beta_max``: the gains are projected onto ``[beta_lower_j, beta_max_j]``;
+  :attr:`ControlState.at_bound` tells whether a gain sits on one of its bounds.
+
+ARTDC uses the ``j = 0`` entries of ``leakage`` and ``beta_max`` for its single ``c``.
+
 Discretisation (the controller runs once per sample with the measured period ``dt``):
 ``ds`` is the backward difference of ``s`` over ``dt``; the adaptive gains are integrated by
 explicit Euler with the rate of the current sample and then used in this sample's torque; a
@@ -62,6 +77,23 @@ class Branch(enum.IntEnum):
     NONE = 0  # TDC, or no adaptation yet (first sample of s)
     INCREASE = 1
     DECREASE = 2
+    HOLD = 3  # ||s|| inside the dead zone: gains held
+
+
+class AdaptiveUnits(enum.Enum):
+    """The unit of ``e`` and ``de`` inside ``xi``, ``s`` and the adaptive laws."""
+
+    RAD = "rad"
+    DEG = "deg"
+
+    @property
+    def error_scale(self) -> float:
+        """The factor applied to ``e`` (rad) and ``de`` (rad/s) before forming ``xi``."""
+        return 1.0 if self is AdaptiveUnits.RAD else 180.0 / math.pi
+
+
+#: :attr:`ControlState.at_bound` values: the gain sits on its lower bound, between, on its upper.
+AT_LOWER, INSIDE, AT_UPPER = -1, 0, 1
 
 
 def _as_matrix(name: str, value: ArrayLike, size: int) -> FloatArray:
@@ -108,6 +140,42 @@ def _pair(name: str, value: ArrayLike) -> FloatArray:
     return arr
 
 
+def _bounds_pair(name: str, value: ArrayLike) -> FloatArray:
+    """A pair that may be +inf (no bound) but not NaN or -inf."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(2, float(arr))
+    if arr.shape != (2,):
+        raise ParameterError(f"{name} needs 2 values (for j = 0, 1), got {arr.tolist()}")
+    if np.any(np.isnan(arr)) or np.any(arr == -math.inf):
+        raise ParameterError(f"{name} must be numbers or inf, got {arr.tolist()}")
+    return arr
+
+
+def _safeguards(
+    adaptive_units: AdaptiveUnits | str, deadzone: float, leakage: ArrayLike,
+    beta_max: ArrayLike, beta_init: FloatArray,
+) -> tuple[AdaptiveUnits, FloatArray, FloatArray]:
+    """Validate the units and safeguards of the adaptive laws."""
+    try:
+        units = AdaptiveUnits(adaptive_units)
+    except ValueError as err:
+        raise ParameterError(
+            f"adaptive_units {adaptive_units!r} is not one of 'rad', 'deg'"
+        ) from err
+    if not (isinstance(deadzone, int | float) and math.isfinite(deadzone) and deadzone >= 0.0):
+        raise ParameterError(f"deadzone = {deadzone!r} must be a finite number >= 0")
+    leak_a = _pair("leakage", leakage)
+    if np.any(leak_a < 0.0):
+        raise ParameterError(f"leakage must be >= 0 (1/s), got {leak_a.tolist()}")
+    max_a = _bounds_pair("beta_max", beta_max)
+    if np.any(max_a < beta_init):
+        raise ParameterError(
+            f"beta_max {max_a.tolist()} must be >= beta_init {beta_init.tolist()}"
+        )
+    return units, leak_a, max_a
+
+
 def _positive_scalar(name: str, value: float) -> float:
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
         raise ParameterError(f"{name} = {value!r} must be a finite number > 0")
@@ -144,6 +212,11 @@ class ControlParams:
     gamma: FloatArray  # (2,) gamma_0, gamma_1
     beta_lower: FloatArray  # (2,)
     beta_init: FloatArray  # (2,) beta0_hat(0), beta1_hat(0); ARTDC: c(0) = beta_init[0]
+    adaptive_units: AdaptiveUnits
+    error_scale: float  # e, de (SI) times this inside xi and s: 1 (rad) or 180/pi (deg)
+    deadzone: float  # phi >= 0, units of ||s||: no adaptation while ||s|| < phi
+    leakage: FloatArray  # (2,) sigma_j >= 0, 1/s
+    beta_max: FloatArray  # (2,) upper bounds of the gains (inf: none)
     p: FloatArray = field(repr=False)  # (2n, 2n) Lyapunov solution
     btp: FloatArray = field(repr=False)  # (n, 2n) B^T P
     kp_diag: FloatArray | None = field(default=None, repr=False)  # KP's diagonal if diagonal
@@ -164,10 +237,16 @@ class ControlParams:
         gamma: ArrayLike = (1.0, 1.0),
         beta_lower: ArrayLike = (0.0, 0.0),
         beta_init: ArrayLike = (0.0, 0.0),
+        adaptive_units: AdaptiveUnits | str = "rad",
+        deadzone: float = 0.0,
+        leakage: ArrayLike = (0.0, 0.0),
+        beta_max: ArrayLike = (math.inf, math.inf),
     ) -> ControlParams:
         """Validate the parameters and solve the Lyapunov equation.
 
-        Scalars mean a multiple of the identity, vectors a diagonal matrix. Raises
+        Scalars mean a multiple of the identity, vectors a diagonal matrix. ``adaptive_units``,
+        ``deadzone``, ``leakage`` and ``beta_max`` are the safeguards of the module docstring;
+        their defaults give the paper's literal law. Raises
         :class:`~tdarc_hil.errors.ParameterError` naming the parameter and its bad value;
         warns (``UserWarning``) when ``alpha <= 1``, which Theorem 1 excludes.
         """
@@ -209,6 +288,7 @@ class ControlParams:
             raise ParameterError(
                 f"beta_init {init_a.tolist()} must be >= beta_lower {lower_a.tolist()}"
             )
+        units, leak_a, max_a = _safeguards(adaptive_units, deadzone, leakage, beta_max, init_a)
         if alpha_f <= 1.0 and kind is not ControllerKind.TDC:
             warnings.warn(
                 f"alpha = {alpha_f:g} <= 1: Theorem 1 needs alpha > 1 for the ultimate bound",
@@ -219,7 +299,9 @@ class ControlParams:
         btp = np.ascontiguousarray(P[n:, :])
         return cls(
             kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q=q_m, eps=eps_f, alpha=alpha_f,
-            gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, p=P, btp=btp,
+            gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, adaptive_units=units,
+            error_scale=units.error_scale, deadzone=float(deadzone), leakage=leak_a,
+            beta_max=max_a, p=P, btp=btp,
             kp_diag=_diagonal_or_none(kp_m), kd_diag=_diagonal_or_none(kd_m),
         )
 
@@ -234,6 +316,7 @@ class ControlState:
     xi: FloatArray  # (2n,) work buffer [e; de]
     tau: FloatArray  # (n,) output torque of the last sample
     scratch: FloatArray  # (n,) work buffer
+    at_bound: NDArray[np.int8]  # (2,) per gain AT_LOWER, INSIDE or AT_UPPER (ARTDC: [0] is c)
     has_s_prev: bool = False
     c: float = 0.0  # overall switching gain used in the last sample
     s_norm: float = 0.0
@@ -246,6 +329,7 @@ class ControlState:
         return cls(
             beta=params.beta_init.copy(), s=np.zeros(n), s_prev=np.zeros(n),
             xi=np.zeros(2 * n), tau=np.zeros(n), scratch=np.zeros(n),
+            at_bound=_initial_bounds(params),
         )
 
     def reset(self, params: ControlParams) -> None:
@@ -259,37 +343,71 @@ class ControlState:
         self.s_norm = 0.0
         self.xi_norm = 0.0
         self.branch = Branch.NONE
+        self.at_bound[:] = _initial_bounds(params)
+
+    @property
+    def upper_bound_hit(self) -> bool:
+        """True while a gain sits on its ``beta_max`` (the projection is limiting it)."""
+        return bool(self.at_bound[0] == AT_UPPER or self.at_bound[1] == AT_UPPER)
+
+
+def _where(value: float, lower: float, upper: float) -> int:
+    return AT_UPPER if value >= upper else (AT_LOWER if value <= lower else INSIDE)
+
+
+def _initial_bounds(params: ControlParams) -> NDArray[np.int8]:
+    """Where the initial gains sit (TDC has none; ARTDC only ``c``)."""
+    out = np.zeros(2, dtype=np.int8)
+    if params.kind is not ControllerKind.TDC:
+        for j in range(1 if params.kind is ControllerKind.ARTDC else 2):
+            out[j] = _where(params.beta_init[j], params.beta_lower[j], params.beta_max[j])
+    return out
 
 
 def _adapt_tdarc(params: ControlParams, st: ControlState, dt_s: float) -> None:
-    """Eq. (33), explicit Euler over ``dt_s``, never below the lower bounds."""
-    beta, lower = st.beta, params.beta_lower
-    # s^T ds > 0 with ds = (s - s_L) / dt, dt > 0
-    ds_positive = st.s_norm * st.s_norm - float(np.dot(st.s, st.s_prev)) > 0.0
-    rate0 = params.gamma[0] * st.s_norm
-    rate1 = params.gamma[1] * st.xi_norm * st.s_norm
-    if beta[0] <= lower[0] or beta[1] <= lower[1] or ds_positive:
-        st.branch = Branch.INCREASE
-        beta[0] += dt_s * rate0
-        beta[1] += dt_s * rate1
+    """Eq. (33), explicit Euler over ``dt_s``, with the dead zone, leakage and projection."""
+    beta, lower, upper = st.beta, params.beta_lower, params.beta_max
+    if st.s_norm < params.deadzone:
+        st.branch = Branch.HOLD
     else:
-        st.branch = Branch.DECREASE
-        beta[0] = max(lower[0], beta[0] - dt_s * rate0)
-        beta[1] = max(lower[1], beta[1] - dt_s * rate1)
+        # s^T ds > 0 with ds = (s - s_L) / dt, dt > 0
+        ds_positive = st.s_norm * st.s_norm - float(np.dot(st.s, st.s_prev)) > 0.0
+        rate0 = params.gamma[0] * st.s_norm
+        rate1 = params.gamma[1] * st.xi_norm * st.s_norm
+        leak0 = params.leakage[0] * (beta[0] - lower[0])
+        leak1 = params.leakage[1] * (beta[1] - lower[1])
+        if beta[0] <= lower[0] or beta[1] <= lower[1] or ds_positive:
+            st.branch = Branch.INCREASE
+            b0 = beta[0] + dt_s * (rate0 - leak0)
+            b1 = beta[1] + dt_s * (rate1 - leak1)
+        else:
+            st.branch = Branch.DECREASE
+            b0 = beta[0] - dt_s * (rate0 + leak0)
+            b1 = beta[1] - dt_s * (rate1 + leak1)
+        beta[0] = min(upper[0], max(lower[0], b0))
+        beta[1] = min(upper[1], max(lower[1], b1))
+        st.at_bound[0] = _where(beta[0], lower[0], upper[0])
+        st.at_bound[1] = _where(beta[1], lower[1], upper[1])
     st.c = beta[0] + beta[1] * st.xi_norm
 
 
 def _adapt_artdc(params: ControlParams, st: ControlState, dt_s: float) -> None:
-    """Eq. (49), explicit Euler over ``dt_s``, never below the lower bound."""
-    c, lower = st.beta[0], params.beta_lower[0]
-    rate = params.gamma[0] * st.s_norm
-    s_prev_norm = math.sqrt(float(np.dot(st.s_prev, st.s_prev)))
-    if c <= lower or st.s_norm - s_prev_norm > 0.0:
-        st.branch = Branch.INCREASE
-        st.beta[0] = c + dt_s * rate
+    """Eq. (49), explicit Euler over ``dt_s``, with the dead zone, leakage and projection."""
+    c, lower, upper = st.beta[0], params.beta_lower[0], params.beta_max[0]
+    if st.s_norm < params.deadzone:
+        st.branch = Branch.HOLD
     else:
-        st.branch = Branch.DECREASE
-        st.beta[0] = max(lower, c - dt_s * rate)
+        rate = params.gamma[0] * st.s_norm
+        leak = params.leakage[0] * (c - lower)
+        s_prev_norm = math.sqrt(float(np.dot(st.s_prev, st.s_prev)))
+        if c <= lower or st.s_norm - s_prev_norm > 0.0:
+            st.branch = Branch.INCREASE
+            c_new = c + dt_s * (rate - leak)
+        else:
+            st.branch = Branch.DECREASE
+            c_new = c - dt_s * (rate + leak)
+        st.beta[0] = min(upper, max(lower, c_new))
+        st.at_bound[0] = _where(st.beta[0], lower, upper)
     st.c = float(st.beta[0])
 
 
@@ -308,7 +426,8 @@ def control_step(
     Parameters
     ----------
     e, de : (n,) arrays
-        Tracking error ``q_d - q`` (rad) and its rate (rad/s).
+        Tracking error ``q_d - q`` (rad) and its rate (rad/s); inside ``xi`` and ``s`` they are
+        scaled by ``params.error_scale``.
     qdd_d : (n,) array
         Desired acceleration (rad/s^2).
     qdd_delayed : (n,) array
@@ -335,8 +454,8 @@ def control_step(
     u += qdd_d
     if params.kind is not ControllerKind.TDC:
         xi = st.xi
-        xi[:n] = e
-        xi[n:] = de
+        np.multiply(e, params.error_scale, out=xi[:n])
+        np.multiply(de, params.error_scale, out=xi[n:])
         st.s_prev[:] = st.s
         np.matmul(params.btp, xi, out=st.s)
         st.s_norm = math.sqrt(float(np.dot(st.s, st.s)))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import zipfile
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from tdarc_hil.config import BusInterface, FaultTorque, load_robot
-from tdarc_hil.control import ControllerKind
+from tdarc_hil.control import AdaptiveUnits, ControllerKind
 from tdarc_hil.errors import ConfigError
 from tdarc_hil.resources import config_path, resolve_named
 
@@ -77,6 +78,14 @@ BAD_INPUTS = [
     ("fault-torque", 'fault_torque = "damping"', 'fault_torque = "brake"',
      "safety.fault_torque = 'brake' is not one of 'zero', 'damping'"),
     ("non-finite", "eps = 5e-5", "eps = nan", "controller.eps = nan must be finite"),
+    ("units", 'adaptive_units = "rad"', 'adaptive_units = "grad"',
+     "controller.adaptive_units = 'grad' is not one of 'rad', 'deg'"),
+    ("deadzone-negative", "deadzone = 0.0", "deadzone = -0.1",
+     "controller.deadzone = -0.1 must be >= 0"),
+    ("leakage-inf", "leakage = [0.0, 0.0]", "leakage = [0.0, inf]",
+     "controller.leakage = [0.0, inf] must be finite and >= 0"),
+    ("beta-max-negative", "beta_max = [inf, inf]", "beta_max = [-1.0, inf]",
+     "controller.beta_max = [-1.0, inf] must be >= 0 (or inf)"),
 ]
 
 
@@ -134,3 +143,34 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
         capture_output=True, text=True, check=True, cwd=tmp_path,
     ).stdout.strip()
     assert out == str(unpacked / "tdarc_hil" / "_configs")
+
+
+def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away(
+    tmp_path: Path,
+) -> None:
+    text = CCUB.read_text()
+    for old, new in (('adaptive_units = "rad"', 'adaptive_units = "deg"'),
+                     ("deadzone = 0.0", "deadzone = 0.02"),
+                     ("leakage = [0.0, 0.0]", "leakage = [0.05, 0.1]"),
+                     ("beta_max = [inf, inf]", "beta_max = [50.0, inf]")):
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    c = load_robot(path).controller
+    assert c.adaptive_units is AdaptiveUnits.DEG
+    assert (c.deadzone, c.leakage, c.beta_max) == (0.02, (0.05, 0.1), (50.0, math.inf))
+    p = c.params(ControllerKind.TDARC, 3)
+    assert p.error_scale == 180.0 / math.pi and p.deadzone == 0.02
+    assert p.leakage.tolist() == [0.05, 0.1] and p.beta_max.tolist() == [50.0, math.inf]
+    lit = load_robot(path).with_literal_law().controller.params(ControllerKind.TDARC, 3)
+    assert lit.error_scale == 1.0 and lit.deadzone == 0.0
+    assert lit.leakage.tolist() == [0.0, 0.0] and lit.beta_max.tolist() == [math.inf] * 2
+    rad = load_robot(path).with_adaptive_units(AdaptiveUnits.RAD).controller
+    assert rad.adaptive_units is AdaptiveUnits.RAD and rad.deadzone == 0.02
+    # a bound below the initial gain is refused with both values
+    path.write_text(text.replace("beta_init = [0.0, 0.0]", "beta_init = [60.0, 0.0]", 1))
+    with pytest.raises(ConfigError) as info:
+        load_robot(path)
+    assert str(info.value) == (f"{path}: controller for leg 'right': beta_max [50.0, inf]"
+                               " must be >= beta_init [60.0, 0.0]")

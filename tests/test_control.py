@@ -286,3 +286,150 @@ def test_a_large_decreasing_step_stops_on_the_lower_bound(kind: str) -> None:
     assert s.beta[0] == lower[0]
     if kind == "tdarc":
         assert s.beta[1] == lower[1]
+
+
+# -- units and safeguards --------------------------------------------------------------------
+
+
+def _random_samples(seed: int, count: int) -> list[tuple[F, F, F, F, F]]:
+    rng = np.random.default_rng(seed)
+    return [(rng.normal(0, 0.003, N), rng.normal(0, 0.05, N), rng.normal(0, 1, N),
+             rng.normal(0, 1, N), rng.normal(0, 2, N)) for _ in range(count)]
+
+
+@pytest.mark.parametrize("kind", ["tdarc", "artdc"])
+def test_default_safeguards_are_the_literal_law_bit_for_bit(kind: str) -> None:
+    """rad, no dead zone, no leakage, beta_max = inf: the same floats as the bare law."""
+    bare = ccub_params(kind, gamma=(30.0, 30.0))
+    spelled = ccub_params(kind, gamma=(30.0, 30.0), adaptive_units="rad", deadzone=0.0,
+                          leakage=(0.0, 0.0), beta_max=(math.inf, math.inf))
+    assert bare.error_scale == 1.0
+    a, b = ControlState.initial(bare), ControlState.initial(spelled)
+    beta_seen = []
+    for e, de, qdd_d, qdd_l, tau_l in _random_samples(3, 300):
+        ta = control_step(bare, a, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+        tb = control_step(spelled, b, e, de, qdd_d, qdd_l, tau_l, 1e-3)
+        np.testing.assert_array_equal(ta, tb)
+        assert a.branch is not Branch.HOLD
+        beta_seen.append(a.beta[0])
+    np.testing.assert_array_equal(a.beta, b.beta)
+    assert max(beta_seen) > 0.0  # the law did adapt
+
+
+@pytest.mark.parametrize("kind", ["tdarc", "artdc"])
+def test_degree_units_scale_xi_and_s_only(kind: str) -> None:
+    """In degrees ||s|| is 180/pi times larger, the PD part and TDE are unchanged."""
+    rad, deg = ccub_params(kind, beta_init=(0.5, 0.5)), ccub_params(
+        kind, beta_init=(0.5, 0.5), adaptive_units="deg")
+    tdc = ccub_params("tdc")
+    assert deg.error_scale == pytest.approx(180.0 / math.pi)
+    sr, sd, st_tdc = ControlState.initial(rad), ControlState.initial(deg), ControlState.initial(tdc)
+    e, de = np.array([0.002, -0.001, 0.0005]), np.array([0.01, 0.0, -0.02])
+    qdd_d, qdd_l, tau_l = np.ones(N), 0.5 * np.ones(N), np.full(N, 2.0)
+    control_step(rad, sr, e, de, qdd_d, qdd_l, tau_l, 1e-3)
+    tau_deg = control_step(deg, sd, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    tau_tdc = control_step(tdc, st_tdc, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    np.testing.assert_allclose(sd.s, sr.s * 180.0 / math.pi, rtol=1e-12)
+    assert sd.s_norm == pytest.approx(sr.s_norm * 180.0 / math.pi, rel=1e-12)
+    # the robust term alpha Mbar c sig(s) is all that separates the law from TDC
+    c = sd.c
+    expected = deg.alpha * deg.mbar * c * sd.s / math.sqrt(sd.s_norm ** 2 + deg.eps)
+    np.testing.assert_allclose(tau_deg - tau_tdc, expected, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("kind", ["tdarc", "artdc"])
+def test_inside_the_dead_zone_the_gains_are_held(kind: str) -> None:
+    p = ccub_params(kind, beta_init=(0.5, 0.5), deadzone=1e-3)
+    s = ControlState.initial(p)
+    small = np.array([1e-5, 0.0, 0.0])  # ||s|| ~ 1e-5: inside
+    step(p, s, small, np.zeros(N))
+    step(p, s, 3 * small, np.zeros(N))  # growing, but inside the dead zone
+    assert s.s_norm < 1e-3
+    assert branch(s) is Branch.HOLD
+    np.testing.assert_array_equal(s.beta, [0.5, 0.5])
+    big = np.array([1.0, 0.0, 0.0])  # ||s|| = 3.5e-3, above phi: the law adapts again
+    step(p, s, big, np.zeros(N))
+    assert s.s_norm > 1e-3
+    assert branch(s) is Branch.INCREASE
+    assert s.beta[0] > 0.5
+
+
+@pytest.mark.parametrize("kind", ["tdarc", "artdc"])
+def test_leakage_bounds_a_gain_that_noise_keeps_pushing_up(kind: str) -> None:
+    """Alternating e keeps s^T ds > 0 (eq. (33)) or ||s|| growing (eq. (49)) every other
+    sample: without leakage the gain ratchets up without end, with it it levels off below
+    beta_lower + gamma sup(||xi||^j ||s||) / sigma."""
+    gamma, sigma = 50.0, 2.0
+    plain = ccub_params(kind, gamma=(gamma, gamma))
+    leaky = ccub_params(kind, gamma=(gamma, gamma), leakage=(sigma, sigma))
+    sp, sl = ControlState.initial(plain), ControlState.initial(leaky)
+    rng = np.random.default_rng(5)
+    sup_s, sup_xi_s = 0.0, 0.0
+    dt = 1e-3
+    for _ in range(20_000):  # 20 s
+        e = rng.normal(0.0, 0.01, N)
+        step(plain, sp, e, np.zeros(N), dt)
+        step(leaky, sl, e, np.zeros(N), dt)
+        sup_s = max(sup_s, sl.s_norm)
+        sup_xi_s = max(sup_xi_s, sl.s_norm * sl.xi_norm)
+    assert sl.beta[0] <= gamma * sup_s / sigma
+    if kind == "tdarc":
+        assert sl.beta[1] <= gamma * sup_xi_s / sigma
+    # the plain law keeps climbing far above it
+    assert sp.beta[0] > 3 * sl.beta[0]
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-1.0, 1.0), st.floats(-10.0, 10.0), st.floats(1e-4, 0.05)),
+             min_size=2, max_size=60),
+    st.sampled_from(["tdarc", "artdc"]),
+)
+def test_projection_keeps_the_gains_inside_their_bounds_and_says_so(
+    samples: list[tuple[float, float, float]], kind: str
+) -> None:
+    lower, upper = (0.05, 0.02), (0.3, 0.1)
+    p = ccub_params(kind, beta_lower=lower, beta_init=lower, beta_max=upper,
+                    gamma=(500.0, 500.0))
+    s = ControlState.initial(p)
+    for e0, de0, dt in samples:
+        step(p, s, np.array([e0, 0.0, 0.0]), np.array([de0, 0.0, 0.0]), dt)
+        js = (0, 1) if kind == "tdarc" else (0,)
+        for j in js:
+            assert lower[j] <= s.beta[j] <= upper[j]
+            expected = 1 if s.beta[j] == upper[j] else (-1 if s.beta[j] == lower[j] else 0)
+            assert s.at_bound[j] == expected
+        assert s.upper_bound_hit == any(s.at_bound[j] == 1 for j in js)
+
+
+def test_a_gain_driven_to_its_upper_bound_is_reported_until_it_leaves_it() -> None:
+    p = ccub_params("tdarc", beta_max=(0.2, 1.0), gamma=(1e4, 1.0))
+    s = ControlState.initial(p)
+    assert s.at_bound.tolist() == [-1, -1]  # the initial gains sit on beta_lower = 0
+    e = np.array([0.05, 0.0, 0.0])
+    for k in range(1, 30):
+        step(p, s, k * e, np.zeros(N))
+    assert s.beta[0] == 0.2 and s.at_bound[0] == 1 and s.upper_bound_hit
+    s.reset(p)
+    assert s.at_bound.tolist() == [-1, -1] and not s.upper_bound_hit
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"adaptive_units": "grad"}, "adaptive_units 'grad' is not one of 'rad', 'deg'"),
+        ({"deadzone": -1e-3}, "deadzone = -0.001 must be a finite number >= 0"),
+        ({"deadzone": math.inf}, "deadzone = inf must be a finite number >= 0"),
+        ({"leakage": (0.1, -0.1)}, "leakage must be >= 0 (1/s), got [0.1, -0.1]"),
+        ({"leakage": (0.1, math.inf)}, "leakage has non-finite values"),
+        ({"beta_max": (1.0, math.nan)}, "beta_max must be numbers or inf"),
+        ({"beta_max": (0.5, 1.0), "beta_init": (1.0, 0.0)},
+         "beta_max [0.5, 1.0] must be >= beta_init [1.0, 0.0]"),
+    ],
+    ids=["units", "deadzone-negative", "deadzone-inf", "leakage-negative", "leakage-inf",
+         "beta-max-nan", "beta-max-below-init"],
+)
+def test_invalid_safeguards_are_named(overrides: dict[str, object], message: str) -> None:
+    with pytest.raises(ParameterError) as info:
+        ccub_params("tdarc", **overrides)
+    assert message in str(info.value)

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from tdarc_hil.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.control import ControllerKind
+from tdarc_hil.control import AdaptiveUnits, ControllerKind
 from tdarc_hil.resources import config_path, resolve_named
 from tdarc_hil.runner import parse_channels
 from tdarc_hil.scenario import JOINT_NAMES, Scenario
@@ -20,6 +20,13 @@ def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: st
                              f" path (default {scenario_default})")
     parser.add_argument("--controller", choices=[k.value for k in ControllerKind],
                         default=None, help="control law of every leg (default: from config)")
+    parser.add_argument("--adaptive-units", choices=[u.value for u in AdaptiveUnits],
+                        default=None,
+                        help="unit of e and de inside s, xi and the adaptive laws of TDARC and"
+                             " ARTDC (default: from config, controller.adaptive_units)")
+    parser.add_argument("--literal", action="store_true",
+                        help="the paper's literal law: SI units, no dead zone, no leakage, no"
+                             " upper gain bound (overrides the config's safeguards)")
 
 
 def load_robot_and_scenario(
@@ -37,6 +44,10 @@ def load_robot_and_scenario(
         cfg = cfg.with_channels(chans)
     if args.controller is not None:
         cfg = cfg.with_controller(ControllerKind(args.controller))
+    if args.literal:
+        cfg = cfg.with_literal_law()
+    if args.adaptive_units is not None:
+        cfg = cfg.with_adaptive_units(AdaptiveUnits(args.adaptive_units))
     by_name = {j.name: j for j in cfg.joints}
     q_min = [by_name[n].q_min_rad if n in by_name else -3.14 for n in JOINT_NAMES]
     q_max = [by_name[n].q_max_rad if n in by_name else 3.14 for n in JOINT_NAMES]

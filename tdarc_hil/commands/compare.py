@@ -103,7 +103,8 @@ def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any
     ctx = multiprocessing.get_context("spawn")
     out = ctx.Queue()
     child_args = {"config": args.config, "scenario": args.scenario, "controller": None,
-                  "seconds": seconds, "seed": args.seed}
+                  "seconds": seconds, "seed": args.seed, "literal": args.literal,
+                  "adaptive_units": args.adaptive_units}
     waiting = list(KINDS)
     running: dict[str, Any] = {}
     results: dict[str, dict[str, Any]] = {}
