@@ -3,10 +3,13 @@
 Every key is checked: an unknown key, a wrong type or an out-of-range value is a
 :class:`~tdarc_hil.errors.ConfigError` naming the file, the key and the value, e.g.::
 
-    configs/ccub.toml: controller.kp = -1.0 must be > 0
+    configs/ccub.toml: controller.kp = -1.0: must be > 0 1/s^2
 
-:class:`Section` is the small strict reader the loaders share; :func:`load_robot` reads a robot
-description such as ``configs/ccub.toml`` into a :class:`RobotConfig`.
+The file is read through :mod:`tdarc_hil.inputs` (file checks, one message format, "did you
+mean"); :func:`load_robot` reads a robot description such as ``configs/ccub.toml`` into a
+:class:`RobotConfig`. Names become socket paths, Zenoh keys and MCAP topics, so they are
+checked against a safe character set; joints must be the robot's, each in its own leg and
+torque-frame slot.
 """
 
 from __future__ import annotations
@@ -14,155 +17,25 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-import tomllib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
+from drivers import protocol as p
 from tdarc_hil.control import AdaptiveUnits, ControllerKind, ControlParams
 from tdarc_hil.errors import ConfigError, ParameterError
+from tdarc_hil.inputs import CHANNEL_RE, Table, did_you_mean
+from tdarc_hil.inputs import read_toml as _read_toml
+from tdarc_hil.scenario import JOINT_NAMES, LEG_JOINTS
 
-E = TypeVar("E", bound=enum.Enum)
-_MISSING = object()
+#: Kept under its old name: the strict table reader of :mod:`tdarc_hil.inputs`.
+Section = Table
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; a missing file or a syntax error is a ConfigError naming it."""
-    p = Path(path)
-    try:
-        with p.open("rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError as err:
-        raise ConfigError(f"{p}: no such config file") from err
-    except IsADirectoryError as err:
-        raise ConfigError(f"{p}: is a directory, not a config file") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from err
-
-
-class Section:
-    """A strict view of one TOML table: every key must be read, and read with its type.
-
-    Call :meth:`done` after reading to reject the keys nobody asked for.
-    """
-
-    def __init__(self, data: object, file: str | Path, prefix: str = ""):
-        self.file = str(file)
-        self.prefix = prefix
-        if not isinstance(data, dict):
-            raise ConfigError(f"{self.file}: {prefix or 'top level'} must be a table")
-        self._data: dict[str, Any] = data
-        self._seen: set[str] = set()
-
-    def where(self, key: str) -> str:
-        return f"{self.prefix}.{key}" if self.prefix else key
-
-    def error(self, key: str, message: str) -> ConfigError:
-        return ConfigError(f"{self.file}: {self.where(key)} {message}")
-
-    def _get(self, key: str, default: object) -> object:
-        self._seen.add(key)
-        if key in self._data:
-            return self._data[key]
-        if default is _MISSING:
-            raise ConfigError(f"{self.file}: missing key {self.where(key)}")
-        return default
-
-    def has(self, key: str) -> bool:
-        return key in self._data
-
-    def number(
-        self,
-        key: str,
-        default: object = _MISSING,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        le: float | None = None,
-        lt: float | None = None,
-    ) -> float:
-        value = self._get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.error(key, f"= {value!r} must be a number")
-        v = float(value)
-        if not math.isfinite(v):
-            raise self.error(key, f"= {value!r} must be finite")
-        for bound, text in ((gt, ">"), (ge, ">="), (le, "<="), (lt, "<")):
-            if bound is None:
-                continue
-            if not {">": v > bound, ">=": v >= bound, "<=": v <= bound, "<": v < bound}[text]:
-                raise self.error(key, f"= {value!r} must be {text} {bound:g}")
-        return v
-
-    def integer(
-        self, key: str, default: object = _MISSING, *, ge: int | None = None, le: int | None = None
-    ) -> int:
-        value = self._get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, f"= {value!r} must be an integer")
-        if ge is not None and value < ge:
-            raise self.error(key, f"= {value!r} must be >= {ge}")
-        if le is not None and value > le:
-            raise self.error(key, f"= {value!r} must be <= {le}")
-        return value
-
-    def string(self, key: str, default: object = _MISSING) -> str:
-        value = self._get(key, default)
-        if not isinstance(value, str) or not value:
-            raise self.error(key, f"= {value!r} must be a non-empty string")
-        return value
-
-    def boolean(self, key: str, default: object = _MISSING) -> bool:
-        value = self._get(key, default)
-        if not isinstance(value, bool):
-            raise self.error(key, f"= {value!r} must be true or false")
-        return value
-
-    def choice(self, key: str, enum_type: type[E], default: object = _MISSING) -> E:
-        value = self._get(key, default)
-        if isinstance(value, enum_type):
-            return value
-        try:
-            return enum_type(value)
-        except ValueError as err:
-            known = ", ".join(repr(m.value) for m in enum_type)
-            raise self.error(key, f"= {value!r} is not one of {known}") from err
-
-    def numbers(self, key: str, count: int, default: object = _MISSING, *, ge: float,
-                allow_inf: bool = False) -> tuple[float, ...]:
-        value = self._get(key, default)
-        if (
-            not isinstance(value, list | tuple)
-            or len(value) != count
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
-        ):
-            raise self.error(key, f"= {value!r} must be a list of {count} numbers")
-        out = tuple(float(x) for x in value)
-        if allow_inf and not all(x == math.inf or (math.isfinite(x) and x >= ge) for x in out):
-            raise self.error(key, f"= {value!r} must be >= {ge:g} (or inf)")
-        if not allow_inf and not all(math.isfinite(x) and x >= ge for x in out):
-            raise self.error(key, f"= {value!r} must be finite and >= {ge:g}")
-        return out
-
-    def table(self, key: str, default: object = _MISSING) -> Section:
-        value = self._get(key, {} if default is not _MISSING else _MISSING)
-        return Section(value, self.file, self.where(key))
-
-    def tables(self, key: str) -> Iterator[Section]:
-        value = self._get(key, _MISSING)
-        if not isinstance(value, list) or not value:
-            raise self.error(key, "must be a non-empty array of tables ([[...]])")
-        for i, item in enumerate(value):
-            yield Section(item, self.file, f"{self.where(key)}[{i}]")
-
-    def done(self) -> None:
-        extra = sorted(set(self._data) - self._seen)
-        if extra:
-            raise ConfigError(
-                f"{self.file}: unknown key {self.where(extra[0])}"
-                + (f" (and {len(extra) - 1} more)" if len(extra) > 1 else "")
-            )
+    """Parse a robot config (or any TOML config) through the strict reader."""
+    return _read_toml(path, what="config")
 
 
 class BusInterface(enum.Enum):
@@ -320,121 +193,151 @@ def _replace(cfg: RobotConfig, **changes: Any) -> RobotConfig:
     return dataclasses.replace(cfg, **changes)
 
 
-def _load_joint(sec: Section) -> JointConfig:
-    name = sec.string("name")
-    node_id = sec.integer("node_id", ge=1, le=127)
-    tau_max = sec.number("tau_max_nm", gt=0.0, le=160.0)
-    q_min = sec.number("q_min_rad", ge=-math.pi, le=math.pi)
-    q_max = sec.number("q_max_rad", ge=-math.pi, le=math.pi)
+def _load_joint(sec: Table) -> JointConfig:
+    name = sec.name("name")
+    node_id = sec.integer("node_id", ge=p.NODE_ID_MIN, le=p.NODE_ID_MAX)
+    # 160 N m: well above the cCub's 40 N m joints, below any torque a joint board encodes
+    tau_max = sec.number("tau_max_nm", gt=0.0, le=160.0, unit="N m")
+    # one turn at most: the boards report the angle in (-pi, pi]
+    q_min = sec.number("q_min_rad", ge=-math.pi, le=math.pi, unit="rad")
+    q_max = sec.number("q_max_rad", ge=-math.pi, le=math.pi, unit="rad")
     if q_max <= q_min:
-        raise sec.error("q_max_rad", f"= {q_max!r} must be > q_min_rad = {q_min!r}")
-    dq_max = sec.number("dq_max_rad_s", gt=0.0, le=40.0)
+        raise sec.error("q_max_rad", f"must be > q_min_rad = {q_min!r}")
+    dq_max = sec.number("dq_max_rad_s", gt=0.0, le=40.0, unit="rad/s")
     sec.done()
     return JointConfig(name, node_id, tau_max, q_min, q_max, dq_max)
 
 
-def load_robot(path: str | Path) -> RobotConfig:  # noqa: PLR0915 - one key after another
-    """Load and validate a robot config; raises ConfigError naming file, key and value."""
+def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...]:
+    """The ``[[legs]]``: the robot's legs, each with its own joints in torque-frame slot order."""
+    legs: list[LegConfig] = []
+    joint_names: dict[str, str] = {}
+    channels: dict[str, str] = {}
+    for leg_sec in top.tables("legs", max_count=len(LEG_JOINTS)):
+        leg_name = leg_sec.name("name")
+        if leg_name not in LEG_JOINTS:
+            raise leg_sec.error("name", f"not a leg of the robot ({', '.join(LEG_JOINTS)})",
+                                did_you_mean(leg_name, list(LEG_JOINTS), list_known=False))
+        if leg_name in channels.values():
+            raise leg_sec.error("name", "names a leg twice")
+        channel = leg_sec.string("channel")
+        if CHANNEL_RE.fullmatch(channel) is None:
+            raise leg_sec.error("channel", "not a network interface name (1 to 15 letters,"
+                                           " digits, _ . or -, e.g. can0)")
+        if channel in channels:
+            raise leg_sec.error("channel", f"is already the channel of leg {channels[channel]!r}")
+        channels[channel] = leg_name
+        kind = leg_sec.choice("controller", ControllerKind, default_kind)
+        own = [JOINT_NAMES[i] for i in LEG_JOINTS[leg_name]]
+        joints: list[JointConfig] = []
+        node_ids: dict[int, str] = {}
+        for j_sec in leg_sec.tables("joints", max_count=p.JOINTS_PER_LEG):
+            joint = _load_joint(j_sec)
+            if joint.name in joint_names:
+                raise j_sec.error("name", "is used twice")
+            if joint.name not in own:
+                where = ("a joint of the robot" if joint.name not in JOINT_NAMES
+                         else f"a joint of leg {leg_name!r}")
+                raise j_sec.error("name", f"not {where} ({', '.join(own)})",
+                                  did_you_mean(joint.name, own, list_known=False))
+            slot = len(joints)
+            if joint.name != own[slot]:
+                raise j_sec.error("name", f"slot {slot} of leg {leg_name!r} is {own[slot]}"
+                                          f" (the torque frame's order is {', '.join(own)})")
+            if joint.node_id in node_ids:
+                raise j_sec.error("node_id", f"duplicates joint {node_ids[joint.node_id]!r} on"
+                                             f" channel {channel!r}")
+            node_ids[joint.node_id] = joint.name
+            joint_names[joint.name] = leg_name
+            joints.append(joint)
+        if len(joints) != p.JOINTS_PER_LEG:
+            raise leg_sec.error("joints", f"has {len(joints)} joint(s); a leg's torque frame"
+                                          f" has {p.JOINTS_PER_LEG} slots ({', '.join(own)})")
+        leg_sec.done()
+        legs.append(LegConfig(leg_name, channel, kind, tuple(joints)))
+    return tuple(legs)
+
+
+def load_robot(path: str | Path) -> RobotConfig:
+    """Load and validate a robot config; raises ConfigError naming file, key, value and limit.
+
+    The ranges, and why, are written beside each key in ``configs/ccub.toml``.
+    """
     file = str(path)
-    top = Section(read_toml(path), file)
+    top = Table(read_toml(path), file)
 
     robot = top.table("robot")
-    name = robot.string("name")
-    period_s = robot.number("period_s", ge=1e-4, le=0.1)
+    name = robot.name("name")
+    period_s = robot.number("period_s", ge=1e-4, le=0.1, unit="s")
     robot.done()
+    rate_hz = 1.0 / period_s
+    nyquist_hz = 0.5 * rate_hz
 
     b = top.table("bus")
     bus = BusConfig(
         interface=b.choice("interface", BusInterface, "socketcan"),
         bitrate=b.integer("bitrate", 1_000_000, ge=10_000, le=1_000_000),
-        load_limit_percent=b.number("load_limit_percent", 80.0, gt=0.0, le=100.0),
-        reply_deadline_s=b.number("reply_deadline_s", gt=0.0),
+        load_limit_percent=b.number("load_limit_percent", 80.0, gt=0.0, le=100.0, unit="%"),
+        # a classic CAN frame takes 0.05 ms at 1 Mbit/s: less cannot hold one reply
+        reply_deadline_s=b.number("reply_deadline_s", ge=5e-5, unit="s"),
     )
     if bus.reply_deadline_s >= period_s:
-        raise b.error(
-            "reply_deadline_s",
-            f"= {bus.reply_deadline_s!r} must be < robot.period_s = {period_s!r}",
-        )
+        raise b.error("reply_deadline_s", f"must be < robot.period_s = {period_s!r} s")
     b.done()
 
     c = top.table("controller")
     controller = ControllerConfig(
         kind=c.choice("kind", ControllerKind, "tdarc"),
-        mbar=c.number("mbar", gt=0.0),
-        kp=c.number("kp", gt=0.0),
-        kd=c.number("kd", gt=0.0),
-        q=c.number("q", 1.0, gt=0.0),
-        eps=c.number("eps", gt=0.0),
-        alpha=c.number("alpha", gt=0.0),
-        gamma=c.numbers("gamma", 2, ge=0.0),  # type: ignore[arg-type]
-        beta_lower=c.numbers("beta_lower", 2, (0.0, 0.0), ge=0.0),  # type: ignore[arg-type]
-        beta_init=c.numbers("beta_init", 2, (0.0, 0.0), ge=0.0),  # type: ignore[arg-type]
-        accel_cutoff_hz=c.number("accel_cutoff_hz", 0.0, ge=0.0),
+        mbar=c.number("mbar", gt=0.0, le=100.0, unit="kg m^2"),
+        # a closed-loop bandwidth sqrt(kp) above the sampling rate cannot be realised
+        kp=c.number("kp", gt=0.0, le=rate_hz**2, unit="1/s^2"),
+        kd=c.number("kd", gt=0.0, le=2.0 * rate_hz, unit="1/s"),
+        q=c.number("q", 1.0, gt=0.0, le=1e3),
+        eps=c.number("eps", gt=0.0, le=1.0),
+        alpha=c.number("alpha", gt=0.0, le=1e3),
+        gamma=c.numbers("gamma", 2, ge=0.0, le=1e3),  # type: ignore[arg-type]
+        beta_lower=c.numbers("beta_lower", 2, (0.0, 0.0), ge=0.0, le=1e3),  # type: ignore[arg-type]
+        beta_init=c.numbers("beta_init", 2, (0.0, 0.0), ge=0.0, le=1e3),  # type: ignore[arg-type]
+        accel_cutoff_hz=c.number("accel_cutoff_hz", 0.0, ge=0.0, lt=nyquist_hz, unit="Hz"),
         adaptive_units=c.choice("adaptive_units", AdaptiveUnits, "rad"),
-        deadzone=c.number("deadzone", 0.0, ge=0.0),
-        leakage=c.numbers("leakage", 2, (0.0, 0.0), ge=0.0),  # type: ignore[arg-type]
+        # in the units of ||s||; 100 is far above any tracking error worth adapting to
+        deadzone=c.number("deadzone", 0.0, ge=0.0, le=100.0),
+        # 1/s: a leakage faster than the sampling rate would only chatter
+        leakage=c.numbers("leakage", 2, (0.0, 0.0), ge=0.0, le=rate_hz),  # type: ignore[arg-type]
         beta_max=c.numbers("beta_max", 2, (math.inf, math.inf), ge=0.0,  # type: ignore[arg-type]
                            allow_inf=True),
     )
     if min(controller.gamma) <= 0.0:
-        raise c.error("gamma", f"= {list(controller.gamma)!r} must be > 0")
+        raise c.error("gamma", "each must be > 0")
     c.done()
 
     s = top.table("safety")
     safety = SafetyConfig(
         stale_periods=s.integer("stale_periods", 3, ge=1, le=1000),
-        max_overruns=s.integer("max_overruns", 20, ge=1),
-        arm_timeout_s=s.number("arm_timeout_s", 0.1, gt=0.0, le=60.0),
+        # counted within a window of 1000 cycles: more than 1000 could never fault
+        max_overruns=s.integer("max_overruns", 20, ge=1, le=999),
+        arm_timeout_s=s.number("arm_timeout_s", 0.1, gt=0.0, le=60.0, unit="s"),
         fault_torque=s.choice("fault_torque", FaultTorque, "damping"),
-        fault_damping_nms=s.number("fault_damping_nms", 0.5, ge=0.0, le=50.0),
-        velocity_cutoff_hz=s.number("velocity_cutoff_hz", 0.0, ge=0.0),
+        fault_damping_nms=s.number("fault_damping_nms", 0.5, ge=0.0, le=50.0, unit="N m s/rad"),
+        velocity_cutoff_hz=s.number("velocity_cutoff_hz", 0.0, ge=0.0, lt=nyquist_hz,
+                                    unit="Hz"),
     )
     s.done()
 
     bd = top.table("boards")
     boards = BoardsConfig(
-        watchdog_s=bd.number("watchdog_s", 0.020, gt=0.0, le=1.0),
-        heartbeat_period_s=bd.number("heartbeat_period_s", 0.100, gt=0.0, le=10.0),
+        # at least two periods, or the boards time out between two torque frames
+        watchdog_s=bd.number("watchdog_s", 0.020, ge=2.0 * period_s, le=1.0, unit="s"),
+        heartbeat_period_s=bd.number("heartbeat_period_s", 0.100, ge=period_s, le=10.0,
+                                     unit="s"),
         encoder_counts_per_rev=bd.integer("encoder_counts_per_rev", 1 << 19, ge=64, le=1 << 24),
     )
     bd.done()
 
-    legs = []
-    joint_names: dict[str, str] = {}
-    channels: dict[str, str] = {}
-    for leg_sec in top.tables("legs"):
-        leg_name = leg_sec.string("name")
-        channel = leg_sec.string("channel")
-        if channel in channels:
-            raise leg_sec.error(
-                "channel", f"= {channel!r} is already the channel of leg {channels[channel]!r}"
-            )
-        channels[channel] = leg_name
-        kind = leg_sec.choice("controller", ControllerKind, controller.kind)
-        joints = []
-        node_ids: dict[int, str] = {}
-        for j_sec in leg_sec.tables("joints"):
-            joint = _load_joint(j_sec)
-            if joint.node_id in node_ids:
-                raise j_sec.error(
-                    "node_id",
-                    f"= {joint.node_id} duplicates joint {node_ids[joint.node_id]!r} on"
-                    f" channel {channel!r}",
-                )
-            if joint.name in joint_names:
-                raise j_sec.error("name", f"= {joint.name!r} is used twice")
-            node_ids[joint.node_id] = joint.name
-            joint_names[joint.name] = leg_name
-            joints.append(joint)
-        if len(joints) > 3:
-            raise leg_sec.error(
-                "joints", f"has {len(joints)} joints; a leg's torque frame carries at most 3"
-            )
-        leg_sec.done()
-        legs.append(LegConfig(leg_name, channel, kind, tuple(joints)))
+    legs = _load_legs(top, controller.kind)
     top.done()
 
-    cfg = RobotConfig(file, name, period_s, bus, controller, safety, boards, tuple(legs))
+    cfg = RobotConfig(file, name, period_s, bus, controller, safety, boards, legs)
     for leg in cfg.legs:
         try:
             controller.params(leg.controller, len(leg.joints))

@@ -6,6 +6,7 @@ from an installed wheel they are packaged as ``tdarc_hil/_configs``.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from tdarc_hil.errors import ConfigError
@@ -35,8 +36,8 @@ def config_path(relative: str) -> Path:
 def resolve_named(name_or_path: str, folder: str, suffix: str = ".toml") -> Path:
     """Resolve a name (``s1-slow``) in a shipped folder, or an existing path as given."""
     as_path = Path(name_or_path)
-    if as_path.is_file():
-        return as_path
+    if os.path.lexists(as_path) or os.sep in name_or_path:
+        return as_path  # a path, whatever it is: the strict reader names what is wrong with it
     shipped = configs_dir() / folder / f"{name_or_path.removesuffix(suffix)}{suffix}"
     if shipped.is_file():
         return shipped

@@ -39,7 +39,6 @@ from __future__ import annotations
 import bisect
 import enum
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tdarc_hil.errors import ConfigError
+from tdarc_hil.inputs import did_you_mean, value_error
 
 FloatArray = NDArray[np.float64]
 Desired = tuple[FloatArray, FloatArray, FloatArray]
@@ -224,8 +224,9 @@ class Scenario:
         *,
         q_min_rad: ArrayLike | None = None,
         q_max_rad: ArrayLike | None = None,
+        dq_max_rad_s: ArrayLike | None = None,
     ) -> Scenario:
-        """Read and validate a scenario file.
+        """Read and validate a scenario file (through :mod:`tdarc_hil.inputs`).
 
         Parameters
         ----------
@@ -234,21 +235,19 @@ class Scenario:
         q_min_rad, q_max_rad
             Optional (6,) joint limits (from the robot config); the trajectory must stay
             inside them.
+        dq_max_rad_s
+            Optional (6,) velocity limits; the trajectory's peak velocity must stay within.
 
         Raises
         ------
         ConfigError
             The file is missing, not TOML, or a key is unknown, mistyped or out of range.
         """
-        path = Path(path)
-        try:
-            with path.open("rb") as f:
-                data = tomllib.load(f)
-        except OSError as err:
-            raise ConfigError(f"{path}: cannot read scenario file: {err.strerror}") from err
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{path}: not valid TOML: {err}") from err
-        return cls.from_dict(data, source=str(path), q_min_rad=q_min_rad, q_max_rad=q_max_rad)
+        from tdarc_hil.inputs import read_toml
+
+        data = read_toml(path, what="scenario")
+        return cls.from_dict(data, source=str(path), q_min_rad=q_min_rad, q_max_rad=q_max_rad,
+                             dq_max_rad_s=dq_max_rad_s)
 
     @classmethod
     def from_dict(
@@ -258,9 +257,14 @@ class Scenario:
         source: str = "<scenario>",
         q_min_rad: ArrayLike | None = None,
         q_max_rad: ArrayLike | None = None,
+        dq_max_rad_s: ArrayLike | None = None,
     ) -> Scenario:
         """Validate an already parsed scenario (``source`` names it in error messages)."""
-        return _Parser(source).scenario(data, q_min_rad, q_max_rad)
+        sc = _Parser(source).scenario(data, q_min_rad, q_max_rad)
+        if dq_max_rad_s is not None:
+            _check_velocity(sc, source, data, np.broadcast_to(
+                np.asarray(dq_max_rad_s, dtype=np.float64), (N_JOINTS,)))
+        return sc
 
     # -- queries ----------------------------------------------------------------------------
 
@@ -352,8 +356,19 @@ class Scenario:
         zero velocity and acceleration; after ``blend_s`` it is the trajectory, joined with
         continuous q, dq and ddq. ``blend_s`` defaults to the file's ``start_blend_s``.
         """
-        blend = self.start_blend_s if blend_s is None else blend_s
         out = self.desired(t_s, out)
+        return self.blend_into(out, t_s, q_start_rad, t_start_s, blend_s)
+
+    def blend_into(
+        self,
+        out: Desired,
+        t_s: float,
+        q_start_rad: FloatArray,
+        t_start_s: float,
+        blend_s: float | None = None,
+    ) -> Desired:
+        """Blend a target ``(q, dq, ddq)`` held in ``out`` from ``q_start_rad`` (in place)."""
+        blend = self.start_blend_s if blend_s is None else blend_s
         u = (t_s - t_start_s) / blend if blend > 0.0 else 1.0
         if u >= 1.0:
             return out
@@ -373,10 +388,17 @@ class Scenario:
         return out
 
     def smooth_start(
-        self, q_start_rad: ArrayLike, t_start_s: float, blend_s: float | None = None
+        self,
+        q_start_rad: ArrayLike,
+        t_start_s: float,
+        blend_s: float | None = None,
+        *,
+        q_min_rad: ArrayLike | None = None,
+        q_max_rad: ArrayLike | None = None,
     ) -> SmoothStart:
         """A :class:`SmoothStart` from the measured pose ``q_start_rad`` at ``t_start_s``."""
-        return SmoothStart(self, q_start_rad, t_start_s, blend_s)
+        return SmoothStart(self, q_start_rad, t_start_s, blend_s, q_min_rad=q_min_rad,
+                           q_max_rad=q_max_rad)
 
     def __repr__(self) -> str:
         return (
@@ -390,9 +412,15 @@ class SmoothStart:
 
     Holds the measured pose and fills preallocated arrays, so :meth:`desired` allocates
     nothing; see :meth:`Scenario.desired_from` for the blend.
+
+    With ``q_min_rad`` and ``q_max_rad``, a trajectory position beyond a limit is *held at the
+    limit* (clipped, with zero velocity and acceleration for that joint) before the blend, so
+    the command never asks for more than the envelope and a start from outside it still moves
+    smoothly inwards; :attr:`holds` counts the calls that had to.
     """
 
-    __slots__ = ("_out", "blend_s", "q_start_rad", "scenario", "t_start_s")
+    __slots__ = ("_hi", "_lo", "_out", "blend_s", "holds", "q_start_rad", "scenario",
+                 "t_start_s")
 
     def __init__(
         self,
@@ -400,6 +428,9 @@ class SmoothStart:
         q_start_rad: ArrayLike,
         t_start_s: float,
         blend_s: float | None = None,
+        *,
+        q_min_rad: ArrayLike | None = None,
+        q_max_rad: ArrayLike | None = None,
     ) -> None:
         q0 = np.array(q_start_rad, dtype=np.float64)
         if q0.shape != (N_JOINTS,) or not np.all(np.isfinite(q0)):
@@ -415,28 +446,42 @@ class SmoothStart:
         self.t_start_s = float(t_start_s)
         self.blend_s = blend
         self._out: Desired = (np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS))
+        self._lo = np.broadcast_to(np.asarray(
+            -np.inf if q_min_rad is None else q_min_rad, dtype=np.float64), (N_JOINTS,))
+        self._hi = np.broadcast_to(np.asarray(
+            np.inf if q_max_rad is None else q_max_rad, dtype=np.float64), (N_JOINTS,))
+        self.holds = 0
 
     def desired(self, t_s: float) -> Desired:
         """Blended ``(q, dq, ddq)`` at ``t_s``; the arrays are reused by the next call."""
-        return self.scenario.desired_from(
-            t_s, self.q_start_rad, self.t_start_s, self.blend_s, self._out
-        )
+        out = self.scenario.desired(t_s, self._out)
+        q, dq, ddq = out
+        lo, hi = self._lo, self._hi
+        if (q < lo).any() or (q > hi).any():
+            beyond = (q < lo) | (q > hi)
+            np.clip(q, lo, hi, out=q)
+            dq[beyond] = 0.0
+            ddq[beyond] = 0.0
+            self.holds += 1
+        return self.scenario.blend_into(out, t_s, self.q_start_rad, self.t_start_s,
+                                        self.blend_s)
 
 
 # -- strict parsing -----------------------------------------------------------------------
 
 
-def _fmt(value: object) -> str:
-    """A value as TOML would write it (close enough for messages)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace('"', '\\"') + '"'
-    if isinstance(value, Mapping):
-        return "{...}"
-    if isinstance(value, list):
-        return "[" + ", ".join(_fmt(v) for v in value) + "]"
-    return repr(value)
+def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
+                    dq_max: FloatArray) -> None:
+    """The trajectory's peak velocity (ramp and steady swing, sampled at 1 ms) within limits."""
+    horizon = min(sc.duration_s, sc.ramp_s + 2.0 * sc.period_s)
+    t = np.linspace(0.0, horizon, max(2, min(200_000, round(horizon * 1000.0) + 1)))
+    peak = np.abs(sc.sample(t)[1]).max(axis=0)
+    for j, joint in enumerate(JOINT_NAMES):
+        if peak[j] > dq_max[j]:
+            raise value_error(
+                source, "trajectory.period_s", data["trajectory"]["period_s"],
+                f"joint {joint} would move at up to {peak[j]:.3g} rad/s, beyond its limit"
+                f" {dq_max[j]:g} rad/s", "a longer period_s or ramp_s, or a smaller amplitude")
 
 
 class _Parser:
@@ -445,8 +490,8 @@ class _Parser:
     def __init__(self, source: str) -> None:
         self.source = source
 
-    def error(self, key: str, value: object, problem: str) -> ConfigError:
-        return ConfigError(f"{self.source}: {key} = {_fmt(value)}: {problem}")
+    def error(self, key: str, value: object, problem: str, hint: str = "") -> ConfigError:
+        return value_error(self.source, key, value, problem, hint)
 
     def missing(self, key: str, hint: str) -> ConfigError:
         return ConfigError(f"{self.source}: {key}: missing; {hint}")
@@ -463,9 +508,8 @@ class _Parser:
         prefix = f"{where}." if where else ""
         for key, value in data.items():
             if key not in known:
-                raise self.error(
-                    f"{prefix}{key}", value, f"unknown key (known: {', '.join(sorted(known))})"
-                )
+                raise self.error(f"{prefix}{key}", value, "unknown key",
+                                 did_you_mean(str(key), sorted(known)))
         for key, hint in required.items():
             if key not in data:
                 raise self.missing(f"{prefix}{key}", hint)
@@ -489,7 +533,8 @@ class _Parser:
         if not isinstance(value, str):
             raise self.error(key, value, "must be a string")
         if choices and value not in choices:
-            raise self.error(key, value, f"must be one of {', '.join(choices)}")
+            raise self.error(key, value, f"must be one of {', '.join(choices)}",
+                             did_you_mean(value, choices, list_known=False))
         if not choices and not value.strip():
             raise self.error(key, value, "must not be empty")
         return value

@@ -53,39 +53,77 @@ def _variant(tmp_path: Path, old: str, new: str) -> Path:
     return path
 
 
+NAME = "must be a name: a letter, then up to 31 letters, digits, _ or -"
+
 BAD_INPUTS = [
-    ("unknown-key", "[robot]\n", "[robot]\nspeed = 3\n", "unknown key robot.speed"),
-    ("wrong-type", 'name = "ccub"', "name = 3", "robot.name = 3 must be a non-empty string"),
-    ("negative-gain", "kp = 144.0", "kp = -144.0", "controller.kp = -144.0 must be > 0"),
-    ("bool-is-no-number", "kd = 24.0", "kd = true", "controller.kd = True must be a number"),
+    ("unknown-key", "[robot]\n", "[robot]\nspeed = 3\n",
+     "robot.speed = 3: unknown key; known: name, period_s"),
+    ("unknown-key-typo", "kp = 144.0", "kp = 144.0\nkdd = 3",
+     "controller.kdd = 3: unknown key; did you mean kd?"),
+    ("wrong-type", 'name = "ccub"', "name = 3", f"robot.name = 3: {NAME}"),
+    ("negative-gain", "kp = 144.0", "kp = -144.0", "controller.kp = -144.0: must be > 0 1/s^2"),
+    ("bool-is-no-number", "kd = 24.0", "kd = true", "controller.kd = true: must be a number"),
     ("bad-kind", 'kind = "tdarc"', 'kind = "pid"',
-     "controller.kind = 'pid' is not one of 'tdc', 'artdc', 'tdarc'"),
-    ("period-range", "period_s = 0.001", "period_s = 1.0", "robot.period_s = 1.0 must be <= 0.1"),
+     'controller.kind = "pid": must be one of tdc, artdc, tdarc'),
+    ("kind-typo", 'kind = "tdarc"', 'kind = "tdark"',
+     'controller.kind = "tdark": must be one of tdc, artdc, tdarc; did you mean tdarc?'),
+    ("period-range", "period_s = 0.001", "period_s = 1.0",
+     "robot.period_s = 1.0: must be <= 0.1 s"),
     ("deadline-after-period", "reply_deadline_s = 0.0006", "reply_deadline_s = 0.002",
-     "bus.reply_deadline_s = 0.002 must be < robot.period_s = 0.001"),
+     "bus.reply_deadline_s = 0.002: must be < robot.period_s = 0.001 s"),
+    ("deadline-tiny", "reply_deadline_s = 0.0006", "reply_deadline_s = 1e-12",
+     "bus.reply_deadline_s = 1e-12: must be >= 5e-05 s"),
     ("duplicate-node", "node_id = 2", "node_id = 1",
-     "legs[0].joints[1].node_id = 1 duplicates joint 'r_hip_pitch' on channel 'can0'"),
+     "legs[0].joints[1].node_id = 1: duplicates joint 'r_hip_pitch' on channel 'can0'"),
     ("node-range", "node_id = 3", "node_id = 200",
-     "legs[0].joints[2].node_id = 200 must be <= 127"),
+     "legs[0].joints[2].node_id = 200: must be <= 127"),
     ("duplicate-channel", 'channel = "can1"', 'channel = "can0"',
-     "legs[1].channel = 'can0' is already the channel of leg 'right'"),
+     "legs[1].channel = \"can0\": is already the channel of leg 'right'"),
+    ("channel-trailing-space", 'channel = "can0"', 'channel = "can0 "',
+     'legs[0].channel = "can0 ": not a network interface name (1 to 15 letters, digits, _ . or'
+     " -, e.g. can0)"),
     ("limits-inverted", "q_max_rad = 1.9", "q_max_rad = -0.8",
-     "legs[0].joints[0].q_max_rad = -0.8 must be > q_min_rad = -0.7"),
+     "legs[0].joints[0].q_max_rad = -0.8: must be > q_min_rad = -0.7"),
     ("gamma-zero", "gamma = [1.0, 1.0]", "gamma = [1.0, 0.0]",
-     "controller.gamma = [1.0, 0.0] must be > 0"),
+     "controller.gamma = [1.0, 0.0]: each must be > 0"),
     ("gamma-length", "gamma = [1.0, 1.0]", "gamma = [1.0]",
-     "controller.gamma = [1.0] must be a list of 2 numbers"),
+     "controller.gamma = [1.0]: must be a list of 2 numbers"),
     ("fault-torque", 'fault_torque = "damping"', 'fault_torque = "brake"',
-     "safety.fault_torque = 'brake' is not one of 'zero', 'damping'"),
-    ("non-finite", "eps = 5e-5", "eps = nan", "controller.eps = nan must be finite"),
+     'safety.fault_torque = "brake": must be one of zero, damping'),
+    ("non-finite", "eps = 5e-5", "eps = nan", "controller.eps = nan: must be finite"),
+    ("kp-beyond-the-sampling-rate", "kp = 144.0", "kp = 1e300",
+     "controller.kp = 1e+300: must be <= 1e+06 1/s^2"),
+    ("max-overruns-never-faults", "max_overruns = 20", "max_overruns = 1000000000",
+     "safety.max_overruns = 1000000000: must be <= 999"),
+    ("velocity-cutoff-above-nyquist", "velocity_cutoff_hz = 200.0", "velocity_cutoff_hz = 600.0",
+     "safety.velocity_cutoff_hz = 600.0: must be < 500 Hz"),
+    ("joint-not-the-robots", 'name = "r_knee"', 'name = "r_knee_x"',
+     'legs[0].joints[1].name = "r_knee_x": not a joint of the robot (r_hip_pitch, r_knee,'
+     " r_ankle_pitch); did you mean r_knee?"),
+    ("joint-of-the-other-leg", 'name = "r_knee"', 'name = "l_knee"',
+     "legs[0].joints[1].name = \"l_knee\": not a joint of leg 'right' (r_hip_pitch, r_knee,"
+     " r_ankle_pitch); did you mean r_knee?"),
+    ("joint-slot-order", 'name = "r_hip_pitch"', 'name = "r_knee"',
+     'legs[0].joints[0].name = "r_knee": slot 0 of leg \'right\' is r_hip_pitch'
+     " (the torque frame's order is r_hip_pitch, r_knee, r_ankle_pitch)"),
+    ("duplicate-leg", 'name = "left"', 'name = "right"',
+     'legs[1].name = "right": names a leg twice'),
+    ("leg-not-the-robots", 'name = "left"', 'name = "middle"',
+     'legs[1].name = "middle": not a leg of the robot (right, left)'),
+    ("leg-name-with-slash", 'name = "left"', 'name = "le/ft"', f'legs[1].name = "le/ft": {NAME}'),
+    ("robot-name-a-path", 'name = "ccub"', 'name = "../../x"', f'robot.name = "../../x": {NAME}'),
+    ("robot-name-newline", 'name = "ccub"', 'name = "cc ub\\n"',
+     f'robot.name = "cc ub\\n": {NAME}'),
+    ("robot-name-too-long", 'name = "ccub"', 'name = "' + "c" * 120 + '"',
+     f'robot.name = "{"c" * 56}...: {NAME}'),
     ("units", 'adaptive_units = "rad"', 'adaptive_units = "grad"',
-     "controller.adaptive_units = 'grad' is not one of 'rad', 'deg'"),
+     'controller.adaptive_units = "grad": must be one of rad, deg; did you mean rad?'),
     ("deadzone-negative", "deadzone = 0.0", "deadzone = -0.1",
-     "controller.deadzone = -0.1 must be >= 0"),
+     "controller.deadzone = -0.1: must be >= 0"),
     ("leakage-inf", "leakage = [0.0, 0.0]", "leakage = [0.0, inf]",
-     "controller.leakage = [0.0, inf] must be finite and >= 0"),
+     "controller.leakage = [0.0, inf]: each must be finite and in [0, 1000]"),
     ("beta-max-negative", "beta_max = [inf, inf]", "beta_max = [-1.0, inf]",
-     "controller.beta_max = [-1.0, inf] must be >= 0 (or inf)"),
+     "controller.beta_max = [-1.0, inf]: each must be >= 0 (or inf)"),
 ]
 
 
@@ -99,6 +137,17 @@ def test_bad_inputs_name_file_key_and_value(tmp_path: Path, old: str, new: str,
     assert str(info.value) == f"{path}: {message}"
 
 
+def test_a_leg_of_one_joint_is_refused_at_load(tmp_path: Path) -> None:
+    text = CCUB.read_text()
+    knee = text.rindex("  [[legs.joints]]", 0, text.index('name = "l_knee"'))
+    path = tmp_path / "robot.toml"
+    path.write_text(text[:knee])  # the left leg keeps its hip only
+    with pytest.raises(ConfigError) as info:
+        load_robot(path)
+    assert str(info.value) == (f"{path}: legs[1].joints = [{{...}}]: has 1 joint(s); a leg's"
+                               " torque frame has 3 slots (l_hip_pitch, l_knee, l_ankle_pitch)")
+
+
 def test_missing_and_broken_files(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"nope.toml: no such config file"):
         load_robot(tmp_path / "nope.toml")
@@ -107,7 +156,7 @@ def test_missing_and_broken_files(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"broken.toml: not valid TOML"):
         load_robot(broken)
     missing = _variant(tmp_path, 'name = "ccub"\n', "")
-    with pytest.raises(ConfigError, match=r"robot.toml: missing key robot.name$"):
+    with pytest.raises(ConfigError, match=r"robot.toml: robot.name: missing$"):
         load_robot(missing)
 
 

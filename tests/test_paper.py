@@ -134,7 +134,7 @@ def test_bad_figure_file_is_named(tmp_path: Path) -> None:
     bad = tmp_path / "fig.toml"
     bad.write_text('title = "x"\nT = 1.0\n[[scenarios]]\nlabel = "a"\ncontroller = "tdc"\n'
                    'kp = 1.0\nkd = 1.0\nL = 0.001\nb = 1.0\nstiffness = 3\n')
-    with pytest.raises(ConfigError, match=r"fig.toml: unknown key scenarios\[0\].stiffness"):
+    with pytest.raises(ConfigError, match=r"fig.toml: scenarios\[0\].stiffness = 3: unknown key;"):
         paper.load_figure(bad)
 
 

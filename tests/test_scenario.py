@@ -275,8 +275,7 @@ def test_silence_board_takes_one_joint(tmp_path: Path) -> None:
         (
             "period_s = 2.0",
             "perid_s = 2.0",
-            "trajectory.perid_s = 2.0: unknown key (known: amplitude_rad, home_rad, period_s,"
-            " ramp_s, start_blend_s)",
+            "trajectory.perid_s = 2.0: unknown key; did you mean period_s?",
         ),
         (
             "period_s = 2.0",
@@ -317,7 +316,7 @@ def test_silence_board_takes_one_joint(tmp_path: Path) -> None:
         (
             "[scenario]",
             "[extra]\nx = 1\n[scenario]",
-            "extra = {...}: unknown key (known: faults, phases, scenario, trajectory)",
+            "extra = {...}: unknown key; known: faults, phases, scenario, trajectory",
         ),
     ],
     ids=[
@@ -398,7 +397,7 @@ PHASE2 = '\n[[phases]]\nname = "{name}"\nt0_s = {t0}\nmode = "ground"\n'
         ),
         (
             '[[faults]]\nkind = "reorder"\nt_start_s = 1.0\nfraction = 0.1\nseed = 4\n',
-            "faults[0].seed = 4: unknown key (known: fraction, kind, t_end_s, t_start_s, target)",
+            "faults[0].seed = 4: unknown key; known: fraction, kind, t_end_s, t_start_s, target",
         ),
     ],
     ids=[
@@ -446,7 +445,7 @@ def test_a_missing_table_is_named(tmp_path: Path) -> None:
 
 def test_unreadable_and_invalid_files(tmp_path: Path) -> None:
     missing = tmp_path / "nope.toml"
-    with pytest.raises(ConfigError, match=r"nope\.toml: cannot read scenario file"):
+    with pytest.raises(ConfigError, match=r"nope\.toml: no such scenario file"):
         Scenario.load(missing)
     bad = _write(tmp_path, "[scenario\n")
     with pytest.raises(ConfigError, match=r"scn\.toml: not valid TOML") as info:

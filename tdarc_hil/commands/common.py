@@ -51,6 +51,7 @@ def load_robot_and_scenario(
     by_name = {j.name: j for j in cfg.joints}
     q_min = [by_name[n].q_min_rad if n in by_name else -3.14 for n in JOINT_NAMES]
     q_max = [by_name[n].q_max_rad if n in by_name else 3.14 for n in JOINT_NAMES]
+    dq_max = [by_name[n].dq_max_rad_s if n in by_name else 40.0 for n in JOINT_NAMES]
     scenario = Scenario.load(resolve_named(args.scenario, "scenarios"),
-                             q_min_rad=q_min, q_max_rad=q_max)
+                             q_min_rad=q_min, q_max_rad=q_max, dq_max_rad_s=dq_max)
     return cfg, scenario
