@@ -13,7 +13,9 @@ lock-step. A cycle ``k`` at deadline ``t_k``:
 4. per leg whose three joints answered this cycle: estimation, the control law with the
    measured ``dt`` since that leg's previous sample, and the safety layer; a leg with a
    missing reply holds its previous command for this cycle;
-5. one TORQUE frame per leg (zero and disabled unless RUNNING, safe torque in FAULT);
+5. one TORQUE frame per leg: the command, enabled, in RUNNING and (with ``fault_torque =
+   "damping"``) in FAULT; in every other state, and in FAULT with ``"zero"``, the frame carries
+   zero torque, disabled, whatever a command buffer holds (DISARMED means zero);
 6. the next deadline is ``t_k + period``; a cycle that ends past it is an overrun and the
    schedule skips the missed periods instead of bursting.
 
@@ -24,6 +26,15 @@ trajectory blended from the measured pose; FAULT, latched, on any :class:`FaultR
 commands safe torque (zero and disabled, or damping), resets the adaptive gains and the
 estimation history, and is left only by an explicit clear (to DISARMED, boards cleared).
 Nothing received over the bus or the control socket can re-enable a faulted daemon by itself.
+
+Desired positions beyond a joint's limits are *held at the limit*: the scenario loader refuses
+a trajectory outside the envelope, and should one still ask for more (a scenario built without
+the limits), the trajectory's position is clipped to ``[q_min_rad, q_max_rad]`` with zero
+desired velocity and acceleration for that joint before the blend from the measured pose
+(:class:`~tdarc_hil.scenario.SmoothStart`), and the cycle is counted in ``envelope_holds``.
+Letting the joint go limp there (removing the outward torque only, as the safety layer does)
+would let gravity or the payload carry it past its limit; holding it at the limit keeps the
+robot where it was asked to stop.
 """
 
 from __future__ import annotations
@@ -215,6 +226,14 @@ class Daemon:
         self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
         self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
         self._gains = np.zeros((len(self.legs), 5))
+        self._q_lo = np.full(n, -np.inf)
+        self._q_hi = np.full(n, np.inf)
+        for leg in self.legs:
+            self._q_lo[leg.sel] = leg.limits.q_min_rad
+            self._q_hi[leg.sel] = leg.limits.q_max_rad
+        self._holds_before = 0  # envelope holds of the trajectories before this one
+        self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
+                                                  for leg in self.legs}
         self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
         self._use_select = all(hasattr(b, "fileno") for b in buses)
         self.state = DaemonState.DISARMED
@@ -324,6 +343,7 @@ class Daemon:
                 "cycle": self.fault.cycle},
             "overruns": self.overruns,
             "skipped_periods": self.skipped_periods,
+            "envelope_holds": self.envelope_holds,
             "lateness": lat.as_dict(),
             "compute": comp.as_dict(),
             "reply_latency": rep.as_dict(),
@@ -345,6 +365,12 @@ class Daemon:
         }
 
     # -- state machine --------------------------------------------------------------------
+
+    @property
+    def envelope_holds(self) -> int:
+        """Cycles in which a desired position beyond a limit was held at the limit."""
+        now = 0 if self._trajectory is None else self._trajectory.holds
+        return self._holds_before + now
 
     def _set_state(self, new: DaemonState, why: str) -> None:
         if new is not self.state:
@@ -381,7 +407,9 @@ class Daemon:
             leg.last_sample_ns = -1
             self._q_all[leg.sel] = leg.q
         self._t_run_ns = now_ns
-        self._trajectory = self.scenario.smooth_start(self._q_all.copy(), 0.0)
+        self._holds_before = self.envelope_holds
+        self._trajectory = self.scenario.smooth_start(self._q_all.copy(), 0.0,
+                                                      q_min_rad=self._q_lo, q_max_rad=self._q_hi)
         self._set_state(DaemonState.RUNNING, "every board enabled")
 
     def _disarm(self, why: str) -> None:
@@ -404,6 +432,7 @@ class Daemon:
             leg.controller.reset()
             leg.tau_cmd.fill(0.0)
             leg.last_sample_ns = -1
+        self._holds_before = self.envelope_holds
         self._trajectory = None
         if self.cfg.safety.fault_torque is FaultTorque.ZERO:
             self._command_all(p.Command.DISARM)
@@ -411,6 +440,8 @@ class Daemon:
     def _clear(self) -> None:
         self._command_all(p.Command.CLEAR_FAULT)
         self._command_all(p.Command.DISARM)
+        for leg in self.legs:
+            leg.tau_cmd.fill(0.0)  # the last damping command must not outlive the fault
         self.fault = None
         self._set_state(DaemonState.DISARMED, "fault cleared")
 
@@ -583,12 +614,14 @@ class Daemon:
         now = self.clock.now_ns()
         self._check_fresh(now)
         self._control(wake)
+        enable = self.state is DaemonState.RUNNING or (
+            self.state is DaemonState.FAULT
+            and self.cfg.safety.fault_torque is FaultTorque.DAMPING
+        )
         for leg in self.legs:
-            enable = self.state is DaemonState.RUNNING or (
-                self.state is DaemonState.FAULT
-                and self.cfg.safety.fault_torque is FaultTorque.DAMPING
-            )
-            self._send(leg, *p.make_torque_frame(0, leg.tau_cmd.tolist(), counter, enable=enable))
+            # outside the enabled states the frame is zero whatever tau_cmd holds
+            tau = leg.tau_cmd.tolist() if enable else self._zero_tau[len(leg.names)]
+            self._send(leg, *p.make_torque_frame(0, tau, counter, enable=enable))
         done = self.clock.now_ns()
         self.compute.add(done - now)
         self.end_to_end.add(done - wake)

@@ -48,13 +48,13 @@ class ScriptedBoards:
         return cls(cfg, buses, sent=[[] for _ in cfg.legs])
 
     def reply(self, counter: int, *, skip: Sequence[str] = (), q_rad: float = 0.0,
-              status: p.StatusBits | None = None) -> None:
+              dq_rad_s: float = 0.0, status: p.StatusBits | None = None) -> None:
         """One state frame per joint (except ``skip``) answering SYNC ``counter``."""
         bits = self.status if status is None else status
         for leg, bus in zip(self.cfg.legs, self.buses, strict=True):
             for j in leg.joints:
                 if j.name not in skip:
-                    bus.send(*p.make_state_frame(j.node_id, q_rad, 0.0,
+                    bus.send(*p.make_state_frame(j.node_id, q_rad, dq_rad_s,
                                                  counter & p.COUNTER_MASK, bits))
 
     def send(self, leg_index: int, frame: tuple[int, bytes]) -> None:
