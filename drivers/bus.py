@@ -11,8 +11,15 @@
 * :class:`RawSocketBus`: ``socket.AF_CAN`` / ``CAN_RAW`` directly, for SocketCAN (``can0``,
   ``vcan0``). The default for ``interface="socketcan"``: it skips python-can's
   :class:`can.Message` objects, the cost that matters at 1 kHz (``drivers/README.md``).
-* :class:`PythonCanBus`: through python-can, for ``interface="virtual"`` (in-process tests
-  and the demo; the channel is any string) and, on request, ``"socketcan"``.
+* :class:`PythonCanBus`: through python-can, for ``interface="virtual"`` (the channel is
+  any string; frames cross threads) and, on request, ``"socketcan"``.
+* :class:`InProcessBus`: the buses of one :class:`InProcessNetwork`, for lock-step runs in one
+  thread (the demo, ``compare``, the emulator tests): a frame is one tuple appended to each
+  receiver's queue, with no copy, no lock and no thread. Nothing arrives while its owner does
+  not wait: a wait gives the other side's *service* (the emulator's lock-step step) its turn.
+
+Waiting on several buses: :func:`wait_any` (``select`` where every bus has a file descriptor,
+:meth:`CanBus.fileno`; each bus's own :meth:`CanBus.wait` otherwise).
 
 Behaviour common to both
 ------------------------
@@ -49,12 +56,13 @@ import socket
 import struct
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Final, NamedTuple, Self
+from typing import Any, ClassVar, Final, NamedTuple, Self
 
 from drivers import protocol as p
 from tdarc_hil.errors import BusError, ConfigError, EncodeError, InterfaceDownError
@@ -66,6 +74,8 @@ __all__ = [
     "BusStats",
     "CanBus",
     "CanFilter",
+    "InProcessBus",
+    "InProcessNetwork",
     "PythonCanBus",
     "RawSocketBus",
     "RxFrame",
@@ -73,6 +83,7 @@ __all__ = [
     "check_interface",
     "daemon_filters",
     "open_bus",
+    "wait_any",
 ]
 
 # linux/can.h
@@ -118,6 +129,9 @@ _CAN_FILTER: Final = struct.Struct("=II")
 
 #: Frames :meth:`CanBus.drain` reads at most per call.
 DRAIN_MAX_FRAMES: Final = 256
+#: :func:`wait_any` over buses without a file descriptor (python-can ``virtual``): the
+#: longest blocking wait on one bus before the others are looked at again, s.
+WAIT_SLICE_S: Final = 0.0005
 #: Where Linux describes network interfaces; tests may point it elsewhere.
 SYSFS_NET: Final = Path("/sys/class/net")
 
@@ -301,6 +315,9 @@ class CanBus(ABC):
 
     interface: str
     channel: str
+    #: True where nothing can arrive unless the owner waits (:class:`InProcessBus`): a wait
+    #: that finds nothing means nothing is coming, and there is no point in waiting longer.
+    synchronous: ClassVar[bool] = False
 
     def __init__(self, interface: str, channel: str) -> None:
         self.interface = interface
@@ -338,6 +355,21 @@ class CanBus(ABC):
     @abstractmethod
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         """Return the next data frame, waiting at most ``timeout_s`` (0: poll), or None."""
+
+    def fileno(self) -> int | None:
+        """The file descriptor a caller may ``select`` on, or None where there is none."""
+        return None
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait at most ``timeout_s`` until a frame may be read; True if one may be.
+
+        True can be a frame the next :meth:`recv` drops (an error frame, or one the filters
+        refuse); False means nothing arrived. This default selects on :meth:`fileno`.
+        """
+        fd = self.fileno()
+        if fd is None:
+            raise NotImplementedError(f"{type(self).__name__} has no file descriptor to wait on")
+        return bool(select.select((fd,), (), (), max(timeout_s, 0.0))[0])
 
     def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
         """Return the data frames already received, without waiting (at most ``max_frames``)."""
@@ -565,6 +597,27 @@ class PythonCanBus(CanBus):
         except (can.CanError, OSError) as err:
             raise self._can_error("open", err) from err
         self._message = can.Message
+        # a frame :meth:`wait` read while waiting, handed out first by :meth:`recv`
+        self._waited: deque[RxFrame] = deque()
+        self._fileno: int | None = None
+        if interface == "socketcan":
+            self._fileno = self._bus.fileno()
+
+    def fileno(self) -> int | None:
+        """The socket's descriptor on ``socketcan``; None on ``virtual``, which has none."""
+        return self._fileno
+
+    def wait(self, timeout_s: float) -> bool:
+        if self._fileno is not None:
+            return super().wait(timeout_s)
+        if self._waited:
+            return True
+        # python-can's virtual queue can only be waited on by reading it
+        frame = self.recv(timeout_s)
+        if frame is None:
+            return False
+        self._waited.append(frame)
+        return True
 
     def _can_error(self, action: str, err: Exception) -> BusError:
         code = getattr(err, "error_code", None) or getattr(err, "errno", None)
@@ -597,6 +650,8 @@ class PythonCanBus(CanBus):
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         if self._closed:
             raise self._closed_error()
+        if self._waited:
+            return self._waited.popleft()
         deadline_ns = time.monotonic_ns() + int(max(timeout_s, 0.0) * 1e9)
         while True:
             left_s = max(deadline_ns - time.monotonic_ns(), 0) * 1e-9
@@ -626,6 +681,230 @@ class PythonCanBus(CanBus):
 
     def _close(self) -> None:
         self._bus.shutdown()
+
+
+# --------------------------------------------------------------------------------------
+# In-process
+# --------------------------------------------------------------------------------------
+
+#: A service: the work the owner of a bus does when another bus of its channel waits.
+Service = Callable[[], None]
+
+
+class _Medium:
+    """One channel of an :class:`InProcessNetwork`: the buses attached to it."""
+
+    __slots__ = ("buses", "name", "serving")
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.buses: list[InProcessBus] = []
+        self.serving = False
+
+
+class InProcessNetwork:
+    """CAN channels inside one process, for lock-step runs in one thread.
+
+    Each :meth:`open` attaches a new :class:`InProcessBus` to a channel (created by its first
+    bus); a frame sent on one bus goes to every other bus of the channel whose filters take
+    it, in the order sent, as python-can's ``virtual`` interface delivers it. The network is
+    an object, not a registry: two networks never share a channel::
+
+        net = InProcessNetwork()
+        daemon_side = net.open("right", filters=daemon_filters([1, 2, 3]))
+        board_side = net.open("right", filters=board_filters())
+        board_side.set_service(emulator_step)   # run when daemon_side waits
+    """
+
+    def __init__(self) -> None:
+        self._media: dict[str, _Medium] = {}
+
+    def open(
+        self,
+        channel: str,
+        *,
+        filters: Sequence[CanFilter] | None = None,
+        rx_queue_size: int = 0,
+    ) -> InProcessBus:
+        """A new bus on ``channel`` (see :class:`InProcessBus` for the parameters)."""
+        medium = self._media.get(channel)
+        if medium is None:
+            medium = self._media[channel] = _Medium(channel)
+        return InProcessBus(self, medium, filters=filters, rx_queue_size=rx_queue_size)
+
+    def factory(self, interface: str, channel: str, filters: Sequence[CanFilter]) -> CanBus:
+        """:meth:`open` with the signature of the emulator's bus factory (interface unused)."""
+        return self.open(channel, filters=filters)
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """The channels with at least one open bus."""
+        return tuple(name for name, medium in self._media.items() if medium.buses)
+
+    def _detach(self, bus: InProcessBus) -> None:
+        medium = bus._medium
+        medium.buses.remove(bus)
+        for other in medium.buses:
+            other._peers = tuple(b for b in medium.buses if b is not other)
+        if not medium.buses:
+            del self._media[medium.name]
+
+
+class InProcessBus(CanBus):
+    """A bus of an :class:`InProcessNetwork` (open it with :meth:`InProcessNetwork.open`).
+
+    Single-threaded: ``send`` appends ``(id, data)`` to the queue of every other bus of the
+    channel whose filters take it (the ``bytes`` object itself: it is immutable, so nothing is
+    copied); ``recv`` pops its own queue. Nothing arrives by itself: :meth:`wait` (and
+    ``recv`` with a timeout) first gives every other bus's *service* its turn
+    (:meth:`set_service`; the emulator registers its lock-step step), then returns at once.
+    A wait that finds nothing therefore means that nothing is coming (:attr:`synchronous`).
+
+    There are no error frames: :attr:`state` stays ERROR_ACTIVE. ``rx_queue_size`` bounds
+    this bus's queue (0: unbounded); a frame that finds it full is lost for this bus and the
+    sender's ``send`` returns False, as on python-can's ``virtual`` interface.
+    """
+
+    synchronous = True
+    _peers: tuple[InProcessBus, ...]  #: the other buses of the channel
+
+    def __init__(
+        self,
+        network: InProcessNetwork,
+        medium: _Medium,
+        *,
+        filters: Sequence[CanFilter] | None = None,
+        rx_queue_size: int = 0,
+    ) -> None:
+        super().__init__("inprocess", medium.name)
+        if rx_queue_size < 0:
+            raise ConfigError(f"rx_queue_size {rx_queue_size} must be >= 0 (0: unbounded)")
+        self._network = network
+        self._medium = medium
+        self._queue: deque[tuple[int, bytes]] = deque()
+        self._limit = rx_queue_size
+        #: the 11-bit ids the filters take, None: every id
+        self._accept: frozenset[int] | None = None
+        if filters is not None:
+            pairs = [(f.can_id & f.can_mask & CAN_SFF_MASK, f.can_mask & CAN_SFF_MASK)
+                     for f in filters]
+            self._accept = frozenset(i for i in range(CAN_SFF_MASK + 1)
+                                     if any(i & mask == can_id for can_id, mask in pairs))
+        self._service: Service | None = None
+        medium.buses.append(self)
+        for bus in medium.buses:
+            bus._peers = tuple(b for b in medium.buses if b is not bus)
+
+    def set_service(self, service: Service | None) -> None:
+        """Run ``service()`` whenever another bus of this channel waits (None: no longer)."""
+        self._service = service
+
+    def send(self, can_id: int, data: bytes) -> bool:
+        if self._closed:
+            raise self._closed_error()
+        if not 0 <= can_id <= CAN_SFF_MASK or len(data) > 8:
+            _check_frame(can_id, data)
+        if type(data) is not bytes:
+            data = bytes(data)  # a caller's bytearray must not change under the receiver
+        frame = (can_id, data)
+        delivered = True
+        for peer in self._peers:
+            accept = peer._accept
+            if accept is None or can_id in accept:
+                queue = peer._queue
+                if peer._limit and len(queue) >= peer._limit:
+                    delivered = False
+                else:
+                    queue.append(frame)
+        if not delivered:
+            self.stats.tx_dropped += 1
+            return False
+        self.stats.tx_frames += 1
+        return True
+
+    def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
+        if self._closed:
+            raise self._closed_error()
+        queue = self._queue
+        if not queue:
+            if timeout_s <= 0.0:
+                return None
+            self._serve_peers()
+            if not queue:
+                return None
+        can_id, data = queue.popleft()
+        self.stats.rx_frames += 1
+        return RxFrame(can_id, data, time.monotonic_ns())
+
+    def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
+        if self._closed:
+            raise self._closed_error()
+        queue = self._queue
+        if not queue:
+            return []
+        stamp_ns = time.monotonic_ns()
+        n = min(len(queue), max_frames)
+        pop = queue.popleft
+        frames = [RxFrame(*pop(), stamp_ns) for _ in range(n)]
+        self.stats.rx_frames += n
+        return frames
+
+    def wait(self, timeout_s: float) -> bool:
+        """Give the other buses' services their turn; True if a frame is queued then."""
+        if self._closed:
+            raise self._closed_error()
+        if not self._queue:
+            self._serve_peers()
+        return bool(self._queue)
+
+    def pending(self) -> int:
+        """Frames queued for this bus."""
+        return len(self._queue)
+
+    def _serve_peers(self) -> None:
+        medium = self._medium
+        if medium.serving:  # a service waiting on its own channel: nothing more to run
+            return
+        medium.serving = True
+        try:
+            for peer in self._peers:
+                service = peer._service
+                if service is not None:
+                    service()
+        finally:
+            medium.serving = False
+
+    def _close(self) -> None:
+        self._service = None
+        self._queue.clear()
+        self._network._detach(self)
+
+
+def wait_any(buses: Sequence[CanBus], timeout_s: float) -> bool:
+    """Wait at most ``timeout_s`` until one of ``buses`` may have a frame; True if one may.
+
+    One ``select`` where every bus has a file descriptor (:meth:`CanBus.fileno`); otherwise
+    each bus's own :meth:`CanBus.wait`, all of them first without waiting (an in-process bus
+    gives its peers their turn there), then in turn for slices of :data:`WAIT_SLICE_S`.
+    Over :attr:`~CanBus.synchronous` buses only, it returns at once: nothing can come later.
+    """
+    fds = [fd for fd in (bus.fileno() for bus in buses) if fd is not None]
+    if buses and len(fds) == len(buses):
+        return bool(select.select(fds, (), (), max(timeout_s, 0.0))[0])
+    for bus in buses:
+        if bus.wait(0.0):
+            return True
+    if timeout_s <= 0.0 or all(bus.synchronous for bus in buses):
+        return False
+    slow = [bus for bus in buses if not bus.synchronous]
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for bus in slow:
+            left = deadline - time.monotonic()
+            if bus.wait(max(min(left, WAIT_SLICE_S), 0.0)):
+                return True
+            if left <= 0.0:
+                return False
 
 
 # --------------------------------------------------------------------------------------

@@ -55,7 +55,6 @@ from __future__ import annotations
 import heapq
 import logging
 import math
-import select
 import threading
 import time
 from collections import Counter
@@ -68,7 +67,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers import protocol as p
-from drivers.bus import CanBus, CanFilter, RawSocketBus, board_filters, open_bus
+from drivers.bus import CanBus, CanFilter, InProcessBus, board_filters, open_bus, wait_any
 from sim_joints.boards import DEFAULT_DAMPING_NMS, JointBoard
 from sim_joints.faults import FaultInjector, make_fault
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
@@ -98,9 +97,6 @@ MAX_CATCHUP_SUBSTEPS: Final = 20
 MAX_FRAMES_PER_WAKE: Final = 64
 #: Longest single wait for a frame, s: how quickly the loop notices its stop event.
 IDLE_WAIT_S: Final = 0.05
-#: With several buses without a kernel socket to select on (python-can ``virtual``): the
-#: longest blocking read of one bus before the others are polled again, s.
-MULTI_BUS_SLICE_S: Final = 0.0005
 
 _NO_DUE: Final = math.inf
 
@@ -260,8 +256,7 @@ class Emulator:
         self._phase_index = 0
         self._tau = np.zeros(len(self.boards))
         self._t_ns = 0
-        self._wall0_ns = 0
-        self._lag_ns = 0
+        self._wall0_ns = self._lag_ns = 0
         self._pending: list[tuple[float, int, int, p.Frame]] = []  # (due ns, seq, port, frame)
         self._pending_seq = 0
         self._rr = 0
@@ -269,7 +264,9 @@ class Emulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
-        self._running = False
+        #: _served: lock-step on in-process buses, served from their waits instead of a thread
+        self._running = self._served = False
+        self._waiting = list(self._ports)  # lock-step: the buses whose SYNC has not come yet
         self._reset_physics()
 
     # -- set-up -----------------------------------------------------------------------------
@@ -343,12 +340,25 @@ class Emulator:
     # -- lifecycle --------------------------------------------------------------------------
 
     def start(self) -> None:
-        """Run the emulator in a background thread (see :meth:`stop`)."""
+        """Run the emulator in a background thread (see :meth:`stop`).
+
+        In lock-step on :class:`~drivers.bus.InProcessBus` es there is no thread: the
+        emulator becomes the buses' service, run whenever the other side waits on a bus
+        (:meth:`~drivers.bus.InProcessBus.set_service`), in the caller's thread.
+        """
         if self._closed:
             raise EmulatorError("emulator is closed")
-        if self._thread is not None:
+        if self._thread is not None or self._served:
             raise EmulatorError("emulator already started")
         self._stop.clear()
+        if self.lockstep and all(isinstance(port.bus, InProcessBus) for port in self._ports):
+            self._served = self._running = True
+            self._waiting = list(self._ports)
+            for port in self._ports:
+                port.bus.set_service(self._serve)  # type: ignore[attr-defined]
+            log.info("emulating %d boards on %s (lock-step, in-process)", len(self.boards),
+                     ", ".join(port.channel for port in self._ports))
+            return
         self._thread = threading.Thread(
             target=self._thread_main, name="sim-joints-emulator", daemon=True
         )
@@ -370,6 +380,7 @@ class Emulator:
             The thread did not end within ``timeout_s``.
         """
         self._stop.set()
+        self._unserve()
         thread = self._thread
         if thread is not None:
             thread.join(timeout_s)
@@ -377,6 +388,33 @@ class Emulator:
                 raise EmulatorError(f"emulator thread did not stop within {timeout_s} s")
             self._thread = None
         self.check()
+
+    def _unserve(self) -> None:
+        if self._served:
+            self._served = self._running = False
+            for port in self._ports:
+                if not port.bus.closed:
+                    port.bus.set_service(None)  # type: ignore[attr-defined]
+
+    def _serve(self) -> None:
+        """In-process lock-step: take every frame queued, as the loop would take them.
+
+        An error ends the service (the other side then hears nothing more) and is raised
+        by :meth:`stop` or :meth:`check`, as the thread's would be.
+        """
+        if not self._served:
+            return
+        cpu0 = time.thread_time()
+        try:
+            with self._lock:
+                while (got := self._poll(self._waiting)) is not None:
+                    self._lockstep_take(*got)
+        except Exception as err:
+            self._error = err
+            self._unserve()
+            log.debug("emulator service failed", exc_info=True)
+        finally:
+            self.stats.cpu_s += time.thread_time() - cpu0
 
     def check(self) -> None:
         """Re-raise the error that ended the background thread, if one did (once)."""
@@ -397,6 +435,7 @@ class Emulator:
         if self._closed:
             return
         self._stop.set()
+        self._unserve()
         thread = self._thread
         if thread is not None:
             thread.join(5.0)
@@ -452,6 +491,8 @@ class Emulator:
         """
         if self._closed:
             raise EmulatorError("emulator is closed")
+        if self._served:
+            raise EmulatorError("run() while the emulator serves in-process buses")
         stop = stop_event if stop_event is not None else self._stop
         until_ns = math.inf if duration_s is None else self._t_ns + duration_s * 1e9
         self._running = True
@@ -540,10 +581,13 @@ class Emulator:
         """
         deadline = time.monotonic() + timeout_s
         while True:
+            self._serve()  # in-process: what has been sent is answered now
             with self._lock:
                 if predicate(self):
                     return True
             self.check()
+            if self._served:
+                return False  # in-process, nothing changes until the caller sends more
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.001)
@@ -722,22 +766,17 @@ class Emulator:
         got = self._poll(ports)
         if got is not None or timeout_s <= 0.0:
             return got
-        if all(isinstance(port.bus, RawSocketBus) for port in ports):
-            filenos = [port.bus.fileno() for port in ports]  # type: ignore[attr-defined]
-            select.select(filenos, (), (), timeout_s)
-            return self._poll(ports)
-        # python-can virtual: block on one bus at a time, in turn, for a short slice
+        buses = [port.bus for port in ports]
         deadline = time.monotonic() + timeout_s
-        while True:
-            port = ports[self._rr % len(ports)]
-            self._rr += 1
-            left = deadline - time.monotonic()
-            rx = port.bus.recv(max(min(left, MULTI_BUS_SLICE_S), 0.0))
-            if rx is not None:
-                return port, rx.data, rx.can_id, rx.stamp_ns
+        while wait_any(buses, timeout_s):
             got = self._poll(ports)
-            if got is not None or left <= 0.0:
+            if got is not None:
                 return got
+            # what woke us was dropped by the bus (an error frame, a filtered one): wait on
+            timeout_s = deadline - time.monotonic()
+            if timeout_s <= 0.0:
+                break
+        return None
 
     def _poll(self, ports: Sequence[_Port]) -> tuple[_Port, bytes, int, int] | None:
         """A frame already received on one of ``ports`` (taken in turn), or None."""
@@ -754,26 +793,28 @@ class Emulator:
     # -- lock-step ------------------------------------------------------------------------
 
     def _run_lockstep(self, stop: threading.Event, until_ns: float) -> None:
-        ports = self._ports
-        waiting = list(ports)
+        self._waiting = list(self._ports)
         lock = self._lock
         while not stop.is_set() and self._t_ns < until_ns:
-            got = self._next_frame(waiting, IDLE_WAIT_S)
+            got = self._next_frame(self._waiting, IDLE_WAIT_S)
             if got is None:
                 continue
-            port, data, can_id, _ = got
             with lock:
-                frame = self._receive(port, can_id, data)
-                if frame is None:
-                    continue
-                if isinstance(frame, p.SyncFrame):
-                    port.sync = frame.counter
-                    waiting.remove(port)
-                    if not waiting:
-                        self._lockstep_period()
-                        waiting = list(ports)
-                else:
-                    self._deliver(port, frame, self._t_ns)
+                self._lockstep_take(*got)
+
+    def _lockstep_take(self, port: _Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
+        """One frame in lock-step: a SYNC holds its bus until every bus has sent one."""
+        frame = self._receive(port, can_id, data)
+        if frame is None:
+            return
+        if isinstance(frame, p.SyncFrame):
+            port.sync = frame.counter
+            self._waiting.remove(port)
+            if not self._waiting:
+                self._lockstep_period()
+                self._waiting = list(self._ports)
+        else:
+            self._deliver(port, frame, self._t_ns)
 
     def _lockstep_period(self) -> None:
         """Every bus has sent its SYNC: simulate one period, then answer them all."""

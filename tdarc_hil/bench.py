@@ -137,11 +137,16 @@ class EchoBus(CanBus):
             self._enabled = cmd is p.Command.ARM or (self._enabled and cmd is not p.Command.DISARM)
         return True
 
+    synchronous = True  # every reply is queued inside send: nothing comes later
+
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         if self._queue:
             self.stats.rx_frames += 1
             return self._queue.popleft()
         return None
+
+    def wait(self, timeout_s: float) -> bool:
+        return bool(self._queue)
 
     def _close(self) -> None:
         self._queue.clear()

@@ -43,7 +43,6 @@ import dataclasses
 import enum
 import logging
 import math
-import select
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -53,7 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers import protocol as p
-from drivers.bus import BusState, CanBus, RxFrame
+from drivers.bus import BusState, CanBus, RxFrame, wait_any
 from tdarc_hil.config import FaultTorque, LegConfig, RobotConfig
 from tdarc_hil.control import JointController
 from tdarc_hil.errors import BusError, DecodeError, InterfaceDownError
@@ -235,7 +234,9 @@ class Daemon:
         self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
                                                   for leg in self.legs}
         self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
-        self._use_select = all(hasattr(b, "fileno") for b in buses)
+        self._buses = tuple(buses)
+        #: nothing arrives on these buses while the loop does not wait (in-process lock-step)
+        self._synchronous = all(b.synchronous for b in buses)
         self.state = DaemonState.DISARMED
         self.fault: Fault | None = None
         self.faults: list[Fault] = []
@@ -550,8 +551,8 @@ class Daemon:
                     break
             elif self.clock.now_ns() >= deadline_ns:
                 break
-            if rx_ns is None:
-                self._wait_rx(deadline_ns)
+            if rx_ns is None and not self._wait_rx(deadline_ns) and self._synchronous:
+                break  # the peers have had their turn: nothing more is coming this cycle
         if all(leg.n_fresh == len(leg.names) for leg in legs):
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
             # in missed_replies instead)
@@ -577,20 +578,16 @@ class Daemon:
                     self._handle(leg, fr, counter, rx_ns)
         return rx_ns
 
-    def _wait_rx(self, deadline_ns: int) -> None:
-        """Block until a bus has something or a short while passes."""
+    def _wait_rx(self, deadline_ns: int) -> bool:
+        """Block until a bus may have a frame or a short while passes; True if one may."""
         if self.lockstep:
             timeout_s = 0.0005
         else:
             timeout_s = max(0.0, (deadline_ns - self.clock.now_ns()) * 1e-9)
-        if self._use_select:
-            fds = [leg.bus.fileno() for leg in self.legs]  # type: ignore[attr-defined]
-            select.select(fds, [], [], timeout_s)
-        else:
-            # python-can's virtual bus has no file descriptor: wait on the first bus.
-            frame = self.legs[0].bus.recv(min(timeout_s, 0.0002))
-            if frame is not None:
-                self._handle(self.legs[0], frame, self._counter16, self.clock.now_ns())
+        try:
+            return wait_any(self._buses, timeout_s)
+        except BusError:
+            return True  # the drain that follows meets the error on its leg and faults
 
     # -- the cycle ------------------------------------------------------------------------
 

@@ -1,8 +1,11 @@
-"""The daemon and the emulator together in one process, on python-can's virtual bus.
+"""The daemon and the emulator together in one process, in lock-step.
 
 Used by ``tdarc-hil demo`` and ``compare`` and by the tests: no CAN hardware, no vcan, no root.
-The emulator runs in a thread in lock-step; the daemon runs the same loop code as on the
-robot, on simulated time, in the calling thread.
+The daemon runs the same loop code as on the robot, on simulated time, in the calling thread.
+By default the buses are :class:`~drivers.bus.InProcessBus` es and the emulator runs in the
+same thread, as the buses' service, whenever the daemon waits for replies: no thread, no copy
+of a frame. ``bus="virtual"`` runs the same over python-can's virtual interface with the
+emulator in a thread; both send the same frames in the same order, so both give the same run.
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
+from drivers.bus import CanBus, InProcessNetwork, daemon_filters
 from tdarc_hil.config import BusInterface, RobotConfig
 from tdarc_hil.daemon import CycleSample, Daemon, combine_sinks
 from tdarc_hil.record import RunRecorder
@@ -53,8 +57,12 @@ def run_in_process(
     noise_rad: float = 0.0,
     progress: Progress | None = None,
     telemetry: TelemetryOptions | TelemetrySink | None = None,
+    bus: Literal["inprocess", "virtual"] = "inprocess",
 ) -> InProcessRun:
     """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
+
+    ``bus`` is ``"inprocess"`` (one thread) or ``"virtual"`` (python-can, the emulator in a
+    thread); the run is the same on both.
 
     With ``telemetry``, a :class:`~tdarc_hil.telemetry.TelemetrySink` publishes and records
     the run from its worker process, exactly as in ``tdarc-hil run``: options to start one, or
@@ -84,8 +92,12 @@ def run_in_process(
     stats: dict[str, Any] = {}
     t0 = time.perf_counter()
     try:
-        with Emulator(cfg, scenario, lockstep=True, seed=seed, noise_rad=noise_rad):
-            buses = open_buses(cfg)
+        net = InProcessNetwork() if bus == "inprocess" else None
+        with Emulator(cfg, scenario, None if net is None else net.factory, lockstep=True,
+                      seed=seed, noise_rad=noise_rad):
+            buses: list[CanBus] = (
+                open_buses(cfg) if net is None else
+                [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in cfg.legs])
             try:
                 daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
                                 sink=combine_sinks(sink, tele))
@@ -95,8 +107,8 @@ def run_in_process(
                     daemon.step()
                 daemon.shutdown()
             finally:
-                for bus in buses:
-                    bus.close()
+                for leg_bus in buses:
+                    leg_bus.close()
         wall = time.perf_counter() - t0
     finally:
         if tele is not None:

@@ -1,12 +1,16 @@
-"""The emulator on python-can virtual buses: the board side as the daemon meets it.
+"""The emulator: the board side as the daemon meets it.
 
 A minimal master in the test plays the daemon's frames (SYNC on both legs' buses, one TORQUE
 frame per leg, COMMAND) and reads what the emulator sends back through the daemon's filters.
+Lock-step runs on in-process buses (the emulator serves them in the test's thread), real time
+on python-can's virtual interface (the emulator in its thread); one test holds both lock-step
+transports to the same frames.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 import uuid
 from collections import Counter
@@ -16,8 +20,8 @@ from typing import Any
 import pytest
 
 from drivers import protocol as p
-from drivers.bus import CanBus, daemon_filters, open_bus
-from sim_joints.emulator import Emulator
+from drivers.bus import CanBus, InProcessNetwork, daemon_filters, open_bus, wait_any
+from sim_joints.emulator import Emulator, EmulatorError
 from tdarc_hil.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.errors import BusError, ConfigError, DecodeError
 from tdarc_hil.resources import config_path, resolve_named
@@ -25,6 +29,7 @@ from tdarc_hil.scenario import JOINT_NAMES, FaultKind, Mode, Scenario
 
 TIMEOUT_S = 5.0
 NODES = (1, 2, 3)
+THREADS_AT_IMPORT = threading.active_count()
 
 
 @pytest.fixture(scope="module")
@@ -65,12 +70,15 @@ Raw = tuple[int, bytes]
 
 
 class Master:
-    """The daemon's side of the two buses, frame by frame."""
+    """The daemon's side of the two buses, frame by frame (on ``net``, or python-can virtual)."""
 
-    def __init__(self, robot: RobotConfig, emu: Emulator) -> None:
+    def __init__(self, robot: RobotConfig, emu: Emulator,
+                 net: InProcessNetwork | None = None) -> None:
         self.emu = emu
         self.buses: list[CanBus] = [
-            open_bus("virtual", ch, filters=daemon_filters(NODES)) for ch in robot.channels
+            open_bus("virtual", ch, filters=daemon_filters(NODES)) if net is None
+            else net.open(ch, filters=daemon_filters(NODES))
+            for ch in robot.channels
         ]
         self.answered = 0  # SYNCs the emulator answered, summed over buses
 
@@ -128,9 +136,16 @@ def of_kind(frames: list[Raw], kind: type[Any]) -> list[Any]:
 
 
 @pytest.fixture
-def lockstep(robot: RobotConfig, s1: Scenario) -> Iterator[tuple[Emulator, Master]]:
-    emu = Emulator(robot, s1, lockstep=True, seed=3)
-    master = Master(robot, emu)
+def net() -> InProcessNetwork:
+    return InProcessNetwork()
+
+
+@pytest.fixture
+def lockstep(
+    robot: RobotConfig, s1: Scenario, net: InProcessNetwork
+) -> Iterator[tuple[Emulator, Master]]:
+    emu = Emulator(robot, s1, net.factory, lockstep=True, seed=3)
+    master = Master(robot, emu, net)
     try:
         with emu:
             yield emu, master
@@ -379,7 +394,9 @@ def test_unknown_fault_code_is_internal_with_the_code_as_detail(
     ]
 
 
-def test_scenario_fault_entries_act_by_simulated_time(robot: RobotConfig) -> None:
+def test_scenario_fault_entries_act_by_simulated_time(
+    robot: RobotConfig, net: InProcessNetwork
+) -> None:
     scen = scenario_with(
         [
             {
@@ -392,8 +409,8 @@ def test_scenario_fault_entries_act_by_simulated_time(robot: RobotConfig) -> Non
             {"kind": "fault_frame", "t_start_s": 0.030, "target": "l_knee", "code": 0x20},
         ]
     )
-    emu = Emulator(robot, scen, lockstep=True)
-    master = Master(robot, emu)
+    emu = Emulator(robot, scen, net.factory, lockstep=True)
+    master = Master(robot, emu, net)
     try:
         with emu:
             frames = [master.cycle(k) for k in range(40)]
@@ -440,9 +457,11 @@ def test_inject_checks_its_arguments(
 # -- determinism -----------------------------------------------------------------------------
 
 
-def _lockstep_run(robot: RobotConfig, scen: Scenario, seed: int) -> list[Raw]:
-    emu = Emulator(robot, scen, lockstep=True, seed=seed, noise_rad=2e-4)
-    master = Master(robot, emu)
+def _lockstep_run(robot: RobotConfig, scen: Scenario, seed: int, transport: str) -> list[Raw]:
+    net = InProcessNetwork() if transport == "inprocess" else None
+    emu = Emulator(robot, scen, None if net is None else net.factory, lockstep=True, seed=seed,
+                   noise_rad=2e-4)
+    master = Master(robot, emu, net)
     out: list[Raw] = []
     try:
         with emu:
@@ -458,22 +477,27 @@ def _lockstep_run(robot: RobotConfig, scen: Scenario, seed: int) -> list[Raw]:
     return out
 
 
-def test_lockstep_runs_with_the_same_seed_are_identical(
+def test_lockstep_runs_with_the_same_seed_are_identical_on_either_transport(
     base_robot: RobotConfig, s1: Scenario
 ) -> None:
-    def run(seed: int) -> list[Raw]:
+    def run(seed: int, transport: str = "inprocess") -> list[Raw]:
         tag = uuid.uuid4().hex[:8]
-        return _lockstep_run(base_robot.with_channels([f"d-{tag}-r", f"d-{tag}-l"]), s1, seed)
+        return _lockstep_run(base_robot.with_channels([f"d-{tag}-r", f"d-{tag}-l"]), s1, seed,
+                             transport)
 
     a, b, c = run(7), run(7), run(8)
     assert len(a) > 1500
     assert a == b
     assert a != c
+    # python-can's virtual bus, the emulator in its thread: the same frames in the same order
+    assert run(7, "virtual") == a
 
 
-def test_direct_stepping_without_the_loop(robot: RobotConfig, s1: Scenario) -> None:
-    emu = Emulator(robot, s1, lockstep=True)
-    master = Master(robot, emu)
+def test_direct_stepping_without_the_loop(
+    robot: RobotConfig, s1: Scenario, net: InProcessNetwork
+) -> None:
+    emu = Emulator(robot, s1, net.factory, lockstep=True)
+    master = Master(robot, emu, net)
     try:
         master.command(p.Command.ARM)
         assert emu.process_frames() == 2
@@ -491,15 +515,17 @@ def test_direct_stepping_without_the_loop(robot: RobotConfig, s1: Scenario) -> N
 # -- phases ----------------------------------------------------------------------------------
 
 
-def test_scenario_phases_switch_mode_and_payload(robot: RobotConfig) -> None:
+def test_scenario_phases_switch_mode_and_payload(
+    robot: RobotConfig, net: InProcessNetwork
+) -> None:
     scen = scenario_with(
         phases=[
             {"name": "hung", "t0_s": 0.0, "mode": "hung"},
             {"name": "ground", "t0_s": 0.005, "mode": "ground", "payload": True},
         ]
     )
-    emu = Emulator(robot, scen, lockstep=True)
-    master = Master(robot, emu)
+    emu = Emulator(robot, scen, net.factory, lockstep=True)
+    master = Master(robot, emu, net)
     try:
         with emu:
             master.cycle(0)
@@ -606,4 +632,30 @@ def test_joint_names_in_physics_order(robot: RobotConfig) -> None:
         assert [b.node_id for b in emu.boards] == [1, 2, 3, 1, 2, 3]
         assert tuple(JOINT_NAMES) == emu.physics.joint_names
     finally:
+        emu.close()
+
+
+def test_in_process_service_hands_its_error_to_stop(
+    robot: RobotConfig, s1: Scenario, net: InProcessNetwork
+) -> None:
+    emu = Emulator(robot, s1, net.factory, lockstep=True)
+    master = Master(robot, emu, net)
+    try:
+        emu.start()
+        assert threading.active_count() == THREADS_AT_IMPORT  # no thread of its own
+        serving = emu.running
+        assert serving
+        with pytest.raises(EmulatorError, match="while the emulator serves"):
+            emu.run()
+        master.cycle(0)
+        emu.buses[0].close()  # its next read fails, inside the master's wait
+        for bus in master.buses:
+            bus.send(*p.make_sync_frame(1))
+        assert not wait_any(master.buses, TIMEOUT_S)  # at once: nothing is coming
+        assert not emu.running
+        with pytest.raises(BusError, match="is closed"):
+            emu.stop()
+        assert emu.time_s == pytest.approx(0.001)
+    finally:
+        master.close()
         emu.close()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pytest
@@ -171,3 +171,25 @@ def test_the_foxglove_layout_plots_recorded_fields(
         for part in filter(None, field_path.split(".")):
             assert part in node, p
             node = node[part]
+
+
+def _messages(path: Path) -> list[tuple[str, int, bytes]]:
+    with path.open("rb") as f:
+        return [(channel.topic, message.log_time, message.data)
+                for _, channel, message in make_reader(f).iter_messages()]
+
+
+def test_the_in_process_and_the_virtual_bus_record_the_same_run(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    recorded: dict[str, list[tuple[str, int, bytes]]] = {}
+    transports: tuple[Literal["inprocess", "virtual"], ...] = ("inprocess", "virtual")
+    for bus in transports:
+        path = tmp_path / f"{bus}.mcap"
+        run_in_process(cfg, sc, 1.0, bus=bus,
+                       telemetry=TelemetryOptions(publish=False, record_path=path))
+        recorded[bus] = _messages(path)
+    assert len(recorded["inprocess"]) > 5000
+    # message for message, byte for byte (only the run's metadata, its start time and
+    # channel names, differ)
+    assert recorded["inprocess"] == recorded["virtual"]

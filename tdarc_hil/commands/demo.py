@@ -1,4 +1,4 @@
-"""``tdarc-hil demo``: daemon and emulator in one process, lock-step, over a virtual bus."""
+"""``tdarc-hil demo``: daemon and emulator in one process, lock-step, over in-process buses."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from tdarc_hil.plots import plot_run
 from tdarc_hil.record import GAIN_NAMES, metrics_table, phase_metrics
 
 NAME = "demo"
-HELP = "run daemon + cCub emulator in one process (virtual bus, lock-step) and report"
+HELP = "run daemon + cCub emulator in one process (in-process bus, lock-step) and report"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
