@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of noise and fault draws")
     parser.add_argument(
-        "--noise-rad", type=float, default=0.0, help="encoder noise standard deviation, rad"
+        "--noise-rad", type=float, default=None,
+        help="encoder noise standard deviation, rad (default: plant.encoder_noise_rad)"
     )
     parser.add_argument(
         "--reply-latency-s",

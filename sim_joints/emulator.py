@@ -69,6 +69,7 @@ from numpy.typing import NDArray
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, InProcessBus, board_filters, open_bus, wait_any
 from sim_joints.boards import DEFAULT_DAMPING_NMS, JointBoard
+from sim_joints.drive import DriveParams, Drives
 from sim_joints.faults import FaultInjector, make_fault
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
 from tdarc_hil.config import RobotConfig
@@ -155,6 +156,36 @@ class _Port:
         self.sync: int | None = None  # lock-step: counter of the SYNC this bus waits at
 
 
+def _drives_of(robot: RobotConfig, seed: int) -> Drives | None:
+    """The drive model of ``robot.plant``; None for an ideal drive."""
+    plant = robot.plant
+    drive = DriveParams(
+        torque_lag_s=plant.torque_lag_s,
+        transport_delay_periods=plant.transport_delay_periods,
+        ripple_nm=plant.ripple_nm,
+        ripple_cycles_per_rev=plant.ripple_cycles_per_rev,
+        stribeck_nm=plant.stribeck_nm,
+        stribeck_velocity_rad_s=plant.stribeck_velocity_rad_s,
+    )
+    return None if drive.ideal else Drives(drive, len(robot.joints), seed=seed)
+
+
+def _physics_for(robot: RobotConfig, physics: CcubPhysics | None,
+                 drives: Drives | None) -> CcubPhysics:
+    """The physics of one control period of ``robot``, with its drives and payload."""
+    period_s = robot.period_s
+    if physics is None:
+        physics = CcubPhysics(timestep_s=period_s / DEFAULT_SUBSTEPS, substeps=DEFAULT_SUBSTEPS)
+    if abs(physics.period_s - period_s) > 1e-12:
+        raise ConfigError(
+            f"physics period {physics.period_s!r} s differs from robot.period_s"
+            f" = {period_s!r} s"
+        )
+    physics.set_drives(drives)
+    physics.set_payload_mass(robot.plant.payload_mass_kg)
+    return physics
+
+
 def _default_factory(interface: str, channel: str, filters: Sequence[CanFilter]) -> CanBus:
     return open_bus(interface, channel, filters=filters)
 
@@ -176,11 +207,12 @@ class Emulator:
     lockstep:
         Lock-step (True) or real time (False); see the module docstring.
     seed:
-        Seeds the encoder noise and the fault draws.
+        Seeds the encoder noise, the ripple phases and the fault draws.
     reply_latency_s:
         Real time only: delay from a SYNC to the STATE replies, s.
     noise_rad:
-        Standard deviation of the Gaussian encoder noise, rad.
+        Standard deviation of the Gaussian encoder noise, rad; None: the robot config's
+        ``plant.encoder_noise_rad``.
     damping_nms:
         Joint damping a board applies after its watchdog expired, N m s/rad.
     physics:
@@ -196,7 +228,7 @@ class Emulator:
         lockstep: bool,
         seed: int = 0,
         reply_latency_s: float = 0.0,
-        noise_rad: float = 0.0,
+        noise_rad: float | None = None,
         damping_nms: float = DEFAULT_DAMPING_NMS,
         physics: CcubPhysics | None = None,
     ) -> None:
@@ -208,6 +240,9 @@ class Emulator:
             )
         if not reply_latency_s >= 0.0:
             raise ConfigError(f"reply_latency_s = {reply_latency_s!r} must be >= 0 s")
+        plant = robot.plant
+        if noise_rad is None:
+            noise_rad = plant.encoder_noise_rad
         if not noise_rad >= 0.0:
             raise ConfigError(f"noise_rad = {noise_rad!r} must be >= 0 rad")
         self.robot = robot
@@ -222,16 +257,9 @@ class Emulator:
             scenario.faults if scenario is not None else (), seed=seeds[-1], joint_names=names
         )
 
-        period_s = robot.period_s
-        if physics is None:
-            physics = CcubPhysics(timestep_s=period_s / DEFAULT_SUBSTEPS, substeps=DEFAULT_SUBSTEPS)
-        self.physics = physics
-        if abs(self.physics.period_s - period_s) > 1e-12:
-            raise ConfigError(
-                f"physics period {self.physics.period_s!r} s differs from robot.period_s"
-                f" = {period_s!r} s"
-            )
-        self._period_ns = round(period_s * 1e9)
+        self.drives = _drives_of(robot, seed)
+        self.physics = _physics_for(robot, physics, self.drives)
+        self._period_ns = round(robot.period_s * 1e9)
         self._sub_ns = round(self.physics.timestep_s * 1e9)
 
         # channels in the legs' order; a leg's slot is its index among the legs of its bus
@@ -334,6 +362,8 @@ class Emulator:
         phys = self.physics
         phys.set_payload(first.payload if first is not None else False)
         phys.reset(home, mode=first.mode if first is not None else Mode.HUNG)
+        if self.drives is not None:
+            self.drives.reset()
         self._phase_index = 0
         self._measure()
 
@@ -668,10 +698,13 @@ class Emulator:
         tau = self._tau
         for j, board in enumerate(self.boards):
             tau[j] = board.applied_torque()
-        if dt_ns == self._period_ns:
-            self.physics.step(tau)
+        whole = dt_ns == self._period_ns
+        motor = tau if self.drives is None else self.drives.delayed(
+            tau, 1 if whole else self.physics.substeps)
+        if whole:
+            self.physics.step(motor)
         else:
-            self.physics.step(tau, dt_ns * 1e-9)
+            self.physics.step(motor, dt_ns * 1e-9)
         self._t_ns += dt_ns
         self.stats.physics_steps += 1
         self._measure()

@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from sim_joints.drive import Drives
 from tdarc_hil.errors import TdarcError
 from tdarc_hil.scenario import JOINT_NAMES, Mode
 
@@ -163,10 +164,14 @@ class CcubPhysics:
         self._payload_body = int(m.body("payload").id)
         self._payload_mass_kg = float(m.numeric("payload_mass_kg").data[0])
         self._payload_inertia = np.array(m.numeric("payload_inertia_kgm2").data, dtype=float)
+        self._payload_inertia_per_kg = self._payload_inertia / self._payload_mass_kg
         self._robot_mass_kg = float(np.sum(m.body_mass)) - float(m.body_mass[self._payload_body])
         self._contact_force = np.zeros(6)
         self._bias = np.zeros(m.nv)
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        self._drives: Drives | None = None
+        self._cmd = np.zeros(6)
+        self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
 
         self._mode = Mode.HUNG
         self._payload = False
@@ -216,7 +221,34 @@ class CcubPhysics:
             if not value >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
             field[self._v] = value
+        self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
         self._set_const()
+
+    def set_drives(self, drives: Drives | None) -> None:
+        """Put a drive model (torque lag, ripple, Stribeck friction) between the torques
+        handed to :meth:`step` and the joints; None: the torques act as given."""
+        if drives is not None and drives.n != 6:
+            raise ValueError(f"drives must model 6 joints, got {drives.n}")
+        if drives is None or drives.params.stribeck_nm == 0.0:
+            self._model.dof_frictionloss[self._v] = self._coulomb
+        self._drives = drives
+
+    @property
+    def drives(self) -> Drives | None:
+        """The drive model in use, if any."""
+        return self._drives
+
+    def set_payload_mass(self, mass_kg: float) -> None:
+        """The payload's mass when attached (the same plate, its inertia scaled with it)."""
+        if not (math.isfinite(mass_kg) and mass_kg > 0.0):
+            raise ValueError(f"payload mass_kg must be finite and > 0, got {mass_kg!r}")
+        self._payload_mass_kg = float(mass_kg)
+        self._payload_inertia = self._payload_inertia_per_kg * mass_kg
+        if self._payload:
+            b = self._payload_body
+            self._model.body_mass[b] = self._payload_mass_kg
+            self._model.body_inertia[b] = self._payload_inertia
+            self._set_const()
 
     # -- modes ----------------------------------------------------------------------------
 
@@ -292,13 +324,23 @@ class CcubPhysics:
             raise ValueError(f"tau_nm must be 6 finite torques, got {bad!r}")
         bad_before = d.warning[self._badqacc].number
         crane = self._crane
-        if crane is None:
+        drives = self._drives
+        if crane is None and drives is None:
             mujoco.mj_step(m, d, n)
         else:
+            if drives is not None:
+                self._cmd[:] = d.ctrl
+                h = float(m.opt.timestep)
+                friction = m.dof_frictionloss[self._v] if drives.params.stribeck_nm else None
             for _ in range(n):
-                self._set_stop(crane.position(d.time))
+                if crane is not None:
+                    self._set_stop(crane.position(d.time))
+                if drives is not None:
+                    drives.substep(self._cmd, d.qpos[self._q], h, d.ctrl)
+                    if friction is not None:
+                        drives.frictionloss(self._coulomb, d.qvel[self._v], friction)
                 mujoco.mj_step(m, d)
-            if d.time - crane.t0_s >= crane.duration_s:
+            if crane is not None and d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
                 self._crane = None
         if d.warning[self._badqacc].number != bad_before:

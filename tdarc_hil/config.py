@@ -135,6 +135,28 @@ class BoardsConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PlantConfig:
+    """The emulator's model of the joint hardware (``[plant]``; the daemon does not read it).
+
+    The defaults here are an ideal plant; ``configs/ccub.toml`` gives the values of the cCub's
+    hardware with their sources (``sim_joints/README.md``, ``docs/fidelity.md``).
+    """
+
+    torque_lag_s: float = 0.0
+    transport_delay_periods: int = 0
+    encoder_noise_rad: float = 0.0
+    stribeck_nm: float = 0.0
+    stribeck_velocity_rad_s: float = 0.02
+    ripple_nm: float = 0.0
+    ripple_cycles_per_rev: float = 200.0
+    payload_mass_kg: float = 3.3
+
+    def ideal(self) -> PlantConfig:
+        """No lag, delay, noise, Stribeck friction or ripple (the payload is kept)."""
+        return PlantConfig(payload_mass_kg=self.payload_mass_kg)
+
+
+@dataclass(frozen=True, slots=True)
 class RobotConfig:
     """A validated robot description (``configs/ccub.toml``)."""
 
@@ -146,6 +168,7 @@ class RobotConfig:
     safety: SafetyConfig
     boards: BoardsConfig
     legs: tuple[LegConfig, ...]
+    plant: PlantConfig = PlantConfig()
 
     @property
     def joints(self) -> tuple[JointConfig, ...]:
@@ -182,6 +205,10 @@ class RobotConfig:
     def with_literal_law(self) -> RobotConfig:
         """The same robot running the paper's literal law (``--literal``)."""
         return _replace(self, controller=self.controller.literal())
+
+    def with_plant(self, plant: PlantConfig) -> RobotConfig:
+        """The same robot on another emulated plant (``--ideal-plant``, studies)."""
+        return _replace(self, plant=plant)
 
     def with_controller(self, kind: ControllerKind) -> RobotConfig:
         """Every leg on one control law (``--controller``), other parameters unchanged."""
@@ -256,6 +283,27 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
         leg_sec.done()
         legs.append(LegConfig(leg_name, channel, kind, tuple(joints)))
     return tuple(legs)
+
+
+def _load_plant(sec: Table) -> PlantConfig:
+    """``[plant]``: every key optional, an absent one is ideal."""
+    ideal = PlantConfig()
+    plant = PlantConfig(
+        torque_lag_s=sec.number("torque_lag_s", 0.0, ge=0.0, le=0.1, unit="s"),
+        transport_delay_periods=sec.integer("transport_delay_periods", 0, ge=0, le=100),
+        encoder_noise_rad=sec.number("encoder_noise_rad", 0.0, ge=0.0, le=0.01, unit="rad"),
+        stribeck_nm=sec.number("stribeck_nm", 0.0, ge=0.0, le=50.0, unit="N m"),
+        stribeck_velocity_rad_s=sec.number("stribeck_velocity_rad_s",
+                                           ideal.stribeck_velocity_rad_s, gt=0.0, le=10.0,
+                                           unit="rad/s"),
+        ripple_nm=sec.number("ripple_nm", 0.0, ge=0.0, le=50.0, unit="N m"),
+        ripple_cycles_per_rev=sec.number("ripple_cycles_per_rev", ideal.ripple_cycles_per_rev,
+                                         gt=0.0, le=1e5),
+        payload_mass_kg=sec.number("payload_mass_kg", ideal.payload_mass_kg, gt=0.0, le=50.0,
+                                   unit="kg"),
+    )
+    sec.done()
+    return plant
 
 
 def load_robot(path: str | Path) -> RobotConfig:
@@ -334,10 +382,11 @@ def load_robot(path: str | Path) -> RobotConfig:
     )
     bd.done()
 
+    plant = _load_plant(top.table("plant", {}))
     legs = _load_legs(top, controller.kind)
     top.done()
 
-    cfg = RobotConfig(file, name, period_s, bus, controller, safety, boards, legs)
+    cfg = RobotConfig(file, name, period_s, bus, controller, safety, boards, legs, plant)
     for leg in cfg.legs:
         try:
             controller.params(leg.controller, len(leg.joints))

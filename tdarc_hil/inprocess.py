@@ -54,7 +54,7 @@ def run_in_process(
     seconds: float,
     *,
     seed: int = 0,
-    noise_rad: float = 0.0,
+    noise_rad: float | None = None,
     progress: Progress | None = None,
     telemetry: TelemetryOptions | TelemetrySink | None = None,
     bus: Literal["inprocess", "virtual"] = "inprocess",
@@ -67,6 +67,7 @@ def run_in_process(
     With ``telemetry``, a :class:`~tdarc_hil.telemetry.TelemetrySink` publishes and records
     the run from its worker process, exactly as in ``tdarc-hil run``: options to start one, or
     one already started (tests connect their subscribers first), which this run then closes.
+    ``noise_rad`` overrides the config's ``plant.encoder_noise_rad``.
     """
     from sim_joints.emulator import Emulator
 

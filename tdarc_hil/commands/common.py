@@ -27,6 +27,9 @@ def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: st
     parser.add_argument("--literal", action="store_true",
                         help="the paper's literal law: SI units, no dead zone, no leakage, no"
                              " upper gain bound (overrides the config's safeguards)")
+    parser.add_argument("--ideal-plant", action="store_true",
+                        help="emulate ideal drives: no torque lag, delay, encoder noise,"
+                             " Stribeck friction or ripple (the config's [plant] ignored)")
 
 
 def load_robot_and_scenario(
@@ -46,6 +49,8 @@ def load_robot_and_scenario(
         cfg = cfg.with_controller(ControllerKind(args.controller))
     if args.literal:
         cfg = cfg.with_literal_law()
+    if args.ideal_plant:
+        cfg = cfg.with_plant(cfg.plant.ideal())
     if args.adaptive_units is not None:
         cfg = cfg.with_adaptive_units(AdaptiveUnits(args.adaptive_units))
     by_name = {j.name: j for j in cfg.joints}

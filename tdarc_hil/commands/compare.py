@@ -104,7 +104,7 @@ def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any
     out = ctx.Queue()
     child_args = {"config": args.config, "scenario": args.scenario, "controller": None,
                   "seconds": seconds, "seed": args.seed, "literal": args.literal,
-                  "adaptive_units": args.adaptive_units}
+                  "adaptive_units": args.adaptive_units, "ideal_plant": args.ideal_plant}
     waiting = list(KINDS)
     running: dict[str, Any] = {}
     results: dict[str, dict[str, Any]] = {}

@@ -1,0 +1,156 @@
+"""What lies between a board's torque setpoint and the torque on the joint: the drive.
+
+The boards (:mod:`sim_joints.boards`) decide the setpoint they apply; :class:`Drives` turns the
+setpoints of the six joints into the torque the physics sees, with the non-idealities of a
+real joint drive. Each is a key of ``[plant]`` in the robot config
+(:class:`tdarc_hil.config.PlantConfig`, where the defaults and their sources are given):
+
+transport delay
+    ``transport_delay_periods`` whole control periods between the setpoint a board holds and
+    the one its motor produces (a slower link or a board that buffers a frame). The chain
+    already has one period: the torque computed from the state of SYNC ``k`` acts from
+    SYNC ``k + 1``.
+board torque loop
+    a first-order lag of time constant ``torque_lag_s`` (the closed inner torque loop of the
+    board), integrated exactly per MuJoCo sub-step: ``y += (1 - exp(-h / T)) (u - y)``.
+torque ripple
+    ``ripple_nm sin(ripple_cycles_per_rev q + phi_j)``, a position-periodic torque error
+    (harmonic-drive and cogging ripple that the torque loop leaves), the phase ``phi_j`` of
+    each joint drawn from the seed.
+Stribeck friction
+    the dry friction of the joint rises from its Coulomb level (the model's
+    ``frictionloss``) to ``frictionloss + stribeck_nm`` at rest:
+    ``F(v) = F_c + stribeck_nm exp(-(v / stribeck_velocity_rad_s)^2)``. It is MuJoCo's
+    friction constraint whose limit follows the velocity each sub-step, so sticking stays
+    implicit and stable.
+
+Everything is deterministic given the seed. Pure state and arithmetic, no I/O: the physics
+calls :meth:`Drives.substep` inside its stepping loop.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["DriveParams", "Drives"]
+
+
+@dataclass(frozen=True, slots=True)
+class DriveParams:
+    """The drive non-idealities; the defaults are an ideal drive (the rigid, exact model)."""
+
+    torque_lag_s: float = 0.0
+    transport_delay_periods: int = 0
+    ripple_nm: float = 0.0
+    ripple_cycles_per_rev: float = 200.0
+    stribeck_nm: float = 0.0
+    stribeck_velocity_rad_s: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("torque_lag_s", "ripple_nm", "stribeck_nm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} = {value!r} must be finite and >= 0")
+        for name in ("ripple_cycles_per_rev", "stribeck_velocity_rad_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} = {value!r} must be finite and > 0")
+        if not (isinstance(self.transport_delay_periods, int)
+                and 0 <= self.transport_delay_periods <= 100):
+            raise ValueError(
+                f"transport_delay_periods = {self.transport_delay_periods!r} must be an"
+                " integer in 0..100"
+            )
+
+    @property
+    def ideal(self) -> bool:
+        """True when the drive passes the setpoints through unchanged."""
+        return (self.torque_lag_s == 0.0 and self.transport_delay_periods == 0
+                and self.ripple_nm == 0.0 and self.stribeck_nm == 0.0)
+
+
+class Drives:
+    """The drives of ``n`` joints: delay line, torque lag, ripple and Stribeck friction.
+
+    Parameters
+    ----------
+    params
+        The non-idealities.
+    n
+        Number of joints.
+    seed
+        Seeds the ripple phases.
+    """
+
+    __slots__ = ("_delay", "_lagged", "_phase", "_started", "_work", "n", "params")
+
+    def __init__(self, params: DriveParams, n: int = 6, *, seed: int = 0) -> None:
+        self.params = params
+        self.n = n
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x44525645]))
+        self._phase = rng.uniform(0.0, 2.0 * math.pi, n)
+        self._lagged = np.zeros(n)
+        self._work = np.zeros(n)
+        self._delay: deque[FloatArray] = deque()
+        self._started = False
+
+    def reset(self) -> None:
+        """Forget the delay line and the lag's state (the next setpoint starts them)."""
+        self._delay.clear()
+        self._lagged.fill(0.0)
+        self._started = False
+
+    def delayed(self, tau_nm: FloatArray, steps_per_period: int = 1) -> FloatArray:
+        """The setpoints the motors see now, given those the boards apply now.
+
+        Called once per physics step; ``steps_per_period`` steps make one control period
+        (1 in lock-step, the sub-steps per period in real time). Before the line is full the
+        motors see zero torque (nothing had been sent yet).
+        """
+        length = self.params.transport_delay_periods * steps_per_period
+        if length == 0:
+            return tau_nm
+        self._delay.append(tau_nm.copy())
+        if len(self._delay) <= length:
+            return np.zeros(self.n)
+        return self._delay.popleft()
+
+    def substep(self, tau_nm: FloatArray, q_rad: FloatArray, h_s: float,
+                out: FloatArray) -> None:
+        """The motor torque over one MuJoCo sub-step of ``h_s`` into ``out`` (n,)."""
+        prm = self.params
+        if prm.torque_lag_s > 0.0:
+            lag = self._lagged
+            if not self._started:
+                lag[:] = 0.0
+                self._started = True
+            lag += (1.0 - math.exp(-h_s / prm.torque_lag_s)) * (tau_nm - lag)
+            out[:] = lag
+        else:
+            out[:] = tau_nm
+        if prm.ripple_nm > 0.0:
+            w = self._work
+            np.multiply(q_rad, prm.ripple_cycles_per_rev, out=w)
+            w += self._phase
+            np.sin(w, out=w)
+            w *= prm.ripple_nm
+            out += w
+
+    def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
+                     out: FloatArray) -> None:
+        """The dry-friction limit of each joint at velocity ``dq_rad_s`` into ``out``."""
+        prm = self.params
+        w = self._work
+        np.divide(dq_rad_s, prm.stribeck_velocity_rad_s, out=w)
+        np.square(w, out=w)
+        np.negative(w, out=w)
+        np.exp(w, out=w)
+        w *= prm.stribeck_nm
+        np.add(coulomb_nm, w, out=out)

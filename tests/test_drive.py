@@ -1,0 +1,123 @@
+"""The drive between the boards and the joints: lag, delay, ripple, Stribeck friction."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from sim_joints.drive import DriveParams, Drives
+from sim_joints.physics import CcubPhysics
+from tdarc_hil.config import PlantConfig, load_robot
+from tdarc_hil.resources import config_path
+
+Q0 = np.array([0.2, -0.4, 0.2, 0.2, -0.4, 0.2])
+
+
+def _hold_torques(phys: CcubPhysics) -> np.ndarray:
+    return phys.gravity_torques(Q0)
+
+
+def test_an_ideal_drive_reproduces_the_rigid_model_exactly() -> None:
+    bare, driven = CcubPhysics(), CcubPhysics()
+    driven.set_drives(Drives(DriveParams(), seed=3))
+    for phys in (bare, driven):
+        phys.reset(Q0)
+    for k in range(400):
+        tau = 2.0 * np.sin(0.01 * k + np.arange(6))
+        bare.step(tau)
+        driven.step(tau)
+    np.testing.assert_array_equal(bare.q_rad, driven.q_rad)
+    np.testing.assert_array_equal(bare.dq_rad_s, driven.dq_rad_s)
+
+
+def test_the_torque_lag_is_first_order_with_its_time_constant() -> None:
+    d = Drives(DriveParams(torque_lag_s=0.002), n=1)
+    out = np.zeros(1)
+    h = 0.0005
+    for _ in range(4):  # 2 ms = one time constant
+        d.substep(np.array([1.0]), np.zeros(1), h, out)
+    assert out[0] == pytest.approx(1.0 - math.exp(-1.0), rel=1e-12)
+    for _ in range(36):  # 20 ms = 10 time constants
+        d.substep(np.array([1.0]), np.zeros(1), h, out)
+    assert out[0] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_the_transport_delay_is_whole_periods() -> None:
+    d = Drives(DriveParams(transport_delay_periods=2), n=1)
+    seen = [float(d.delayed(np.array([float(k + 1)]))[0]) for k in range(5)]
+    assert seen == [0.0, 0.0, 1.0, 2.0, 3.0]
+    d.reset()
+    # real time: two sub-steps per period, so four sub-steps of delay
+    seen = [float(d.delayed(np.array([float(k + 1)]), 2)[0]) for k in range(6)]
+    assert seen == [0.0, 0.0, 0.0, 0.0, 1.0, 2.0]
+
+
+def test_the_ripple_is_periodic_in_position_with_its_amplitude() -> None:
+    d = Drives(DriveParams(ripple_nm=0.2, ripple_cycles_per_rev=200.0), n=6, seed=1)
+    q = np.linspace(0.0, 2 * math.pi / 200.0, 400)
+    out = np.zeros(6)
+    values = []
+    for qk in q:
+        d.substep(np.zeros(6), np.full(6, qk), 5e-4, out)
+        values.append(out.copy())
+    arr = np.array(values)
+    assert np.max(np.abs(arr)) == pytest.approx(0.2, rel=1e-3)
+    np.testing.assert_allclose(arr[0], arr[-1], atol=1e-9)  # one ripple period
+    assert len({round(float(v), 6) for v in arr[0]}) == 6  # a phase per joint from the seed
+    same = Drives(DriveParams(ripple_nm=0.2), n=6, seed=1)
+    other = Drives(DriveParams(ripple_nm=0.2), n=6, seed=2)
+    a, b, c = np.zeros(6), np.zeros(6), np.zeros(6)
+    for drv, o in ((d, a), (same, b), (other, c)):
+        drv.substep(np.zeros(6), Q0, 5e-4, o)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_stribeck_friction_holds_a_joint_that_coulomb_friction_lets_go() -> None:
+    """2.5 N m above the holding torque: more than the 2 N m Coulomb level, less than the
+    3 N m breakaway: only the Stribeck drive keeps the hip at rest."""
+    moved = {}
+    for stribeck in (0.0, 1.0):
+        phys = CcubPhysics()
+        phys.set_drives(Drives(DriveParams(stribeck_nm=stribeck)) if stribeck else None)
+        phys.reset(Q0)
+        tau = _hold_torques(phys)
+        tau[0] += 2.5
+        for _ in range(500):
+            phys.step(tau)
+        moved[stribeck] = abs(phys.q_rad[0] - Q0[0])
+    assert moved[0.0] > 0.03  # it swings away
+    assert moved[1.0] < 0.2 * moved[0.0]  # it creeps (MuJoCo's dry friction is soft)
+
+
+def test_plant_defaults_and_the_ideal_plant() -> None:
+    plant = load_robot(config_path("ccub.toml")).plant
+    assert plant.encoder_noise_rad > 0.0 and plant.torque_lag_s > 0.0
+    ideal = plant.ideal()
+    assert ideal == PlantConfig(payload_mass_kg=plant.payload_mass_kg)
+    assert dataclasses.replace(plant, payload_mass_kg=5.0).ideal().payload_mass_kg == 5.0
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [("torque_lag_s", -1.0, "torque_lag_s = -1.0 must be finite and >= 0"),
+     ("ripple_cycles_per_rev", 0.0, "ripple_cycles_per_rev = 0.0 must be finite and > 0"),
+     ("transport_delay_periods", 101, "transport_delay_periods = 101 must be an integer")],
+)
+def test_bad_drive_parameters_are_named(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        DriveParams(**{field: value})  # type: ignore[arg-type]
+
+
+def test_the_payload_mass_is_a_parameter() -> None:
+    phys = CcubPhysics()
+    phys.set_payload_mass(5.0)
+    phys.set_payload(True)
+    assert phys.total_mass_kg == pytest.approx(phys.robot_mass_kg + 5.0)
+    phys.reset(np.zeros(6), mode=phys.mode.GROUND)
+    for _ in range(300):
+        phys.step(phys.static_torques())
+    assert phys.ground_force_n() == pytest.approx((phys.robot_mass_kg + 5.0) * 9.81, rel=0.02)
