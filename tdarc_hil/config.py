@@ -311,8 +311,12 @@ def load_robot(path: str | Path) -> RobotConfig:
 
     The ranges, and why, are written beside each key in ``configs/ccub.toml``.
     """
-    file = str(path)
-    top = Table(read_toml(path), file)
+    return robot_from_dict(read_toml(path), str(path))
+
+
+def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
+    """Validate an already parsed robot config (``file`` names it in error messages)."""
+    top = Table(data, file)
 
     robot = top.table("robot")
     name = robot.name("name")
