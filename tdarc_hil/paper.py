@@ -66,11 +66,13 @@ class RunResult:
     e: NDArray[np.float64]
     tau: NDArray[np.float64]
     c: NDArray[np.float64]
+    #: (steps, 2): beta0_hat, beta1_hat of TDARC; ARTDC keeps c in column 0; unused by TDC.
+    beta: NDArray[np.float64]
 
     def summary(self) -> dict[str, object]:
         """The run as the JSON object of ``tdarc-hil paper run --json``."""
         d = asdict(self)
-        for key in ("t", "q", "e", "tau", "c"):
+        for key in ("t", "q", "e", "tau", "c", "beta"):
             del d[key]
         return d
 
@@ -139,6 +141,7 @@ def simulate(
     e_log = np.zeros(steps)
     tau_log = np.zeros(steps)
     c_log = np.zeros(steps)
+    beta_log = np.zeros((steps, 2))
     q_meas = np.zeros(1)
     dq_meas = np.zeros(1)
     qd = np.zeros(1)
@@ -157,6 +160,7 @@ def simulate(
         tau = float(tau_arr[0])
         t_log[k], q_log[k], e_log[k], tau_log[k] = t, q, qd[0] - q, tau
         c_log[k] = ctrl.state.c
+        beta_log[k] = ctrl.state.beta
         done = k + 1
         if not (math.isfinite(q) and abs(q) <= DIVERGENCE_LIMIT and math.isfinite(tau)):
             bounded = False
@@ -174,6 +178,7 @@ def simulate(
         controller=ControllerKind(controller).value, kp=kp, kd=kd, L=L, b=b, T=T,
         bounded=bounded, rms_error=rms, max_abs_error=mae, steps=done,
         t=t_log[:done], q=q_log[:done], e=e_log[:done], tau=tau_log[:done], c=c_log[:done],
+        beta=beta_log[:done],
     )
 
 
