@@ -10,7 +10,7 @@
 #
 # System packages are installed only when missing and only as root (apt-get update runs at
 # most once per call); without root the missing ones are listed and the vcan tests will skip.
-# The venv is created with python3 (>= 3.11) if missing or broken; `pip install -e '.[test]'`
+# The venv is created with python3 (>= 3.11) if missing or broken; `pip install -e '.[test,sweep]'`
 # runs again only when pyproject.toml changed since the last successful install.
 set -euo pipefail
 
@@ -99,9 +99,9 @@ want_stamp="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
 have_stamp="$(cat "$STAMP" 2>/dev/null || true)"
 if [[ "$force" == 1 || "$want_stamp" != "$have_stamp" ]] \
     || ! "$VENV/bin/python" -c 'import importlib.metadata as m; m.version("tdarc-hil")' >/dev/null 2>&1; then
-    log "pip install -e '.[test]' into $VENV"
+    log "pip install -e '.[test,sweep]' into $VENV"
     rm -f "$STAMP"
-    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -e "${ROOT}[test]"
+    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -e "${ROOT}[test,sweep]"
     echo "$want_stamp" >"$STAMP"
 else
     log "$VENV is up to date with pyproject.toml"

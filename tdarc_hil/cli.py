@@ -18,7 +18,8 @@ from tdarc_hil import __version__
 from tdarc_hil.errors import TdarcError
 
 #: Sub-command modules under ``tdarc_hil.commands``, in the order ``--help`` lists them.
-COMMANDS = ("demo", "run", "ctl", "compare", "report", "watch", "paper", "busload", "bench")
+COMMANDS = ("demo", "run", "ctl", "compare", "report", "watch", "paper", "sweep", "busload",
+            "bench")
 
 #: Exit code for bad input (config, arguments) and for refusing to start.
 EXIT_USAGE = 2

@@ -49,6 +49,7 @@ THREAD_ALLOWLIST = (
     re.compile(r"QueueFeederThread"),  # multiprocessing.Queue's feeder: lives as long as the queue
     re.compile(r"pytest_timeout.*"),  # pytest-timeout's watchdog with timeout_method=thread
     re.compile(r"uml-console"),  # tests/vcan_harness.py's console reader, in the harness's tests
+    re.compile(r"Dask-Offload_\d+"),  # Dask distributed's process-wide offload executor
 )
 
 
