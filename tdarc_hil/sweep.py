@@ -82,8 +82,9 @@ from typing import Any, TextIO
 import numpy as np
 
 from tdarc_hil import __version__
-from tdarc_hil.config import Section, read_toml
+from tdarc_hil.config import read_toml
 from tdarc_hil.errors import ConfigError
+from tdarc_hil.inputs import Table, did_you_mean, fmt_value
 
 log = logging.getLogger(__name__)
 
@@ -134,28 +135,31 @@ class ParamSpec:
                                   (self.ge, ">=", self.ge is None or x >= self.ge),
                                   (self.le, "<=", self.le is None or x <= self.le)):
                 if not ok:
-                    raise SweepError(f"{where}: {name} = {value!r} must be {op} {bound:g}")
+                    raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be {op}"
+                                     f" {bound:g}")
         return v
 
     def _convert(self, where: str, name: str, value: object) -> Scalar:
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if self.type is float:
             if not number or not math.isfinite(float(value)):  # type: ignore[arg-type]
-                raise SweepError(f"{where}: {name} = {value!r} must be a finite number")
+                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be a finite number")
             return float(value)  # type: ignore[arg-type]
         if self.type is int:
             if not (number and isinstance(value, int)):
-                raise SweepError(f"{where}: {name} = {value!r} must be an integer")
+                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be an integer")
             return value
         if self.type is str:
             if not isinstance(value, str) or not value:
-                raise SweepError(f"{where}: {name} = {value!r} must be a non-empty string")
+                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be a non-empty"
+                                 " string")
             if self.choices and value not in self.choices:
-                raise SweepError(f"{where}: {name} = {value!r} is not one of"
-                                 f" {', '.join(repr(c) for c in self.choices)}")
+                close = did_you_mean(value, self.choices, list_known=False)
+                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be one of"
+                                 f" {', '.join(self.choices)}" + (f"; {close}" if close else ""))
             return value
         if not isinstance(value, bool):
-            raise SweepError(f"{where}: {name} = {value!r} must be true or false")
+            raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be true or false")
         return value
 
 
@@ -281,49 +285,49 @@ def _scalar(where: str, value: object) -> Scalar:
         return value
     if isinstance(value, float):
         if not math.isfinite(value):
-            raise SweepError(f"{where} = {value!r} must be finite")
+            raise SweepError(f"{where} = {fmt_value(value)}: must be finite")
         return value
-    raise SweepError(f"{where} = {value!r} must be a number, a string or a boolean")
+    raise SweepError(f"{where} = {fmt_value(value)}: must be a number, a string or a boolean")
 
 
 def _param_name(where: str, name: object) -> str:
     if not isinstance(name, str) or not _PARAM_RE.fullmatch(name):
-        raise SweepError(f"{where} = {name!r} is not a parameter name (letters, digits, _,"
-                         " dotted for config keys)")
+        raise SweepError(f"{where} = {fmt_value(name)}: not a parameter name (letters,"
+                         " digits, _, dotted for config keys)")
     return name
 
 
-def _opt_string(sec: Section, key: str) -> str:
+def _opt_string(sec: Table, key: str) -> str:
     """An optional string key: "" when absent."""
     return sec.string(key) if sec.has(key) else _mark_seen(sec, key)
 
 
-def _mark_seen(sec: Section, key: str) -> str:
+def _mark_seen(sec: Table, key: str) -> str:
     sec._seen.add(key)
     return ""
 
 
-def _axis(sec: Section) -> Axis:  # noqa: PLR0912 - one form after another
+def _axis(sec: Table) -> Axis:  # noqa: PLR0912 - one form after another
     if sec.has("param") == sec.has("params"):
         raise SweepError(f"{sec.file}: {sec.prefix} needs exactly one of param or params")
     if sec.has("param"):
         names: tuple[str, ...] = (_param_name(sec.where("param"), sec.string("param")),)
     else:
-        raw = sec._get("params", None)
+        raw = sec.get("params", None)
         if not isinstance(raw, list) or not raw:
-            raise sec.error("params", f"= {raw!r} must be a non-empty list of parameter names")
+            raise sec.error("params", "must be a non-empty list of parameter names")
         names = tuple(_param_name(sec.where("params"), n) for n in raw)
         if len(set(names)) != len(names):
-            raise sec.error("params", f"= {raw!r} names a parameter twice")
+            raise sec.error("params", "names a parameter twice")
     forms = [k for k in ("values", "start", "range") if sec.has(k)]
     if len(forms) != 1:
         raise SweepError(f"{sec.file}: {sec.prefix} needs exactly one of values, start/stop/num"
                          f" or range (has {', '.join(forms) or 'none'})")
     scale = "linear"
     if forms[0] == "values":
-        raw_values = sec._get("values", None)
+        raw_values = sec.get("values", None)
         if not isinstance(raw_values, list) or not raw_values:
-            raise sec.error("values", f"= {raw_values!r} must be a non-empty list")
+            raise sec.error("values", "must be a non-empty list")
         values = tuple(_scalar(f"{sec.file}: {sec.where('values')}[{i}]", v)
                        for i, v in enumerate(raw_values))
     elif forms[0] == "start":
@@ -335,19 +339,19 @@ def _axis(sec: Section) -> Axis:  # noqa: PLR0912 - one form after another
             grid = np.linspace(start, stop, num)
         elif scale == "log":
             if not (start > 0 and stop > 0):
-                raise sec.error("scale", f"= 'log' needs start and stop > 0 (start = {start:g},"
+                raise sec.error("scale", f"needs start and stop > 0 (start = {start:g},"
                                 f" stop = {stop:g})")
             grid = np.geomspace(start, stop, num)
         else:
-            raise sec.error("scale", f"= {scale!r} is not one of 'linear', 'log'")
+            raise sec.error("scale", "must be one of linear, log")
         # 12 significant digits: the same values (and keys) whatever numpy's last bits do
         values = tuple(float(f"{v:.12g}") for v in grid)
     else:
-        rng = sec._get("range", None)
+        rng = sec.get("range", None)
         if (not isinstance(rng, list) or len(rng) != 2
                 or not all(isinstance(v, int) and not isinstance(v, bool) for v in rng)
                 or rng[1] <= rng[0]):
-            raise sec.error("range", f"= {rng!r} must be [first, stop] integers with stop >"
+            raise sec.error("range", "must be [first, stop] integers with stop >"
                             " first (stop excluded)")
         values = tuple(range(rng[0], rng[1]))
     if len(set(values)) != len(values):
@@ -359,38 +363,39 @@ def _axis(sec: Section) -> Axis:  # noqa: PLR0912 - one form after another
 _DISTRIBUTIONS = ("uniform", "loguniform", "normal", "integers", "choice")
 
 
-def _draws(sec: Section) -> tuple[int, int, tuple[Draw, ...]]:
+def _draws(sec: Table) -> tuple[int, int, tuple[Draw, ...]]:
     samples = sec.integer("samples", ge=1, le=MAX_RUNS)
     seed = sec.integer("seed", ge=0)
     params = sec.table("params")
     draws = []
     for name in sorted(params._data):
         _param_name(f"{sec.file}: {params.where(name)}", name)
-        spec = params._get(name, None)
+        spec = params.get(name, None)
         where = f"{sec.file}: {params.where(name)}"
         if not isinstance(spec, dict) or len(spec) != 1:
-            raise SweepError(f"{where} = {spec!r} must be one distribution, e.g."
+            raise SweepError(f"{where} = {fmt_value(spec)}: must be one distribution, e.g."
                              " { uniform = [0.0, 1.0] }")
         (dist, args), = spec.items()
         if dist not in _DISTRIBUTIONS:
             raise SweepError(f"{where}: distribution {dist!r} is not one of"
                              f" {', '.join(_DISTRIBUTIONS)}")
         if not isinstance(args, list) or not args:
-            raise SweepError(f"{where}.{dist} = {args!r} must be a list")
+            raise SweepError(f"{where}.{dist} = {fmt_value(args)}: must be a list")
         vals = tuple(_scalar(f"{where}.{dist}", a) for a in args)
         if dist != "choice":
             if len(vals) != 2 or not all(isinstance(v, int | float) and not isinstance(v, bool)
                                          for v in vals):
-                raise SweepError(f"{where}.{dist} = {args!r} must be two numbers")
+                raise SweepError(f"{where}.{dist} = {fmt_value(args)}: must be two numbers")
             lo, hi = float(vals[0]), float(vals[1])
             if dist == "normal" and not hi > 0:
-                raise SweepError(f"{where}.normal = {args!r}: the standard deviation must be > 0")
+                raise SweepError(f"{where}.normal = {fmt_value(args)}: the standard deviation"
+                                 " must be > 0")
             if dist != "normal" and not hi > lo:
-                raise SweepError(f"{where}.{dist} = {args!r}: high must be > low")
+                raise SweepError(f"{where}.{dist} = {fmt_value(args)}: high must be > low")
             if dist == "loguniform" and not lo > 0:
-                raise SweepError(f"{where}.loguniform = {args!r}: low must be > 0")
+                raise SweepError(f"{where}.loguniform = {fmt_value(args)}: low must be > 0")
             if dist == "integers" and not all(isinstance(v, int) for v in vals):
-                raise SweepError(f"{where}.integers = {args!r} must be two integers"
+                raise SweepError(f"{where}.integers = {fmt_value(args)}: must be two integers"
                                  " (high included)")
         draws.append(Draw(name, dist, vals))
     params.done()
@@ -423,20 +428,20 @@ def draw_samples(samples: int, seed: int, draws: Sequence[Draw]) -> list[Params]
     return out
 
 
-def _plot(sec: Section, index: int) -> PlotSpec:
+def _plot(sec: Table, index: int) -> PlotSpec:
     kind = sec.string("kind")
     if kind == "map":
         x, y = sec.string("x"), sec.string("y")
         panels = _opt_string(sec, "panels")
         metric = _opt_string(sec, "metric")
         marks = []
-        raw_marks = sec._get("marks", [])
+        raw_marks = sec.get("marks", [])
         if not isinstance(raw_marks, list):
-            raise sec.error("marks", f"= {raw_marks!r} must be a list of {{ x, y, label }}")
+            raise sec.error("marks", "must be a list of { x, y, label }")
         for i, m in enumerate(raw_marks):
-            ms = Section(m, sec.file, f"{sec.where('marks')}[{i}]")
+            ms = Table(m, sec.file, f"{sec.where('marks')}[{i}]")
             marks.append((ms.number("x"), ms.number("y"), ms.string("label"),
-                          str(_scalar(ms.where("panel"), ms._get("panel", "")))))
+                          str(_scalar(ms.where("panel"), ms.get("panel", "")))))
             ms.done()
         p = PlotSpec("map", sec.string("name", f"map-{y}-vs-{x}"),
                      _opt_string(sec, "title"), x=x, y=y, panels=panels, metric=metric,
@@ -447,9 +452,9 @@ def _plot(sec: Section, index: int) -> PlotSpec:
                      _opt_string(sec, "title"), metric=metric, by=_opt_string(sec, "by"),
                      panels=_opt_string(sec, "panels"))
     else:
-        raise sec.error("kind", f"= {kind!r} is not one of 'map', 'distribution'")
+        raise sec.error("kind", "must be one of map, distribution")
     if not _NAME_RE.fullmatch(p.name):
-        raise sec.error("name", f"= {p.name!r} must be a file name (letters, digits, . _ -)")
+        raise sec.error("name", "must be a file name (letters, digits, . _ -)")
     sec.done()
     return p
 
@@ -467,27 +472,28 @@ def load_spec(path: str | Path) -> SweepSpec:
 def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after another
     source = str(path)
     data = read_toml(path)
-    top = Section(data, source)
+    top = Table(data, source)
     sw = top.table("sweep")
     name = sw.string("name")
     if not _NAME_RE.fullmatch(name):
-        raise sw.error("name", f"= {name!r} must be a folder name (letters, digits, . _ -)")
+        raise sw.error("name", "must be a folder name (letters, digits, . _ -)")
     kind = sw.string("kind")
     if kind not in KINDS:
-        raise sw.error("kind", f"= {kind!r} is not one of {', '.join(map(repr, KINDS))}")
+        raise sw.error("kind", f"must be one of {', '.join(KINDS)}",
+                       did_you_mean(kind, KINDS, list_known=False))
     description = _opt_string(sw, "description")
     function = _opt_string(sw, "function") if kind == "function" else ""
     if kind == "function" and not re.fullmatch(r"[\w.]+:\w+", function):
-        raise sw.error("function", f"= {function!r} must be 'package.module:function'")
-    raw_metrics = sw._get("metrics", list(METRIC_GROUPS) if kind != "function" else None)
+        raise sw.error("function", "must be 'package.module:function'")
+    raw_metrics = sw.get("metrics", list(METRIC_GROUPS) if kind != "function" else None)
     if not isinstance(raw_metrics, list) or not raw_metrics or not all(
             isinstance(m, str) for m in raw_metrics):
-        raise sw.error("metrics", f"= {raw_metrics!r} must be a non-empty list of names"
+        raise sw.error("metrics", "must be a non-empty list of names"
                        + (" (the values the function returns)" if kind == "function" else ""))
     if kind != "function":
         for m in raw_metrics:
             if m not in METRIC_GROUPS:
-                raise sw.error("metrics", f"= {raw_metrics!r}: {m!r} is not one of"
+                raise sw.error("metrics", f"{m!r} is not one of"
                                f" {', '.join(METRIC_GROUPS)}")
     metrics = tuple(raw_metrics)
     sw.done()
@@ -496,7 +502,7 @@ def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after 
     fixed: Params = {}
     for key in fixed_sec._data:
         _param_name(f"{source}: fixed.{key}", key)
-        fixed[key] = _scalar(f"{source}: fixed.{key}", fixed_sec._get(key, None))
+        fixed[key] = _scalar(f"{source}: fixed.{key}", fixed_sec.get(key, None))
     fixed_sec.done()
 
     axes = tuple(_axis(s) for s in top.tables("axes")) if top.has("axes") else ()
@@ -558,7 +564,8 @@ def _expand(spec: SweepSpec) -> SweepSpec:
 
 
 def _canonical(obj: object) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    """A stable text of ``obj`` to hash (config files may hold inf, as TOML allows)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
 def run_key(kind: str, params: Mapping[str, Scalar], context: Mapping[str, Any],
@@ -600,8 +607,9 @@ def _check_params(spec: SweepSpec, table: Mapping[str, ParamSpec],
             continue
         known = ", ".join(table) + (", or TABLE.KEY of the robot config, scenario.TABLE.KEY"
                                     " of the scenario" if allow_dotted else "")
+        close = did_you_mean(name, list(table), list_known=False)
         raise SweepError(f"{where}: {spec.kind} runs have no parameter {name!r}"
-                         f" (known: {known})")
+                         + (f"; {close}" if close else f" (known: {known})"))
 
     def fill(params: Params) -> Params:
         out: Params = {}

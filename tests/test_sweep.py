@@ -150,16 +150,16 @@ def test_random_draws_are_seeded_and_shared_by_every_grid_point(tmp_path: Path) 
 
 @pytest.mark.parametrize(("change", "message"), [
     (("kind = \"paper\"", "kind = \"pendulum\""),
-     "sweep.kind = 'pendulum' is not one of 'paper', 'emulator', 'function'"),
-    (("param = \"b\"", "param = \"bee\""),
-     "paper runs have no parameter 'bee' (known: controller, kp, kd, L, b, T,"),
-    (("values = [1.0, 300.0]", "values = [1.0, -3.0]"), "b = -3.0 must be >= 0"),
+     'sweep.kind = "pendulum": must be one of paper, emulator, function'),
+    (("L = 0.001", "L = 0.001\ngama = 3.0"),
+     "paper runs have no parameter 'gama'; did you mean gamma?"),
+    (("values = [1.0, 300.0]", "values = [1.0, -3.0]"), "b = -3.0: must be >= 0"),
     (("values = [1.0, 300.0]", "values = [1.0, 1.0]"), "axes[1] repeats a value: [1.0, 1.0]"),
-    (("start = 1.0", "start = 0.0"), "axes[2].scale = 'log' needs start and stop > 0"),
+    (("start = 1.0", "start = 0.0"), 'axes[2].scale = "log": needs start and stop > 0'),
     (("L = 0.001", "L = 0.001\nkp = 2.0"), "axes[2] sets 'kp', which fixed sets too"),
     (("values = [\"tdc\", \"tdarc\"]", "values = [\"tdc\", \"pid\"]"),
-     "controller = 'pid' is not one of 'tdc', 'artdc', 'tdarc'"),
-    (("num = 3", "num = 3\nstep = 2"), "unknown key axes[2].step"),
+     'controller = "pid": must be one of tdc, artdc, tdarc'),
+    (("num = 3", "num = 3\nstep = 2"), "axes[2].step = 2: unknown key"),
 ], ids=["kind", "unknown-param", "out-of-range", "repeated-value", "log-from-zero",
         "set-twice", "bad-choice", "unknown-key"])
 def test_a_bad_spec_is_refused_in_one_line_naming_the_key(
@@ -361,7 +361,7 @@ def test_an_emulator_override_that_the_config_refuses_is_named(tmp_path: Path) -
         param = "controller.kp"
         values = [100.0, -1.0]
         """)
-    with pytest.raises(sweep.SweepError, match=r"controller.kp = -1.0 must be > 0"):
+    with pytest.raises(sweep.SweepError, match=r"controller.kp = -1.0: must be > 0"):
         sweep.load_spec(path)
 
 
