@@ -32,7 +32,7 @@ and the plots to draw::
     samples = 20                 # (every grid point sees the same draws: common random numbers)
     seed = 1
     [random.params]
-    noise_rad = { loguniform = [1e-6, 1e-4] }   # uniform, loguniform, normal, integers, choice
+    "plant.payload_mass_kg" = { uniform = [1.0, 6.0] }  # or loguniform, normal, integers, choice
 
     [[plots]]
     kind = "map"                 # a stability map: x, y, one panel per value of `panels`
@@ -41,7 +41,8 @@ and the plots to draw::
     panels = "controller"
 
 Each run is a pure function of its parameters (:func:`execute`): the same parameters give the
-same metrics on any worker. A run's *key* is a digest of its kind and parameters (and, for the
+same metrics on any worker, so a parameter set that occurs twice (a repeated integer or
+choice draw) is one run. A run's *key* is a digest of its kind and parameters (and, for the
 emulator, of the robot config and scenario it reads), so a rerun knows what is done whatever
 the order, and a spec that grows reuses the runs it shares with the old one.
 
@@ -60,6 +61,7 @@ output folder or an unreachable cluster; a run's own failure is a record, not an
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -183,8 +185,8 @@ PAPER_PARAMS: dict[str, ParamSpec] = {
 }
 
 #: The emulator run's own parameters; besides these, ``TABLE.KEY`` overrides a key of the
-#: robot config and ``scenario.TABLE.KEY`` one of the scenario (array items by index:
-#: ``scenario.phases.0.payload``).
+#: robot config (``controller.kp``, ``plant.encoder_noise_rad``...) and ``scenario.TABLE.KEY``
+#: one of the scenario (array items by index: ``scenario.phases.0.payload``).
 EMULATOR_PARAMS: dict[str, ParamSpec] = {
     "controller": ParamSpec(str, None, choices=_CONTROLLERS,
                             doc="control law of every leg (default: the config's)"),
@@ -193,7 +195,6 @@ EMULATOR_PARAMS: dict[str, ParamSpec] = {
     "seconds": ParamSpec(float, None, gt=0.0, le=86_400.0,
                          doc="simulated seconds (default: the scenario's duration)"),
     "seed": ParamSpec(int, 0, ge=0, doc="seed of the emulator (encoder noise, fault draws)"),
-    "noise_rad": ParamSpec(float, 0.0, ge=0.0, doc="Gaussian encoder noise, rad"),
 }
 
 
@@ -809,8 +810,7 @@ class _EmulatorKind(_Kind):
         from tdarc_hil.record import GAIN_NAMES, joint_metrics
 
         cfg, scenario, seconds = _emulator_inputs(params, context)
-        result = run_in_process(cfg, scenario, seconds, seed=int(params["seed"]),
-                                noise_rad=float(params["noise_rad"]))
+        result = run_in_process(cfg, scenario, seconds, seed=int(params["seed"]))
         rec, d = result.recorder, result.daemon
         out: dict[str, Scalar | None] = {}
         if "divergence" in groups:
@@ -886,7 +886,7 @@ def execute(kind: str, key: str, params: Params, context: Mapping[str, Any],
     t0 = time.perf_counter()
     record: Record = {"key": key, "status": "ok", "error": None, "params": params}
     try:
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
+        with warnings.catch_warnings(), np.errstate(all="ignore"), _quiet_run_logs():
             # a diverging run overflows on its way out: expected, and recorded as diverged
             warnings.simplefilter("ignore", RuntimeWarning)
             metrics = _KIND_IMPLS[kind].run(params, context, groups, function)
@@ -902,6 +902,25 @@ def execute(kind: str, key: str, params: Params, context: Mapping[str, Any],
     record["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     record["version"] = __version__
     return record
+
+
+#: Loggers whose INFO lines (state changes, the emulator's start) every run repeats.
+_RUN_LOGGERS = ("tdarc_hil.daemon", "sim_joints", "tdarc_hil.inprocess")
+
+
+@contextlib.contextmanager
+def _quiet_run_logs() -> Iterator[None]:
+    """Only warnings from inside a run: a sweep of thousands would print each run's story."""
+    loggers = [logging.getLogger(name) for name in _RUN_LOGGERS]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        if lg.getEffectiveLevel() < logging.WARNING:
+            lg.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
 
 
 def failed_record(run: Run, error: str) -> Record:

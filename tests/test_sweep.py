@@ -333,15 +333,23 @@ def test_emulator_runs_report_per_joint_metrics_and_gains(tmp_path: Path) -> Non
         kind = "emulator"
         [fixed]
         seconds = 0.4
-        "controller.kp" = 100.0
         [[axes]]
         param = "controller"
         values = ["tdc", "tdarc"]
+        [[axes]]
+        param = "controller.kp"
+        values = [144.0, 36.0]
         """))
     assert spec.runs[0].params["scenario"] == "s1-slow"
     report = sweep.run_sweep(spec, tmp_path / "out", workers=0)
-    assert (report.ran, report.ok) == (2, 2)
-    by = {r["params"]["controller"]: r["metrics"] for r in read_jsonl(tmp_path / "out")}
+    assert (report.ran, report.ok) == (4, 4)
+    records = read_jsonl(tmp_path / "out")
+    soft = {r["params"]["controller"]: r["metrics"] for r in records
+            if r["params"]["controller.kp"] == 36.0}
+    by = {r["params"]["controller"]: r["metrics"] for r in records
+          if r["params"]["controller.kp"] == 144.0}
+    # the override reaches the daemon: a quarter of the stiffness tracks worse
+    assert soft["tdc"]["r_knee.rms_error_deg"] > by["tdc"]["r_knee.rms_error_deg"]
     for law in ("tdc", "tdarc"):
         m = by[law]
         assert m["diverged"] is False and m["fault"] is None and m["cycles"] == 400
@@ -391,3 +399,35 @@ def test_the_command_refuses_workers_zero_with_a_scheduler(
     assert rc == 2
     assert capsys.readouterr().err.strip() == (
         "tdarc-hil: error: --workers 0 runs in this process: it cannot go with --scheduler")
+
+
+def test_a_monte_carlo_distribution_plot_counts_every_run(tmp_path: Path) -> None:
+    spec = sweep.load_spec(write(tmp_path, """\
+        [sweep]
+        name = "mc"
+        kind = "function"
+        function = "tests.sweep_tasks:square"
+        metrics = ["y"]
+        [[axes]]
+        param = "delay_s"
+        values = [0.0, 0.001]
+        [random]
+        samples = 12
+        seed = 3
+        [random.params]
+        x = { integers = [0, 5] }
+        [[plots]]
+        kind = "distribution"
+        metric = "y"
+        by = "delay_s"
+        """))
+    report = sweep.run_sweep(spec, tmp_path / "out", workers=0)
+    # repeated draws of x are one run each: the runs are the distinct values drawn
+    xs = sorted({r.params["x"] for r in spec.runs})
+    assert report.ran == len(spec.runs) == 2 * len(xs)
+    failed = sum(x == 3 for x in xs)
+    ys = sorted(float(int(x) ** 2) for x in xs if x != 3)
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    median = ys[len(ys) // 2] if len(ys) % 2 else (ys[len(ys) // 2 - 1] + ys[len(ys) // 2]) / 2
+    assert f"| 0.0 | {len(xs)} | 0 | {failed} | {median:.4g} |" in summary
+    assert (tmp_path / "out" / "dist-y.png").stat().st_size > 5_000
