@@ -44,10 +44,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from benchmarks.witness import Witnesses, WitnessReport, overlap
 from tdarc_hil.bench import Responder
 from tdarc_hil.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.daemon import CycleSample, Daemon, DaemonState, Sink, combine_sinks
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.latency import CAUSES, GcPolicy, LateCycle
 from tdarc_hil.resources import config_path
 from tdarc_hil.rt import setup_realtime
 from tdarc_hil.runner import open_buses
@@ -122,6 +124,62 @@ def machine() -> dict[str, Any]:
             "python": platform.python_version(), "in_uml": bool(os.environ.get("TDARC_IN_UML")),
             "hostname_kind": "User-Mode Linux guest" if os.environ.get("TDARC_IN_UML")
             else "host"}
+
+
+def load_snapshot() -> dict[str, Any]:
+    """The machine's load now: load averages, runnable tasks, steal time per CPU (ms)."""
+    out: dict[str, Any] = {"loadavg": [round(v, 2) for v in os.getloadavg()]}
+    steal: dict[str, float] = {}
+    try:
+        for line in Path("/proc/stat").read_text().splitlines():
+            f = line.split()
+            if f and f[0].startswith("cpu") and len(f) > 8:
+                steal[f[0]] = int(f[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+            elif f and f[0] == "procs_running":
+                out["procs_running"] = int(f[1])
+    except OSError:
+        pass
+    out["steal_ms"] = steal
+    return out
+
+
+def load_during(before: dict[str, Any], after: dict[str, Any], seconds: float) -> dict[str, Any]:
+    """Steal time accrued per CPU between two snapshots, and the load averages at the end."""
+    steal = {k: round(after["steal_ms"].get(k, 0.0) - v, 1)
+             for k, v in before["steal_ms"].items()}
+    return {"loadavg_before": before["loadavg"], "loadavg_after": after["loadavg"],
+            "steal_ms": steal,
+            "steal_percent_of_one_cpu": round(steal.get("cpu", 0.0) / (10 * seconds), 3)
+            if seconds > 0 else None}
+
+
+def stall_verdict(rec: LateCycle, seen: dict[str, Any]) -> str:
+    """Where a stall came from, as far as the figures show (see benchmarks.witness)."""
+    cause = rec.cause.name.lower()
+    if cause in ("gc", "major_fault", "minor_faults"):
+        return f"the process: {cause}"
+    worst = max((v["late_ms"] for v in seen.values()), default=0.0)
+    if worst * 1e6 >= rec.delay_ns / 2:
+        both = [c for c, v in seen.items() if v["late_ms"] * 1e6 >= rec.delay_ns / 2]
+        return (f"outside the process: the witness on CPU {','.join(both)} was"
+                f" {worst:.1f} ms late at the same time")
+    if cause == "steal":
+        return "outside the process: steal time"
+    return f"not seen by a witness ({cause}): the process, or a task above it on its CPU" \
+        if seen else f"no witness ran ({cause})"
+
+
+def stalls_listed(daemon: Daemon, first: int,
+                  witnesses: list[WitnessReport]) -> list[dict[str, Any]]:
+    """Every stall kept by the daemon's attribution from index ``first`` on, with a verdict."""
+    if daemon.latency is None:
+        return []
+    out = []
+    for rec in daemon.latency.stalls[first:]:
+        end = daemon.t_start_ns + rec.end_ns
+        seen = overlap(witnesses, end - rec.window_ns, end) if witnesses else {}
+        out.append({**rec.as_dict(), "witnesses": seen, "verdict": stall_verdict(rec, seen)})
+    return out
 
 
 def start_stress(cpus: int, seconds: float) -> subprocess.Popen[bytes] | None:
@@ -236,14 +294,17 @@ def start_recording(cfg: RobotConfig, scenario: Scenario, path: Path,
                                lockstep=False, avoid_cpus=cpus)
 
 
-def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: int,
+def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: int,  # noqa: PLR0915
          lock_memory: bool, cpus: tuple[int, ...], spin_us: int, stress_cpus: int,
-         telemetry: bool, responder_priority: int) -> dict[str, Any]:
+         telemetry: bool, responder_priority: int, witness: bool = True) -> dict[str, Any]:
     """Run the soak (see the module docstring) and return its figures as a JSON-able dict."""
     cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
         cfg.safety, max_overruns=1 << 30, stale_periods=1 << 20))
     cycles_wanted = round(seconds / cfg.period_s)
     log = CycleLog(cycles_wanted + 16)
+    # before the load: spawning them under stress-ng takes long
+    witnesses = Witnesses() if witness else None
+    witness_reports: list[WitnessReport] = []
     stress = start_stress(stress_cpus, seconds + WARMUP_S + 30)
     tele_sink: Sink | None = None
     tele_close: TelemetrySink | None = None
@@ -259,10 +320,15 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         buses = open_buses(cfg)
         try:
             daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_us * 1000), auto_arm=True,
-                            sink=combine_sinks(log, tele_sink))
+                            sink=combine_sinks(log, tele_sink), gc_policy=GcPolicy())
             if tele_close is not None:
                 tele_close.attach(daemon)
             warm_up(daemon)
+            assert daemon.latency is not None
+            late0 = list(daemon.latency.by_cause)
+            stalls0 = len(daemon.latency.stalls)
+            gc0 = list(daemon.latency.gc.runs_running)
+            load0 = load_snapshot()
             overruns0, skipped0, cycle0 = daemon.overruns, daemon.skipped_periods, daemon.cycle
             c0 = {f: sum(getattr(leg.counters, f) for leg in daemon.legs)
                   for f in ("missed_replies", "held_cycles", "tx_failed", "late_frames",
@@ -270,6 +336,14 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
             t0 = time.monotonic()
             listing = measure(daemon, log, cycles_wanted)
             wall_s = time.monotonic() - t0
+            load = load_during(load0, load_snapshot(), wall_s)
+            late = {c: n - n0 for c, n, n0 in zip(CAUSES, daemon.latency.by_cause, late0,
+                                                   strict=True)}
+            gc_running = [n - n0 for n, n0 in zip(daemon.latency.gc.runs_running, gc0,
+                                                  strict=True)]
+            gc_state = {"runs_while_running_by_generation": gc_running,
+                        "collector": daemon.latency.gc.as_dict(),
+                        "policy": daemon.gc_policy.as_dict() if daemon.gc_policy else None}
             daemon.shutdown()
             counters = {f: sum(getattr(leg.counters, f) for leg in daemon.legs) - v
                         for f, v in c0.items()}
@@ -284,6 +358,8 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
     finally:
         responder.close()
         stress_rc = stop_stress(stress)
+        if witnesses is not None:
+            witness_reports = witnesses.stop()
         tele_stats: dict[str, Any] = {}
         if tele_close is not None:
             tele_stats = tele_close.close()
@@ -322,6 +398,11 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         "overruns": {"count": overrun_count, **listing},
         "frames": counters,
         "missed_replies": counters["missed_replies"],
+        "late_cycles": {"over_ms": 1.0, "count": sum(late.values()), "by_cause": late},
+        "stalls_over_5ms": stalls_listed(daemon, stalls0, witness_reports),
+        "witnesses": [w.as_dict() for w in witness_reports],
+        "load": load,
+        "gc": gc_state,
         "faults": faults,
         "final_state": state,
         "telemetry": tele_stats,
@@ -340,7 +421,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--responder-rt-priority", type=int, default=None,
                         help="SCHED_FIFO priority of the board responder (default: the"
                              " loop's minus 1; 0: normal scheduling)")
-    parser.add_argument("--mlockall", action="store_true")
+    parser.add_argument("--mlockall", action="store_true", default=True,
+                        help="lock memory (the default; kept for older command lines)")
+    parser.add_argument("--no-mlockall", dest="mlockall", action="store_false",
+                        help="do not lock memory")
+    parser.add_argument("--no-witness", dest="witness", action="store_false",
+                        help="no stall witness processes (one per CPU at SCHED_FIFO 99)")
     parser.add_argument("--cpus", default="", help="CPU affinity of the loop, e.g. 1")
     parser.add_argument("--spin-us", type=int, default=0,
                         help="busy-wait this long before each deadline")
@@ -372,7 +458,8 @@ def main(argv: list[str] | None = None) -> int:
                   stress_cpus=args.stress_cpus, telemetry=args.telemetry,
                   responder_priority=(max(0, args.rt_priority - 1)
                                       if args.responder_rt_priority is None
-                                      else args.responder_rt_priority))
+                                      else args.responder_rt_priority),
+                  witness=args.witness)
     text = json.dumps(result, indent=1)
     if args.out is not None:
         args.out.write_text(text + "\n")

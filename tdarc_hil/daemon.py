@@ -57,6 +57,7 @@ from tdarc_hil.config import FaultTorque, LegConfig, RobotConfig
 from tdarc_hil.control import JointController
 from tdarc_hil.errors import BusError, DecodeError, InterfaceDownError
 from tdarc_hil.estimation import DelayEstimator
+from tdarc_hil.latency import Attribution, GcPolicy
 from tdarc_hil.safety import JointLimits, first_non_finite, limit_torque
 from tdarc_hil.scenario import JOINT_NAMES, Scenario, SmoothStart
 from tdarc_hil.timing import Clock, Window
@@ -199,6 +200,7 @@ class Daemon:
         lockstep_reply_timeout_s: float = LOCKSTEP_REPLY_TIMEOUT_S,
         bypass_law: bool = False,
         lockstep_peer_done: Callable[[int], bool] | None = None,
+        gc_policy: GcPolicy | None = None,
     ):
         if len(buses) != len(cfg.legs):
             raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
@@ -257,6 +259,12 @@ class Daemon:
         self.end_to_end = Window()
         self.state_changes: list[tuple[int, DaemonState, str]] = []
         self._bus_error_reported: set[str] = set()
+        #: Late cycles and their likely causes (real time only: lock-step is never late).
+        self.latency: Attribution | None = (None if self.lockstep
+                                            else Attribution(self.period_ns))
+        #: The garbage collector kept out of RUNNING (see :mod:`tdarc_hil.latency`); the
+        #: runner passes one, tests and tools that step a daemon by hand need not.
+        self.gc_policy = gc_policy
 
     # -- construction -------------------------------------------------------------------
 
@@ -349,6 +357,7 @@ class Daemon:
             "compute": comp.as_dict(),
             "reply_latency": rep.as_dict(),
             "end_to_end": e2e.as_dict(),
+            "late_cycles": None if self.latency is None else self.latency.as_dict(),
             "legs": {
                 leg.cfg.name: {
                     "channel": leg.cfg.channel,
@@ -378,6 +387,11 @@ class Daemon:
             log.info("state %s -> %s: %s", self.state.name, new.name, why)
             self.state_changes.append((self.cycle, new, why))
             self.state = new
+            running = new is DaemonState.RUNNING
+            if self.latency is not None:
+                self.latency.gc.running = running
+            if self.gc_policy is not None:
+                self.gc_policy.running(running)
 
     def _not_ready(self) -> str:
         for leg in self.legs:
@@ -397,6 +411,9 @@ class Daemon:
 
     def _arm(self) -> None:
         self.auto_arm = False  # one shot: after a fault, re-arming is always explicit
+        if self.gc_policy is not None:
+            # the boards are still disabled: the one full collection, then freeze
+            self.gc_policy.prepare()
         self._command_all(p.Command.ARM)
         self._armed_at_cycle = self.cycle
         self._set_state(DaemonState.ARMED, "arm: boards heard and healthy, ARM sent")
@@ -623,6 +640,11 @@ class Daemon:
         self.compute.add(done - now)
         self.end_to_end.add(done - wake)
         self._emit(wake, done, done - now)
+        if self.gc_policy is not None:
+            self.gc_policy.safe_point()  # the torque is out: a bounded young collection
+        if self.latency is not None:
+            self.latency.end_cycle(self.cycle, self.deadline_ns, wake, self.clock.now_ns(),
+                                   self.t_start_ns)
         self._advance(self.clock.now_ns())
 
     def _check_fresh(self, now_ns: int) -> None:
@@ -792,6 +814,10 @@ class Daemon:
             self._send_quiet(leg, *p.make_command_frame(p.Command.DISARM, 0))
         if self.state is not DaemonState.FAULT:
             self._set_state(DaemonState.DISARMED, "shutdown")
+        if self.gc_policy is not None:
+            self.gc_policy.running(False)
+        if self.latency is not None:
+            self.latency.close()
 
     def _send_quiet(self, leg: Leg, can_id: int, data: bytes) -> None:
         try:
