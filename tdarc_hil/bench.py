@@ -31,7 +31,7 @@ import platform
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from drivers import protocol as p
@@ -39,6 +39,7 @@ from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.config import BusInterface, RobotConfig
 from tdarc_hil.daemon import Daemon, DaemonState, Sink
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.latency import GcPolicy
 from tdarc_hil.rt import RealtimeReport, setup_realtime
 from tdarc_hil.runner import open_buses
 from tdarc_hil.scenario import Scenario
@@ -163,12 +164,19 @@ class VariantResult:
     reply_latency: dict[str, float]
     end_to_end: dict[str, float]
     missed_replies: int
+    #: cycles late by 1 ms or more, by likely cause (:mod:`tdarc_hil.latency`)
+    late_cycles: dict[str, int] = field(default_factory=dict)
+    #: garbage collections while RUNNING, by generation
+    gc_while_running: list[int] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
         return {"cycles": self.cycles, "overruns": self.overruns,
                 "skipped_periods": self.skipped_periods, "lateness": self.lateness,
                 "compute": self.compute, "reply_latency": self.reply_latency,
-                "end_to_end": self.end_to_end, "missed_replies": self.missed_replies}
+                "end_to_end": self.end_to_end, "missed_replies": self.missed_replies,
+                "late_cycles": {"count": sum(self.late_cycles.values()),
+                                "by_cause": self.late_cycles},
+                "gc_while_running_by_generation": self.gc_while_running}
 
 
 SinkFactory = Callable[[RobotConfig, Scenario], tuple[Sink, Callable[[], None]]]
@@ -183,7 +191,7 @@ def run_variant(
                            else open_buses(cfg))
     try:
         daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_ns), auto_arm=True,
-                        sink=sink, bypass_law=bypass_law)
+                        sink=sink, bypass_law=bypass_law, gc_policy=GcPolicy())
         warm_end = time.monotonic() + WARMUP_S
         while time.monotonic() < warm_end or daemon.state is not DaemonState.RUNNING:
             daemon.step()
@@ -195,6 +203,9 @@ def run_variant(
             w.reset()
         overruns0, skipped0, cycle0 = daemon.overruns, daemon.skipped_periods, daemon.cycle
         missed0 = sum(leg.counters.missed_replies for leg in daemon.legs)
+        assert daemon.latency is not None  # real time
+        late0 = daemon.latency.counts()
+        gc0 = list(daemon.latency.gc.runs_running)
         end = cycle0 + round(seconds / cfg.period_s)
         while daemon.cycle < end:
             daemon.step()
@@ -209,6 +220,9 @@ def run_variant(
             reply_latency=daemon.reply_latency.percentiles().as_dict(),
             end_to_end=daemon.end_to_end.percentiles().as_dict(),
             missed_replies=sum(leg.counters.missed_replies for leg in daemon.legs) - missed0,
+            late_cycles={c: n - late0[c] for c, n in daemon.latency.counts().items()},
+            gc_while_running=[n - n0 for n, n0 in zip(daemon.latency.gc.runs_running, gc0,
+                                                      strict=True)],
         )
     finally:
         for bus in buses:

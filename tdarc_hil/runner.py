@@ -25,6 +25,7 @@ from tdarc_hil.config import RobotConfig
 from tdarc_hil.ctlsocket import ControlServer
 from tdarc_hil.daemon import Daemon, DaemonState, Sink, combine_sinks
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.latency import GcPolicy
 from tdarc_hil.rt import RealtimeReport, setup_realtime
 from tdarc_hil.scenario import Scenario
 from tdarc_hil.sdnotify import Notifier
@@ -130,6 +131,7 @@ def run(
             tele = TelemetrySink.start(cfg, scenario, opts.telemetry, lockstep=opts.lockstep,
                                        avoid_cpus=opts.cpus)
         daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm,
+                        gc_policy=None if opts.lockstep else GcPolicy(),
                         sink=combine_sinks(sink, tracking, tele))
         if tele is not None:
             tele.attach(daemon)
@@ -226,10 +228,13 @@ def _loop(
                     notifier.watchdog()
                 overruns_seen = daemon.overruns
             if cycle % cycles_per_s == 0 and notifier.enabled:
-                lat = daemon.lateness.percentiles()
+                # O(1): the window's peak since the last report, not its percentiles (a sort
+                # of 10,000 values, once a second at the same phase, inside the loop)
+                late = daemon.latency.late_cycles if daemon.latency is not None else 0
                 notifier.status(
-                    f"{daemon.state.name} cycle {cycle} lateness p99 {lat.p99_us:.0f} us"
-                    f" overruns {daemon.overruns}"
+                    f"{daemon.state.name} cycle {cycle} lateness max"
+                    f" {daemon.lateness.take_peak() / 1e3:.0f} us in the last second,"
+                    f" late cycles {late}, overruns {daemon.overruns}"
                     + (f" fault: {daemon.fault.message}" if daemon.fault else "")
                 )
     finally:

@@ -80,17 +80,27 @@ class Percentiles:
 class Window:
     """The last ``size`` samples of one timing quantity (ns), kept without allocation."""
 
-    __slots__ = ("_buf", "_i", "count")
+    __slots__ = ("_buf", "_i", "count", "peak_ns")
 
     def __init__(self, size: int = 10_000):
         self._buf: NDArray[np.int64] = np.zeros(size, dtype=np.int64)
         self._i = 0
         self.count = 0
+        #: the largest value added since :meth:`take_peak` (O(1): for once-a-second reports,
+        #: where :meth:`percentiles` would sort the whole window inside the loop)
+        self.peak_ns = 0
 
     def add(self, value_ns: int) -> None:
         self._buf[self._i] = value_ns
         self._i = (self._i + 1) % self._buf.size
         self.count += 1
+        if value_ns > self.peak_ns:  # noqa: PLR1730 - a compare costs less than max() here
+            self.peak_ns = value_ns
+
+    def take_peak(self) -> int:
+        """The largest value since the last call (0 if none); then start again."""
+        peak, self.peak_ns = self.peak_ns, 0
+        return peak
 
     def values_ns(self) -> NDArray[np.int64]:
         n = min(self.count, self._buf.size)
@@ -107,3 +117,4 @@ class Window:
     def reset(self) -> None:
         self._i = 0
         self.count = 0
+        self.peak_ns = 0

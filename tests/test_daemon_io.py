@@ -141,4 +141,5 @@ def test_the_daemon_tells_systemd_ready_watchdog_status_and_stopping(
     assert got[-1] == "STOPPING=1"
     assert 190 <= got.count("WATCHDOG=1") <= 200  # 2000 cycles / 10, from the loop itself
     statuses = [m for m in got if m.startswith("STATUS=")]
-    assert any(m.startswith("STATUS=RUNNING cycle ") and "lateness p99" in m for m in statuses)
+    assert any(m.startswith("STATUS=RUNNING cycle ") and "lateness max" in m
+               and "late cycles" in m for m in statuses)

@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--rt-priority", type=int, default=0,
                         help="SCHED_FIFO priority of the loop (0: normal scheduling)")
-    parser.add_argument("--mlockall", action="store_true")
+    parser.add_argument("--mlockall", action="store_true",
+                        help="lock memory, heap and stack pre-faulted (as `run` does by default)")
     parser.add_argument("--cpus", type=_cpus, default=())
     parser.add_argument("--spin-us", type=int, default=0)
     parser.add_argument("--no-telemetry", action="store_true",
@@ -73,6 +74,11 @@ def run(args: argparse.Namespace) -> int:
               f" {la['max_us']:8.1f}     {co['p50_us']:6.1f} {co['p99_us']:7.1f}"
               f"  {re_['p50_us']:6.1f} {re_['p99_us']:6.1f}  {e2['p50_us']:7.1f}"
               f" {e2['p99_us']:8.1f}   {v['overruns']:8} {v['missed_replies']}")
+    for name, v in result["variants"].items():
+        late = v["late_cycles"]
+        causes = ", ".join(f"{c} {n}" for c, n in late["by_cause"].items() if n)
+        print(f"{name}: {late['count']} cycles late by >= 1 ms{f' ({causes})' if causes else ''};"
+              f" gc runs while RUNNING by generation {v['gc_while_running_by_generation']}")
     for k, val in result["ratios"].items():
         print(f"{k}: {'n/a' if val is None else f'{val:.2f}'}")
     return 0

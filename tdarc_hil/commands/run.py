@@ -41,7 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write a JSON summary (state, faults, counters, timing) at exit")
     parser.add_argument("--rt-priority", type=int, default=0,
                         help="SCHED_FIFO priority 1-99 (0: normal scheduling)")
-    parser.add_argument("--mlockall", action="store_true", help="lock the process in memory")
+    parser.add_argument("--mlockall", action="store_true", default=True,
+                        help="lock the process in memory, heap and stack pre-faulted (the"
+                             " default where permitted: CAP_IPC_LOCK or LimitMEMLOCK)")
+    parser.add_argument("--no-mlockall", dest="mlockall", action="store_false",
+                        help="do not lock memory")
     parser.add_argument("--cpus", type=_cpus, default=(), help="CPU affinity, e.g. 1")
     parser.add_argument("--spin-us", type=int, default=0,
                         help="busy-wait this long before each deadline (lower lateness)")
