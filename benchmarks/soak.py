@@ -178,7 +178,12 @@ def stalls_listed(daemon: Daemon, first: int,
     for rec in daemon.latency.stalls[first:]:
         end = daemon.t_start_ns + rec.end_ns
         seen = overlap(witnesses, end - rec.window_ns, end) if witnesses else {}
-        out.append({**rec.as_dict(), "witnesses": seen, "verdict": stall_verdict(rec, seen)})
+        out.append({**rec.as_dict(),
+                    # where in CLOCK_MONOTONIC's second and 100 ms the stall ended: a
+                    # periodic source (a timer, a CPU quota's period) lines them up
+                    "phase_in_second_ms": round(end % 1_000_000_000 / 1e6, 1),
+                    "phase_in_100ms_ms": round(end % 100_000_000 / 1e6, 1),
+                    "witnesses": seen, "verdict": stall_verdict(rec, seen)})
     return out
 
 

@@ -137,7 +137,9 @@ def status_schema() -> dict[str, Any]:
         **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
         "legs": {"type": "object", "description": "per leg: frame counters"},
         "ring_dropped": _int("cycles the telemetry ring refused (worker behind)"),
-        "events_dropped": _int("events the telemetry ring refused")}}
+        "events_dropped": _int("events the telemetry ring refused"),
+        "late_cycles_by_cause": {"type": "object", "description": "cycles late by 1 ms or"
+                                 " more, by likely cause (tdarc_hil.latency); real time only"}}}
 
 
 def _finite_or_none(values: list[Any]) -> list[Any]:

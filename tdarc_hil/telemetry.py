@@ -500,11 +500,14 @@ class TelemetrySink:
 
     def _push_counters(self, d: Daemon, cycle: int, t_ns: int) -> None:
         """A frame-counter snapshot, binary: int64 [state, ring drops, event drops, counters
-        of leg 0 in COUNTER_FIELDS order, of leg 1, ...] (JSON here would cost 20 us)."""
+        of leg 0 in COUNTER_FIELDS order, of leg 1, ..., late cycles by cause in
+        :data:`tdarc_hil.latency.CAUSES` order (real time only)] (JSON would cost 20 us)."""
         vals = [int(d.state), self.dropped, self.events_dropped]
         for leg in d.legs:
             c = leg.counters
             vals += [getattr(c, n) for n in COUNTER_FIELDS]
+        if d.latency is not None:
+            vals += d.latency.by_cause
         self._write_event(EventKind.COUNTERS, cycle, t_ns,
                           np.array(vals, dtype="<i8").tobytes())
 

@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tdarc_hil.daemon import DaemonState
+from tdarc_hil.latency import CAUSES
 from tdarc_hil.recording import McapRunWriter
 from tdarc_hil.shm import ShmRing
 from tdarc_hil.telemetry import (
@@ -141,6 +142,7 @@ class Worker:
         self.state_changes: list[dict[str, Any]] = []
         self.faults: list[dict[str, Any]] = []
         self.counters: dict[str, Any] = {}
+        self.late_cycles: dict[str, int] = {}
         self.status_dirty = True
         self.next_loop = 0.0
         self.next_status = 0.0
@@ -248,12 +250,16 @@ class Worker:
         legs = {name: dict(zip(self.counter_fields, vals[3 + i * k: 3 + (i + 1) * k],
                                strict=True))
                 for i, (name, _, _) in enumerate(self.legs) if len(vals) >= 3 + (i + 1) * k}
+        late = vals[3 + len(self.legs) * k:]
+        self.late_cycles = dict(zip(CAUSES, late, strict=True)) if len(late) == len(CAUSES) \
+            else {}
         self.counters = {"state": state, "legs": legs, "ring_dropped": vals[1],
                          "events_dropped": vals[2]}
         if self.mcap is not None:
             self.mcap.write_status(cycle, t_ns, {
                 "state": state, "legs": {n: {"counters": c} for n, c in legs.items()},
-                "ring_dropped": vals[1], "events_dropped": vals[2]})
+                "ring_dropped": vals[1], "events_dropped": vals[2],
+                "late_cycles_by_cause": self.late_cycles})
 
     # -- zenoh ------------------------------------------------------------------------------
 
@@ -342,6 +348,7 @@ class Worker:
             "state": state,
             "fault": self.faults[-1] if self.faults and state == "FAULT" else None,
             "faults": self.faults, "state_changes": self.state_changes, "legs": legs,
+            "late_cycles_by_cause": self.late_cycles,
             "lockstep": self.meta.get("lockstep"), "period_s": self.meta.get("period_s"),
             "scenario": self.meta.get("scenario", {}).get("name"),
             "telemetry": self._telemetry_stats(),
