@@ -1,17 +1,23 @@
 """MCAP recording of a run: the writer (in the telemetry worker) and the reader (``report``).
 
-One file per run, JSON messages with JSON-Schema schemas (Foxglove plots them as they are),
-``log_time`` = ``publish_time`` = the loop's time in ns since its first cycle (monotonic in
-real time, simulated in lock-step). Channels, for robot ``R`` and each leg ``L``::
+One file per run, ``log_time`` = ``publish_time`` = the loop's time in ns since its first
+cycle (monotonic in real time, simulated in lock-step). Channels, for robot ``R`` and each
+leg ``L``::
 
     /tdarc/R/L/state       every cycle   per joint: q_rad, dq_rad_s, q_d_rad, dq_d_rad_s,
-                                         e_rad (= q_d - q), e_deg, tau_nm (the command)
+                                         e_rad (= q_d - q), tau_nm (the command)
     /tdarc/R/L/gains       every cycle   beta0_hat, beta1_hat, c, s_norm, xi_norm
     /tdarc/R/timing        every cycle   state, lateness_ns, compute_ns, end_to_end_ns,
                                          overruns, skipped_periods
     /tdarc/R/state_changes on change     state, why
     /tdarc/R/faults        on fault      reason, message
     /tdarc/R/status        10 Hz         frame counters per leg, ring drops
+
+The per-cycle channels are ROS 2 messages in CDR (:mod:`tdarc_hil.schemas`: ``ros2msg``
+schemas, fixed-size payloads, float32 values), written a block of cycles at a time by
+:class:`~tdarc_hil.mcapwrite.McapWriter`; the rare ones are JSON with JSON-Schema schemas.
+Foxglove reads both natively. Recordings made before (JSON on every channel, with ``e_deg``)
+are read as well.
 
 Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
 with its phases; written first) and ``tdarc.end`` (key ``json``: messages written per channel,
@@ -37,8 +43,10 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tdarc_hil import schemas
 from tdarc_hil.daemon import DaemonState
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.mcapwrite import McapWriter
 from tdarc_hil.record import GAIN_NAMES, RunRecorder
 from tdarc_hil.scenario import Scenario
 
@@ -48,10 +56,8 @@ log = logging.getLogger(__name__)
 META_RUN = "tdarc.run"
 META_END = "tdarc.end"
 _STATE_NAMES = [s.name for s in sorted(DaemonState, key=int)]
-_JOINT_STATE_FIELDS = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "e_deg",
-                       "tau_nm")
-_TIMING_FIELDS = ("lateness_ns", "compute_ns", "end_to_end_ns", "overruns",
-                  "skipped_periods")
+#: Cycles the writer gathers before it encodes them (a flush encodes what there is).
+BLOCK_CYCLES = 1000
 
 
 class RecordingError(TdarcError, OSError):
@@ -95,32 +101,6 @@ def _int(desc: str) -> dict[str, str]:
 _HEAD = {"cycle": _int("loop cycle number"), "t_ns": _int("loop time since the first cycle")}
 
 
-def state_schema(joints: list[str]) -> dict[str, Any]:
-    joint = {"type": "object", "properties": {
-        "q_rad": _num("measured position"), "dq_rad_s": _num("measured velocity"),
-        "q_d_rad": _num("desired position"), "dq_d_rad_s": _num("desired velocity"),
-        "e_rad": _num("tracking error q_d - q"), "e_deg": _num("tracking error in degrees"),
-        "tau_nm": _num("commanded torque (after saturation)")}}
-    return {"title": "tdarc.JointStates", "type": "object", "properties": {
-        **_HEAD, "joints": {"type": "object", "properties": dict.fromkeys(joints, joint)}}}
-
-
-def gains_schema() -> dict[str, Any]:
-    return {"title": "tdarc.Gains", "type": "object", "properties": {
-        **_HEAD, "beta0_hat": _num("adaptive gain beta0_hat"),
-        "beta1_hat": _num("adaptive gain beta1_hat"), "c": _num("switching gain c"),
-        "s_norm": _num("||s||, sliding variable"), "xi_norm": _num("||xi||")}}
-
-
-def timing_schema() -> dict[str, Any]:
-    return {"title": "tdarc.Timing", "type": "object", "properties": {
-        **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
-        "lateness_ns": _int("wake-up minus deadline"),
-        "compute_ns": _int("replies in to torque frames out"),
-        "end_to_end_ns": _int("SYNC sent to torque frames sent"),
-        "overruns": _int("overruns so far"), "skipped_periods": _int("periods skipped so far")}}
-
-
 def state_change_schema() -> dict[str, Any]:
     return {"title": "tdarc.StateChange", "type": "object", "properties": {
         **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
@@ -142,14 +122,13 @@ def status_schema() -> dict[str, Any]:
                                  " more, by likely cause (tdarc_hil.latency); real time only"}}}
 
 
-def _finite_or_none(values: list[Any]) -> list[Any]:
-    return [v if not isinstance(v, float) or math.isfinite(v) else None for v in values]
-
-
 # -- writer -------------------------------------------------------------------------------
 
 class McapRunWriter:
     """Writes one run (see the module docstring); used by the telemetry worker.
+
+    Cycles handed to :meth:`write_cycles` are kept and encoded, a block at a time, when
+    :data:`BLOCK_CYCLES` have gathered or the chunk is flushed.
 
     Parameters
     ----------
@@ -162,51 +141,52 @@ class McapRunWriter:
     """
 
     def __init__(self, path: Path, meta: dict[str, Any], *, flush_s: float = 0.5):
-        from mcap.writer import CompressionType, Writer
-
         self.path = Path(path)
-        try:
-            self._file: IO[bytes] = self.path.open("wb")
-        except OSError as err:
-            raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
-        self._w = Writer(self._file, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="tdarc-hil")
         self.flush_s = flush_s
         self.robot = str(meta["robot"])
         self.legs: list[dict[str, Any]] = list(meta["legs"])
         joint_names: list[str] = list(meta["joint_names"])
+        # checked before the file is created: a name ROS 2 cannot carry is a config error
+        leg_types = [schemas.leg_state_type(str(leg["name"]), list(leg["joints"]))
+                     for leg in self.legs]
+        try:
+            self._file: IO[bytes] = self.path.open("wb")
+        except OSError as err:
+            raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
+        self._w = McapWriter(self._file, library="tdarc-hil", message_index=False)
         self.counts: dict[str, int] = {}
         self._channels: dict[str, int] = {}
 
-        def channel(topic: str, schema: dict[str, Any]) -> int:
-            sid = self._w.register_schema(name=str(schema["title"]), encoding="jsonschema",
-                                          data=json.dumps(schema).encode())
-            cid: int = self._w.register_channel(topic=topic, message_encoding="json",
-                                                schema_id=sid)
+        def channel(topic: str, mtype: schemas.MessageType | None,
+                    json_schema: dict[str, Any] | None = None) -> int:
+            if mtype is not None:
+                sid = self._w.register_schema(mtype.name, schemas.SCHEMA_ENCODING,
+                                              mtype.schema_data)
+                cid = self._w.register_channel(topic, schemas.MESSAGE_ENCODING, sid)
+            else:
+                assert json_schema is not None
+                sid = self._w.register_schema(str(json_schema["title"]), "jsonschema",
+                                              json.dumps(json_schema).encode())
+                cid = self._w.register_channel(topic, "json", sid)
             self._channels[topic] = cid
             self.counts[topic] = 0
             return cid
 
-        self._legs: list[tuple[int, int, list[int], str, str]] = []
-        for leg in self.legs:
+        self._legs: list[tuple[int, int, list[int], schemas.MessageType, str, str]] = []
+        for leg, mtype in zip(self.legs, leg_types, strict=True):
             name = str(leg["name"])
             idx = [joint_names.index(j) for j in leg["joints"]]
-            cs = channel(topic_state(self.robot, name), state_schema(list(leg["joints"])))
-            cg = channel(topic_gains(self.robot, name), gains_schema())
-            joints = ",".join(
-                f'"{j}":{{' + ",".join(f'"{k}":%r' for k in _JOINT_STATE_FIELDS) + "}"
-                for j in leg["joints"])
-            state_tpl = '{"cycle":%d,"t_ns":%d,"joints":{' + joints + "}}"
-            gains_tpl = ('{"cycle":%d,"t_ns":%d,'
-                         + ",".join(f'"{g}":%r' for g in GAIN_NAMES) + "}")
-            self._legs.append((cs, cg, idx, state_tpl, gains_tpl))
-        self._timing = channel(topic_timing(self.robot), timing_schema())
-        self._timing_tpl = ('{"cycle":%d,"t_ns":%d,"state":"%s",'
-                            + ",".join(f'"{k}":%d' for k in _TIMING_FIELDS) + "}")
-        self._changes = channel(topic_state_changes(self.robot), state_change_schema())
-        self._faults = channel(topic_faults(self.robot), fault_schema())
-        self._status = channel(topic_status(self.robot), status_schema())
+            ts, tg = topic_state(self.robot, name), topic_gains(self.robot, name)
+            self._legs.append((channel(ts, mtype), channel(tg, schemas.GAINS), idx, mtype,
+                               ts, tg))
+        self._timing_topic = topic_timing(self.robot)
+        self._timing = channel(self._timing_topic, schemas.TIMING)
+        self._changes = channel(topic_state_changes(self.robot), None, state_change_schema())
+        self._faults = channel(topic_faults(self.robot), None, fault_schema())
+        self._status = channel(topic_status(self.robot), None, status_schema())
         self._topic_of = {cid: topic for topic, cid in self._channels.items()}
+        self._pending: NDArray[Any] | None = None  # cycles not yet encoded: [:_pending_n]
+        self._pending_n = 0
         self._w.add_metadata(META_RUN, {"json": json.dumps(meta)})
         self._last_flush = time.monotonic()
         self._unflushed = 0
@@ -214,63 +194,43 @@ class McapRunWriter:
         self._closed = False
 
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
-        topic = self._topic_of[cid]
-        seq = self.counts[topic]
-        self.counts[topic] = seq + 1
-        t = max(0, t_ns)
-        self._w.add_message(channel_id=cid, log_time=t, publish_time=t, data=data,
-                            sequence=seq & 0xFFFFFFFF)
+        self.counts[self._topic_of[cid]] += 1
+        self._w.add_message(cid, max(0, t_ns), data)
         self._unflushed += 1
 
     def write_cycles(self, recs: NDArray[Any]) -> None:
-        """Write the state, gains and timing messages of a block of ring records."""
-        n = recs.shape[0]
+        """Take a block of ring records (``cycle_dtype``) for the state, gains and timing
+        channels; encoded at the latest by the next flush."""
+        n = int(recs.shape[0])
         if n == 0:
             return
-        cycles = recs["cycle"].tolist()
-        t_ns = recs["t_ns"].tolist()
-        states = [_STATE_NAMES[s] if 0 <= s < len(_STATE_NAMES) else str(s)
-                  for s in recs["state"].tolist()]
-        timing = np.stack([recs[k] for k in _TIMING_FIELDS], axis=1).tolist()
-        q, q_d, dq, dq_d, tau = (recs[k] for k in ("q", "q_d", "dq", "dq_d", "tau"))
-        gains = recs["gains"]
-        legs = []
-        finite = True
-        for li, (_, _, idx, _, _) in enumerate(self._legs):
-            e = q_d[:, idx] - q[:, idx]
-            # per joint, in _JOINT_STATE_FIELDS order: (n, joints, 7) -> rows of floats
-            block = np.stack((q[:, idx], dq[:, idx], q_d[:, idx], dq_d[:, idx], e,
-                              np.degrees(e), tau[:, idx]), axis=2).reshape(n, -1)
-            g = gains[:, li, :]
-            finite = finite and bool(np.isfinite(block).all() and np.isfinite(g).all())
-            legs.append((block.tolist(), g.tolist()))
-        add = self._add
-        tpl = self._timing_tpl
-        for i in range(n):
-            c, t = cycles[i], t_ns[i]
-            add(self._timing, t, (tpl % (c, t, states[i], *timing[i])).encode())
-            for li, (cs, cg, _, state_tpl, gains_tpl) in enumerate(self._legs):
-                rows, grows = legs[li]
-                if finite:
-                    add(cs, t, (state_tpl % (c, t, *rows[i])).encode())
-                    add(cg, t, (gains_tpl % (c, t, *grows[i])).encode())
-                else:
-                    self._write_slow(li, c, t, rows[i], grows[i])
+        k = self._pending_n
+        if self._pending is None or k + n > self._pending.shape[0]:
+            grown = np.empty(max(2 * BLOCK_CYCLES, k + n), dtype=recs.dtype)
+            if self._pending is not None:
+                grown[:k] = self._pending[:k]
+            self._pending = grown
+        self._pending[k:k + n] = recs
+        self._pending_n = k + n
+        for *_, ts, tg in self._legs:
+            self.counts[ts] += n
+            self.counts[tg] += n
+        self.counts[self._timing_topic] += n
+        self._unflushed += n
+        if self._pending_n >= BLOCK_CYCLES:
+            self._encode_pending()
 
-    def _write_slow(self, li: int, cycle: int, t_ns: int, row: list[float],
-                    grow: list[float]) -> None:
-        """One cycle with a non-finite value: JSON has no NaN, so it becomes null."""
-        cs, cg, _, _, _ = self._legs[li]
-        joints = self.legs[li]["joints"]
-        k = len(_JOINT_STATE_FIELDS)
-        clean = _finite_or_none(row)
-        msg = {"cycle": cycle, "t_ns": t_ns, "joints": {
-            j: dict(zip(_JOINT_STATE_FIELDS, clean[i * k:(i + 1) * k], strict=True))
-            for i, j in enumerate(joints)}}
-        self._add(cs, t_ns, json.dumps(msg).encode())
-        gmsg = {"cycle": cycle, "t_ns": t_ns,
-                **dict(zip(GAIN_NAMES, _finite_or_none(grow), strict=True))}
-        self._add(cg, t_ns, json.dumps(gmsg).encode())
+    def _encode_pending(self) -> None:
+        if self._pending is None or not self._pending_n:
+            return
+        recs = self._pending[:self._pending_n]
+        self._pending_n = 0
+        t = np.maximum(recs["t_ns"], 0)
+        w = self._w
+        w.add_block(self._timing, t, schemas.encode_timing(recs))
+        for li, (cs, cg, idx, mtype, _, _) in enumerate(self._legs):
+            w.add_block(cs, t, schemas.encode_leg_state(mtype, recs, idx))
+            w.add_block(cg, t, schemas.encode_gains(recs, li))
 
     def write_state_change(self, cycle: int, t_ns: int, state: str, why: str) -> None:
         self._add(self._changes, t_ns, json.dumps(
@@ -293,7 +253,9 @@ class McapRunWriter:
         return False
 
     def flush(self) -> None:
-        self._w.flush()  # type: ignore[no-untyped-call]
+        """Encode what is pending, finish the chunk and flush the file."""
+        self._encode_pending()
+        self._w.flush()
         self._last_flush = time.monotonic()
         self._unflushed = 0
 
@@ -303,9 +265,10 @@ class McapRunWriter:
             return dict(self.counts)
         self._closed = True
         try:
+            self._encode_pending()
             body = {"messages": dict(self.counts), **(end or {})}
             self._w.add_metadata(META_END, {"json": json.dumps(body)})
-            self._w.finish()  # type: ignore[no-untyped-call]
+            self._w.finish()
         finally:
             self._file.close()
         return dict(self.counts)
@@ -370,6 +333,9 @@ class _Scan:
     """The raw content of a file, as far as it could be read."""
 
     channels: dict[int, str] = field(default_factory=dict)
+    #: per topic: message encoding and schema name
+    encodings: dict[str, tuple[str, str]] = field(default_factory=dict)
+    schemas: dict[int, str] = field(default_factory=dict)
     raw: dict[str, list[bytes]] = field(default_factory=dict)
     meta: dict[str, Any] | None = None
     end: dict[str, Any] | None = None
@@ -379,7 +345,7 @@ class _Scan:
 
 
 def _scan(f: IO[bytes], size: int) -> _Scan:
-    from mcap.records import Channel, Footer, Message, Metadata, Statistics
+    from mcap.records import Channel, Footer, Message, Metadata, Schema, Statistics
     from mcap.stream_reader import StreamReader
 
     out = _Scan()
@@ -393,7 +359,11 @@ def _scan(f: IO[bytes], size: int) -> _Scan:
             elif isinstance(rec, Channel):
                 if rec.id not in out.channels:
                     out.channels[rec.id] = rec.topic
+                    out.encodings[rec.topic] = (rec.message_encoding,
+                                                out.schemas.get(rec.schema_id, ""))
                     out.raw.setdefault(rec.topic, [])
+            elif isinstance(rec, Schema):
+                out.schemas[rec.id] = rec.name
             elif isinstance(rec, Metadata):
                 if rec.name == META_RUN:
                     out.meta = json.loads(rec.metadata["json"])
@@ -447,18 +417,83 @@ def read_run(path: str | Path) -> RecordedRun:
     if sc.end and sc.end.get("cycles_dropped"):
         problems.append(f"{sc.end['cycles_dropped']} cycles were dropped by the telemetry ring"
                         " (the worker fell behind); they are missing from every channel")
-    return _assemble(path, sc.meta, sc.raw, counts, summary_counts, sc.end, sc.complete,
-                     problems)
+    return _assemble(path, sc.meta, sc.raw, sc.encodings, counts, summary_counts, sc.end,
+                     sc.complete, problems)
 
 
 def _loads(msgs: list[bytes]) -> list[dict[str, Any]]:
     return [json.loads(m) for m in msgs]
 
 
+@dataclass
+class _Columns:
+    """The per-cycle channels of a file as arrays, whatever their encoding."""
+
+    timing_cycle: NDArray[np.int64]
+    t_ns: NDArray[np.int64]
+    state: NDArray[np.int64]
+    lateness_ns: NDArray[np.int64]
+    compute_ns: NDArray[np.int64]
+    #: per leg: (cycles, q_d (n, joints), e = q_d - q, tau)
+    states: list[tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
+                       NDArray[np.float64]]]
+    #: per leg: (cycles, gains (n, 5))
+    gains: list[tuple[NDArray[np.int64], NDArray[np.float64]]]
+
+
+def _columns_cdr(robot: str, legs: list[dict[str, Any]],
+                 raw: dict[str, list[bytes]]) -> _Columns:
+    timing = schemas.decode(schemas.TIMING, raw.get(topic_timing(robot), []))
+    col = _Columns(timing["cycle"].astype(np.int64), timing["t_ns"].astype(np.int64),
+                   timing["state"].astype(np.int64),
+                   timing["timing"][:, 0].astype(np.int64),
+                   timing["timing"][:, 1].astype(np.int64), [], [])
+    e_col = schemas.JOINT_FIELDS.index("e_rad")
+    qd_col = schemas.JOINT_FIELDS.index("q_d_rad")
+    tau_col = schemas.JOINT_FIELDS.index("tau_nm")
+    for leg in legs:
+        mtype = schemas.leg_state_type(str(leg["name"]), list(leg["joints"]))
+        st = schemas.decode(mtype, raw.get(topic_state(robot, leg["name"]), []))
+        j = st["joints"].astype(np.float64)
+        col.states.append((st["cycle"].astype(np.int64), j[:, :, qd_col], j[:, :, e_col],
+                           j[:, :, tau_col]))
+        g = schemas.decode(schemas.GAINS, raw.get(topic_gains(robot, leg["name"]), []))
+        col.gains.append((g["cycle"].astype(np.int64), g["gains"].astype(np.float64)))
+    return col
+
+
+def _columns_json(robot: str, legs: list[dict[str, Any]],
+                  raw: dict[str, list[bytes]]) -> _Columns:
+    """Recordings written before the CDR channels: JSON on every channel."""
+    timing = _loads(raw.get(topic_timing(robot), []))
+    col = _Columns(
+        np.array([m["cycle"] for m in timing], dtype=np.int64),
+        np.array([m["t_ns"] for m in timing], dtype=np.int64),
+        np.array([DaemonState[m["state"]].value for m in timing], dtype=np.int64),
+        np.array([m["lateness_ns"] for m in timing], dtype=np.int64),
+        np.array([m["compute_ns"] for m in timing], dtype=np.int64), [], [])
+    for leg in legs:
+        msgs = _loads(raw.get(topic_state(robot, leg["name"]), []))
+        joints = list(leg["joints"])
+        cycles = np.array([m["cycle"] for m in msgs], dtype=np.int64)
+        vals = np.array([[[_num_or_nan(m["joints"][name][k])
+                           for k in ("q_d_rad", "q_rad", "tau_nm")] for name in joints]
+                         for m in msgs], dtype=np.float64).reshape(len(msgs), len(joints), 3)
+        col.states.append((cycles, vals[:, :, 0], vals[:, :, 0] - vals[:, :, 1],
+                           vals[:, :, 2]))
+        gmsgs = _loads(raw.get(topic_gains(robot, leg["name"]), []))
+        col.gains.append((
+            np.array([m["cycle"] for m in gmsgs], dtype=np.int64),
+            np.array([[_num_or_nan(m[g]) for g in GAIN_NAMES] for m in gmsgs],
+                     dtype=np.float64).reshape(len(gmsgs), len(GAIN_NAMES))))
+    return col
+
+
 def _assemble(
     path: Path,
     meta: dict[str, Any],
     raw: dict[str, list[bytes]],
+    encodings: dict[str, tuple[str, str]],
     counts: dict[str, int],
     summary_counts: dict[str, int] | None,
     end: dict[str, Any] | None,
@@ -470,42 +505,42 @@ def _assemble(
     robot = str(meta["robot"])
     joint_names: list[str] = list(meta["joint_names"])
     legs = list(meta["legs"])
-    timing = _loads(raw.get(topic_timing(robot), []))
-    t_cycles = np.array([m["cycle"] for m in timing], dtype=np.int64)
-    per_leg_state = [_loads(raw.get(topic_state(robot, leg["name"]), [])) for leg in legs]
-    per_leg_gains = [_loads(raw.get(topic_gains(robot, leg["name"]), [])) for leg in legs]
-    common = t_cycles
-    for msgs in (*per_leg_state, *per_leg_gains):
-        common = np.intersect1d(common, np.array([m["cycle"] for m in msgs], dtype=np.int64))
+    cdr = encodings.get(topic_timing(robot), ("json", ""))[0] == schemas.MESSAGE_ENCODING
+    try:
+        col = (_columns_cdr if cdr else _columns_json)(robot, legs, raw)
+    except ValueError as err:
+        raise RecordingError(f"{path}: a per-cycle message does not match its schema: {err}"
+                             ) from err
+    common = col.timing_cycle
+    for cycles, *_ in (*col.states, *col.gains):
+        common = np.intersect1d(common, cycles)
     n = int(common.size)
     rec = RunRecorder(n, n_joints=len(joint_names), n_legs=len(legs))
-    rows = {int(c): i for i, c in enumerate(common.tolist())}
-    for m in timing:
-        i = rows.get(m["cycle"])
-        if i is None:
-            continue
-        rec.t_s[i] = m["t_ns"] * 1e-9
-        rec.state[i] = DaemonState[m["state"]].value
-        rec.lateness_ns[i] = m["lateness_ns"]
-        rec.compute_ns[i] = m["compute_ns"]
+
+    def rows(cycles: NDArray[np.int64]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """(rows of ``cycles`` that are common, their row in the recorder), first of each."""
+        _, first = np.unique(cycles, return_index=True)
+        keep = first[np.isin(cycles[first], common)]
+        return keep, np.searchsorted(common, cycles[keep])
+
+    src, dst = rows(col.timing_cycle)
+    rec.t_s[dst] = col.t_ns[src] * 1e-9
+    rec.state[dst] = col.state[src]
+    rec.lateness_ns[dst] = col.lateness_ns[src]
+    rec.compute_ns[dst] = col.compute_ns[src]
     for li, leg in enumerate(legs):
-        idx = [joint_names.index(j) for j in leg["joints"]]
-        for m in per_leg_state[li]:
-            i = rows.get(m["cycle"])
-            if i is None:
-                continue
-            for j, name in zip(idx, leg["joints"], strict=True):
-                js = m["joints"][name]
-                rec.q[i, j] = _num_or_nan(js["q_rad"])
-                rec.q_d[i, j] = _num_or_nan(js["q_d_rad"])
-                rec.tau[i, j] = _num_or_nan(js["tau_nm"])
-        for m in per_leg_gains[li]:
-            i = rows.get(m["cycle"])
-            if i is None:
-                continue
-            rec.gains[i, li] = [_num_or_nan(m[g]) for g in GAIN_NAMES]
+        idx = np.array([joint_names.index(j) for j in leg["joints"]], dtype=np.intp)
+        cycles, q_d, e, tau = col.states[li]
+        src, dst = rows(cycles)
+        # q from q_d and e: the error keeps the precision it was recorded with
+        rec.q_d[np.ix_(dst, idx)] = q_d[src]
+        rec.q[np.ix_(dst, idx)] = q_d[src] - e[src]
+        rec.tau[np.ix_(dst, idx)] = tau[src]
+        gcycles, g = col.gains[li]
+        src, dst = rows(gcycles)
+        rec.gains[dst, li] = g[src]
     rec.n = n
-    lost_cycles = len(t_cycles) - n
+    lost_cycles = len(col.timing_cycle) - n
     if lost_cycles:
         problems.append(f"{lost_cycles} cycles lack a message on some channel and were left out")
     scenario = None

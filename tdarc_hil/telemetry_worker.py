@@ -13,7 +13,7 @@ stdout, then loops:
 - Zenoh: per leg, state and gains in batches of ``batch_cycles`` (a partial batch after
   ``batch_s``), the loop statistics at 10 Hz and the status at 2 Hz and on every event, all
   with congestion control DROP: a slow subscriber costs samples, never a stall;
-- sleep 5 ms when there is nothing to do.
+- sleep until the next wake-up, every :data:`WAKE_PERIOD_S` (at once if it fell behind).
 
 It stops when the loop's side marks the rings finished (after draining them completely) or when
 the daemon's process is gone (end of file on stdin); either way it finishes the MCAP file
@@ -64,7 +64,10 @@ from tdarc_hil.telemetry import (
 
 log = logging.getLogger(__name__)
 
-IDLE_SLEEP_S = 0.005
+#: The worker wakes this often and takes what the loop wrote meanwhile (20 cycles at 1 kHz):
+#: each wake costs tens of microseconds of Python whatever it finds, so it finds many cycles.
+#: A pop that comes back full (it fell behind) is followed at once by the next.
+WAKE_PERIOD_S = 0.02
 LOOP_PERIOD_S = 0.1
 STATUS_PERIOD_S = 0.5
 #: Cycles of the loop-statistics window.
@@ -135,9 +138,9 @@ class Worker:
         self.pending: list[NDArray[Any]] = []
         self.pending_n = 0
         self.pending_since = 0.0
-        self.lat = np.zeros(0, dtype=np.int64)
-        self.comp = np.zeros(0, dtype=np.int64)
-        self.e2e = np.zeros(0, dtype=np.int64)
+        #: the last WINDOW_CYCLES cycles' lateness, compute and end-to-end (a ring, rows)
+        self.window = np.zeros((3, WINDOW_CYCLES), dtype=np.int64)
+        self.window_n = 0
         self.last: NDArray[Any] | None = None
         self.state_changes: list[dict[str, Any]] = []
         self.faults: list[dict[str, Any]] = []
@@ -176,6 +179,7 @@ class Worker:
     def run(self, parent_fd: int) -> dict[str, Any]:
         """Loop until the rings are finished or ``parent_fd`` (the daemon's pipe) closes."""
         parent_gone = False
+        cpu0 = time.process_time()
         while True:
             t0 = time.perf_counter()
             got = self._step()
@@ -183,43 +187,56 @@ class Worker:
             self._periodic(now, final=False)
             if got:
                 self.stats["busy_s"] += time.perf_counter() - t0
-                continue
-            if self.cycles.stopped and self.cycles.pending() == 0:
+                if self.cycles.pending() >= POP_MAX:
+                    continue  # behind: take the rest now
+            elif self.cycles.stopped and self.cycles.pending() == 0:
                 break
             if _closed(parent_fd):
                 parent_gone = True
                 break
-            time.sleep(IDLE_SLEEP_S)
+            time.sleep(max(0.0, t0 + WAKE_PERIOD_S - time.perf_counter()))
         while self._step():  # whatever was written before the stop mark
             pass
         self._periodic(time.monotonic(), final=True)
         self.stats["parent_gone"] = parent_gone
+        # CPU time of the loop, idle wake-ups included (busy_s is wall time while busy)
+        self.stats["cpu_s"] = time.process_time() - cpu0
         return self._finish()
 
     def _step(self) -> bool:
-        evs = self.events.pop(256)
-        if evs.size:
+        evs = self.events.pop(256) if self.events.pending() else None
+        if evs is not None and evs.size:
             self._on_events(evs)
         recs = self.cycles.pop(POP_MAX)
         if recs.size:
             self._on_cycles(recs)
-        return bool(evs.size or recs.size)
+        return bool((evs is not None and evs.size) or recs.size)
 
     def _on_cycles(self, recs: NDArray[Any]) -> None:
         self.stats["cycles_read"] += int(recs.size)
         if self.mcap is not None:
             self.mcap.write_cycles(recs)
-        self.last = recs[-1].copy()
-        self.lat = np.concatenate((self.lat, recs["lateness_ns"]))[-WINDOW_CYCLES:]
-        self.comp = np.concatenate((self.comp, recs["compute_ns"]))[-WINDOW_CYCLES:]
-        self.e2e = np.concatenate((self.e2e, recs["end_to_end_ns"]))[-WINDOW_CYCLES:]
+        self.last = recs[-1]  # recs is the worker's own copy
         if self.session is not None:
+            self._window_add(recs)
             if not self.pending:
                 self.pending_since = time.monotonic()
             self.pending.append(recs)
             self.pending_n += int(recs.size)
             if self.pending_n >= self.opts.batch_cycles:
                 self._publish_batches(partial=False)
+
+    def _window_add(self, recs: NDArray[Any]) -> None:
+        """Into the loop-statistics window (only published: kept only with Zenoh on)."""
+        tail = recs[-WINDOW_CYCLES:]
+        k = int(tail.size)
+        at = np.arange(self.window_n, self.window_n + k) % WINDOW_CYCLES
+        for row, name in enumerate(("lateness_ns", "compute_ns", "end_to_end_ns")):
+            self.window[row, at] = tail[name]
+        self.window_n += k
+
+    def _windowed(self, row: int) -> NDArray[np.int64]:
+        return self.window[row, :min(self.window_n, WINDOW_CYCLES)]
 
     def _on_events(self, evs: NDArray[Any]) -> None:
         self.stats["events_read"] += int(evs.size)
@@ -314,9 +331,10 @@ class Worker:
             "cycle": None if last is None else int(last["cycle"]),
             "t_ns": None if last is None else int(last["t_ns"]),
             "state": None if last is None else _STATE_NAMES.get(int(last["state"]), "?"),
-            "window_cycles": int(self.lat.size),
-            "lateness_us": percentiles_us(self.lat), "compute_us": percentiles_us(self.comp),
-            "end_to_end_us": percentiles_us(self.e2e),
+            "window_cycles": min(self.window_n, WINDOW_CYCLES),
+            "lateness_us": percentiles_us(self._windowed(0)),
+            "compute_us": percentiles_us(self._windowed(1)),
+            "end_to_end_us": percentiles_us(self._windowed(2)),
             "overruns": None if last is None else int(last["overruns"]),
             "skipped_periods": None if last is None else int(last["skipped_periods"]),
             "cycles_per_s": self.cycles_per_s,

@@ -1,4 +1,4 @@
-"""MCAP recording: counts per channel, schemas Foxglove reads, truncated files."""
+"""MCAP recording: counts per channel, schemas Foxglove reads, truncated files, old files."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from typing import Any, Literal
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 from tdarc_hil.config import RobotConfig, load_robot
 from tdarc_hil.daemon import DaemonState
@@ -51,37 +52,87 @@ def test_clean_stop_reads_back_every_message_per_channel(
     assert rec.counts == written == rec.summary_counts
     assert rec.end is not None and rec.end["messages"] == written
     assert [c["state"] for c in rec.state_changes] == ["ARMED", "RUNNING", "DISARMED"]
-    # the recording holds what the loop did, cycle for cycle
-    np.testing.assert_array_equal(rec.recorder.view("tau"), run.recorder.view("tau"))
-    np.testing.assert_array_equal(rec.recorder.view("q"), run.recorder.view("q"))
-    np.testing.assert_array_equal(rec.recorder.view("gains"), run.recorder.view("gains"))
+    # the recording holds what the loop did, cycle for cycle, rounded to float32
+    for name in ("tau", "gains", "q_d"):
+        np.testing.assert_array_equal(rec.recorder.view(name),
+                                      run.recorder.view(name).astype(np.float32), name)
     np.testing.assert_array_equal(rec.recorder.view("state"), run.recorder.view("state"))
+    # the error keeps its own 7 digits (not those of q), q those of q
+    e_run = run.recorder.view("q_d") - run.recorder.view("q")
+    e_rec = rec.recorder.view("q_d") - rec.recorder.view("q")
+    assert float(np.abs(e_run).max()) > 1e-5
+    np.testing.assert_allclose(e_rec, e_run, rtol=1e-7, atol=1e-30)
+    np.testing.assert_allclose(rec.recorder.view("q"), run.recorder.view("q"), rtol=0,
+                               atol=1e-7)
     assert rec.scenario is not None and rec.scenario.phases == run.daemon.scenario.phases
 
 
-def test_every_channel_has_a_json_schema_and_log_time_is_loop_time(
-        recorded: tuple[InProcessRun, Path]) -> None:
-    _, path = recorded
+def _decoded(path: Path) -> list[tuple[str, str, int, Any]]:
+    """(topic, message encoding, log time, message) for every message: JSON parsed, CDR
+    decoded by ``mcap-ros2-support`` from the schema text alone, as a viewer would."""
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
+    out = []
     with path.open("rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        for ch in summary.channels.values():
-            assert ch.message_encoding == "json"
-            schema = summary.schemas[ch.schema_id]
-            assert schema.encoding == "jsonschema"
-            props = json.loads(schema.data)["properties"]
-            assert {"cycle", "t_ns"} <= set(props)
-        seen: dict[str, dict[str, Any]] = {}
-        for _, channel, message in reader.iter_messages():
-            msg = json.loads(message.data)
-            assert message.log_time == message.publish_time == msg["t_ns"]
-            seen.setdefault(channel.topic, msg)
-    joint = seen["/tdarc/ccub/right/state"]["joints"]["r_knee"]
-    assert set(joint) == {"q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "e_deg",
-                          "tau_nm"}
-    assert set(seen["/tdarc/ccub/left/gains"]) >= {"beta0_hat", "beta1_hat", "c", "s_norm",
-                                                   "xi_norm"}
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "json":
+                msg = json.loads(message.data)
+            else:
+                if channel.id not in decoders:
+                    decoders[channel.id] = factory.decoder_for(channel.message_encoding,
+                                                               schema)
+                msg = decoders[channel.id](message.data)
+            out.append((channel.topic, channel.message_encoding, message.log_time, msg))
+    return out
+
+
+def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_loop_time(
+        recorded: tuple[InProcessRun, Path]) -> None:
+    run, path = recorded
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    encodings = {}
+    for ch in summary.channels.values():
+        schema = summary.schemas[ch.schema_id]
+        encodings[ch.topic] = (ch.message_encoding, schema.encoding)
+    per_cycle = {t for t in TOPICS if t.endswith(("/state", "/gains", "/timing"))}
+    assert {t: encodings[t] for t in per_cycle} == dict.fromkeys(per_cycle,
+                                                                 ("cdr", "ros2msg"))
+    assert {t: encodings[t] for t in TOPICS - per_cycle} == dict.fromkeys(
+        TOPICS - per_cycle, ("json", "jsonschema"))
+    seen: dict[str, Any] = {}
+    for topic, _, log_time, msg in _decoded(path):
+        t_ns = msg["t_ns"] if isinstance(msg, dict) else msg.t_ns
+        assert log_time == t_ns
+        seen.setdefault(topic, msg)
+    joint = seen["/tdarc/ccub/right/state"].joints.r_knee
+    assert set(joint.__slots__) == {"q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad",
+                                    "tau_nm"}
+    gains = seen["/tdarc/ccub/left/gains"]
+    assert {"beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm"} <= set(gains.__slots__)
+    assert seen["/tdarc/ccub/timing"].state == run.recorder.state[0] == DaemonState.ARMED
+    # the first state message is the first cycle, the values as the loop had them
+    first = seen["/tdarc/ccub/left/state"]
+    assert first.cycle == 0
+    assert first.joints.l_knee.q_rad == np.float32(run.recorder.q[0, 4])
+
+
+def test_a_recording_made_before_the_cdr_channels_still_reads() -> None:
+    # tests/data/recording-json-v1.mcap: 200 synthetic cycles written by the JSON writer
+    rec = read_run(Path(__file__).parent / "data" / "recording-json-v1.mcap")
+    assert rec.complete and rec.lost == ""
+    assert rec.recorder.n == 200 and rec.cycles.tolist() == list(range(200))
+    k = np.arange(200)
+    q = 0.2 + 0.001 * k[:, None] + 0.01 * np.arange(6)
+    np.testing.assert_allclose(rec.recorder.view("q"), q, rtol=1e-12)
+    np.testing.assert_allclose(rec.recorder.view("q_d") - rec.recorder.view("q"),
+                               np.repeat(1e-4 * np.sin(k)[:, None], 6, axis=1), atol=1e-15)
+    tau = rec.recorder.view("tau")
+    assert math.isnan(tau[7, 2]) and tau[8, 2] == pytest.approx(3 * math.cos(8))
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 1, 4], 5e-3 * k)
+    assert rec.recorder.view("lateness_ns").tolist() == (1000 + k).tolist()
+    assert [c["state"] for c in rec.state_changes] == ["ARMED"]
 
 
 def _synthetic(path: Path, cycles: int, robot: tuple[RobotConfig, Scenario], *,
@@ -126,7 +177,7 @@ def test_a_file_never_finished_is_readable(robot: tuple[RobotConfig, Scenario],
     assert rec.recorder.n == 500 and not rec.complete and rec.lost
 
 
-def test_non_finite_values_are_null_in_json_and_nan_back(
+def test_non_finite_values_are_recorded_as_they_are(
         robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
     cfg, sc = robot
     path = tmp_path / "nan.mcap"
@@ -139,7 +190,7 @@ def test_non_finite_values_are_null_in_json_and_nan_back(
     w.close()
     rec = read_run(path)
     assert math.isnan(rec.recorder.tau[1, 0]) and rec.recorder.tau[0, 0] == 0.0
-    assert math.isnan(rec.recorder.gains[2, 1, 2])
+    assert rec.recorder.gains[2, 1, 2] == math.inf
 
 
 def test_not_a_recording_is_an_error(tmp_path: Path) -> None:
@@ -156,9 +207,8 @@ def test_the_foxglove_layout_plots_recorded_fields(
     _, path = recorded
     layout = json.loads(config_path("foxglove/tdarc.json").read_text())
     first: dict[str, Any] = {}
-    with path.open("rb") as f:
-        for _, channel, message in make_reader(f).iter_messages():
-            first.setdefault(channel.topic, json.loads(message.data))
+    for topic, _, _, msg in _decoded(path):
+        first.setdefault(topic, msg)
     paths = [p["value"] for panel in layout["configById"].values()
              for p in panel.get("paths", [])]
     paths += [panel["topicPath"] for panel in layout["configById"].values()
@@ -168,9 +218,16 @@ def test_the_foxglove_layout_plots_recorded_fields(
         topic, _, field_path = p.partition(".")
         assert topic in first or topic in ("/tdarc/ccub/faults",), p  # no fault in this run
         node: Any = first.get(topic, {})
-        for part in filter(None, field_path.split(".")):
-            assert part in node, p
-            node = node[part]
+        # Foxglove's functions (".@degrees") apply to the value the path reaches
+        for part in (x for x in field_path.split(".") if x and not x.startswith("@")):
+            if isinstance(node, dict):
+                assert part in node, p
+                node = node[part]
+            else:
+                assert part in node.__slots__, p
+                node = getattr(node, part)
+        if field_path:
+            assert isinstance(node, float | int | str), p
 
 
 def _messages(path: Path) -> list[tuple[str, int, bytes]]:

@@ -40,7 +40,8 @@ def test_report_json_has_the_tables_columns_and_matches_the_loop(
     (expected,) = phase_metrics(run.recorder, run.daemon.scenario)
     for name, m in phase["joints"].items():
         assert list(m) == ["rms_error_deg", "mae_deg", "rms_tau_nm"]
-        assert m == expected.joints[name].as_dict()
+        # float32 in the file: the metrics to 7 significant digits
+        assert m == pytest.approx(expected.joints[name].as_dict(), rel=1e-7)
     for png in ("tracking_error.png", "torque.png", "gains.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 
