@@ -10,11 +10,24 @@ many periods the schedule skipped. It is a benchmark, not a test: nothing is ass
 staleness and overrun limits are lifted so that the run measures instead of faulting, and it
 prints one JSON object.
 
+The daemon runs as ``tdarc-hil run`` does: memory locked and pre-faulted (``--no-mlockall``
+to compare), the collector kept out of RUNNING (:class:`tdarc_hil.latency.GcPolicy`), every
+late cycle attributed (:class:`tdarc_hil.latency.Attribution`). The JSON gives the late
+cycles (>= 1 ms) by cause, every stall of 5 ms or more with its figures (collections, page
+faults, switches, time on the CPU and on the run queue, steal), what the stall witnesses
+(:mod:`benchmarks.witness`: one process per CPU at ``SCHED_FIFO`` 99) saw at that moment and
+a verdict, the collections while RUNNING by generation, and the machine's load and steal
+time over the run.
+
+``stress-ng`` must be installed for the load (Debian: ``apt-get install stress-ng``; only this
+benchmark needs it, the tests do not).
+
 Usage (from the repository root)::
 
     python -m benchmarks.soak [--minutes 10] [--stress-cpus 2] [--rt-priority 80]
                               [--interface virtual|socketcan] [--channel vcan0,vcan1]
                               [--period-s 0.001] [--spin-us 0] [--telemetry] [--out soak.json]
+                              [--no-mlockall] [--no-witness]
 
 Over vcan inside User-Mode Linux (one CPU; 1 kHz does not fit a cross-process round trip
 there, so use a longer period)::

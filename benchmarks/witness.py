@@ -1,7 +1,9 @@
 """Stall witnesses: one tiny process per CPU that says when the CPU itself was not available.
 
 A witness is a separate process pinned to one CPU under ``SCHED_FIFO`` 99 (above the loop),
-with its memory locked and its garbage collector off; it sleeps to absolute 1 ms deadlines and
+with its memory locked and its garbage collector off; it sleeps to absolute deadlines
+:data:`PERIOD_NS` apart (not a divisor of the loop's millisecond, so that its wake-ups drift
+across the loop's phase instead of landing on the loop's own wake-up every time) and
 notes every wake-up later than :data:`NOTE_NS`, with the steal time of its CPU (``/proc/stat``)
 before and after. It shares nothing with the daemon: no GIL, no collector, no allocation in its
 loop. So when the daemon's loop stalls and the witness of a CPU stalled at the same moment by a
@@ -10,8 +12,9 @@ virtual CPU, or the kernel ran something that cannot be preempted): the stall ca
 outside the daemon. A stall that no witness saw is the daemon's own (or that of another task
 between the loop's priority and 99).
 
-A witness costs about 1 % of a CPU (1,000 wake-ups of a few microseconds a second) and, at
-priority 99, delays the loop by those few microseconds when it wakes on the loop's CPU.
+A witness costs about 1 % of a CPU (about 500 wake-ups of some 10 us a second) and, at
+priority 99, delays the loop by those microseconds when it wakes on the loop's CPU; a stall of
+5 ms or more always spans at least two of its deadlines.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+#: The witness's period (ns).
+PERIOD_NS = 1_900_000
 #: Wake-ups this late (ns) are noted.
 NOTE_NS = 500_000
 #: At most this many notes per witness (all are counted).
@@ -113,7 +118,7 @@ class Witnesses:
     """One witness process per CPU (see the module docstring); :meth:`stop` collects them."""
 
     def __init__(self, cpus: tuple[int, ...] | None = None, *, priority: int = 99,
-                 period_ns: int = 1_000_000):
+                 period_ns: int = PERIOD_NS):
         ctx = multiprocessing.get_context("spawn")
         self._stop = ctx.Event()
         self._procs: list[tuple[int, Any, Connection]] = []
