@@ -7,16 +7,21 @@ runs its real-time path: attribution on, overruns counted) or on the real monoto
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import gc
+import json
 import logging
+import subprocess
 import sys
 import tracemalloc
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
 from tdarc_hil.bench import EchoBus
+from tdarc_hil.commands import run as run_command
 from tdarc_hil.config import load_robot
 from tdarc_hil.daemon import CycleSample, Daemon, DaemonState, Sink
 from tdarc_hil.latency import Cause, GcPolicy, LateCycle, classify
@@ -24,6 +29,7 @@ from tdarc_hil.resources import config_path
 from tdarc_hil.scenario import Scenario
 from tdarc_hil.timing import Clock, MonotonicClock, SimulatedClock
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
 STEADY_CYCLES = 10_000
 MAX_ONE_OFF_BLOCKS = 8
 
@@ -176,3 +182,34 @@ def record(delay_ms: float, **kw: int) -> LateCycle:
         "on-cpu", "off-cpu", "no-schedstat"])
 def test_the_likely_cause_of_a_late_cycle(rec: LateCycle, cause: Cause) -> None:
     assert classify(rec) is cause
+
+
+def test_run_locks_memory_by_default_and_can_be_told_not_to() -> None:
+    parser = argparse.ArgumentParser()
+    run_command.add_arguments(parser)
+    assert parser.parse_args([]).mlockall is True
+    assert parser.parse_args(["--mlockall"]).mlockall is True
+    assert parser.parse_args(["--no-mlockall"]).mlockall is False
+
+
+PREFAULT_PROBE = """
+import json, resource
+import numpy as np
+from tdarc_hil.rt import setup_realtime
+rep = setup_realtime(lock_memory=True)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = np.ones(2_000_000)  # 16 MB, after locking
+print(json.dumps({"report": rep.as_dict(),
+                  "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before}))
+"""
+
+
+def test_locked_memory_is_pre_faulted_so_a_later_allocation_takes_no_page_fault() -> None:
+    out = subprocess.run([sys.executable, "-c", PREFAULT_PROBE], capture_output=True,
+                         text=True, check=True, timeout=60, cwd=REPO_ROOT)
+    got = json.loads(out.stdout)
+    if not got["report"]["mlockall"]:
+        pytest.skip(f"mlockall not permitted here: {got['report']['notes']}")
+    assert got["report"]["prefaulted_heap_mib"] == 32
+    assert got["report"]["prefaulted_stack_kib"] == 512
+    assert got["faults"] < 10, got
