@@ -1,0 +1,238 @@
+"""The control socket: an exact grammar, a cap on connections, a bounded cost per poll, and no
+error of accept, recv or send that ends the loop. Real UNIX sockets in tmp paths."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tdarc_hil import ctlsocket
+from tdarc_hil.ctlsocket import MAX_CONNECTIONS, ControlServer, request
+from tdarc_hil.errors import ConfigError, TdarcError
+
+
+class Recorder:
+    """A handler that records the commands it was given."""
+
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def __call__(self, command: str) -> dict[str, object]:
+        self.calls.append(command)
+        return {"ok": True, "state": "DISARMED", "did": command}
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[ControlServer, Recorder]]:
+    rec = Recorder()
+    server = ControlServer(tmp_path / "ctl.sock", rec)
+    yield server, rec
+    server.close()
+
+
+def _exchange(server: ControlServer, payload: bytes, *, half_close: bool = True,
+              polls: int = 50) -> list[dict[str, object]]:
+    """Send ``payload`` on one connection, poll the server, return the reply lines."""
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.connect(str(server.path))
+    c.sendall(payload)
+    if half_close:
+        c.shutdown(socket.SHUT_WR)
+    c.settimeout(0.005)
+    data = bytearray()
+    for _ in range(polls):
+        server.poll(time.monotonic_ns())
+        try:
+            chunk = c.recv(65536)
+        except TimeoutError:
+            continue
+        if not chunk:
+            break
+        data += chunk
+    c.close()
+    return [json.loads(line) for line in data.splitlines()]
+
+
+# (id, bytes sent, the commands that must run, how many replies)
+GRAMMAR = [
+    ("exact", b"arm\n", ["arm"], 1),
+    ("each-line-answered", b"arm\nclear\n", ["arm", "clear"], 2),
+    ("status-disarm", b"status\ndisarm\n", ["status", "disarm"], 2),
+    ("no-newline", b"arm", [], 1),
+    ("crlf", b"arm\r\n", [], 1),
+    ("leading-space", b" arm\n", [], 1),
+    ("trailing-space", b"arm \n", [], 1),
+    ("tab", b"arm\t\n", [], 1),
+    ("upper-case", b"ARM\n", [], 1),
+    ("file-separator", b"arm\x1c\n", [], 1),
+    ("nel", "arm\u0085\n".encode(), [], 1),
+    ("ideographic-space", "\u3000arm\n".encode(), [], 1),
+    ("nul", b"arm\x00\n", [], 1),
+    ("latin-1", b"arm\xa0\n", [], 1),
+    ("junk-after", b"arm junk\n", [], 1),
+    ("empty-line", b"\n", [], 1),
+    ("padded-past-the-limit", b"arm" + b" " * 253 + b"zzzz\n", [], 1),
+    ("long-line-no-newline", b"a" * 300, [], 1),
+    ("bad-then-good", b"arn\narm\n", ["arm"], 2),
+    ("prefix", b"armarm\n", [], 1),
+    ("substring", b"ar\n", [], 1),
+    ("utf16", "arm\n".encode("utf-16"), [], 2),  # a bad line, then a trailing NUL
+]
+
+
+@pytest.mark.parametrize(("payload", "runs", "replies"), [g[1:] for g in GRAMMAR],
+                         ids=[g[0] for g in GRAMMAR])
+def test_the_grammar_is_exact_and_every_line_is_answered(
+    served: tuple[ControlServer, Recorder], payload: bytes, runs: list[str], replies: int,
+) -> None:
+    server, rec = served
+    got = _exchange(server, payload)
+    assert rec.calls == runs
+    assert len(got) == replies
+    bad = [r for r in got if r.get("did") is None]
+    assert len(bad) == replies - len(runs)
+    assert all(r["ok"] is False and isinstance(r["error"], str) for r in bad)
+
+
+def test_more_lines_than_a_connection_may_send_are_refused(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, rec = served
+    n = ctlsocket.MAX_LINES_PER_CONNECTION
+    got = _exchange(server, b"arm\n" * (n + 5), polls=200)
+    assert rec.calls == ["arm"] * n
+    assert len(got) == n + 1 and "more than" in str(got[-1]["error"])
+
+
+def test_requests_per_poll_are_bounded(served: tuple[ControlServer, Recorder]) -> None:
+    server, rec = served
+    clients = []
+    for _ in range(40):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        c.sendall(b"status\n")
+        clients.append(c)
+    per_poll = []
+    for _ in range(30):
+        before = server.stats["answered"]
+        server.poll(time.monotonic_ns())
+        per_poll.append(server.stats["answered"] - before)
+    assert max(per_poll) <= ctlsocket.REQUESTS_PER_POLL
+    assert sum(per_poll) == 40  # ...and every request is answered in a later poll
+    # status is built once per poll however many ask for it
+    assert len(rec.calls) <= sum(1 for n in per_poll if n)
+    for c in clients:
+        c.close()
+
+
+def test_the_connection_cap_refuses_politely_and_the_server_carries_on(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, _ = served
+    idle = []
+    for _ in range(MAX_CONNECTIONS + 40):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        idle.append(c)
+        server.poll(time.monotonic_ns())
+    for _ in range(20):
+        server.poll(time.monotonic_ns())
+    assert server.connections == MAX_CONNECTIONS
+    assert server.stats["refused_busy"] == 40
+    busy = idle[-1]
+    busy.settimeout(1.0)
+    assert b"busy" in busy.recv(4096)
+    # idle connections expire; then a real request is served again
+    later = time.monotonic_ns() + round(ctlsocket.CONNECTION_LIFETIME_S * 1e9) + 1
+    server.poll(later)
+    assert server.connections == 0
+    for c in idle:
+        c.close()
+    assert _exchange(server, b"status\n")[0]["did"] == "status"
+
+
+def test_running_out_of_file_descriptors_costs_connections_not_the_loop(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, _ = served
+    clients = []
+    for _ in range(30):  # queued, not yet accepted: they hold no descriptor of the server yet
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        clients.append(c)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    in_use = len(os.listdir("/proc/self/fd"))
+    resource.setrlimit(resource.RLIMIT_NOFILE, (in_use + 5, hard))
+    try:
+        for _ in range(10):
+            server.poll(time.monotonic_ns())  # accept hits EMFILE: counted, not raised
+        assert server.stats["errors"] > 0
+        assert 0 < server.connections < 30  # the rest wait in the queue
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    for c in clients:
+        c.close()
+    server.poll(time.monotonic_ns() + 10**10)
+    for _ in range(10):
+        server.poll(time.monotonic_ns() + 10**10)
+    assert _exchange(server, b"status\n")[0]["did"] == "status"
+
+
+def test_a_client_that_never_reads_does_not_block_the_server(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, _ = served
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+    c.connect(str(server.path))
+    c.sendall(b"status\n" * ctlsocket.MAX_LINES_PER_CONNECTION)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        server.poll(time.monotonic_ns())
+    assert time.perf_counter() - t0 < 1.0
+    c.close()
+
+
+def test_ctl_retries_a_full_queue_and_fails_in_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "q.sock"
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(path))
+    listener.listen(0)  # nobody accepts: the queue fills at once
+    fillers = []
+    try:
+        for _ in range(4):
+            f = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            f.setblocking(False)
+            try:
+                f.connect(str(path))
+            except BlockingIOError:
+                f.close()
+                break
+            fillers.append(f)
+        t0 = time.monotonic()
+        with pytest.raises(TdarcError) as info:
+            request(path, "status", timeout_s=0.3)
+        assert 0.25 < time.monotonic() - t0 < 2.0
+        assert "\n" not in str(info.value) and str(path) in str(info.value)
+    finally:
+        for f in fillers:
+            f.close()
+        listener.close()
+
+
+@pytest.mark.parametrize("timeout", [0.0, -1.0, float("inf"), float("nan"), 1e9])
+def test_ctl_timeouts_must_be_positive_and_bounded(tmp_path: Path, timeout: float) -> None:
+    with pytest.raises(ConfigError, match=r"--timeout .* must be > 0 and <= 3600 s"):
+        request(tmp_path / "x.sock", "status", timeout_s=timeout)
+
+
+def test_a_socket_path_too_long_for_af_unix_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="longer than the 107 a UNIX socket may have"):
+        ControlServer(tmp_path / ("x" * 120 + ".sock"))
