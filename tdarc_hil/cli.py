@@ -13,6 +13,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from types import ModuleType
+from typing import NoReturn
 
 from tdarc_hil import __version__
 from tdarc_hil.errors import TdarcError
@@ -36,8 +37,15 @@ def _load_commands() -> list[ModuleType]:
     return modules
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments in one line (``tdarc-hil run: error: ...``), exit 2, as any bad input."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="tdarc-hil",
         description="1 kHz TDARC torque-control daemon over SocketCAN, and its tools.",
     )

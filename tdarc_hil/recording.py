@@ -381,6 +381,10 @@ def _scan(f: IO[bytes], size: int) -> _Scan:
     return out
 
 
+#: The largest recording read back: a day at 1 kHz is about 10 GB.
+MAX_RECORDING_BYTES = 1 << 36
+
+
 def read_run(path: str | Path) -> RecordedRun:
     """Read a recording, complete or truncated (it never blocks: it reads to end of file).
 
@@ -389,7 +393,14 @@ def read_run(path: str | Path) -> RecordedRun:
     RecordingError
         The file cannot be opened, is not MCAP, or holds no ``tdarc.run`` metadata.
     """
+    from tdarc_hil.errors import ConfigError
+    from tdarc_hil.inputs import check_file
+
     path = Path(path)
+    try:
+        check_file(path, what="recording", max_bytes=MAX_RECORDING_BYTES)
+    except ConfigError as err:
+        raise RecordingError(str(err)) from err
     try:
         with path.open("rb") as f:
             sc = _scan(f, path.stat().st_size)

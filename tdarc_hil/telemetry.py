@@ -151,14 +151,30 @@ def zenoh_config(
     import zenoh
 
     if config_file is not None:
+        from tdarc_hil.errors import ConfigError
+        from tdarc_hil.inputs import read_text
+
         try:
-            return zenoh.Config.from_file(str(config_file))
-        except (zenoh.ZError, OSError, ValueError) as err:
-            raise TelemetryError(f"--zenoh-config {config_file}: {err}") from err
+            text = read_text(config_file, what="Zenoh config")
+            return zenoh.Config.from_json5(text)
+        except ConfigError as err:
+            raise TelemetryError(f"--zenoh-config {err}") from err
+        except (zenoh.ZError, ValueError) as err:
+            raise TelemetryError(f"--zenoh-config {config_file}: {_first_line(err)}") from err
     cfg = zenoh.Config()
     for key, value in zenoh_config_json(mode=mode, listen=listen, connect=connect).items():
-        cfg.insert_json5(key, json.dumps(value))
+        try:
+            cfg.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as err:
+            raise TelemetryError(f"Zenoh {key} = {value!r}: {_first_line(err)} (an endpoint reads"
+                                 " like tcp/127.0.0.1:7460)") from err
     return cfg
+
+
+def _first_line(err: BaseException) -> str:
+    """Zenoh's messages carry Rust source locations after " at /": keep the useful part."""
+    text = str(err).splitlines()[0] if str(err) else type(err).__name__
+    return text.split(" at /")[0][:200]
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,6 +224,14 @@ class TelemetryOptions:
         if self.ring_cycles < 16 or self.ring_cycles & (self.ring_cycles - 1):
             raise TelemetryError(f"telemetry ring_cycles = {self.ring_cycles} must be a power"
                                  " of two >= 16")
+        if self.zenoh_config is not None:  # checked here, before anything starts
+            from tdarc_hil.errors import ConfigError
+            from tdarc_hil.inputs import check_file
+
+            try:
+                check_file(self.zenoh_config, what="Zenoh config")
+            except ConfigError as err:
+                raise TelemetryError(f"--zenoh-config {err}") from err
 
     @classmethod
     def for_port(cls, port: int, **kw: Any) -> TelemetryOptions:
@@ -602,10 +626,13 @@ class TelemetrySink:
 
 def add_cli_arguments(parser: Any, *, record: bool = True) -> None:
     """The telemetry flags of ``run`` and ``demo`` (an ``argparse.ArgumentParser``)."""
+    from tdarc_hil.commands import argtypes
+
     group = parser.add_argument_group("telemetry and recording")
     group.add_argument("--telemetry", action="store_true",
                        help="publish over Zenoh (tdarc/<robot>/...; see docs/telemetry.md)")
-    group.add_argument("--telemetry-port", type=int, default=DEFAULT_PORT, metavar="PORT",
+    group.add_argument("--telemetry-port", type=argtypes.integer(1, 65535),
+                       default=DEFAULT_PORT, metavar="PORT",
                        help=f"listen on tcp/127.0.0.1:PORT only (default {DEFAULT_PORT})")
     group.add_argument("--zenoh-config", type=Path, default=None, metavar="PATH",
                        help="a Zenoh config file used as it is instead of the loopback-only"

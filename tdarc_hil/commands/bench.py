@@ -8,8 +8,8 @@ import json
 import os
 
 from tdarc_hil.bench import SinkFactory, bench
+from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
-from tdarc_hil.commands.run import _cpus
 from tdarc_hil.errors import ConfigError
 
 NAME = "bench"
@@ -18,7 +18,7 @@ HELP = "measure the loop: lateness, compute, latencies, and the ratio to the bar
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_robot_arguments(parser, scenario_default="s1-slow")
-    parser.add_argument("--seconds", type=float, default=10.0,
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=10.0,
                         help="measured seconds per variant (default 10)")
     parser.add_argument("--interface", choices=["virtual", "socketcan", "echo"], default="virtual",
                         help="virtual (python-can, in-process responders), socketcan (responder"
@@ -27,12 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="channels, one per leg (default: private virtual ones, or the"
                              " config's for socketcan)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--rt-priority", type=int, default=0,
+    parser.add_argument("--rt-priority", type=argtypes.integer(0, 99), default=0,
                         help="SCHED_FIFO priority of the loop (0: normal scheduling)")
     parser.add_argument("--mlockall", action="store_true",
                         help="lock memory, heap and stack pre-faulted (as `run` does by default)")
-    parser.add_argument("--cpus", type=_cpus, default=())
-    parser.add_argument("--spin-us", type=int, default=0)
+    parser.add_argument("--cpus", type=argtypes.cpus, default=())
+    parser.add_argument("--spin-us", type=argtypes.spin_us, default=0)
     parser.add_argument("--no-telemetry", action="store_true",
                         help="skip the variant with telemetry and recording on")
 
@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         channels = f"bench{os.getpid()}-right,bench{os.getpid()}-left"
     interface = "virtual" if args.interface == "echo" else args.interface
     cfg, scenario = load_robot_and_scenario(args, interface=interface, channels=channels)
+    argtypes.check_spin(args.spin_us, cfg.period_s)
     factory = None if args.no_telemetry else _telemetry_factory()
     result = bench(cfg, scenario, args.seconds, rt_priority=args.rt_priority,
                    lock_memory=args.mlockall, cpus=args.cpus, spin_us=args.spin_us,

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.errors import ConfigError, TdarcError
 
@@ -37,10 +38,11 @@ METRICS = (("rms_error_deg", "RMS error (deg)"), ("mae_deg", "MAE (deg)"),
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_robot_arguments(parser, scenario_default="s1-slow")
     parser.set_defaults(controller=None)
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=None,
                         help="simulated seconds (default: the scenario's duration)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the emulator")
-    parser.add_argument("--jobs", type=int, default=3,
+    parser.add_argument("--seed", type=argtypes.integer(0, 2**32 - 1),
+                        default=0, help="seed of the emulator")
+    parser.add_argument("--jobs", type=argtypes.integer(1, 64), default=3,
                         help="runs in parallel processes (default 3; 1: one after the other)")
     parser.add_argument("--json", action="store_true",
                         help='print {"scenario", "controllers": {...}} only')

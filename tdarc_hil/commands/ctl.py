@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from tdarc_hil.commands import argtypes
 from tdarc_hil.ctlsocket import COMMANDS, default_socket_path, request
 
 NAME = "ctl"
@@ -17,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--socket", type=Path, default=None,
                         help="the daemon's control socket (default: for --robot)")
     parser.add_argument("--robot", default="ccub", help="robot name (default ccub)")
-    parser.add_argument("--timeout", type=float, default=2.0, help="seconds to wait")
+    parser.add_argument("--timeout", type=argtypes.seconds(argtypes.MAX_WAIT_S),
+                        default=2.0, help="seconds to wait")
 
 
 def run(args: argparse.Namespace) -> int:

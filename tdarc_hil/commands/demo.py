@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from tdarc_hil import telemetry
+from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.errors import ConfigError
 from tdarc_hil.inprocess import progress_bar, run_in_process
@@ -20,11 +21,12 @@ HELP = "run daemon + cCub emulator in one process (in-process bus, lock-step) an
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_robot_arguments(parser, scenario_default="s1-slow")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=None,
                         help="simulated seconds (default: the scenario's duration)")
     parser.add_argument("--out", type=Path, default=Path("out/demo"),
                         help="folder for the report and plots (default out/demo)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the emulator")
+    parser.add_argument("--seed", type=argtypes.integer(0, 2**32 - 1),
+                        default=0, help="seed of the emulator")
     parser.add_argument("--no-record", action="store_true",
                         help="do not record the run to <out>/run.mcap")
     telemetry.add_cli_arguments(parser, record=False)

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from tdarc_hil import paper
+from tdarc_hil.commands import argtypes
 from tdarc_hil.errors import ConfigError
 from tdarc_hil.resources import config_path
 
@@ -27,11 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         )
     r = sub.add_parser("run", help="one run of system (12)", description="one run of system (12)")
     r.add_argument("--controller", choices=["tdc", "artdc", "tdarc"], default="tdarc")
-    r.add_argument("--kp", type=float, default=4.0)
-    r.add_argument("--kd", type=float, default=4.0)
-    r.add_argument("--L", type=float, default=0.001, help="sampling period = delay L (s)")
-    r.add_argument("--b", type=float, default=1.0, help="coefficient b of system (12)")
-    r.add_argument("--T", type=float, default=10.0, help="simulated time (s)")
+    r.add_argument("--kp", type=argtypes.bounded(0.0, 1e6), default=4.0)
+    r.add_argument("--kd", type=argtypes.bounded(0.0, 1e4), default=4.0)
+    r.add_argument("--L", type=argtypes.bounded(0.0, 1.0),
+                   default=0.001, help="sampling period = delay L (s)")
+    r.add_argument("--b", type=argtypes.bounded(0.0, 1e3, lo_open=False),
+                   default=1.0, help="coefficient b of system (12)")
+    r.add_argument("--T", type=argtypes.seconds(600.0), default=10.0, help="simulated time (s)")
     r.add_argument("--json", action="store_true", help="print one JSON object")
 
 

@@ -6,19 +6,13 @@ import argparse
 from pathlib import Path
 
 from tdarc_hil import runner, telemetry
+from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.ctlsocket import default_socket_path
 from tdarc_hil.errors import TdarcError
 
 NAME = "run"
 HELP = "run the 1 kHz control daemon"
-
-
-def _cpus(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(c) for c in text.split(",") if c.strip())
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"--cpus {text!r}: expected e.g. 1 or 0,1") from err
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="arm automatically once every board is heard and healthy")
     parser.add_argument("--lockstep", action="store_true",
                         help="run cycles back to back on simulated time (emulator in lock-step)")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_RUN_S), default=None,
                         help="stop after this much (loop) time; default: until SIGTERM")
     parser.add_argument("--control-socket", type=Path, default=None,
                         help="UNIX socket for `tdarc-hil ctl` (default: in the runtime dir)")
@@ -39,15 +33,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="do not listen for `tdarc-hil ctl`")
     parser.add_argument("--summary", type=Path, default=None,
                         help="write a JSON summary (state, faults, counters, timing) at exit")
-    parser.add_argument("--rt-priority", type=int, default=0,
+    parser.add_argument("--rt-priority", type=argtypes.integer(0, 99), default=0,
                         help="SCHED_FIFO priority 1-99 (0: normal scheduling)")
     parser.add_argument("--mlockall", action="store_true", default=True,
                         help="lock the process in memory, heap and stack pre-faulted (the"
                              " default where permitted: CAP_IPC_LOCK or LimitMEMLOCK)")
     parser.add_argument("--no-mlockall", dest="mlockall", action="store_false",
                         help="do not lock memory")
-    parser.add_argument("--cpus", type=_cpus, default=(), help="CPU affinity, e.g. 1")
-    parser.add_argument("--spin-us", type=int, default=0,
+    parser.add_argument("--cpus", type=argtypes.cpus, default=(), help="CPU affinity, e.g. 1")
+    parser.add_argument("--spin-us", type=argtypes.spin_us, default=0,
                         help="busy-wait this long before each deadline (lower lateness)")
     telemetry.add_cli_arguments(parser)
 
@@ -59,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdarcError(f"--seconds {args.seconds} must be > 0")
     if not 0 <= args.rt_priority <= 99:
         raise TdarcError(f"--rt-priority {args.rt_priority} must be in 0..99")
+    argtypes.check_spin(args.spin_us, cfg.period_s)
     sock = None if args.no_control_socket else (
         args.control_socket or default_socket_path(cfg.name))
     opts = runner.RunOptions(

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tdarc_hil.commands import argtypes
 from tdarc_hil.errors import TdarcError
 from tdarc_hil.telemetry import DEFAULT_PORT, TelemetryError, zenoh_config
 
@@ -36,11 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a Zenoh config file used as it is instead of --connect")
     parser.add_argument("--once", action="store_true",
                         help="print one view as soon as everything has been heard, then exit")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_RUN_S), default=None,
                         help="stop after this long (default: until Ctrl-C)")
-    parser.add_argument("--timeout", type=float, default=10.0,
+    parser.add_argument("--timeout", type=argtypes.seconds(argtypes.MAX_WAIT_S), default=10.0,
                         help="with --once: give up after this long without a full view")
-    parser.add_argument("--refresh", type=float, default=0.25, help="redraw period (s)")
+    parser.add_argument("--refresh", type=argtypes.bounded(0.01, 60.0, lo_open=False),
+                        default=0.25, help="redraw period (s)")
 
 
 class View:
