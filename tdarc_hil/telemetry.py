@@ -21,8 +21,11 @@ Zenoh key expressions (payloads: ``docs/telemetry.md``)::
     tdarc/<robot>/status         tdarc.status/1  state machine, faults, frame counters
 
 Default Zenoh configuration (:func:`zenoh_config`): peer mode, listening on
-``tcp/127.0.0.1:7460`` only, multicast scouting and gossip off, no connect endpoints. A
-user-supplied Zenoh configuration file replaces it entirely.
+``tcp/127.0.0.1:7460`` only, multicast scouting and gossip off, no connect endpoints, and
+access control (:func:`access_control_json`) that drops any put or delete on
+``tdarc/<robot>/**`` arriving from another session: subscribers receive only what the daemon
+published. A user-supplied Zenoh configuration file replaces it entirely (it should carry the
+same ``access_control`` block, plus authentication where the network is not loopback only).
 """
 
 from __future__ import annotations
@@ -124,11 +127,36 @@ EVENT_DTYPE = np.dtype([
 ])
 
 
-def zenoh_config_json(
-    *, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()
-) -> dict[str, Any]:
-    """The project's safe defaults as Zenoh configuration keys (see the module docstring)."""
+def access_control_json(own_keys: str) -> dict[str, Any]:
+    """Zenoh access control refusing every put or delete on ``own_keys`` from other sessions.
+
+    Applied to the daemon's telemetry session: its own publications leave (egress is not
+    filtered), subscribers still declare and receive, but a publication on the daemon's keys
+    arriving from any other session (ingress) is dropped there, so it never reaches a
+    subscriber routed through the daemon's endpoint. A subject with no attribute matches every
+    remote session, authenticated or not.
+    """
     return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [{"id": "daemon-keys-read-only", "permission": "deny", "flows": ["ingress"],
+                   "messages": ["put", "delete"], "key_exprs": [own_keys]}],
+        "subjects": [{"id": "every-remote-session"}],
+        "policies": [{"rules": ["daemon-keys-read-only"], "subjects": ["every-remote-session"]}],
+    }
+
+
+def zenoh_config_json(
+    *, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
+    own_keys: str | None = None,
+) -> dict[str, Any]:
+    """The project's safe defaults as Zenoh configuration keys (see the module docstring).
+
+    With ``own_keys`` (the daemon's ``tdarc/<robot>/**``), :func:`access_control_json` too.
+    """
+    acl = {} if own_keys is None else {"access_control": access_control_json(own_keys)}
+    return {
+        **acl,
         "mode": mode,
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
@@ -146,6 +174,7 @@ def zenoh_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     config_file: Path | None = None,
+    own_keys: str | None = None,
 ) -> Any:
     """A ``zenoh.Config``: the user's file as it is, or the safe defaults with these endpoints."""
     import zenoh
@@ -162,7 +191,8 @@ def zenoh_config(
         except (zenoh.ZError, ValueError) as err:
             raise TelemetryError(f"--zenoh-config {config_file}: {_first_line(err)}") from err
     cfg = zenoh.Config()
-    for key, value in zenoh_config_json(mode=mode, listen=listen, connect=connect).items():
+    for key, value in zenoh_config_json(mode=mode, listen=listen, connect=connect,
+                                        own_keys=own_keys).items():
         try:
             cfg.insert_json5(key, json.dumps(value))
         except zenoh.ZError as err:

@@ -164,7 +164,8 @@ class Worker:
     def _open_zenoh(self) -> None:
         import zenoh
 
-        cfg = zenoh_config(listen=self.opts.listen, config_file=self.opts.zenoh_config)
+        cfg = zenoh_config(listen=self.opts.listen, config_file=self.opts.zenoh_config,
+                           own_keys=f"tdarc/{self.robot}/**")
         self.session = zenoh.open(cfg)
         drop = zenoh.CongestionControl.DROP
         keys = [loop_key(self.robot), status_key(self.robot)]

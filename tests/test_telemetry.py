@@ -311,6 +311,31 @@ def test_default_config_listens_on_loopback_only_without_scouting(
             col.close()
 
 
+def test_forged_publications_on_the_daemons_keys_never_reach_a_subscriber(
+        robot: tuple[RobotConfig, Scenario], port: int) -> None:
+    cfg, sc = robot
+    with TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port), lockstep=True):
+        col = Collector(port)
+        forger = zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+        try:
+            col.wait_for("tdarc/ccub/status")  # the daemon's own publications get through
+            forged = json.dumps({"schema": SCHEMA_STATUS, "state": "RUNNING", "forged": True})
+            for _ in range(50):
+                forger.put("tdarc/ccub/status", forged)
+                forger.put("tdarc/ccub/right/state", forged)
+                forger.put("tdarc/ccub/new/key", forged)
+                forger.put("tdarc/elsewhere/status", forged)  # not the daemon's: passes
+                time.sleep(0.002)
+            col.wait_for("tdarc/elsewhere/status")  # the forger's session does work...
+            ours = [k for k in col.by_key if k.startswith("tdarc/ccub/")]
+            # ...but nothing it put on the daemon's keys was routed to the subscriber
+            assert not any(m.get("forged") for k in ours for m in col.get(k))
+            assert "tdarc/ccub/new/key" not in col.by_key
+        finally:
+            forger.close()  # type: ignore[no-untyped-call]
+            col.close()
+
+
 def test_nothing_received_over_zenoh_changes_a_torque(
         robot: tuple[RobotConfig, Scenario], port: int) -> None:
     cfg, sc = robot
