@@ -198,7 +198,7 @@ def test_not_a_recording_is_an_error(tmp_path: Path) -> None:
     junk.write_bytes(b"hello, not mcap" * 10)
     with pytest.raises(RecordingError, match="not a tdarc-hil recording"):
         read_run(junk)
-    with pytest.raises(RecordingError, match="cannot read"):
+    with pytest.raises(RecordingError, match="no such recording file"):
         read_run(tmp_path / "missing.mcap")
 
 
