@@ -9,7 +9,12 @@ against the same responder, one after the other in one process:
 ``tdarc+telemetry``
     the same with the telemetry and recording sink on, when it is available;
 ``bare``
-    the controller replaced by a constant (zero) torque: the bare frame exchange.
+    the controller replaced by a constant (zero) torque: the bare frame exchange;
+``tdarc+ctl-flood``
+    ``tdarc`` with its control socket served as ``run`` serves it (a poll every
+    ``CONTROL_POLL_CYCLES`` cycles) while another process holds :data:`FLOOD_IDLE` idle
+    connections open and asks ``status`` :data:`FLOOD_STATUS_HZ` times a second
+    (``ratios.lateness_p99_ctl_flood_over_quiet``, ``ratios.overruns_ctl_flood_extra``).
 
 ``--interface echo`` replaces the bus by :class:`EchoBus`, which answers inside ``send``: the
 daemon's own cost without any transport (this machine kind has no CAN in its kernel, and
@@ -37,16 +42,99 @@ from typing import Any
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.config import BusInterface, RobotConfig
+from tdarc_hil.ctlsocket import ControlServer
 from tdarc_hil.daemon import Daemon, DaemonState, Sink
 from tdarc_hil.errors import TdarcError
 from tdarc_hil.latency import GcPolicy
 from tdarc_hil.rt import RealtimeReport, setup_realtime
-from tdarc_hil.runner import open_buses
+from tdarc_hil.runner import CONTROL_POLL_CYCLES, open_buses
 from tdarc_hil.scenario import Scenario
 from tdarc_hil.timing import MonotonicClock
 
 #: Seconds a variant runs before its figures are taken (arming, settling).
 WARMUP_S = 0.3
+#: The control-socket flood: idle connections held open, and status requests per second.
+FLOOD_IDLE = 1000
+FLOOD_STATUS_HZ = 100.0
+
+
+def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any) -> None:  # noqa: PLR0912, PLR0915
+    """Hold FLOOD_IDLE idle connections to ``path`` and ask ``status`` FLOOD_STATUS_HZ a second.
+
+    Connections the server closes (busy, expired) are opened again; ``counts`` gets the number
+    of status replies that were answers (``ok``) and refusals (``busy``).
+    """
+    import resource
+    import socket
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = FLOOD_IDLE + 64
+    if soft < want:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(want, hard), hard))
+    idle: list[socket.socket] = []
+
+    def connect() -> socket.socket | None:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.setblocking(False)
+        try:
+            s.connect(path)
+        except OSError:
+            s.close()
+            return None
+        return s
+
+    ready.set()
+    period = 1.0 / FLOOD_STATUS_HZ
+    next_status = time.monotonic()
+    pending: list[socket.socket] = []
+    next_check = 0.0
+    while not stop.is_set():
+        while len(idle) < FLOOD_IDLE:
+            s = connect()
+            if s is None:
+                break
+            idle.append(s)
+        now = time.monotonic()
+        if now >= next_status:
+            next_status += period
+            s = connect()
+            if s is not None:
+                try:
+                    s.send(b"status\n")
+                    pending.append(s)
+                except OSError:
+                    s.close()
+        for s in list(pending):
+            try:
+                data = s.recv(65536)
+            except BlockingIOError:
+                continue
+            except OSError:
+                data = b""
+            counts[0 if b'"ok": true' in data else 1] += 1
+            pending.remove(s)
+            s.close()
+        if now < next_check:
+            time.sleep(0.002)
+            continue
+        next_check = now + 0.5
+        # drop the idle ones the server closed (busy or expired), to open them again
+        alive = []
+        for s in idle:
+            try:
+                gone = s.recv(4096, socket.MSG_DONTWAIT | socket.MSG_PEEK) == b""
+            except BlockingIOError:
+                gone = False
+            except OSError:
+                gone = True
+            if gone:
+                s.close()
+            else:
+                alive.append(s)
+        idle = alive
+        time.sleep(0.002)
+    for s in idle + pending:
+        s.close()
 
 
 def _respond(interface: str, channel: str, nodes: tuple[int, ...], stop: Any,
@@ -185,16 +273,29 @@ SinkFactory = Callable[[RobotConfig, Scenario], tuple[Sink, Callable[[], None]]]
 def run_variant(
     cfg: RobotConfig, scenario: Scenario, name: str, seconds: float, *,
     bypass_law: bool = False, sink: Sink | None = None, spin_ns: int = 0, echo: bool = False,
+    control: ControlServer | None = None,
 ) -> VariantResult:
-    """Run one variant for ``seconds`` after the warm-up; figures from the measured part."""
+    """Run one variant for ``seconds`` after the warm-up; figures from the measured part.
+
+    With ``control``, its socket is served as ``tdarc-hil run`` serves it.
+    """
     buses: list[CanBus] = ([EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs] if echo
                            else open_buses(cfg))
     try:
         daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_ns), auto_arm=True,
                         sink=sink, bypass_law=bypass_law, gc_policy=GcPolicy())
+        step = daemon.step
+        if control is not None:
+            control.handler = daemon.request
+
+            def step() -> None:
+                daemon.step()
+                if daemon.cycle % CONTROL_POLL_CYCLES == 0:
+                    control.poll(daemon.clock.now_ns())
+
         warm_end = time.monotonic() + WARMUP_S
         while time.monotonic() < warm_end or daemon.state is not DaemonState.RUNNING:
-            daemon.step()
+            step()
             if daemon.state is DaemonState.FAULT:
                 raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault}")
             if time.monotonic() > warm_end + 5.0:
@@ -208,7 +309,7 @@ def run_variant(
         gc0 = list(daemon.latency.gc.runs_running)
         end = cycle0 + round(seconds / cfg.period_s)
         while daemon.cycle < end:
-            daemon.step()
+            step()
         daemon.shutdown()
         if daemon.fault is not None:
             raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault.message}")
@@ -227,6 +328,37 @@ def run_variant(
     finally:
         for bus in buses:
             bus.close()
+
+
+def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
+                   common: dict[str, Any]) -> tuple[VariantResult, dict[str, Any]]:
+    """``tdarc`` with its control socket flooded from another process (module docstring)."""
+    import tempfile
+
+    ctx = multiprocessing.get_context("spawn")
+    with tempfile.TemporaryDirectory(prefix="tdarc-bench-") as tmp:
+        path = os.path.join(tmp, "ctl.sock")
+        with ControlServer(path) as server:
+            stop, ready = ctx.Event(), ctx.Event()
+            counts = ctx.Array("q", 2)
+            proc = ctx.Process(target=_ctl_flood, name="bench-ctl-flood",
+                               args=(path, stop, ready, counts))
+            proc.start()
+            try:
+                if not ready.wait(30.0):
+                    raise TdarcError("the benchmark's control flood did not start in 30 s")
+                result = run_variant(cfg, scenario, "tdarc+ctl-flood", seconds, control=server,
+                                     **common)
+            finally:
+                stop.set()
+                proc.join(10.0)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join()
+            stats = dict(server.stats)
+    return result, {"idle_connections": FLOOD_IDLE, "status_per_s": FLOOD_STATUS_HZ,
+                    "status_answered": int(counts[0]), "status_refused": int(counts[1]),
+                    "server": stats}
 
 
 def _ratio(a: float, b: float) -> float | None:
@@ -258,6 +390,7 @@ def bench(
             finally:
                 close()
         variants["bare"] = run_variant(cfg, scenario, "bare", seconds, bypass_law=True, **common)
+        variants["tdarc+ctl-flood"], flood = _flood_variant(cfg, scenario, seconds, common)
     finally:
         if responder is not None:
             responder.close()
@@ -267,6 +400,10 @@ def bench(
         "end_to_end_p50_tdarc_over_bare": _ratio(t.end_to_end["p50_us"],
                                                  b.end_to_end["p50_us"]),
     }
+    fl = variants["tdarc+ctl-flood"]
+    ratios["lateness_p99_ctl_flood_over_quiet"] = _ratio(fl.lateness["p99_us"],
+                                                         t.lateness["p99_us"])
+    ratios["overruns_ctl_flood_extra"] = fl.overruns - t.overruns
     if "tdarc+telemetry" in variants:
         on = variants["tdarc+telemetry"]
         ratios["lateness_p999_telemetry_on_over_off"] = _ratio(on.lateness["p999_us"],
@@ -275,6 +412,7 @@ def bench(
         "seconds": seconds,
         "variants": {k: v.as_dict() for k, v in variants.items()},
         "ratios": ratios,
+        "ctl_flood": flood,
         "machine": {
             "interface": "echo" if echo else cfg.bus.interface.value,
             "channels": list(cfg.channels),

@@ -71,4 +71,4 @@ def test_report_of_a_truncated_file_warns_and_reports_what_is_there(
 def test_report_of_a_missing_file_is_a_usage_error(capsys: pytest.CaptureFixture[str],
                                                    tmp_path: Path) -> None:
     assert main(["report", str(tmp_path / "nope.mcap")]) == 2
-    assert "cannot read" in capsys.readouterr().err
+    assert "no such recording file" in capsys.readouterr().err
