@@ -18,7 +18,8 @@ The daemon's side, :class:`ControlServer`, never blocks and its cost per call of
 :data:`ACCEPTS_PER_POLL` connections accepted and :data:`REQUESTS_PER_POLL` lines answered per
 poll (the rest wait for the next one, served in the order they arrived), readiness from one
 ``epoll`` (no per-connection system call for idle clients), ``status`` built at most once per
-poll, at most :data:`MAX_CONNECTIONS` open at once (beyond, a connection is answered "busy" and
+:data:`STATUS_MAX_AGE_S` (a status answer is at most that old; any other command refreshes it),
+at most :data:`MAX_CONNECTIONS` open at once (beyond, a connection is answered "busy" and
 closed). No error of accept, recv or send ends the loop: it costs that one connection.
 
 The client side is :func:`request`; it retries a full listen queue (EAGAIN) until its timeout.
@@ -62,6 +63,8 @@ REQUESTS_PER_POLL = 8
 CONNECTION_LIFETIME_S = 2.0
 #: The listen queue: connections waiting beyond it are refused by the kernel (EAGAIN).
 LISTEN_BACKLOG = 128
+#: How long one ``status`` answer is reused (its timing percentiles sort 4 x 10,000 samples).
+STATUS_MAX_AGE_S = 0.1
 #: The longest wait ``request`` accepts (a typo such as 1e9 would hang a script for years).
 MAX_CLIENT_TIMEOUT_S = 3600.0
 
@@ -107,6 +110,8 @@ class ControlServer:
         self._order: collections.deque[_Conn] = collections.deque()  # by expiry
         self._ready: collections.deque[_Conn] = collections.deque()  # complete lines waiting
         self._status_cache: bytes | None = None
+        self._status_until_ns = 0
+        self._now_ns = 0
         sock_path = str(self.path)
         if len(os.fsencode(sock_path)) > 107:
             raise ConfigError(f"control socket {self.path}: path of {len(sock_path)} characters,"
@@ -148,7 +153,9 @@ class ControlServer:
         """Accept and answer what has arrived, within the per-poll bounds; never blocks."""
         if self._sock is None:
             return
-        self._status_cache = None
+        self._now_ns = now_ns
+        if now_ns >= self._status_until_ns:
+            self._status_cache = None
         self._accept(now_ns)
         self._expire(now_ns)
         if not self._conns:
@@ -305,6 +312,7 @@ class ControlServer:
             log.exception("control command %r failed", command)
             return {"ok": False, "error": f"internal error handling {command!r} (see the log)"}
         self._status_cache = reply if command == "status" else None
+        self._status_until_ns = self._now_ns + round(STATUS_MAX_AGE_S * 1e9)
         return reply
 
     def _reply(self, conn: _Conn, reply: dict[str, Any] | bytes) -> None:

@@ -110,9 +110,16 @@ class Window:
         v = self.values_ns()
         if v.size == 0:
             return Percentiles(0, 0.0, 0.0, 0.0, 0.0)
-        p = np.percentile(v, [50.0, 99.0, 99.9]) / 1e3
-        return Percentiles(int(v.size), float(p[0]), float(p[1]), float(p[2]),
-                           float(v.max()) / 1e3)
+        # np.percentile's linear interpolation on one sort: a quarter of its cost on int64
+        s = np.sort(v)
+        last = s.size - 1
+        p = []
+        for q in (0.5, 0.99, 0.999):
+            x = q * last
+            lo = int(x)
+            hi = min(lo + 1, last)
+            p.append((float(s[lo]) + (x - lo) * (float(s[hi]) - float(s[lo]))) / 1e3)
+        return Percentiles(int(v.size), p[0], p[1], p[2], float(s[last]) / 1e3)
 
     def reset(self) -> None:
         self._i = 0

@@ -11,6 +11,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tdarc_hil import ctlsocket
@@ -38,7 +39,7 @@ def served(tmp_path: Path) -> Iterator[tuple[ControlServer, Recorder]]:
 
 
 def _exchange(server: ControlServer, payload: bytes, *, half_close: bool = True,
-              polls: int = 50) -> list[dict[str, object]]:
+              polls: int = 50, now_ns: int | None = None) -> list[dict[str, object]]:
     """Send ``payload`` on one connection, poll the server, return the reply lines."""
     c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     c.connect(str(server.path))
@@ -48,7 +49,7 @@ def _exchange(server: ControlServer, payload: bytes, *, half_close: bool = True,
     c.settimeout(0.005)
     data = bytearray()
     for _ in range(polls):
-        server.poll(time.monotonic_ns())
+        server.poll(time.monotonic_ns() if now_ns is None else now_ns)
         try:
             chunk = c.recv(65536)
         except TimeoutError:
@@ -236,3 +237,33 @@ def test_ctl_timeouts_must_be_positive_and_bounded(tmp_path: Path, timeout: floa
 def test_a_socket_path_too_long_for_af_unix_is_named(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="longer than the 107 a UNIX socket may have"):
         ControlServer(tmp_path / ("x" * 120 + ".sock"))
+
+
+def test_status_is_built_at_most_once_per_max_age_and_refreshed_by_a_command(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, rec = served
+    now = time.monotonic_ns()  # the server's clock stands still: well within the max age
+    for _ in range(5):
+        assert _exchange(server, b"status\n", now_ns=now)[0]["did"] == "status"
+    assert rec.calls == ["status"]
+    assert _exchange(server, b"arm\nstatus\n", now_ns=now)[1]["did"] == "status"
+    assert rec.calls == ["status", "arm", "status"]  # a command makes the next one fresh
+    later = now + round(ctlsocket.STATUS_MAX_AGE_S * 1e9)
+    assert _exchange(server, b"status\n", now_ns=later)[0]["did"] == "status"
+    assert rec.calls == ["status", "arm", "status", "status"]  # too old: built again
+
+
+def test_the_timing_percentiles_are_numpys() -> None:
+    from tdarc_hil.timing import Window
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 10, 999, 10_000, 12_345):
+        w = Window()
+        for x in rng.integers(0, 10**7, n).tolist():
+            w.add(x)
+        v = w.values_ns()
+        got = w.percentiles()
+        np.testing.assert_allclose([got.p50_us, got.p99_us, got.p999_us],
+                                   np.percentile(v, [50.0, 99.0, 99.9]) / 1e3, rtol=1e-12)
+        assert got.max_us == v.max() / 1e3 and got.count == v.size

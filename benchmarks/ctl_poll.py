@@ -1,0 +1,108 @@
+"""Cost of the control socket per poll with N requests pending, against a real daemon's status.
+
+For each N, N clients connect and send ``status`` before the server is polled; the loop's
+poll is then called (as ``tdarc-hil run`` calls it, once per ``CONTROL_POLL_CYCLES`` cycles)
+until every client has its answer or its "busy" refusal. Reported per N: the first poll's
+duration, the slowest poll, the median poll, the number of polls, and how many clients were
+answered and refused. The handler is a real :class:`~tdarc_hil.daemon.Daemon`'s ``request``
+(two legs on virtual buses, no boards: DISARMED), so that ``status`` costs what it costs.
+
+Usage: ``python benchmarks/ctl_poll.py [--repeat 3] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from tdarc_hil.config import BusInterface, load_robot
+from tdarc_hil.ctlsocket import ControlServer
+from tdarc_hil.daemon import Daemon
+from tdarc_hil.resources import config_path
+from tdarc_hil.runner import open_buses
+from tdarc_hil.scenario import Scenario
+from tdarc_hil.timing import SimulatedClock
+
+PENDING = (1, 10, 100, 1000)
+
+
+def measure(server: ControlServer, n: int) -> dict[str, float]:
+    clients = []
+    for _ in range(n):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.setblocking(False)
+        try:
+            c.connect(str(server.path))
+            c.send(b"status\n")
+        except OSError:  # the listen queue is full: the kernel refuses it (EAGAIN)
+            c.close()
+            continue
+        clients.append(c)
+    waiting = set(clients)
+    answered = refused = 0
+    polls: list[float] = []
+    while waiting and len(polls) < 10_000:
+        t0 = time.perf_counter_ns()
+        server.poll(time.monotonic_ns())
+        polls.append((time.perf_counter_ns() - t0) / 1e3)
+        for c in list(waiting):
+            try:
+                data = c.recv(65536)
+            except BlockingIOError:
+                continue
+            if b'"ok": true' in data or b'"state"' in data:
+                answered += 1
+            else:
+                refused += 1
+            waiting.discard(c)
+    for c in clients:
+        c.close()
+    for _ in range(50):  # let the server close what is left before the next N
+        server.poll(time.monotonic_ns() + 10**10)
+    return {"pending": n, "queued": len(clients), "first_poll_us": polls[0],
+            "max_poll_us": max(polls), "median_poll_us": statistics.median(polls),
+            "polls": len(polls), "answered": answered, "refused": refused}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
+    cfg = cfg.with_channels(["ctlpoll-right", "ctlpoll-left"])
+    scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    buses = open_buses(cfg)
+    rows = []
+    try:
+        daemon = Daemon(cfg, scenario, buses, SimulatedClock(), lockstep_reply_timeout_s=0.001)
+        for _ in range(20):
+            daemon.step()
+        with tempfile.TemporaryDirectory() as tmp, \
+                ControlServer(Path(tmp) / "ctl.sock", daemon.request) as server:
+            for n in PENDING:
+                runs = [measure(server, n) for _ in range(args.repeat)]
+                worst = max(runs, key=lambda r: r["max_poll_us"])
+                rows.append({**worst, "max_poll_us_runs": [r["max_poll_us"] for r in runs]})
+    finally:
+        for bus in buses:
+            bus.close()
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return
+    print("| pending | queued | first poll (us) | slowest poll (us) | median poll (us) | polls |"
+          " answered | refused |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['pending']} | {r['queued']} | {r['first_poll_us']:.0f} |"
+              f" {r['max_poll_us']:.0f} | {r['median_poll_us']:.0f} | {r['polls']} |"
+              f" {r['answered']} | {r['refused']} |")
+
+
+if __name__ == "__main__":
+    main()
