@@ -20,9 +20,10 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from drivers.bus import CanBus, InProcessNetwork, daemon_filters
 from tdarc_hil.config import BusInterface, RobotConfig
+from tdarc_hil.ctlsocket import ControlServer
 from tdarc_hil.daemon import CycleSample, Daemon, combine_sinks
 from tdarc_hil.record import RunRecorder
-from tdarc_hil.runner import open_buses
+from tdarc_hil.runner import CONTROL_POLL_CYCLES, open_buses
 from tdarc_hil.scenario import Scenario
 from tdarc_hil.timing import SimulatedClock
 
@@ -58,6 +59,7 @@ def run_in_process(
     progress: Progress | None = None,
     telemetry: TelemetryOptions | TelemetrySink | None = None,
     bus: Literal["inprocess", "virtual"] = "inprocess",
+    control: ControlServer | None = None,
 ) -> InProcessRun:
     """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
 
@@ -68,6 +70,9 @@ def run_in_process(
     the run from its worker process, exactly as in ``tdarc-hil run``: options to start one, or
     one already started (tests connect their subscribers first), which this run then closes.
     ``noise_rad`` overrides the config's ``plant.encoder_noise_rad``.
+
+    With ``control`` (opened by the caller, who closes it), the daemon answers ``tdarc-hil ctl``
+    on it as in ``tdarc-hil run``: a poll every ``CONTROL_POLL_CYCLES`` cycles.
     """
     from sim_joints.emulator import Emulator
 
@@ -104,8 +109,12 @@ def run_in_process(
                                 sink=combine_sinks(sink, tele))
                 if tele is not None:
                     tele.attach(daemon)
+                if control is not None:
+                    control.handler = daemon.request
                 while daemon.cycle < cycles:
                     daemon.step()
+                    if control is not None and daemon.cycle % CONTROL_POLL_CYCLES == 0:
+                        control.poll(time.monotonic_ns())
                 daemon.shutdown()
             finally:
                 for leg_bus in buses:

@@ -47,3 +47,37 @@ def test_demo_writes_report_and_plots(tmp_path: Path, capsys: pytest.CaptureFixt
     for name in ("tracking_error.png", "torque.png", "gains.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     assert "| hung (0-2.0 s) | r_knee |" in capsys.readouterr().out
+
+
+def test_the_demo_answers_ctl_on_its_control_socket(tmp_path: Path) -> None:
+    import threading
+    import time
+
+    from tdarc_hil.ctlsocket import ControlServer, request
+
+    sock = tmp_path / "demo.sock"
+    cfg = load_robot(config_path("ccub.toml"))
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    seen: list[str] = []
+    with ControlServer(sock) as server:
+        result: list[object] = []
+        runner = threading.Thread(target=lambda: result.append(
+            run_in_process(cfg, sc, 8.0, control=server)))
+        runner.start()
+        try:
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline:
+                state = request(sock, "status", 5.0).get("state")
+                if state == "RUNNING":
+                    break
+                time.sleep(0.05)
+            seen.append(str(state))
+            assert request(sock, "disarm", 5.0)["ok"]
+            seen.append(str(request(sock, "status", 5.0)["state"]))
+            seen.append(str(request(sock, "arm", 5.0)["state"]))
+        finally:
+            runner.join()
+    assert seen == ["RUNNING", "DISARMED", "ARMED"]
+    run = result[0]
+    assert [c[1] for c in run.daemon.state_changes][:4] == [  # type: ignore[attr-defined]
+        DaemonState.ARMED, DaemonState.RUNNING, DaemonState.DISARMED, DaemonState.ARMED]

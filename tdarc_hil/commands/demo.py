@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 from tdarc_hil import telemetry
 from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
+from tdarc_hil.ctlsocket import ControlServer
 from tdarc_hil.errors import ConfigError
 from tdarc_hil.inprocess import progress_bar, run_in_process
 from tdarc_hil.plots import plot_run
@@ -29,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default=0, help="seed of the emulator")
     parser.add_argument("--no-record", action="store_true",
                         help="do not record the run to <out>/run.mcap")
+    parser.add_argument("--control-socket", type=Path, default=None, metavar="PATH",
+                        help="answer `tdarc-hil ctl --socket PATH` (status, arm, disarm, clear)"
+                             " during the run (default: no control socket)")
     telemetry.add_cli_arguments(parser, record=False)
 
 
@@ -45,9 +50,13 @@ def run(args: argparse.Namespace) -> int:
     kinds = sorted({leg.controller.value for leg in cfg.legs})
     label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
     mcap = None if args.no_record else out / "run.mcap"
-    result = run_in_process(cfg, scenario, seconds, seed=args.seed,
-                            progress=progress_bar(label),
-                            telemetry=telemetry.options_from_args(args, record=mcap))
+    with contextlib.ExitStack() as stack:
+        control = (None if args.control_socket is None
+                   else stack.enter_context(ControlServer(args.control_socket)))
+        result = run_in_process(cfg, scenario, seconds, seed=args.seed,
+                                progress=progress_bar(label),
+                                telemetry=telemetry.options_from_args(args, record=mcap),
+                                control=control)
     phases = phase_metrics(result.recorder, scenario)
     table = metrics_table(phases)
     d = result.daemon
