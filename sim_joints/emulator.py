@@ -646,7 +646,6 @@ class Emulator:
             fraction=fraction,
             delay_s=delay_s,
             code=code,
-            joint_names=JOINT_NAMES,
         )
         self.faults.add(fault)
         return fault

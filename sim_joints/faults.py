@@ -36,6 +36,7 @@ copy, per frame withheld by a silence or a stop (whatever its type), per fault f
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections import Counter
@@ -47,7 +48,7 @@ import numpy as np
 
 from drivers import protocol as p
 from tdarc_hil.errors import ConfigError
-from tdarc_hil.scenario import JOINT_NAMES, LEG_JOINTS, Fault, FaultKind
+from tdarc_hil.scenario import JOINT_NAMES, Fault, FaultKind, parse_fault
 
 __all__ = ["FaultInjector", "FaultTrigger", "Outgoing", "make_fault"]
 
@@ -55,6 +56,8 @@ _FRACTION_KINDS: Final = frozenset(
     {FaultKind.DROP_STATE, FaultKind.CORRUPT, FaultKind.DUPLICATE, FaultKind.REORDER}
 )
 _JOINT_KINDS: Final = frozenset({FaultKind.SILENCE_BOARD, FaultKind.FAULT_FRAME})
+#: The time horizon an injected fault is checked against (its start must lie before it).
+_INJECT_HORIZON_S: Final = 1e12
 _FAULT_CODES: Final = {int(c): c for c in p.FaultCode}
 # STATE frame byte 7, bits 5-7: reserved, must be zero (the protocol rejects a frame with one)
 _STATUS_RESERVED_SHIFT: Final = 5
@@ -81,75 +84,36 @@ def make_fault(
     fraction: float | None = None,
     delay_s: float | None = None,
     code: int | None = None,
-    joint_names: Sequence[str] = JOINT_NAMES,
 ) -> Fault:
     """Build and check a :class:`~tdarc_hil.scenario.Fault` (the API tests inject with).
 
-    ``target`` is ``"all"``, a leg (``"right"``, ``"left"``) or a joint name; the parameters
-    follow the scenario file's rules (``fraction`` in (0, 1], ``delay_s`` > 0, ``code`` in
-    [1, 255]).
+    The arguments go through the scenario file's own ``[[faults]]`` reader
+    (:func:`tdarc_hil.scenario.parse_fault`): the same rules (``target`` ``"all"``, a leg or a
+    joint; ``fraction`` in (0, 1], ``delay_s`` in (0, 10], ``code`` in [1, 255]) and the same
+    message format, e.g. ``inject: fault.fraction = 1.5: out of range (0, 1]``.
 
     Raises
     ------
     ConfigError
         An unknown kind or target, a missing or misplaced parameter, a value out of range.
     """
-    try:
-        kind = FaultKind(kind)
-    except ValueError as err:
-        known = ", ".join(k.value for k in FaultKind)
-        raise ConfigError(f"fault kind {kind!r} unknown; known: {known}") from err
-    joints = _target_joints(kind, target, tuple(joint_names))
-    given = {"fraction": fraction, "delay_s": delay_s, "code": code}
-    wanted = {
-        "fraction": kind in _FRACTION_KINDS,
-        "delay_s": kind is FaultKind.DELAY_REPLY,
-        "code": kind is FaultKind.FAULT_FRAME,
-    }
-    for key, value in given.items():
-        if wanted[key] and value is None:
-            raise ConfigError(f"fault {kind.value} needs {key}")
-        if not wanted[key] and value is not None:
-            raise ConfigError(f"fault {kind.value} takes no {key} (got {value!r})")
-    if fraction is not None and not 0.0 < fraction <= 1.0:
-        raise ConfigError(f"fault {kind.value}: fraction = {fraction!r} out of range (0, 1]")
-    if delay_s is not None and not 0.0 < delay_s <= 10.0:
-        raise ConfigError(f"fault {kind.value}: delay_s = {delay_s!r} out of range (0, 10] s")
-    if code is not None and not 1 <= code <= 0xFF:
-        raise ConfigError(f"fault {kind.value}: code = {code!r} out of range [1, 255]")
-    if not t_end_s > t_start_s:
-        raise ConfigError(f"fault {kind.value}: t_end_s = {t_end_s!r} must be > t_start_s")
-    return Fault(
-        kind=kind,
-        t_start_s=t_start_s,
-        t_end_s=t_end_s,
-        target=target,
-        joints=joints,
-        fraction=fraction,
-        delay_s=delay_s,
-        code=code,
-    )
+    row: dict[str, object] = {"kind": kind.value if isinstance(kind, FaultKind) else kind,
+                              "target": target, "t_start_s": t_start_s}
+    if t_end_s != math.inf:
+        row["t_end_s"] = t_end_s
+    for key, value in (("fraction", fraction), ("delay_s", delay_s), ("code", code)):
+        if value is not None:
+            row[key] = value
+    fault = parse_fault(row, source="inject", where="fault", duration_s=_INJECT_HORIZON_S)
+    if t_end_s == math.inf:
+        fault = dataclasses.replace(fault, t_end_s=math.inf)
+    return fault
 
 
 @dataclass(slots=True)
 class _Entry:
     fault: Fault
     fired: bool = False  # for fault_frame entries, which act once
-
-
-def _target_joints(kind: FaultKind, target: str, names: tuple[str, ...]) -> tuple[int, ...]:
-    if target == "all":
-        if kind in _JOINT_KINDS:
-            raise ConfigError(f"fault {kind.value} needs one joint as target, not 'all'")
-        return tuple(range(len(names)))
-    if target in LEG_JOINTS and kind not in _JOINT_KINDS:
-        return LEG_JOINTS[target]
-    if target in names:
-        return (names.index(target),)
-    raise ConfigError(
-        f"fault {kind.value}: target {target!r} unknown; use 'all', a leg"
-        f" ({', '.join(LEG_JOINTS)}) or a joint ({', '.join(names)})"
-    )
 
 
 class FaultInjector:

@@ -366,8 +366,9 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
     s = top.table("safety")
     safety = SafetyConfig(
         stale_periods=s.integer("stale_periods", 3, ge=1, le=1000),
-        # counted within a window of 1000 cycles: more than 1000 could never fault
-        max_overruns=s.integer("max_overruns", 20, ge=1, le=999),
+        # counted within a window of 1000 cycles; an overrun skips at least one period, so at
+        # most 500 fit in the window: a limit of 500 or more could never fault
+        max_overruns=s.integer("max_overruns", 20, ge=1, le=499),
         arm_timeout_s=s.number("arm_timeout_s", 0.1, gt=0.0, le=60.0, unit="s"),
         fault_torque=s.choice("fault_torque", FaultTorque, "damping"),
         fault_damping_nms=s.number("fault_damping_nms", 0.5, ge=0.0, le=50.0, unit="N m s/rad"),

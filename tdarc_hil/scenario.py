@@ -470,6 +470,11 @@ class SmoothStart:
 # -- strict parsing -----------------------------------------------------------------------
 
 
+def parse_fault(row: Mapping[str, Any], *, source: str, where: str, duration_s: float) -> Fault:
+    """One ``[[faults]]`` entry, checked as in a scenario file (also the emulator's injection)."""
+    return _Parser(source).fault(row, where, duration_s)
+
+
 def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
                     dq_max: FloatArray) -> None:
     """The trajectory's peak velocity (ramp and steady swing, sampled at 1 ms) within limits."""

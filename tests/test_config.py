@@ -94,7 +94,7 @@ BAD_INPUTS = [
     ("kp-beyond-the-sampling-rate", "kp = 144.0", "kp = 1e300",
      "controller.kp = 1e+300: must be <= 1e+06 1/s^2"),
     ("max-overruns-never-faults", "max_overruns = 20", "max_overruns = 1000000000",
-     "safety.max_overruns = 1000000000: must be <= 999"),
+     "safety.max_overruns = 1000000000: must be <= 499"),
     ("velocity-cutoff-above-nyquist", "velocity_cutoff_hz = 200.0", "velocity_cutoff_hz = 600.0",
      "safety.velocity_cutoff_hz = 600.0: must be < 500 Hz"),
     ("joint-not-the-robots", 'name = "r_knee"', 'name = "r_knee_x"',

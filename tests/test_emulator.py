@@ -436,12 +436,14 @@ def test_scenario_fault_entries_act_by_simulated_time(
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (("drop_state", "r_knee"), "needs fraction"),
-        (("drop_state", "r_knee", {"fraction": 1.5}), r"fraction = 1.5 out of range \(0, 1\]"),
-        (("silence_board", "all"), "needs one joint as target"),
-        (("silence_board", "left"), "target 'left' unknown"),
-        (("delay_reply", "all", {"fraction": 0.1}), "takes no fraction"),
-        (("explode", "all"), "fault kind 'explode' unknown"),
+        (("drop_state", "r_knee"), r"^inject: fault.fraction: missing; for drop_state$"),
+        (("drop_state", "r_knee", {"fraction": 1.5}),
+         r"^inject: fault.fraction = 1.5: out of range \(0, 1\]$"),
+        (("silence_board", "all"), r'^inject: fault.target = "all": must be one of r_hip_pitch,'),
+        (("silence_board", "left"), r'^inject: fault.target = "left": must be one of r_hip_pitch'),
+        (("delay_reply", "all", {"fraction": 0.1}),
+         r"fault.fraction = 0.1: not a parameter of delay_reply \(it takes: delay_s\)"),
+        (("explode", "all"), r'^inject: fault.kind = "explode": must be one of drop_state,'),
     ],
     ids=["missing", "range", "joint-kind", "leg-for-joint-kind", "misplaced", "kind"],
 )

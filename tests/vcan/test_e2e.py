@@ -51,11 +51,14 @@ def relaxed_config(tmp_path: Path) -> Path:
     robot RUNNING in real time run at 250 Hz there; natively they run at the robot's 1 kHz."""
     text = config_path("ccub.toml").read_text()
     text = text.replace("stale_periods = 3 ", f"stale_periods = {250 if IN_UML else 50} ")
-    text = text.replace("max_overruns = 20 ", "max_overruns = 100000 ")
+    # the most the config allows: only more overruns than cycles without one would fault
+    text = text.replace("max_overruns = 20 ", "max_overruns = 499 ")
     text = text.replace("arm_timeout_s = 0.1 ", "arm_timeout_s = 10.0 ")
     if IN_UML:
         text = text.replace("period_s = 0.001 ", "period_s = 0.004 ")
         text = text.replace("reply_deadline_s = 0.0006 ", "reply_deadline_s = 0.0035 ")
+        # below the 125 Hz Nyquist frequency of 250 Hz sampling
+        text = text.replace("velocity_cutoff_hz = 200.0 ", "velocity_cutoff_hz = 100.0 ")
         text = text.replace("watchdog_s = 0.020 ", f"watchdog_s = {WATCHDOG_S} ")
     path = tmp_path / "ccub-relaxed.toml"
     path.write_text(text)
@@ -243,7 +246,7 @@ def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
 def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_path: Path) -> None:
     """At the robot's 1 kHz everywhere: the schedule is asserted, the timing reported."""
     text = config_path("ccub.toml").read_text().replace("max_overruns = 20 ",
-                                                        "max_overruns = 100000 ")
+                                                        "max_overruns = 499 ")
     cfg = tmp_path / "ccub-1khz.toml"
     cfg.write_text(text)
     procs.emulator("--config", str(cfg))
