@@ -563,7 +563,10 @@ class _Parser:
         """A finite float in the interval ``lo..hi`` (ints accepted, bools not)."""
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.error(key, value, "must be a number")
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:  # an integer beyond any float
+            x = math.inf
         below = x <= lo if lo_open else x < lo
         above = x >= hi if hi_open else x > hi
         if not math.isfinite(x) or below or above:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import resource
 import socket
 import time
@@ -267,3 +268,47 @@ def test_the_timing_percentiles_are_numpys() -> None:
         np.testing.assert_allclose([got.p50_us, got.p99_us, got.p999_us],
                                    np.percentile(v, [50.0, 99.0, 99.9]) / 1e3, rtol=1e-12)
         assert got.max_us == v.max() / 1e3 and got.count == v.size
+
+
+def _mutations(rng: random.Random) -> bytes:
+    """A near miss of a valid request: edits of "arm\\n" and the other commands' lines."""
+    base = bytearray(rng.choice([b"arm\n", b"status\n", b"disarm\n", b"clear\n",
+                                 b"arm\narm\n"]))
+    for _ in range(rng.randint(1, 3)):
+        op = rng.randrange(4)
+        pos = rng.randrange(len(base) + 1)
+        if op == 0 and base:
+            del base[min(pos, len(base) - 1)]
+        elif op == 1:
+            base[pos:pos] = rng.choice([b" ", b"\t", b"\r", b"\x00", b"\x1c", b"\x85",
+                                        "\u3000".encode(), "\u0085".encode(), b"A", b"m",
+                                        bytes([rng.randrange(256)])])
+        elif op == 2 and base:
+            base[min(pos, len(base) - 1)] = rng.randrange(256)
+        else:
+            base[pos:pos] = b" " * rng.randint(1, 300)
+    return bytes(base)
+
+
+def test_near_misses_of_arm_never_arm(served: tuple[ControlServer, Recorder]) -> None:
+    server, rec = served
+    rng = random.Random(13)
+    tried = armed_exactly = 0
+    for _ in range(400):
+        payload = _mutations(rng)
+        rec.calls.clear()
+        _exchange(server, payload, polls=20)
+        tried += 1
+        # only complete lines that are exactly "arm" (64 bytes at most) may arm
+        exact = [line for line in payload.split(b"\n")[:-1] if line == b"arm"]
+        complete = payload.split(b"\n")[:-1]
+        before_long = []
+        for line in complete:
+            if len(line) + 1 > ctlsocket.MAX_LINE_BYTES:
+                break
+            before_long.append(line)
+        allowed = [line for line in before_long if line == b"arm"]
+        assert rec.calls.count("arm") == len(allowed), payload
+        assert rec.calls.count("arm") <= len(exact)
+        armed_exactly += len(allowed)
+    assert tried == 400 and armed_exactly > 0
