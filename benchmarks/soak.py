@@ -417,7 +417,13 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         "frames": counters,
         "missed_replies": counters["missed_replies"],
         "late_cycles": {"over_ms": 1.0, "count": sum(late.values()), "by_cause": late},
-        "stalls_over_5ms": stalls_listed(daemon, stalls0, witness_reports),
+        "stalls_over_5ms": (stalls := stalls_listed(daemon, stalls0, witness_reports)),
+        "stalls_by_verdict": {
+            "count": len(stalls),
+            "outside_the_process": sum(s["verdict"].startswith("outside") for s in stalls),
+            "the_process": sum(s["verdict"].startswith("the process") for s in stalls),
+            "not_seen_by_a_witness": sum(s["verdict"].startswith(("not seen", "no witness"))
+                                         for s in stalls)},
         "witnesses": [w.as_dict() for w in witness_reports],
         "load": load,
         "gc": gc_state,
