@@ -259,14 +259,18 @@ class Daemon:
         self.end_to_end = Window()
         self.state_changes: list[tuple[int, DaemonState, str]] = []
         self._bus_error_reported: set[str] = set()
-        #: Late cycles and their likely causes (real time only: lock-step is never late).
-        self.latency: Attribution | None = (None if self.lockstep
-                                            else Attribution(self.period_ns))
-        #: The garbage collector kept out of RUNNING (see :mod:`tdarc_hil.latency`); the
-        #: runner passes one, tests and tools that step a daemon by hand need not.
-        self.gc_policy = gc_policy
+        self.latency, self.gc_policy = self._discipline(gc_policy)
 
     # -- construction -------------------------------------------------------------------
+
+    def _discipline(self, gc_policy: GcPolicy | None) -> tuple[Attribution | None,
+                                                                GcPolicy | None]:
+        """Late cycles and their likely causes (real time only: lock-step is never late);
+        the garbage collector kept out of RUNNING (see :mod:`tdarc_hil.latency`: the runner
+        passes a policy, tests and tools that step a daemon by hand need not)."""
+        if gc_policy is not None:  # outside the loop: the one at arm has little left to scan
+            gc_policy.prepare()
+        return (None if self.lockstep else Attribution(self.period_ns)), gc_policy
 
     def _make_leg(self, leg: LegConfig, bus: CanBus) -> Leg:
         names = tuple(j.name for j in leg.joints)

@@ -12,12 +12,13 @@ counted, and logged in one line (at most one line per cause per :data:`LOG_INTER
 next one saying how many were not logged). The cost is about
 2 us per cycle (two system calls), and nothing that outlives the cycle is allocated.
 
-:class:`GcPolicy` removes the collector's own stalls from RUNNING: at arm (the boards are
-still disabled) one full collection, then ``gc.freeze()`` (the start-up objects move to the
-permanent generation and are never scanned again); while RUNNING automatic collection is off
-and the loop collects the young generations itself, after the cycle's torque frames are sent,
-each collection bounded by the generation's threshold (700 objects by default, about 0.1 ms);
-the old generation is collected only outside RUNNING (automatic collection is back on there).
+:class:`GcPolicy` removes the collector's own stalls from RUNNING: when the daemon is made
+and again at arm (the boards are still disabled) a full collection, then ``gc.freeze()``
+(the start-up objects move to the permanent generation and are never scanned again); while
+RUNNING automatic collection is off and the loop collects the young generations itself,
+after the cycle's torque frames are sent, each collection bounded by the generation's
+threshold (700 objects by default, 0.02-0.09 ms measured); the old generation is collected
+only outside RUNNING (automatic collection is back on there).
 """
 
 from __future__ import annotations
@@ -343,7 +344,8 @@ def classify(rec: LateCycle) -> Cause:  # noqa: PLR0911 - one return per cause
 class GcPolicy:
     """No automatic collection while RUNNING; young ones at the loop's safe point instead.
 
-    :meth:`prepare` (at arm): a full collection, then ``gc.freeze()``. :meth:`running` on
+    :meth:`prepare` (when the daemon is made, and at arm): a full collection, then
+    ``gc.freeze()``. :meth:`running` on
     entering RUNNING turns automatic collection off, and on leaving RUNNING back on (if it was
     on before). :meth:`safe_point` (after the cycle's torque frames are sent): a collection of
     generation 0 once its count reaches the threshold, of generation 1 once that one's does;

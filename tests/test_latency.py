@@ -121,7 +121,7 @@ def test_no_old_generation_collection_while_running(restore_gc: None) -> None:
     d = echo_daemon(NoSleepClock(), sink=make_garbage, gc_policy=policy)
     assert d.latency is not None
     run_until_running(d)
-    assert policy.prepared == 1 and gc.get_freeze_count() > 0  # collected and frozen at arm
+    assert policy.prepared == 2 and gc.get_freeze_count() > 0  # at start-up and at arm
     assert not gc.isenabled()
     young0 = d.latency.gc.runs_running[0]
     for _ in range(5_000):
