@@ -19,8 +19,8 @@ from tdarc_hil import __version__
 from tdarc_hil.errors import TdarcError
 
 #: Sub-command modules under ``tdarc_hil.commands``, in the order ``--help`` lists them.
-COMMANDS = ("demo", "run", "ctl", "compare", "report", "watch", "paper", "sweep", "busload",
-            "bench")
+COMMANDS = ("demo", "run", "monitor", "ctl", "compare", "report", "watch", "paper", "sweep",
+            "busload", "bench")
 
 #: Exit code for bad input (config, arguments) and for refusing to start.
 EXIT_USAGE = 2
@@ -56,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in _load_commands():
-        cmd = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
+        cmd = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP,
+                             epilog=getattr(module, "EPILOG", None),
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(cmd)
         cmd.set_defaults(_run=module.run)
     return parser

@@ -32,6 +32,22 @@ def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: st
                              " Stribeck friction or ripple (the config's [plant] ignored)")
 
 
+def load_robot_config(
+    args: argparse.Namespace,
+    *,
+    interface: str | None = None,
+    channels: str | None = None,
+) -> RobotConfig:
+    """The validated robot config of ``--config`` with the CLI's bus overrides."""
+    cfg = load_robot(args.config or config_path("ccub.toml"))
+    if interface is not None:
+        cfg = cfg.with_interface(BusInterface(interface))
+    chans = parse_channels(channels)
+    if chans is not None:
+        cfg = cfg.with_channels(chans)
+    return cfg
+
+
 def load_robot_and_scenario(
     args: argparse.Namespace,
     *,
@@ -39,12 +55,7 @@ def load_robot_and_scenario(
     channels: str | None = None,
 ) -> tuple[RobotConfig, Scenario]:
     """The validated robot config (with CLI overrides) and scenario; nothing opened yet."""
-    cfg = load_robot(args.config or config_path("ccub.toml"))
-    if interface is not None:
-        cfg = cfg.with_interface(BusInterface(interface))
-    chans = parse_channels(channels)
-    if chans is not None:
-        cfg = cfg.with_channels(chans)
+    cfg = load_robot_config(args, interface=interface, channels=channels)
     if args.controller is not None:
         cfg = cfg.with_controller(ControllerKind(args.controller))
     if args.literal:
