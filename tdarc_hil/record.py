@@ -70,11 +70,12 @@ class RunRecorder:
 @dataclass(frozen=True, slots=True)
 class JointMetrics:
     rms_error_deg: float
-    mae_deg: float
+    max_abs_error_deg: float
     rms_tau_nm: float
 
     def as_dict(self) -> dict[str, float]:
-        return {"rms_error_deg": self.rms_error_deg, "mae_deg": self.mae_deg,
+        return {"rms_error_deg": self.rms_error_deg,
+                "max_abs_error_deg": self.max_abs_error_deg,
                 "rms_tau_nm": self.rms_tau_nm}
 
 
@@ -97,7 +98,7 @@ def joint_metrics(e_rad: FloatArray, tau_nm: FloatArray) -> JointMetrics:
     e_deg = np.degrees(e_rad)
     return JointMetrics(
         rms_error_deg=float(np.sqrt(np.mean(e_deg**2))),
-        mae_deg=float(np.max(np.abs(e_deg))),
+        max_abs_error_deg=float(np.max(np.abs(e_deg))),
         rms_tau_nm=float(np.sqrt(np.mean(tau_nm**2))),
     )
 
@@ -131,11 +132,12 @@ def phase_metrics(
 
 def metrics_table(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOINT_NAMES) -> str:
     """A Markdown table in the manner of Tables I and II."""
-    lines = ["| phase | joint | RMS error (deg) | MAE (deg) | RMS tau (N m) |",
+    lines = ["| phase | joint | RMS error (deg) | max abs error (deg) | RMS tau (N m) |",
              "|---|---|---|---|---|"]
     for ph in phases:
         for name in joint_names:
             m = ph.joints[name]
             lines.append(f"| {ph.name} ({ph.t0:g}-{ph.t1:.1f} s) | {name} |"
-                         f" {m.rms_error_deg:.4f} | {m.mae_deg:.4f} | {m.rms_tau_nm:.3f} |")
+                         f" {m.rms_error_deg:.4f} | {m.max_abs_error_deg:.4f} |"
+                         f" {m.rms_tau_nm:.3f} |")
     return "\n".join(lines) + "\n"

@@ -37,7 +37,7 @@ class TrackingStats:
         return {
             name: {
                 "rms_error_deg": math.degrees(math.sqrt(self._sq[j] / n)) if n else math.nan,
-                "mae_deg": math.degrees(float(self._max[j])) if n else math.nan,
+                "max_abs_error_deg": math.degrees(float(self._max[j])) if n else math.nan,
                 "rms_tau_nm": math.sqrt(self._tau_sq[j] / n) if n else math.nan,
             }
             for j, name in enumerate(JOINT_NAMES)

@@ -22,14 +22,14 @@ def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str]) -> None
     for law in doc["controllers"].values():
         assert list(law) == ["joints"] and list(law["joints"]) == list(JOINT_NAMES)
         for m in law["joints"].values():
-            assert list(m) == ["rms_error_deg", "mae_deg", "rms_tau_nm"]
+            assert list(m) == ["rms_error_deg", "max_abs_error_deg", "rms_tau_nm"]
             assert all(math.isfinite(v) and v > 0 for v in m.values())
     assert "compare: tdc" in captured.err  # progress while running
 
 
 def _results(tdc: float, artdc: float, tdarc: float) -> dict[str, dict[str, object]]:
     def law(e: float) -> dict[str, object]:
-        return {"joints": {n: {"rms_error_deg": e, "mae_deg": 2 * e, "rms_tau_nm": 1.0}
+        return {"joints": {n: {"rms_error_deg": e, "max_abs_error_deg": 2 * e, "rms_tau_nm": 1.0}
                            for n in JOINT_NAMES}, "gains_max": {"c": 1e-3}}
     return {"tdc": law(tdc), "artdc": law(artdc), "tdarc": law(tdarc)}
 

@@ -33,7 +33,7 @@ def test_s1_slow_tracks_to_the_papers_order_with_every_frame_present() -> None:
     for name in JOINT_NAMES:
         m = hung.joints[name]
         assert m.rms_error_deg < 0.1, (name, m)  # the paper: 0.02-0.07 deg
-        assert m.mae_deg < 0.5, (name, m)
+        assert m.max_abs_error_deg < 0.5, (name, m)
         assert 0.5 < m.rms_tau_nm < 20.0, (name, m)  # it is really holding the legs up
 
 

@@ -39,7 +39,7 @@ def test_report_json_has_the_tables_columns_and_matches_the_loop(
     assert list(phase["joints"]) == list(JOINT_NAMES)
     (expected,) = phase_metrics(run.recorder, run.daemon.scenario)
     for name, m in phase["joints"].items():
-        assert list(m) == ["rms_error_deg", "mae_deg", "rms_tau_nm"]
+        assert list(m) == ["rms_error_deg", "max_abs_error_deg", "rms_tau_nm"]
         # float32 in the file: the metrics to 7 significant digits
         assert m == pytest.approx(expected.joints[name].as_dict(), rel=1e-7)
     for png in ("tracking_error.png", "torque.png", "gains.png"):

@@ -31,7 +31,7 @@ KINDS = ("tdc", "artdc", "tdarc")
 SCENARIOS = ("s1-slow", "s1-fast", "s2")
 #: Differences in RMS error below this (percent) are called negligible by the verdict.
 NEGLIGIBLE_PCT = 1.0
-METRICS = (("rms_error_deg", "RMS error (deg)"), ("mae_deg", "MAE (deg)"),
+METRICS = (("rms_error_deg", "RMS error (deg)"), ("max_abs_error_deg", "max abs error (deg)"),
            ("rms_tau_nm", "RMS tau (N m)"))
 
 
@@ -199,6 +199,7 @@ def verdict(results: dict[str, dict[str, Any]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sim_joints.emulator  # noqa: F401  (without mujoco: one line naming the extra)
     from tdarc_hil.resources import resolve_named
 
     if args.scenario not in SCENARIOS:

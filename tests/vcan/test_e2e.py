@@ -197,7 +197,7 @@ def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
     assert tracking["running_cycles"] >= cycles - 5
     for joint, m in tracking["joints"].items():
         assert m["rms_error_deg"] < 0.1, (joint, m)
-        assert m["mae_deg"] < 0.5, (joint, m)
+        assert m["max_abs_error_deg"] < 0.5, (joint, m)
 
     db: Any = cantools.database.load_file(str(DBC))
     for channel in (VCAN0, VCAN1):
