@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers import protocol as p
+from tdarc_hil.extras import require
 
 #: Node ids that get their own EMCY / STATE / HEARTBEAT messages in the DBC.
 DBC_NODE_IDS: Final = range(1, 7)
@@ -55,6 +56,7 @@ def _signal(
     comment: str,
     receivers: list[str],
 ) -> Any:
+    require("cantools", "the DBC generator")
     from cantools.database.can import Signal
     from cantools.database.conversion import BaseConversion
 
@@ -100,6 +102,7 @@ def _scaled(name: str, start: int, key: str, comment: str, receivers: list[str])
 
 def build_database() -> Any:
     """Build the joint-board protocol as a ``cantools.database.can.Database``."""
+    require("cantools", "the DBC generator")
     from cantools.database.can import Database, Message, Node
 
     boards = [_board(n) for n in DBC_NODE_IDS]

@@ -22,14 +22,20 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sim_joints.drive import Drives
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.extras import require
 from tdarc_hil.scenario import JOINT_NAMES, Mode
+
+if TYPE_CHECKING:
+    import mujoco
+else:  # without the emulator extra: one line naming it, not a bare ModuleNotFoundError
+    mujoco = require("mujoco", "the cCub emulator")
 
 FloatArray = NDArray[np.float64]
 

@@ -173,10 +173,10 @@ def simulate(
     inside = np.abs(q_log[:done]) <= DIVERGENCE_LIMIT
     e_valid = e_log[:done][inside]
     rms = float(np.sqrt(np.mean(e_valid**2))) if e_valid.size else math.nan
-    mae = float(np.max(np.abs(e_valid))) if e_valid.size else math.nan
+    max_abs = float(np.max(np.abs(e_valid))) if e_valid.size else math.nan
     return RunResult(
         controller=ControllerKind(controller).value, kp=kp, kd=kd, L=L, b=b, T=T,
-        bounded=bounded, rms_error=rms, max_abs_error=mae, steps=done,
+        bounded=bounded, rms_error=rms, max_abs_error=max_abs, steps=done,
         t=t_log[:done], q=q_log[:done], e=e_log[:done], tau=tau_log[:done], c=c_log[:done],
         beta=beta_log[:done],
     )
@@ -254,11 +254,9 @@ def plot_figure(
     spec: FigureSpec, results: list[tuple[PaperScenario, RunResult]], png: Path
 ) -> None:
     """Tracking error against time per scenario; log scale of |e| where a run diverges."""
-    import matplotlib
+    from tdarc_hil.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     n = len(results)
     fig, axes = plt.subplots(n, 1, figsize=(8, 1.9 * n + 0.6), sharex=True, squeeze=False)
     for ax, (sc, r) in zip(axes[:, 0], results, strict=True):

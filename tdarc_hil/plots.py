@@ -1,4 +1,10 @@
-"""PNG plots of a run in the manner of the paper's Figs. 5-7 and 9-10."""
+"""PNG plots of a run in the manner of the paper's Figs. 5-7 and 9-10.
+
+Every panel has its quantity and unit on the y axis. When the two legs ran identically (the
+emulated cCub is symmetric and both legs follow the same trajectory, so they usually do) the
+figures show one leg's panels and say that the other's are the same; when they differ (a fault
+injected on one leg, different controllers, a real robot) both legs are drawn.
+"""
 
 from __future__ import annotations
 
@@ -6,18 +12,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from tdarc_hil.extras import require
 from tdarc_hil.record import RunRecorder
 from tdarc_hil.scenario import JOINT_NAMES, Scenario
 
+#: Panel labels of the gains figure, in :data:`tdarc_hil.record.GAIN_NAMES` order. ``c`` (and
+#: so each beta) is an acceleration: ``alpha Mbar c sig(s)`` is the robust torque.
+GAIN_LABELS = ("beta0_hat (rad/s^2)", "beta1_hat (rad/s^2 / ||xi||)", "c (rad/s^2)")
+#: Two legs' traces that differ by less than this (relative to their peak) are "the same".
+MIRROR_RTOL = 1e-6
 
-def _pyplot() -> Any:
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend (no display needed)."""
+    require("matplotlib", "plotting").use("Agg")
+    return require("matplotlib.pyplot", "plotting")
 
 
 def _phase_lines(ax: Any, scenario: Scenario) -> None:
@@ -25,23 +36,49 @@ def _phase_lines(ax: Any, scenario: Scenario) -> None:
         ax.axvline(ph.t0_s, color="0.6", lw=0.6, ls="--")
 
 
+def _same(a: NDArray[Any], b: NDArray[Any]) -> bool:
+    peak = max(float(np.max(np.abs(a), initial=0.0)), float(np.max(np.abs(b), initial=0.0)))
+    return bool(np.all(np.abs(a - b) <= MIRROR_RTOL * peak + 1e-12))
+
+
+def legs_mirror(rec: RunRecorder) -> bool:
+    """Whether both legs ran identically: positions, set-points, torques and gains."""
+    n = len(JOINT_NAMES) // 2
+    gains = rec.view("gains")
+    if gains.shape[1] != 2 or rec.n == 0:
+        return False
+    return all(_same(rec.view(k)[:, :n], rec.view(k)[:, n:]) for k in ("q", "q_d", "tau")) \
+        and _same(gains[:, 0], gains[:, 1])
+
+
 def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
              leg_names: tuple[str, ...] = ("right", "left")) -> list[Path]:
-    """Tracking error and torque per joint, and the switching gains per leg; returns the PNGs."""
-    plt = _pyplot()
+    """Tracking error and torque per joint, and the switching gains per leg; returns the PNGs.
+
+    Raises
+    ------
+    MissingExtraError
+        matplotlib is not installed (``pip install 'tdarc-hil[plots]'``).
+    """
+    plt = pyplot()
     t = rec.view("t_s")
     e_deg = np.degrees(rec.view("q_d") - rec.view("q"))
     tau = rec.view("tau")
     gains = rec.view("gains")
+    mirror = len(leg_names) == 2 and legs_mirror(rec)
+    n_legs = 1 if mirror else gains.shape[1]
+    note = f" ({leg_names[1]} leg identical)" if mirror else ""
+    per_leg = len(JOINT_NAMES) // 2
     written = []
 
     for values, ylabel, color, what, fname in (
-        (e_deg, "e (deg)", "tab:blue", "tracking error", "tracking_error.png"),
+        (e_deg, "e = q_d - q (deg)", "tab:blue", "tracking error", "tracking_error.png"),
         (tau, "tau (N m)", "tab:orange", "commanded torque", "torque.png"),
     ):
-        fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
-        for j, name in enumerate(JOINT_NAMES):
-            ax = axes[j % 3, j // 3]
+        fig, axes = plt.subplots(per_leg, n_legs, figsize=(5.5 * n_legs + 0.5, 7),
+                                 sharex=True, squeeze=False)
+        for j, name in enumerate(JOINT_NAMES[: per_leg * n_legs]):
+            ax = axes[j % per_leg, j // per_leg]
             ax.plot(t, values[:, j], lw=0.6, color=color)
             ax.set_title(name, fontsize=9)
             ax.set_ylabel(ylabel)
@@ -49,23 +86,25 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
             _phase_lines(ax, scenario)
         for ax in axes[-1]:
             ax.set_xlabel("t (s)")
-        fig.suptitle(f"{title}: {what}")
+        fig.suptitle(f"{title}: {what}{note}")
         fig.tight_layout()
         path = out / fname
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
 
-    fig, axes = plt.subplots(3, len(leg_names), figsize=(11, 7), sharex=True, squeeze=False)
-    for li, leg in enumerate(leg_names[: gains.shape[1]]):
-        for row, (k, label) in enumerate(((0, "beta0_hat"), (1, "beta1_hat"), (2, "c"))):
+    fig, axes = plt.subplots(3, n_legs, figsize=(5.5 * n_legs + 0.5, 7), sharex=True,
+                             squeeze=False)
+    for li, leg in enumerate(leg_names[:n_legs]):
+        for row, label in enumerate(GAIN_LABELS):
             ax = axes[row, li]
-            ax.plot(t, gains[:, li, k], lw=0.8, color="tab:green")
-            ax.set_title(f"{leg} leg: {label}", fontsize=9)
+            ax.plot(t, gains[:, li, row], lw=0.8, color="tab:green")
+            ax.set_title(f"{leg} leg: {label.split()[0]}", fontsize=9)
+            ax.set_ylabel(label)
             ax.grid(True, alpha=0.3)
             _phase_lines(ax, scenario)
         axes[-1, li].set_xlabel("t (s)")
-    fig.suptitle(f"{title}: switching-gain evolution")
+    fig.suptitle(f"{title}: switching-gain evolution{note}")
     fig.tight_layout()
     path = out / "gains.png"
     fig.savefig(path, dpi=100)

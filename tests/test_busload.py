@@ -94,7 +94,7 @@ def test_bad_numbers_are_config_errors() -> None:
 
 
 def test_cli_json_has_exactly_the_documented_keys(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["busload", str(CCUB), "--json"]) == 0
+    assert main(["busload", "--config", str(CCUB), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert set(doc) == {"limit_percent", "buses"}
     assert doc["limit_percent"] == 80.0
@@ -108,14 +108,14 @@ def test_cli_json_has_exactly_the_documented_keys(capsys: pytest.CaptureFixture[
 
 
 def test_cli_table_and_exit_status(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["busload", "ccub"]) == 0
+    assert main(["busload"]) == 0
     out = capsys.readouterr().out
     assert "can0  1000 kbit/s  3       5.03          617.9       618 us     61.8 %  ok" in out
     slow = _config_with(tmp_path, "bitrate = 1_000_000", "bitrate = 500_000")
-    assert main(["busload", str(slow)]) == 1
+    assert main(["busload", "--config", str(slow)]) == 1
     assert "123.6 %  OVER LIMIT" in capsys.readouterr().out
 
 
 def test_cli_missing_config_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["busload", "no-such-robot"]) == 2
+    assert main(["busload", "--config", "no-such-robot"]) == 2
     assert "no-such-robot.toml" in capsys.readouterr().err

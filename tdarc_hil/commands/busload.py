@@ -1,4 +1,4 @@
-"""``tdarc-hil busload CONFIG [--json]``: worst-case CAN bus load per bus of a robot config.
+"""``tdarc-hil busload [--config CONFIG] [--json]``: worst-case CAN bus load per bus.
 
 Prints one row per bus: frames and worst-case stuffed bits per control cycle, the wire
 time and the load in percent at the configured bitrate and period, against the config's
@@ -15,6 +15,11 @@ from pathlib import Path
 
 NAME = "busload"
 HELP = "worst-case CAN bus load per bus of a robot config (bits per cycle, percent)"
+EPILOG = """\
+examples:
+  tdarc-hil busload                              the shipped cCub config
+  tdarc-hil busload --config /etc/tdarc-hil/ccub.toml --json
+"""
 
 #: Exit status when a bus is over the limit.
 EXIT_OVER_LIMIT = 1
@@ -22,13 +27,14 @@ EXIT_OVER_LIMIT = 1
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "config", metavar="CONFIG",
-        help="robot config file, or the name of a shipped one (ccub)",
+        "--config", default="ccub", metavar="CONFIG",
+        help="robot config file, or the name of a shipped one (default ccub, the shipped"
+             " configs/ccub.toml)",
     )
     parser.add_argument(
         "--json", action="store_true",
         help='print {"limit_percent", "buses": [{"channel", "bitrate", "frames_per_cycle",'
-        ' "bits_per_cycle", "load_percent"}]} instead of a table',
+        ' "bits_per_cycle", "load_percent"}]} instead of a table (default: the table)',
     )
 
 

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 from tdarc_hil import telemetry
@@ -13,6 +14,7 @@ from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.ctlsocket import ControlServer
 from tdarc_hil.errors import ConfigError
+from tdarc_hil.extras import MissingExtraError
 from tdarc_hil.inprocess import progress_bar, run_in_process
 from tdarc_hil.plots import plot_run
 from tdarc_hil.record import GAIN_NAMES, metrics_table, phase_metrics
@@ -38,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sim_joints.emulator  # noqa: F401  (without mujoco: one line naming the extra)
+
     cfg, scenario = load_robot_and_scenario(args)
     seconds = scenario.duration_s if args.seconds is None else args.seconds
     if not seconds > 0:
@@ -78,7 +82,11 @@ def run(args: argparse.Namespace) -> int:
         header += (f"recorded {sum(counts.values())} messages on {len(counts)} channels to"
                    f" {mcap.name} ({mcap.stat().st_size / 1e6:.1f} MB);"
                    f" `tdarc-hil report {mcap}` reads it back\n")
-    pngs = plot_run(result.recorder, scenario, out, label)
+    try:
+        pngs = plot_run(result.recorder, scenario, out, label)
+    except MissingExtraError as err:
+        print(f"tdarc-hil demo: no plots: {err}", file=sys.stderr)
+        pngs = []
     (out / "report.md").write_text(header + "\n" + table + "\n"
                                    + "".join(f"![{p.stem}]({p.name})\n" for p in pngs))
     (out / "report.json").write_text(json.dumps({

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from tdarc_hil.errors import TdarcError
+from tdarc_hil.extras import MissingExtraError
 from tdarc_hil.plots import plot_run
 from tdarc_hil.record import PhaseMetrics, metrics_table, phase_metrics
 from tdarc_hil.recording import RecordedRun, read_run
@@ -27,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def phases_json(phases: list[PhaseMetrics]) -> dict[str, Any]:
-    """The ``--json`` document: per phase, per joint RMS error, MAE (deg), RMS torque (N m)."""
+    """The ``--json`` document: per phase and joint RMS error, max |e| (deg), RMS torque."""
     return {"phases": [{"name": ph.name, "t0": ph.t0, "t1": ph.t1,
                         "joints": {k: m.as_dict() for k, m in ph.joints.items()}}
                        for ph in phases]}
@@ -55,7 +56,10 @@ def run(args: argparse.Namespace) -> int:
             raise TdarcError(f"--out {out}: cannot create the folder: {err.strerror}") from err
         kinds = sorted({leg["controller"] for leg in rec.meta["legs"]})
         label = f"{rec.scenario.name} {'/'.join(k.upper() for k in kinds)}"
-        pngs = plot_run(rec.recorder, rec.scenario, out, label, leg_names=rec.leg_names)
+        try:
+            pngs = plot_run(rec.recorder, rec.scenario, out, label, leg_names=rec.leg_names)
+        except MissingExtraError as err:
+            print(f"tdarc-hil report: no plots: {err}", file=sys.stderr)
     if args.json:
         print(json.dumps(phases_json(phases), indent=1))
         return 0
