@@ -1,0 +1,45 @@
+"""The report's plots: one leg's panels when the legs ran identically, both when they differ."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from tdarc_hil.daemon import CycleSample, DaemonState
+from tdarc_hil.plots import legs_mirror, plot_run
+from tdarc_hil.record import RunRecorder
+from tdarc_hil.resources import config_path
+from tdarc_hil.scenario import Scenario
+
+
+def _recorder(left_offset: float) -> RunRecorder:
+    rec = RunRecorder(100)
+    for k in range(100):
+        leg = np.array([0.1, -0.2, 0.1]) * np.sin(k / 10)
+        q = np.concatenate([leg, leg + left_offset])
+        gains = np.tile([1e-3 * k, 2e-4 * k, 3e-3 * k, 0.0, 0.0], (2, 1))
+        rec(CycleSample(cycle=k, t_ns=k * 1_000_000, state=DaemonState.RUNNING, q=q,
+                        q_d=q + 1e-4, dq=q * 0, dq_d=q * 0, tau=2 * q, gains=gains,
+                        lateness_ns=0, compute_ns=0, end_to_end_ns=0))
+    return rec
+
+
+def _png_width(path: Path) -> int:
+    width: int = struct.unpack(">I", path.read_bytes()[16:20])[0]
+    return width
+
+
+def test_identical_legs_get_one_column_and_different_legs_two(tmp_path: Path) -> None:
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    same, differ = _recorder(0.0), _recorder(1e-3)
+    assert legs_mirror(same) and not legs_mirror(differ)
+    (tmp_path / "same").mkdir()
+    (tmp_path / "differ").mkdir()
+    one = plot_run(same, sc, tmp_path / "same", "t")
+    two = plot_run(differ, sc, tmp_path / "differ", "t")
+    for a, b in zip(one, two, strict=True):
+        assert a.name == b.name
+        assert _png_width(a) == 600 and _png_width(b) == 1150, a.name
+
