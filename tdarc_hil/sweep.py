@@ -829,7 +829,7 @@ class _EmulatorKind(_Kind):
             m = joint_metrics(e[:, col[j.name]], tau[:, col[j.name]])
             if "error" in groups:
                 out[f"{j.name}.rms_error_deg"] = _finite_or_none(m.rms_error_deg)
-                out[f"{j.name}.max_abs_error_deg"] = _finite_or_none(m.mae_deg)
+                out[f"{j.name}.max_abs_error_deg"] = _finite_or_none(m.max_abs_error_deg)
             if "torque" in groups:
                 out[f"{j.name}.rms_tau_nm"] = _finite_or_none(m.rms_tau_nm)
         if "gains" in groups:
