@@ -10,6 +10,7 @@ import itertools
 import json
 import math
 import os
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -75,7 +76,15 @@ def test_sync_sends_sync_frames_only_and_the_boards_answer_with_their_state(
     buses = open_monitor_buses(cfg)
     try:
         mon = BusMonitor(cfg, buses, sync=True)
-        mon.run(0.8)
+        deadline = time.monotonic() + 30.0  # 200 periods, however loaded the machine
+        while mon.bus_views[-1].sync_sent < 200 and time.monotonic() < deadline:
+            mon.poll(0.001)
+        mon.sync = False
+        deadline = time.monotonic() + 10.0  # the replies still on their way
+        while any(b.state_frames < 200 for b in mon.boards.values()) \
+                and time.monotonic() < deadline:
+            mon.poll(0.01)
+        mon.run(0.1)  # and nothing beyond one reply per SYNC
         snap = mon.snapshot()
     finally:
         for bus in buses:
@@ -83,10 +92,10 @@ def test_sync_sends_sync_frames_only_and_the_boards_answer_with_their_state(
     for spy, view in zip(boards, snap["buses"], strict=True):
         sent = _not_from_boards(spy)
         assert {f.can_id for f in sent} == {p.SYNC_ID}
-        assert len(sent) == view["sync_sent"] > 300  # about 1 kHz, on a loaded machine
+        assert len(sent) == view["sync_sent"] >= 200
     home = Scenario.load(config_path("scenarios/s1-slow.toml")).home_q_rad
     for b, q_home in zip(snap["boards"], home, strict=True):
-        assert b["state_frames"] > 300 and b["status"] == "-", b  # disabled, healthy
+        assert b["state_frames"] == 200 and b["status"] == "-", b  # one each; disabled, healthy
         assert b["q_rad"] == pytest.approx(q_home, abs=math.radians(1.0)), b
         assert b["limits"] is None
 
