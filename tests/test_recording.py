@@ -248,5 +248,6 @@ def test_the_in_process_and_the_virtual_bus_record_the_same_run(
         recorded[bus] = _messages(path)
     assert len(recorded["inprocess"]) > 5000
     # message for message, byte for byte (only the run's metadata, its start time and
-    # channel names, differ)
-    assert recorded["inprocess"] == recorded["virtual"]
+    # channel names, differ); per channel, since the worker interleaves the channels of one
+    # cycle as its two rings (cycles, events) happen to be read, which a loaded machine changes
+    assert sorted(recorded["inprocess"]) == sorted(recorded["virtual"])
