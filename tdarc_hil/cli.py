@@ -20,7 +20,7 @@ from tdarc_hil.errors import TdarcError
 
 #: Sub-command modules under ``tdarc_hil.commands``, in the order ``--help`` lists them.
 COMMANDS = ("demo", "run", "monitor", "ctl", "compare", "report", "watch", "paper", "sweep",
-            "busload", "bench")
+            "busload", "bench", "export")
 
 #: Exit code for bad input (config, arguments) and for refusing to start.
 EXIT_USAGE = 2

@@ -184,6 +184,15 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
                    "tdarc_hil/_configs/paper/fig1.toml", "drivers/joint_board.dbc",
                    "sim_joints/model/ccub_lower_body.xml", "tdarc_hil/py.typed"):
         assert needed in names
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
+    (meta,) = (n for n in names if n.endswith(".dist-info/METADATA"))
+    requires = [line.split(":", 1)[1].strip() for line in
+                zipfile.ZipFile(wheel).read(meta).decode().splitlines()
+                if line.startswith("Requires-Dist:")]
+    plain = {r.split("<")[0].split(">")[0] for r in requires if "extra ==" not in r}
+    assert plain == {"python-can", "numpy", "scipy", "eclipse-zenoh", "mcap"}  # a control PC
+    for extra, dist in (("emulator", "mujoco"), ("plots", "matplotlib"), ("dbc", "cantools")):
+        assert any(r.startswith(dist) and f"extra == '{extra}'" in r for r in requires)
     unpacked = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(unpacked)
     out = subprocess.run(
