@@ -125,6 +125,8 @@ class SafetyConfig:
     fault_torque: FaultTorque
     fault_damping_nms: float
     velocity_cutoff_hz: float
+    #: Every commanded torque of the laws times this, 0 < x <= 1 (commissioning: 0.1 first).
+    torque_scale: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,6 +211,13 @@ class RobotConfig:
     def with_plant(self, plant: PlantConfig) -> RobotConfig:
         """The same robot on another emulated plant (``--ideal-plant``, studies)."""
         return _replace(self, plant=plant)
+
+    def with_torque_scale(self, scale: float) -> RobotConfig:
+        """Every commanded torque times ``scale`` (``--torque-scale``), 0 < scale <= 1."""
+        if not (math.isfinite(scale) and 0.0 < scale <= 1.0):
+            raise ConfigError(f"--torque-scale {scale:g} must be in (0, 1]: it only ever"
+                              " lowers the commanded torques (0.1 for a first power-up)")
+        return _replace(self, safety=dataclasses.replace(self.safety, torque_scale=scale))
 
     def with_controller(self, kind: ControllerKind) -> RobotConfig:
         """Every leg on one control law (``--controller``), other parameters unchanged."""
@@ -374,6 +383,7 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         fault_damping_nms=s.number("fault_damping_nms", 0.5, ge=0.0, le=50.0, unit="N m s/rad"),
         velocity_cutoff_hz=s.number("velocity_cutoff_hz", 0.0, ge=0.0, lt=nyquist_hz,
                                     unit="Hz"),
+        torque_scale=s.number("torque_scale", 1.0, gt=0.0, le=1.0),
     )
     s.done()
 

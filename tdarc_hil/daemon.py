@@ -213,6 +213,9 @@ class Daemon:
         #: Benchmarks only: RUNNING commands zero torque without estimation, law or safety,
         #: so that the bare frame exchange can be timed on the same loop.
         self.bypass_law = bypass_law
+        #: ``[safety] torque_scale`` / ``--torque-scale``: the laws' torques, after the limits,
+        #: times this; the estimation is told the scaled torque, the one actually applied.
+        self.torque_scale = cfg.safety.torque_scale
         #: In-process lock-step only: tells whether the emulator has sent every reply to SYNC
         #: number ``cycle``, so that a reply it did not send (an injected loss) is known to be
         #: missing at once, without waiting for the wall-clock timeout.
@@ -350,6 +353,7 @@ class Daemon:
         return {
             "robot": self.cfg.name,
             "state": self.state.name,
+            "torque_scale": self.torque_scale,
             "cycle": self.cycle,
             "fault": None if self.fault is None else {
                 "reason": self.fault.reason.name, "message": self.fault.message,
@@ -749,6 +753,8 @@ class Daemon:
                              f"leg {leg.cfg.name!r}: control law gave {bad}")
             return False
         limit_torque(leg.limits, tau, leg.q, leg.dq, leg.tau_cmd)
+        if self.torque_scale != 1.0:
+            leg.tau_cmd *= self.torque_scale
         leg.controller.applied(leg.tau_cmd)
         return True
 

@@ -206,10 +206,11 @@ def _loop(
                       if notifier.watchdog_usec else 0)
     ready_sent = False
     log.info(
-        "running %s: %d legs at %.0f Hz, %s, controllers %s",
+        "running %s: %d legs at %.0f Hz, %s, controllers %s, torque scale %g",
         daemon.cfg.name, len(daemon.legs), 1e9 / period_ns,
         "lock-step" if opts.lockstep else f"real time ({rt.scheduler})",
         ", ".join(f"{leg.cfg.name}={leg.cfg.controller.value}" for leg in daemon.legs),
+        daemon.torque_scale,
     )
     overruns_seen = 0
     try:
@@ -235,6 +236,8 @@ def _loop(
                     f"{daemon.state.name} cycle {cycle} lateness max"
                     f" {daemon.lateness.take_peak() / 1e3:.0f} us in the last second,"
                     f" late cycles {late}, overruns {daemon.overruns}"
+                    + (f" torque scale {daemon.torque_scale:g}" if daemon.torque_scale != 1
+                       else "")
                     + (f" fault: {daemon.fault.message}" if daemon.fault else "")
                 )
     finally:

@@ -305,6 +305,7 @@ def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[st
                        "accel_cutoff_hz": c.accel_cutoff_hz},
         "scenario": scenario_to_dict(scenario),
         "counter_fields": list(COUNTER_FIELDS),
+        "torque_scale": cfg.safety.torque_scale,
         "started_unix_ns": time.time_ns(),
         "tdarc_hil_version": __version__,
     }

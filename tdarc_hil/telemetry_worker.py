@@ -370,6 +370,7 @@ class Worker:
             "late_cycles_by_cause": self.late_cycles,
             "lockstep": self.meta.get("lockstep"), "period_s": self.meta.get("period_s"),
             "scenario": self.meta.get("scenario", {}).get("name"),
+            "torque_scale": self.meta.get("torque_scale", 1.0),
             "telemetry": self._telemetry_stats(),
         }
 

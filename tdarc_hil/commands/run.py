@@ -21,6 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bus interface (default: from config)")
     parser.add_argument("--channel", default=None,
                         help="CAN channels, one per leg, e.g. vcan0,vcan1 (default: config)")
+    parser.add_argument("--torque-scale", type=float, default=None, metavar="X",
+                        help="multiply every commanded torque by X, 0 < X <= 1 (0.1 for the"
+                             " first armed run; default: the config's [safety] torque_scale,"
+                             " 1)")
     parser.add_argument("--arm", action="store_true",
                         help="arm automatically once every board is heard and healthy")
     parser.add_argument("--lockstep", action="store_true",
@@ -49,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg, scenario = load_robot_and_scenario(args, interface=args.interface,
                                             channels=args.channel)
+    if args.torque_scale is not None:
+        cfg = cfg.with_torque_scale(args.torque_scale)
     if args.seconds is not None and not args.seconds > 0:
         raise TdarcError(f"--seconds {args.seconds} must be > 0")
     if not 0 <= args.rt_priority <= 99:

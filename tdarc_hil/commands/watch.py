@@ -127,7 +127,9 @@ def render(
                  f"  cycle {_f(st.get('cycle'), 'd')}"
                  f"  t {_f(None if t is None else t * 1e-9, '.3f')} s"
                  f"  scenario {st.get('scenario', '?')}"
-                 f"{' (lock-step)' if st.get('lockstep') else ''}")
+                 f"{' (lock-step)' if st.get('lockstep') else ''}"
+                 + (f"  TORQUE SCALE {st['torque_scale']:g}"
+                    if st.get("torque_scale", 1.0) != 1.0 else ""))
     if loop:
         lat, comp = loop.get("lateness_us", {}), loop.get("compute_us", {})
         tel = loop.get("telemetry", {})
