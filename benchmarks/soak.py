@@ -320,6 +320,7 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         cfg.safety, max_overruns=1 << 30, stale_periods=1 << 20))
     cycles_wanted = round(seconds / cfg.period_s)
     log = CycleLog(cycles_wanted + 16)
+    started_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     # before the load: spawning them under stress-ng takes long
     witnesses = Witnesses() if witness else None
     witness_reports: list[WitnessReport] = []
@@ -389,6 +390,7 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
     e2e = log.end_to_end_ns[:n]
     return {
         "benchmark": "soak",
+        "started_utc": started_utc,
         "seconds": seconds,
         "wall_s": round(wall_s, 3),
         "period_s": cfg.period_s,
