@@ -60,7 +60,7 @@ from tdarc_hil.estimation import DelayEstimator
 from tdarc_hil.latency import Attribution, GcPolicy
 from tdarc_hil.safety import JointLimits, first_non_finite, limit_torque
 from tdarc_hil.scenario import JOINT_NAMES, Scenario, SmoothStart
-from tdarc_hil.timing import Clock, Window
+from tdarc_hil.timing import Clock, Percentiles, Window
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,8 @@ LOCKSTEP_REPLY_TIMEOUT_S = 2.0
 _BAD_STATUS = int(p.StatusBits.FAULT | p.StatusBits.WATCHDOG)
 _WATCHDOG = int(p.StatusBits.WATCHDOG)
 _ENABLED = int(p.StatusBits.ENABLED)
+#: How old (in cycles) the timing percentiles of a control-socket answer may be: one second.
+STATUS_TIMING_MAX_AGE_CYCLES = 1000
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
 
@@ -236,6 +238,7 @@ class Daemon:
             self._q_lo[leg.sel] = leg.limits.q_min_rad
             self._q_hi[leg.sel] = leg.limits.q_max_rad
         self._holds_before = 0  # envelope holds of the trajectories before this one
+        self._timing_cache: tuple[int, tuple[Percentiles, ...]] | None = None
         self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
                                                   for leg in self.legs}
         self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
@@ -330,7 +333,7 @@ class Daemon:
                 ok, message = False, f"{self.state.name}: disarm first"
         elif command != "status":
             ok, message = False, f"unknown command {command!r}"
-        reply = self.status()
+        reply = self.status(timing_max_age_cycles=STATUS_TIMING_MAX_AGE_CYCLES)
         reply["ok"] = ok
         if message:
             reply["message"] = message
@@ -347,9 +350,19 @@ class Daemon:
         self._arm()
         return True, ""
 
-    def status(self) -> dict[str, Any]:
-        lat, comp, rep, e2e = (w.percentiles() for w in (
-            self.lateness, self.compute, self.reply_latency, self.end_to_end))
+    def status(self, timing_max_age_cycles: int = 0) -> dict[str, Any]:
+        """The state, fault, counters and timing percentiles, as one JSON-able dict.
+
+        The percentiles sort four windows of 10,000 samples (about 0.2 ms): with
+        ``timing_max_age_cycles`` they are reused while younger than that many cycles (the
+        control socket's answers: ``request``), by default always fresh (the run's summary).
+        """
+        cached = self._timing_cache
+        if cached is None or self.cycle - cached[0] > timing_max_age_cycles or \
+                self.cycle < cached[0]:
+            cached = self._timing_cache = (self.cycle, tuple(w.percentiles() for w in (
+                self.lateness, self.compute, self.reply_latency, self.end_to_end)))
+        lat, comp, rep, e2e = cached[1]
         return {
             "robot": self.cfg.name,
             "state": self.state.name,

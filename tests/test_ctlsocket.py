@@ -312,3 +312,20 @@ def test_near_misses_of_arm_never_arm(served: tuple[ControlServer, Recorder]) ->
         assert rec.calls.count("arm") <= len(exact)
         armed_exactly += len(allowed)
     assert tried == 400 and armed_exactly > 0
+
+
+def test_the_daemons_answer_reuses_its_timing_for_a_second_its_summary_never() -> None:
+    from tdarc_hil.daemon import STATUS_TIMING_MAX_AGE_CYCLES
+    from tests.scripted import rig
+
+    for r in rig():
+        for _ in range(5):
+            r.cycle()
+        first = r.daemon.request("status")["lateness"]["count"]
+        for _ in range(5):
+            r.cycle()
+        assert r.daemon.request("status")["lateness"]["count"] == first  # reused: cheap
+        assert r.daemon.status()["lateness"]["count"] == first + 5  # the summary is fresh
+        for _ in range(STATUS_TIMING_MAX_AGE_CYCLES):
+            r.daemon.cycle += 1  # a second of cycles later (the count itself is not needed)
+        assert r.daemon.request("status")["lateness"]["count"] == first + 5
