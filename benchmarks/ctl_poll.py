@@ -7,7 +7,7 @@ duration, the slowest poll, the median poll, the number of polls, and how many c
 answered and refused. The handler is a real :class:`~tdarc_hil.daemon.Daemon`'s ``request``
 (two legs on virtual buses, no boards: DISARMED), so that ``status`` costs what it costs.
 
-Usage: ``python benchmarks/ctl_poll.py [--repeat 3] [--json]``.
+Usage: ``python benchmarks/ctl_poll.py [--repeat 11] [--json]`` (medians over the repeats).
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=11)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
@@ -87,21 +87,27 @@ def main() -> None:
                 ControlServer(Path(tmp) / "ctl.sock", daemon.request) as server:
             for n in PENDING:
                 runs = [measure(server, n) for _ in range(args.repeat)]
-                worst = max(runs, key=lambda r: r["max_poll_us"])
-                rows.append({**worst, "max_poll_us_runs": [r["max_poll_us"] for r in runs]})
+                rows.append({
+                    **runs[-1],
+                    "first_poll_us": statistics.median(r["first_poll_us"] for r in runs),
+                    "max_poll_us": statistics.median(r["max_poll_us"] for r in runs),
+                    "worst_poll_us": max(r["max_poll_us"] for r in runs),
+                    "median_poll_us": statistics.median(r["median_poll_us"] for r in runs),
+                })
     finally:
         for bus in buses:
             bus.close()
     if args.json:
         print(json.dumps(rows, indent=1))
         return
+    print(f"medians over {args.repeat} repeats (worst of all repeats in brackets)")
     print("| pending | queued | first poll (us) | slowest poll (us) | median poll (us) | polls |"
           " answered | refused |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['pending']} | {r['queued']} | {r['first_poll_us']:.0f} |"
-              f" {r['max_poll_us']:.0f} | {r['median_poll_us']:.0f} | {r['polls']} |"
-              f" {r['answered']} | {r['refused']} |")
+              f" {r['max_poll_us']:.0f} ({r['worst_poll_us']:.0f}) | {r['median_poll_us']:.0f} |"
+              f" {r['polls']} | {r['answered']} | {r['refused']} |")
 
 
 if __name__ == "__main__":

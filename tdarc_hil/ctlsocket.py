@@ -19,8 +19,10 @@ The daemon's side, :class:`ControlServer`, never blocks and its cost per call of
 poll (the rest wait for the next one, served in the order they arrived), readiness from one
 ``epoll`` (no per-connection system call for idle clients), ``status`` built at most once per
 :data:`STATUS_MAX_AGE_S` (a status answer is at most that old; any other command refreshes it),
-at most :data:`MAX_CONNECTIONS` open at once (beyond, a connection is answered "busy" and
-closed). No error of accept, recv or send ends the loop: it costs that one connection.
+at most :data:`MAX_CONNECTIONS` open at once: beyond, the oldest connection that has sent nothing
+yet is closed to make room (idle connections cannot crowd out a client that asks something),
+and only when every one holds a request is the new connection answered "busy" and closed. No
+error of accept, recv or send ends the loop: it costs that one connection.
 
 The client side is :func:`request`; it retries a full listen queue (EAGAIN) until its timeout.
 """
@@ -105,9 +107,11 @@ class ControlServer:
         #: What happened, for the status and the tests: accepted, refused_busy, answered,
         #: bad_lines, errors (accept/recv/send failures, each costing one connection).
         self.stats: dict[str, int] = dict.fromkeys(
-            ("accepted", "refused_busy", "answered", "bad_lines", "errors", "expired"), 0)
+            ("accepted", "refused_busy", "evicted_idle", "answered", "bad_lines", "errors",
+             "expired"), 0)
+        #: Open connections by descriptor, oldest first (a dict keeps insertion order, and all
+        #: live as long: the first one is the next to expire).
         self._conns: dict[int, _Conn] = {}
-        self._order: collections.deque[_Conn] = collections.deque()  # by expiry
         self._ready: collections.deque[_Conn] = collections.deque()  # complete lines waiting
         self._status_cache: bytes | None = None
         self._status_until_ns = 0
@@ -194,7 +198,7 @@ class ControlServer:
                                      errno.ECONNABORTED, errno.EPROTO):
                     log.warning("control socket accept: %s", err)
                 return
-            if len(self._conns) >= MAX_CONNECTIONS:
+            if len(self._conns) >= MAX_CONNECTIONS and not self._evict_idle():
                 self.stats["refused_busy"] += 1
                 with contextlib.suppress(OSError):
                     sock.setblocking(False)
@@ -211,16 +215,26 @@ class ControlServer:
                 continue
             conn = _Conn(sock, now_ns + round(CONNECTION_LIFETIME_S * 1e9))
             self._conns[sock.fileno()] = conn
-            self._order.append(conn)
             self.stats["accepted"] += 1
 
-    def _expire(self, now_ns: int) -> None:
-        order = self._order
-        while order and (order[0].expires_ns <= now_ns or order[0].sock.fileno() < 0):
-            conn = order.popleft()
-            if conn.sock.fileno() >= 0:
-                self.stats["expired"] += 1
+    def _evict_idle(self) -> bool:
+        """Close the oldest open connection that has sent nothing; False if there is none."""
+        for conn in self._conns.values():  # oldest first; at most MAX_CONNECTIONS
+            if not conn.buf and not conn.eof:
+                self.stats["evicted_idle"] += 1
                 self._close(conn)
+                return True
+        return False
+
+    def _expire(self, now_ns: int) -> None:
+        conns = self._conns
+        while conns:
+            fd, conn = next(iter(conns.items()))
+            if conn.expires_ns > now_ns:
+                return
+            self.stats["expired"] += 1
+            self._close(conn)
+            conns.pop(fd, None)  # even were it closed already
 
     def _close(self, conn: _Conn) -> None:
         fd = conn.sock.fileno()
@@ -330,7 +344,6 @@ class ControlServer:
     def close(self) -> None:
         for conn in list(self._conns.values()):
             self._close(conn)
-        self._order.clear()
         self._ready.clear()
         if self._sock is not None:
             self._sock.close()

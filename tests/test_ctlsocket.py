@@ -134,7 +134,7 @@ def test_requests_per_poll_are_bounded(served: tuple[ControlServer, Recorder]) -
         c.close()
 
 
-def test_the_connection_cap_refuses_politely_and_the_server_carries_on(
+def test_idle_connections_cannot_crowd_out_a_request(
     served: tuple[ControlServer, Recorder],
 ) -> None:
     server, _ = served
@@ -146,16 +146,42 @@ def test_the_connection_cap_refuses_politely_and_the_server_carries_on(
         server.poll(time.monotonic_ns())
     for _ in range(20):
         server.poll(time.monotonic_ns())
+    assert server.connections == MAX_CONNECTIONS  # the cap holds...
+    assert server.stats["evicted_idle"] == 40  # ...by closing the oldest idle ones
+    oldest = idle[0]
+    oldest.settimeout(1.0)
+    assert oldest.recv(4096) == b""
+    # a client that asks something is served at once, idle connections or not
+    assert _exchange(server, b"status\n")[0]["did"] == "status"
+    for c in idle:
+        c.close()
+
+
+def test_beyond_the_cap_with_every_connection_busy_a_new_one_is_refused_politely(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, _ = served
+    half = []  # each holds half a line: not idle, not answerable
+    for _ in range(MAX_CONNECTIONS):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        c.sendall(b"sta")
+        half.append(c)
+        server.poll(time.monotonic_ns())
+    for _ in range(20):
+        server.poll(time.monotonic_ns())
     assert server.connections == MAX_CONNECTIONS
-    assert server.stats["refused_busy"] == 40
-    busy = idle[-1]
-    busy.settimeout(1.0)
-    assert b"busy" in busy.recv(4096)
-    # idle connections expire; then a real request is served again
+    late = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    late.connect(str(server.path))
+    late.settimeout(1.0)
+    for _ in range(5):
+        server.poll(time.monotonic_ns())
+    assert b"busy" in late.recv(4096) and server.stats["refused_busy"] == 1
+    # they expire; then a real request is served again
     later = time.monotonic_ns() + round(ctlsocket.CONNECTION_LIFETIME_S * 1e9) + 1
     server.poll(later)
     assert server.connections == 0
-    for c in idle:
+    for c in [*half, late]:
         c.close()
     assert _exchange(server, b"status\n")[0]["did"] == "status"
 
