@@ -62,7 +62,8 @@ def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any) -> None:  # noqa: 
     """Hold FLOOD_IDLE idle connections to ``path`` and ask ``status`` FLOOD_STATUS_HZ a second.
 
     Connections the server closes (busy, expired) are opened again; ``counts`` gets the number
-    of status replies that were answers (``ok``) and refusals (``busy``).
+    of status replies that were answers (``ok``) and refusals (``busy``), and of status
+    connections the kernel refused because the listen queue was full.
     """
     import resource
     import socket
@@ -98,7 +99,9 @@ def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any) -> None:  # noqa: 
         if now >= next_status:
             next_status += period
             s = connect()
-            if s is not None:
+            if s is None:
+                counts[2] += 1  # the listen queue is full (EAGAIN): refused by the kernel
+            else:
                 try:
                     s.send(b"status\n")
                     pending.append(s)
@@ -340,7 +343,7 @@ def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
         path = os.path.join(tmp, "ctl.sock")
         with ControlServer(path) as server:
             stop, ready = ctx.Event(), ctx.Event()
-            counts = ctx.Array("q", 2)
+            counts = ctx.Array("q", 3)
             proc = ctx.Process(target=_ctl_flood, name="bench-ctl-flood",
                                args=(path, stop, ready, counts))
             proc.start()
@@ -358,6 +361,7 @@ def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
             stats = dict(server.stats)
     return result, {"idle_connections": FLOOD_IDLE, "status_per_s": FLOOD_STATUS_HZ,
                     "status_answered": int(counts[0]), "status_refused": int(counts[1]),
+                    "status_queue_full": int(counts[2]),
                     "server": stats}
 
 

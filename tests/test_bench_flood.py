@@ -1,0 +1,24 @@
+"""The benchmark's control-socket flood variant: it runs, it floods, and it reports its ratios."""
+
+from __future__ import annotations
+
+from tdarc_hil.bench import bench
+from tdarc_hil.config import load_robot
+from tdarc_hil.resources import config_path
+from tdarc_hil.scenario import Scenario
+
+
+def test_bench_reports_the_ctl_flood_ratio_and_extra_overruns() -> None:
+    cfg = load_robot(config_path("ccub.toml"))
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    result = bench(cfg, sc, 0.5, echo=True)
+    ratios = result["ratios"]
+    assert ratios["lateness_p99_ctl_flood_over_quiet"] is not None
+    assert isinstance(ratios["overruns_ctl_flood_extra"], int)
+    flood = result["ctl_flood"]
+    # the flood reached the server and was held at the cap, not served without limit
+    assert flood["idle_connections"] == 1000
+    assert flood["server"]["accepted"] > 64
+    assert flood["server"]["evicted_idle"] + flood["server"]["refused_busy"] > 0
+    assert flood["server"]["errors"] == 0
+    assert result["variants"]["tdarc+ctl-flood"]["cycles"] > 0
