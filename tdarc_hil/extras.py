@@ -7,7 +7,9 @@ package::
     tdarc-hil[emulator]   mujoco       the cCub emulator: demo, compare, sim-joints
     tdarc-hil[plots]      matplotlib   the PNG plots of demo, report and paper
     tdarc-hil[dbc]        cantools     regenerating drivers/joint_board.dbc
-    tdarc-hil[all]        all three
+    tdarc-hil[foxglove]   foxglove-sdk the live Foxglove server (run/demo --foxglove)
+    tdarc-hil[sweep]      dask         parameter sweeps on Dask distributed
+    tdarc-hil[all]        all of them
 
 Modules that need one import it through :func:`require`, which raises
 :class:`MissingExtraError` naming the extra instead of a bare ``ModuleNotFoundError``.
@@ -22,7 +24,8 @@ from typing import Final
 from tdarc_hil.errors import TdarcError
 
 #: Top-level module -> the extra of ``tdarc-hil`` that installs it.
-EXTRA_OF: Final = {"mujoco": "emulator", "matplotlib": "plots", "cantools": "dbc"}
+EXTRA_OF: Final = {"mujoco": "emulator", "matplotlib": "plots", "cantools": "dbc",
+                   "foxglove": "foxglove", "dask": "sweep"}
 
 
 class MissingExtraError(TdarcError, ImportError):

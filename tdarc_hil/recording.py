@@ -1,8 +1,12 @@
 """MCAP recording of a run: the writer (in the telemetry worker) and the reader (``report``).
 
-One file per run, ``log_time`` = ``publish_time`` = the loop's time in ns since its first
-cycle (monotonic in real time, simulated in lock-step). Channels, for robot ``R`` and each
-leg ``L``::
+One file per run, ``log_time`` = ``publish_time`` = Unix time in ns: in real time the Unix
+time of the loop's first cycle plus the loop's (monotonic) time since, so that the file lines
+up with ``candump -L`` logs and Foxglove shows the date of the run; in lock-step the Unix time
+at the start plus simulated time. The base is the ``tdarc.time`` metadata record
+(``{"epoch_ns"}``); every message also carries ``t_ns``, the loop time since its first cycle,
+which is what ``report`` uses, so recordings made before (log times from 0) read the same.
+Channels, for robot ``R`` and each leg ``L``::
 
     /tdarc/R/L/state       every cycle   per joint: q_rad, dq_rad_s, q_d_rad, dq_d_rad_s,
                                          e_rad (= q_d - q), tau_nm (the command)
@@ -20,7 +24,8 @@ Foxglove reads both natively. Recordings made before (JSON on every channel, wit
 are read as well.
 
 Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
-with its phases; written first) and ``tdarc.end`` (key ``json``: messages written per channel,
+with its phases; written first), ``tdarc.time`` (the time base, before the first cycle) and
+``tdarc.end`` (key ``json``: messages written per channel,
 cycles dropped by the ring; written by a clean stop only).
 
 The writer finishes a chunk at least every ``flush_s`` (<= 1 s) of wall-clock time and flushes
@@ -55,6 +60,8 @@ log = logging.getLogger(__name__)
 #: Metadata record names.
 META_RUN = "tdarc.run"
 META_END = "tdarc.end"
+#: Metadata of the time base: ``{"epoch_ns"}``, log_time = epoch_ns + t_ns.
+META_TIME = "tdarc.time"
 _STATE_NAMES = [s.name for s in sorted(DaemonState, key=int)]
 #: Cycles the writer gathers before it encodes them (a flush encodes what there is).
 BLOCK_CYCLES = 1000
@@ -122,6 +129,76 @@ def status_schema() -> dict[str, Any]:
                                  " more, by likely cause (tdarc_hil.latency); real time only"}}}
 
 
+# -- the channels, once: the recording's and the live server's ------------------------------
+
+@dataclass(frozen=True)
+class ChannelDef:
+    """One channel of a run: topic, schema and message encoding (MCAP's and Foxglove's)."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str  #: ``ros2msg`` or ``jsonschema``
+    schema_data: bytes
+    message_encoding: str  #: ``cdr`` or ``json``
+    mtype: schemas.MessageType | None = None  #: the CDR layout, per-cycle channels only
+
+
+def channel_definitions(meta: dict[str, Any]) -> list[ChannelDef]:
+    """The channels of a run described by ``meta`` (:func:`tdarc_hil.telemetry.run_meta`):
+    per leg state and gains, then timing, state changes, faults and status.
+
+    Raises
+    ------
+    ConfigError
+        A leg or joint name cannot name a ROS 2 message field.
+    """
+    robot = str(meta["robot"])
+
+    def cdr(topic: str, mtype: schemas.MessageType) -> ChannelDef:
+        return ChannelDef(topic, mtype.name, schemas.SCHEMA_ENCODING, mtype.schema_data,
+                          schemas.MESSAGE_ENCODING, mtype)
+
+    def js(topic: str, schema: dict[str, Any]) -> ChannelDef:
+        return ChannelDef(topic, str(schema["title"]), "jsonschema",
+                          json.dumps(schema).encode(), "json")
+
+    out = []
+    for leg in meta["legs"]:
+        name = str(leg["name"])
+        out += [cdr(topic_state(robot, name), schemas.leg_state_type(name, list(leg["joints"]))),
+                cdr(topic_gains(robot, name), schemas.GAINS)]
+    return [*out, cdr(topic_timing(robot), schemas.TIMING),
+            js(topic_state_changes(robot), state_change_schema()),
+            js(topic_faults(robot), fault_schema()), js(topic_status(robot), status_schema())]
+
+
+def state_change_payload(cycle: int, t_ns: int, state: str, why: str) -> bytes:
+    return json.dumps({"cycle": cycle, "t_ns": t_ns, "state": state, "why": why}).encode()
+
+
+def fault_payload(cycle: int, t_ns: int, reason: str, message: str) -> bytes:
+    return json.dumps({"cycle": cycle, "t_ns": t_ns, "reason": reason,
+                       "message": message}).encode()
+
+
+def status_payload(cycle: int, t_ns: int, body: dict[str, Any]) -> bytes:
+    return json.dumps({"cycle": cycle, "t_ns": t_ns, **body}).encode()
+
+
+def encode_cycles(defs: list[ChannelDef], meta: dict[str, Any],
+                  recs: NDArray[Any]) -> list[tuple[ChannelDef, NDArray[Any]]]:
+    """The CDR payloads of a block of ring records, per per-cycle channel of ``defs``."""
+    joint_names: list[str] = list(meta["joint_names"])
+    out: list[tuple[ChannelDef, NDArray[Any]]] = []
+    for li, leg in enumerate(meta["legs"]):
+        state, gains = defs[2 * li], defs[2 * li + 1]
+        assert state.mtype is not None
+        idx = [joint_names.index(j) for j in leg["joints"]]
+        out += [(state, schemas.encode_leg_state(state.mtype, recs, idx)),
+                (gains, schemas.encode_gains(recs, li))]
+    return [*out, (defs[2 * len(meta["legs"])], schemas.encode_timing(recs))]
+
+
 # -- writer -------------------------------------------------------------------------------
 
 class McapRunWriter:
@@ -147,8 +224,9 @@ class McapRunWriter:
         self.legs: list[dict[str, Any]] = list(meta["legs"])
         joint_names: list[str] = list(meta["joint_names"])
         # checked before the file is created: a name ROS 2 cannot carry is a config error
-        leg_types = [schemas.leg_state_type(str(leg["name"]), list(leg["joints"]))
-                     for leg in self.legs]
+        self.defs = channel_definitions(meta)
+        #: Unix time (ns) of loop time 0: log_time = epoch_ns + t_ns (see set_epoch)
+        self.epoch_ns = 0
         try:
             self._file: IO[bytes] = self.path.open("wb")
         except OSError as err:
@@ -157,33 +235,23 @@ class McapRunWriter:
         self.counts: dict[str, int] = {}
         self._channels: dict[str, int] = {}
 
-        def channel(topic: str, mtype: schemas.MessageType | None,
-                    json_schema: dict[str, Any] | None = None) -> int:
-            if mtype is not None:
-                sid = self._w.register_schema(mtype.name, schemas.SCHEMA_ENCODING,
-                                              mtype.schema_data)
-                cid = self._w.register_channel(topic, schemas.MESSAGE_ENCODING, sid)
-            else:
-                assert json_schema is not None
-                sid = self._w.register_schema(str(json_schema["title"]), "jsonschema",
-                                              json.dumps(json_schema).encode())
-                cid = self._w.register_channel(topic, "json", sid)
-            self._channels[topic] = cid
-            self.counts[topic] = 0
-            return cid
+        for d in self.defs:
+            sid = self._w.register_schema(d.schema_name, d.schema_encoding, d.schema_data)
+            self._channels[d.topic] = self._w.register_channel(d.topic, d.message_encoding, sid)
+            self.counts[d.topic] = 0
 
         self._legs: list[tuple[int, int, list[int], schemas.MessageType, str, str]] = []
-        for leg, mtype in zip(self.legs, leg_types, strict=True):
-            name = str(leg["name"])
+        for li, leg in enumerate(self.legs):
+            state, gains = self.defs[2 * li], self.defs[2 * li + 1]
+            assert state.mtype is not None
             idx = [joint_names.index(j) for j in leg["joints"]]
-            ts, tg = topic_state(self.robot, name), topic_gains(self.robot, name)
-            self._legs.append((channel(ts, mtype), channel(tg, schemas.GAINS), idx, mtype,
-                               ts, tg))
+            self._legs.append((self._channels[state.topic], self._channels[gains.topic], idx,
+                               state.mtype, state.topic, gains.topic))
         self._timing_topic = topic_timing(self.robot)
-        self._timing = channel(self._timing_topic, schemas.TIMING)
-        self._changes = channel(topic_state_changes(self.robot), None, state_change_schema())
-        self._faults = channel(topic_faults(self.robot), None, fault_schema())
-        self._status = channel(topic_status(self.robot), None, status_schema())
+        self._timing = self._channels[self._timing_topic]
+        self._changes = self._channels[topic_state_changes(self.robot)]
+        self._faults = self._channels[topic_faults(self.robot)]
+        self._status = self._channels[topic_status(self.robot)]
         self._topic_of = {cid: topic for topic, cid in self._channels.items()}
         self._pending: NDArray[Any] | None = None  # cycles not yet encoded: [:_pending_n]
         self._pending_n = 0
@@ -193,9 +261,19 @@ class McapRunWriter:
         self.flush()
         self._closed = False
 
+    def set_epoch(self, epoch_ns: int) -> None:
+        """Log and publish times from now on: ``epoch_ns + t_ns`` (Unix time in ns).
+
+        Real time: the Unix time of the loop's first cycle; lock-step: the Unix time at
+        the start, plus simulated time. Recorded as the ``tdarc.time`` metadata record.
+        """
+        self._encode_pending()  # anything gathered so far keeps the time it was given
+        self.epoch_ns = int(epoch_ns)
+        self._w.add_metadata(META_TIME, {"json": json.dumps({"epoch_ns": self.epoch_ns})})
+
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
         self.counts[self._topic_of[cid]] += 1
-        self._w.add_message(cid, max(0, t_ns), data)
+        self._w.add_message(cid, self.epoch_ns + max(0, t_ns), data)
         self._unflushed += 1
 
     def write_cycles(self, recs: NDArray[Any]) -> None:
@@ -225,7 +303,7 @@ class McapRunWriter:
             return
         recs = self._pending[:self._pending_n]
         self._pending_n = 0
-        t = np.maximum(recs["t_ns"], 0)
+        t = np.maximum(recs["t_ns"], 0) + self.epoch_ns
         w = self._w
         w.add_block(self._timing, t, schemas.encode_timing(recs))
         for li, (cs, cg, idx, mtype, _, _) in enumerate(self._legs):
@@ -233,16 +311,13 @@ class McapRunWriter:
             w.add_block(cg, t, schemas.encode_gains(recs, li))
 
     def write_state_change(self, cycle: int, t_ns: int, state: str, why: str) -> None:
-        self._add(self._changes, t_ns, json.dumps(
-            {"cycle": cycle, "t_ns": t_ns, "state": state, "why": why}).encode())
+        self._add(self._changes, t_ns, state_change_payload(cycle, t_ns, state, why))
 
     def write_fault(self, cycle: int, t_ns: int, reason: str, message: str) -> None:
-        self._add(self._faults, t_ns, json.dumps(
-            {"cycle": cycle, "t_ns": t_ns, "reason": reason, "message": message}).encode())
+        self._add(self._faults, t_ns, fault_payload(cycle, t_ns, reason, message))
 
     def write_status(self, cycle: int, t_ns: int, body: dict[str, Any]) -> None:
-        self._add(self._status, t_ns, json.dumps(
-            {"cycle": cycle, "t_ns": t_ns, **body}).encode())
+        self._add(self._status, t_ns, status_payload(cycle, t_ns, body))
 
     def maybe_flush(self, now: float | None = None) -> bool:
         """Finish the chunk and flush the file if ``flush_s`` has passed since the last time."""
@@ -299,6 +374,9 @@ class RecordedRun:
     faults: list[dict[str, Any]] = field(default_factory=list)
     statuses: list[dict[str, Any]] = field(default_factory=list)
     cycles: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: Unix time (ns) of loop time 0 (the ``tdarc.time`` record); None in recordings made
+    #: before it, whose log times count from 0
+    epoch_ns: int | None = None
 
     @property
     def robot(self) -> str:
@@ -339,9 +417,19 @@ class _Scan:
     raw: dict[str, list[bytes]] = field(default_factory=dict)
     meta: dict[str, Any] | None = None
     end: dict[str, Any] | None = None
+    epoch_ns: int | None = None
     stats: Any = None
     complete: bool = False
     problems: list[str] = field(default_factory=list)
+
+
+def _metadata(out: _Scan, name: str, metadata: dict[str, str]) -> None:
+    if name == META_RUN:
+        out.meta = json.loads(metadata["json"])
+    elif name == META_END:
+        out.end = json.loads(metadata["json"])
+    elif name == META_TIME:
+        out.epoch_ns = int(json.loads(metadata["json"])["epoch_ns"])
 
 
 def _scan(f: IO[bytes], size: int) -> _Scan:
@@ -365,10 +453,7 @@ def _scan(f: IO[bytes], size: int) -> _Scan:
             elif isinstance(rec, Schema):
                 out.schemas[rec.id] = rec.name
             elif isinstance(rec, Metadata):
-                if rec.name == META_RUN:
-                    out.meta = json.loads(rec.metadata["json"])
-                elif rec.name == META_END:
-                    out.end = json.loads(rec.metadata["json"])
+                _metadata(out, rec.name, rec.metadata)
             elif isinstance(rec, Statistics):
                 out.stats = rec
             elif isinstance(rec, Footer):
@@ -428,8 +513,10 @@ def read_run(path: str | Path) -> RecordedRun:
     if sc.end and sc.end.get("cycles_dropped"):
         problems.append(f"{sc.end['cycles_dropped']} cycles were dropped by the telemetry ring"
                         " (the worker fell behind); they are missing from every channel")
-    return _assemble(path, sc.meta, sc.raw, sc.encodings, counts, summary_counts, sc.end,
-                     sc.complete, problems)
+    run = _assemble(path, sc.meta, sc.raw, sc.encodings, counts, summary_counts, sc.end,
+                    sc.complete, problems)
+    run.epoch_ns = sc.epoch_ns
+    return run
 
 
 def _loads(msgs: list[bytes]) -> list[dict[str, Any]]:

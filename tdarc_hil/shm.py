@@ -7,7 +7,8 @@ segment (``multiprocessing.shared_memory``)::
                    [0] magic ("TDARCRNG" as an integer)   [1] capacity (records, power of 2)
                    [2] record size (bytes)                [3] head: records ever written
                    [4] tail: records ever read            [5] dropped: records refused (full)
-                   [6] stop: the producer has finished    [7] reserved
+                   [6] stop: the producer has finished    [7] user word (the telemetry
+                                                              ring: Unix time of t_ns = 0)
     offset 64    capacity records of the ring's numpy structured dtype; record ``k`` lives in
                  slot ``k % capacity``, and its first field ``seq`` holds ``k``.
 
@@ -32,7 +33,7 @@ from tdarc_hil.errors import TdarcError
 
 MAGIC = int.from_bytes(b"TDARCRNG", "little")
 HEADER_BYTES = 64
-_MAGIC, _CAPACITY, _RECORD, HEAD, TAIL, DROPPED, STOP = range(7)
+_MAGIC, _CAPACITY, _RECORD, HEAD, TAIL, DROPPED, STOP, USER = range(8)
 
 
 class RingError(TdarcError, ValueError):

@@ -49,7 +49,7 @@ import numpy as np
 
 from tdarc_hil.daemon import CycleSample, FrameCounters
 from tdarc_hil.errors import TdarcError
-from tdarc_hil.shm import DROPPED, HEAD, TAIL, ShmRing
+from tdarc_hil.shm import DROPPED, HEAD, TAIL, USER, ShmRing
 from tdarc_hil.timing import Window
 
 if TYPE_CHECKING:
@@ -243,6 +243,8 @@ class TelemetryOptions:
     event_slots: int = 256
     flush_s: float = 0.5
     status_every_cycles: int = 100
+    #: Serve the run live over the Foxglove WebSocket protocol on 127.0.0.1:<port>.
+    foxglove_port: int | None = None
     measure_cost: bool = False
 
     def __post_init__(self) -> None:
@@ -270,7 +272,7 @@ class TelemetryOptions:
 
     @property
     def enabled(self) -> bool:
-        return self.publish or self.record_path is not None
+        return self.publish or self.record_path is not None or self.foxglove_port is not None
 
 
 @dataclass(frozen=True, slots=True)
@@ -380,6 +382,8 @@ class TelemetrySink:
         self.events_dropped = 0
         self.cost = Window(100_000) if spec.options.measure_cost else None
         self._closed = False
+        #: What the worker reported when it was ready (pid, listen, record, foxglove URL).
+        self.ready: dict[str, Any] = {}
         # producer state and field views (the hot path writes through these)
         self._head = 0
         self._tail = 0
@@ -441,6 +445,7 @@ class TelemetrySink:
             for kind, body in self._pipe.read(0.05):
                 self._note(kind, body)
                 if kind == "ready":
+                    self.ready = dict(body)
                     log.info("telemetry worker pid %s ready: %s", self._proc.pid, body)
                     return
                 if kind == "error":
@@ -504,6 +509,8 @@ class TelemetrySink:
             f[3][j] = s.dq_d
             f[4][j] = s.tau
             f[5][j] = s.gains
+            if head == 0:  # before the first record is published: the worker's time base
+                self._hdr[USER] = self.epoch_ns(s.t_ns)
             self._head = head + 1
             self._hdr[HEAD] = head + 1
             self.written += 1
@@ -515,6 +522,20 @@ class TelemetrySink:
             self._push_counters(d, s.cycle, s.t_ns)
         if self._calls % self.CHECK_EVERY == 0:
             self.check()
+
+    def epoch_ns(self, t_ns: int) -> int:
+        """Unix time in ns of loop time 0, given the loop time ``t_ns`` of the cycle at hand.
+
+        Real time: the first cycle's wake-up (the daemon's monotonic start) carried to the
+        Unix clock by reading both clocks back to back, so the recording's times line up
+        with ``candump -L`` logs; lock-step: the run's start (``started_unix_ns``), to which
+        simulated time is added.
+        """
+        if self.spec.meta.get("lockstep"):
+            return int(self.spec.meta["started_unix_ns"])
+        d = self._daemon
+        mono0 = d.t_start_ns if d is not None else time.monotonic_ns() - t_ns
+        return time.time_ns() - time.monotonic_ns() + mono0
 
     # -- events -----------------------------------------------------------------------------
 
@@ -593,6 +614,7 @@ class TelemetrySink:
             else str(self.options.zenoh_config),
             "record_path": None if self.options.record_path is None
             else str(self.options.record_path),
+            "foxglove": self.ready.get("foxglove"),
             "cycles_written": self.written,
             "cycles_dropped": self.dropped,
             "events_written": self.events_written,
@@ -671,6 +693,11 @@ def add_cli_arguments(parser: Any, *, record: bool = True) -> None:
     if record:
         group.add_argument("--record", type=Path, default=None, metavar="RUN.mcap",
                            help="record the whole run to this MCAP file")
+    group.add_argument("--foxglove", type=argtypes.integer(1, 65535), nargs="?", const=8765,
+                       default=None, metavar="PORT",
+                       help="serve the run live to Foxglove on ws://127.0.0.1:PORT (8765"
+                            " without a PORT; the recording's channels, so the shipped layout"
+                            " works live; needs tdarc-hil[foxglove]; default: off)")
 
 
 def options_from_args(args: Any, *, record: Path | None = None) -> TelemetryOptions | None:
@@ -680,7 +707,8 @@ def options_from_args(args: Any, *, record: Path | None = None) -> TelemetryOpti
     path = getattr(args, "record", None) if record is None else record
     opts = TelemetryOptions.for_port(
         args.telemetry_port, publish=bool(args.telemetry or args.zenoh_config is not None),
-        zenoh_config=args.zenoh_config, record_path=path)
+        zenoh_config=args.zenoh_config, record_path=path,
+        foxglove_port=getattr(args, "foxglove", None))
     return opts if opts.enabled else None
 
 

@@ -33,7 +33,7 @@ import sys
 import time
 import traceback
 from multiprocessing import resource_tracker
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from tdarc_hil.daemon import DaemonState
 from tdarc_hil.latency import CAUSES
 from tdarc_hil.recording import McapRunWriter
-from tdarc_hil.shm import ShmRing
+from tdarc_hil.shm import USER, ShmRing
 from tdarc_hil.telemetry import (
     _LEN,
     EVENT_DTYPE,
@@ -61,6 +61,9 @@ from tdarc_hil.telemetry import (
     status_key,
     zenoh_config,
 )
+
+if TYPE_CHECKING:
+    from tdarc_hil.foxglove_live import FoxgloveLive
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +132,8 @@ class Worker:
         self.cycles = _attach(cycle_dtype(spec.n_joints, spec.n_legs), spec.cycle_ring)
         self.events = _attach(EVENT_DTYPE, spec.event_ring)
         self.mcap: McapRunWriter | None = None
+        self.live: FoxgloveLive | None = None
+        self.epoch_ns = 0  # Unix time of loop time 0, from the ring's header (0: not yet)
         self.session: Any = None
         self.pubs: dict[str, Any] = {}
         self.stats: dict[str, Any] = {
@@ -155,6 +160,10 @@ class Worker:
             if self.opts.record_path is not None:
                 self.mcap = McapRunWriter(self.opts.record_path, spec.meta,
                                           flush_s=self.opts.flush_s)
+            if self.opts.foxglove_port is not None:
+                from tdarc_hil.foxglove_live import FoxgloveLive
+
+                self.live = FoxgloveLive(spec.meta, self.opts.foxglove_port)
             if self.opts.publish:
                 self._open_zenoh()
         except BaseException:
@@ -204,19 +213,34 @@ class Worker:
         self.stats["cpu_s"] = time.process_time() - cpu0
         return self._finish()
 
+    @property
+    def outputs(self) -> list[McapRunWriter | FoxgloveLive]:
+        """Where cycles and events go: the MCAP file and the live server, as configured."""
+        return [out for out in (self.mcap, self.live) if out is not None]
+
+    def _take_epoch(self) -> None:
+        """The time base, once the loop's side has written it (before its first record)."""
+        epoch = int(self.cycles.header[USER])
+        if epoch:
+            self.epoch_ns = epoch
+            for out in self.outputs:
+                out.set_epoch(epoch)
+
     def _step(self) -> bool:
         evs = self.events.pop(256) if self.events.pending() else None
+        recs = self.cycles.pop(POP_MAX)
+        if not self.epoch_ns:  # written before the first record was: there if records are
+            self._take_epoch()
         if evs is not None and evs.size:
             self._on_events(evs)
-        recs = self.cycles.pop(POP_MAX)
         if recs.size:
             self._on_cycles(recs)
         return bool((evs is not None and evs.size) or recs.size)
 
     def _on_cycles(self, recs: NDArray[Any]) -> None:
         self.stats["cycles_read"] += int(recs.size)
-        if self.mcap is not None:
-            self.mcap.write_cycles(recs)
+        for out in self.outputs:
+            out.write_cycles(recs)
         self.last = recs[-1]  # recs is the worker's own copy
         if self.session is not None:
             self._window_add(recs)
@@ -252,14 +276,14 @@ class Worker:
                 item = {"cycle": cycle, "t_ns": t_ns, **body}
                 self.state_changes.append(item)
                 self.state_changes = self.state_changes[-20:]
-                if self.mcap is not None:
-                    self.mcap.write_state_change(cycle, t_ns, body["state"], body["why"])
+                for out in self.outputs:
+                    out.write_state_change(cycle, t_ns, body["state"], body["why"])
                 self.status_dirty = True
             elif kind == EventKind.FAULT:
                 self.faults.append({"cycle": cycle, "t_ns": t_ns, **body})
                 self.faults = self.faults[-50:]
-                if self.mcap is not None:
-                    self.mcap.write_fault(cycle, t_ns, body["reason"], body["message"])
+                for out in self.outputs:
+                    out.write_fault(cycle, t_ns, body["reason"], body["message"])
                 self.status_dirty = True
 
     def _on_counters(self, cycle: int, t_ns: int, vals: list[int]) -> None:
@@ -273,11 +297,11 @@ class Worker:
             else {}
         self.counters = {"state": state, "legs": legs, "ring_dropped": vals[1],
                          "events_dropped": vals[2]}
-        if self.mcap is not None:
-            self.mcap.write_status(cycle, t_ns, {
-                "state": state, "legs": {n: {"counters": c} for n, c in legs.items()},
+        body = {"state": state, "legs": {n: {"counters": c} for n, c in legs.items()},
                 "ring_dropped": vals[1], "events_dropped": vals[2],
-                "late_cycles_by_cause": self.late_cycles})
+                "late_cycles_by_cause": self.late_cycles}
+        for out in self.outputs:
+            out.write_status(cycle, t_ns, body)
 
     # -- zenoh ------------------------------------------------------------------------------
 
@@ -411,6 +435,9 @@ class Worker:
         return dict(self.stats)
 
     def close(self, *, finish: bool = True) -> None:
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         if self.session is not None:
             for pub in self.pubs.values():
                 pub.undeclare()
@@ -476,7 +503,9 @@ def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     try:
         _send(stdout, "ready", {"pid": os.getpid(), "notes": notes,
                                 "listen": list(spec.options.listen) if worker.session else [],
-                                "record": str(spec.options.record_path or "")})
+                                "record": str(spec.options.record_path or ""),
+                                "foxglove": None if worker.live is None
+                                else f"ws://127.0.0.1:{worker.live.port}"})
         stats = worker.run(stdin.fileno())
     except OSError as err:
         # the environment, not a bug (a full disk, say): one line for the daemon's status and

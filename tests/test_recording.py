@@ -86,7 +86,7 @@ def _decoded(path: Path) -> list[tuple[str, str, int, Any]]:
     return out
 
 
-def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_loop_time(
+def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
         recorded: tuple[InProcessRun, Path]) -> None:
     run, path = recorded
     with path.open("rb") as f:
@@ -102,9 +102,11 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_loop_time(
     assert {t: encodings[t] for t in TOPICS - per_cycle} == dict.fromkeys(
         TOPICS - per_cycle, ("json", "jsonschema"))
     seen: dict[str, Any] = {}
+    epoch = read_run(path).epoch_ns  # lock-step: the start's Unix time
+    assert epoch is not None and epoch > 1_700_000_000 * 10**9
     for topic, _, log_time, msg in _decoded(path):
         t_ns = msg["t_ns"] if isinstance(msg, dict) else msg.t_ns
-        assert log_time == t_ns
+        assert log_time == epoch + t_ns
         seen.setdefault(topic, msg)
     joint = seen["/tdarc/ccub/right/state"].joints.r_knee
     assert set(joint.__slots__) == {"q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad",
@@ -231,8 +233,10 @@ def test_the_foxglove_layout_plots_recorded_fields(
 
 
 def _messages(path: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, log time since the run's time base, payload) of every message."""
+    epoch = read_run(path).epoch_ns or 0
     with path.open("rb") as f:
-        return [(channel.topic, message.log_time, message.data)
+        return [(channel.topic, message.log_time - epoch, message.data)
                 for _, channel, message in make_reader(f).iter_messages()]
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from mcap.reader import make_reader
+
 from tdarc_hil.cli import main
 from tdarc_hil.recording import read_run
 
@@ -20,6 +22,7 @@ def test_run_records_every_cycle_in_real_time(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     summary = tmp_path / "summary.json"
     tag = f"rec{os.getpid()}"
+    t_before = time.time_ns()
     code = main(["--log-level", "WARNING", "run", "--interface", "virtual", "--channel",
                  f"{tag}a,{tag}b", "--seconds", "1", "--no-control-socket", "--record",
                  str(path), "--summary", str(summary)])
@@ -33,6 +36,14 @@ def test_run_records_every_cycle_in_real_time(tmp_path: Path) -> None:
     assert rec.counts["/tdarc/ccub/timing"] == rec.recorder.n
     assert rec.meta["lockstep"] is False
     assert done["telemetry"]["cycles_dropped"] == 0  # the sink's status, in the summary
+    # log times on the Unix clock: the first cycle's wake-up plus the loop's time since
+    assert rec.epoch_ns is not None and t_before < rec.epoch_ns < time.time_ns()
+    with path.open("rb") as f:
+        times = [(m.log_time, m.publish_time) for _, ch, m in make_reader(f).iter_messages(
+            topics=["/tdarc/ccub/timing"])]
+    t_ns = (rec.recorder.view("t_s") * 1e9).round().astype(int)
+    assert [lt for lt, _ in times] == [rec.epoch_ns + t for t in t_ns.tolist()]
+    assert all(lt == pt for lt, pt in times)
 
 
 def _workers(pid: int) -> list[int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import sys
 from pathlib import Path
@@ -69,6 +70,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"# {rec.path.name}: robot {rec.robot}, scenario"
           f" {rec.scenario.name if rec.scenario else '?'}, {legs},"
           f" {'lock-step' if rec.meta.get('lockstep') else 'real time'}")
+    if rec.epoch_ns is not None:
+        start = datetime.datetime.fromtimestamp(rec.epoch_ns / 1e9, datetime.UTC)
+        print(f"started {start:%Y-%m-%d %H:%M:%S.%f}"[:-3] + " UTC (log times: Unix time"
+              + (", plus simulated time)" if rec.meta.get("lockstep") else ")"))
+    else:
+        print("log times count from 0 (a recording made before Unix-time log times)")
     print(f"{rec.recorder.n} cycles ({span}),"
           f" {sum(rec.counts.values())} messages on {len(rec.counts)} channels,"
           f" {'complete' if rec.complete and not rec.lost else 'INCOMPLETE: ' + rec.lost}")
