@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from mcap.reader import make_reader
 
 from tdarc_hil.cli import main
