@@ -54,11 +54,10 @@ from numpy.typing import NDArray
 from drivers import protocol as p
 from drivers.bus import BusState, CanBus, RxFrame, wait_any
 from tdarc_hil.config import FaultTorque, LegConfig, RobotConfig
-from tdarc_hil.control import JointController
 from tdarc_hil.errors import BusError, DecodeError, InterfaceDownError
-from tdarc_hil.estimation import DelayEstimator
+from tdarc_hil.kernel import LegKernel
 from tdarc_hil.latency import Attribution, GcPolicy
-from tdarc_hil.safety import JointLimits, first_non_finite, limit_torque
+from tdarc_hil.safety import JointLimits, first_non_finite
 from tdarc_hil.scenario import JOINT_NAMES, Scenario, SmoothStart
 from tdarc_hil.timing import Clock, Percentiles, Window
 
@@ -133,7 +132,7 @@ class Leg:
     index: tuple[int, ...]  # positions of this leg's joints in the scenario's joint order
     sel: slice | NDArray[np.intp]  # the same, as a slice where contiguous (no copy)
     limits: JointLimits
-    controller: JointController
+    kernel: LegKernel  # estimation, control law and safety limits, fused
     node_slot: dict[int, int]
     feedback: FloatArray  # (2n,): q then dq, one buffer so one finiteness check covers both
     q: FloatArray  # view of feedback[:n]
@@ -286,7 +285,6 @@ class Daemon:
         n = len(names)
         c = self.cfg.controller
         params = c.params(leg.controller, n)
-        estimator = DelayEstimator(n, self.cfg.safety.velocity_cutoff_hz, c.accel_cutoff_hz)
         limits = JointLimits(
             names=names,
             tau_max_nm=np.array([j.tau_max_nm for j in leg.joints]),
@@ -295,12 +293,16 @@ class Daemon:
             dq_max_rad_s=np.array([j.dq_max_rad_s for j in leg.joints]),
         )
         index = tuple(JOINT_NAMES.index(name) for name in names)
+        kernel = LegKernel(params, limits, index,
+                           velocity_cutoff_hz=self.cfg.safety.velocity_cutoff_hz,
+                           accel_cutoff_hz=c.accel_cutoff_hz,
+                           torque_scale=self.cfg.safety.torque_scale)
         contiguous = index == tuple(range(index[0], index[0] + n))
         feedback = np.zeros(2 * n)
         return Leg(
             cfg=leg, bus=bus, index=index,
             sel=slice(index[0], index[0] + n) if contiguous else np.array(index, dtype=np.intp),
-            limits=limits, controller=JointController(params, estimator),
+            limits=limits, kernel=kernel,
             node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
             feedback=feedback, q=feedback[:n], dq=feedback[n:],
             stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
@@ -441,7 +443,7 @@ class Daemon:
 
     def _start_running(self, now_ns: int) -> None:
         for leg in self.legs:
-            leg.controller.reset()
+            leg.kernel.reset()
             leg.tau_cmd.fill(0.0)
             leg.last_sample_ns = -1
             self._q_all[leg.sel] = leg.q
@@ -468,7 +470,7 @@ class Daemon:
         # FAULT first: a send that fails below must not latch a second, later fault over it
         self._set_state(DaemonState.FAULT, f"{reason.name}: {message}")
         for leg in self.legs:
-            leg.controller.reset()
+            leg.kernel.reset()
             leg.tau_cmd.fill(0.0)
             leg.last_sample_ns = -1
         self._holds_before = self.envelope_holds
@@ -733,15 +735,16 @@ class Daemon:
                                                    "desired acceleration": ddq_d})
             self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")
             return
+        desired = (q_d.tolist(), dq_d.tolist(), ddq_d.tolist())  # the kernel's floats
         for leg in self.legs:
             if leg.n_fresh < len(leg.names):
                 leg.counters.held_cycles += 1
-            elif not self._run_leg(leg, sample_ns, q_d, dq_d, ddq_d):
+            elif not self._run_leg(leg, sample_ns, *desired):
                 return
         self._desired = (q_d, dq_d)
 
-    def _run_leg(self, leg: Leg, sample_ns: int, q_d: FloatArray, dq_d: FloatArray,
-                 ddq_d: FloatArray) -> bool:
+    def _run_leg(self, leg: Leg, sample_ns: int, q_d: list[float], dq_d: list[float],
+                 ddq_d: list[float]) -> bool:
         """One leg's command into ``leg.tau_cmd``; False once it had to fault."""
         # a sum is finite only if every term is (decoded feedback is far from overflow)
         if not math.isfinite(float(leg.feedback.sum())):
@@ -756,19 +759,17 @@ class Daemon:
                              " did not advance between two samples")
             return False
         leg.last_sample_ns = sample_ns
-        sel = leg.sel
-        tau = leg.controller.update(leg.q, None, q_d[sel], dq_d[sel], ddq_d[sel], dt_s)
-        if not math.isfinite(float(tau.sum())):
+        # estimation, law, saturation and envelopes (:mod:`tdarc_hil.kernel`)
+        tau = leg.kernel.step(leg.q.tolist(), leg.dq.tolist(), q_d, dq_d, ddq_d, dt_s)
+        if tau is None:
             # a non-finite entry, or finite ones so huge that they overflow: no command
-            bad = (first_non_finite(leg.names, torque=tau)
-                   or f"torques {tau.tolist()} beyond any sane range")
+            raw = leg.kernel.raw_tau
+            bad = (first_non_finite(leg.names, torque=np.array(raw))
+                   or f"torques {raw} beyond any sane range")
             self.raise_fault(FaultReason.NON_FINITE,
                              f"leg {leg.cfg.name!r}: control law gave {bad}")
             return False
-        limit_torque(leg.limits, tau, leg.q, leg.dq, leg.tau_cmd)
-        if self.torque_scale != 1.0:
-            leg.tau_cmd *= self.torque_scale
-        leg.controller.applied(leg.tau_cmd)
+        leg.tau_cmd[:] = tau  # after the limits and the torque scale
         return True
 
     def _safe_torque(self) -> None:
@@ -791,8 +792,7 @@ class Daemon:
             self._q_all[leg.sel] = leg.q
             self._dq_all[leg.sel] = leg.dq
             self._tau_all[leg.sel] = leg.tau_cmd
-            st = leg.controller.state
-            self._gains[li] = (st.beta[0], st.beta[1], st.c, st.s_norm, st.xi_norm)
+            self._gains[li] = leg.kernel.gains
         if self.state is DaemonState.RUNNING:
             self._qd_all[:], self._dqd_all[:] = self._desired
         else:

@@ -3,7 +3,8 @@
 :class:`LegKernel` computes, sample for sample, what the daemon's reference chain computes::
 
     JointController.update(q, None, q_d, dq_d, ddq_d, dt)   # estimation + control_step
-    -> finiteness check -> limit_torque(limits, tau, q, dq) -> JointController.applied
+    -> finiteness check -> limit_torque(limits, tau, q, dq) -> times torque_scale
+    -> JointController.applied
 
 (:mod:`tdarc_hil.estimation`, :func:`tdarc_hil.control.control_step`,
 :func:`tdarc_hil.safety.limit_torque`), but on plain Python floats in one pass per joint: the
@@ -42,12 +43,10 @@ _TDC, _ARTDC, _TDARC = 0, 1, 2
 _KINDS = {ControllerKind.TDC: _TDC, ControllerKind.ARTDC: _ARTDC, ControllerKind.TDARC: _TDARC}
 
 
-def _product(mat: list[Any], full: bool, x: list[float]) -> list[float]:
-    """``mat @ x`` for a full matrix (rows), ``mat * x`` for a diagonal (its entries)."""
-    if not full:
-        return [m * xi for m, xi in zip(mat, x, strict=True)]
+def _product(rows: list[list[float]], x: list[float]) -> list[float]:
+    """``rows @ x``, each row summed in order."""
     out = []
-    for row in mat:
+    for row in rows:
         acc = 0.0
         for m, xi in zip(row, x, strict=True):
             acc += m * xi
@@ -72,20 +71,64 @@ class LegKernel:
         Where the leg's joints sit in the robot-wide desired-state lists :meth:`step` gets.
     velocity_cutoff_hz, accel_cutoff_hz:
         The estimator's low-pass filters, as :class:`~tdarc_hil.estimation.DelayEstimator`.
+    torque_scale:
+        ``[safety] torque_scale`` (0 < X <= 1): the torque after the limits times X, which is
+        also what the estimation is told was applied.
     """
 
     __slots__ = (
-        "_a", "_accel_cutoff_hz", "_alpha", "_btp", "_dq_max", "_eps", "_gamma0", "_gamma1", "_hi",
-        "_index", "_kd", "_kd_full", "_kind", "_kp", "_kp_full", "_leak0", "_leak1", "_lo",
-        "_lower0", "_lower1", "_mbar", "_n", "_q_prev", "_s", "_scale", "_tau_max",
-        "_upper0", "_upper1", "_v", "_velocity_cutoff_hz", "at_bound", "beta0", "beta1",
-        "branch", "c", "deadzone", "has_s_prev", "params", "raw_tau", "s_norm", "samples",
-        "tau_applied", "xi_norm",
+        "_a",
+        "_accel_cutoff_hz",
+        "_alpha",
+        "_btp",
+        "_dq_max",
+        "_eps",
+        "_ga",
+        "_gains_dt",
+        "_gamma0",
+        "_gamma1",
+        "_gv",
+        "_hi",
+        "_index",
+        "_kd",
+        "_kd_full",
+        "_kind",
+        "_kp",
+        "_kp_full",
+        "_leak0",
+        "_leak1",
+        "_lo",
+        "_lower0",
+        "_lower1",
+        "_mbar",
+        "_n",
+        "_q_prev",
+        "_s",
+        "_scale",
+        "_tau_max",
+        "_torque_scale",
+        "_upper0",
+        "_upper1",
+        "_v",
+        "_velocity_cutoff_hz",
+        "at_bound",
+        "beta0",
+        "beta1",
+        "branch",
+        "c",
+        "deadzone",
+        "has_s_prev",
+        "params",
+        "raw_tau",
+        "s_norm",
+        "samples",
+        "tau_applied",
+        "xi_norm",
     )
 
     def __init__(self, params: ControlParams, limits: JointLimits,
                  index: Sequence[int] | None = None, *, velocity_cutoff_hz: float = 0.0,
-                 accel_cutoff_hz: float = 0.0) -> None:
+                 accel_cutoff_hz: float = 0.0, torque_scale: float = 1.0) -> None:
         n = params.n
         if len(limits.names) != n:
             raise ParameterError(f"limits for {len(limits.names)} joints, controller has {n}")
@@ -93,7 +136,10 @@ class LegKernel:
                             ("accel_cutoff_hz", accel_cutoff_hz)):
             if not math.isfinite(value) or value < 0.0:
                 raise ParameterError(f"{name} = {value!r} must be finite and >= 0 (0 = off)")
+        if not (math.isfinite(torque_scale) and 0.0 < torque_scale <= 1.0):
+            raise ParameterError(f"torque_scale = {torque_scale!r} must be in (0, 1]")
         self.params = params
+        self._torque_scale = float(torque_scale)
         self._n = n
         self._index = tuple(range(n)) if index is None else tuple(index)
         if len(self._index) != n:
@@ -101,6 +147,8 @@ class LegKernel:
         self._kind = _KINDS[params.kind]
         self._velocity_cutoff_hz = float(velocity_cutoff_hz)
         self._accel_cutoff_hz = float(accel_cutoff_hz)
+        self._gains_dt = math.nan
+        self._gv = self._ga = 1.0
         # KP, KD: their diagonals where diagonal (the cheap product), full rows otherwise
         self._kp_full = params.kp_diag is None
         self._kd_full = params.kd_diag is None
@@ -212,6 +260,9 @@ class LegKernel:
                 if (qi <= lo[i] or dqi <= -dm) and t < 0.0:
                     t = 0.0
             out[i] = t
+        if self._torque_scale != 1.0:
+            scale = self._torque_scale
+            out = [t * scale for t in out]
         self.tau_applied[:] = out
         return out
 
@@ -232,8 +283,12 @@ class LegKernel:
             q_prev[:] = q
             self.samples = 2
             return False
-        gv = lowpass_gain(dt_s, self._velocity_cutoff_hz)
-        ga = lowpass_gain(dt_s, self._accel_cutoff_hz) if samples > 2 else 1.0
+        if dt_s != self._gains_dt:  # the same period every sample, mostly
+            self._gains_dt = dt_s
+            self._gv = lowpass_gain(dt_s, self._velocity_cutoff_hz)
+            self._ga = lowpass_gain(dt_s, self._accel_cutoff_hz)
+        gv = self._gv
+        ga = self._ga if samples > 2 else 1.0
         for i in range(n):
             raw_v = (q[i] - q_prev[i]) / dt_s
             v_prev = v[i]
@@ -251,20 +306,18 @@ class LegKernel:
         n, index, v = self._n, self._index, self._v
         e = [q_d[index[i]] - q[i] for i in range(n)]
         de = [dq_d[index[i]] - v[i] for i in range(n)]
-        pe = _product(self._kp, self._kp_full, e)
-        pd = _product(self._kd, self._kd_full, de)
+        pe = _product(self._kp, e) if self._kp_full else [
+            k * x for k, x in zip(self._kp, e, strict=True)]
+        pd = _product(self._kd, de) if self._kd_full else [
+            k * x for k, x in zip(self._kd, de, strict=True)]
         for i in range(n):
             u[i] = pe[i] + pd[i] + ddq_d[index[i]]
         if self._kind != _TDC:
             scale = self._scale
-            xi = [x * scale for x in e] + [x * scale for x in de]
+            xi = [x * scale for x in e]
+            xi += [x * scale for x in de]
             s_prev = self._s
-            s = [0.0] * n
-            for i in range(n):
-                acc = 0.0
-                for k, b in enumerate(self._btp[i]):
-                    acc += b * xi[k]
-                s[i] = acc
+            s = _product(self._btp, xi)
             ss = 0.0
             for x in s:
                 ss += x * x

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterator
 
 import numpy as np
@@ -10,8 +11,8 @@ import pytest
 
 from drivers import protocol as p
 from tdarc_hil.config import FaultTorque
-from tdarc_hil.control import JointController
 from tdarc_hil.daemon import DaemonState, FaultReason
+from tdarc_hil.kernel import LegKernel
 from tdarc_hil.timing import SimulatedClock
 from tests.scripted import Rig, rig, virtual_robot
 
@@ -152,10 +153,10 @@ def test_fault_resets_gains_and_history_and_needs_an_explicit_clear(r: Rig) -> N
     r.run_to_running()
     for _ in range(50):
         r.cycle(q_rad=0.01)
-    ctrl = r.daemon.legs[0].controller
-    assert ctrl.estimator.samples == 3 and ctrl.state.beta[0] > 0.0
+    kernel = r.daemon.legs[0].kernel
+    assert kernel.samples == 3 and kernel.beta0 > 0.0
     r.daemon.raise_fault(FaultReason.BUS_ERROR, "scripted")
-    assert ctrl.estimator.samples == 0 and ctrl.state.beta[0] == 0.0
+    assert kernel.samples == 0 and kernel.beta0 == 0.0
     assert not r.daemon.request("arm")["ok"]
     for _ in range(20):
         r.cycle()
@@ -182,8 +183,16 @@ def test_non_finite_torque_is_a_fault_and_is_never_framed(
     r: Rig, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     r.run_to_running()
-    bad = np.array([0.0, np.nan, 0.0])
-    monkeypatch.setattr(JointController, "update", lambda *a, **k: bad)
+    for _ in range(3):
+        r.cycle()  # the estimation history is complete: the law runs
+    assert r.daemon.legs[0].kernel.ready
+
+    def nan_law(self: LegKernel, *args: object) -> None:
+        u = args[-1]
+        assert isinstance(u, list)
+        u[:] = [0.0, math.nan, 0.0]
+
+    monkeypatch.setattr(LegKernel, "_law", nan_law)
     frames = r.cycle()
     assert state(r) is DaemonState.FAULT
     assert r.daemon.fault is not None and r.daemon.fault.reason is FaultReason.NON_FINITE

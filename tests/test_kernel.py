@@ -46,9 +46,11 @@ class Sample:
 class Reference:
     """The daemon's chain before the kernel: JointController, finiteness, limit_torque."""
 
-    def __init__(self, params: ControlParams, limits: JointLimits, vc: float, ac: float):
+    def __init__(self, params: ControlParams, limits: JointLimits, vc: float, ac: float,
+                 scale: float = 1.0):
         self.ctrl = JointController(params, DelayEstimator(params.n, vc, ac))
         self.limits = limits
+        self.scale = scale
         self.out = np.zeros(params.n)
 
     def step(self, s: Sample) -> tuple[list[float], list[float] | None]:
@@ -59,6 +61,8 @@ class Reference:
         if not math.isfinite(float(raw.sum())):
             return raw_l, None
         limit_torque(self.limits, raw, q, np.array(s.dq), self.out)
+        if self.scale != 1.0:
+            self.out *= self.scale
         self.ctrl.applied(self.out)
         return raw_l, self.out.tolist()
 
@@ -95,9 +99,11 @@ def assert_same(ref: Reference, ker: LegKernel, k: int, raw: list[float],
 
 
 def run_both(params: ControlParams, limits: JointLimits, samples: list[Sample],
-             vc: float = 0.0, ac: float = 0.0) -> tuple[Reference, LegKernel, set[Branch]]:
-    ref = Reference(params, limits, vc, ac)
-    ker = LegKernel(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac)
+             vc: float = 0.0, ac: float = 0.0,
+             scale: float = 1.0) -> tuple[Reference, LegKernel, set[Branch]]:
+    ref = Reference(params, limits, vc, ac, scale)
+    ker = LegKernel(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
+                    torque_scale=scale)
     branches: set[Branch] = set()
     for k, s in enumerate(samples):
         raw, out = ref.step(s)
@@ -132,7 +138,7 @@ def spd(draw: st.DrawFn, n: int, lo: float, hi: float) -> list[list[float]] | li
 
 
 @st.composite
-def law(draw: st.DrawFn) -> tuple[ControlParams, JointLimits, float, float]:
+def law(draw: st.DrawFn) -> tuple[ControlParams, JointLimits, float, float, float]:
     n = draw(st.integers(1, 3))
     kind = draw(st.sampled_from(list(ControllerKind)))
     lower = [draw(st.floats(0.0, 0.5)), draw(st.floats(0.0, 0.5))]
@@ -162,7 +168,8 @@ def law(draw: st.DrawFn) -> tuple[ControlParams, JointLimits, float, float]:
     )
     vc = draw(st.sampled_from([0.0, 30.0, 300.0]))
     ac = draw(st.sampled_from([0.0, 50.0]))
-    return params, limits, vc, ac
+    scale = draw(st.sampled_from([1.0, 0.25, 1e-3]))
+    return params, limits, vc, ac, scale
 
 
 @st.composite
@@ -185,8 +192,8 @@ def samples(draw: st.DrawFn, n: int) -> list[Sample]:
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_kernel_equals_the_reference_chain(data: st.DataObject) -> None:
-    params, limits, vc, ac = data.draw(law())
-    run_both(params, limits, data.draw(samples(params.n)), vc, ac)
+    params, limits, vc, ac, scale = data.draw(law())
+    run_both(params, limits, data.draw(samples(params.n)), vc, ac, scale)
 
 
 # -- every branch, forced ---------------------------------------------------------------------

@@ -29,14 +29,13 @@ from drivers.bus import board_filters, open_bus
 from tdarc_hil import runner
 from tdarc_hil.bench import Responder
 from tdarc_hil.config import load_robot
-from tdarc_hil.control import JointController
 from tdarc_hil.daemon import DaemonState, FaultReason
 from tdarc_hil.errors import ParameterError
-from tdarc_hil.estimation import DelayEstimator
 from tdarc_hil.inprocess import run_in_process
+from tdarc_hil.kernel import LegKernel
 from tdarc_hil.recording import read_run
 from tdarc_hil.resources import config_path
-from tdarc_hil.safety import JointLimits, first_non_finite, limit_torque
+from tdarc_hil.safety import JointLimits, first_non_finite
 from tdarc_hil.scenario import JOINT_NAMES, SmoothStart
 from tdarc_hil.telemetry import TelemetryOptions
 from tdarc_hil.timing import SimulatedClock
@@ -85,7 +84,7 @@ def running_with_history(rg: Rig) -> None:
     for k in range(5):
         rg.cycle(q_rad=0.001 * k)
     assert state(rg) is DaemonState.RUNNING
-    assert all(leg.controller.ready for leg in rg.daemon.legs)
+    assert all(leg.kernel.ready for leg in rg.daemon.legs)
 
 
 @pytest.fixture
@@ -219,33 +218,35 @@ def test_fuzz_the_chain_in_the_daemons_order(samples: list[Sample]) -> None:
     a non-positive or NaN dt is the estimator's ParameterError (the daemon's dt is integer
     nanoseconds between strictly increasing wake-ups, always > 0)."""
     c = CFG.controller
-    ctrl = JointController(c.params(LEG.controller, 3),
-                           DelayEstimator(3, CFG.safety.velocity_cutoff_hz, c.accel_cutoff_hz))
-    out = np.zeros(3)
+    kernel = LegKernel(c.params(LEG.controller, 3), LIMITS,
+                       velocity_cutoff_hz=CFG.safety.velocity_cutoff_hz,
+                       accel_cutoff_hz=c.accel_cutoff_hz)
     with np.errstate(all="ignore"):
         for q, dq, q_d, dq_d, ddq_d, tau_l, dt in samples:
-            ctrl.applied(np.clip(np.nan_to_num(tau_l), -LIMITS.tau_max_nm, LIMITS.tau_max_nm))
+            kernel.tau_applied[:] = np.clip(np.nan_to_num(tau_l), -LIMITS.tau_max_nm,
+                                            LIMITS.tau_max_nm).tolist()
             if first_non_finite(LIMITS.names, position=q, velocity=dq) is not None:
-                ctrl.reset()  # the daemon's fault: nothing framed, history and gains reset
+                kernel.reset()  # the daemon's fault: nothing framed, history and gains reset
                 continue
             try:
-                tau = ctrl.update(q, None, q_d, dq_d, ddq_d, dt)
+                got = kernel.step(q.tolist(), dq.tolist(), q_d.tolist(), dq_d.tolist(),
+                                  ddq_d.tolist(), dt)
             except ParameterError:
                 assert not dt > 0.0
-                ctrl.reset()
+                kernel.reset()
                 continue
-            law_ran = ctrl.ready
-            if not _finite(tau):
-                ctrl.reset()
+            law_ran = kernel.ready
+            if got is None:  # the daemon's NON_FINITE fault
+                kernel.reset()
                 continue
             # a finite torque from a law that saw a non-finite desired value would be a bug
-            assert not (law_ran and not _finite(q_d, dq_d, ddq_d)), (q_d, dq_d, ddq_d, tau)
-            limit_torque(LIMITS, tau, q, dq, out)
+            assert not (law_ran and not _finite(q_d, dq_d, ddq_d)), (q_d, dq_d, ddq_d, got)
+            out = np.array(got)
             assert _finite(out) and (np.abs(out) <= LIMITS.tau_max_nm).all()
             above = (q >= LIMITS.q_max_rad) | (dq >= LIMITS.dq_max_rad_s)
             below = (q <= LIMITS.q_min_rad) | (dq <= -LIMITS.dq_max_rad_s)
             assert (out[above] <= 0.0).all() and (out[below] >= 0.0).all()
-            ctrl.applied(out)
+            assert kernel.tau_applied == got  # what is framed is tau_L of the next sample
 
 
 # -- an exception out of the loop ---------------------------------------------------------------
@@ -260,15 +261,15 @@ def test_an_exception_in_the_loop_still_sends_zero_torque_and_disarm_last(
     listeners = [open_bus("virtual", leg.channel, filters=board_filters()) for leg in cfg.legs]
     responder = Responder(cfg)
     calls = [0]
-    original = JointController.update
+    original = LegKernel.step
 
-    def update(self: JointController, *args: object, **kwargs: object) -> FloatArray:
+    def step(self: LegKernel, *args: object, **kwargs: object) -> list[float] | None:
         calls[0] += 1
         if calls[0] > 50:
             raise RuntimeError("injected: a bug in the control path")
         return original(self, *args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(JointController, "update", update)
+    monkeypatch.setattr(LegKernel, "step", step)
     try:
         with pytest.raises(RuntimeError, match="injected"):
             runner.run(cfg, scenario(), runner.RunOptions(seconds=10.0, arm=True, lockstep=True))
