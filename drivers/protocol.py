@@ -554,7 +554,14 @@ def parse_emcy(can_id: int, data: bytes) -> EmcyFrame:
 
 
 def parse_state(can_id: int, data: bytes) -> StateFrame:
-    """Decode the STATE frame of board ``can_id - STATE_BASE`` (the daemon's hot path)."""
+    """Decode the STATE frame of board ``can_id - STATE_BASE``."""
+    node, q, dq, counter, status = parse_state_fields(can_id, data)
+    return StateFrame(node, q, dq, counter, _STATUS_BY_RAW[status])
+
+
+def parse_state_fields(can_id: int, data: bytes) -> tuple[int, float, float, int, int]:
+    """:func:`parse_state` without the frame object (the daemon's hot path):
+    ``(node id, q_rad, dq_rad_s, counter, status bits as an int)``, the same checks."""
     if len(data) != 8:
         raise _length_error("STATE", can_id, data, 8)
     lo, hi, dq, counter, status = _STATE.unpack(data)
@@ -562,13 +569,7 @@ def parse_state(can_id: int, data: bytes) -> StateFrame:
         raise DecodeError(
             f"STATE frame 0x{can_id:03x}: reserved status bits set (0x{status:02x})"
         )
-    return StateFrame(
-        can_id - STATE_BASE,
-        (lo + (hi << 16)) * 1e-6,
-        dq * 0.002,
-        counter,
-        _STATUS_BY_RAW[status],
-    )
+    return can_id - STATE_BASE, (lo + (hi << 16)) * 1e-6, dq * 0.002, counter, status
 
 
 def parse_torque(can_id: int, data: bytes) -> TorqueFrame:

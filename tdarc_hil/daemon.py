@@ -75,6 +75,9 @@ _WATCHDOG = int(p.StatusBits.WATCHDOG)
 _ENABLED = int(p.StatusBits.ENABLED)
 #: How old (in cycles) the timing percentiles of a control-socket answer may be: one second.
 STATUS_TIMING_MAX_AGE_CYCLES = 1000
+#: The ids of STATE frames (any node): the daemon's hot path.
+_STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
+_STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
 
@@ -507,8 +510,22 @@ class Daemon:
         self.raise_fault(reason, f"leg {leg.cfg.name!r}: {err}")
 
     def _handle(self, leg: Leg, frame: RxFrame, counter: int, now_ns: int) -> None:
+        can_id = frame.can_id
+        if _STATE_FIRST <= can_id <= _STATE_LAST:
+            # the frame of every joint every cycle: decoded to fields, no frame object
+            try:
+                node, q, dq, echoed, bits = p.parse_state_fields(can_id, frame.data)
+            except DecodeError:
+                leg.counters.decode_errors += 1
+                return
+            slot = leg.node_slot.get(node)
+            if slot is None:
+                leg.counters.unexpected_frames += 1
+            else:
+                self._on_state(leg, slot, q, dq, echoed, bits, counter, now_ns)
+            return
         try:
-            msg = p.decode(frame.can_id, frame.data)
+            msg = p.decode(can_id, frame.data)
         except DecodeError:
             leg.counters.decode_errors += 1
             return
@@ -516,20 +533,22 @@ class Daemon:
         if slot is None or not isinstance(msg, p.StateFrame | p.HeartbeatFrame | p.EmcyFrame):
             leg.counters.unexpected_frames += 1
         elif isinstance(msg, p.StateFrame):
-            self._on_state(leg, slot, msg, counter, now_ns)
+            self._on_state(leg, slot, msg.q_rad, msg.dq_rad_s, msg.counter, int(msg.status),
+                           counter, now_ns)
         elif isinstance(msg, p.HeartbeatFrame):
             self._on_heartbeat(leg, slot, msg)
         else:
             self._on_emcy(leg, slot, msg)
 
     def _on_state(
-        self, leg: Leg, slot: int, msg: p.StateFrame, counter: int, now_ns: int
+        self, leg: Leg, slot: int, q_rad: float, dq_rad_s: float, echoed: int, bits: int,
+        counter: int, now_ns: int,
     ) -> None:
         leg.counters.state_frames += 1
         if not leg.heard[slot]:
             leg.heard[slot] = True
             leg.stamp_ns[slot] = now_ns  # its age counts from the first frame heard
-        bits = leg.status[slot] = int(msg.status)
+        leg.status[slot] = bits
         if bits & _BAD_STATUS and self._board_should_run():
             watchdog = bool(bits & _WATCHDOG)
             self.raise_fault(
@@ -537,15 +556,15 @@ class Daemon:
                 f"board of joint {leg.names[slot]!r} reports"
                 f" {'watchdog timeout' if watchdog else 'a fault'} in its state frame",
             )
-        if msg.counter != counter:
+        if echoed != counter:
             leg.counters.late_frames += 1
         elif leg.fresh[slot]:
             leg.counters.duplicate_frames += 1
         else:
             leg.fresh[slot] = True
             leg.n_fresh += 1
-            leg.q[slot] = msg.q_rad
-            leg.dq[slot] = msg.dq_rad_s
+            leg.q[slot] = q_rad
+            leg.dq[slot] = dq_rad_s
             leg.stamp_ns[slot] = now_ns
 
     def _on_heartbeat(self, leg: Leg, slot: int, msg: p.HeartbeatFrame) -> None:
