@@ -64,7 +64,11 @@ META_END = "tdarc.end"
 META_TIME = "tdarc.time"
 _STATE_NAMES = [s.name for s in sorted(DaemonState, key=int)]
 #: Cycles the writer gathers before it encodes them (a flush encodes what there is).
-BLOCK_CYCLES = 1000
+BLOCK_CYCLES = 250
+#: Uncompressed bytes after which a chunk is finished and the file flushed, whatever the
+#: time (a block of 250 cycles of two legs is about 120 KiB): a lock-step run faster than
+#: real time still leaves a file readable up to a few hundred cycles from where it stops.
+CHUNK_BYTES = 64 * 1024
 
 
 class RecordingError(TdarcError, OSError):
@@ -297,6 +301,8 @@ class McapRunWriter:
         self._unflushed += n
         if self._pending_n >= BLOCK_CYCLES:
             self._encode_pending()
+            if self._w.pending_bytes >= CHUNK_BYTES:
+                self.flush()
 
     def _encode_pending(self) -> None:
         if self._pending is None or not self._pending_n:
