@@ -951,10 +951,6 @@ class ResultStore:
     def __init__(self, out: Path, spec: SweepSpec):
         self.out = out
         self.spec = spec
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise SweepError(f"--out {out}: cannot create the folder: {err.strerror}") from err
         self._check_owner()
         self.records: dict[str, Record] = {}
         self.torn = 0
@@ -964,6 +960,16 @@ class ResultStore:
         self.columns = ["index", "key", "status", *spec.param_names, *spec.metric_columns,
                         "wall_s", "worker", "error"]
         self._index = {r.key: r.index for r in spec.runs}
+        self._opened = False
+        self._closed = False
+
+    def open(self) -> None:
+        """Create the folder if need be and open both files for appending."""
+        out = self.out
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise SweepError(f"--out {out}: cannot create the folder: {err.strerror}") from err
         try:
             self._jsonl: TextIO = (out / RESULTS_JSONL).open("a", encoding="utf-8")
             if self._jsonl.tell() > 0 and not _ends_with_newline(out / RESULTS_JSONL):
@@ -974,7 +980,7 @@ class ResultStore:
             raise SweepError(f"--out {out}: cannot write the results: {err.strerror}") from err
         self._write_csv(self._csv_file)
         self._csv = csv.writer(self._csv_file)
-        self._closed = False
+        self._opened = True
 
     def _write_csv(self, f: TextIO) -> None:
         """The header and every record of this spec, in the spec's order."""
@@ -1048,7 +1054,7 @@ class ResultStore:
                 for r in self.spec.runs if r.key in self.records]
 
     def close(self) -> None:
-        if self._closed:
+        if self._closed or not self._opened:
             return
         self._closed = True
         for f in (self._jsonl, self._csv_file):
@@ -1066,6 +1072,7 @@ class ResultStore:
         tmp.replace(path)
 
     def __enter__(self) -> ResultStore:
+        self.open()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -1164,45 +1171,49 @@ def run_sweep(
     goes on from there.
     """
     t0 = time.perf_counter()
-    with ResultStore(out, spec) as store:
-        todo = store.pending(retry_failed)
-        prog = Progress(total=len(spec.runs), skipped=len(spec.runs) - len(todo))
+    store = ResultStore(out, spec)  # reads what is there; creates nothing yet
+    todo = store.pending(retry_failed)
+    prog = Progress(total=len(spec.runs), skipped=len(spec.runs) - len(todo))
+    serial = workers == 0 and scheduler is None
+    engine_name, n_workers, startup = "none", 0, 0.0
+    interrupted = False
+    ran = ok = failed = 0
+    with contextlib.ExitStack() as stack:
+        engine = None
+        if todo and not serial:
+            from tdarc_hil.sweep_dask import DaskEngine
+
+            # the cluster first: one that cannot be reached leaves no half-begun sweep
+            engine = stack.enter_context(DaskEngine(workers=workers, scheduler=scheduler,
+                                                    allowed_failures=allowed_failures))
+            engine_name, n_workers = engine.description, engine.n_workers
+            startup = time.perf_counter() - t0
+        elif todo:
+            engine_name, n_workers = "serial", 1
+        store.open()
+        stack.callback(store.close)
         meta_start = {"spec": spec.as_dict(), "started": _now(), "status": "running",
                       "version": __version__}
         _write_json(out / SWEEP_JSON, meta_start)
-        engine_name, n_workers, startup = "none", 0, 0.0
-        interrupted = False
-        ran = ok = failed = 0
+        prog.started = time.perf_counter()
         try:
-            if todo:
-                if workers == 0 and scheduler is None:
-                    engine_name, n_workers = "serial", 1
-                    prog.started = time.perf_counter()
-                    records: Iterator[Record] = _serial(todo, spec)
-                    ran, ok, failed = _consume(records, store, prog, on_result)
-                else:
-                    from tdarc_hil.sweep_dask import DaskEngine
-
-                    with DaskEngine(workers=workers, scheduler=scheduler,
-                                    allowed_failures=allowed_failures) as engine:
-                        engine_name, n_workers = engine.description, engine.n_workers
-                        startup = time.perf_counter() - t0
-                        prog.started = time.perf_counter()
-                        results = engine.map(spec, todo)
-                        try:
-                            ran, ok, failed = _consume(results, store, prog, on_result)
-                        finally:
-                            results.close()  # cancels what is left, while the client lives
+            if engine is not None:
+                results = engine.map(spec, todo)
+                try:
+                    ran, ok, failed = _consume(results, store, prog, on_result)
+                finally:
+                    results.close()  # cancels what is left, while the client lives
+            elif todo:
+                ran, ok, failed = _consume(_serial(todo, spec), store, prog, on_result)
         except KeyboardInterrupt:
             interrupted = True
             ran, ok, failed = prog.done, prog.done - prog.failed, prog.failed
         wall = time.perf_counter() - t0
         files = [RESULTS_JSONL, RESULTS_CSV, SWEEP_JSON]
-        counts = _counts(store)
         report = SweepReport(spec.name, out, len(spec.runs), prog.skipped, ran, ok, failed,
                              wall, engine_name, n_workers, startup, files, interrupted)
         meta = {**meta_start, "finished": _now(),
-                "status": "interrupted" if interrupted else "done", "counts": counts,
+                "status": "interrupted" if interrupted else "done", "counts": _counts(store),
                 "last_call": report.as_dict()}
         _write_json(out / SWEEP_JSON, meta)
     if plots and not interrupted and spec.plots:

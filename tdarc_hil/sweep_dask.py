@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import logging
 import os
+import re
+import socket
 from collections.abc import Generator, Sequence
 from types import TracebackType
 from typing import Any
@@ -116,6 +118,7 @@ class DaskEngine:
             self.client = distributed.Client(self.cluster)
             self.description = f"dask LocalCluster ({n} worker processes)"
         else:
+            _probe(self.scheduler)
             try:
                 self.client = distributed.Client(self.scheduler,
                                                  timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -197,6 +200,23 @@ class DaskEngine:
                 log.warning("closing %s: %s", type(thing).__name__, err)
         self.client = None
         self.cluster = None
+
+
+def _probe(address: str) -> None:
+    """Refuse an address nothing listens on before Dask tries (its loop thread would stay)."""
+    m = re.fullmatch(r"(tcp|tls)://\[?([^\]]+?)\]?:(\d+)", address)
+    if m is None:
+        if "://" not in address:
+            raise SweepError(f"--scheduler {address}: not an address; give tcp://HOST:PORT")
+        return  # another protocol (inproc, ucx): left to Dask
+    host, port = m.group(2), int(m.group(3))
+    try:
+        with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+            pass
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise SweepError(f"--scheduler {address}: cannot reach the Dask scheduler ({reason});"
+                         " is `dask scheduler` running there?") from err
 
 
 def _describe(result: object, allowed_failures: int | None) -> str:

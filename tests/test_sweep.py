@@ -11,6 +11,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import textwrap
 from collections.abc import Iterator
 from pathlib import Path
@@ -226,6 +227,7 @@ def test_a_worker_killed_mid_sweep_loses_no_result(
         victim = next(iter(engine.worker_pids().values()))
         killed: list[int] = []
         store = sweep.ResultStore(tmp_path / "out", spec)
+        store.open()
         try:
             for record in engine.map(spec, spec.runs):
                 store.add(record)
@@ -389,6 +391,23 @@ def test_the_command_runs_resumes_and_prints_json(
     text = capsys.readouterr().out
     assert "12 runs, 12 done before, 0 run now" in text
     assert "| TDC | 6 |" in text
+
+
+def test_an_unreachable_scheduler_is_named_and_nothing_is_begun(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    with socket.socket() as s:  # a port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = write(tmp_path, PAPER_SPEC.format(T=0.5))
+    out = tmp_path / "out"
+    rc = main(["sweep", str(path), "--scheduler", f"tcp://127.0.0.1:{port}", "--out", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"tdarc-hil: error: --scheduler tcp://127.0.0.1:{port}: cannot reach"
+                          " the Dask scheduler (Connection refused)")
+    assert err.endswith("is `dask scheduler` running there?")
+    assert not out.exists()
 
 
 def test_the_command_refuses_workers_zero_with_a_scheduler(
