@@ -300,12 +300,15 @@ def _param_name(where: str, name: object) -> str:
 
 def _opt_string(sec: Table, key: str) -> str:
     """An optional string key: "" when absent."""
-    return sec.string(key) if sec.has(key) else _mark_seen(sec, key)
+    return sec.string(key) if sec.get(key, None) is not None else ""
 
 
-def _mark_seen(sec: Table, key: str) -> str:
-    sec._seen.add(key)
-    return ""
+def _keys(sec: Table, key: str) -> list[str]:
+    """The keys of the sub-table ``key`` (empty if absent)."""
+    raw = sec.get(key, {})
+    if not isinstance(raw, dict):
+        raise sec.error(key, "must be a table")
+    return list(raw)
 
 
 def _axis(sec: Table) -> Axis:  # noqa: PLR0912 - one form after another
@@ -367,9 +370,10 @@ _DISTRIBUTIONS = ("uniform", "loguniform", "normal", "integers", "choice")
 def _draws(sec: Table) -> tuple[int, int, tuple[Draw, ...]]:
     samples = sec.integer("samples", ge=1, le=MAX_RUNS)
     seed = sec.integer("seed", ge=0)
+    names = sorted(_keys(sec, "params"))
     params = sec.table("params")
     draws = []
-    for name in sorted(params._data):
+    for name in names:
         _param_name(f"{sec.file}: {params.where(name)}", name)
         spec = params.get(name, None)
         where = f"{sec.file}: {params.where(name)}"
@@ -499,9 +503,10 @@ def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after 
     metrics = tuple(raw_metrics)
     sw.done()
 
+    fixed_keys = _keys(top, "fixed")
     fixed_sec = top.table("fixed", {})
     fixed: Params = {}
-    for key in fixed_sec._data:
+    for key in fixed_keys:
         _param_name(f"{source}: fixed.{key}", key)
         fixed[key] = _scalar(f"{source}: fixed.{key}", fixed_sec.get(key, None))
     fixed_sec.done()

@@ -171,7 +171,29 @@ def plot_map(spec: SweepSpec, plot: PlotSpec, records: Sequence[Record], png: Pa
         med = f"{float(np.median(vals)):.4g}" if vals.size else "-"
         lines.append(f"| {_label(p) or 'all'} | {ok + int(c['n_failed'][k].sum())} | {b} |"
                      f" {ok - b} | {int(c['n_failed'][k].sum())} | {med} |")
+    lines += ["", boundary_table(c, plot)]
     return "\n".join(lines) + "\n"
+
+
+def boundary_table(c: dict[str, Any], plot: PlotSpec, rows: int = 5) -> str:
+    """Where the bounded region starts and ends along x, at a few values of y, per panel."""
+    ys, xs, panels = c["ys"], c["xs"], c["panels"]
+    picks = sorted({round(i * (len(ys) - 1) / (rows - 1)) for i in range(rows)})
+    head = f"| {plot.y} | " + " | ".join(
+        f"{_label(p) + ': ' if plot.panels else ''}bounded {plot.x}" for p in panels) + " |"
+    out = [head, "|---|" + "---|" * len(panels)]
+    for j in picks:
+        cells = []
+        for k in range(len(panels)):
+            ok = np.isfinite(c["frac"][k][j]) & (c["frac"][k][j] >= 0.5)
+            if not ok.any():
+                cells.append("none")
+                continue
+            idx = np.flatnonzero(ok)
+            gaps = "" if idx[-1] - idx[0] + 1 == idx.size else " (with gaps)"
+            cells.append(f"{xs[idx[0]]:.4g} to {xs[idx[-1]]:.4g}{gaps}")
+        out.append(f"| {ys[j]:.4g} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
 
 
 def _axis_names(spec: SweepSpec, param: str) -> tuple[str, ...]:
