@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import time
 from pathlib import Path
 
 from tdarc_hil.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 NAME = "sweep"
 HELP = "run a parameter sweep (stability map, Monte Carlo study) on a Dask cluster"
@@ -47,8 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object (what ran, counts, files) and nothing else")
     parser.add_argument("--quiet", action="store_true",
-                        help="no progress bar and no summary (default: a progress bar on a"
-                             " terminal, the summary at the end)")
+                        help="no progress and no summary (default: a progress bar on a"
+                             " terminal, a log line per tenth elsewhere, the summary at the end)")
 
 
 class _Bar:
@@ -84,6 +87,24 @@ class _Bar:
             sys.stderr.flush()
 
 
+class _LogLines:
+    """Off a terminal: one log line per tenth of the sweep, no redraws."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.next_tenth = 1
+
+    def __call__(self, record: dict[str, object], prog: object) -> None:
+        from tdarc_hil.sweep import Progress
+
+        assert isinstance(prog, Progress)
+        todo = prog.total - prog.skipped
+        if todo and prog.done * 10 >= self.next_tenth * todo:
+            self.next_tenth = prog.done * 10 // todo + 1
+            log.info("sweep %s: %d/%d runs done (%d failed), %.2f runs/s", self.name,
+                     prog.done, todo, prog.failed, prog.rate)
+
+
 def _duration(s: float) -> str:
     if math.isnan(s):
         return "?"
@@ -108,10 +129,12 @@ def run(args: argparse.Namespace) -> int:
         raise SweepError(f"SPEC {args.spec!r}: {err}") from err
     spec = load_spec(path)
     out: Path = args.out or Path("out/sweeps") / spec.name
-    bar = _Bar(spec.name) if sys.stderr.isatty() and not (args.quiet or args.json) else None
+    quiet = args.quiet or args.json
+    bar = _Bar(spec.name) if sys.stderr.isatty() and not quiet else None
+    on_result = bar if bar is not None or quiet else _LogLines(spec.name)
     try:
         report = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
-                           retry_failed=args.retry_failed, on_result=bar,
+                           retry_failed=args.retry_failed, on_result=on_result,
                            plots=not args.no_plots)
     except KeyboardInterrupt:
         if bar is not None:
