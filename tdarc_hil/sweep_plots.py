@@ -219,7 +219,7 @@ def plot_distribution(spec: SweepSpec, plot: PlotSpec, records: Sequence[Record]
     lines = [f"### {plot.title or plot.name}", "",
              f"| {plot.panels + ' | ' if plot.panels else ''}{plot.by or 'runs'} | runs |"
              f" diverged | failed | median | p10 | p90 | max |",
-             "|---|" + "---|" * (7 if plot.panels else 6)]
+             "|---|" + "---|" * (8 if plot.panels else 7)]
     rng = np.random.default_rng(0)  # jitter of the drawn points only
     for k, ax in enumerate(axes[0]):
         data, labels = [], []
