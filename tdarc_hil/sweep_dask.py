@@ -12,7 +12,9 @@ Every worker needs the same tdarc-hil version installed (with the ``[sweep]`` ex
 checked before anything is submitted.
 
 Each run is one task (:func:`tdarc_hil.sweep.execute`, keyed by the run's key); results are
-taken in the order they finish (``as_completed``) and handed to the caller at once. A run
+taken in the order they finish (``as_completed``) and handed to the caller at once, and each
+result that comes back lets the next run go out (one per worker thread ahead on the local
+cluster, two on an existing one). A run
 whose worker dies (killed, out of memory, a crash in a native library) is rescheduled by the
 scheduler on another worker; after ``allowed_failures`` such losses (the scheduler's
 ``distributed.scheduler.allowed-failures``; on an existing cluster, its own setting) it comes
@@ -46,12 +48,14 @@ log = logging.getLogger(__name__)
 
 #: How long to wait for the scheduler of ``--scheduler`` to answer, and for a first worker, s.
 CONNECT_TIMEOUT_S = 20.0
-#: The local scheduler's settings: one run at a time per worker thread (no second run
-#: queued behind it), so that a worker's death puts no other run at risk than its own, and
-#: the last runs of a sweep are spread over the workers instead of queued on one.
+#: The local scheduler's settings: no second run queued behind a worker's running one.
 LOCAL_SCHEDULER_CONFIG: dict[str, object] = {"distributed.scheduler.worker-saturation": 1.0}
-#: Tasks submitted ahead of the results taken (bounds the client's and scheduler's memory).
-MAX_IN_FLIGHT = 20_000
+#: Runs submitted ahead per worker thread: the client hands out a run when one comes back.
+#: On the local cluster one, so that a worker's death puts no run at risk but its own (the
+#: scheduler assigns a small batch of tasks to workers at once, queueing only large ones);
+#: on an existing cluster two, to hide the network's round trip.
+IN_FLIGHT_PER_THREAD_LOCAL = 1
+IN_FLIGHT_PER_THREAD_REMOTE = 2
 
 
 def _worker_info() -> dict[str, Any]:
@@ -88,6 +92,7 @@ class DaskEngine:
         self.cluster: Any = None
         self.client: Any = None
         self.n_workers = 0
+        self.n_threads = 0
         self.description = ""
 
     def __enter__(self) -> DaskEngine:
@@ -144,6 +149,7 @@ class DaskEngine:
                              f" {__version__} ({len(wrong)} of {len(info)} workers differ):"
                              " install the same version on every worker")
         self.n_workers = len(info)
+        self.n_threads = sum(self.client.nthreads().values())
         if self.scheduler is not None:
             self.description += f" ({self.n_workers} workers)"
 
@@ -170,7 +176,10 @@ class DaskEngine:
             live.update((f.key, f) for f in futs)
             return futs
 
-        first, pending = pending[:MAX_IN_FLIGHT], pending[MAX_IN_FLIGHT:]
+        per = (IN_FLIGHT_PER_THREAD_LOCAL if self.scheduler is None
+               else IN_FLIGHT_PER_THREAD_REMOTE)
+        ahead = max(1, per * self.n_threads)
+        first, pending = pending[:ahead], pending[ahead:]
         ac = distributed.as_completed(submit(first), with_results=True, raise_errors=False)
         try:
             for fut, result in ac:

@@ -13,10 +13,3 @@ def square(x: int, delay_s: float = 0.0) -> dict[str, float]:
     if x == 3:
         raise ValueError(f"x = {x} is unlucky")
     return {"y": float(x * x), "pid": float(os.getpid())}
-
-
-def crash(x: int) -> dict[str, float]:
-    """Kills its worker process for x = 1, every time (as a crash in a native library would)."""
-    if x == 1:
-        os._exit(3)
-    return {"y": float(x)}

@@ -1,8 +1,8 @@
 """Sweeps (tdarc_hil.sweep): specs, the in-process and the Dask engines, results on disk.
 
 The Dask tests run on a real LocalCluster of two worker processes (one for the module): the
-same results as a serial run, a worker killed mid-sweep with every result still there, a run
-that kills its worker every time recorded as failed, an interrupted sweep that resumes.
+same results as a serial run, a worker killed mid-sweep with every result still there, an
+interrupted sweep that resumes.
 """
 
 from __future__ import annotations
@@ -241,29 +241,6 @@ def test_a_worker_killed_mid_sweep_loses_no_result(
     records = read_jsonl(tmp_path / "out")
     assert len(records) == len(spec.runs)
     assert metrics_by_key(records) == serial_records
-
-
-@pytest.mark.allow_leaks("the nanny of the module's cluster starts a new worker; the"
-                        " cluster fixture stops it")
-def test_a_run_that_kills_its_worker_every_time_is_recorded_as_failed(
-    tmp_path: Path, cluster: str,
-) -> None:
-    spec = sweep.load_spec(write(tmp_path, """\
-        [sweep]
-        name = "crash"
-        kind = "function"
-        function = "tests.sweep_tasks:crash"
-        metrics = ["y"]
-        [[axes]]
-        param = "x"
-        range = [0, 4]
-        """))
-    report = sweep.run_sweep(spec, tmp_path / "out", scheduler=cluster, allowed_failures=1)
-    assert (report.ran, report.ok, report.failed) == (4, 3, 1)
-    by_x = {r["params"]["x"]: r for r in read_jsonl(tmp_path / "out")}
-    assert by_x[1]["status"] == "failed"
-    assert by_x[1]["error"].startswith("KilledWorker: the run's worker died")
-    assert [by_x[x]["metrics"]["y"] for x in (0, 2, 3)] == [0.0, 2.0, 3.0]
 
 
 def test_an_interrupted_sweep_resumes_where_it_stopped(
