@@ -49,7 +49,9 @@ def test_watch_once_shows_a_running_daemon(capsys: pytest.CaptureFixture[str]) -
 def test_watch_without_a_daemon_says_so(capsys: pytest.CaptureFixture[str]) -> None:
     port = free_loopback_port()
     assert main(["watch", "--once", "--connect", f"tcp/127.0.0.1:{port}"]) == 2
-    assert "is the daemon running with --telemetry" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "is the daemon running with --telemetry" in err
+    assert err.count("\n") == 1 and ".rs:" not in err  # one line, no Rust source path
 
 
 def _state(leg: str, joints: list[str], e: float) -> dict[str, Any]:
@@ -86,3 +88,27 @@ def test_view_renders_what_it_heard_and_ignores_other_robots() -> None:
     assert rows["a"] == ["5.730", "5.787", "0.0573", "0.0573", "1.500"]
     assert "state_frames 21, missed_replies 2" in text
     assert "x" not in text.split("\n", 3)[-1].split()  # the other robot is not shown
+
+
+def test_the_view_shows_the_age_of_its_data_and_marks_it_stale() -> None:
+    view = View("ccub")
+    assert view.render(now=100.0).startswith("last sample: none yet\n")
+    view.feed("tdarc/ccub/loop", b'{"schema": "tdarc.loop/1", "cycle": 5}')
+    assert view.last_rx is not None
+    fresh = view.render(now=view.last_rx + 0.3)
+    assert fresh.startswith("last sample 0.3 s ago\n")
+    stale = view.render(now=view.last_rx + 12.0)
+    assert stale.startswith("STALE: last sample 12.0 s ago (daemon stopped, or telemetry"
+                            " lost?); the values below are that old\n")
+
+
+def test_watch_into_a_pipe_writes_no_escape_codes(capsys: pytest.CaptureFixture[str]) -> None:
+    port = free_loopback_port()
+    cfg = load_robot(config_path("ccub.toml"))
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    with TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port), lockstep=True):
+        assert main(["watch", "--connect", f"tcp/127.0.0.1:{port}", "--seconds", "0.6",
+                     "--refresh", "0.2"]) == 0
+    out = capsys.readouterr().out
+    assert "\x1b" not in out and "\r" not in out
+    assert out.count("tdarc-hil watch: robot") >= 2  # one plain view per refresh

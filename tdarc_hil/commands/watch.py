@@ -59,6 +59,8 @@ class View:
         self.window = window
         self.received = 0
         self.bad = 0
+        #: time.monotonic() of the last message of this robot (None: nothing yet)
+        self.last_rx: float | None = None
 
     def feed(self, key: str, payload: bytes) -> None:
         parts = key.split("/")
@@ -75,6 +77,7 @@ class View:
             if parts[1] != self.robot:
                 return
             self.received += 1
+            self.last_rx = time.monotonic()
             schema = str(msg.get("schema", ""))
             if schema.startswith("tdarc.status/"):
                 self.status = msg
@@ -97,10 +100,34 @@ class View:
             return bool(legs) and all(leg in self.state and leg in self.gains
                                       and info.get("counters") for leg, info in legs.items())
 
-    def render(self) -> str:
+    def render(self, now: float | None = None) -> str:
+        """The view, headed by the age of the last sample (STALE beyond :data:`STALE_S`)."""
+        now = time.monotonic() if now is None else now
         with self._lock:
-            return render(self.robot, self.status, self.loop, self.state, self.gains,
+            age = None if self.last_rx is None else now - self.last_rx
+            body = render(self.robot, self.status, self.loop, self.state, self.gains,
                           {k: list(v) for k, v in self.errors.items()})
+        return age_line(age) + body
+
+
+#: Seconds without a message after which the view is marked stale (the worker publishes the
+#: loop statistics at 10 Hz and the status at 2 Hz, so a live daemon is never this quiet).
+STALE_S = 1.0
+
+
+def age_line(age_s: float | None) -> str:
+    """``last sample 0.1 s ago``, or a STALE warning: the values below are old."""
+    if age_s is None:
+        return "last sample: none yet\n"
+    if age_s > STALE_S:
+        return (f"STALE: last sample {age_s:.1f} s ago (daemon stopped, or telemetry lost?);"
+                " the values below are that old\n")
+    return f"last sample {age_s:.1f} s ago\n"
+
+
+def _one_line(err: Exception) -> str:
+    """A Zenoh error without its Rust source location."""
+    return str(err).split("  at ")[0].strip().rstrip(".!") or type(err).__name__
 
 
 def _f(v: Any, fmt: str) -> str:
@@ -190,8 +217,8 @@ def subscribe(view: View, connect: str, config_file: Path | None) -> tuple[Any, 
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as err:
-        raise TelemetryError(f"cannot reach {connect}: {err} (is the daemon running with"
-                             " --telemetry, on this port?)") from err
+        raise TelemetryError(f"cannot reach {connect}: {_one_line(err)} (is the daemon"
+                             " running with --telemetry, on this port?)") from err
     key = f"tdarc/{view.robot}/**"
 
     def on_sample(sample: Any) -> None:
@@ -223,9 +250,11 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.05)
             print(view.render(), end="")
             return 0
+        # a terminal is redrawn in place; a pipe or file gets one plain view per refresh
+        clear = _CLEAR if sys.stdout.isatty() else ""
         try:
             while args.seconds is None or time.monotonic() - t0 < args.seconds:
-                sys.stdout.write(_CLEAR + view.render())
+                sys.stdout.write(clear + view.render() + ("" if clear else "\n"))
                 sys.stdout.flush()
                 time.sleep(args.refresh)
         except KeyboardInterrupt:
