@@ -128,8 +128,11 @@ def run_in_process(
     return InProcessRun(daemon, rec, wall, seconds, stats)
 
 
-def progress_bar(label: str) -> Progress:
-    """A one-line progress bar on stderr (redrawn at most 10 times a second)."""
+def progress_bar(label: str, *, quiet: bool = False) -> Progress | None:
+    """A one-line progress bar on stderr (redrawn at most 10 times a second), or None: only
+    on a terminal, never with ``quiet``; a log file or a pipe gets no carriage returns."""
+    if quiet or not sys.stderr.isatty():
+        return None
     t_start = time.perf_counter()
     last = [0.0]
 

@@ -692,7 +692,7 @@ def add_cli_arguments(parser: Any, *, record: bool = True) -> None:
                             " defaults (implies --telemetry)")
     if record:
         group.add_argument("--record", type=Path, default=None, metavar="RUN.mcap",
-                           help="record the whole run to this MCAP file")
+                           help="record the whole run to this MCAP file (default: none)")
     group.add_argument("--foxglove", type=argtypes.integer(1, 65535), nargs="?", const=8765,
                        default=None, metavar="PORT",
                        help="serve the run live to Foxglove on ws://127.0.0.1:PORT (8765"

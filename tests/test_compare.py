@@ -24,7 +24,7 @@ def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str]) -> None
         for m in law["joints"].values():
             assert list(m) == ["rms_error_deg", "max_abs_error_deg", "rms_tau_nm"]
             assert all(math.isfinite(v) and v > 0 for v in m.values())
-    assert "compare: tdc" in captured.err  # progress while running
+    assert "\r" not in captured.err  # no progress line outside a terminal
 
 
 def _results(tdc: float, artdc: float, tdarc: float) -> dict[str, dict[str, object]]:

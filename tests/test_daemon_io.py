@@ -73,9 +73,10 @@ def test_control_socket_round_trip_and_mode(tmp_path: Path,
     try:
         assert stat.S_IMODE(path.stat().st_mode) == 0o660
         assert request(path, "status") == {"ok": True, "state": "DISARMED"}
-        assert main(["ctl", "arm", "--socket", str(path)]) == 1  # refused -> exit 1
+        assert main(["ctl", "arm", "--control-socket", str(path), "--json"]) == 1  # refused
         assert '"ok": false' in capsys.readouterr().out
-        assert main(["ctl", "clear", "--socket", str(path)]) == 0
+        assert main(["ctl", "clear", "--socket", str(path)]) == 0  # the earlier name works
+        assert capsys.readouterr().out.startswith("?: DISARMED (cycle ?)\n")  # in words
         assert served.calls == ["status", "arm", "clear"]
     finally:
         served.close()

@@ -31,8 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="SCHED_FIFO priority of the loop (0: normal scheduling)")
     parser.add_argument("--mlockall", action="store_true",
                         help="lock memory, heap and stack pre-faulted (as `run` does by default)")
-    parser.add_argument("--cpus", type=argtypes.cpus, default=())
-    parser.add_argument("--spin-us", type=argtypes.spin_us, default=0)
+    parser.add_argument("--cpus", type=argtypes.cpus, default=(),
+                        help="CPU affinity of the loop, e.g. 1 or 0,1 (default: not pinned)")
+    parser.add_argument("--spin-us", type=argtypes.spin_us, default=0,
+                        help="busy-wait this many microseconds before each deadline (default"
+                             " 0: sleep only)")
     parser.add_argument("--no-telemetry", action="store_true",
                         help="skip the variant with telemetry and recording on")
 

@@ -17,6 +17,7 @@ import multiprocessing
 import queue
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -100,10 +101,23 @@ def _progress_line(done: dict[str, float], total: float, t0: float) -> str:
     return f"\rcompare: {' | '.join(parts)}  ({time.monotonic() - t0:.0f} s)"
 
 
+def _progress_writer(args: argparse.Namespace) -> Callable[[str], None]:
+    """Writes the progress line to stderr on a terminal; nothing elsewhere or with --quiet."""
+    show = sys.stderr.isatty() and not getattr(args, "quiet", False)
+
+    def say(text: str) -> None:
+        if show:
+            sys.stderr.write(text)
+            sys.stderr.flush()
+
+    return say
+
+
 def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any]]:
     """The three runs, ``args.jobs`` at a time, in spawned processes; results by kind."""
     ctx = multiprocessing.get_context("spawn")
     out = ctx.Queue()
+    say = _progress_writer(args)
     child_args = {"config": args.config, "scenario": args.scenario, "controller": None,
                   "seconds": seconds, "seed": args.seed, "literal": args.literal,
                   "adaptive_units": args.adaptive_units, "ideal_plant": args.ideal_plant}
@@ -132,8 +146,7 @@ def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any
                 continue
             if what == "progress":
                 done[kind] = float(body)
-                sys.stderr.write(_progress_line(done, seconds, t0))
-                sys.stderr.flush()
+                say(_progress_line(done, seconds, t0))
                 continue
             if what == "result":
                 results[kind] = body
@@ -142,15 +155,14 @@ def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any
                 errors[kind] = str(body)
             proc = running.pop(kind)
             proc.join()
-            sys.stderr.write(_progress_line(done, seconds, t0))
+            say(_progress_line(done, seconds, t0))
     finally:
         for proc in running.values():
             proc.terminate()
             proc.join()
         out.close()
         out.join_thread()
-        sys.stderr.write("\n")
-        sys.stderr.flush()
+        say("\n")
     if errors:
         raise TdarcError("compare: " + "; ".join(f"{k} run failed: {v}"
                                                  for k, v in errors.items()))

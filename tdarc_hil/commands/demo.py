@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         control = (None if args.control_socket is None
                    else stack.enter_context(ControlServer(args.control_socket)))
         result = run_in_process(cfg, scenario, seconds, seed=args.seed,
-                                progress=progress_bar(label),
+                                progress=progress_bar(label, quiet=args.quiet),
                                 telemetry=telemetry.options_from_args(args, record=mcap),
                                 control=control)
     phases = phase_metrics(result.recorder, scenario)

@@ -21,15 +21,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="paper_command", required=True, metavar="WHAT")
     for fig, text in (("fig1", "Fig. 1: five TDC scenarios"), ("fig2", "Fig. 2: TDARC vs ARTDC")):
         p = sub.add_parser(fig, help=text, description=text)
-        p.add_argument("--out", type=Path, default=Path("out/paper"), help="output folder")
+        p.add_argument("--out", type=Path, default=Path("out/paper"),
+                       help="folder for the PNG and the Markdown table")
         p.add_argument(
             "--scenarios", type=Path, default=None,
             help=f"scenario file (default: the shipped configs/paper/{fig}.toml)",
         )
     r = sub.add_parser("run", help="one run of system (12)", description="one run of system (12)")
-    r.add_argument("--controller", choices=["tdc", "artdc", "tdarc"], default="tdarc")
-    r.add_argument("--kp", type=argtypes.bounded(0.0, 1e6), default=4.0)
-    r.add_argument("--kd", type=argtypes.bounded(0.0, 1e4), default=4.0)
+    r.add_argument("--controller", choices=["tdc", "artdc", "tdarc"], default="tdarc",
+                   help="control law")
+    r.add_argument("--kp", type=argtypes.bounded(0.0, 1e6), default=4.0,
+                   help="proportional gain KP of the error dynamics")
+    r.add_argument("--kd", type=argtypes.bounded(0.0, 1e4), default=4.0,
+                   help="derivative gain KD of the error dynamics")
     r.add_argument("--L", type=argtypes.bounded(0.0, 1.0),
                    default=0.001, help="sampling period = delay L (s)")
     r.add_argument("--b", type=argtypes.bounded(0.0, 1e3, lo_open=False),

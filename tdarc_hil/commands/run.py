@@ -36,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-control-socket", action="store_true",
                         help="do not listen for `tdarc-hil ctl`")
     parser.add_argument("--summary", type=Path, default=None,
-                        help="write a JSON summary (state, faults, counters, timing) at exit")
+                        help="write a JSON summary (state, faults, counters, timing) at exit"
+                             " (default: none)")
     parser.add_argument("--rt-priority", type=argtypes.integer(0, 99), default=0,
                         help="SCHED_FIFO priority 1-99 (0: normal scheduling)")
     parser.add_argument("--mlockall", action="store_true", default=True,

@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="ENDPOINT",
                         help=f"the daemon's Zenoh endpoint (default tcp/127.0.0.1:{DEFAULT_PORT})")
     parser.add_argument("--zenoh-config", type=Path, default=None, metavar="PATH",
-                        help="a Zenoh config file used as it is instead of --connect")
+                        help="a Zenoh config file used as it is instead of --connect"
+                             " (default: none, the loopback-only client of --connect)")
     parser.add_argument("--once", action="store_true",
                         help="print one view as soon as everything has been heard, then exit")
     parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_RUN_S), default=None,
