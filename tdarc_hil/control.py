@@ -54,7 +54,6 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from tdarc_hil.errors import ParameterError
@@ -192,7 +191,17 @@ def solve_lyapunov(kp: FloatArray, kd: FloatArray, q: FloatArray) -> FloatArray:
     """Return ``P`` solving ``A^T P + P A = -Q`` for the error dynamics of ``KP``, ``KD``."""
     n = kp.shape[0]
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-kp, -kd]])
-    P = scipy.linalg.solve_continuous_lyapunov(A.T, -q)
+    # A^T P + P A = -Q as one linear system in vec(P) (column-major): 4 n^2 unknowns, solved
+    # once per controller; numpy alone, so that a control PC needs no scipy
+    m = A.shape[0]
+    eye = np.eye(m)
+    lhs = np.kron(eye, A.T) + np.kron(A.T, eye)
+    try:
+        vec = np.linalg.solve(lhs, -np.asarray(q, dtype=np.float64).reshape(-1, order="F"))
+    except np.linalg.LinAlgError as err:
+        raise ParameterError(f"A^T P + P A = -Q has no unique solution for KP, KD ({err})"
+                             ) from err
+    P = vec.reshape((m, m), order="F")
     P = 0.5 * (P + P.T)
     return np.asarray(P, dtype=np.float64)
 

@@ -433,3 +433,20 @@ def test_invalid_safeguards_are_named(overrides: dict[str, object], message: str
     with pytest.raises(ParameterError) as info:
         ccub_params("tdarc", **overrides)
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("n", [1, 3, 6], ids=lambda n: f"{n} joints")
+def test_the_lyapunov_solution_is_scipys(n: int) -> None:
+    """control.py solves A^T P + P A = -Q with numpy alone; scipy's solver agrees."""
+    import scipy.linalg
+
+    from tdarc_hil.control import solve_lyapunov
+
+    rng = np.random.default_rng(n)
+    kp = np.diag(rng.uniform(1.0, 400.0, n))
+    kd = np.diag(rng.uniform(1.0, 40.0, n))
+    half = rng.normal(size=(2 * n, 2 * n))
+    q = half @ half.T + np.eye(2 * n)  # symmetric positive definite, not diagonal
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-kp, -kd]])
+    expected = scipy.linalg.solve_continuous_lyapunov(A.T, -q)
+    np.testing.assert_allclose(solve_lyapunov(kp, kd, q), expected, rtol=1e-9, atol=1e-12)
