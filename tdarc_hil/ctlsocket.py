@@ -58,7 +58,7 @@ MAX_LINES_PER_CONNECTION = 16
 #: Connections open at once; beyond, a new one is answered "busy" and closed.
 MAX_CONNECTIONS = 64
 #: New connections taken from the listen queue per poll.
-ACCEPTS_PER_POLL = 8
+ACCEPTS_PER_POLL = 4
 #: Request lines answered per poll (each costs a reply of about 2 kB).
 REQUESTS_PER_POLL = 8
 #: The longest a connection stays open (idle or not).

@@ -59,7 +59,7 @@ from tdarc_hil.kernel import LegKernel
 from tdarc_hil.latency import Attribution, GcPolicy
 from tdarc_hil.safety import JointLimits, first_non_finite
 from tdarc_hil.scenario import JOINT_NAMES, Scenario, SmoothStart
-from tdarc_hil.timing import Clock, Percentiles, Window
+from tdarc_hil.timing import Clock, Window
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +73,8 @@ LOCKSTEP_REPLY_TIMEOUT_S = 2.0
 _BAD_STATUS = int(p.StatusBits.FAULT | p.StatusBits.WATCHDOG)
 _WATCHDOG = int(p.StatusBits.WATCHDOG)
 _ENABLED = int(p.StatusBits.ENABLED)
-#: How old (in cycles) the timing percentiles of a control-socket answer may be: one second.
-STATUS_TIMING_MAX_AGE_CYCLES = 1000
+#: The newest cycles whose timing a control-socket answer reports (the summary reports all).
+STATUS_TIMING_CYCLES = 1000
 #: The ids of STATE frames (any node): the daemon's hot path.
 _STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
 _STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
@@ -240,7 +240,6 @@ class Daemon:
             self._q_lo[leg.sel] = leg.limits.q_min_rad
             self._q_hi[leg.sel] = leg.limits.q_max_rad
         self._holds_before = 0  # envelope holds of the trajectories before this one
-        self._timing_cache: tuple[int, tuple[Percentiles, ...]] | None = None
         self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
                                                   for leg in self.legs}
         self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
@@ -338,7 +337,7 @@ class Daemon:
                 ok, message = False, f"{self.state.name}: disarm first"
         elif command != "status":
             ok, message = False, f"unknown command {command!r}"
-        reply = self.status(timing_max_age_cycles=STATUS_TIMING_MAX_AGE_CYCLES)
+        reply = self.status(timing_last=STATUS_TIMING_CYCLES)
         reply["ok"] = ok
         if message:
             reply["message"] = message
@@ -355,19 +354,15 @@ class Daemon:
         self._arm()
         return True, ""
 
-    def status(self, timing_max_age_cycles: int = 0) -> dict[str, Any]:
+    def status(self, timing_last: int | None = None) -> dict[str, Any]:
         """The state, fault, counters and timing percentiles, as one JSON-able dict.
 
-        The percentiles sort four windows of 10,000 samples (about 0.2 ms): with
-        ``timing_max_age_cycles`` they are reused while younger than that many cycles (the
-        control socket's answers: ``request``), by default always fresh (the run's summary).
+        The percentiles sort each timing window: over all of its 10,000 samples by default
+        (the run's summary; 0.2-2 ms), over the newest ``timing_last`` with it (the control
+        socket's answers, ``request``: 1000 cycles, a tenth of the cost, inside the loop).
         """
-        cached = self._timing_cache
-        if cached is None or self.cycle - cached[0] > timing_max_age_cycles or \
-                self.cycle < cached[0]:
-            cached = self._timing_cache = (self.cycle, tuple(w.percentiles() for w in (
-                self.lateness, self.compute, self.reply_latency, self.end_to_end)))
-        lat, comp, rep, e2e = cached[1]
+        lat, comp, rep, e2e = (w.percentiles(timing_last) for w in (
+            self.lateness, self.compute, self.reply_latency, self.end_to_end))
         return {
             "robot": self.cfg.name,
             "state": self.state.name,
@@ -868,5 +863,9 @@ class Daemon:
             log.warning("could not send the shutdown frames on %s: %s", leg.cfg.channel, err)
 
 
+_COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
+
+
 def _counters_dict(c: FrameCounters) -> dict[str, int]:
-    return dataclasses.asdict(c)
+    # not dataclasses.asdict: it deep-copies, ten times the cost, in a status answer
+    return {name: getattr(c, name) for name in _COUNTER_FIELDS}

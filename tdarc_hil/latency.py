@@ -191,7 +191,7 @@ class GcMonitor:
         return {"runs": list(self.runs), "runs_while_running": list(self.runs_running),
                 "total_ms": [round(v / 1e6, 3) for v in self.total_ns],
                 "max_ms": [round(v / 1e6, 3) for v in self.max_ns],
-                "frozen_objects": gc.get_freeze_count(), "automatic": gc.isenabled()}
+                "automatic": gc.isenabled()}
 
 
 class Attribution:
@@ -358,10 +358,16 @@ class GcPolicy:
         self._was_enabled = gc.isenabled()
         self.prepared = 0
         self.safe_collections = [0, 0]
+        #: Objects frozen by the first :meth:`prepare` (``gc.get_freeze_count()`` walks the
+        #: whole permanent generation, some 20 ms: it is read then, outside the loop, never
+        #: again; a status answer inside the loop must not pay it).
+        self.frozen_objects = -1
 
     def prepare(self) -> None:
         gc.collect()
         gc.freeze()
+        if self.prepared == 0:
+            self.frozen_objects = gc.get_freeze_count()
         self.prepared += 1
 
     def running(self, on: bool) -> None:
@@ -388,4 +394,5 @@ class GcPolicy:
 
     def as_dict(self) -> dict[str, Any]:
         return {"prepared": self.prepared, "active": self.active,
-                "safe_point_collections": list(self.safe_collections)}
+                "safe_point_collections": list(self.safe_collections),
+                "frozen_objects": self.frozen_objects}

@@ -102,12 +102,23 @@ class Window:
         peak, self.peak_ns = self.peak_ns, 0
         return peak
 
-    def values_ns(self) -> NDArray[np.int64]:
-        n = min(self.count, self._buf.size)
-        return self._buf[:n] if self.count <= self._buf.size else self._buf.copy()
+    def values_ns(self, last: int | None = None) -> NDArray[np.int64]:
+        """The samples held (with ``last``, only the newest ``last`` of them), oldest first
+        once the window has wrapped, in arrival order before."""
+        size = self._buf.size
+        n = min(self.count, size)
+        if last is not None and last < n:
+            if self.count <= size:
+                return self._buf[n - last:n]
+            start = (self._i - last) % size
+            if start < self._i:
+                return self._buf[start:self._i]
+            return np.concatenate((self._buf[start:], self._buf[:self._i]))
+        return self._buf[:n] if self.count <= size else self._buf.copy()
 
-    def percentiles(self) -> Percentiles:
-        v = self.values_ns()
+    def percentiles(self, last: int | None = None) -> Percentiles:
+        """p50, p99, p99.9 and max in microseconds, over the window or its newest ``last``."""
+        v = self.values_ns(last)
         if v.size == 0:
             return Percentiles(0, 0.0, 0.0, 0.0, 0.0)
         # np.percentile's linear interpolation on one sort: a quarter of its cost on int64

@@ -281,19 +281,23 @@ def test_status_is_built_at_most_once_per_max_age_and_refreshed_by_a_command(
     assert rec.calls == ["status", "arm", "status", "status"]  # too old: built again
 
 
-def test_the_timing_percentiles_are_numpys() -> None:
+def test_the_timing_percentiles_are_numpys_over_the_window_or_its_newest_samples() -> None:
     from tdarc_hil.timing import Window
 
     rng = np.random.default_rng(7)
-    for n in (1, 2, 3, 10, 999, 10_000, 12_345):
+    for n in (1, 2, 3, 10, 999, 10_000, 12_345, 25_001):
         w = Window()
-        for x in rng.integers(0, 10**7, n).tolist():
+        values = rng.integers(0, 10**7, n).tolist()
+        for x in values:
             w.add(x)
-        v = w.values_ns()
-        got = w.percentiles()
-        np.testing.assert_allclose([got.p50_us, got.p99_us, got.p999_us],
-                                   np.percentile(v, [50.0, 99.0, 99.9]) / 1e3, rtol=1e-12)
-        assert got.max_us == v.max() / 1e3 and got.count == v.size
+        held = np.array(values[-10_000:])
+        for last in (None, 1, 7, 1000, 10_000, 20_000):
+            expect = held if last is None else held[-last:]
+            got = w.percentiles(last)
+            np.testing.assert_allclose([got.p50_us, got.p99_us, got.p999_us],
+                                       np.percentile(expect, [50.0, 99.0, 99.9]) / 1e3,
+                                       rtol=1e-12)
+            assert got.max_us == expect.max() / 1e3 and got.count == expect.size
 
 
 def _mutations(rng: random.Random) -> bytes:
@@ -340,18 +344,13 @@ def test_near_misses_of_arm_never_arm(served: tuple[ControlServer, Recorder]) ->
     assert tried == 400 and armed_exactly > 0
 
 
-def test_the_daemons_answer_reuses_its_timing_for_a_second_its_summary_never() -> None:
-    from tdarc_hil.daemon import STATUS_TIMING_MAX_AGE_CYCLES
+def test_the_daemons_answer_reports_the_newest_cycles_its_summary_all() -> None:
+    from tdarc_hil.daemon import STATUS_TIMING_CYCLES
     from tests.scripted import rig
 
     for r in rig():
-        for _ in range(5):
+        for _ in range(STATUS_TIMING_CYCLES + 50):
             r.cycle()
-        first = r.daemon.request("status")["lateness"]["count"]
-        for _ in range(5):
-            r.cycle()
-        assert r.daemon.request("status")["lateness"]["count"] == first  # reused: cheap
-        assert r.daemon.status()["lateness"]["count"] == first + 5  # the summary is fresh
-        for _ in range(STATUS_TIMING_MAX_AGE_CYCLES):
-            r.daemon.cycle += 1  # a second of cycles later (the count itself is not needed)
-        assert r.daemon.request("status")["lateness"]["count"] == first + 5
+        n = r.daemon.lateness.count
+        assert r.daemon.request("status")["lateness"]["count"] == STATUS_TIMING_CYCLES
+        assert r.daemon.status()["lateness"]["count"] == n == STATUS_TIMING_CYCLES + 50
