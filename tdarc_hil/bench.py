@@ -90,23 +90,26 @@ def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any) -> None:  # noqa: 
     pending: list[socket.socket] = []
     next_check = 0.0
     while not stop.is_set():
-        while len(idle) < FLOOD_IDLE:
-            s = connect()
-            if s is None:
-                break
-            idle.append(s)
         now = time.monotonic()
+        # the status request first, retried like ctl until its slot ends: it competes for the
+        # listen queue with the idle connections, which take every place left
         if now >= next_status:
-            next_status += period
             s = connect()
-            if s is None:
-                counts[2] += 1  # the listen queue is full (EAGAIN): refused by the kernel
-            else:
+            if s is not None:
+                next_status += period
                 try:
                     s.send(b"status\n")
                     pending.append(s)
                 except OSError:
                     s.close()
+            elif now >= next_status + period:
+                next_status += period
+                counts[2] += 1  # the listen queue stayed full (EAGAIN) for a whole period
+        while len(idle) < FLOOD_IDLE:
+            s = connect()
+            if s is None:
+                break
+            idle.append(s)
         for s in list(pending):
             try:
                 data = s.recv(65536)
