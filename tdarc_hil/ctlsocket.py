@@ -220,10 +220,19 @@ class ControlServer:
     def _evict_idle(self) -> bool:
         """Close the oldest open connection that has sent nothing; False if there is none."""
         for conn in self._conns.values():  # oldest first; at most MAX_CONNECTIONS
-            if not conn.buf and not conn.eof:
-                self.stats["evicted_idle"] += 1
-                self._close(conn)
-                return True
+            if conn.buf or conn.eof:
+                continue
+            try:  # a request may be waiting in the socket, not read yet: that is not idle
+                waiting = conn.sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+            except BlockingIOError:
+                waiting = False
+            except OSError:
+                waiting = False  # broken: as good as idle
+            if waiting:
+                continue
+            self.stats["evicted_idle"] += 1
+            self._close(conn)
+            return True
         return False
 
     def _expire(self, now_ns: int) -> None:

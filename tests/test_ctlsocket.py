@@ -354,3 +354,28 @@ def test_the_daemons_answer_reports_the_newest_cycles_its_summary_all() -> None:
         n = r.daemon.lateness.count
         assert r.daemon.request("status")["lateness"]["count"] == STATUS_TIMING_CYCLES
         assert r.daemon.status()["lateness"]["count"] == n == STATUS_TIMING_CYCLES + 50
+
+
+def test_a_request_not_read_yet_is_not_taken_for_an_idle_connection(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, _ = served
+    asking = []
+    for _ in range(MAX_CONNECTIONS):  # all accepted, none read: no poll reaches epoll yet
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        c.sendall(b"status\n")
+        asking.append(c)
+    while server.connections < MAX_CONNECTIONS:
+        server._accept(time.monotonic_ns())
+    extra = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    extra.connect(str(server.path))
+    server._accept(time.monotonic_ns())
+    assert server.stats["evicted_idle"] == 0 and server.stats["refused_busy"] == 1
+    for _ in range(20):
+        server.poll(time.monotonic_ns())
+    for c in asking:  # every request that was waiting is answered
+        c.settimeout(1.0)
+        assert json.loads(c.recv(65536))["did"] == "status"
+        c.close()
+    extra.close()
