@@ -3,9 +3,11 @@
 For each N, N clients connect and send ``status`` before the server is polled; the loop's
 poll is then called (as ``tdarc-hil run`` calls it, once per ``CONTROL_POLL_CYCLES`` cycles)
 until every client has its answer or its "busy" refusal. Reported per N: the first poll's
-duration, the slowest poll, the median poll, the number of polls, and how many clients were
-answered and refused. The handler is a real :class:`~tdarc_hil.daemon.Daemon`'s ``request``
-(two legs on virtual buses, no boards: DISARMED), so that ``status`` costs what it costs.
+duration, the slowest poll (wall time, and CPU time of the polling thread, which leaves out
+the time the process was descheduled), the median poll, the number of polls, and how many
+clients were answered and refused. The handler is a real :class:`~tdarc_hil.daemon.Daemon`'s
+``request`` (two legs on virtual buses, no boards: DISARMED), so that ``status`` costs what it
+costs.
 
 Usage: ``python benchmarks/ctl_poll.py [--repeat 11] [--json]`` (medians over the repeats).
 """
@@ -46,9 +48,11 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
     waiting = set(clients)
     answered = refused = 0
     polls: list[float] = []
+    cpu: list[float] = []
     while waiting and len(polls) < 10_000:
-        t0 = time.perf_counter_ns()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         server.poll(time.monotonic_ns())
+        cpu.append((time.thread_time_ns() - c0) / 1e3)
         polls.append((time.perf_counter_ns() - t0) / 1e3)
         for c in list(waiting):
             try:
@@ -66,6 +70,7 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
         server.poll(time.monotonic_ns() + 10**10)
     return {"pending": n, "queued": len(clients), "first_poll_us": polls[0],
             "max_poll_us": max(polls), "median_poll_us": statistics.median(polls),
+            "max_poll_cpu_us": max(cpu), "first_poll_cpu_us": cpu[0],
             "polls": len(polls), "answered": answered, "refused": refused}
 
 
@@ -93,6 +98,8 @@ def main() -> None:
                     "max_poll_us": statistics.median(r["max_poll_us"] for r in runs),
                     "worst_poll_us": max(r["max_poll_us"] for r in runs),
                     "median_poll_us": statistics.median(r["median_poll_us"] for r in runs),
+                    "max_poll_cpu_us": statistics.median(r["max_poll_cpu_us"] for r in runs),
+                    "worst_poll_cpu_us": max(r["max_poll_cpu_us"] for r in runs),
                 })
     finally:
         for bus in buses:
@@ -101,12 +108,13 @@ def main() -> None:
         print(json.dumps(rows, indent=1))
         return
     print(f"medians over {args.repeat} repeats (worst of all repeats in brackets)")
-    print("| pending | queued | first poll (us) | slowest poll (us) | median poll (us) | polls |"
-          " answered | refused |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| pending | queued | first poll (us) | slowest poll (us) | median poll (us) |"
+          " slowest poll, CPU time (us) | polls | answered | refused |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['pending']} | {r['queued']} | {r['first_poll_us']:.0f} |"
               f" {r['max_poll_us']:.0f} ({r['worst_poll_us']:.0f}) | {r['median_poll_us']:.0f} |"
+              f" {r['max_poll_cpu_us']:.0f} ({r['worst_poll_cpu_us']:.0f}) |"
               f" {r['polls']} | {r['answered']} | {r['refused']} |")
 
 
