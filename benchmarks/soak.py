@@ -57,6 +57,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from benchmarks.census import Census, RtNote, competitors
 from benchmarks.witness import Witnesses, WitnessReport, overlap
 from tdarc_hil.bench import Responder
 from tdarc_hil.config import BusInterface, RobotConfig, load_robot
@@ -166,8 +167,10 @@ def load_during(before: dict[str, Any], after: dict[str, Any], seconds: float) -
             if seconds > 0 else None}
 
 
-def stall_verdict(rec: LateCycle, seen: dict[str, Any]) -> str:
-    """Where a stall came from, as far as the figures show (see benchmarks.witness)."""
+def stall_verdict(rec: LateCycle, seen: dict[str, Any],
+                  others: list[dict[str, Any]] | None = None) -> str:
+    """Where a stall came from, as far as the figures show (see benchmarks.witness and
+    benchmarks.census)."""
     cause = rec.cause.name.lower()
     if cause in ("gc", "major_fault", "minor_faults"):
         return f"the process: {cause}"
@@ -178,12 +181,16 @@ def stall_verdict(rec: LateCycle, seen: dict[str, Any]) -> str:
                 f" {worst:.1f} ms late at the same time")
     if cause == "steal":
         return "outside the process: steal time"
+    if others:
+        who = ", ".join(f"{o['comm']} pid {o['pid']} (FIFO {o['priority']},"
+                        f" {o['cpu_ms_in_interval']:.0f} ms CPU)" for o in others[:3])
+        return f"outside the process: another real-time process ran then: {who}"
     return f"not seen by a witness ({cause}): the process, or a task above it on its CPU" \
         if seen else f"no witness ran ({cause})"
 
 
-def stalls_listed(daemon: Daemon, first: int,
-                  witnesses: list[WitnessReport]) -> list[dict[str, Any]]:
+def stalls_listed(daemon: Daemon, first: int, witnesses: list[WitnessReport],
+                  census: list[RtNote] | None = None) -> list[dict[str, Any]]:
     """Every stall kept by the daemon's attribution from index ``first`` on, with a verdict."""
     if daemon.latency is None:
         return []
@@ -191,12 +198,14 @@ def stalls_listed(daemon: Daemon, first: int,
     for rec in daemon.latency.stalls[first:]:
         end = daemon.t_start_ns + rec.end_ns
         seen = overlap(witnesses, end - rec.window_ns, end) if witnesses else {}
+        others = competitors(census or [], end - rec.window_ns, end)
         out.append({**rec.as_dict(),
                     # where in CLOCK_MONOTONIC's second and 100 ms the stall ended: a
                     # periodic source (a timer, a CPU quota's period) lines them up
                     "phase_in_second_ms": round(end % 1_000_000_000 / 1e6, 1),
                     "phase_in_100ms_ms": round(end % 100_000_000 / 1e6, 1),
-                    "witnesses": seen, "verdict": stall_verdict(rec, seen)})
+                    "witnesses": seen, "other_realtime_tasks": others,
+                    "verdict": stall_verdict(rec, seen, others)})
     return out
 
 
@@ -324,6 +333,10 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
     # before the load: spawning them under stress-ng takes long
     witnesses = Witnesses() if witness else None
     witness_reports: list[WitnessReport] = []
+    # other processes at the loop's priority or above (the witnesses cannot see those)
+    census = (Census(rt_priority, [os.getpid(), *witnesses.pids()] if witnesses else
+                     [os.getpid()]) if witness and rt_priority > 0 else None)
+    census_notes: list[RtNote] = []
     stress = start_stress(stress_cpus, seconds + WARMUP_S + 30)
     tele_sink: Sink | None = None
     tele_close: TelemetrySink | None = None
@@ -379,6 +392,8 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         stress_rc = stop_stress(stress)
         if witnesses is not None:
             witness_reports = witnesses.stop()
+        if census is not None:
+            census_notes = census.stop()
         tele_stats: dict[str, Any] = {}
         if tele_close is not None:
             tele_stats = tele_close.close()
@@ -419,7 +434,8 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         "frames": counters,
         "missed_replies": counters["missed_replies"],
         "late_cycles": {"over_ms": 1.0, "count": sum(late.values()), "by_cause": late},
-        "stalls_over_5ms": (stalls := stalls_listed(daemon, stalls0, witness_reports)),
+        "stalls_over_5ms": (stalls := stalls_listed(daemon, stalls0, witness_reports,
+                                                    census_notes)),
         "stalls_by_verdict": {
             "count": len(stalls),
             "outside_the_process": sum(s["verdict"].startswith("outside") for s in stalls),
@@ -427,6 +443,7 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
             "not_seen_by_a_witness": sum(s["verdict"].startswith(("not seen", "no witness"))
                                          for s in stalls)},
         "witnesses": [w.as_dict() for w in witness_reports],
+        "other_realtime_tasks": sorted({(n.comm, n.pid, n.priority) for n in census_notes}),
         "load": load,
         "gc": gc_state,
         "faults": faults,

@@ -135,6 +135,9 @@ class Witnesses:
                 _, sched, locked = conn.recv()
                 self.started[cpu] = (sched, locked)
 
+    def pids(self) -> list[int]:
+        return [proc.pid for _, proc, _ in self._procs if proc.pid is not None]
+
     def stop(self) -> list[WitnessReport]:
         self._stop.set()
         out = []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from benchmarks.census import RtNote, competitors
 from benchmarks.soak import stall_verdict
 from benchmarks.witness import WitnessReport, overlap
 from tdarc_hil.latency import Cause, LateCycle
@@ -41,3 +42,15 @@ def test_a_witness_late_at_another_moment_does_not() -> None:
 def test_the_process_own_causes_come_first() -> None:
     seen = overlap([witness(0, (100 * MS, 9 * MS))], 95 * MS, 110 * MS)
     assert stall_verdict(stall(10, Cause.GC), seen) == "the process: gc"
+
+
+def test_a_stall_no_witness_saw_is_put_on_another_real_time_process_that_ran_then() -> None:
+    notes = [RtNote(90 * MS, 340 * MS, 4242, 4243, "python", 80, 120 * MS),
+             RtNote(400 * MS, 650 * MS, 77, 77, "other", 90, 10 * MS)]
+    others = competitors(notes, 95 * MS, 110 * MS)
+    assert [o["pid"] for o in others] == [4242]
+    seen = overlap([witness(0), witness(1)], 95 * MS, 110 * MS)
+    assert stall_verdict(stall(10, Cause.PREEMPTED), seen, others) == (
+        "outside the process: another real-time process ran then: python pid 4242"
+        " (FIFO 80, 120 ms CPU)")
+    assert stall_verdict(stall(10, Cause.PREEMPTED), seen, []).startswith("not seen")
