@@ -97,6 +97,8 @@ def _run(args: argparse.Namespace) -> int:
         q_min_rad=[j.q_min_rad for j in robot.joints],
         q_max_rad=[j.q_max_rad for j in robot.joints],
     )
+    if args.seconds is not None and 0 < args.seconds < float("inf"):
+        scenario = scenario.repeated(args.seconds)  # a long run repeats the scenario
     emu = Emulator(
         robot,
         scenario,

@@ -37,6 +37,7 @@ legs and joints in ``configs/ccub.toml``), see :data:`JOINT_NAMES`.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import enum
 import math
 from collections.abc import Mapping, Sequence
@@ -265,6 +266,39 @@ class Scenario:
             _check_velocity(sc, source, data, np.broadcast_to(
                 np.asarray(dq_max_rad_s, dtype=np.float64), (N_JOINTS,)))
         return sc
+
+    def repeated(self, seconds: float) -> Scenario:
+        """This scenario played over and over for ``seconds`` (a long run); itself if shorter.
+
+        The phases and faults repeat every ``duration_s``; the trajectory is periodic anyway
+        (its start ramp plays once). A repetition's phase that continues the previous one
+        (same name, mode and payload, as s1's single ``hung``) is merged with it.
+        """
+        if not (math.isfinite(seconds) and seconds > 0.0):
+            raise ValueError(f"seconds = {seconds!r} must be finite and > 0")
+        if seconds <= self.duration_s:
+            return self
+        reps = math.ceil(seconds / self.duration_s - 1e-9)
+        d = self.duration_s
+        phases: list[Phase] = []
+        for i in range(reps):
+            for ph in self.phases:
+                t0, t1 = ph.t0_s + i * d, ph.t1_s + i * d
+                last = phases[-1] if phases else None
+                if last is not None and (last.name, last.mode, last.payload) == (
+                        ph.name, ph.mode, ph.payload):
+                    phases[-1] = dataclasses.replace(last, t1_s=t1)
+                else:
+                    phases.append(dataclasses.replace(ph, t0_s=t0, t1_s=t1))
+        faults = tuple(dataclasses.replace(f, t_start_s=f.t_start_s + i * d,
+                                           t_end_s=f.t_end_s + i * d)
+                       for i in range(reps) for f in self.faults)
+        return Scenario(
+            name=self.name, description=f"{self.description} (x{reps})",
+            duration_s=reps * d, home_q_rad=self._home, amplitude_rad=self._amp,
+            period_s=self.period_s, ramp_s=self.ramp_s, start_blend_s=self.start_blend_s,
+            phases=tuple(phases), faults=faults,
+        )
 
     # -- queries ----------------------------------------------------------------------------
 

@@ -29,3 +29,14 @@ def test_an_unknown_unit_is_refused_by_the_parser(capsys: pytest.CaptureFixture[
         build_parser().parse_args(["demo", "--adaptive-units", "grad"])
     assert info.value.code == 2
     assert "--adaptive-units: invalid choice: 'grad'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["demo", "run", "compare"])
+def test_seconds_beyond_the_scenario_repeat_it(command: str) -> None:
+    parser = build_parser()
+    _, scen = load_robot_and_scenario(parser.parse_args([command, "--scenario", "s2",
+                                                         "--seconds", "200"]))
+    assert scen.duration_s == 240.0 and len(scen.phases) == 15
+    assert scen.phase_at(185.0).name == "ground"  # phase 2 of the third repetition
+    _, same = load_robot_and_scenario(parser.parse_args([command, "--scenario", "s2"]))
+    assert same.duration_s == 80.0 and len(same.phases) == 5

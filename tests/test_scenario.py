@@ -461,3 +461,27 @@ def test_six_values_give_each_leg_its_own_trajectory(tmp_path: Path) -> None:
     assert s.ramp_s == s.period_s == 2.0  # the default ramp is one period
     with pytest.raises(ValueError, match="read-only"):
         s.home_q_rad[0] = 1.0
+
+
+def test_a_long_run_repeats_the_phases_and_faults_of_the_scenario() -> None:
+    from tdarc_hil.resources import config_path
+
+    s2 = Scenario.load(config_path("scenarios/s2.toml"))
+    assert s2.repeated(80.0) is s2 and s2.repeated(10.0) is s2
+    long = s2.repeated(200.0)  # 2.5 repetitions: three are played
+    assert long.duration_s == 240.0
+    names = [ph.name for ph in long.phases]
+    assert names == ["hung", "ground", "payload", "payload-removed", "lifted"] * 3
+    assert [ph.t0_s for ph in long.phases[5:10]] == [80.0, 100.0, 116.0, 130.0, 147.0]
+    assert long.phase_at(125.0).payload and long.phase_at(125.0).name == "payload"
+    assert long.phase_at(239.0).name == "lifted"
+    # the trajectory does not restart: it is the same periodic squat at any time
+    for t in (85.0, 123.4, 201.0):
+        for a, b in zip(long.desired(t), s2.desired(t), strict=True):
+            np.testing.assert_array_equal(a, b)
+    s1 = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    hour = s1.repeated(3600.0)
+    assert hour.duration_s == 3600.0 and len(hour.phases) == 1  # one long "hung" phase
+    assert hour.phases[0].t1_s == 3600.0
+    with pytest.raises(ValueError, match=r"seconds = 0.0 must be finite and > 0"):
+        s1.repeated(0.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from tdarc_hil.config import BusInterface, RobotConfig, load_robot
@@ -70,4 +71,8 @@ def load_robot_and_scenario(
     dq_max = [by_name[n].dq_max_rad_s if n in by_name else 40.0 for n in JOINT_NAMES]
     scenario = Scenario.load(resolve_named(args.scenario, "scenarios"),
                              q_min_rad=q_min, q_max_rad=q_max, dq_max_rad_s=dq_max)
+    seconds = getattr(args, "seconds", None)
+    if seconds is not None and math.isfinite(seconds) and seconds > scenario.duration_s:
+        # a long run plays the scenario over and over (its phases and faults repeat)
+        scenario = scenario.repeated(seconds)
     return cfg, scenario
