@@ -111,3 +111,63 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
     plt.close(fig)
     written.append(path)
     return written
+
+
+#: Line colours of the three laws in the overlay plots.
+LAW_COLOURS = {"tdc": "tab:gray", "artdc": "tab:blue", "tdarc": "tab:red"}
+
+
+def plot_compare(series: dict[str, dict[str, Any]], scenario: Scenario, out: Path,
+                 title: str, joints: tuple[int, ...] = (0, 1, 2)) -> list[Path]:
+    """The three laws overlaid, one panel per joint (the right leg by default): tracking
+    error (Fig. 5), torque (Fig. 6) and the switching gains of ARTDC and TDARC (Fig. 7).
+
+    ``series`` is ``{law: {"t_s", "e_deg", "tau_nm", "gains"}}`` as ``compare`` collects it.
+    """
+    plt = pyplot()
+    written = []
+    for key, ylabel, what, fname in (
+        ("e_deg", "e (deg)", "tracking error (Fig. 5)", "compare_tracking_error.png"),
+        ("tau_nm", "tau (N m)", "control input (Fig. 6)", "compare_torque.png"),
+    ):
+        fig, axes = plt.subplots(len(joints), 1, figsize=(11, 8), sharex=True, squeeze=False)
+        for row, j in enumerate(joints):
+            ax = axes[row, 0]
+            for law in ("tdc", "artdc", "tdarc"):
+                if law in series:
+                    s = series[law]
+                    ax.plot(s["t_s"], s[key][:, j], lw=0.6, color=LAW_COLOURS[law],
+                            label=law.upper(), alpha=0.85)
+            ax.set_title(JOINT_NAMES[j], fontsize=9)
+            ax.set_ylabel(ylabel)
+            ax.grid(True, alpha=0.3)
+            _phase_lines(ax, scenario)
+        axes[0, 0].legend(loc="upper right", fontsize=8, ncol=3)
+        axes[-1, 0].set_xlabel("t (s)")
+        fig.suptitle(f"{title}: {what}")
+        fig.tight_layout()
+        path = out / fname
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    panels = ((2, "c", ("artdc", "tdarc")), (0, "beta0_hat (TDARC)", ("tdarc",)),
+              (1, "beta1_hat (TDARC)", ("tdarc",)))
+    for ax, (k, label, laws) in zip(axes, panels, strict=True):
+        for law in laws:
+            if law in series:
+                s = series[law]
+                ax.plot(s["t_s"], s["gains"][:, 0, k], lw=0.8, color=LAW_COLOURS[law],
+                        label=law.upper())
+        ax.set_title(f"right leg: {label}", fontsize=9)
+        ax.grid(True, alpha=0.3)
+        _phase_lines(ax, scenario)
+    axes[0].legend(loc="upper left", fontsize=8)
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle(f"{title}: switching gains (Fig. 7)")
+    fig.tight_layout()
+    path = out / "compare_gains.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    written.append(path)
+    return written

@@ -4,20 +4,24 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
 from tdarc_hil.cli import main
-from tdarc_hil.commands.compare import improvement_pct, table, verdict
+from tdarc_hil.commands.compare import improvement_pct, minimum_line, table, verdict
 from tdarc_hil.scenario import JOINT_NAMES
 
 
 @pytest.mark.slow
-def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["compare", "--scenario", "s1-slow", "--seconds", "1", "--json"]) == 0
+def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    out = tmp_path / "plots"
+    assert main(["compare", "--scenario", "s1-slow", "--seconds", "1", "--json",
+                 "--adaptive-units", "deg", "--out", str(out)]) == 0
     captured = capsys.readouterr()
     doc = json.loads(captured.out)
-    assert list(doc) == ["scenario", "controllers"] and doc["scenario"] == "s1-slow"
+    assert list(doc) == ["scenario", "controllers", "improvements", "runs", "paper"]
+    assert doc["scenario"] == "s1-slow"
     assert list(doc["controllers"]) == ["tdc", "artdc", "tdarc"]
     for law in doc["controllers"].values():
         assert list(law) == ["joints"] and list(law["joints"]) == list(JOINT_NAMES)
@@ -25,6 +29,27 @@ def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str]) -> None
             assert list(m) == ["rms_error_deg", "max_abs_error_deg", "rms_tau_nm"]
             assert all(math.isfinite(v) and v > 0 for v in m.values())
     assert "\r" not in captured.err  # no progress line outside a terminal
+    imp = doc["improvements"]
+    hip = {k: doc["controllers"][k]["joints"]["r_hip_pitch"]["rms_error_deg"]
+           for k in ("tdc", "artdc", "tdarc")}
+    assert imp["vs_tdc"]["joints"]["r_hip_pitch"]["rms_error_deg"] == pytest.approx(
+        100 * (hip["tdc"] - hip["tdarc"]) / hip["tdc"])
+    assert imp["vs_artdc"]["min"]["rms_error_deg"] == min(
+        j["rms_error_deg"] for j in imp["vs_artdc"]["joints"].values())
+    assert doc["runs"]["tdarc"]["fault"] is None and doc["runs"]["tdarc"]["cycles"] >= 1000
+    # the paper's Table I beside ours, with its own improvements (53.7 % at the hip)
+    paper = doc["paper"]
+    assert paper["controllers"]["tdarc"]["joints"]["r_knee"]["rms_error_deg"] == 0.023
+    assert paper["improvements"]["vs_tdc"]["min"]["rms_error_deg"] == pytest.approx(53.73,
+                                                                                    abs=0.01)
+    for png in ("compare_tracking_error.png", "compare_torque.png", "compare_gains.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_compare_has_no_controller_option(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["compare", "--controller", "tdc"])
+    assert "unrecognized arguments: --controller" in capsys.readouterr().err
 
 
 def _results(tdc: float, artdc: float, tdarc: float) -> dict[str, dict[str, object]]:
@@ -40,6 +65,13 @@ def test_improvements_are_relative_to_the_other_law() -> None:
     text = table(_results(0.067, 0.053, 0.031))
     assert "| r_hip_pitch | RMS error (deg) | 0.0670 | 0.0530 | 0.0310 | +53.7 % | +41.5 % |" \
         in text
+    # beside the paper's Table I for its scenarios
+    text = table(_results(0.05, 0.04, 0.03), "s1-fast")
+    assert ("| r_knee | RMS error (deg) | 0.0500 | 0.0400 | 0.0300 | +40.0 % | +25.0 % |"
+            " 0.119 | 0.051 | 0.039 | +67.2 % | +23.5 % |") in text
+    line = minimum_line(_results(0.067, 0.053, 0.031), "s1-slow")
+    assert "RMS error (deg) vs TDC +53.7 % (paper +53.7 %)" in line
+    assert "RMS error (deg) vs ARTDC +41.5 % (paper +34.3 %)" in line
 
 
 def test_the_verdict_says_whether_the_papers_ordering_holds() -> None:

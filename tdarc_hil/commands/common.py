@@ -13,14 +13,19 @@ from tdarc_hil.runner import parse_channels
 from tdarc_hil.scenario import JOINT_NAMES, Scenario
 
 
-def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: str) -> None:
+def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: str,
+                        controller: bool = True) -> None:
+    """The robot and scenario options; ``controller=False`` leaves out ``--controller``
+    (``compare`` runs every law)."""
     parser.add_argument("--config", type=Path, default=None,
                         help="robot config (default: the shipped configs/ccub.toml)")
     parser.add_argument("--scenario", default=scenario_default,
                         help="scenario name in configs/scenarios (s1-slow, s1-fast, s2) or a"
                              f" path (default {scenario_default})")
-    parser.add_argument("--controller", choices=[k.value for k in ControllerKind],
-                        default=None, help="control law of every leg (default: from config)")
+    if controller:
+        parser.add_argument("--controller", choices=[k.value for k in ControllerKind],
+                            default=None,
+                            help="control law of every leg (default: from config)")
     parser.add_argument("--adaptive-units", choices=[u.value for u in AdaptiveUnits],
                         default=None,
                         help="unit of e and de inside s, xi and the adaptive laws of TDARC and"
@@ -57,7 +62,7 @@ def load_robot_and_scenario(
 ) -> tuple[RobotConfig, Scenario]:
     """The validated robot config (with CLI overrides) and scenario; nothing opened yet."""
     cfg = load_robot_config(args, interface=interface, channels=channels)
-    if args.controller is not None:
+    if getattr(args, "controller", None) is not None:
         cfg = cfg.with_controller(ControllerKind(args.controller))
     if args.literal:
         cfg = cfg.with_literal_law()

@@ -1,11 +1,14 @@
-"""``tdarc-hil compare``: TDC, ARTDC and TDARC on one scenario, the Table I analogue.
+"""``tdarc-hil compare``: TDC, ARTDC and TDARC on one scenario, the paper's comparison.
 
 The three laws run with the same parameters (the robot config's, as the paper does for parity)
 on the emulator in lock-step (:func:`tdarc_hil.inprocess.run_in_process`), each in its own
 process so that both cores are used; their progress is shown on stderr while they run. The
 metrics are those of Tables I and II over every RUNNING cycle: RMS tracking error and maximum
 absolute error in degrees, RMS torque in N m; TDARC's improvement over a law is
-``100 (other - tdarc) / other`` percent (positive: TDARC is better, or uses less torque).
+``100 (other - tdarc) / other`` percent (positive: TDARC is better, or uses less torque), per
+joint and as the minimum over the joints (the paper's "minimum performance improvements").
+For s1-slow and s1-fast the paper's Table I stands beside ours. The overlay plots of the three
+laws (tracking error, torque, switching gains: the paper's Figs. 5-7) go to ``--out``.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import queue
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,6 +29,7 @@ import numpy as np
 from tdarc_hil.commands import argtypes
 from tdarc_hil.commands.common import add_robot_arguments, load_robot_and_scenario
 from tdarc_hil.errors import ConfigError, TdarcError
+from tdarc_hil.paper_tables import METRICS, PAPER_JOINTS, TABLE_I
 
 NAME = "compare"
 HELP = "run TDC, ARTDC and TDARC on one scenario (lock-step) and print the Table I analogue"
@@ -32,13 +37,14 @@ KINDS = ("tdc", "artdc", "tdarc")
 SCENARIOS = ("s1-slow", "s1-fast", "s2")
 #: Differences in RMS error below this (percent) are called negligible by the verdict.
 NEGLIGIBLE_PCT = 1.0
-METRICS = (("rms_error_deg", "RMS error (deg)"), ("max_abs_error_deg", "max abs error (deg)"),
-           ("rms_tau_nm", "RMS tau (N m)"))
+
+
+#: Series points per run handed back for the plots (decimated from 1 kHz).
+PLOT_POINTS = 6000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_robot_arguments(parser, scenario_default="s1-slow")
-    parser.set_defaults(controller=None)
+    add_robot_arguments(parser, scenario_default="s1-slow", controller=False)
     parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=None,
                         help="simulated seconds (default: the scenario's duration)")
     parser.add_argument("--seed", type=argtypes.integer(0, 2**32 - 1),
@@ -46,7 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=argtypes.integer(1, 64), default=3,
                         help="runs in parallel processes (default 3; 1: one after the other)")
     parser.add_argument("--json", action="store_true",
-                        help='print {"scenario", "controllers": {...}} only')
+                        help='print {"scenario", "controllers": {...}, "improvements": {...},'
+                             ' "paper": {...}} only')
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for the overlay plots (default out/compare-<scenario>)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the overlay plots")
 
 
 def whole_run_metrics(recorder: Any, joint_names: tuple[str, ...]) -> dict[str, Any]:
@@ -69,7 +79,7 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
         from tdarc_hil.record import GAIN_NAMES
         from tdarc_hil.scenario import JOINT_NAMES
 
-        ns = argparse.Namespace(**args)
+        ns = argparse.Namespace(**args)  # the same options as the parent's
         cfg, scenario = load_robot_and_scenario(ns)
         cfg = cfg.with_controller(ControllerKind(kind))
         last = [0.0]
@@ -82,14 +92,22 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
 
         result = run_in_process(cfg, scenario, args["seconds"], seed=args["seed"],
                                 progress=progress)
-        gains = result.recorder.view("gains")
+        rec = result.recorder
+        gains = rec.view("gains")
         d = result.daemon
+        step = max(1, rec.n // PLOT_POINTS)
         out.put(("result", kind, {
-            "joints": whole_run_metrics(result.recorder, JOINT_NAMES),
+            "joints": whole_run_metrics(rec, JOINT_NAMES),
             "wall_s": result.wall_s, "cycles": d.cycle,
             "fault": None if d.fault is None else d.fault.message,
             "gains_max": dict(zip(GAIN_NAMES, gains.max(axis=(0, 1)).tolist(), strict=True))
             if gains.size else {},
+            "gains_end": dict(zip(GAIN_NAMES, gains[-1].max(axis=0).tolist(), strict=True))
+            if gains.size else {},
+            "series": {"t_s": rec.view("t_s")[::step].copy(),
+                       "e_deg": np.degrees(rec.view("q_d") - rec.view("q"))[::step].copy(),
+                       "tau_nm": rec.view("tau")[::step].copy(),
+                       "gains": gains[::step].copy()},
         }))
     except BaseException as err:  # handed back to the parent, which reports it
         out.put(("error", kind, f"{type(err).__name__}: {err}"))
@@ -118,8 +136,8 @@ def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any
     ctx = multiprocessing.get_context("spawn")
     out = ctx.Queue()
     say = _progress_writer(args)
-    child_args = {"config": args.config, "scenario": args.scenario, "controller": None,
-                  "seconds": seconds, "seed": args.seed, "literal": args.literal,
+    child_args = {"config": args.config, "scenario": args.scenario, "seconds": seconds,
+                  "seed": args.seed, "literal": args.literal,
                   "adaptive_units": args.adaptive_units, "ideal_plant": args.ideal_plant}
     waiting = list(KINDS)
     running: dict[str, Any] = {}
@@ -174,19 +192,77 @@ def improvement_pct(tdarc: float, other: float) -> float:
     return 100.0 * (other - tdarc) / other if other and math.isfinite(other) else math.nan
 
 
-def table(results: dict[str, dict[str, Any]]) -> str:
+def improvements(values: dict[str, dict[str, dict[str, float]]]) -> dict[str, Any]:
+    """TDARC over TDC and over ARTDC, per joint and metric, and the minimum over the joints.
+
+    ``values`` is ``{law: {joint: {metric: value}}}``.
+    """
+    names = list(values["tdarc"])
+    out: dict[str, Any] = {}
+    for other in ("tdc", "artdc"):
+        per_joint = {n: {key: improvement_pct(values["tdarc"][n][key], values[other][n][key])
+                         for key, _ in METRICS} for n in names}
+        out[f"vs_{other}"] = {
+            "joints": per_joint,
+            "min": {key: min(per_joint[n][key] for n in names) for key, _ in METRICS},
+        }
+    return out
+
+
+def paper_values(scenario: str) -> dict[str, dict[str, dict[str, float]]] | None:
+    """The paper's Table I for ``scenario`` in the shape of :func:`improvements`' input,
+    the right leg's joint names; None for a scenario the paper has no Table I for."""
+    table = TABLE_I.get(scenario)
+    if table is None:
+        return None
+    joints = PAPER_JOINTS
+    return {law: {n: {key: table[law][key][j] for key, _ in METRICS}
+                  for j, n in enumerate(joints)} for law in KINDS}
+
+
+def table(results: dict[str, dict[str, Any]], scenario: str = "") -> str:
     names = list(results["tdarc"]["joints"])
-    lines = ["| joint | metric | TDC | ARTDC | TDARC | TDARC vs TDC | TDARC vs ARTDC |",
-             "|---|---|---|---|---|---|---|"]
+    paper = paper_values(scenario)
+    paper_imp = improvements(paper) if paper is not None else None
+    head = "| joint | metric | TDC | ARTDC | TDARC | TDARC vs TDC | TDARC vs ARTDC |"
+    rule = "|---|---|---|---|---|---|---|"
+    if paper is not None:
+        head += " paper TDC | paper ARTDC | paper TDARC | paper vs TDC | paper vs ARTDC |"
+        rule += "---|---|---|---|---|"
+    lines = [head, rule]
     for name in names:
+        p_name = "r" + name[1:] if name.startswith("l_") else name  # the paper shows one leg
         for key, label in METRICS:
             v = {k: results[k]["joints"][name][key] for k in KINDS}
             fmt = "{:.3f}" if key == "rms_tau_nm" else "{:.4f}"
-            lines.append(
-                f"| {name} | {label} | " + " | ".join(fmt.format(v[k]) for k in KINDS)
-                + f" | {improvement_pct(v['tdarc'], v['tdc']):+.1f} %"
-                + f" | {improvement_pct(v['tdarc'], v['artdc']):+.1f} % |")
+            line = (f"| {name} | {label} | " + " | ".join(fmt.format(v[k]) for k in KINDS)
+                    + f" | {improvement_pct(v['tdarc'], v['tdc']):+.1f} %"
+                    + f" | {improvement_pct(v['tdarc'], v['artdc']):+.1f} % |")
+            if paper is not None and paper_imp is not None and p_name in paper["tdc"]:
+                pv = {k: paper[k][p_name][key] for k in KINDS}
+                pfmt = "{:.3f}"
+                line += (" " + " | ".join(pfmt.format(pv[k]) for k in KINDS)
+                         + f" | {paper_imp['vs_tdc']['joints'][p_name][key]:+.1f} %"
+                         + f" | {paper_imp['vs_artdc']['joints'][p_name][key]:+.1f} % |")
+            lines.append(line)
     return "\n".join(lines) + "\n"
+
+
+def minimum_line(results: dict[str, dict[str, Any]], scenario: str, side: str = "r") -> str:
+    """The paper's headline: TDARC's minimum improvement over the joints, ours beside its."""
+    ours = improvements({k: {n: m for n, m in results[k]["joints"].items()
+                             if n.startswith(side)} for k in KINDS})
+    paper = paper_values(scenario)
+    theirs = improvements(paper) if paper is not None else None
+    parts = []
+    for key, label in METRICS[:2]:
+        for other in ("tdc", "artdc"):
+            text = f"{label} vs {other.upper()} {ours[f'vs_{other}']['min'][key]:+.1f} %"
+            if theirs is not None:
+                text += f" (paper {theirs[f'vs_{other}']['min'][key]:+.1f} %)"
+            parts.append(text)
+    leg = "right" if side == "r" else "left"
+    return f"TDARC's minimum improvement over the {leg} leg's joints: " + "; ".join(parts)
 
 
 def verdict(results: dict[str, dict[str, Any]]) -> str:
@@ -220,18 +296,48 @@ def run(args: argparse.Namespace) -> int:
         except TdarcError as err:
             raise ConfigError(f"--scenario {args.scenario!r}: one of {', '.join(SCENARIOS)}"
                               " or a scenario file") from err
-    _, scenario = load_robot_and_scenario(args)
+    cfg, scenario = load_robot_and_scenario(args)
     seconds = scenario.duration_s if args.seconds is None else args.seconds
     if not seconds > 0:
         raise ConfigError(f"--seconds {seconds} must be > 0")
+    out: Path | None = None
+    if not args.no_plots:
+        out = args.out or Path("out") / f"compare-{scenario.name}"
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
     results = run_all(args, seconds)
+    pngs: list[Path] = []
+    units = cfg.controller.adaptive_units.value
+    c = cfg.controller
+    law = ("the paper's literal law" if (units, c.deadzone, max(c.leakage), min(c.beta_max))
+           == ("rad", 0.0, 0.0, math.inf) else
+           f"adaptive units {units}, dead zone {c.deadzone:g}, leakage"
+           f" {list(c.leakage)}, beta_max {list(c.beta_max)}")
+    plant = "ideal plant" if cfg.plant == cfg.plant.ideal() else "the config's plant"
+    if out is not None:
+        from tdarc_hil.plots import plot_compare
+
+        pngs = plot_compare({k: results[k]["series"] for k in KINDS}, scenario, out,
+                            f"{scenario.name}, {seconds:g} s, {law}")
     if args.json:
-        print(json.dumps({"scenario": scenario.name, "controllers": {
-            k: {"joints": results[k]["joints"]} for k in KINDS}}, indent=1))
-        return 0
+        values = {k: results[k]["joints"] for k in KINDS}
+        paper = paper_values(scenario.name)
+        print(json.dumps({
+            "scenario": scenario.name,
+            "controllers": {k: {"joints": results[k]["joints"]} for k in KINDS},
+            "improvements": improvements(values),
+            "runs": {k: {"cycles": results[k]["cycles"], "fault": results[k]["fault"],
+                         "gains_max": results[k]["gains_max"]} for k in KINDS},
+            "paper": None if paper is None else {
+                "controllers": {k: {"joints": paper[k]} for k in KINDS},
+                "improvements": improvements(paper)},
+        }, indent=1))
+        return 0 if all(r["fault"] is None for r in results.values()) else 1
     wall = max(r["wall_s"] for r in results.values())
     print(f"# {scenario.name}: TDC, ARTDC and TDARC, {seconds:g} s simulated each, lock-step,"
-          f" same parameters ({wall:.1f} s wall for the slowest)")
+          f" same parameters ({wall:.1f} s wall for the slowest); {law}; {plant}")
     for k in KINDS:
         r = results[k]
         g = r["gains_max"]
@@ -239,6 +345,9 @@ def run(args: argparse.Namespace) -> int:
               + (f", max c {g['c']:.3g}, max beta0_hat {g['beta0_hat']:.3g}"
                  if k != "tdc" and g else ""))
     print()
-    print(table(results))
+    print(table(results, scenario.name))
+    print(minimum_line(results, scenario.name))
     print(verdict(results))
+    if pngs:
+        print(f"wrote {', '.join(str(p) for p in pngs)}")
     return 0 if all(r["fault"] is None for r in results.values()) else 1
