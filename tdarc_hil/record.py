@@ -21,7 +21,9 @@ from tdarc_hil.scenario import JOINT_NAMES, Scenario
 FloatArray = NDArray[np.float64]
 
 #: The columns of :attr:`RunRecorder.gains`, per leg.
-GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm")
+#: ``at_upper``: 0, or which gains sit on their ``beta_max`` (bit 0: beta0_hat or ARTDC's c,
+#: bit 1: beta1_hat), so that a gain the projection holds is seen, never silent.
+GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 
 
 class RunRecorder:
@@ -141,3 +143,48 @@ def metrics_table(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOI
                          f" {m.rms_error_deg:.4f} | {m.max_abs_error_deg:.4f} |"
                          f" {m.rms_tau_nm:.3f} |")
     return "\n".join(lines) + "\n"
+
+
+def table_ii(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOINT_NAMES,
+             scenario: str = "") -> str:
+    """Per-phase metrics laid out as the paper's Table II: a column per phase, a row per
+    metric and joint; for ``s2``'s five phases the paper's value follows ours in brackets."""
+    from tdarc_hil.paper_tables import METRICS, PAPER_JOINTS, TABLE_II
+
+    paper = scenario == "s2" and len(phases) == len(TABLE_II["rms_error_deg"])
+    head = "| metric | joint | " + " | ".join(
+        f"Phase {i + 1}: {ph.name} ({ph.t0:g}-{ph.t1:.0f} s)" for i, ph in enumerate(phases))
+    lines = [head + " |", "|---|---|" + "---|" * len(phases)]
+    for key, label in METRICS:
+        fmt = "{:.3f}"
+        for name in joint_names:
+            cells = []
+            for i, ph in enumerate(phases):
+                cell = fmt.format(getattr(ph.joints[name], key))
+                p_name = "r" + name[1:] if name.startswith("l_") else name
+                if paper and p_name in PAPER_JOINTS:
+                    cell += f" ({TABLE_II[key][i][PAPER_JOINTS.index(p_name)]:.3f})"
+                cells.append(cell)
+            lines.append(f"| {label} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def phase_spread(phases: list[PhaseMetrics], a: int, b: int,
+                 joint_names: tuple[str, ...] = JOINT_NAMES) -> dict[str, float]:
+    """Per joint, how far apart phases ``a`` and ``b`` (0-based) are in RMS error:
+    ``100 |e_a - e_b| / ((e_a + e_b) / 2)`` percent (the paper's "uniformity")."""
+    out = {}
+    for name in joint_names:
+        ea = phases[a].joints[name].rms_error_deg
+        eb = phases[b].joints[name].rms_error_deg
+        out[name] = 200.0 * abs(ea - eb) / (ea + eb) if ea + eb > 0 else math.nan
+    return out
+
+
+def paper_phase_spread(a: int, b: int) -> dict[str, float]:
+    """:func:`phase_spread` of the paper's Table II (hip, knee, ankle of the right leg)."""
+    from tdarc_hil.paper_tables import PAPER_JOINTS, TABLE_II
+
+    rms = TABLE_II["rms_error_deg"]
+    return {name: 200.0 * abs(rms[a][j] - rms[b][j]) / (rms[a][j] + rms[b][j])
+            for j, name in enumerate(PAPER_JOINTS)}

@@ -12,11 +12,18 @@ from typing import Any
 from tdarc_hil.errors import TdarcError
 from tdarc_hil.extras import MissingExtraError
 from tdarc_hil.plots import plot_run
-from tdarc_hil.record import PhaseMetrics, metrics_table, phase_metrics
+from tdarc_hil.record import (
+    PhaseMetrics,
+    metrics_table,
+    paper_phase_spread,
+    phase_metrics,
+    phase_spread,
+    table_ii,
+)
 from tdarc_hil.recording import RecordedRun, read_run
 
 NAME = "report"
-HELP = "per-phase tracking metrics and plots of an MCAP recording"
+HELP = "per-phase tracking metrics (Table II for an S2 run) and plots of an MCAP recording"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,8 +91,23 @@ def run(args: argparse.Namespace) -> int:
     for f in rec.faults:
         print(f"  cycle {f['cycle']}: FAULT {f['reason']}: {f['message']}")
     print()
-    print(metrics_table(phases, tuple(rec.meta["joint_names"])) if phases
+    names = tuple(rec.meta["joint_names"])
+    print(metrics_table(phases, names) if phases
           else "no RUNNING cycles: nothing to tabulate")
+    if len(phases) > 1:
+        scen = rec.scenario.name if rec.scenario else ""
+        print(f"Table II layout{' (the paper in brackets)' if scen == 's2' else ''}:\n")
+        print(table_ii(phases, names, scen))
+        if len(phases) == 5:
+            for a, b in ((0, 4), (1, 3)):
+                ours = phase_spread(phases, a, b, names)
+                line = ", ".join(f"{n} {v:.0f} %" for n, v in ours.items())
+                text = f"RMS error, phase {a + 1} vs {b + 1} apart by: {line}"
+                if scen == "s2":
+                    theirs = paper_phase_spread(a, b)
+                    text += " (paper: " + ", ".join(f"{n} {v:.0f} %"
+                                                    for n, v in theirs.items()) + ")"
+                print(text)
     if pngs:
         print(f"wrote {', '.join(str(p) for p in pngs)}")
     return 0
