@@ -167,7 +167,7 @@ class CycleSample:
     dq: FloatArray
     dq_d: FloatArray
     tau: FloatArray
-    gains: FloatArray  # (legs, 5): beta0_hat, beta1_hat, c, ||s||, ||xi||
+    gains: FloatArray  # (legs, 6): beta0_hat, beta1_hat, c, ||s||, ||xi||, at_upper
     lateness_ns: int  # wake-up - deadline
     compute_ns: int  # replies in -> torque frames out: estimation, law, safety, codec
     end_to_end_ns: int  # SYNC sent -> torque frames sent
@@ -233,7 +233,7 @@ class Daemon:
         n = len(JOINT_NAMES)
         self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
         self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
-        self._gains = np.zeros((len(self.legs), 5))
+        self._gains = np.zeros((len(self.legs), 6))
         self._q_lo = np.full(n, -np.inf)
         self._q_hi = np.full(n, np.inf)
         for leg in self.legs:

@@ -81,6 +81,7 @@ class LegKernel:
         "_accel_cutoff_hz",
         "_alpha",
         "_btp",
+        "_c_max",
         "_dq_max",
         "_eps",
         "_ga",
@@ -116,6 +117,7 @@ class LegKernel:
         "beta1",
         "branch",
         "c",
+        "c_at_max",
         "deadzone",
         "has_s_prev",
         "params",
@@ -164,6 +166,8 @@ class LegKernel:
         self._upper0, self._upper1 = params.beta_max.tolist()
         self._leak0, self._leak1 = params.leakage.tolist()
         self.deadzone = params.deadzone
+        self._c_max = params.c_max
+        self.c_at_max = False
         self._tau_max = limits.tau_max_nm.tolist()
         self._lo = limits.q_min_rad.tolist()
         self._hi = limits.q_max_rad.tolist()
@@ -204,9 +208,14 @@ class LegKernel:
         return self._a
 
     @property
-    def gains(self) -> tuple[float, float, float, float, float]:
-        """beta0_hat, beta1_hat, c, ||s||, ||xi|| of the last sample (the daemon's telemetry)."""
-        return (self.beta0, self.beta1, self.c, self.s_norm, self.xi_norm)
+    def gains(self) -> tuple[float, float, float, float, float, float]:
+        """beta0_hat, beta1_hat, c, ||s||, ||xi|| of the last sample and ``at_upper`` (bit 0:
+        beta0_hat or ARTDC's c on beta_max, bit 1: beta1_hat on beta_max, bit 2: c on c_max),
+        as :data:`tdarc_hil.record.GAIN_NAMES` (the daemon's telemetry)."""
+        bound = self.at_bound
+        at_upper = ((bound[0] == AT_UPPER) + 2 * (bound[1] == AT_UPPER)
+                    + 4 * self.c_at_max)
+        return (self.beta0, self.beta1, self.c, self.s_norm, self.xi_norm, float(at_upper))
 
     def reset(self) -> None:
         """Back to the initial gains, no ``s`` and no estimation history, ``tau_L`` = 0."""
@@ -221,6 +230,7 @@ class LegKernel:
         self.has_s_prev = False
         self.branch = Branch.NONE
         self.at_bound[:] = self._initial_bounds()
+        self.c_at_max = False
 
     # -- one sample -------------------------------------------------------------------------
 
@@ -337,6 +347,9 @@ class LegKernel:
                 self.c = (self.beta0 + self.beta1 * xi_norm if self._kind == _TDARC
                           else self.beta0)
                 self.has_s_prev = True
+            self.c_at_max = self.c > self._c_max
+            if self.c_at_max:
+                self.c = self._c_max
             self._s = s
             gain = self._alpha * self.c / math.sqrt(s_norm * s_norm + self._eps)
             for i in range(n):

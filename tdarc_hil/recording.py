@@ -10,7 +10,7 @@ Channels, for robot ``R`` and each leg ``L``::
 
     /tdarc/R/L/state       every cycle   per joint: q_rad, dq_rad_s, q_d_rad, dq_d_rad_s,
                                          e_rad (= q_d - q), tau_nm (the command)
-    /tdarc/R/L/gains       every cycle   beta0_hat, beta1_hat, c, s_norm, xi_norm
+    /tdarc/R/L/gains       every cycle   beta0_hat, beta1_hat, c, s_norm, xi_norm, at_upper
     /tdarc/R/timing        every cycle   state, lateness_ns, compute_ns, end_to_end_ns,
                                          overruns, skipped_periods
     /tdarc/R/state_changes on change     state, why
@@ -588,7 +588,7 @@ def _columns_json(robot: str, legs: list[dict[str, Any]],
         gmsgs = _loads(raw.get(topic_gains(robot, leg["name"]), []))
         col.gains.append((
             np.array([m["cycle"] for m in gmsgs], dtype=np.int64),
-            np.array([[_num_or_nan(m[g]) for g in GAIN_NAMES] for m in gmsgs],
+            np.array([[_num_or_nan(m.get(g)) for g in GAIN_NAMES] for m in gmsgs],
                      dtype=np.float64).reshape(len(gmsgs), len(GAIN_NAMES))))
     return col
 

@@ -58,7 +58,7 @@ _HEADER_U32: Final = int.from_bytes(CDR_HEADER, "little")
 #: Per-joint fields of a state message, in order (e_rad = q_d - q).
 JOINT_FIELDS: Final = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "tau_nm")
 #: Fields of a gains message after cycle and t_ns (as :data:`tdarc_hil.record.GAIN_NAMES`).
-GAIN_FIELDS: Final = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm")
+GAIN_FIELDS: Final = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 #: Fields of a timing message after cycle and t_ns, before the state.
 TIMING_FIELDS: Final = ("lateness_ns", "compute_ns", "end_to_end_ns", "overruns",
                         "skipped_periods")
@@ -137,6 +137,8 @@ GAINS: Final = MessageType(
         "float32 c            # switching gain c",
         "float32 s_norm       # ||s||, the sliding variable",
         "float32 xi_norm      # ||xi||",
+        "float32 at_upper     # gains on an upper bound: bit 0 beta0_hat (ARTDC: c) on beta_max,"
+        " bit 1 beta1_hat on beta_max, bit 2 c on c_max; 0 none",
         "",
     ]),
     np.dtype([("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),

@@ -16,7 +16,7 @@ at all, so nothing received over Zenoh can reach the control law.
 Zenoh key expressions (payloads: ``docs/telemetry.md``)::
 
     tdarc/<robot>/<leg>/state    tdarc.state/1   q, dq, q_d, dq_d, e, tau per joint, batched
-    tdarc/<robot>/<leg>/gains    tdarc.gains/1   beta0_hat, beta1_hat, c, ||s||, ||xi||, batched
+    tdarc/<robot>/<leg>/gains    tdarc.gains/1   beta0_hat, beta1_hat, c, ||s||, ||xi||, at_upper
     tdarc/<robot>/loop           tdarc.loop/1    lateness/compute p50/p99/max, overruns, drops
     tdarc/<robot>/status         tdarc.status/1  state machine, faults, frame counters
 
@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import pickle
 import select
@@ -67,7 +68,7 @@ SCHEMA_GAINS = "tdarc.gains/1"
 SCHEMA_LOOP = "tdarc.loop/1"
 SCHEMA_STATUS = "tdarc.status/1"
 #: The columns of the per-leg gains, as in :data:`tdarc_hil.record.GAIN_NAMES`.
-GAIN_FIELDS = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm")
+GAIN_FIELDS = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 #: Per-joint fields of a state sample, after ``cycle`` and ``t_ns``; e = q_d - q.
 STATE_FIELDS = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "tau_nm")
 COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
@@ -304,7 +305,12 @@ def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[st
         "controller": {"mbar": c.mbar, "kp": c.kp, "kd": c.kd, "q": c.q, "eps": c.eps,
                        "alpha": c.alpha, "gamma": list(c.gamma),
                        "beta_lower": list(c.beta_lower), "beta_init": list(c.beta_init),
-                       "accel_cutoff_hz": c.accel_cutoff_hz},
+                       "accel_cutoff_hz": c.accel_cutoff_hz,
+                       "adaptive_units": c.adaptive_units.value, "deadzone": c.deadzone,
+                       "leakage": list(c.leakage),
+                       # JSON has no inf: null is "no upper bound"
+                       "beta_max": [b if math.isfinite(b) else None for b in c.beta_max]},
+        "plant": dataclasses.asdict(cfg.plant),
         "scenario": scenario_to_dict(scenario),
         "counter_fields": list(COUNTER_FIELDS),
         "torque_scale": cfg.safety.torque_scale,

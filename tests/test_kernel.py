@@ -89,11 +89,15 @@ def assert_same(ref: Reference, ker: LegKernel, k: int, raw: list[float],
     assert all(close(a, b) for a, b in zip(est.velocity.tolist(), ker.velocity, strict=True))
     assert all(close(a, b) for a, b in zip(est.accel_delayed.tolist(), ker.accel_delayed,
                                            strict=True))
-    ref_gains = (float(st_.beta[0]), float(st_.beta[1]), st_.c, st_.s_norm, st_.xi_norm)
+    at_upper = ((st_.at_bound[0] == AT_UPPER) + 2 * (st_.at_bound[1] == AT_UPPER)
+                + 4 * st_.c_at_max)
+    ref_gains = (float(st_.beta[0]), float(st_.beta[1]), st_.c, st_.s_norm, st_.xi_norm,
+                 float(at_upper))
     assert all(close(a, b) for a, b in zip(ref_gains, ker.gains, strict=True)), (
         where, ref_gains, ker.gains)
     assert ker.branch is st_.branch, where
     assert ker.at_bound == st_.at_bound.tolist(), where
+    assert ker.c_at_max == st_.c_at_max, where
     assert all(close(a, b) for a, b in zip(ref.ctrl.tau_applied.tolist(), ker.tau_applied,
                                            strict=True))
 
@@ -157,6 +161,7 @@ def law(draw: st.DrawFn) -> tuple[ControlParams, JointLimits, float, float, floa
         deadzone=draw(st.sampled_from([0.0, 1e-3, 0.05, 1.0])),
         leakage=[draw(st.sampled_from([0.0, 0.1, 5.0])) for _ in range(2)],
         beta_max=beta_max,
+        c_max=draw(st.sampled_from([math.inf, 0.05, 0.5, 3.0])),
     )
     q_min = [draw(st.floats(-2.0, -0.1)) for _ in range(n)]
     limits = JointLimits(
@@ -248,6 +253,10 @@ def test_dead_zone_holds_and_leakage_and_projection_bound_the_gains(kind: str) -
                    beta_lower=(0.01, 0.0), beta_init=(0.01, 0.0))
     _, ker, _ = run_both(capped, LIMITS3, track(300, 0.5))
     assert ker.at_bound[0] == AT_UPPER and ker.beta0 == 0.05
+    # the cap on c bites where beta1_hat ||xi|| would take c past it
+    cut = paper(kind, gamma=(1e4, 1e4), beta_init=(0.5, 5.0), c_max=0.6)
+    _, ker, _ = run_both(cut, LIMITS3, track(100, 0.5))
+    assert ker.c_at_max and ker.c == 0.6 and int(ker.gains[5]) & 4
 
 
 def test_tdc_saturation_and_every_envelope() -> None:

@@ -50,6 +50,22 @@ def analyse(run: RecordedRun) -> list[PhaseMetrics]:
     return phase_metrics(run.recorder, run.scenario, joint_names=names)
 
 
+def print_table_ii(phases: list[PhaseMetrics], names: tuple[str, ...], scen: str) -> None:
+    """The phases in Table II's layout, and how far phases 1 and 5, 2 and 4 are apart."""
+    print(f"Table II layout{' (the paper in brackets)' if scen == 's2' else ''}:\n")
+    print(table_ii(phases, names, scen))
+    if len(phases) == 5:
+        for a, b in ((0, 4), (1, 3)):
+            ours = phase_spread(phases, a, b, names)
+            line = ", ".join(f"{n} {v:.0f} %" for n, v in ours.items())
+            text = f"RMS error, phase {a + 1} vs {b + 1} apart by: {line}"
+            if scen == "s2":
+                theirs = paper_phase_spread(a, b)
+                text += " (paper: " + ", ".join(f"{n} {v:.0f} %"
+                                                for n, v in theirs.items()) + ")"
+            print(text)
+
+
 def run(args: argparse.Namespace) -> int:
     rec = read_run(args.mcap)
     if rec.lost:
@@ -95,19 +111,7 @@ def run(args: argparse.Namespace) -> int:
     print(metrics_table(phases, names) if phases
           else "no RUNNING cycles: nothing to tabulate")
     if len(phases) > 1:
-        scen = rec.scenario.name if rec.scenario else ""
-        print(f"Table II layout{' (the paper in brackets)' if scen == 's2' else ''}:\n")
-        print(table_ii(phases, names, scen))
-        if len(phases) == 5:
-            for a, b in ((0, 4), (1, 3)):
-                ours = phase_spread(phases, a, b, names)
-                line = ", ".join(f"{n} {v:.0f} %" for n, v in ours.items())
-                text = f"RMS error, phase {a + 1} vs {b + 1} apart by: {line}"
-                if scen == "s2":
-                    theirs = paper_phase_spread(a, b)
-                    text += " (paper: " + ", ".join(f"{n} {v:.0f} %"
-                                                    for n, v in theirs.items()) + ")"
-                print(text)
+        print_table_ii(phases, names, rec.scenario.name if rec.scenario else "")
     if pngs:
         print(f"wrote {', '.join(str(p) for p in pngs)}")
     return 0
