@@ -72,3 +72,28 @@ def test_report_of_a_missing_file_is_a_usage_error(capsys: pytest.CaptureFixture
                                                    tmp_path: Path) -> None:
     assert main(["report", str(tmp_path / "nope.mcap")]) == 2
     assert "no such recording file" in capsys.readouterr().err
+
+
+def test_table_ii_layout_sets_ours_beside_the_papers_per_phase() -> None:
+    from tdarc_hil.record import (
+        JointMetrics,
+        PhaseMetrics,
+        paper_phase_spread,
+        phase_spread,
+        table_ii,
+    )
+
+    names = ("hung", "ground", "payload", "payload-removed", "lifted")
+    t0 = (0.0, 20.0, 36.0, 50.0, 67.0)
+    phases = [PhaseMetrics(n, t, t + 10.0, 100, {
+        j: JointMetrics(0.01 * (i + 1), 0.1, 4.0) for j in JOINT_NAMES})
+        for i, (n, t) in enumerate(zip(names, t0, strict=True))]
+    text = table_ii(phases, JOINT_NAMES, "s2")
+    assert "| metric | joint | Phase 1: hung (0-10 s) | Phase 2: ground (20-30 s) |" in text
+    # RMS error of the knee in phase 3: ours 0.030, the paper's 0.034
+    assert "| RMS error (deg) | r_knee | 0.010 (0.021) | 0.020 (0.032) | 0.030 (0.034) |" in text
+    assert "| RMS tau (N m) | l_ankle_pitch | 4.000 (4.416) |" in text  # the left leg too
+    assert "| RMS error (deg) | r_knee | 0.010 | 0.020 |" in table_ii(phases, JOINT_NAMES, "x")
+    spread = phase_spread(phases, 0, 4)
+    assert spread["r_hip_pitch"] == pytest.approx(200 * 0.04 / 0.06)
+    assert paper_phase_spread(0, 4)["r_hip_pitch"] == pytest.approx(200 * 0.002 / 0.060)
