@@ -101,6 +101,7 @@ class ControllerConfig:
     deadzone: float = 0.0
     leakage: tuple[float, float] = (0.0, 0.0)
     beta_max: tuple[float, float] = (math.inf, math.inf)
+    c_max: float = math.inf
 
     def params(self, kind: ControllerKind, n: int) -> ControlParams:
         """Build the validated :class:`ControlParams` for one leg of ``n`` joints."""
@@ -109,12 +110,14 @@ class ControllerConfig:
             alpha=self.alpha, gamma=self.gamma, beta_lower=self.beta_lower,
             beta_init=self.beta_init, adaptive_units=self.adaptive_units,
             deadzone=self.deadzone, leakage=self.leakage, beta_max=self.beta_max,
+            c_max=self.c_max,
         )
 
     def literal(self) -> ControllerConfig:
         """The paper's literal law: SI units, no dead zone, no leakage, no upper bound."""
         return dataclasses.replace(self, adaptive_units=AdaptiveUnits.RAD, deadzone=0.0,
-                                   leakage=(0.0, 0.0), beta_max=(math.inf, math.inf))
+                                   leakage=(0.0, 0.0), beta_max=(math.inf, math.inf),
+                                   c_max=math.inf)
 
 
 @dataclass(frozen=True, slots=True)
@@ -367,6 +370,9 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         leakage=c.numbers("leakage", 2, (0.0, 0.0), ge=0.0, le=rate_hz),  # type: ignore[arg-type]
         beta_max=c.numbers("beta_max", 2, (math.inf, math.inf), ge=0.0,  # type: ignore[arg-type]
                            allow_inf=True),
+        # inf (no cap) or a number > 0
+        c_max=math.inf if c.get("c_max", math.inf) == math.inf
+        else c.number("c_max", gt=0.0, le=1e6),
     )
     if min(controller.gamma) <= 0.0:
         raise c.error("gamma", "each must be > 0")

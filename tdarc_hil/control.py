@@ -32,6 +32,10 @@ Safeguards and units (:meth:`ControlParams.build`; the defaults give exactly the
   rate, which bounds a gain by ``beta_lower_j + gamma_j sup(||xi||^j ||s||) / sigma_j``.
 - ``beta_max``: the gains are projected onto ``[beta_lower_j, beta_max_j]``;
   :attr:`ControlState.at_bound` tells whether a gain sits on one of its bounds.
+- ``c_max``: the switching gain used in the torque is ``min(c, c_max)``, so the robust term
+  ``alpha Mbar c sig(s)`` never exceeds ``alpha Mbar c_max`` per joint whatever ``||xi||``
+  does (``beta1_hat ||xi||`` is not bounded by ``beta_max`` alone);
+  :attr:`ControlState.c_at_max` tells when it bites.
 
 ARTDC uses the ``j = 0`` entries of ``leakage`` and ``beta_max`` for its single ``c``.
 
@@ -153,9 +157,11 @@ def _bounds_pair(name: str, value: ArrayLike) -> FloatArray:
 
 def _safeguards(
     adaptive_units: AdaptiveUnits | str, deadzone: float, leakage: ArrayLike,
-    beta_max: ArrayLike, beta_init: FloatArray,
+    beta_max: ArrayLike, beta_init: FloatArray, c_max: float,
 ) -> tuple[AdaptiveUnits, FloatArray, FloatArray]:
     """Validate the units and safeguards of the adaptive laws."""
+    if not (isinstance(c_max, int | float) and not math.isnan(c_max) and c_max > 0.0):
+        raise ParameterError(f"c_max = {c_max!r} must be a number > 0 (or inf)")
     try:
         units = AdaptiveUnits(adaptive_units)
     except ValueError as err:
@@ -226,6 +232,7 @@ class ControlParams:
     deadzone: float  # phi >= 0, units of ||s||: no adaptation while ||s|| < phi
     leakage: FloatArray  # (2,) sigma_j >= 0, 1/s
     beta_max: FloatArray  # (2,) upper bounds of the gains (inf: none)
+    c_max: float  # upper bound of the switching gain c used in the torque (inf: none)
     p: FloatArray = field(repr=False)  # (2n, 2n) Lyapunov solution
     btp: FloatArray = field(repr=False)  # (n, 2n) B^T P
     kp_diag: FloatArray | None = field(default=None, repr=False)  # KP's diagonal if diagonal
@@ -250,11 +257,13 @@ class ControlParams:
         deadzone: float = 0.0,
         leakage: ArrayLike = (0.0, 0.0),
         beta_max: ArrayLike = (math.inf, math.inf),
+        c_max: float = math.inf,
     ) -> ControlParams:
         """Validate the parameters and solve the Lyapunov equation.
 
         Scalars mean a multiple of the identity, vectors a diagonal matrix. ``adaptive_units``,
-        ``deadzone``, ``leakage`` and ``beta_max`` are the safeguards of the module docstring;
+        ``deadzone``, ``leakage``, ``beta_max`` and ``c_max`` are the safeguards of the module
+        docstring;
         their defaults give the paper's literal law. Raises
         :class:`~tdarc_hil.errors.ParameterError` naming the parameter and its bad value;
         warns (``UserWarning``) when ``alpha <= 1``, which Theorem 1 excludes.
@@ -297,7 +306,8 @@ class ControlParams:
             raise ParameterError(
                 f"beta_init {init_a.tolist()} must be >= beta_lower {lower_a.tolist()}"
             )
-        units, leak_a, max_a = _safeguards(adaptive_units, deadzone, leakage, beta_max, init_a)
+        units, leak_a, max_a = _safeguards(adaptive_units, deadzone, leakage, beta_max, init_a,
+                                           c_max)
         if alpha_f <= 1.0 and kind is not ControllerKind.TDC:
             warnings.warn(
                 f"alpha = {alpha_f:g} <= 1: Theorem 1 needs alpha > 1 for the ultimate bound",
@@ -310,7 +320,7 @@ class ControlParams:
             kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q=q_m, eps=eps_f, alpha=alpha_f,
             gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, adaptive_units=units,
             error_scale=units.error_scale, deadzone=float(deadzone), leakage=leak_a,
-            beta_max=max_a, p=P, btp=btp,
+            beta_max=max_a, c_max=float(c_max), p=P, btp=btp,
             kp_diag=_diagonal_or_none(kp_m), kd_diag=_diagonal_or_none(kd_m),
         )
 
@@ -331,6 +341,7 @@ class ControlState:
     s_norm: float = 0.0
     xi_norm: float = 0.0
     branch: Branch = Branch.NONE
+    c_at_max: bool = False  # c was capped at c_max in the last sample
 
     @classmethod
     def initial(cls, params: ControlParams) -> ControlState:
@@ -353,11 +364,13 @@ class ControlState:
         self.xi_norm = 0.0
         self.branch = Branch.NONE
         self.at_bound[:] = _initial_bounds(params)
+        self.c_at_max = False
 
     @property
     def upper_bound_hit(self) -> bool:
-        """True while a gain sits on its ``beta_max`` (the projection is limiting it)."""
-        return bool(self.at_bound[0] == AT_UPPER or self.at_bound[1] == AT_UPPER)
+        """True while a gain sits on its ``beta_max`` or ``c`` on ``c_max``."""
+        return bool(self.at_bound[0] == AT_UPPER or self.at_bound[1] == AT_UPPER
+                    or self.c_at_max)
 
 
 def _where(value: float, lower: float, upper: float) -> int:
@@ -483,6 +496,9 @@ def control_step(
                 else float(st.beta[0])
             )
             st.has_s_prev = True
+        st.c_at_max = st.c > params.c_max
+        if st.c_at_max:
+            st.c = params.c_max
         # Delta u = alpha c sig(s, eps)
         np.multiply(st.s, params.alpha * st.c / math.sqrt(st.s_norm * st.s_norm + params.eps),
                     out=tmp)

@@ -309,7 +309,8 @@ def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[st
                        "adaptive_units": c.adaptive_units.value, "deadzone": c.deadzone,
                        "leakage": list(c.leakage),
                        # JSON has no inf: null is "no upper bound"
-                       "beta_max": [b if math.isfinite(b) else None for b in c.beta_max]},
+                       "beta_max": [b if math.isfinite(b) else None for b in c.beta_max],
+                       "c_max": c.c_max if math.isfinite(c.c_max) else None},
         "plant": dataclasses.asdict(cfg.plant),
         "scenario": scenario_to_dict(scenario),
         "counter_fields": list(COUNTER_FIELDS),

@@ -450,3 +450,29 @@ def test_the_lyapunov_solution_is_scipys(n: int) -> None:
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-kp, -kd]])
     expected = scipy.linalg.solve_continuous_lyapunov(A.T, -q)
     np.testing.assert_allclose(solve_lyapunov(kp, kd, q), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_c_max_caps_the_switching_gain_in_the_torque_and_says_so() -> None:
+    """beta1_hat ||xi|| grows with the error: c_max bounds the robust term whatever it does."""
+    capped = ccub_params("tdarc", beta_init=(0.5, 3.0), c_max=1.0)
+    free = ccub_params("tdarc", beta_init=(0.5, 3.0))
+    tdc = ccub_params("tdc")
+    e, de = np.array([0.3, -0.2, 0.1]), np.array([1.0, 0.5, -0.5])
+    states = [ControlState.initial(p) for p in (capped, free, tdc)]
+    taus = [step(p, st_, e, de) for p, st_ in zip((capped, free, tdc), states, strict=True)]
+    st_capped, st_free, _ = states
+    assert st_free.c > 1.0 and not st_free.c_at_max
+    assert st_capped.c == 1.0 and st_capped.c_at_max and st_capped.upper_bound_hit
+    s_vec = st_capped.s
+    expected = capped.alpha * capped.mbar * 1.0 * s_vec / math.sqrt(
+        float(s_vec @ s_vec) + capped.eps)
+    np.testing.assert_allclose(taus[0] - taus[2], expected, rtol=1e-9, atol=1e-15)
+    # the gains themselves are not touched by the cap
+    np.testing.assert_array_equal(st_capped.beta, [0.5, 3.0])
+    small = step(capped, st_capped, 1e-4 * e, 1e-4 * de)
+    assert not st_capped.c_at_max and st_capped.c < 1.0 and small.shape == (N,)
+
+
+def test_c_max_must_be_positive() -> None:
+    with pytest.raises(ParameterError, match=r"c_max = 0\.0 must be a number > 0 \(or inf\)"):
+        ccub_params("artdc", c_max=0.0)

@@ -311,10 +311,9 @@ def run(args: argparse.Namespace) -> int:
     pngs: list[Path] = []
     units = cfg.controller.adaptive_units.value
     c = cfg.controller
-    law = ("the paper's literal law" if (units, c.deadzone, max(c.leakage), min(c.beta_max))
-           == ("rad", 0.0, 0.0, math.inf) else
+    law = ("the paper's literal law" if c == c.literal() else
            f"adaptive units {units}, dead zone {c.deadzone:g}, leakage"
-           f" {list(c.leakage)}, beta_max {list(c.beta_max)}")
+           f" {list(c.leakage)}, beta_max {list(c.beta_max)}, c_max {c.c_max:g}")
     plant = "ideal plant" if cfg.plant == cfg.plant.ideal() else "the config's plant"
     if out is not None:
         from tdarc_hil.plots import plot_compare
