@@ -23,6 +23,8 @@ from tdarc_hil.scenario import JOINT_NAMES, Scenario
 GAIN_LABELS = ("beta0_hat (rad/s^2)", "beta1_hat (rad/s^2 / ||xi||)", "c (rad/s^2)")
 #: Two legs' traces that differ by less than this (relative to their peak) are "the same".
 MIRROR_RTOL = 1e-6
+#: Points per line at most; longer runs are decimated for the plots.
+MAX_POINTS = 200_000
 
 
 def pyplot() -> Any:
@@ -61,10 +63,11 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
         matplotlib is not installed (``pip install 'tdarc-hil[plots]'``).
     """
     plt = pyplot()
-    t = rec.view("t_s")
-    e_deg = np.degrees(rec.view("q_d") - rec.view("q"))
-    tau = rec.view("tau")
-    gains = rec.view("gains")
+    step = max(1, rec.n // MAX_POINTS)  # a long run is drawn from every step-th cycle
+    t = rec.view("t_s")[::step]
+    e_deg = np.degrees(rec.view("q_d") - rec.view("q"))[::step]
+    tau = rec.view("tau")[::step]
+    gains = rec.view("gains")[::step]
     mirror = len(leg_names) == 2 and legs_mirror(rec)
     n_legs = 1 if mirror else gains.shape[1]
     note = f" ({leg_names[1]} leg identical)" if mirror else ""

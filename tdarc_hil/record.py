@@ -21,8 +21,9 @@ from tdarc_hil.scenario import JOINT_NAMES, Scenario
 FloatArray = NDArray[np.float64]
 
 #: The columns of :attr:`RunRecorder.gains`, per leg.
-#: ``at_upper``: 0, or which gains sit on their ``beta_max`` (bit 0: beta0_hat or ARTDC's c,
-#: bit 1: beta1_hat), so that a gain the projection holds is seen, never silent.
+#: ``at_upper``: 0, or which gains sit on their upper bound (bit 0: beta0_hat or ARTDC's c on
+#: beta_max, bit 1: beta1_hat on beta_max, bit 2: c capped at c_max), so that a gain held by
+#: a bound is seen, never silent.
 GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 
 
@@ -188,3 +189,47 @@ def paper_phase_spread(a: int, b: int) -> dict[str, float]:
     rms = TABLE_II["rms_error_deg"]
     return {name: 200.0 * abs(rms[a][j] - rms[b][j]) / (rms[a][j] + rms[b][j])
             for j, name in enumerate(PAPER_JOINTS)}
+
+
+def window_metrics(rec: RunRecorder, t0_s: float, t1_s: float,
+                   joint_names: tuple[str, ...] = JOINT_NAMES) -> dict[str, JointMetrics]:
+    """Per joint metrics over the RUNNING cycles with ``t0_s <= t < t1_s``."""
+    t = rec.view("t_s")
+    sel = (rec.view("state") == DaemonState.RUNNING) & (t >= t0_s) & (t < t1_s)
+    e = rec.view("q_d")[sel] - rec.view("q")[sel]
+    tau = rec.view("tau")[sel]
+    return {name: joint_metrics(e[:, j], tau[:, j]) for j, name in enumerate(joint_names)}
+
+
+def long_run_summary(rec: RunRecorder, minute_s: float = 60.0,
+                     joint_names: tuple[str, ...] = JOINT_NAMES) -> dict[str, Any]:
+    """First and last minute of a long run side by side, and how the gains behaved.
+
+    ``ratio`` is the last minute's RMS error over the first's, per joint; ``gains`` gives per
+    leg the largest c of each minute and the time any gain spent on its upper bound.
+    """
+    t = rec.view("t_s")
+    running = rec.view("state") == DaemonState.RUNNING
+    t_run = t[running]
+    t0, t1 = float(t_run[0]), float(t_run[-1])
+    first = window_metrics(rec, t0, t0 + minute_s, joint_names)
+    last = window_metrics(rec, t1 - minute_s, t1 + 1.0, joint_names)
+    gains = rec.view("gains")
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    upper = GAIN_NAMES.index("at_upper")
+    per_leg = []
+    for li in range(gains.shape[1]):
+        c = gains[:, li, GAIN_NAMES.index("c")]
+        per_leg.append({
+            "c_max": float(c.max()),
+            "c_max_first_minute": float(c[(t >= t0) & (t < t0 + minute_s)].max()),
+            "c_max_last_minute": float(c[t >= t1 - minute_s].max()),
+            "at_upper_s": float(np.count_nonzero(gains[:, li, upper]) * dt),
+        })
+    return {
+        "first_minute": {k: v.as_dict() for k, v in first.items()},
+        "last_minute": {k: v.as_dict() for k, v in last.items()},
+        "ratio": {k: last[k].rms_error_deg / first[k].rms_error_deg
+                  if first[k].rms_error_deg > 0 else math.nan for k in joint_names},
+        "gains": per_leg,
+    }

@@ -17,7 +17,10 @@ from tdarc_hil.errors import ConfigError
 from tdarc_hil.extras import MissingExtraError
 from tdarc_hil.inprocess import progress_bar, run_in_process
 from tdarc_hil.plots import plot_run
-from tdarc_hil.record import GAIN_NAMES, metrics_table, phase_metrics
+from tdarc_hil.record import GAIN_NAMES, long_run_summary, metrics_table, phase_metrics
+
+#: A run of at least two of these is a long run: its first and last are compared, s.
+LONG_RUN_MINUTE_S = 60.0
 
 NAME = "demo"
 HELP = "run daemon + cCub emulator in one process (in-process bus, lock-step) and report"
@@ -82,6 +85,18 @@ def run(args: argparse.Namespace) -> int:
         header += (f"recorded {sum(counts.values())} messages on {len(counts)} channels to"
                    f" {mcap.name} ({mcap.stat().st_size / 1e6:.1f} MB);"
                    f" `tdarc-hil report {mcap}` reads it back\n")
+    long_run = None
+    if seconds >= 2 * LONG_RUN_MINUTE_S and d.fault is None:
+        long_run = long_run_summary(result.recorder, LONG_RUN_MINUTE_S)
+        header += "\nfirst vs last minute, RMS error (deg): " + ", ".join(
+            f"{name} {long_run['first_minute'][name]['rms_error_deg']:.4f} ->"
+            f" {long_run['last_minute'][name]['rms_error_deg']:.4f}"
+            f" (x{long_run['ratio'][name]:.2f})" for name in long_run["ratio"]) + "\n"
+        header += "".join(
+            f"{leg.cfg.name} leg: max c {g['c_max']:.3g} (first minute"
+            f" {g['c_max_first_minute']:.3g}, last minute {g['c_max_last_minute']:.3g});"
+            f" a gain on beta_max for"
+            f" {g['at_upper_s']:.1f} s\n" for leg, g in zip(d.legs, long_run["gains"], strict=True))
     try:
         pngs = plot_run(result.recorder, scenario, out, label)
     except MissingExtraError as err:
@@ -94,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": result.wall_s, "cycles": d.cycle,
         "fault": None if d.fault is None else d.fault.message,
         "phases": [ph.as_dict() for ph in phases],
-        "gains_max": gains_max, "frames": frames,
+        "gains_max": gains_max, "frames": frames, "long_run": long_run,
         "mcap": None if mcap is None else {
             "path": mcap.name, "bytes": mcap.stat().st_size,
             "messages": result.telemetry.get("mcap_counts", {}),
