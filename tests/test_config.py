@@ -116,13 +116,13 @@ BAD_INPUTS = [
      f'robot.name = "cc ub\\n": {NAME}'),
     ("robot-name-too-long", 'name = "ccub"', 'name = "' + "c" * 120 + '"',
      f'robot.name = "{"c" * 56}...: {NAME}'),
-    ("units", 'adaptive_units = "rad"', 'adaptive_units = "grad"',
+    ("units", 'adaptive_units = "deg"', 'adaptive_units = "grad"',
      'controller.adaptive_units = "grad": must be one of rad, deg; did you mean rad?'),
-    ("deadzone-negative", "deadzone = 0.0", "deadzone = -0.1",
+    ("deadzone-negative", "deadzone = 0.035", "deadzone = -0.1",
      "controller.deadzone = -0.1: must be >= 0"),
-    ("leakage-inf", "leakage = [0.0, 0.0]", "leakage = [0.0, inf]",
+    ("leakage-inf", "leakage = [0.1, 0.1]", "leakage = [0.0, inf]",
      "controller.leakage = [0.0, inf]: each must be finite and in [0, 1000]"),
-    ("beta-max-negative", "beta_max = [inf, inf]", "beta_max = [-1.0, inf]",
+    ("beta-max-negative", "beta_max = [13.5, 13.5]", "beta_max = [-1.0, inf]",
      "controller.beta_max = [-1.0, inf]: each must be >= 0 (or inf)"),
 ]
 
@@ -207,10 +207,10 @@ def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away
     tmp_path: Path,
 ) -> None:
     text = CCUB.read_text()
-    for old, new in (('adaptive_units = "rad"', 'adaptive_units = "deg"'),
-                     ("deadzone = 0.0", "deadzone = 0.02"),
-                     ("leakage = [0.0, 0.0]", "leakage = [0.05, 0.1]"),
-                     ("beta_max = [inf, inf]", "beta_max = [50.0, inf]")):
+    for old, new in (('adaptive_units = "deg"', 'adaptive_units = "deg"'),
+                     ("deadzone = 0.035", "deadzone = 0.02"),
+                     ("leakage = [0.1, 0.1]", "leakage = [0.05, 0.1]"),
+                     ("beta_max = [13.5, 13.5]", "beta_max = [50.0, inf]")):
         assert old in text, old
         text = text.replace(old, new, 1)
     path = tmp_path / "robot.toml"

@@ -151,8 +151,8 @@ def test_board_faults_latch_the_daemon(r: Rig, frame: tuple[int, bytes], reason:
 
 def test_fault_resets_gains_and_history_and_needs_an_explicit_clear(r: Rig) -> None:
     r.run_to_running()
-    for _ in range(50):
-        r.cycle(q_rad=0.01)
+    for k in range(50):  # a 2 mrad jitter: ||s|| well outside the adaptive laws' dead zone
+        r.cycle(q_rad=0.01 + 0.002 * (k % 2))
     kernel = r.daemon.legs[0].kernel
     assert kernel.samples == 3 and kernel.beta0 > 0.0
     r.daemon.raise_fault(FaultReason.BUS_ERROR, "scripted")
