@@ -122,7 +122,7 @@ BAD_INPUTS = [
      "controller.deadzone = -0.1: must be >= 0"),
     ("leakage-inf", "leakage = [0.1, 0.1]", "leakage = [0.0, inf]",
      "controller.leakage = [0.0, inf]: each must be finite and in [0, 1000]"),
-    ("beta-max-negative", "beta_max = [13.5, 13.5]", "beta_max = [-1.0, inf]",
+    ("beta-max-negative", "beta_max = [2.1, 2.1]", "beta_max = [-1.0, inf]",
      "controller.beta_max = [-1.0, inf]: each must be >= 0 (or inf)"),
 ]
 
@@ -210,7 +210,7 @@ def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away
     for old, new in (('adaptive_units = "deg"', 'adaptive_units = "deg"'),
                      ("deadzone = 0.035", "deadzone = 0.02"),
                      ("leakage = [0.1, 0.1]", "leakage = [0.05, 0.1]"),
-                     ("beta_max = [13.5, 13.5]", "beta_max = [50.0, inf]")):
+                     ("beta_max = [2.1, 2.1]", "beta_max = [50.0, inf]")):
         assert old in text, old
         text = text.replace(old, new, 1)
     path = tmp_path / "robot.toml"

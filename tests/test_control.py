@@ -452,6 +452,11 @@ def test_the_lyapunov_solution_is_scipys(n: int) -> None:
     np.testing.assert_allclose(solve_lyapunov(kp, kd, q), expected, rtol=1e-9, atol=1e-12)
 
 
+def _capped(s: ControlState) -> bool:
+    """Whether c was capped in the last sample (a call, so that narrowing does not stick)."""
+    return s.c_at_max
+
+
 def test_c_max_caps_the_switching_gain_in_the_torque_and_says_so() -> None:
     """beta1_hat ||xi|| grows with the error: c_max bounds the robust term whatever it does."""
     capped = ccub_params("tdarc", beta_init=(0.5, 3.0), c_max=1.0)
@@ -469,8 +474,8 @@ def test_c_max_caps_the_switching_gain_in_the_torque_and_says_so() -> None:
     np.testing.assert_allclose(taus[0] - taus[2], expected, rtol=1e-9, atol=1e-15)
     # the gains themselves are not touched by the cap
     np.testing.assert_array_equal(st_capped.beta, [0.5, 3.0])
-    small = step(capped, st_capped, 1e-4 * e, 1e-4 * de)
-    assert not st_capped.c_at_max and st_capped.c < 1.0 and small.shape == (N,)
+    step(capped, st_capped, 1e-4 * e, 1e-4 * de)
+    assert not _capped(st_capped) and st_capped.c < 1.0
 
 
 def test_c_max_must_be_positive() -> None:
