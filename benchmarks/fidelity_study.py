@@ -66,6 +66,7 @@ class Case:
     plant: dict[str, float] | None = None  # None: the config's; {} ideal; keys override
     controller: dict[str, Any] | None = None  # overrides of [controller]
     keep: bool = False  # keep the time series (for plots)
+    stream: str | None = None  # append one JSON line per simulated minute to this file
 
 
 def robot_for(case: Case) -> RobotConfig:
@@ -84,7 +85,7 @@ def robot_for(case: Case) -> RobotConfig:
     return cfg
 
 
-def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0915 - one loop, kept in one piece
+def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0912, PLR0915 - one loop in one piece
     """Run one case; metrics (and the time series if ``case.keep``)."""
     from sim_joints.boards import JointBoard
     from sim_joints.emulator import _drives_of, _physics_for
@@ -136,6 +137,7 @@ def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0915 - one loop, kept in
     traj = None
     fault = None
     t0 = time.perf_counter()
+    minute = round(60.0 / dt)
     for k in range(n):
         t = k * dt
         for j, b in enumerate(boards):
@@ -167,6 +169,9 @@ def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0915 - one loop, kept in
         if fault:
             break
         tau_log[k] = tau_cmd
+        if case.stream is not None and (k + 1) % minute == 0:
+            _stream_minute(case.stream, k + 1 - minute, k + 1, dt, e_log, tau_log, g_log, bound,
+                           time.perf_counter() - t0)
         if pi + 1 < len(phases) and t >= phases[pi + 1].t0_s:
             while pi + 1 < len(phases) and t >= phases[pi + 1].t0_s:
                 pi += 1
@@ -187,6 +192,21 @@ def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0915 - one loop, kept in
                      bound[:done], branches, fault, wall, dt, sig_log[:done])
 
 
+def _stream_minute(path: str, a: int, b: int, dt: float, e: FloatArray, tau: FloatArray,
+                   g: FloatArray, bound: NDArray[np.int8], wall_s: float) -> None:
+    """One line per simulated minute: RMS error and torque per joint, the gains' extremes."""
+    e_deg = np.degrees(e[a:b, :3])
+    line = {"t0_s": a * dt, "t1_s": b * dt, "wall_s": wall_s,
+            "rms_error_deg": np.sqrt(np.mean(e_deg ** 2, axis=0)).tolist(),
+            "max_abs_error_deg": np.max(np.abs(e_deg), axis=0).tolist(),
+            "rms_tau_nm": np.sqrt(np.mean(tau[a:b, :3] ** 2, axis=0)).tolist(),
+            "c_max": float(g[a:b, 0, 2].max()), "beta0_end": float(g[b - 1, 0, 0]),
+            "beta1_end": float(g[b - 1, 0, 1]), "at_upper_s": float(bound[a:b, 0].sum() * dt),
+            "finite": bool(np.isfinite(e[a:b]).all() and np.isfinite(tau[a:b]).all())}
+    with open(path, "a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
 def summarize(case: Case, cfg: RobotConfig, scen: Scenario, e: FloatArray, tau: FloatArray,
               g: FloatArray, bound: NDArray[np.int8], branches: NDArray[np.int64],
               fault: str | None, wall: float, dt: float,
@@ -196,7 +216,7 @@ def summarize(case: Case, cfg: RobotConfig, scen: Scenario, e: FloatArray, tau: 
 
     def joint_table(sel: NDArray[np.bool_]) -> dict[str, dict[str, float]]:
         return {name: {"rms_error_deg": float(np.sqrt(np.mean(e_deg[sel, j] ** 2))),
-                       "mae_deg": float(np.max(np.abs(e_deg[sel, j]))),
+                       "max_abs_error_deg": float(np.max(np.abs(e_deg[sel, j]))),
                        "rms_tau_nm": float(np.sqrt(np.mean(tau[sel, j] ** 2)))}
                 for j, name in enumerate(JOINT_NAMES[:3])}
 
@@ -379,12 +399,14 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0912 - one branch pe
     ap.add_argument("--ideal-plant", action="store_true")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--stream", default=None,
+                    help="run: append one JSON line per simulated minute to this file")
     args = ap.parse_args(argv)
     plant = {"ideal": 1.0} if args.ideal_plant else None
     cases: list[Case] = []
     if args.what == "run":
         cases = [Case(args.kind, args.kind, args.scenario, args.seconds, args.seed, args.units,
-                      args.literal, plant)]
+                      args.literal, plant, stream=args.stream)]
     elif args.what == "plant":
         alone = [("ideal", {}), ("torque lag 2 ms", {"torque_lag_s": 0.002}),
                  ("torque lag 5 ms", {"torque_lag_s": 0.005}),
