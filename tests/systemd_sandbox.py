@@ -12,9 +12,9 @@ sandbox is kept line for line, and whose drop-in changes only what a test cannot
 - ``ExecStart=`` the test's command (the project's own interpreter);
 - ``RuntimeDirectoryPreserve=yes`` so that the test can read what the daemon wrote;
 - ``StandardOutput``/``StandardError`` to a file (there is no journald);
-- ``ProtectHome=tmpfs`` plus ``BindReadOnlyPaths=`` the checkout and the interpreter's
-  prefix, where they lie in a home directory (pyenv's Python in /root, say), which
-  ``ProtectHome=yes`` hides;
+- ``BindReadOnlyPaths=`` the checkout and the interpreter's prefix where they lie in a home
+  directory (pyenv's Python in /root, say; with ``ProtectHome=tmpfs``), which
+  ``ProtectHome=yes`` hides, or under /tmp (a CI clone), which ``PrivateTmp=yes`` hides;
 - ``SuccessAction=``/``FailureAction=exit-force``: the manager exits once the unit has run.
 
 The [Unit] section's ``BindsTo=``/``After=`` of the CAN devices are dropped from the copy:
@@ -75,9 +75,11 @@ def run_unit(exec_start: str, work: Path, timeout_s: float = 120.0) -> UnitRun:
     (units / "tdarc-hil.service").write_text(test_copy(UNIT.read_text()))
     dropin = units / "tdarc-hil.service.d"
     dropin.mkdir(exist_ok=True)
-    # the checkout or the interpreter in a home directory (pyenv's, say): visible read-only
-    in_home = sorted({str(p) for p in (REPO, Path(sys.base_prefix).resolve())
-                      if str(p).startswith(("/root/", "/home/"))})
+    # the checkout or the interpreter in a home directory (pyenv's, say) or under /tmp (a CI
+    # clone), which ProtectHome= and PrivateTmp= hide: visible read-only
+    hidden = sorted({str(p) for p in (REPO, Path(sys.base_prefix).resolve())
+                     if str(p).startswith(("/root/", "/home/", "/tmp/", "/var/tmp/"))})
+    in_home = any(p.startswith(("/root/", "/home/")) for p in hidden)
     (dropin / "test.conf").write_text(textwrap.dedent(f"""\
         [Unit]
         DefaultDependencies=no
@@ -96,7 +98,8 @@ def run_unit(exec_start: str, work: Path, timeout_s: float = 120.0) -> UnitRun:
         StandardError=append:/run/tdarc-check/service.log
         ExecStopPost=+/bin/sh -c 'echo "$SERVICE_RESULT $EXIT_CODE $EXIT_STATUS" \\
             > /run/tdarc-check/result'
-        """) + (f"ProtectHome=tmpfs\nBindReadOnlyPaths={' '.join(in_home)}\n" if in_home else ""))
+        """) + ("ProtectHome=tmpfs\n" if in_home else "")
+        + (f"BindReadOnlyPaths={' '.join(hidden)}\n" if hidden else ""))
     (units / "tdarc-check.target").write_text(
         "[Unit]\nDescription=tdarc-hil sandbox check\nWants=tdarc-hil.service\n")
     boot = work / "boot.sh"

@@ -231,16 +231,22 @@ def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
         q_rec = recorded.recorder.view("q")[:, cols]
         torque = [db.decode_message(f.can_id, f.data, decode_choices=False)
                   for f in on_bus if f.can_id == p.TORQUE_BASE][:cycles]
+        # within half a quantum of the wire's scale, plus the recording's float32 rounding
+        def f32(x: float) -> float:
+            return abs(x) * 2.0**-24 + 1e-12
+
         for k, msg in enumerate(torque):
             assert msg["Counter8"] == k & 0xFF
             for i in range(3):
-                assert abs(float(msg[f"Torque{i}"]) - tau_rec[k, i]) <= 0.0025 + 1e-9, (k, i)
+                tau = float(tau_rec[k, i])
+                assert abs(float(msg[f"Torque{i}"]) - tau) <= 0.0025 + f32(tau), (k, i)
         for node in (1, 2, 3):
             states = [db.decode_message(f.can_id, f.data, decode_choices=False)
                       for f in on_bus if f.can_id == p.STATE_BASE + node]
             for k, msg in enumerate(states):
                 assert msg["Counter"] == k & 0xFFFF
-                assert abs(float(msg["Position"]) - q_rec[k, node - 1]) <= 5e-7 + 1e-12, (k, node)
+                q = float(q_rec[k, node - 1])
+                assert abs(float(msg["Position"]) - q) <= 5e-7 + f32(q), (k, node)
 
 
 def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_path: Path) -> None:
