@@ -132,26 +132,18 @@ def _require_positive_definite(name: str, mat: FloatArray) -> None:
         )
 
 
-def _pair(name: str, value: ArrayLike) -> FloatArray:
+def _pair(name: str, value: ArrayLike, *, allow_inf: bool = False) -> FloatArray:
+    """Values for j = 0, 1 (a scalar means both); finite, or with ``allow_inf`` also +inf."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim == 0:
         arr = np.full(2, float(arr))
     if arr.shape != (2,):
         raise ParameterError(f"{name} needs 2 values (for j = 0, 1), got {arr.tolist()}")
-    if not np.all(np.isfinite(arr)):
+    if allow_inf:
+        if np.any(np.isnan(arr)) or np.any(arr == -math.inf):
+            raise ParameterError(f"{name} must be numbers or inf, got {arr.tolist()}")
+    elif not np.all(np.isfinite(arr)):
         raise ParameterError(f"{name} has non-finite values: {arr.tolist()}")
-    return arr
-
-
-def _bounds_pair(name: str, value: ArrayLike) -> FloatArray:
-    """A pair that may be +inf (no bound) but not NaN or -inf."""
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(2, float(arr))
-    if arr.shape != (2,):
-        raise ParameterError(f"{name} needs 2 values (for j = 0, 1), got {arr.tolist()}")
-    if np.any(np.isnan(arr)) or np.any(arr == -math.inf):
-        raise ParameterError(f"{name} must be numbers or inf, got {arr.tolist()}")
     return arr
 
 
@@ -173,7 +165,7 @@ def _safeguards(
     leak_a = _pair("leakage", leakage)
     if np.any(leak_a < 0.0):
         raise ParameterError(f"leakage must be >= 0 (1/s), got {leak_a.tolist()}")
-    max_a = _bounds_pair("beta_max", beta_max)
+    max_a = _pair("beta_max", beta_max, allow_inf=True)
     if np.any(max_a < beta_init):
         raise ParameterError(
             f"beta_max {max_a.tolist()} must be >= beta_init {beta_init.tolist()}"
