@@ -113,12 +113,7 @@ def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0912, PLR0915 - one loop
     for li, leg in enumerate(cfg.legs):
         params = c.params(leg.controller, len(leg.joints))
         est = DelayEstimator(len(leg.joints), cfg.safety.velocity_cutoff_hz, c.accel_cutoff_hz)
-        limits = JointLimits(
-            names=tuple(j.name for j in leg.joints),
-            tau_max_nm=np.array([j.tau_max_nm for j in leg.joints]),
-            q_min_rad=np.array([j.q_min_rad for j in leg.joints]),
-            q_max_rad=np.array([j.q_max_rad for j in leg.joints]),
-            dq_max_rad_s=np.array([j.dq_max_rad_s for j in leg.joints]))
+        limits = JointLimits.of(leg.joints)
         legs.append((slice(3 * li, 3 * li + 3), JointController(params, est), limits))
     dt = cfg.period_s
     n = round(case.seconds / dt)

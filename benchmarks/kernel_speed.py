@@ -35,12 +35,7 @@ def main() -> int:
     cfg = load_robot(config_path("ccub.toml"))
     leg, c = cfg.legs[0], cfg.controller
     params = c.params(leg.controller, 3)
-    limits = JointLimits(
-        names=tuple(j.name for j in leg.joints),
-        tau_max_nm=np.array([j.tau_max_nm for j in leg.joints]),
-        q_min_rad=np.array([j.q_min_rad for j in leg.joints]),
-        q_max_rad=np.array([j.q_max_rad for j in leg.joints]),
-        dq_max_rad_s=np.array([j.dq_max_rad_s for j in leg.joints]))
+    limits = JointLimits.of(leg.joints)
     qs = [np.array([0.2 + 0.1 * math.sin(k * 0.003 + j) for j in range(3)]) for k in range(N)]
     q_d = [(q + 1e-4).tolist() + [0.0] * 3 for q in qs]
     zero6 = [0.0] * 6

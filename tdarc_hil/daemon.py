@@ -287,13 +287,7 @@ class Daemon:
         n = len(names)
         c = self.cfg.controller
         params = c.params(leg.controller, n)
-        limits = JointLimits(
-            names=names,
-            tau_max_nm=np.array([j.tau_max_nm for j in leg.joints]),
-            q_min_rad=np.array([j.q_min_rad for j in leg.joints]),
-            q_max_rad=np.array([j.q_max_rad for j in leg.joints]),
-            dq_max_rad_s=np.array([j.dq_max_rad_s for j in leg.joints]),
-        )
+        limits = JointLimits.of(leg.joints)
         index = tuple(JOINT_NAMES.index(name) for name in names)
         kernel = LegKernel(params, limits, index,
                            velocity_cutoff_hz=self.cfg.safety.velocity_cutoff_hz,

@@ -13,12 +13,29 @@ The result is always finite and within ``+-tau_max_nm``.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+
+
+class JointLimitSpec(Protocol):
+    """What :meth:`JointLimits.of` reads of a joint (a config's ``JointConfig``, say)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def tau_max_nm(self) -> float: ...
+    @property
+    def q_min_rad(self) -> float: ...
+    @property
+    def q_max_rad(self) -> float: ...
+    @property
+    def dq_max_rad_s(self) -> float: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,6 +49,18 @@ class JointLimits:
     dq_max_rad_s: FloatArray
     #: (q_min, q_max, dq_max) per joint as Python floats: the cheap in-range test
     inside: tuple[tuple[float, float, float], ...] = field(init=False, repr=False)
+
+    @classmethod
+    def of(cls, joints: Iterable[JointLimitSpec]) -> JointLimits:
+        """The limits of ``joints`` (in their order), e.g. a leg's from the robot config."""
+        js = tuple(joints)
+        return cls(
+            names=tuple(j.name for j in js),
+            tau_max_nm=np.array([j.tau_max_nm for j in js]),
+            q_min_rad=np.array([j.q_min_rad for j in js]),
+            q_max_rad=np.array([j.q_max_rad for j in js]),
+            dq_max_rad_s=np.array([j.dq_max_rad_s for j in js]),
+        )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "inside", tuple(zip(
