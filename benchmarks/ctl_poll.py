@@ -5,7 +5,7 @@ poll is then called (as ``tdarc-hil run`` calls it, once per ``CONTROL_POLL_CYCL
 until every client has its answer or its "busy" refusal. Reported per N: the first poll's
 duration, the slowest poll (wall time, and CPU time of the polling thread, which leaves out
 the time the process was descheduled), the median poll, the number of polls, and how many
-clients were answered and refused. The handler is a real :class:`~tdarc_hil.daemon.Daemon`'s
+clients were answered and refused. The handler is a real :class:`~tdarc_hil.loop.daemon.Daemon`'s
 ``request`` (two legs on virtual buses, no boards: DISARMED), so that ``status`` costs what it
 costs.
 
@@ -22,13 +22,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from tdarc_hil.config import BusInterface, load_robot
-from tdarc_hil.ctlsocket import ControlServer
-from tdarc_hil.daemon import Daemon
-from tdarc_hil.resources import config_path
-from tdarc_hil.runner import open_buses
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.timing import SimulatedClock
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import Daemon
+from tdarc_hil.loop.timing import SimulatedClock
+from tdarc_hil.model.config import BusInterface, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.ctlsocket import ControlServer
+from tdarc_hil.service.runner import open_buses
 
 PENDING = (1, 10, 100, 1000)
 

@@ -30,9 +30,9 @@ from drivers.bus import daemon_filters, open_bus
 from sim_joints.boards import JointBoard
 from sim_joints.emulator import Emulator
 from sim_joints.physics import CcubPhysics
-from tdarc_hil.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.resources import config_path, resolve_named
-from tdarc_hil.scenario import Scenario
+from tdarc_hil.base.resources import config_path, resolve_named
+from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
 
 
 def _core(robot_seconds: float) -> float:

@@ -5,7 +5,7 @@ about 0.4 ms of CPU per simulated millisecond here. For sweeps this script runs 
 without the bus: the emulator's physics and drive model (:mod:`sim_joints.physics`,
 :mod:`sim_joints.drive`), its boards' encoder model (noise, quantisation), the protocol's
 position (1 urad) and torque (5 mN m) resolution, the daemon's per-leg
-:class:`~tdarc_hil.control.JointController` with its delay estimator and the torque envelope,
+:class:`~tdarc_hil.control.laws.JointController` with its delay estimator and the torque envelope,
 in the same order as the lock-step chain: the state sampled after physics step k is answered,
 the torque computed from it acts during step k + 1. ``validate`` compares it with the daemon
 path on one run; every headline number of docs/fidelity.md is also given by the real commands.
@@ -39,12 +39,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tdarc_hil.config import RobotConfig, load_robot
-from tdarc_hil.control import AdaptiveUnits, Branch, ControllerKind, JointController
-from tdarc_hil.estimation import DelayEstimator
-from tdarc_hil.resources import config_path, resolve_named
-from tdarc_hil.safety import JointLimits, limit_torque
-from tdarc_hil.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.base.resources import config_path, resolve_named
+from tdarc_hil.control.estimation import DelayEstimator
+from tdarc_hil.control.laws import Branch, JointController
+from tdarc_hil.control.safety import JointLimits, limit_torque
+from tdarc_hil.model.config import RobotConfig, load_robot
+from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
+from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
 
 FloatArray = NDArray[np.float64]
 KINDS = ("tdc", "artdc", "tdarc")
@@ -355,8 +356,8 @@ def safeguard_grid(args: argparse.Namespace, plant: dict[str, float] | None) -> 
 
 def validate(args: argparse.Namespace) -> int:
     """The same case through this loop and through the daemon + emulator (in-process bus)."""
-    from tdarc_hil.commands.compare import whole_run_metrics
-    from tdarc_hil.inprocess import run_in_process
+    from tdarc_hil.cli.commands.compare import whole_run_metrics
+    from tdarc_hil.service.inprocess import run_in_process
 
     case = Case("validate", args.kind, args.scenario, args.seconds, args.seed, args.units,
                 args.literal, {"ideal": 1.0} if args.ideal_plant else None)

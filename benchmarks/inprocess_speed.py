@@ -6,7 +6,7 @@ seconds per wall second, the CPU time of the run (user + system of the child pro
 the telemetry worker and compare's per-law processes included) and the host's load average
 and steal time over the runs, because the machine these figures come from is shared.
 A second figure per command, ``loop``, is the in-process lock-step loop alone
-(:func:`tdarc_hil.inprocess.run_in_process`, no plots, no recording): its wall time and the
+(:func:`tdarc_hil.service.inprocess.run_in_process`, no plots, no recording): its wall time and the
 CPU time of its one thread per simulated cycle.
 
 Usage::
@@ -54,10 +54,10 @@ def _run(argv: list[str]) -> tuple[float, float]:
 
 def _loop(seconds: float) -> tuple[float, float]:
     """Wall seconds and thread CPU microseconds per cycle of the bare lock-step loop."""
-    from tdarc_hil.config import load_robot
-    from tdarc_hil.inprocess import run_in_process
-    from tdarc_hil.resources import config_path
-    from tdarc_hil.scenario import Scenario
+    from tdarc_hil.base.resources import config_path
+    from tdarc_hil.model.config import load_robot
+    from tdarc_hil.model.scenario import Scenario
+    from tdarc_hil.service.inprocess import run_in_process
 
     cfg = load_robot(config_path("ccub.toml"))
     sc = Scenario.load(config_path("scenarios/s1-slow.toml"))

@@ -1,10 +1,10 @@
 """The fused kernel against the reference chain it replaces, per leg and sample.
 
-The reference is what the daemon ran before :mod:`tdarc_hil.kernel`: ``JointController.update``
-(estimation and ``control_step`` in numpy), the finiteness check, ``limit_torque`` and
-``applied``. Both run the cCub's right leg with the config's TDARC parameters on the same
-20,000 samples of a slow sine; the figure is the CPU time of this thread per sample (not wall
-time, which a shared machine inflates), over ``--repeat`` runs.
+The reference is what the daemon ran before :mod:`tdarc_hil.control.kernel`:
+``JointController.update`` (estimation and ``control_step`` in numpy), the finiteness check,
+``limit_torque`` and ``applied``. Both run the cCub's right leg with the config's TDARC parameters
+on the same 20,000 samples of a slow sine; the figure is the CPU time of this thread per sample
+(not wall time, which a shared machine inflates), over ``--repeat`` runs.
 
 Usage: ``python benchmarks/kernel_speed.py [--repeat 5]``.
 """
@@ -18,12 +18,12 @@ import time
 
 import numpy as np
 
-from tdarc_hil.config import load_robot
-from tdarc_hil.control import JointController
-from tdarc_hil.estimation import DelayEstimator
-from tdarc_hil.kernel import LegKernel
-from tdarc_hil.resources import config_path
-from tdarc_hil.safety import JointLimits, limit_torque
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.control.estimation import DelayEstimator
+from tdarc_hil.control.kernel import LegKernel
+from tdarc_hil.control.laws import JointController
+from tdarc_hil.control.safety import JointLimits, limit_torque
+from tdarc_hil.model.config import load_robot
 
 N = 20_000
 

@@ -12,7 +12,7 @@ import argparse
 import json
 import time
 
-from tdarc_hil.paper import simulate
+from tdarc_hil.studies.paper import simulate
 
 RUNS = {"tdc": (25.0, 25.0), "artdc": (200.0, 200.0), "tdarc": (4.0, 4.0)}
 

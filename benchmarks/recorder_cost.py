@@ -19,11 +19,11 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from tdarc_hil.config import load_robot
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.telemetry import TelemetryOptions
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.sink import TelemetryOptions
 
 
 def main() -> int:

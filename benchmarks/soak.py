@@ -1,8 +1,8 @@
 """Soak under load: the daemon's real-time loop for minutes, with ``stress-ng`` on every core.
 
-The daemon runs its own loop (:class:`tdarc_hil.daemon.Daemon` on
-:class:`~tdarc_hil.timing.MonotonicClock`, armed and RUNNING the configured TDARC law) against
-the light board responder of :mod:`tdarc_hil.bench` (a thread on python-can's virtual bus, a
+The daemon runs its own loop (:class:`tdarc_hil.loop.daemon.Daemon` on
+:class:`~tdarc_hil.loop.timing.MonotonicClock`, armed and RUNNING the configured TDARC law) against
+the light board responder of :mod:`tdarc_hil.service.bench` (a thread on python-can's virtual bus, a
 separate process on SocketCAN), while ``stress-ng --cpu N`` keeps the CPUs busy. Every cycle's
 wake-up lateness and its SYNC-to-torque time are kept (not only the last window), and every
 overrun is listed: the cycle, when, by how much the cycle ended past the next deadline, and how
@@ -11,8 +11,8 @@ staleness and overrun limits are lifted so that the run measures instead of faul
 prints one JSON object.
 
 The daemon runs as ``tdarc-hil run`` does: memory locked and pre-faulted (``--no-mlockall``
-to compare), the collector kept out of RUNNING (:class:`tdarc_hil.latency.GcPolicy`), every
-late cycle attributed (:class:`tdarc_hil.latency.Attribution`). The JSON gives the late
+to compare), the collector kept out of RUNNING (:class:`tdarc_hil.loop.latency.GcPolicy`), every
+late cycle attributed (:class:`tdarc_hil.loop.latency.Attribution`). The JSON gives the late
 cycles (>= 1 ms) by cause, every stall of 5 ms or more with its figures (collections, page
 faults, switches, time on the CPU and on the run queue, steal), what the stall witnesses
 (:mod:`benchmarks.witness`: one process per CPU at ``SCHED_FIFO`` 99) saw at that moment and
@@ -59,19 +59,19 @@ from numpy.typing import NDArray
 
 from benchmarks.census import Census, RtNote, competitors
 from benchmarks.witness import Witnesses, WitnessReport, overlap
-from tdarc_hil.bench import Responder
-from tdarc_hil.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.daemon import CycleSample, Daemon, DaemonState, Sink, combine_sinks
-from tdarc_hil.errors import TdarcError
-from tdarc_hil.latency import CAUSES, GcPolicy, LateCycle
-from tdarc_hil.resources import config_path
-from tdarc_hil.rt import setup_realtime
-from tdarc_hil.runner import open_buses
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.timing import MonotonicClock
+from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonState, Sink, combine_sinks
+from tdarc_hil.loop.latency import CAUSES, GcPolicy, LateCycle
+from tdarc_hil.loop.timing import MonotonicClock
+from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.bench import Responder
+from tdarc_hil.service.rt import setup_realtime
+from tdarc_hil.service.runner import open_buses
 
 if TYPE_CHECKING:
-    from tdarc_hil.telemetry import TelemetrySink
+    from tdarc_hil.telemetry.sink import TelemetrySink
 
 #: Seconds of running before the measurement starts (arming, blending in, settling).
 WARMUP_S = 1.0
@@ -241,7 +241,7 @@ def responder_realtime(priority: int) -> str:
     The boards of a robot are micro-controllers that the host's load does not slow down; a
     responder left under normal scheduling next to ``stress-ng`` would measure itself (and, as
     a thread, hold the GIL while preempted, which the loop would then wait for). The
-    responders of :class:`tdarc_hil.bench.Responder` are found by their names.
+    responders of :class:`tdarc_hil.service.bench.Responder` are found by their names.
     """
     ids = [t.native_id for t in threading.enumerate()
            if t.name.startswith("bench-responder") and t.native_id is not None]
@@ -315,7 +315,7 @@ def warm_up(daemon: Daemon) -> None:
 def start_recording(cfg: RobotConfig, scenario: Scenario, path: Path,
                     cpus: tuple[int, ...]) -> TelemetrySink:
     """The telemetry worker recording to ``path`` (no Zenoh publishing)."""
-    from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink
+    from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
     return TelemetrySink.start(cfg, scenario, TelemetryOptions(publish=False, record_path=path),
                                lockstep=False, avoid_cpus=cpus)

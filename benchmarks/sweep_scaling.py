@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tdarc_hil import sweep
+from tdarc_hil.studies import sweep
 
 SPEC = """\
 [sweep]

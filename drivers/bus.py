@@ -40,11 +40,11 @@ Behaviour common to both
   The kernel's ``SO_TIMESTAMP`` is ``CLOCK_REALTIME`` and is not used; the monotonic stamp
   includes the wake-up latency of the reader, which errs on the safe side for staleness.
 * **A down interface is an error**, at open (``/sys/class/net/<ch>/flags`` and
-  ``operstate``) and on use (``ENETDOWN``): :class:`~tdarc_hil.errors.InterfaceDownError`
+  ``operstate``) and on use (``ENETDOWN``): :class:`~tdarc_hil.base.errors.InterfaceDownError`
   ``"vcan0 is down (...)"`` with the command that brings it up. A missing interface is a
-  :class:`~tdarc_hil.errors.BusError` ``"no such CAN interface vcan9"``.
+  :class:`~tdarc_hil.base.errors.BusError` ``"no such CAN interface vcan9"``.
 * ``close()`` is idempotent; the buses are context managers. Using a closed bus is a
-  :class:`~tdarc_hil.errors.BusError`.
+  :class:`~tdarc_hil.base.errors.BusError`.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ from types import TracebackType
 from typing import Any, ClassVar, Final, NamedTuple, Self
 
 from drivers import protocol as p
-from tdarc_hil.errors import BusError, ConfigError, EncodeError, InterfaceDownError
+from tdarc_hil.base.errors import BusError, ConfigError, EncodeError, InterfaceDownError
 
 log = logging.getLogger(__name__)
 

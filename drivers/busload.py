@@ -25,7 +25,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Final, Protocol
 
-from tdarc_hil.errors import ConfigError
+from tdarc_hil.base.errors import ConfigError
 
 # include/linux/can/length.h
 CAN_FRAME_HEADER_SFF_BITS: Final = 19
@@ -179,7 +179,8 @@ class _Boards(Protocol):
 
 
 class RobotLike(Protocol):
-    """What the bus-load budget reads of a robot config (:class:`tdarc_hil.config.RobotConfig`)."""
+    """What the bus-load budget reads of a robot config (a
+    ``tdarc_hil.model.config.RobotConfig``)."""
 
     @property
     def period_s(self) -> float: ...

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers import protocol as p
-from tdarc_hil.extras import require
+from tdarc_hil.base.extras import require
 
 #: Node ids that get their own EMCY / STATE / HEARTBEAT messages in the DBC.
 DBC_NODE_IDS: Final = range(1, 7)

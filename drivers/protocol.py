@@ -53,7 +53,7 @@ torque     int16     0.005 N m     [-163.84, 163.835] N m      +-100 N m at <= 5
 =========  ========  ============  ==========================  ==========================
 
 Encoding rounds to the nearest LSB (half to even). A value outside its range, or a
-non-finite one, is an :class:`~tdarc_hil.errors.EncodeError` naming the signal, the value
+non-finite one, is an :class:`~tdarc_hil.base.errors.EncodeError` naming the signal, the value
 and the limit: never a silent wrap-around or clip. Counters are encoded as given and must
 already be in range; the daemon wraps its cycle counter explicitly (``& COUNTER_MASK``).
 
@@ -72,13 +72,13 @@ Choices made beyond the first proposal, and why
 * EMCY and HEARTBEAT are 4 bytes, not 8: they are sent rarely, and shorter frames cost
   less wire time when they do collide with the cycle.
 * Reserved bits of the STATUS and FLAGS bytes must be zero; a frame with one set comes
-  from an incompatible firmware and is a :class:`~tdarc_hil.errors.DecodeError`, as are
+  from an incompatible firmware and is a :class:`~tdarc_hil.base.errors.DecodeError`, as are
   unknown command, state and fault codes.
 
 Decoding
 --------
 :func:`decode` is the single entry point for received frames: it returns one of the frozen
-dataclasses below or raises :class:`~tdarc_hil.errors.DecodeError`, never anything else.
+dataclasses below or raises :class:`~tdarc_hil.base.errors.DecodeError`, never anything else.
 Remote (RTR), error, CAN FD and extended-id frames, unknown ids and wrong lengths are all
 decode errors with a message naming the frame.
 """
@@ -92,7 +92,7 @@ from enum import IntEnum, IntFlag
 from types import MappingProxyType
 from typing import Final, TypeAlias, TypeVar
 
-from tdarc_hil.errors import DecodeError, EncodeError
+from tdarc_hil.base.errors import DecodeError, EncodeError
 
 __all__ = [
     "COMMAND_ID",

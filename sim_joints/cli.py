@@ -22,7 +22,7 @@ import sys
 from collections.abc import Sequence
 from types import FrameType
 
-from tdarc_hil.errors import TdarcError
+from tdarc_hil.base.errors import TdarcError
 
 #: Exit code for bad input and for a bus that cannot be used.
 EXIT_ERROR = 2
@@ -83,9 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     # imported here so that --help does not load MuJoCo
     from sim_joints.emulator import Emulator
-    from tdarc_hil.config import BusInterface, load_robot
-    from tdarc_hil.resources import config_path, resolve_named
-    from tdarc_hil.scenario import Scenario
+    from tdarc_hil.base.resources import config_path, resolve_named
+    from tdarc_hil.model.config import BusInterface, load_robot
+    from tdarc_hil.model.scenario import Scenario
 
     robot = load_robot(args.config if args.config is not None else config_path("ccub.toml"))
     if args.interface is not None:

@@ -3,7 +3,7 @@
 The boards (:mod:`sim_joints.boards`) decide the setpoint they apply; :class:`Drives` turns the
 setpoints of the six joints into the torque the physics sees, with the non-idealities of a
 real joint drive. Each is a key of ``[plant]`` in the robot config
-(:class:`tdarc_hil.config.PlantConfig`, where the defaults and their sources are given):
+(:class:`tdarc_hil.model.config.PlantConfig`, where the defaults and their sources are given):
 
 transport delay
     ``transport_delay_periods`` whole control periods between the setpoint a board holds and

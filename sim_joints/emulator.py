@@ -72,9 +72,9 @@ from sim_joints.boards import DEFAULT_DAMPING_NMS, JointBoard
 from sim_joints.drive import DriveParams, Drives
 from sim_joints.faults import FaultInjector, make_fault
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
-from tdarc_hil.config import RobotConfig
-from tdarc_hil.errors import ConfigError, DecodeError, TdarcError
-from tdarc_hil.scenario import JOINT_NAMES, Fault, FaultKind, Mode, Phase, Scenario
+from tdarc_hil.base.errors import ConfigError, DecodeError, EmulatorError
+from tdarc_hil.model.config import RobotConfig
+from tdarc_hil.model.scenario import JOINT_NAMES, Fault, FaultKind, Mode, Phase, Scenario
 
 log = logging.getLogger(__name__)
 
@@ -100,10 +100,6 @@ MAX_FRAMES_PER_WAKE: Final = 64
 IDLE_WAIT_S: Final = 0.05
 
 _NO_DUE: Final = math.inf
-
-
-class EmulatorError(TdarcError, RuntimeError):
-    """The emulator's thread could not be started or stopped."""
 
 
 @dataclass(slots=True)

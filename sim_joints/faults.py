@@ -1,7 +1,7 @@
 """Fault injection on the board side: what the emulator does to the frames it sends.
 
 :class:`FaultInjector` holds the fault entries of a scenario (``[[faults]]``, parsed by
-:mod:`tdarc_hil.scenario` into :class:`~tdarc_hil.scenario.Fault`) and those a test adds
+:mod:`tdarc_hil.model.scenario` into :class:`~tdarc_hil.model.scenario.Fault`) and those a test adds
 through :meth:`FaultInjector.add` (:func:`make_fault` builds one). It is pure apart from its
 seeded random generator: the emulator tells it the scenario time (:meth:`update`) and passes
 every outgoing frame through it. What each kind does, while its entry is active:
@@ -14,7 +14,7 @@ kind                effect (on the boards its ``target`` names)
                     whole periods of simulated time)
 ``corrupt``         each STATE frame, with probability ``fraction``, is truncated to 0..7
                     bytes or gets reserved status bits set: it fails to decode
-                    (:class:`~tdarc_hil.errors.DecodeError`) either way
+                    (:class:`~tdarc_hil.base.errors.DecodeError`) either way
 ``duplicate``       each STATE frame is, with probability ``fraction``, sent twice
 ``reorder``         each STATE frame is, with probability ``fraction``, swapped with its
                     neighbour among the replies to the same SYNC on the same bus
@@ -47,8 +47,8 @@ from typing import Final
 import numpy as np
 
 from drivers import protocol as p
-from tdarc_hil.errors import ConfigError
-from tdarc_hil.scenario import JOINT_NAMES, Fault, FaultKind, parse_fault
+from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.model.scenario import JOINT_NAMES, Fault, FaultKind, parse_fault
 
 __all__ = ["FaultInjector", "FaultTrigger", "Outgoing", "make_fault"]
 
@@ -85,10 +85,10 @@ def make_fault(
     delay_s: float | None = None,
     code: int | None = None,
 ) -> Fault:
-    """Build and check a :class:`~tdarc_hil.scenario.Fault` (the API tests inject with).
+    """Build and check a :class:`~tdarc_hil.model.scenario.Fault` (the API tests inject with).
 
     The arguments go through the scenario file's own ``[[faults]]`` reader
-    (:func:`tdarc_hil.scenario.parse_fault`): the same rules (``target`` ``"all"``, a leg or a
+    (:func:`tdarc_hil.model.scenario.parse_fault`): the same rules (``target`` ``"all"``, a leg or a
     joint; ``fraction`` in (0, 1], ``delay_s`` in (0, 10], ``code`` in [1, 255]) and the same
     message format, e.g. ``inject: fault.fraction = 1.5: out of range (0, 1]``.
 

@@ -6,7 +6,7 @@ It knows nothing of CAN or boards: the board emulator reads ``q_rad``/``dq_rad_s
 the torques of its six boards to :meth:`CcubPhysics.step`, which holds them over the sub-steps
 of one control period (zero-order hold).
 
-Support modes (:class:`~tdarc_hil.scenario.Mode`): the pelvis slides vertically only; the
+Support modes (:class:`~tdarc_hil.model.scenario.Mode`): the pelvis slides vertically only; the
 lower limit of that slide is the hanger, a rope from a crane. ``HUNG``: the stop sits at
 :data:`HANGER_HUNG_M` (soles 10 cm above the ground in the zero pose) and carries the robot.
 ``GROUND``: the crane lowers the stop at :data:`HANGER_SPEED_M_S` to :data:`HANGER_SLACK_M`,
@@ -28,9 +28,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sim_joints.drive import Drives
-from tdarc_hil.errors import TdarcError
-from tdarc_hil.extras import require
-from tdarc_hil.scenario import JOINT_NAMES, Mode
+from tdarc_hil.base.errors import SimulationDivergedError
+from tdarc_hil.base.extras import require
+from tdarc_hil.model.scenario import JOINT_NAMES, Mode
 
 if TYPE_CHECKING:
     import mujoco
@@ -65,10 +65,6 @@ HANGER_TAKEUP_M = 0.005
 
 _PELVIS_JOINT = "pelvis_z"
 _SOLES = ("r_sole", "l_sole")
-
-
-class SimulationDivergedError(TdarcError, FloatingPointError):
-    """MuJoCo reported an unstable simulation (non-finite or huge accelerations)."""
 
 
 class _CraneMove:

@@ -2,6 +2,6 @@
 
 import sys
 
-from tdarc_hil.cli import main
+from tdarc_hil.cli.main import main
 
 sys.exit(main())

@@ -11,13 +11,13 @@ from pathlib import Path
 
 from drivers import protocol as p
 from drivers.bus import CanBus, board_filters, open_bus
-from tdarc_hil.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.ctlsocket import ControlServer
-from tdarc_hil.daemon import Daemon
-from tdarc_hil.resources import config_path
-from tdarc_hil.runner import open_buses
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.timing import Clock, SimulatedClock
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import Daemon
+from tdarc_hil.loop.timing import Clock, SimulatedClock
+from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.ctlsocket import ControlServer
+from tdarc_hil.service.runner import open_buses
 
 _unique = itertools.count()
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from tdarc_hil.bench import bench
-from tdarc_hil.config import load_robot
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.bench import bench
 
 
 def test_bench_reports_the_ctl_flood_ratio_and_extra_overruns() -> None:

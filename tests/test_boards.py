@@ -9,7 +9,7 @@ import pytest
 
 from drivers import protocol as p
 from sim_joints.boards import JointBoard
-from tdarc_hil.errors import DecodeError
+from tdarc_hil.base.errors import DecodeError
 
 MS = 1_000_000  # ns
 TAU_MAX = 40.0

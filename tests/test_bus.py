@@ -13,7 +13,7 @@ import pytest
 from drivers import bus as b
 from drivers import protocol as p
 from drivers.bus import BusState, BusStats, CanFilter, PythonCanBus
-from tdarc_hil.errors import BusError, ConfigError, EncodeError, InterfaceDownError
+from tdarc_hil.base.errors import BusError, ConfigError, EncodeError, InterfaceDownError
 
 
 @pytest.fixture

@@ -12,7 +12,7 @@ import pytest
 from drivers import bus as b
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, InProcessNetwork, wait_any
-from tdarc_hil.errors import BusError, EncodeError
+from tdarc_hil.base.errors import BusError, EncodeError
 
 Opener = Callable[[str, Sequence[CanFilter] | None], CanBus]
 

@@ -21,7 +21,7 @@ import pytest
 from drivers import bus as b
 from drivers import protocol as p
 from drivers.bus import BusState
-from tdarc_hil.errors import BusError, InterfaceDownError
+from tdarc_hil.base.errors import BusError, InterfaceDownError
 
 VCAN0 = os.environ.get("TDARC_VCAN0") or "vcan0"
 VCAN1 = os.environ.get("TDARC_VCAN1") or "vcan1"

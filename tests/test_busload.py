@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 
 from drivers import busload as bl
-from tdarc_hil.cli import main
-from tdarc_hil.config import load_robot
-from tdarc_hil.errors import ConfigError
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
+from tdarc_hil.model.config import load_robot
 
 CCUB = config_path("ccub.toml")
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from drivers.bus import CanBus, open_bus
-from tdarc_hil.cli import main
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
 from tests.scripted import Served
 
 _n = itertools.count()

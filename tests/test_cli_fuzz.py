@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
 
 CCUB = config_path("ccub.toml").read_bytes()
 SCENARIOS = [config_path(f"scenarios/{n}.toml").read_bytes() for n in ("s1-slow", "s1-fast",

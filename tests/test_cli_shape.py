@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil import cli
-from tdarc_hil.commands.ctl import describe
+from tdarc_hil.cli import main as cli
+from tdarc_hil.cli.commands.ctl import describe
 
 
 def _commands(parser: argparse.ArgumentParser, path: str = "") -> Iterator[

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.commands.compare import improvement_pct, minimum_line, table, verdict
-from tdarc_hil.scenario import JOINT_NAMES
+from tdarc_hil.cli.commands.compare import improvement_pct, minimum_line, table, verdict
+from tdarc_hil.cli.main import main
+from tdarc_hil.model.scenario import JOINT_NAMES
 
 
 @pytest.mark.slow

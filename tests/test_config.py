@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.config import BusInterface, FaultTorque, load_robot
-from tdarc_hil.control import AdaptiveUnits, ControllerKind
-from tdarc_hil.errors import ConfigError
-from tdarc_hil.resources import config_path, resolve_named
+from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.base.resources import config_path, resolve_named
+from tdarc_hil.model.config import BusInterface, FaultTorque, load_robot
+from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
 
 CCUB = config_path("ccub.toml")
 
@@ -197,7 +197,7 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
     zipfile.ZipFile(wheel).extractall(unpacked)
     out = subprocess.run(
         [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]);"
-         " import tdarc_hil.resources as r; print(r.configs_dir())", str(unpacked)],
+         " import tdarc_hil.base.resources as r; print(r.configs_dir())", str(unpacked)],
         capture_output=True, text=True, check=True, cwd=tmp_path,
     ).stdout.strip()
     assert out == str(unpacked / "tdarc_hil" / "_configs")

@@ -11,15 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from tdarc_hil.control import (
-    Branch,
-    ControllerKind,
-    ControlParams,
-    ControlState,
-    JointController,
-    control_step,
-)
-from tdarc_hil.errors import ParameterError
+from tdarc_hil.base.errors import ParameterError
+from tdarc_hil.control.laws import Branch, ControlState, JointController, control_step
+from tdarc_hil.model.params import ControllerKind, ControlParams
 
 F = NDArray[np.float64]
 N = 3
@@ -440,7 +434,7 @@ def test_the_lyapunov_solution_is_scipys(n: int) -> None:
     """control.py solves A^T P + P A = -Q with numpy alone; scipy's solver agrees."""
     import scipy.linalg
 
-    from tdarc_hil.control import solve_lyapunov
+    from tdarc_hil.model.params import solve_lyapunov
 
     rng = np.random.default_rng(n)
     kp = np.diag(rng.uniform(1.0, 400.0, n))

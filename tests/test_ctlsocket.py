@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tdarc_hil import ctlsocket
-from tdarc_hil.ctlsocket import MAX_CONNECTIONS, ControlServer, request
-from tdarc_hil.errors import ConfigError, TdarcError
+from tdarc_hil.base.errors import ConfigError, TdarcError
+from tdarc_hil.service import ctlsocket
+from tdarc_hil.service.ctlsocket import MAX_CONNECTIONS, ControlServer, request
 
 
 class Recorder:
@@ -282,7 +282,7 @@ def test_status_is_built_at_most_once_per_max_age_and_refreshed_by_a_command(
 
 
 def test_the_timing_percentiles_are_numpys_over_the_window_or_its_newest_samples() -> None:
-    from tdarc_hil.timing import Window
+    from tdarc_hil.loop.timing import Window
 
     rng = np.random.default_rng(7)
     for n in (1, 2, 3, 10, 999, 10_000, 12_345, 25_001):
@@ -345,7 +345,7 @@ def test_near_misses_of_arm_never_arm(served: tuple[ControlServer, Recorder]) ->
 
 
 def test_the_daemons_answer_reports_the_newest_cycles_its_summary_all() -> None:
-    from tdarc_hil.daemon import STATUS_TIMING_CYCLES
+    from tdarc_hil.loop.daemon import STATUS_TIMING_CYCLES
     from tests.scripted import rig
 
     for r in rig():

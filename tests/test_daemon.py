@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.config import FaultTorque
-from tdarc_hil.daemon import DaemonState, FaultReason
-from tdarc_hil.kernel import LegKernel
-from tdarc_hil.timing import SimulatedClock
+from tdarc_hil.control.kernel import LegKernel
+from tdarc_hil.loop.daemon import DaemonState, FaultReason
+from tdarc_hil.loop.timing import SimulatedClock
+from tdarc_hil.model.config import FaultTorque
 from tests.scripted import Rig, rig, virtual_robot
 
 

@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 
 from sim_joints.emulator import Emulator
-from tdarc_hil import runner
-from tdarc_hil.cli import main
-from tdarc_hil.ctlsocket import ControlServer, request
-from tdarc_hil.errors import ConfigError, TdarcError
-from tdarc_hil.sdnotify import Notifier
+from tdarc_hil.base.errors import ConfigError, TdarcError
+from tdarc_hil.cli.main import main
+from tdarc_hil.service import runner
+from tdarc_hil.service.ctlsocket import ControlServer, request
+from tdarc_hil.service.sdnotify import Notifier
 from tests.scripted import Served, scenario, virtual_robot
 
 

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.config import load_robot
-from tdarc_hil.daemon import DaemonState
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.record import phase_metrics
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.analysis.record import phase_metrics
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
+from tdarc_hil.loop.daemon import DaemonState
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.service.inprocess import run_in_process
 
 
 @pytest.mark.slow
@@ -53,7 +53,7 @@ def test_the_demo_answers_ctl_on_its_control_socket(tmp_path: Path) -> None:
     import threading
     import time
 
-    from tdarc_hil.ctlsocket import ControlServer, request
+    from tdarc_hil.service.ctlsocket import ControlServer, request
 
     sock = tmp_path / "demo.sock"
     cfg = load_robot(config_path("ccub.toml"))

@@ -10,8 +10,8 @@ import pytest
 
 from sim_joints.drive import DriveParams, Drives
 from sim_joints.physics import CcubPhysics
-from tdarc_hil.config import PlantConfig, load_robot
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import PlantConfig, load_robot
 
 Q0 = np.array([0.2, -0.4, 0.2, 0.2, -0.4, 0.2])
 

@@ -21,11 +21,11 @@ import pytest
 
 from drivers import protocol as p
 from drivers.bus import CanBus, InProcessNetwork, daemon_filters, open_bus, wait_any
-from sim_joints.emulator import Emulator, EmulatorError
-from tdarc_hil.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.errors import BusError, ConfigError, DecodeError
-from tdarc_hil.resources import config_path, resolve_named
-from tdarc_hil.scenario import JOINT_NAMES, FaultKind, Mode, Scenario
+from sim_joints.emulator import Emulator
+from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, EmulatorError
+from tdarc_hil.base.resources import config_path, resolve_named
+from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.scenario import JOINT_NAMES, FaultKind, Mode, Scenario
 
 TIMEOUT_S = 5.0
 NODES = (1, 2, 3)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.resources import configs_dir
+from tdarc_hil.base.resources import configs_dir
+from tdarc_hil.cli.main import main
 
 
 def test_export_unit_points_execstart_at_this_install_and_verifies(

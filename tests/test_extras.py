@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.config import load_robot
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.telemetry import TelemetryOptions
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.sink import TelemetryOptions
 
 REPO = Path(__file__).resolve().parents[1]
 OPTIONAL = ("mujoco", "matplotlib", "cantools")
@@ -25,7 +25,7 @@ OPTIONAL = ("mujoco", "matplotlib", "cantools")
 def _without(blocked: tuple[str, ...], *argv: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     code = ("import sys\n"
             f"for name in {blocked!r}: sys.modules[name] = None\n"
-            "from tdarc_hil.cli import main\n"
+            "from tdarc_hil.cli.main import main\n"
             "sys.exit(main(sys.argv[1:]))\n")
     return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True,
                           cwd=cwd, timeout=120, check=False)
@@ -53,8 +53,9 @@ def test_the_control_pc_commands_work_without_any_extra(tmp_path: Path) -> None:
         [sys.executable, "-c",
          "import sys\n"
          f"for name in {OPTIONAL!r}: sys.modules[name] = None\n"
-         "import tdarc_hil.runner, tdarc_hil.telemetry_worker, tdarc_hil.recording\n"
-         "import tdarc_hil.commands.monitor, tdarc_hil.commands.ctl, tdarc_hil.commands.watch\n"
+         "import tdarc_hil.service.runner, tdarc_hil.telemetry.worker\n"
+         "import tdarc_hil.telemetry.recording, tdarc_hil.cli.commands.monitor\n"
+         "import tdarc_hil.cli.commands.ctl, tdarc_hil.cli.commands.watch\n"
          "print('ok')"],
         capture_output=True, text=True, cwd=tmp_path, timeout=60, check=False)
     assert probe.stdout == "ok\n", probe.stderr

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import pytest
 
 from sim_joints.emulator import Emulator
-from tdarc_hil.config import BusInterface, load_robot
-from tdarc_hil.daemon import Daemon, DaemonState, FaultReason
-from tdarc_hil.resources import config_path
-from tdarc_hil.runner import open_buses
-from tdarc_hil.scenario import FaultKind, Scenario
-from tdarc_hil.timing import SimulatedClock
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import Daemon, DaemonState, FaultReason
+from tdarc_hil.loop.timing import SimulatedClock
+from tdarc_hil.model.config import BusInterface, load_robot
+from tdarc_hil.model.scenario import FaultKind, Scenario
+from tdarc_hil.service.runner import open_buses
 
 _n = itertools.count()
 

@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from tdarc_hil.cli import build_parser
-from tdarc_hil.commands.common import load_robot_and_scenario
-from tdarc_hil.control import AdaptiveUnits, ControllerKind
+from tdarc_hil.cli.common import load_robot_and_scenario
+from tdarc_hil.cli.main import build_parser
+from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
 
 
 @pytest.mark.parametrize("command", ["demo", "run", "compare"])

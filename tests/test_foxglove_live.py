@@ -19,11 +19,11 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from tdarc_hil.config import load_robot
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 pytest.importorskip("foxglove")

@@ -19,16 +19,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tdarc_hil.control import (
-    AT_UPPER,
-    Branch,
-    ControllerKind,
-    ControlParams,
-    JointController,
-)
-from tdarc_hil.estimation import DelayEstimator
-from tdarc_hil.kernel import LegKernel
-from tdarc_hil.safety import JointLimits, limit_torque
+from tdarc_hil.control.estimation import DelayEstimator
+from tdarc_hil.control.kernel import LegKernel
+from tdarc_hil.control.laws import AT_UPPER, Branch, JointController
+from tdarc_hil.control.safety import JointLimits, limit_torque
+from tdarc_hil.model.params import ControllerKind, ControlParams
 
 TOL = 1e-12
 

@@ -1,6 +1,6 @@
 """Real-time discipline: late cycles attributed, the collector kept out, nothing retained.
 
-The daemon runs against :class:`tdarc_hil.bench.EchoBus` (the boards answered inside
+The daemon runs against :class:`tdarc_hil.service.bench.EchoBus` (the boards answered inside
 ``send``), on a clock that does not sleep (so 10,000 cycles take seconds, while the loop still
 runs its real-time path: attribution on, overruns counted) or on the real monotonic clock.
 """
@@ -20,14 +20,14 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.bench import EchoBus
-from tdarc_hil.commands import run as run_command
-from tdarc_hil.config import load_robot
-from tdarc_hil.daemon import CycleSample, Daemon, DaemonState, Sink
-from tdarc_hil.latency import Cause, GcPolicy, LateCycle, classify
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.timing import Clock, MonotonicClock, SimulatedClock
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.commands import run as run_command
+from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonState, Sink
+from tdarc_hil.loop.latency import Cause, GcPolicy, LateCycle, classify
+from tdarc_hil.loop.timing import Clock, MonotonicClock, SimulatedClock
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.bench import EchoBus
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 STEADY_CYCLES = 10_000
@@ -148,7 +148,7 @@ def test_a_collection_that_makes_a_cycle_late_is_counted_and_logged_once(
 
     d = echo_daemon(MonotonicClock(), sink=collect_at)
     assert d.latency is not None
-    with caplog.at_level(logging.WARNING, logger="tdarc_hil.latency"):
+    with caplog.at_level(logging.WARNING, logger="tdarc_hil.loop.latency"):
         while calls[0] < 300:
             d.step()
     del hoard
@@ -195,7 +195,7 @@ def test_run_locks_memory_by_default_and_can_be_told_not_to() -> None:
 PREFAULT_PROBE = """
 import json, resource
 import numpy as np
-from tdarc_hil.rt import setup_realtime
+from tdarc_hil.service.rt import setup_realtime
 rep = setup_realtime(lock_memory=True)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 a = np.ones(2_000_000)  # 16 MB, after locking

@@ -18,11 +18,12 @@ import pytest
 from drivers import protocol as p
 from drivers.bus import CanBus, RxFrame, open_bus
 from sim_joints.emulator import Emulator
-from tdarc_hil.cli import main
-from tdarc_hil.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.monitor import BusMonitor, ListenOnlyError, open_monitor_buses, render
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
+from tdarc_hil.base.errors import ListenOnlyError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
+from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.monitor import BusMonitor, open_monitor_buses, render
 
 _ids = itertools.count()
 BOARD_FRAMES = {"STATE", "HEARTBEAT", "EMCY"}

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil import paper
-from tdarc_hil.cli import main
-from tdarc_hil.errors import ConfigError, ParameterError
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.errors import ConfigError, ParameterError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
+from tdarc_hil.studies import paper
 
 
 @pytest.fixture(scope="module")

@@ -10,13 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_joints.physics import (
-    HANGER_HUNG_M,
-    CcubPhysics,
-    Mode,
-    SimulationDivergedError,
-)
-from tdarc_hil.scenario import JOINT_NAMES
+from sim_joints.physics import HANGER_HUNG_M, CcubPhysics, Mode
+from tdarc_hil.base.errors import SimulationDivergedError
+from tdarc_hil.model.scenario import JOINT_NAMES
 
 G = 9.81
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "ccub.toml"

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tdarc_hil.daemon import CycleSample, DaemonState
-from tdarc_hil.plots import legs_mirror, plot_run
-from tdarc_hil.record import RunRecorder
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
+from tdarc_hil.analysis.plots import legs_mirror, plot_run
+from tdarc_hil.analysis.record import RunRecorder
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import CycleSample, DaemonState
+from tdarc_hil.model.scenario import Scenario
 
 
 def _recorder(left_offset: float) -> RunRecorder:

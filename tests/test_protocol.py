@@ -22,7 +22,7 @@ from drivers.protocol import (
     SyncFrame,
     TorqueFrame,
 )
-from tdarc_hil.errors import DecodeError, EncodeError
+from tdarc_hil.base.errors import DecodeError, EncodeError
 
 S = StatusBits
 

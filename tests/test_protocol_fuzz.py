@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers import protocol as p
-from tdarc_hil.errors import DecodeError
+from tdarc_hil.base.errors import DecodeError
 
 EXAMPLES = int(os.environ.get("TDARC_FUZZ_EXAMPLES", "2000"))
 FUZZ = settings(

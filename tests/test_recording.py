@@ -12,13 +12,14 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from tdarc_hil.config import RobotConfig, load_robot
-from tdarc_hil.daemon import DaemonState
-from tdarc_hil.inprocess import InProcessRun, run_in_process
-from tdarc_hil.recording import McapRunWriter, RecordingError, read_run
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.telemetry import TelemetryOptions, cycle_dtype, run_meta
+from tdarc_hil.base.errors import RecordingError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import DaemonState
+from tdarc_hil.model.config import RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import InProcessRun, run_in_process
+from tdarc_hil.telemetry.recording import McapRunWriter, read_run
+from tdarc_hil.telemetry.sink import TelemetryOptions, cycle_dtype, run_meta
 
 TOPICS = {"/tdarc/ccub/right/state", "/tdarc/ccub/right/gains", "/tdarc/ccub/left/state",
           "/tdarc/ccub/left/gains", "/tdarc/ccub/timing", "/tdarc/ccub/state_changes",

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from tdarc_hil.cli import main
-from tdarc_hil.recording import read_run
+from tdarc_hil.cli.main import main
+from tdarc_hil.telemetry.recording import read_run
 
 
 def test_run_records_every_cycle_in_real_time(tmp_path: Path) -> None:
@@ -58,7 +58,7 @@ def _workers(pid: int) -> list[int]:
                     cmdline = f.read()
             except OSError:
                 continue
-            if int(fields[1]) == pid and b"tdarc_hil.telemetry_worker" in cmdline:
+            if int(fields[1]) == pid and b"tdarc_hil.telemetry.worker" in cmdline:
                 out.append(int(entry))
     return out
 
@@ -68,7 +68,7 @@ def test_a_killed_daemon_leaves_a_finished_file(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     tag = f"kill{os.getpid()}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tdarc_hil.cli", "--log-level", "WARNING", "run",
+        [sys.executable, "-m", "tdarc_hil.cli.main", "--log-level", "WARNING", "run",
          "--interface", "virtual", "--channel", f"{tag}a,{tag}b", "--seconds", "60",
          "--no-control-socket", "--record", str(path)], stderr=subprocess.PIPE)
     try:

@@ -26,19 +26,19 @@ from numpy.typing import NDArray
 
 from drivers import protocol as p
 from drivers.bus import board_filters, open_bus
-from tdarc_hil import runner
-from tdarc_hil.bench import Responder
-from tdarc_hil.config import load_robot
-from tdarc_hil.daemon import DaemonState, FaultReason
-from tdarc_hil.errors import ParameterError
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.kernel import LegKernel
-from tdarc_hil.recording import read_run
-from tdarc_hil.resources import config_path
-from tdarc_hil.safety import JointLimits, first_non_finite
-from tdarc_hil.scenario import JOINT_NAMES, SmoothStart
-from tdarc_hil.telemetry import TelemetryOptions
-from tdarc_hil.timing import SimulatedClock
+from tdarc_hil.base.errors import ParameterError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.control.kernel import LegKernel
+from tdarc_hil.control.safety import JointLimits, first_non_finite
+from tdarc_hil.loop.daemon import DaemonState, FaultReason
+from tdarc_hil.loop.timing import SimulatedClock
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import JOINT_NAMES, SmoothStart
+from tdarc_hil.service import runner
+from tdarc_hil.service.bench import Responder
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.recording import read_run
+from tdarc_hil.telemetry.sink import TelemetryOptions
 from tests.scripted import Rig, rig, scenario, virtual_robot
 
 FloatArray = NDArray[np.float64]

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.config import load_robot
-from tdarc_hil.inprocess import InProcessRun, run_in_process
-from tdarc_hil.record import phase_metrics
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import JOINT_NAMES, Scenario
-from tdarc_hil.telemetry import TelemetryOptions
+from tdarc_hil.analysis.record import phase_metrics
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.service.inprocess import InProcessRun, run_in_process
+from tdarc_hil.telemetry.sink import TelemetryOptions
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_report_of_a_missing_file_is_a_usage_error(capsys: pytest.CaptureFixture
 
 
 def test_table_ii_layout_sets_ours_beside_the_papers_per_phase() -> None:
-    from tdarc_hil.record import (
+    from tdarc_hil.analysis.record import (
         JointMetrics,
         PhaseMetrics,
         paper_phase_spread,

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.config import FaultTorque
-from tdarc_hil.daemon import CycleSample, DaemonState, FaultReason
-from tdarc_hil.scenario import JOINT_NAMES, Scenario
-from tdarc_hil.timing import SimulatedClock
+from tdarc_hil.loop.daemon import CycleSample, DaemonState, FaultReason
+from tdarc_hil.loop.timing import SimulatedClock
+from tdarc_hil.model.config import FaultTorque
+from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
 from tests.scripted import rig, scenario, virtual_robot
 
 

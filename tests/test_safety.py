@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from tdarc_hil.safety import JointLimits, first_non_finite, limit_torque
+from tdarc_hil.control.safety import JointLimits, first_non_finite, limit_torque
 
 LIMITS = JointLimits(
     names=("hip", "knee", "ankle"),

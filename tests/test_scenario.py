@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tdarc_hil.errors import ConfigError
-from tdarc_hil.scenario import (
+from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.model.scenario import (
     JOINT_NAMES,
     Fault,
     FaultKind,
@@ -464,7 +464,7 @@ def test_six_values_give_each_leg_its_own_trajectory(tmp_path: Path) -> None:
 
 
 def test_a_long_run_repeats_the_phases_and_faults_of_the_scenario() -> None:
-    from tdarc_hil.resources import config_path
+    from tdarc_hil.base.resources import config_path
 
     s2 = Scenario.load(config_path("scenarios/s2.toml"))
     assert s2.repeated(80.0) is s2 and s2.repeated(10.0) is s2

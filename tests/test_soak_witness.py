@@ -7,7 +7,7 @@ import numpy as np
 from benchmarks.census import RtNote, competitors
 from benchmarks.soak import stall_verdict
 from benchmarks.witness import WitnessReport, overlap
-from tdarc_hil.latency import Cause, LateCycle
+from tdarc_hil.loop.latency import Cause, LateCycle
 
 MS = 1_000_000
 

@@ -1,4 +1,4 @@
-"""Sweeps (tdarc_hil.sweep): specs, the in-process and the Dask engines, results on disk.
+"""Sweeps (tdarc_hil.studies.sweep): specs, the in-process and the Dask engines, results on disk.
 
 The Dask tests run on a real LocalCluster of two worker processes (one for the module): the
 same results as a serial run, a worker killed mid-sweep with every result still there, an
@@ -19,9 +19,10 @@ from typing import Any
 
 import pytest
 
-from tdarc_hil import sweep
-from tdarc_hil.cli import main
-from tdarc_hil.resources import configs_dir
+from tdarc_hil.base.errors import SweepError
+from tdarc_hil.base.resources import configs_dir
+from tdarc_hil.cli.main import main
+from tdarc_hil.studies import sweep
 
 distributed = pytest.importorskip("distributed", reason="the [sweep] extra is not installed")
 
@@ -77,7 +78,7 @@ def cluster() -> Iterator[str]:
     run is retried only once after its worker died (the engine's default: three times)."""
     import dask
 
-    from tdarc_hil.sweep_dask import LOCAL_SCHEDULER_CONFIG
+    from tdarc_hil.studies.sweep_dask import LOCAL_SCHEDULER_CONFIG
 
     with dask.config.set(LOCAL_SCHEDULER_CONFIG | {"distributed.scheduler.allowed-failures": 1}):
         lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -167,7 +168,7 @@ def test_a_bad_spec_is_refused_in_one_line_naming_the_key(
     tmp_path: Path, change: tuple[str, str], message: str,
 ) -> None:
     text = PAPER_SPEC.format(T=2.0).replace(*change)
-    with pytest.raises(sweep.SweepError) as info:
+    with pytest.raises(SweepError) as info:
         sweep.load_spec(write(tmp_path, text))
     assert message in str(info.value)
     assert "\n" not in str(info.value)
@@ -220,7 +221,7 @@ def test_two_dask_workers_give_the_serial_results(
 def test_a_worker_killed_mid_sweep_loses_no_result(
     tmp_path: Path, cluster: str, serial_records: dict[str, Any],
 ) -> None:
-    from tdarc_hil.sweep_dask import DaskEngine
+    from tdarc_hil.studies.sweep_dask import DaskEngine
 
     spec = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=2.0)))
     with DaskEngine(scheduler=cluster) as engine:
@@ -300,7 +301,7 @@ def test_an_output_folder_of_another_sweep_is_refused(tmp_path: Path) -> None:
     sweep.run_sweep(spec, tmp_path / "out", workers=0, plots=False)
     other = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=0.2).replace(
         "small-map", "other"), "other.toml"))
-    with pytest.raises(sweep.SweepError, match="holds the results of sweep 'small-map', not"
+    with pytest.raises(SweepError, match="holds the results of sweep 'small-map', not"
                                                " 'other': give another --out"):
         sweep.run_sweep(other, tmp_path / "out", workers=0)
 
@@ -348,7 +349,7 @@ def test_an_emulator_override_that_the_config_refuses_is_named(tmp_path: Path) -
         param = "controller.kp"
         values = [100.0, -1.0]
         """)
-    with pytest.raises(sweep.SweepError, match=r"controller.kp = -1.0: must be > 0"):
+    with pytest.raises(SweepError, match=r"controller.kp = -1.0: must be > 0"):
         sweep.load_spec(path)
 
 

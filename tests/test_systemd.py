@@ -22,8 +22,8 @@ from typing import Any
 
 import pytest
 
-from tdarc_hil.config import load_robot
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import load_robot
 from tests import systemd_sandbox
 
 SYSTEMD = config_path("ccub.toml").parent / "systemd"

@@ -18,18 +18,18 @@ import numpy as np
 import pytest
 import zenoh
 
-from tdarc_hil.config import RobotConfig, load_robot
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.recording import read_run
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.shm import RingError, ShmRing
-from tdarc_hil.telemetry import (
+from tdarc_hil.base.errors import RingError, TelemetryError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.model.config import RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.recording import read_run
+from tdarc_hil.telemetry.shm import ShmRing
+from tdarc_hil.telemetry.sink import (
     SCHEMA_GAINS,
     SCHEMA_LOOP,
     SCHEMA_STATE,
     SCHEMA_STATUS,
-    TelemetryError,
     TelemetryOptions,
     TelemetrySink,
     free_loopback_port,

@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.config import RobotConfig, load_robot
-from tdarc_hil.daemon import DaemonState
-from tdarc_hil.errors import ConfigError
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.telemetry import run_meta
+from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.main import main
+from tdarc_hil.loop.daemon import DaemonState
+from tdarc_hil.model.config import RobotConfig, load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.sink import run_meta
 
 
 @pytest.fixture(scope="module")

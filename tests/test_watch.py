@@ -7,13 +7,13 @@ from typing import Any
 
 import pytest
 
-from tdarc_hil.cli import main
-from tdarc_hil.commands.watch import View
-from tdarc_hil.config import load_robot
-from tdarc_hil.inprocess import run_in_process
-from tdarc_hil.resources import config_path
-from tdarc_hil.scenario import Scenario
-from tdarc_hil.telemetry import TelemetryOptions, TelemetrySink, free_loopback_port
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.cli.commands.watch import View
+from tdarc_hil.cli.main import main
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink, free_loopback_port
 
 
 def test_watch_once_shows_a_running_daemon(capsys: pytest.CaptureFixture[str]) -> None:

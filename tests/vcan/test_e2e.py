@@ -24,10 +24,10 @@ import cantools
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.ctlsocket import request
-from tdarc_hil.errors import TdarcError
-from tdarc_hil.recording import read_run
-from tdarc_hil.resources import config_path
+from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.service.ctlsocket import request
+from tdarc_hil.telemetry.recording import read_run
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
 

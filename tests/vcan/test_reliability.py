@@ -33,7 +33,7 @@ from drivers.bus import (
     CAN_ERR_FLAG,
     CAN_ERR_RESTARTED,
 )
-from tdarc_hil.ctlsocket import request
+from tdarc_hil.service.ctlsocket import request
 from tests.vcan.test_e2e import (
     IN_UML,
     VCAN0,

@@ -1,0 +1,13 @@
+"""The shared base of every package of the project: errors, the strict input reader, optional
+parts, shipped files.
+
+* :mod:`tdarc_hil.base.errors`: The project's exception tree.
+* :mod:`tdarc_hil.base.extras`: The optional parts of the install and the one-line error when one
+  is missing.
+* :mod:`tdarc_hil.base.inputs`: The one strict reader every input file goes through, and its one
+  message format.
+* :mod:`tdarc_hil.base.resources`: Locate the project's shipped configuration files.
+
+Imports nothing of the project; :mod:`drivers`, :mod:`sim_joints` and every layer of
+:mod:`tdarc_hil` build on it.
+"""

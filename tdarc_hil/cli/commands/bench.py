@@ -1,0 +1,89 @@
+"""``tdarc-hil bench``: measure the real-time loop on this machine (see
+:mod:`tdarc_hil.service.bench`)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+
+from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.cli import argtypes
+from tdarc_hil.cli.common import add_robot_arguments, load_robot_and_scenario
+from tdarc_hil.service.bench import SinkFactory, bench
+
+NAME = "bench"
+HELP = "measure the loop: lateness, compute, latencies, and the ratio to the bare exchange"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_robot_arguments(parser, scenario_default="s1-slow")
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=10.0,
+                        help="measured seconds per variant (default 10)")
+    parser.add_argument("--interface", choices=["virtual", "socketcan", "echo"], default="virtual",
+                        help="virtual (python-can, in-process responders), socketcan (responder"
+                             " processes), or echo (no transport: the daemon's own cost)")
+    parser.add_argument("--channel", default=None,
+                        help="channels, one per leg (default: private virtual ones, or the"
+                             " config's for socketcan)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--rt-priority", type=argtypes.integer(0, 99), default=0,
+                        help="SCHED_FIFO priority of the loop (0: normal scheduling)")
+    parser.add_argument("--mlockall", action="store_true",
+                        help="lock memory, heap and stack pre-faulted (as `run` does by default)")
+    parser.add_argument("--cpus", type=argtypes.cpus, default=(),
+                        help="CPU affinity of the loop, e.g. 1 or 0,1 (default: not pinned)")
+    parser.add_argument("--spin-us", type=argtypes.spin_us, default=0,
+                        help="busy-wait this many microseconds before each deadline (default"
+                             " 0: sleep only)")
+    parser.add_argument("--no-telemetry", action="store_true",
+                        help="skip the variant with telemetry and recording on")
+
+
+def _telemetry_factory() -> SinkFactory | None:
+    """The telemetry and recording sink, where that part is installed."""
+    try:
+        module = importlib.import_module("tdarc_hil.telemetry.sink")
+    except ImportError:
+        return None
+    factory: SinkFactory | None = getattr(module, "bench_sink_factory", None)
+    return factory
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.seconds > 0:
+        raise ConfigError(f"--seconds {args.seconds} must be > 0")
+    channels = args.channel
+    if channels is None and args.interface in ("virtual", "echo"):
+        channels = f"bench{os.getpid()}-right,bench{os.getpid()}-left"
+    interface = "virtual" if args.interface == "echo" else args.interface
+    cfg, scenario = load_robot_and_scenario(args, interface=interface, channels=channels)
+    argtypes.check_spin(args.spin_us, cfg.period_s)
+    factory = None if args.no_telemetry else _telemetry_factory()
+    result = bench(cfg, scenario, args.seconds, rt_priority=args.rt_priority,
+                   lock_memory=args.mlockall, cpus=args.cpus, spin_us=args.spin_us,
+                   telemetry=factory, echo=args.interface == "echo")
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    m = result["machine"]
+    print(f"tdarc-hil bench: {args.seconds:g} s per variant over {m['interface']}"
+          f" ({','.join(m['channels'])}), {m['scheduler']} {m['priority']},"
+          f" timer slack {m['timer_slack_ns']} ns")
+    print(f"{'variant':18} {'lateness p50/p99/p99.9/max (us)':34} {'compute p50/p99':16}"
+          f" {'reply p50/p99':14} {'end-to-end p50/p99':19} overruns missed")
+    for name, v in result["variants"].items():
+        la, co, re_, e2 = v["lateness"], v["compute"], v["reply_latency"], v["end_to_end"]
+        print(f"{name:18} {la['p50_us']:6.1f} {la['p99_us']:7.1f} {la['p999_us']:7.1f}"
+              f" {la['max_us']:8.1f}     {co['p50_us']:6.1f} {co['p99_us']:7.1f}"
+              f"  {re_['p50_us']:6.1f} {re_['p99_us']:6.1f}  {e2['p50_us']:7.1f}"
+              f" {e2['p99_us']:8.1f}   {v['overruns']:8} {v['missed_replies']}")
+    for name, v in result["variants"].items():
+        late = v["late_cycles"]
+        causes = ", ".join(f"{c} {n}" for c, n in late["by_cause"].items() if n)
+        print(f"{name}: {late['count']} cycles late by >= 1 ms{f' ({causes})' if causes else ''};"
+              f" gc runs while RUNNING by generation {v['gc_while_running_by_generation']}")
+    for k, val in result["ratios"].items():
+        print(f"{k}: {'n/a' if val is None else f'{val:.2f}'}")
+    return 0

@@ -1,0 +1,352 @@
+"""``tdarc-hil compare``: TDC, ARTDC and TDARC on one scenario, the paper's comparison.
+
+The three laws run with the same parameters (the robot config's, as the paper does for parity)
+on the emulator in lock-step (:func:`tdarc_hil.service.inprocess.run_in_process`), each in its own
+process so that both cores are used; their progress is shown on stderr while they run. The
+metrics are those of Tables I and II over every RUNNING cycle: RMS tracking error and maximum
+absolute error in degrees, RMS torque in N m; TDARC's improvement over a law is
+``100 (other - tdarc) / other`` percent (positive: TDARC is better, or uses less torque), per
+joint and as the minimum over the joints (the paper's "minimum performance improvements").
+For s1-slow and s1-fast the paper's Table I stands beside ours. The overlay plots of the three
+laws (tracking error, torque, switching gains: the paper's Figs. 5-7) go to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import queue
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdarc_hil.analysis.paper_tables import METRICS, PAPER_JOINTS, TABLE_I
+from tdarc_hil.base.errors import ConfigError, TdarcError
+from tdarc_hil.cli import argtypes
+from tdarc_hil.cli.common import add_robot_arguments, load_robot_and_scenario
+
+NAME = "compare"
+HELP = "run TDC, ARTDC and TDARC on one scenario (lock-step) and print the Table I analogue"
+KINDS = ("tdc", "artdc", "tdarc")
+SCENARIOS = ("s1-slow", "s1-fast", "s2")
+#: Differences in RMS error below this (percent) are called negligible by the verdict.
+NEGLIGIBLE_PCT = 1.0
+
+
+#: Series points per run handed back for the plots (decimated from 1 kHz).
+PLOT_POINTS = 6000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_robot_arguments(parser, scenario_default="s1-slow", controller=False)
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=None,
+                        help="simulated seconds (default: the scenario's duration)")
+    parser.add_argument("--seed", type=argtypes.integer(0, 2**32 - 1),
+                        default=0, help="seed of the emulator")
+    parser.add_argument("--jobs", type=argtypes.integer(1, 64), default=3,
+                        help="runs in parallel processes (default 3; 1: one after the other)")
+    parser.add_argument("--json", action="store_true",
+                        help='print {"scenario", "controllers": {...}, "improvements": {...},'
+                             ' "paper": {...}} only')
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for the overlay plots (default out/compare-<scenario>)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the overlay plots")
+
+
+def whole_run_metrics(recorder: Any, joint_names: tuple[str, ...]) -> dict[str, Any]:
+    """Per joint metrics over every RUNNING cycle (the rows of Table I)."""
+    from tdarc_hil.analysis.record import joint_metrics
+    from tdarc_hil.loop.daemon import DaemonState
+
+    sel = recorder.view("state") == DaemonState.RUNNING
+    e = recorder.view("q_d")[sel] - recorder.view("q")[sel]
+    tau = recorder.view("tau")[sel]
+    return {name: joint_metrics(e[:, j], tau[:, j]).as_dict()
+            for j, name in enumerate(joint_names)}
+
+
+def _child(kind: str, args: dict[str, Any], out: Any) -> None:
+    """One law's run in its own process; reports progress and the result on ``out``."""
+    try:
+        from tdarc_hil.analysis.record import GAIN_NAMES
+        from tdarc_hil.model.params import ControllerKind
+        from tdarc_hil.model.scenario import JOINT_NAMES
+        from tdarc_hil.service.inprocess import run_in_process
+
+        ns = argparse.Namespace(**args)  # the same options as the parent's
+        cfg, scenario = load_robot_and_scenario(ns)
+        cfg = cfg.with_controller(ControllerKind(kind))
+        last = [0.0]
+
+        def progress(done: float, total: float) -> None:
+            now = time.monotonic()
+            if now - last[0] >= 0.2 or done >= total:
+                last[0] = now
+                out.put(("progress", kind, done))
+
+        result = run_in_process(cfg, scenario, args["seconds"], seed=args["seed"],
+                                progress=progress)
+        rec = result.recorder
+        gains = rec.view("gains")
+        d = result.daemon
+        step = max(1, rec.n // PLOT_POINTS)
+        out.put(("result", kind, {
+            "joints": whole_run_metrics(rec, JOINT_NAMES),
+            "wall_s": result.wall_s, "cycles": d.cycle,
+            "fault": None if d.fault is None else d.fault.message,
+            "gains_max": dict(zip(GAIN_NAMES, gains.max(axis=(0, 1)).tolist(), strict=True))
+            if gains.size else {},
+            "gains_end": dict(zip(GAIN_NAMES, gains[-1].max(axis=0).tolist(), strict=True))
+            if gains.size else {},
+            "series": {"t_s": rec.view("t_s")[::step].copy(),
+                       "e_deg": np.degrees(rec.view("q_d") - rec.view("q"))[::step].copy(),
+                       "tau_nm": rec.view("tau")[::step].copy(),
+                       "gains": gains[::step].copy()},
+        }))
+    except BaseException as err:  # handed back to the parent, which reports it
+        out.put(("error", kind, f"{type(err).__name__}: {err}"))
+        raise
+
+
+def _progress_line(done: dict[str, float], total: float, t0: float) -> str:
+    parts = [f"{k} {done.get(k, 0.0):5.1f}/{total:g} s" for k in KINDS]
+    return f"\rcompare: {' | '.join(parts)}  ({time.monotonic() - t0:.0f} s)"
+
+
+def _progress_writer(args: argparse.Namespace) -> Callable[[str], None]:
+    """Writes the progress line to stderr on a terminal; nothing elsewhere or with --quiet."""
+    show = sys.stderr.isatty() and not getattr(args, "quiet", False)
+
+    def say(text: str) -> None:
+        if show:
+            sys.stderr.write(text)
+            sys.stderr.flush()
+
+    return say
+
+
+def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any]]:
+    """The three runs, ``args.jobs`` at a time, in spawned processes; results by kind."""
+    ctx = multiprocessing.get_context("spawn")
+    out = ctx.Queue()
+    say = _progress_writer(args)
+    child_args = {"config": args.config, "scenario": args.scenario, "seconds": seconds,
+                  "seed": args.seed, "literal": args.literal,
+                  "adaptive_units": args.adaptive_units, "ideal_plant": args.ideal_plant}
+    waiting = list(KINDS)
+    running: dict[str, Any] = {}
+    results: dict[str, dict[str, Any]] = {}
+    errors: dict[str, str] = {}
+    done: dict[str, float] = {}
+    t0 = time.monotonic()
+    try:
+        while waiting or running:
+            while waiting and len(running) < max(1, args.jobs):
+                kind = waiting.pop(0)
+                proc = ctx.Process(target=_child, args=(kind, child_args, out),
+                                   name=f"compare-{kind}", daemon=True)
+                proc.start()
+                running[kind] = proc
+            try:
+                what, kind, body = out.get(timeout=0.5)
+            except queue.Empty:
+                for kind, proc in list(running.items()):
+                    if not proc.is_alive() and kind not in results and kind not in errors:
+                        errors[kind] = f"exited with code {proc.exitcode}"
+                        proc.join()
+                        del running[kind]
+                continue
+            if what == "progress":
+                done[kind] = float(body)
+                say(_progress_line(done, seconds, t0))
+                continue
+            if what == "result":
+                results[kind] = body
+                done[kind] = seconds
+            else:
+                errors[kind] = str(body)
+            proc = running.pop(kind)
+            proc.join()
+            say(_progress_line(done, seconds, t0))
+    finally:
+        for proc in running.values():
+            proc.terminate()
+            proc.join()
+        out.close()
+        out.join_thread()
+        say("\n")
+    if errors:
+        raise TdarcError("compare: " + "; ".join(f"{k} run failed: {v}"
+                                                 for k, v in errors.items()))
+    return results
+
+
+def improvement_pct(tdarc: float, other: float) -> float:
+    """TDARC's improvement over ``other`` in percent (positive: TDARC lower)."""
+    return 100.0 * (other - tdarc) / other if other and math.isfinite(other) else math.nan
+
+
+def improvements(values: dict[str, dict[str, dict[str, float]]]) -> dict[str, Any]:
+    """TDARC over TDC and over ARTDC, per joint and metric, and the minimum over the joints.
+
+    ``values`` is ``{law: {joint: {metric: value}}}``.
+    """
+    names = list(values["tdarc"])
+    out: dict[str, Any] = {}
+    for other in ("tdc", "artdc"):
+        per_joint = {n: {key: improvement_pct(values["tdarc"][n][key], values[other][n][key])
+                         for key, _ in METRICS} for n in names}
+        out[f"vs_{other}"] = {
+            "joints": per_joint,
+            "min": {key: min(per_joint[n][key] for n in names) for key, _ in METRICS},
+        }
+    return out
+
+
+def paper_values(scenario: str) -> dict[str, dict[str, dict[str, float]]] | None:
+    """The paper's Table I for ``scenario`` in the shape of :func:`improvements`' input,
+    the right leg's joint names; None for a scenario the paper has no Table I for."""
+    table = TABLE_I.get(scenario)
+    if table is None:
+        return None
+    joints = PAPER_JOINTS
+    return {law: {n: {key: table[law][key][j] for key, _ in METRICS}
+                  for j, n in enumerate(joints)} for law in KINDS}
+
+
+def table(results: dict[str, dict[str, Any]], scenario: str = "") -> str:
+    names = list(results["tdarc"]["joints"])
+    paper = paper_values(scenario)
+    paper_imp = improvements(paper) if paper is not None else None
+    head = "| joint | metric | TDC | ARTDC | TDARC | TDARC vs TDC | TDARC vs ARTDC |"
+    rule = "|---|---|---|---|---|---|---|"
+    if paper is not None:
+        head += " paper TDC | paper ARTDC | paper TDARC | paper vs TDC | paper vs ARTDC |"
+        rule += "---|---|---|---|---|"
+    lines = [head, rule]
+    for name in names:
+        p_name = "r" + name[1:] if name.startswith("l_") else name  # the paper shows one leg
+        for key, label in METRICS:
+            v = {k: results[k]["joints"][name][key] for k in KINDS}
+            fmt = "{:.3f}" if key == "rms_tau_nm" else "{:.4f}"
+            line = (f"| {name} | {label} | " + " | ".join(fmt.format(v[k]) for k in KINDS)
+                    + f" | {improvement_pct(v['tdarc'], v['tdc']):+.1f} %"
+                    + f" | {improvement_pct(v['tdarc'], v['artdc']):+.1f} % |")
+            if paper is not None and paper_imp is not None and p_name in paper["tdc"]:
+                pv = {k: paper[k][p_name][key] for k in KINDS}
+                pfmt = "{:.3f}"
+                line += (" " + " | ".join(pfmt.format(pv[k]) for k in KINDS)
+                         + f" | {paper_imp['vs_tdc']['joints'][p_name][key]:+.1f} %"
+                         + f" | {paper_imp['vs_artdc']['joints'][p_name][key]:+.1f} % |")
+            lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
+def minimum_line(results: dict[str, dict[str, Any]], scenario: str, side: str = "r") -> str:
+    """The paper's headline: TDARC's minimum improvement over the joints, ours beside its."""
+    ours = improvements({k: {n: m for n, m in results[k]["joints"].items()
+                             if n.startswith(side)} for k in KINDS})
+    paper = paper_values(scenario)
+    theirs = improvements(paper) if paper is not None else None
+    parts = []
+    for key, label in METRICS[:2]:
+        for other in ("tdc", "artdc"):
+            text = f"{label} vs {other.upper()} {ours[f'vs_{other}']['min'][key]:+.1f} %"
+            if theirs is not None:
+                text += f" (paper {theirs[f'vs_{other}']['min'][key]:+.1f} %)"
+            parts.append(text)
+    leg = "right" if side == "r" else "left"
+    return f"TDARC's minimum improvement over the {leg} leg's joints: " + "; ".join(parts)
+
+
+def verdict(results: dict[str, dict[str, Any]]) -> str:
+    """One honest sentence on what the numbers show."""
+    names = list(results["tdarc"]["joints"])
+    rms = {k: np.array([results[k]["joints"][n]["rms_error_deg"] for n in names])
+           for k in KINDS}
+    order = all((rms["tdarc"] < rms["artdc"]) & (rms["artdc"] < rms["tdc"]))
+    spread = float(np.max(np.abs(rms["tdarc"] - rms["tdc"]) / rms["tdc"])) * 100.0
+    c_max = results["tdarc"]["gains_max"].get("c", math.nan)
+    if order and spread >= NEGLIGIBLE_PCT:
+        return (f"TDARC < ARTDC < TDC in RMS error on every joint (the paper's ordering);"
+                f" largest TDARC/TDC difference {spread:.2f} %; max c (TDARC) {c_max:.3g}.")
+    if order:
+        return (f"TDARC < ARTDC < TDC in RMS error on every joint, but by at most"
+                f" {spread:.2f} %: the three laws track practically identically here (max c"
+                f" of TDARC {c_max:.3g}: the adaptive-robust term stays small on this"
+                " emulator).")
+    return (f"the paper's ordering TDARC < ARTDC < TDC does not hold on every joint here;"
+            f" the laws differ by at most {spread:.2f} % in RMS error (max c of TDARC"
+            f" {c_max:.3g}: the adaptive-robust term stays small on this emulator).")
+
+
+def run(args: argparse.Namespace) -> int:
+    import sim_joints.emulator  # noqa: F401  (without mujoco: one line naming the extra)
+    from tdarc_hil.base.resources import resolve_named
+
+    if args.scenario not in SCENARIOS:
+        try:
+            resolve_named(args.scenario, "scenarios")
+        except TdarcError as err:
+            raise ConfigError(f"--scenario {args.scenario!r}: one of {', '.join(SCENARIOS)}"
+                              " or a scenario file") from err
+    cfg, scenario = load_robot_and_scenario(args)
+    seconds = scenario.duration_s if args.seconds is None else args.seconds
+    if not seconds > 0:
+        raise ConfigError(f"--seconds {seconds} must be > 0")
+    out: Path | None = None
+    if not args.no_plots:
+        out = args.out or Path("out") / f"compare-{scenario.name}"
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+    results = run_all(args, seconds)
+    pngs: list[Path] = []
+    units = cfg.controller.adaptive_units.value
+    c = cfg.controller
+    law = ("the paper's literal law" if c == c.literal() else
+           f"adaptive units {units}, dead zone {c.deadzone:g}, leakage"
+           f" {list(c.leakage)}, beta_max {list(c.beta_max)}, c_max {c.c_max:g}")
+    plant = "ideal plant" if cfg.plant == cfg.plant.ideal() else "the config's plant"
+    if out is not None:
+        from tdarc_hil.analysis.plots import plot_compare
+
+        pngs = plot_compare({k: results[k]["series"] for k in KINDS}, scenario, out,
+                            f"{scenario.name}, {seconds:g} s, {law}")
+    if args.json:
+        values = {k: results[k]["joints"] for k in KINDS}
+        paper = paper_values(scenario.name)
+        print(json.dumps({
+            "scenario": scenario.name,
+            "controllers": {k: {"joints": results[k]["joints"]} for k in KINDS},
+            "improvements": improvements(values),
+            "runs": {k: {"cycles": results[k]["cycles"], "fault": results[k]["fault"],
+                         "gains_max": results[k]["gains_max"]} for k in KINDS},
+            "paper": None if paper is None else {
+                "controllers": {k: {"joints": paper[k]} for k in KINDS},
+                "improvements": improvements(paper)},
+        }, indent=1))
+        return 0 if all(r["fault"] is None for r in results.values()) else 1
+    wall = max(r["wall_s"] for r in results.values())
+    print(f"# {scenario.name}: TDC, ARTDC and TDARC, {seconds:g} s simulated each, lock-step,"
+          f" same parameters ({wall:.1f} s wall for the slowest); {law}; {plant}")
+    for k in KINDS:
+        r = results[k]
+        g = r["gains_max"]
+        print(f"{k}: {r['cycles']} cycles, {'fault: ' + r['fault'] if r['fault'] else 'no fault'}"
+              + (f", max c {g['c']:.3g}, max beta0_hat {g['beta0_hat']:.3g}"
+                 if k != "tdc" and g else ""))
+    print()
+    print(table(results, scenario.name))
+    print(minimum_line(results, scenario.name))
+    print(verdict(results))
+    if pngs:
+        print(f"wrote {', '.join(str(p) for p in pngs)}")
+    return 0 if all(r["fault"] is None for r in results.values()) else 1

@@ -1,0 +1,125 @@
+"""``tdarc-hil demo``: daemon and emulator in one process, lock-step, over in-process buses."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from tdarc_hil.analysis.plots import plot_run
+from tdarc_hil.analysis.record import GAIN_NAMES, long_run_summary, metrics_table, phase_metrics
+from tdarc_hil.base.errors import ConfigError, MissingExtraError
+from tdarc_hil.cli import argtypes
+from tdarc_hil.cli.common import (
+    add_robot_arguments,
+    add_telemetry_arguments,
+    load_robot_and_scenario,
+    telemetry_options,
+)
+from tdarc_hil.service.ctlsocket import ControlServer
+from tdarc_hil.service.inprocess import progress_bar, run_in_process
+
+#: A run of at least two of these is a long run: its first and last are compared, s.
+LONG_RUN_MINUTE_S = 60.0
+
+NAME = "demo"
+HELP = "run daemon + cCub emulator in one process (in-process bus, lock-step) and report"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_robot_arguments(parser, scenario_default="s1-slow")
+    parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=None,
+                        help="simulated seconds (default: the scenario's duration)")
+    parser.add_argument("--out", type=Path, default=Path("out/demo"),
+                        help="folder for the report and plots (default out/demo)")
+    parser.add_argument("--seed", type=argtypes.integer(0, 2**32 - 1),
+                        default=0, help="seed of the emulator")
+    parser.add_argument("--no-record", action="store_true",
+                        help="do not record the run to <out>/run.mcap")
+    parser.add_argument("--control-socket", type=Path, default=None, metavar="PATH",
+                        help="answer `tdarc-hil ctl --socket PATH` (status, arm, disarm, clear)"
+                             " during the run (default: no control socket)")
+    add_telemetry_arguments(parser, record=False)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sim_joints.emulator  # noqa: F401  (without mujoco: one line naming the extra)
+
+    cfg, scenario = load_robot_and_scenario(args)
+    seconds = scenario.duration_s if args.seconds is None else args.seconds
+    if not seconds > 0:
+        raise ConfigError(f"--seconds {seconds} must be > 0")
+    out: Path = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+    kinds = sorted({leg.controller.value for leg in cfg.legs})
+    label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
+    mcap = None if args.no_record else out / "run.mcap"
+    with contextlib.ExitStack() as stack:
+        control = (None if args.control_socket is None
+                   else stack.enter_context(ControlServer(args.control_socket)))
+        result = run_in_process(cfg, scenario, seconds, seed=args.seed,
+                                progress=progress_bar(label, quiet=args.quiet),
+                                telemetry=telemetry_options(args, record=mcap),
+                                control=control)
+    phases = phase_metrics(result.recorder, scenario)
+    table = metrics_table(phases)
+    d = result.daemon
+    fault = f"fault: {d.fault.message}" if d.fault else "no fault"
+    header = (f"# {label}: {seconds:g} s simulated in {result.wall_s:.1f} s"
+              f" ({result.realtime_factor:.1f}x real time), {d.cycle} cycles, {fault}\n")
+    gains = result.recorder.view("gains")
+    gains_max = {leg.cfg.name: dict(zip(GAIN_NAMES, gains[:, i, :].max(axis=0).tolist(),
+                                        strict=True))
+                 for i, leg in enumerate(d.legs)} if gains.size else {}
+    frames = {leg.cfg.name: dataclasses.asdict(leg.counters) for leg in d.legs}
+    header += "".join(
+        f"{name} leg: max c = {g['c']:.3g}, max beta0_hat = {g['beta0_hat']:.3g},"
+        f" max beta1_hat = {g['beta1_hat']:.3g}; state frames {frames[name]['state_frames']},"
+        f" missed {frames[name]['missed_replies']}\n"
+        for name, g in gains_max.items())
+    if mcap is not None:
+        counts = result.telemetry.get("mcap_counts", {})
+        header += (f"recorded {sum(counts.values())} messages on {len(counts)} channels to"
+                   f" {mcap.name} ({mcap.stat().st_size / 1e6:.1f} MB);"
+                   f" `tdarc-hil report {mcap}` reads it back\n")
+    long_run = None
+    if seconds >= 2 * LONG_RUN_MINUTE_S and d.fault is None:
+        long_run = long_run_summary(result.recorder, LONG_RUN_MINUTE_S)
+        header += "\nfirst vs last minute, RMS error (deg): " + ", ".join(
+            f"{name} {long_run['first_minute'][name]['rms_error_deg']:.4f} ->"
+            f" {long_run['last_minute'][name]['rms_error_deg']:.4f}"
+            f" (x{long_run['ratio'][name]:.2f})" for name in long_run["ratio"]) + "\n"
+        header += "".join(
+            f"{leg.cfg.name} leg: max c {g['c_max']:.3g} (first minute"
+            f" {g['c_max_first_minute']:.3g}, last minute {g['c_max_last_minute']:.3g});"
+            f" a gain on beta_max for"
+            f" {g['at_upper_s']:.1f} s\n" for leg, g in zip(d.legs, long_run["gains"], strict=True))
+    try:
+        pngs = plot_run(result.recorder, scenario, out, label)
+    except MissingExtraError as err:
+        print(f"tdarc-hil demo: no plots: {err}", file=sys.stderr)
+        pngs = []
+    (out / "report.md").write_text(header + "\n" + table + "\n"
+                                   + "".join(f"![{p.stem}]({p.name})\n" for p in pngs))
+    (out / "report.json").write_text(json.dumps({
+        "scenario": scenario.name, "controllers": kinds, "seconds": seconds,
+        "wall_s": result.wall_s, "cycles": d.cycle,
+        "fault": None if d.fault is None else d.fault.message,
+        "phases": [ph.as_dict() for ph in phases],
+        "gains_max": gains_max, "frames": frames, "long_run": long_run,
+        "mcap": None if mcap is None else {
+            "path": mcap.name, "bytes": mcap.stat().st_size,
+            "messages": result.telemetry.get("mcap_counts", {}),
+            "cycles_dropped": result.telemetry.get("ring_dropped", 0)},
+    }, indent=1))
+    print(header)
+    print(table)
+    print(f"wrote {out / 'report.md'}, {out / 'report.json'} and"
+          f" {', '.join(p.name for p in pngs)}")
+    return 0 if d.fault is None else 1

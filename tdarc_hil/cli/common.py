@@ -1,0 +1,120 @@
+"""Arguments and loading shared by the commands that run a robot (run, demo, compare)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+from tdarc_hil.base.errors import TelemetryError
+from tdarc_hil.base.resources import config_path, resolve_named
+from tdarc_hil.cli import argtypes
+from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
+from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.service.runner import parse_channels
+from tdarc_hil.telemetry.sink import DEFAULT_PORT, TelemetryOptions
+
+
+def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: str,
+                        controller: bool = True) -> None:
+    """The robot and scenario options; ``controller=False`` leaves out ``--controller``
+    (``compare`` runs every law)."""
+    parser.add_argument("--config", type=Path, default=None,
+                        help="robot config (default: the shipped configs/ccub.toml)")
+    parser.add_argument("--scenario", default=scenario_default,
+                        help="scenario name in configs/scenarios (s1-slow, s1-fast, s2) or a"
+                             f" path (default {scenario_default})")
+    if controller:
+        parser.add_argument("--controller", choices=[k.value for k in ControllerKind],
+                            default=None,
+                            help="control law of every leg (default: from config)")
+    parser.add_argument("--adaptive-units", choices=[u.value for u in AdaptiveUnits],
+                        default=None,
+                        help="unit of e and de inside s, xi and the adaptive laws of TDARC and"
+                             " ARTDC (default: from config, controller.adaptive_units)")
+    parser.add_argument("--literal", action="store_true",
+                        help="the paper's literal law: SI units, no dead zone, no leakage, no"
+                             " upper gain bound (overrides the config's safeguards)")
+    parser.add_argument("--ideal-plant", action="store_true",
+                        help="emulate ideal drives: no torque lag, delay, encoder noise,"
+                             " Stribeck friction or ripple (the config's [plant] ignored)")
+
+
+def load_robot_config(
+    args: argparse.Namespace,
+    *,
+    interface: str | None = None,
+    channels: str | None = None,
+) -> RobotConfig:
+    """The validated robot config of ``--config`` with the CLI's bus overrides."""
+    cfg = load_robot(args.config or config_path("ccub.toml"))
+    if interface is not None:
+        cfg = cfg.with_interface(BusInterface(interface))
+    chans = parse_channels(channels)
+    if chans is not None:
+        cfg = cfg.with_channels(chans)
+    return cfg
+
+
+def load_robot_and_scenario(
+    args: argparse.Namespace,
+    *,
+    interface: str | None = None,
+    channels: str | None = None,
+) -> tuple[RobotConfig, Scenario]:
+    """The validated robot config (with CLI overrides) and scenario; nothing opened yet."""
+    cfg = load_robot_config(args, interface=interface, channels=channels)
+    if getattr(args, "controller", None) is not None:
+        cfg = cfg.with_controller(ControllerKind(args.controller))
+    if args.literal:
+        cfg = cfg.with_literal_law()
+    if args.ideal_plant:
+        cfg = cfg.with_plant(cfg.plant.ideal())
+    if args.adaptive_units is not None:
+        cfg = cfg.with_adaptive_units(AdaptiveUnits(args.adaptive_units))
+    by_name = {j.name: j for j in cfg.joints}
+    q_min = [by_name[n].q_min_rad if n in by_name else -3.14 for n in JOINT_NAMES]
+    q_max = [by_name[n].q_max_rad if n in by_name else 3.14 for n in JOINT_NAMES]
+    dq_max = [by_name[n].dq_max_rad_s if n in by_name else 40.0 for n in JOINT_NAMES]
+    scenario = Scenario.load(resolve_named(args.scenario, "scenarios"),
+                             q_min_rad=q_min, q_max_rad=q_max, dq_max_rad_s=dq_max)
+    seconds = getattr(args, "seconds", None)
+    if seconds is not None and math.isfinite(seconds) and seconds > scenario.duration_s:
+        # a long run plays the scenario over and over (its phases and faults repeat)
+        scenario = scenario.repeated(seconds)
+    return cfg, scenario
+
+
+def add_telemetry_arguments(parser: Any, *, record: bool = True) -> None:
+    """The telemetry flags of ``run`` and ``demo`` (an ``argparse.ArgumentParser``)."""
+    group = parser.add_argument_group("telemetry and recording")
+    group.add_argument("--telemetry", action="store_true",
+                       help="publish over Zenoh (tdarc/<robot>/...; see docs/telemetry.md)")
+    group.add_argument("--telemetry-port", type=argtypes.integer(1, 65535),
+                       default=DEFAULT_PORT, metavar="PORT",
+                       help=f"listen on tcp/127.0.0.1:PORT only (default {DEFAULT_PORT})")
+    group.add_argument("--zenoh-config", type=Path, default=None, metavar="PATH",
+                       help="a Zenoh config file used as it is instead of the loopback-only"
+                            " defaults (implies --telemetry)")
+    if record:
+        group.add_argument("--record", type=Path, default=None, metavar="RUN.mcap",
+                           help="record the whole run to this MCAP file (default: none)")
+    group.add_argument("--foxglove", type=argtypes.integer(1, 65535), nargs="?", const=8765,
+                       default=None, metavar="PORT",
+                       help="serve the run live to Foxglove on ws://127.0.0.1:PORT (8765"
+                            " without a PORT; the recording's channels, so the shipped layout"
+                            " works live; needs tdarc-hil[foxglove]; default: off)")
+
+
+def telemetry_options(args: Any, *, record: Path | None = None) -> TelemetryOptions | None:
+    """The options ``run``/``demo`` build from :func:`add_telemetry_arguments`' flags, or None."""
+    if not 0 < args.telemetry_port < 65536:
+        raise TelemetryError(f"--telemetry-port {args.telemetry_port} must be in 1..65535")
+    path = getattr(args, "record", None) if record is None else record
+    opts = TelemetryOptions.for_port(
+        args.telemetry_port, publish=bool(args.telemetry or args.zenoh_config is not None),
+        zenoh_config=args.zenoh_config, record_path=path,
+        foxglove_port=getattr(args, "foxglove", None))
+    return opts if opts.enabled else None

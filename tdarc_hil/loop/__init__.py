@@ -1,0 +1,14 @@
+"""The 1 kHz loop: the daemon's state machine over the buses, its clocks and its timing accounts.
+
+* :mod:`tdarc_hil.loop.daemon`: The 1 kHz control loop: per leg SYNC, state frames, estimation,
+  control law, safety, torque.
+* :mod:`tdarc_hil.loop.latency`: Why a cycle was late, and the garbage collector kept out of the 1
+  kHz path.
+* :mod:`tdarc_hil.loop.timing`: Loop timing: the clocks the loop runs on and windowed statistics of
+  its timing.
+* :mod:`tdarc_hil.loop.tracking`: Running tracking statistics per joint, cheap enough for the loop
+  (a sink, no history).
+
+Imports the control core, the model and :mod:`drivers`; knows nothing of telemetry
+transports, sockets or the command line.
+"""

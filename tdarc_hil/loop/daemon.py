@@ -1,0 +1,865 @@
+"""The 1 kHz control loop: per leg SYNC, state frames, estimation, control law, safety, torque.
+
+One :class:`Daemon` drives every leg of a robot, each on its own CAN bus, on absolute deadlines
+of one clock (:mod:`tdarc_hil.loop.timing`): CLOCK_MONOTONIC in real time, simulated time in
+lock-step. A cycle ``k`` at deadline ``t_k``:
+
+1. wake at ``t_k`` (lateness = wake - deadline), send SYNC(k) on every bus;
+2. collect the state frames answering SYNC(k) until every joint has replied or the reply
+   deadline ``t_k + reply_deadline_s`` passes (lock-step: until all replied, or a wall-clock
+   timeout); heartbeats and EMCY frames are handled as they come;
+3. check freshness: a joint whose last valid state is older than ``stale_periods`` periods
+   (stamped on the loop's clock at receipt) is a fault;
+4. per leg whose three joints answered this cycle: estimation, the control law with the
+   measured ``dt`` since that leg's previous sample, and the safety layer; a leg with a
+   missing reply holds its previous command for this cycle;
+5. one TORQUE frame per leg: the command, enabled, in RUNNING and (with ``fault_torque =
+   "damping"``) in FAULT; in every other state, and in FAULT with ``"zero"``, the frame carries
+   zero torque, disabled, whatever a command buffer holds (DISARMED means zero);
+6. the next deadline is ``t_k + period``; a cycle that ends past it is an overrun and the
+   schedule skips the missed periods instead of bursting.
+
+States (:class:`DaemonState`): DISARMED at start (zero torque, boards disabled); ARMED after an
+explicit arm once every board has been heard and is healthy (an ARM command is sent and the
+daemon waits for every board to report itself enabled); RUNNING once they have, with the
+trajectory blended from the measured pose; FAULT, latched, on any :class:`FaultReason`. A fault
+commands safe torque (zero and disabled, or damping), resets the adaptive gains and the
+estimation history, and is left only by an explicit clear (to DISARMED, boards cleared).
+Nothing received over the bus or the control socket can re-enable a faulted daemon by itself.
+
+Desired positions beyond a joint's limits are *held at the limit*: the scenario loader refuses
+a trajectory outside the envelope, and should one still ask for more (a scenario built without
+the limits), the trajectory's position is clipped to ``[q_min_rad, q_max_rad]`` with zero
+desired velocity and acceleration for that joint before the blend from the measured pose
+(:class:`~tdarc_hil.model.scenario.SmoothStart`), and the cycle is counted in ``envelope_holds``.
+Letting the joint go limp there (removing the outward torque only, as the safety layer does)
+would let gravity or the payload carry it past its limit; holding it at the limit keeps the
+robot where it was asked to stop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers import protocol as p
+from drivers.bus import BusState, CanBus, RxFrame, wait_any
+from tdarc_hil.base.errors import BusError, DecodeError, InterfaceDownError
+from tdarc_hil.control.kernel import LegKernel
+from tdarc_hil.control.safety import JointLimits, first_non_finite
+from tdarc_hil.loop.latency import Attribution, GcPolicy
+from tdarc_hil.loop.timing import Clock, Window
+from tdarc_hil.model.config import FaultTorque, LegConfig, RobotConfig
+from tdarc_hil.model.scenario import JOINT_NAMES, Scenario, SmoothStart
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+#: Wall-clock wait for replies in lock-step before a joint counts as missing this cycle. Long,
+#: so that a loaded machine does not turn a slow emulator into lost frames (a lock-step run
+#: must depend on the frames only); runs that inject losses on purpose pass a shorter one.
+LOCKSTEP_REPLY_TIMEOUT_S = 2.0
+# Status bits as plain ints: IntFlag's operators cost microseconds each in the 1 kHz path.
+_BAD_STATUS = int(p.StatusBits.FAULT | p.StatusBits.WATCHDOG)
+_WATCHDOG = int(p.StatusBits.WATCHDOG)
+_ENABLED = int(p.StatusBits.ENABLED)
+#: The newest cycles whose timing a control-socket answer reports (the summary reports all).
+STATUS_TIMING_CYCLES = 1000
+#: The ids of STATE frames (any node): the daemon's hot path.
+_STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
+_STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
+#: Overruns tolerated within one second of cycles before the loop faults.
+_OVERRUN_WINDOW_CYCLES = 1000
+
+
+class DaemonState(enum.IntEnum):
+    DISARMED = 0
+    ARMED = 1
+    RUNNING = 2
+    FAULT = 3
+
+
+class FaultReason(enum.IntEnum):
+    NONE = 0
+    STALE_FEEDBACK = 1
+    BOARD_FAULT = 2
+    BOARD_WATCHDOG = 3
+    BUS_ERROR = 4
+    INTERFACE_DOWN = 5
+    OVERRUNS = 6
+    NON_FINITE = 7
+    ARM_TIMEOUT = 8
+    CLOCK = 9
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    reason: FaultReason
+    message: str
+    cycle: int
+    t_ns: int
+
+
+@dataclass(slots=True)
+class FrameCounters:
+    """What arrived on one leg's bus, for accounting and telemetry."""
+
+    state_frames: int = 0
+    heartbeats: int = 0
+    emcy_frames: int = 0
+    decode_errors: int = 0
+    late_frames: int = 0  # a state frame answering an earlier SYNC
+    duplicate_frames: int = 0  # a second state frame for the same SYNC and joint
+    unexpected_frames: int = 0  # decoded, but nothing the daemon listens to
+    missed_replies: int = 0  # joint-cycles with no reply by the deadline
+    held_cycles: int = 0  # cycles the leg held its previous command
+    tx_failed: int = 0  # frames the bus refused (full queue) or could not send
+
+
+@dataclass(slots=True)
+class Leg:
+    """Runtime of one leg: its bus, joints, controller, latest feedback and command."""
+
+    cfg: LegConfig
+    bus: CanBus
+    index: tuple[int, ...]  # positions of this leg's joints in the scenario's joint order
+    sel: slice | NDArray[np.intp]  # the same, as a slice where contiguous (no copy)
+    limits: JointLimits
+    kernel: LegKernel  # estimation, control law and safety limits, fused
+    node_slot: dict[int, int]
+    feedback: FloatArray  # (2n,): q then dq, one buffer so one finiteness check covers both
+    q: FloatArray  # view of feedback[:n]
+    dq: FloatArray  # view of feedback[n:]
+    stamp_ns: NDArray[np.int64]
+    status: list[int]  # the last StatusBits of each joint, as an int
+    fresh: NDArray[np.bool_]  # replied to this cycle's SYNC
+    n_fresh: int  # how many have (a plain count: cheaper than reducing the array each time)
+    heard: NDArray[np.bool_]  # any state frame ever
+    board_state: list[p.BoardState | None]
+    tau_cmd: FloatArray
+    last_sample_ns: int = -1
+    counters: FrameCounters = field(default_factory=FrameCounters)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.limits.names
+
+
+@dataclass(slots=True)
+class CycleSample:
+    """What one cycle did, handed to the optional sink (recorder, demo, tests)."""
+
+    cycle: int
+    t_ns: int
+    state: DaemonState
+    q: FloatArray  # (n,) all joints, scenario order
+    q_d: FloatArray
+    dq: FloatArray
+    dq_d: FloatArray
+    tau: FloatArray
+    gains: FloatArray  # (legs, 6): beta0_hat, beta1_hat, c, ||s||, ||xi||, at_upper
+    lateness_ns: int  # wake-up - deadline
+    compute_ns: int  # replies in -> torque frames out: estimation, law, safety, codec
+    end_to_end_ns: int  # SYNC sent -> torque frames sent
+
+
+Sink = Callable[[CycleSample], None]
+
+
+def combine_sinks(*sinks: Sink | None) -> Sink | None:
+    """One sink calling each of ``sinks`` in order (``None`` entries skipped; None if none)."""
+    live = [s for s in sinks if s is not None]
+    if len(live) <= 1:
+        return live[0] if live else None
+
+    def each(sample: CycleSample) -> None:
+        for sink in live:
+            sink(sample)
+
+    return each
+
+
+class Daemon:
+    """The control loop of one robot (see the module docstring)."""
+
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        scenario: Scenario,
+        buses: Sequence[CanBus],
+        clock: Clock,
+        *,
+        auto_arm: bool = False,
+        sink: Sink | None = None,
+        lockstep_reply_timeout_s: float = LOCKSTEP_REPLY_TIMEOUT_S,
+        bypass_law: bool = False,
+        lockstep_peer_done: Callable[[int], bool] | None = None,
+        gc_policy: GcPolicy | None = None,
+    ):
+        if len(buses) != len(cfg.legs):
+            raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
+        self.cfg = cfg
+        self.scenario = scenario
+        self.clock = clock
+        self.lockstep = clock.simulated
+        self.auto_arm = auto_arm
+        self.sink = sink
+        #: Benchmarks only: RUNNING commands zero torque without estimation, law or safety,
+        #: so that the bare frame exchange can be timed on the same loop.
+        self.bypass_law = bypass_law
+        #: ``[safety] torque_scale`` / ``--torque-scale``: the laws' torques, after the limits,
+        #: times this; the estimation is told the scaled torque, the one actually applied.
+        self.torque_scale = cfg.safety.torque_scale
+        #: In-process lock-step only: tells whether the emulator has sent every reply to SYNC
+        #: number ``cycle``, so that a reply it did not send (an injected loss) is known to be
+        #: missing at once, without waiting for the wall-clock timeout.
+        self.lockstep_peer_done = lockstep_peer_done
+        self.period_ns = round(cfg.period_s * 1e9)
+        self.reply_deadline_ns = round(cfg.bus.reply_deadline_s * 1e9)
+        self.stale_ns = cfg.safety.stale_periods * self.period_ns
+        self.arm_timeout_ns = round(cfg.safety.arm_timeout_s * 1e9)
+        self._lockstep_timeout_s = lockstep_reply_timeout_s
+        self.legs = [self._make_leg(leg, bus) for leg, bus in zip(cfg.legs, buses, strict=True)]
+        n = len(JOINT_NAMES)
+        self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
+        self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
+        self._gains = np.zeros((len(self.legs), 6))
+        self._q_lo = np.full(n, -np.inf)
+        self._q_hi = np.full(n, np.inf)
+        for leg in self.legs:
+            self._q_lo[leg.sel] = leg.limits.q_min_rad
+            self._q_hi[leg.sel] = leg.limits.q_max_rad
+        self._holds_before = 0  # envelope holds of the trajectories before this one
+        self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
+                                                  for leg in self.legs}
+        self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
+        self._buses = tuple(buses)
+        #: nothing arrives on these buses while the loop does not wait (in-process lock-step)
+        self._synchronous = all(b.synchronous for b in buses)
+        self.state = DaemonState.DISARMED
+        self.fault: Fault | None = None
+        self.faults: list[Fault] = []
+        self.cycle = 0
+        self.t_start_ns = 0
+        self.deadline_ns = 0
+        self.overruns = 0
+        self.skipped_periods = 0
+        self._overruns_window: list[int] = []
+        self._armed_at_cycle = 0
+        self._trajectory: SmoothStart | None = None
+        self._t_run_ns = 0
+        #: Timing windows (ns): wake-up lateness; SYNC sent -> last reply received; replies
+        #: collected -> torque frames sent (the cycle's compute); SYNC sent -> torque sent.
+        self.lateness = Window()
+        self.reply_latency = Window()
+        self.compute = Window()
+        self.end_to_end = Window()
+        self.state_changes: list[tuple[int, DaemonState, str]] = []
+        self._bus_error_reported: set[str] = set()
+        self.latency, self.gc_policy = self._discipline(gc_policy)
+
+    # -- construction -------------------------------------------------------------------
+
+    def _discipline(self, gc_policy: GcPolicy | None) -> tuple[Attribution | None,
+                                                                GcPolicy | None]:
+        """Late cycles and their likely causes (real time only: lock-step is never late);
+        the garbage collector kept out of RUNNING (see :mod:`tdarc_hil.loop.latency`: the runner
+        passes a policy, tests and tools that step a daemon by hand need not)."""
+        if gc_policy is not None:  # outside the loop: the one at arm has little left to scan
+            gc_policy.prepare()
+        return (None if self.lockstep else Attribution(self.period_ns)), gc_policy
+
+    def _make_leg(self, leg: LegConfig, bus: CanBus) -> Leg:
+        names = tuple(j.name for j in leg.joints)
+        unknown = [name for name in names if name not in JOINT_NAMES]
+        if unknown:
+            raise ValueError(f"joint {unknown[0]!r} is not one of {', '.join(JOINT_NAMES)}")
+        n = len(names)
+        c = self.cfg.controller
+        params = c.params(leg.controller, n)
+        limits = JointLimits.of(leg.joints)
+        index = tuple(JOINT_NAMES.index(name) for name in names)
+        kernel = LegKernel(params, limits, index,
+                           velocity_cutoff_hz=self.cfg.safety.velocity_cutoff_hz,
+                           accel_cutoff_hz=c.accel_cutoff_hz,
+                           torque_scale=self.cfg.safety.torque_scale)
+        contiguous = index == tuple(range(index[0], index[0] + n))
+        feedback = np.zeros(2 * n)
+        return Leg(
+            cfg=leg, bus=bus, index=index,
+            sel=slice(index[0], index[0] + n) if contiguous else np.array(index, dtype=np.intp),
+            limits=limits, kernel=kernel,
+            node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
+            feedback=feedback, q=feedback[:n], dq=feedback[n:],
+            stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
+            status=[0] * n, fresh=np.zeros(n, dtype=bool), n_fresh=0,
+            heard=np.zeros(n, dtype=bool), board_state=[None] * n,
+            tau_cmd=np.zeros(n),
+        )
+
+    # -- commands (control socket, CLI, tests) --------------------------------------------
+
+    def request(self, command: str) -> dict[str, Any]:
+        """Handle ``arm``, ``disarm``, ``clear`` or ``status``; returns the JSON reply."""
+        ok, message = True, ""
+        if command == "arm":
+            ok, message = self._request_arm()
+        elif command == "disarm":
+            if self.state in (DaemonState.ARMED, DaemonState.RUNNING):
+                self._disarm("disarm requested")
+            elif self.state is DaemonState.FAULT:
+                ok, message = False, "faulted: clear the fault first"
+        elif command == "clear":
+            if self.state is DaemonState.FAULT:
+                self._clear()
+            elif self.state is DaemonState.DISARMED:
+                # the boards may hold a latched fault or watchdog timeout of their own (after a
+                # restart of the daemon, say): clearing them is what lets an arm through
+                self._command_all(p.Command.CLEAR_FAULT)
+                message = "no daemon fault; CLEAR_FAULT sent to the boards"
+            else:
+                ok, message = False, f"{self.state.name}: disarm first"
+        elif command != "status":
+            ok, message = False, f"unknown command {command!r}"
+        reply = self.status(timing_last=STATUS_TIMING_CYCLES)
+        reply["ok"] = ok
+        if message:
+            reply["message"] = message
+        return reply
+
+    def _request_arm(self) -> tuple[bool, str]:
+        if self.state is DaemonState.FAULT:
+            return False, f"faulted ({self.fault.message if self.fault else ''}): clear first"
+        if self.state is not DaemonState.DISARMED:
+            return True, f"already {self.state.name}"
+        problem = self._not_ready()
+        if problem:
+            return False, problem
+        self._arm()
+        return True, ""
+
+    def status(self, timing_last: int | None = None) -> dict[str, Any]:
+        """The state, fault, counters and timing percentiles, as one JSON-able dict.
+
+        The percentiles sort each timing window: over all of its 10,000 samples by default
+        (the run's summary; 0.2-2 ms), over the newest ``timing_last`` with it (the control
+        socket's answers, ``request``: 1000 cycles, a tenth of the cost, inside the loop).
+        """
+        lat, comp, rep, e2e = (w.percentiles(timing_last) for w in (
+            self.lateness, self.compute, self.reply_latency, self.end_to_end))
+        return {
+            "robot": self.cfg.name,
+            "state": self.state.name,
+            "torque_scale": self.torque_scale,
+            "cycle": self.cycle,
+            "fault": None if self.fault is None else {
+                "reason": self.fault.reason.name, "message": self.fault.message,
+                "cycle": self.fault.cycle},
+            "overruns": self.overruns,
+            "skipped_periods": self.skipped_periods,
+            "envelope_holds": self.envelope_holds,
+            "lateness": lat.as_dict(),
+            "compute": comp.as_dict(),
+            "reply_latency": rep.as_dict(),
+            "end_to_end": e2e.as_dict(),
+            "late_cycles": None if self.latency is None else self.latency.as_dict(),
+            "legs": {
+                leg.cfg.name: {
+                    "channel": leg.cfg.channel,
+                    "controller": leg.cfg.controller.value,
+                    "boards": {
+                        name: (bs.name if bs is not None else "UNHEARD")
+                        for name, bs in zip(leg.names, leg.board_state, strict=True)
+                    },
+                    "counters": _counters_dict(leg.counters),
+                    "bus": {"state": leg.bus.state.name, "tx_dropped": leg.bus.stats.tx_dropped,
+                            "error_frames": leg.bus.stats.error_frames},
+                }
+                for leg in self.legs
+            },
+        }
+
+    # -- state machine --------------------------------------------------------------------
+
+    @property
+    def envelope_holds(self) -> int:
+        """Cycles in which a desired position beyond a limit was held at the limit."""
+        now = 0 if self._trajectory is None else self._trajectory.holds
+        return self._holds_before + now
+
+    def _set_state(self, new: DaemonState, why: str) -> None:
+        if new is not self.state:
+            log.info("state %s -> %s: %s", self.state.name, new.name, why)
+            self.state_changes.append((self.cycle, new, why))
+            self.state = new
+            running = new is DaemonState.RUNNING
+            if self.latency is not None:
+                self.latency.gc.running = running
+            if self.gc_policy is not None:
+                self.gc_policy.running(running)
+
+    def _not_ready(self) -> str:
+        for leg in self.legs:
+            for i, name in enumerate(leg.names):
+                if not leg.heard[i]:
+                    return f"joint {name!r} (node {leg.cfg.joints[i].node_id} on" \
+                           f" {leg.cfg.channel}) not heard yet"
+                bits = leg.status[i]
+                if bits & _BAD_STATUS:
+                    return (f"board of joint {name!r} reports {p.StatusBits(bits)!r}:"
+                            " clear it first")
+        return ""
+
+    def _command_all(self, command: p.Command) -> None:
+        for leg in self.legs:
+            self._send(leg, *p.make_command_frame(command, 0))
+
+    def _arm(self) -> None:
+        self.auto_arm = False  # one shot: after a fault, re-arming is always explicit
+        if self.gc_policy is not None:
+            # the boards are still disabled: the one full collection, then freeze
+            self.gc_policy.prepare()
+        self._command_all(p.Command.ARM)
+        self._armed_at_cycle = self.cycle
+        self._set_state(DaemonState.ARMED, "arm: boards heard and healthy, ARM sent")
+
+    def _start_running(self, now_ns: int) -> None:
+        for leg in self.legs:
+            leg.kernel.reset()
+            leg.tau_cmd.fill(0.0)
+            leg.last_sample_ns = -1
+            self._q_all[leg.sel] = leg.q
+        self._t_run_ns = now_ns
+        self._holds_before = self.envelope_holds
+        self._trajectory = self.scenario.smooth_start(self._q_all.copy(), 0.0,
+                                                      q_min_rad=self._q_lo, q_max_rad=self._q_hi)
+        self._set_state(DaemonState.RUNNING, "every board enabled")
+
+    def _disarm(self, why: str) -> None:
+        self._command_all(p.Command.DISARM)
+        for leg in self.legs:
+            leg.tau_cmd.fill(0.0)
+        self._set_state(DaemonState.DISARMED, why)
+
+    def raise_fault(self, reason: FaultReason, message: str) -> None:
+        """Latch a fault: safe torque from this cycle on, gains and history reset."""
+        if self.state is DaemonState.FAULT:
+            return
+        f = Fault(reason, message, self.cycle, self.clock.now_ns())
+        self.fault = f
+        self.faults.append(f)
+        log.error("FAULT %s: %s", reason.name, message)
+        # FAULT first: a send that fails below must not latch a second, later fault over it
+        self._set_state(DaemonState.FAULT, f"{reason.name}: {message}")
+        for leg in self.legs:
+            leg.kernel.reset()
+            leg.tau_cmd.fill(0.0)
+            leg.last_sample_ns = -1
+        self._holds_before = self.envelope_holds
+        self._trajectory = None
+        if self.cfg.safety.fault_torque is FaultTorque.ZERO:
+            self._command_all(p.Command.DISARM)
+
+    def _clear(self) -> None:
+        self._command_all(p.Command.CLEAR_FAULT)
+        self._command_all(p.Command.DISARM)
+        for leg in self.legs:
+            leg.tau_cmd.fill(0.0)  # the last damping command must not outlive the fault
+        self.fault = None
+        self._set_state(DaemonState.DISARMED, "fault cleared")
+
+    # -- I/O ------------------------------------------------------------------------------
+
+    def _send(self, leg: Leg, can_id: int, data: bytes) -> None:
+        try:
+            if not leg.bus.send(can_id, data):
+                leg.counters.tx_failed += 1
+        except InterfaceDownError as err:
+            leg.counters.tx_failed += 1
+            self._bus_fault(leg, FaultReason.INTERFACE_DOWN, err)
+        except BusError as err:
+            leg.counters.tx_failed += 1
+            self._bus_fault(leg, FaultReason.BUS_ERROR, err)
+
+    def _bus_fault(self, leg: Leg, reason: FaultReason, err: Exception) -> None:
+        key = f"{leg.cfg.channel}:{reason.name}"
+        if key not in self._bus_error_reported:
+            self._bus_error_reported.add(key)
+            log.error("bus %s: %s", leg.cfg.channel, err)
+        self.raise_fault(reason, f"leg {leg.cfg.name!r}: {err}")
+
+    def _handle(self, leg: Leg, frame: RxFrame, counter: int, now_ns: int) -> None:
+        can_id = frame.can_id
+        if _STATE_FIRST <= can_id <= _STATE_LAST:
+            # the frame of every joint every cycle: decoded to fields, no frame object
+            try:
+                node, q, dq, echoed, bits = p.parse_state_fields(can_id, frame.data)
+            except DecodeError:
+                leg.counters.decode_errors += 1
+                return
+            slot = leg.node_slot.get(node)
+            if slot is None:
+                leg.counters.unexpected_frames += 1
+            else:
+                self._on_state(leg, slot, q, dq, echoed, bits, counter, now_ns)
+            return
+        try:
+            msg = p.decode(can_id, frame.data)
+        except DecodeError:
+            leg.counters.decode_errors += 1
+            return
+        slot = leg.node_slot.get(getattr(msg, "node_id", -1))
+        if slot is None or not isinstance(msg, p.StateFrame | p.HeartbeatFrame | p.EmcyFrame):
+            leg.counters.unexpected_frames += 1
+        elif isinstance(msg, p.StateFrame):
+            self._on_state(leg, slot, msg.q_rad, msg.dq_rad_s, msg.counter, int(msg.status),
+                           counter, now_ns)
+        elif isinstance(msg, p.HeartbeatFrame):
+            self._on_heartbeat(leg, slot, msg)
+        else:
+            self._on_emcy(leg, slot, msg)
+
+    def _on_state(
+        self, leg: Leg, slot: int, q_rad: float, dq_rad_s: float, echoed: int, bits: int,
+        counter: int, now_ns: int,
+    ) -> None:
+        leg.counters.state_frames += 1
+        if not leg.heard[slot]:
+            leg.heard[slot] = True
+            leg.stamp_ns[slot] = now_ns  # its age counts from the first frame heard
+        leg.status[slot] = bits
+        if bits & _BAD_STATUS and self._board_should_run():
+            watchdog = bool(bits & _WATCHDOG)
+            self.raise_fault(
+                FaultReason.BOARD_WATCHDOG if watchdog else FaultReason.BOARD_FAULT,
+                f"board of joint {leg.names[slot]!r} reports"
+                f" {'watchdog timeout' if watchdog else 'a fault'} in its state frame",
+            )
+        if echoed != counter:
+            leg.counters.late_frames += 1
+        elif leg.fresh[slot]:
+            leg.counters.duplicate_frames += 1
+        else:
+            leg.fresh[slot] = True
+            leg.n_fresh += 1
+            leg.q[slot] = q_rad
+            leg.dq[slot] = dq_rad_s
+            leg.stamp_ns[slot] = now_ns
+
+    def _on_heartbeat(self, leg: Leg, slot: int, msg: p.HeartbeatFrame) -> None:
+        leg.counters.heartbeats += 1
+        leg.board_state[slot] = msg.state
+        if not self._board_should_run():
+            return
+        if msg.state is p.BoardState.WATCHDOG_TIMEOUT:
+            self.raise_fault(FaultReason.BOARD_WATCHDOG,
+                             f"board of joint {leg.names[slot]!r} reports watchdog timeout")
+        elif msg.state is p.BoardState.FAULT:
+            self.raise_fault(FaultReason.BOARD_FAULT,
+                             f"board of joint {leg.names[slot]!r} reports fault {msg.fault.name}")
+
+    def _on_emcy(self, leg: Leg, slot: int, msg: p.EmcyFrame) -> None:
+        leg.counters.emcy_frames += 1
+        reason = (FaultReason.BOARD_WATCHDOG if msg.fault is p.FaultCode.WATCHDOG_TIMEOUT
+                  else FaultReason.BOARD_FAULT)
+        self.raise_fault(reason, f"board of joint {leg.names[slot]!r} sent EMCY"
+                                 f" {msg.fault.name} (detail {msg.detail})")
+
+    def _board_should_run(self) -> bool:
+        return self.state in (DaemonState.ARMED, DaemonState.RUNNING)
+
+    def _collect(self, counter: int, sync_ns: int) -> None:
+        """Gather this cycle's state frames (see the module docstring, step 2)."""
+        legs = self.legs
+        for leg in legs:
+            leg.fresh.fill(False)
+            leg.n_fresh = 0
+        total = sum(len(leg.names) for leg in legs)
+        wall_deadline = time.monotonic() + self._lockstep_timeout_s
+        deadline_ns = sync_ns + self.reply_deadline_ns
+        while True:
+            rx_ns = self._drain_all(counter)
+            if sum(leg.n_fresh for leg in legs) >= total:
+                break
+            if self.lockstep:
+                if time.monotonic() > wall_deadline:
+                    break
+                if self.lockstep_peer_done is not None and self.lockstep_peer_done(self.cycle):
+                    self._drain_all(counter)  # what it sent is queued: take it, then stop
+                    break
+            elif self.clock.now_ns() >= deadline_ns:
+                break
+            if rx_ns is None and not self._wait_rx(deadline_ns) and self._synchronous:
+                break  # the peers have had their turn: nothing more is coming this cycle
+        if all(leg.n_fresh == len(leg.names) for leg in legs):
+            # SYNC sent -> the last reply received (cycles with a missing reply are counted
+            # in missed_replies instead)
+            self.reply_latency.add(max(int(leg.stamp_ns.max()) for leg in legs) - sync_ns)
+        for leg in legs:
+            leg.counters.missed_replies += len(leg.names) - leg.n_fresh
+
+    def _drain_all(self, counter: int) -> int | None:
+        """Handle every frame already queued on every bus; return the receipt time if any."""
+        rx_ns = None
+        for leg in self.legs:
+            try:
+                frames = leg.bus.drain()
+            except InterfaceDownError as err:
+                self._bus_fault(leg, FaultReason.INTERFACE_DOWN, err)
+                continue
+            except BusError as err:
+                self._bus_fault(leg, FaultReason.BUS_ERROR, err)
+                continue
+            if frames:
+                rx_ns = self.clock.now_ns()
+                for fr in frames:
+                    self._handle(leg, fr, counter, rx_ns)
+        return rx_ns
+
+    def _wait_rx(self, deadline_ns: int) -> bool:
+        """Block until a bus may have a frame or a short while passes; True if one may."""
+        if self.lockstep:
+            timeout_s = 0.0005
+        else:
+            timeout_s = max(0.0, (deadline_ns - self.clock.now_ns()) * 1e-9)
+        try:
+            return wait_any(self._buses, timeout_s)
+        except BusError:
+            return True  # the drain that follows meets the error on its leg and faults
+
+    # -- the cycle ------------------------------------------------------------------------
+
+    @property
+    def _counter16(self) -> int:
+        return self.cycle & p.COUNTER_MASK
+
+    def step(self) -> None:
+        """Run one cycle at the current deadline (sleeping until it in real time)."""
+        if self.cycle == 0 and self.deadline_ns == 0:
+            self.t_start_ns = self.deadline_ns = self.clock.now_ns()
+        wake = self.clock.sleep_until(self.deadline_ns)
+        self.lateness.add(wake - self.deadline_ns)
+        counter = self._counter16
+        for leg in self.legs:
+            self._send(leg, *p.make_sync_frame(counter))
+            if leg.bus.state is BusState.BUS_OFF:
+                self._bus_fault(leg, FaultReason.BUS_ERROR,
+                                BusError(f"{leg.cfg.channel} is bus-off"))
+        self._collect(counter, wake)
+        now = self.clock.now_ns()
+        self._check_fresh(now)
+        self._control(wake)
+        enable = self.state is DaemonState.RUNNING or (
+            self.state is DaemonState.FAULT
+            and self.cfg.safety.fault_torque is FaultTorque.DAMPING
+        )
+        for leg in self.legs:
+            # outside the enabled states the frame is zero whatever tau_cmd holds
+            tau = leg.tau_cmd.tolist() if enable else self._zero_tau[len(leg.names)]
+            self._send(leg, *p.make_torque_frame(0, tau, counter, enable=enable))
+        done = self.clock.now_ns()
+        self.compute.add(done - now)
+        self.end_to_end.add(done - wake)
+        self._emit(wake, done, done - now)
+        if self.gc_policy is not None:
+            self.gc_policy.safe_point()  # the torque is out: a bounded young collection
+        if self.latency is not None:
+            self.latency.end_cycle(self.cycle, self.deadline_ns, wake, self.clock.now_ns(),
+                                   self.t_start_ns)
+        self._advance(self.clock.now_ns())
+
+    def _check_fresh(self, now_ns: int) -> None:
+        if self.state is DaemonState.FAULT:
+            return
+        for leg in self.legs:
+            for i in range(len(leg.names)):
+                if not leg.heard[i]:
+                    continue
+                age = now_ns - int(leg.stamp_ns[i])
+                if age > self.stale_ns and self.state is not DaemonState.DISARMED:
+                    node = leg.cfg.joints[i].node_id
+                    self.raise_fault(
+                        FaultReason.STALE_FEEDBACK,
+                        f"joint {leg.names[i]!r} feedback stale: {age / 1e6:.1f} ms old,"
+                        f" limit {self.stale_ns / 1e6:.1f} ms (board {node} on"
+                        f" {leg.cfg.channel} silent?)",
+                    )
+                    return
+
+    def _control(self, sample_ns: int) -> None:
+        """This cycle's command of every leg, by state."""
+        state = self.state
+        if state is DaemonState.DISARMED:
+            self._maybe_auto_arm()
+        elif state is DaemonState.ARMED:
+            self._check_armed(sample_ns)
+        elif state is DaemonState.FAULT:
+            self._safe_torque()
+        elif not self.bypass_law:
+            self._run_laws(sample_ns)
+
+    def _maybe_auto_arm(self) -> None:
+        if not self.auto_arm:
+            return
+        problem = self._not_ready()
+        if not problem:
+            self._arm()
+        elif all(bool(leg.heard.all()) for leg in self.legs):
+            # every board heard, one latched: --arm is for a clean start only
+            self.auto_arm = False
+            log.warning("--arm cancelled: %s; arm explicitly once it is cleared", problem)
+
+    def _check_armed(self, sample_ns: int) -> None:
+        if all(leg.n_fresh == len(leg.names) and all(s & _ENABLED for s in leg.status)
+               for leg in self.legs):
+            self._start_running(sample_ns)
+        elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
+            waiting = [name for leg in self.legs
+                       for name, bits in zip(leg.names, leg.status, strict=True)
+                       if not bits & _ENABLED]
+            self.raise_fault(
+                FaultReason.ARM_TIMEOUT,
+                f"boards did not report enabled within {self.cfg.safety.arm_timeout_s:g} s"
+                f" of ARM (not enabled: {', '.join(waiting) or 'none; replies missing'})",
+            )
+
+    def _run_laws(self, sample_ns: int) -> None:
+        """RUNNING: trajectory, then per leg estimation, law and safety (or hold)."""
+        assert self._trajectory is not None
+        q_d, dq_d, ddq_d = self._trajectory.desired((sample_ns - self._t_run_ns) * 1e-9)
+        if not math.isfinite(float(q_d.sum() + dq_d.sum() + ddq_d.sum())):
+            bad = first_non_finite(JOINT_NAMES, **{"desired position": q_d,
+                                                   "desired velocity": dq_d,
+                                                   "desired acceleration": ddq_d})
+            self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")
+            return
+        desired = (q_d.tolist(), dq_d.tolist(), ddq_d.tolist())  # the kernel's floats
+        for leg in self.legs:
+            if leg.n_fresh < len(leg.names):
+                leg.counters.held_cycles += 1
+            elif not self._run_leg(leg, sample_ns, *desired):
+                return
+        self._desired = (q_d, dq_d)
+
+    def _run_leg(self, leg: Leg, sample_ns: int, q_d: list[float], dq_d: list[float],
+                 ddq_d: list[float]) -> bool:
+        """One leg's command into ``leg.tau_cmd``; False once it had to fault."""
+        # a sum is finite only if every term is (decoded feedback is far from overflow)
+        if not math.isfinite(float(leg.feedback.sum())):
+            bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
+            self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
+            return False
+        dt_s = (self.period_ns if leg.last_sample_ns < 0
+                else sample_ns - leg.last_sample_ns) * 1e-9
+        if not dt_s > 0.0:
+            self.raise_fault(FaultReason.CLOCK,
+                             f"leg {leg.cfg.name!r}: sample interval {dt_s!r} s: the clock"
+                             " did not advance between two samples")
+            return False
+        leg.last_sample_ns = sample_ns
+        # estimation, law, saturation and envelopes (:mod:`tdarc_hil.control.kernel`)
+        tau = leg.kernel.step(leg.q.tolist(), leg.dq.tolist(), q_d, dq_d, ddq_d, dt_s)
+        if tau is None:
+            # a non-finite entry, or finite ones so huge that they overflow: no command
+            raw = leg.kernel.raw_tau
+            bad = (first_non_finite(leg.names, torque=np.array(raw))
+                   or f"torques {raw} beyond any sane range")
+            self.raise_fault(FaultReason.NON_FINITE,
+                             f"leg {leg.cfg.name!r}: control law gave {bad}")
+            return False
+        leg.tau_cmd[:] = tau  # after the limits and the torque scale
+        return True
+
+    def _safe_torque(self) -> None:
+        damping = self.cfg.safety.fault_torque is FaultTorque.DAMPING
+        d = self.cfg.safety.fault_damping_nms
+        for leg in self.legs:
+            if damping:
+                np.multiply(leg.dq, -d, out=leg.tau_cmd)
+                # no damping from a joint without fresh, finite feedback
+                leg.tau_cmd[~(leg.fresh & np.isfinite(leg.dq))] = 0.0
+                np.clip(leg.tau_cmd, -leg.limits.tau_max_nm, leg.limits.tau_max_nm,
+                        out=leg.tau_cmd)
+            else:
+                leg.tau_cmd.fill(0.0)
+
+    def _emit(self, wake_ns: int, done_ns: int, compute_ns: int) -> None:
+        if self.sink is None:
+            return
+        for li, leg in enumerate(self.legs):
+            self._q_all[leg.sel] = leg.q
+            self._dq_all[leg.sel] = leg.dq
+            self._tau_all[leg.sel] = leg.tau_cmd
+            self._gains[li] = leg.kernel.gains
+        if self.state is DaemonState.RUNNING:
+            self._qd_all[:], self._dqd_all[:] = self._desired
+        else:
+            self._qd_all[:] = self._q_all
+            self._dqd_all.fill(0.0)
+        self.sink(CycleSample(
+            cycle=self.cycle, t_ns=wake_ns - self.t_start_ns, state=self.state,
+            q=self._q_all, q_d=self._qd_all, dq=self._dq_all, dq_d=self._dqd_all,
+            tau=self._tau_all, gains=self._gains, lateness_ns=wake_ns - self.deadline_ns,
+            compute_ns=compute_ns, end_to_end_ns=done_ns - wake_ns,
+        ))
+
+    def _advance(self, done_ns: int) -> None:
+        self.cycle += 1
+        nxt = self.deadline_ns + self.period_ns
+        if done_ns > nxt and not self.lockstep:
+            missed = (done_ns - self.deadline_ns) // self.period_ns
+            self.overruns += 1
+            self.skipped_periods += int(missed)
+            nxt = self.deadline_ns + (missed + 1) * self.period_ns
+            self.cycle += int(missed)  # the counter follows the schedule
+            self._overruns_window.append(self.cycle)
+            horizon = self.cycle - _OVERRUN_WINDOW_CYCLES
+            self._overruns_window = [c for c in self._overruns_window if c > horizon]
+            if len(self._overruns_window) > self.cfg.safety.max_overruns:
+                self.raise_fault(
+                    FaultReason.OVERRUNS,
+                    f"{len(self._overruns_window)} overruns within {_OVERRUN_WINDOW_CYCLES}"
+                    f" cycles, limit {self.cfg.safety.max_overruns}",
+                )
+        self.deadline_ns = nxt
+
+    # -- shutdown ---------------------------------------------------------------------------
+
+    def shutdown(self) -> None:
+        """Leave the robot safe: zero, disabled torque frames, then DISARM, on every bus."""
+        counter = self._counter16
+        for leg in self.legs:
+            leg.tau_cmd.fill(0.0)
+            frame = p.make_torque_frame(0, leg.tau_cmd.tolist(), counter, enable=False)
+            self._send_quiet(leg, *frame)
+            self._send_quiet(leg, *p.make_command_frame(p.Command.DISARM, 0))
+        if self.state is not DaemonState.FAULT:
+            self._set_state(DaemonState.DISARMED, "shutdown")
+        if self.gc_policy is not None:
+            self.gc_policy.running(False)
+        if self.latency is not None:
+            self.latency.close()
+
+    def _send_quiet(self, leg: Leg, can_id: int, data: bytes) -> None:
+        try:
+            leg.bus.send(can_id, data)
+        except BusError as err:
+            log.warning("could not send the shutdown frames on %s: %s", leg.cfg.channel, err)
+
+
+_COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
+
+
+def _counters_dict(c: FrameCounters) -> dict[str, int]:
+    # not dataclasses.asdict: it deep-copies, ten times the cost, in a status answer
+    return {name: getattr(c, name) for name in _COUNTER_FIELDS}

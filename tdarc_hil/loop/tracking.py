@@ -1,0 +1,44 @@
+"""Running tracking statistics per joint, cheap enough for the loop (a sink, no history)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tdarc_hil.loop.daemon import CycleSample, DaemonState
+from tdarc_hil.model.scenario import JOINT_NAMES
+
+
+class TrackingStats:
+    """RMS and maximum absolute tracking error and RMS torque over the RUNNING cycles."""
+
+    def __init__(self, n_joints: int = len(JOINT_NAMES)):
+        self.samples = 0
+        self._sq = np.zeros(n_joints)
+        self._max = np.zeros(n_joints)
+        self._tau_sq = np.zeros(n_joints)
+        self._e = np.zeros(n_joints)
+
+    def __call__(self, s: CycleSample) -> None:
+        if s.state is not DaemonState.RUNNING:
+            return
+        e = self._e
+        np.subtract(s.q_d, s.q, out=e)
+        np.abs(e, out=e)
+        np.maximum(self._max, e, out=self._max)
+        e *= e
+        self._sq += e
+        self._tau_sq += s.tau * s.tau
+        self.samples += 1
+
+    def as_dict(self) -> dict[str, dict[str, float]]:
+        n = self.samples
+        return {
+            name: {
+                "rms_error_deg": math.degrees(math.sqrt(self._sq[j] / n)) if n else math.nan,
+                "max_abs_error_deg": math.degrees(float(self._max[j])) if n else math.nan,
+                "rms_tau_nm": math.sqrt(self._tau_sq[j] / n) if n else math.nan,
+            }
+            for j, name in enumerate(JOINT_NAMES)
+        }

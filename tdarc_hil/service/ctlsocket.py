@@ -1,0 +1,465 @@
+"""Local control of a running daemon over a UNIX stream socket (mode 0660, no network).
+
+Grammar (exact; nothing is stripped, folded or cut into validity)::
+
+    request  = command LF            ; one command per line, LF = the byte 0x0A
+    command  = "status" / "arm" / "disarm" / "clear"      ; lower-case ASCII, nothing else
+    reply    = JSON-object LF        ; one reply line per request line, in order
+
+A client may send several lines on one connection; each is answered in turn. A line that is
+not exactly a command (other bytes, spaces, CR, Unicode, upper case) is answered
+``{"ok": false, "error": ...}`` and does nothing. A line longer than :data:`MAX_LINE_BYTES`,
+a line not ended by LF when the client closes, or more than :data:`MAX_LINES_PER_CONNECTION`
+lines are answered with an error and the connection is closed. A connection lives at most
+:data:`CONNECTION_LIFETIME_S`.
+
+The daemon's side, :class:`ControlServer`, never blocks and its cost per call of
+:meth:`ControlServer.poll` is bounded whatever the clients do: at most
+:data:`ACCEPTS_PER_POLL` connections accepted and :data:`REQUESTS_PER_POLL` lines answered per
+poll (the rest wait for the next one, served in the order they arrived), readiness from one
+``epoll`` (no per-connection system call for idle clients), ``status`` built at most once per
+:data:`STATUS_MAX_AGE_S` (a status answer is at most that old; any other command refreshes it),
+at most :data:`MAX_CONNECTIONS` open at once: beyond, the oldest connection that has sent nothing
+yet is closed to make room (idle connections cannot crowd out a client that asks something),
+and only when every one holds a request is the new connection answered "busy" and closed. No
+error of accept, recv or send ends the loop: it costs that one connection.
+
+The client side is :func:`request`; it retries a full listen queue (EAGAIN) until its timeout.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import errno
+import json
+import logging
+import math
+import os
+import select
+import socket
+import stat
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from tdarc_hil.base.errors import ConfigError, TdarcError
+
+log = logging.getLogger(__name__)
+
+COMMANDS = ("status", "arm", "disarm", "clear")
+_COMMAND_LINES = {c.encode("ascii"): c for c in COMMANDS}
+
+#: The longest request line accepted, LF included (the longest command is 7 bytes).
+MAX_LINE_BYTES = 64
+#: Lines answered on one connection before it is closed.
+MAX_LINES_PER_CONNECTION = 16
+#: Connections open at once; beyond, a new one is answered "busy" and closed.
+MAX_CONNECTIONS = 64
+#: New connections taken from the listen queue per poll.
+ACCEPTS_PER_POLL = 4
+#: Request lines answered per poll (each costs a reply of about 2 kB).
+REQUESTS_PER_POLL = 8
+#: The longest a connection stays open (idle or not).
+CONNECTION_LIFETIME_S = 2.0
+#: The listen queue: connections waiting beyond it are refused by the kernel (EAGAIN).
+LISTEN_BACKLOG = 128
+#: How long one ``status`` answer is reused (its timing percentiles sort 4 x 10,000 samples).
+STATUS_MAX_AGE_S = 0.1
+#: The longest wait ``request`` accepts (a typo such as 1e9 would hang a script for years).
+MAX_CLIENT_TIMEOUT_S = 3600.0
+
+Handler = Callable[[str], dict[str, Any]]
+
+
+def default_socket_path(robot: str) -> Path:
+    """``/run/tdarc-hil/<robot>.sock`` under systemd, else in ``$XDG_RUNTIME_DIR`` or /tmp."""
+    runtime = os.environ.get("RUNTIME_DIRECTORY")  # set by systemd's RuntimeDirectory=
+    if runtime:
+        return Path(runtime.split(":")[0]) / f"{robot}.sock"
+    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/tdarc-hil-{os.getuid()}"
+    return Path(base) / "tdarc-hil" / f"{robot}.sock"
+
+
+def _encode(reply: dict[str, Any]) -> bytes:
+    return json.dumps(reply).encode() + b"\n"
+
+
+class _Conn:
+    __slots__ = ("buf", "eof", "expires_ns", "lines", "sock")
+
+    def __init__(self, sock: socket.socket, expires_ns: int):
+        self.sock = sock
+        self.buf = bytearray()
+        self.expires_ns = expires_ns
+        self.lines = 0
+        self.eof = False  # the client has closed its end
+
+
+class ControlServer:
+    """The daemon's end: a non-blocking listening socket served from the control loop."""
+
+    def __init__(self, path: str | Path, handler: Handler | None = None):
+        self.path = Path(path)
+        #: Answers one command; None until the daemon behind it exists ("starting").
+        self.handler = handler
+        #: What happened, for the status and the tests: accepted, refused_busy, answered,
+        #: bad_lines, errors (accept/recv/send failures, each costing one connection).
+        self.stats: dict[str, int] = dict.fromkeys(
+            ("accepted", "refused_busy", "evicted_idle", "answered", "bad_lines", "errors",
+             "expired"), 0)
+        #: Open connections by descriptor, oldest first (a dict keeps insertion order, and all
+        #: live as long: the first one is the next to expire).
+        self._conns: dict[int, _Conn] = {}
+        self._ready: collections.deque[_Conn] = collections.deque()  # complete lines waiting
+        self._status_cache: bytes | None = None
+        self._status_until_ns = 0
+        self._now_ns = 0
+        sock_path = str(self.path)
+        if len(os.fsencode(sock_path)) > 107:
+            raise ConfigError(f"control socket {self.path}: path of {len(sock_path)} characters,"
+                              " longer than the 107 a UNIX socket may have")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o750)
+        except OSError as err:
+            raise ConfigError(f"control socket {self.path}: cannot create its folder:"
+                              f" {err.strerror}") from err
+        if self.path.exists() or self.path.is_symlink():
+            if not stat.S_ISSOCK(self.path.lstat().st_mode):
+                raise ConfigError(f"control socket {self.path} exists and is not a socket")
+            if _is_live(self.path):
+                raise ConfigError(
+                    f"control socket {self.path} is in use: is another daemon running?"
+                )
+            self.path.unlink()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        old = os.umask(0o117)  # the socket is created 0660: owner and group only
+        try:
+            sock.bind(sock_path)
+        except OSError as err:
+            sock.close()
+            raise ConfigError(f"control socket {self.path}: cannot bind: {err.strerror}") from err
+        finally:
+            os.umask(old)
+        os.chmod(self.path, 0o660)
+        sock.listen(LISTEN_BACKLOG)
+        sock.setblocking(False)
+        self._sock: socket.socket | None = sock
+        self._epoll = select.epoll()
+
+    @property
+    def connections(self) -> int:
+        """Connections open now."""
+        return len(self._conns)
+
+    def poll(self, now_ns: int) -> None:
+        """Accept and answer what has arrived, within the per-poll bounds; never blocks."""
+        if self._sock is None:
+            return
+        self._now_ns = now_ns
+        if now_ns >= self._status_until_ns:
+            self._status_cache = None
+        self._accept(now_ns)
+        self._expire(now_ns)
+        if not self._conns:
+            return
+        budget = REQUESTS_PER_POLL
+        budget = self._serve_ready(budget)
+        if budget <= 0:
+            return
+        try:
+            events = self._epoll.poll(0, REQUESTS_PER_POLL)
+        except OSError:
+            self.stats["errors"] += 1
+            return
+        for fd, _ in events:
+            conn = self._conns.get(fd)
+            if conn is None or conn in self._ready:
+                continue
+            self._receive(conn)
+            if conn.sock.fileno() >= 0:
+                budget = self._answer_lines(conn, budget)
+            if budget <= 0:
+                break
+
+    # -- connections ----------------------------------------------------------------------
+
+    def _accept(self, now_ns: int) -> None:
+        assert self._sock is not None
+        for _ in range(ACCEPTS_PER_POLL):
+            try:
+                sock, _ = self._sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as err:  # EMFILE, ENFILE, ENOBUFS...: try again next poll
+                self.stats["errors"] += 1
+                if err.errno not in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM,
+                                     errno.ECONNABORTED, errno.EPROTO):
+                    log.warning("control socket accept: %s", err)
+                return
+            if len(self._conns) >= MAX_CONNECTIONS and not self._evict_idle():
+                self.stats["refused_busy"] += 1
+                with contextlib.suppress(OSError):
+                    sock.setblocking(False)
+                    sock.send(_encode({"ok": False, "error": f"busy: {MAX_CONNECTIONS}"
+                                       " control connections open; try again"}))
+                sock.close()
+                continue
+            try:
+                sock.setblocking(False)
+                self._epoll.register(sock.fileno(), select.EPOLLIN)
+            except OSError:
+                self.stats["errors"] += 1
+                sock.close()
+                continue
+            conn = _Conn(sock, now_ns + round(CONNECTION_LIFETIME_S * 1e9))
+            self._conns[sock.fileno()] = conn
+            self.stats["accepted"] += 1
+
+    def _evict_idle(self) -> bool:
+        """Close the oldest open connection that has sent nothing; False if there is none."""
+        for conn in self._conns.values():  # oldest first; at most MAX_CONNECTIONS
+            if conn.buf or conn.eof:
+                continue
+            try:  # a request may be waiting in the socket, not read yet: that is not idle
+                waiting = conn.sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+            except BlockingIOError:
+                waiting = False
+            except OSError:
+                waiting = False  # broken: as good as idle
+            if waiting:
+                continue
+            self.stats["evicted_idle"] += 1
+            self._close(conn)
+            return True
+        return False
+
+    def _expire(self, now_ns: int) -> None:
+        conns = self._conns
+        while conns:
+            fd, conn = next(iter(conns.items()))
+            if conn.expires_ns > now_ns:
+                return
+            self.stats["expired"] += 1
+            self._close(conn)
+            conns.pop(fd, None)  # even were it closed already
+
+    def _close(self, conn: _Conn) -> None:
+        fd = conn.sock.fileno()
+        if fd >= 0:
+            self._conns.pop(fd, None)
+            with contextlib.suppress(OSError, ValueError):
+                self._epoll.unregister(fd)
+            conn.sock.close()
+
+    # -- requests -------------------------------------------------------------------------
+
+    def _receive(self, conn: _Conn) -> None:
+        try:
+            chunk = conn.sock.recv(MAX_LINE_BYTES * MAX_LINES_PER_CONNECTION)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self.stats["errors"] += 1
+            self._close(conn)
+            return
+        if not chunk:  # the client closed its end: answer what it sent, then close
+            conn.eof = True
+            with contextlib.suppress(OSError, ValueError):
+                self._epoll.unregister(conn.sock.fileno())
+            return
+        conn.buf += chunk
+
+    def _serve_ready(self, budget: int) -> int:
+        """Answer lines already received by earlier polls (in the order they arrived)."""
+        while budget > 0 and self._ready:
+            conn = self._ready.popleft()
+            if conn.sock.fileno() >= 0:
+                budget = self._answer_lines(conn, budget)
+        return budget
+
+    def _answer_lines(self, conn: _Conn, budget: int) -> int:
+        buf = conn.buf
+        while budget > 0 and conn.sock.fileno() >= 0:
+            end = buf.find(b"\n")
+            if end < 0:
+                if len(buf) >= MAX_LINE_BYTES:
+                    self.stats["bad_lines"] += 1
+                    self._reply(conn, {"ok": False, "error": "request line longer than"
+                                       f" {MAX_LINE_BYTES} bytes"})
+                    self._close(conn)
+                elif conn.eof:
+                    if buf:
+                        self.stats["bad_lines"] += 1
+                        self._reply(conn, {"ok": False, "error": "request line not ended by"
+                                           " \\n; nothing done"})
+                    self._close(conn)
+                return budget
+            line = bytes(buf[:end])
+            del buf[: end + 1]
+            budget -= 1
+            conn.lines += 1
+            if end + 1 > MAX_LINE_BYTES:
+                self.stats["bad_lines"] += 1
+                self._reply(conn, {"ok": False, "error": f"request line longer than"
+                                   f" {MAX_LINE_BYTES} bytes"})
+                self._close(conn)
+                return budget
+            self._reply(conn, self._execute(line))
+            if conn.lines >= MAX_LINES_PER_CONNECTION:
+                if buf:
+                    self._reply(conn, {"ok": False, "error": "more than"
+                                       f" {MAX_LINES_PER_CONNECTION} lines on one connection"})
+                self._close(conn)
+                return budget
+        if conn.sock.fileno() >= 0 and buf.find(b"\n") >= 0:
+            self._ready.append(conn)  # more complete lines than this poll's budget
+        return budget
+
+    def _execute(self, line: bytes) -> dict[str, Any] | bytes:
+        command = _COMMAND_LINES.get(line)
+        if command is None:
+            self.stats["bad_lines"] += 1
+            shown = line[:32].decode("ascii", "backslashreplace")
+            return {"ok": False, "error": f"unknown command {shown!r}"
+                    f"{'...' if len(line) > 32 else ''}; exactly one of {', '.join(COMMANDS)}"
+                    " per line, lower-case ASCII, ended by \\n"}
+        if self.handler is None:
+            return {"ok": False, "error": "the daemon is starting"}
+        if command == "status" and self._status_cache is not None:
+            return self._status_cache
+        try:
+            reply = _encode(self.handler(command))
+        except Exception:  # a bug in a handler must not stop the loop; it is logged in full
+            log.exception("control command %r failed", command)
+            return {"ok": False, "error": f"internal error handling {command!r} (see the log)"}
+        self._status_cache = reply if command == "status" else None
+        self._status_until_ns = self._now_ns + round(STATUS_MAX_AGE_S * 1e9)
+        return reply
+
+    def _reply(self, conn: _Conn, reply: dict[str, Any] | bytes) -> None:
+        data = reply if isinstance(reply, bytes) else _encode(reply)
+        try:
+            sent = conn.sock.send(data)
+        except OSError:  # EAGAIN (a client that does not read), EPIPE, ECONNRESET...
+            sent = -1
+        if sent != len(data):
+            self.stats["errors"] += 1
+            self._close(conn)
+            return
+        self.stats["answered"] += 1
+
+    def close(self) -> None:
+        for conn in list(self._conns.values()):
+            self._close(conn)
+        self._ready.clear()
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+            self._epoll.close()
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
+
+    def __enter__(self) -> ControlServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _is_live(path: Path) -> bool:
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(str(path))
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True
+
+
+def check_timeout(timeout_s: float, flag: str = "--timeout") -> float:
+    """A client timeout: finite, > 0 and at most :data:`MAX_CLIENT_TIMEOUT_S`."""
+    if not (math.isfinite(timeout_s) and 0.0 < timeout_s <= MAX_CLIENT_TIMEOUT_S):
+        raise ConfigError(f"{flag} {timeout_s!r} must be > 0 and <= {MAX_CLIENT_TIMEOUT_S:g} s")
+    return timeout_s
+
+
+def request(path: str | Path, command: str, timeout_s: float = 2.0) -> dict[str, Any]:
+    """Send one command to a daemon and return its JSON reply.
+
+    A full listen queue (EAGAIN) is retried until ``timeout_s``; every failure is one
+    :class:`~tdarc_hil.base.errors.TdarcError` line.
+    """
+    if command not in COMMANDS:
+        raise ConfigError(f"unknown control command {command!r}; one of {', '.join(COMMANDS)}")
+    check_timeout(timeout_s)
+    deadline = time.monotonic() + timeout_s
+    sock = _connect(path, deadline, timeout_s)
+    return _receive_reply(sock, path, command, timeout_s, deadline)
+
+
+def _connect(path: str | Path, deadline: float, timeout_s: float) -> socket.socket:
+    """Connect, retrying a full listen queue (EAGAIN) with a growing pause until ``deadline``."""
+    pause_s = 0.001
+    while True:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.settimeout(max(1e-3, deadline - time.monotonic()))
+            sock.connect(str(path))
+            return sock
+        except (BlockingIOError, InterruptedError) as err:  # the daemon's queue is full
+            sock.close()
+            if time.monotonic() + pause_s > deadline:
+                raise TdarcError(f"daemon on {path} busy: its control queue stayed full for"
+                                 f" {timeout_s:g} s") from err
+            time.sleep(pause_s)
+            pause_s = min(0.05, pause_s * 2)
+        except (FileNotFoundError, ConnectionRefusedError) as err:
+            sock.close()
+            raise TdarcError(
+                f"no daemon listening on {path} ({err.strerror}); is tdarc-hil run started,"
+                " and is this its --control-socket?"
+            ) from err
+        except PermissionError as err:
+            sock.close()
+            raise TdarcError(
+                f"not allowed to use {path}: the socket is 0660, join the daemon's group"
+            ) from err
+        except TimeoutError as err:
+            sock.close()
+            raise TdarcError(f"daemon on {path} did not accept within {timeout_s:g} s") from err
+        except OSError as err:
+            sock.close()
+            raise TdarcError(f"cannot connect to {path}: {err.strerror or err}") from err
+
+
+def _receive_reply(sock: socket.socket, path: str | Path, command: str, timeout_s: float,
+                   deadline: float) -> dict[str, Any]:
+    data = bytearray()
+    try:
+        sock.sendall(command.encode() + b"\n")
+        while not data.endswith(b"\n"):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError
+            sock.settimeout(remaining)
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    except TimeoutError as err:
+        raise TdarcError(f"daemon on {path} did not answer {command!r} in {timeout_s:g} s"
+                         ) from err
+    except OSError as err:
+        raise TdarcError(f"daemon on {path}: connection lost ({err.strerror or err})") from err
+    finally:
+        sock.close()
+    try:
+        reply: dict[str, Any] = json.loads(data)
+    except ValueError as err:
+        raise TdarcError(f"daemon on {path} answered {bytes(data)[:80]!r}, not JSON") from err
+    if not isinstance(reply, dict):
+        raise TdarcError(f"daemon on {path} answered {bytes(data)[:80]!r}, not a JSON object")
+    return reply

@@ -1,0 +1,152 @@
+"""The daemon and the emulator together in one process, in lock-step.
+
+Used by ``tdarc-hil demo`` and ``compare`` and by the tests: no CAN hardware, no vcan, no root.
+The daemon runs the same loop code as on the robot, on simulated time, in the calling thread.
+By default the buses are :class:`~drivers.bus.InProcessBus` es and the emulator runs in the
+same thread, as the buses' service, whenever the daemon waits for replies: no thread, no copy
+of a frame. ``bus="virtual"`` runs the same over python-can's virtual interface with the
+emulator in a thread; both send the same frames in the same order, so both give the same run.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+from drivers.bus import CanBus, InProcessNetwork, daemon_filters
+from tdarc_hil.analysis.record import RunRecorder
+from tdarc_hil.loop.daemon import CycleSample, Daemon, combine_sinks
+from tdarc_hil.loop.timing import SimulatedClock
+from tdarc_hil.model.config import BusInterface, RobotConfig
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.ctlsocket import ControlServer
+from tdarc_hil.service.runner import CONTROL_POLL_CYCLES, open_buses
+
+if TYPE_CHECKING:
+    from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
+
+_runs = itertools.count()
+
+Progress = Callable[[float, float], None]
+
+
+@dataclass
+class InProcessRun:
+    daemon: Daemon
+    recorder: RunRecorder
+    wall_s: float
+    sim_s: float
+    #: The telemetry worker's final statistics (empty without telemetry).
+    telemetry: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def run_in_process(
+    cfg: RobotConfig,
+    scenario: Scenario,
+    seconds: float,
+    *,
+    seed: int = 0,
+    noise_rad: float | None = None,
+    progress: Progress | None = None,
+    telemetry: TelemetryOptions | TelemetrySink | None = None,
+    bus: Literal["inprocess", "virtual"] = "inprocess",
+    control: ControlServer | None = None,
+) -> InProcessRun:
+    """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
+
+    ``bus`` is ``"inprocess"`` (one thread) or ``"virtual"`` (python-can, the emulator in a
+    thread); the run is the same on both.
+
+    With ``telemetry``, a :class:`~tdarc_hil.telemetry.sink.TelemetrySink` publishes and records
+    the run from its worker process, exactly as in ``tdarc-hil run``: options to start one, or
+    one already started (tests connect their subscribers first), which this run then closes.
+    ``noise_rad`` overrides the config's ``plant.encoder_noise_rad``.
+
+    With ``control`` (opened by the caller, who closes it), the daemon answers ``tdarc-hil ctl``
+    on it as in ``tdarc-hil run``: a poll every ``CONTROL_POLL_CYCLES`` cycles.
+    """
+    from sim_joints.emulator import Emulator
+
+    tag = f"inproc{os.getpid()}-{next(_runs)}"
+    cfg = cfg.with_interface(BusInterface.VIRTUAL).with_channels(
+        [f"{tag}-{leg.name}" for leg in cfg.legs])
+    cycles = round(seconds / cfg.period_s)
+    rec = RunRecorder(cycles + 8, n_legs=len(cfg.legs))
+    every = max(1, cycles // 200)
+
+    def sink(sample: CycleSample) -> None:
+        rec(sample)
+        if progress is not None and sample.cycle % every == 0:
+            progress(sample.t_ns * 1e-9, seconds)
+
+    from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
+
+    tele = None
+    if isinstance(telemetry, TelemetrySink):
+        tele = telemetry
+    elif isinstance(telemetry, TelemetryOptions) and telemetry.enabled:
+        tele = TelemetrySink.start(cfg, scenario, telemetry, lockstep=True)
+    stats: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    try:
+        net = InProcessNetwork() if bus == "inprocess" else None
+        with Emulator(cfg, scenario, None if net is None else net.factory, lockstep=True,
+                      seed=seed, noise_rad=noise_rad):
+            buses: list[CanBus] = (
+                open_buses(cfg) if net is None else
+                [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in cfg.legs])
+            try:
+                daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
+                                sink=combine_sinks(sink, tele))
+                if tele is not None:
+                    tele.attach(daemon)
+                if control is not None:
+                    control.handler = daemon.request
+                while daemon.cycle < cycles:
+                    daemon.step()
+                    if control is not None and daemon.cycle % CONTROL_POLL_CYCLES == 0:
+                        control.poll(time.monotonic_ns())
+                daemon.shutdown()
+            finally:
+                for leg_bus in buses:
+                    leg_bus.close()
+        wall = time.perf_counter() - t0
+    finally:
+        if tele is not None:
+            stats = {**tele.close(), "sink": tele.status()}
+    if progress is not None:
+        progress(seconds, seconds)
+    return InProcessRun(daemon, rec, wall, seconds, stats)
+
+
+def progress_bar(label: str, *, quiet: bool = False) -> Progress | None:
+    """A one-line progress bar on stderr (redrawn at most 10 times a second), or None: only
+    on a terminal, never with ``quiet``; a log file or a pipe gets no carriage returns."""
+    if quiet or not sys.stderr.isatty():
+        return None
+    t_start = time.perf_counter()
+    last = [0.0]
+
+    def show(done_s: float, total_s: float) -> None:
+        now = time.perf_counter()
+        if now - last[0] < 0.1 and done_s < total_s:
+            return
+        last[0] = now
+        frac = min(1.0, done_s / total_s) if total_s > 0 else 1.0
+        bar = "#" * round(30 * frac) + "." * (30 - round(30 * frac))
+        rtf = done_s / (now - t_start) if now > t_start else 0.0
+        end = "\n" if done_s >= total_s else ""
+        sys.stderr.write(f"\r{label} [{bar}] {done_s:6.1f}/{total_s:.1f} s simulated,"
+                         f" {rtf:4.1f}x real time{end}")
+        sys.stderr.flush()
+
+    return show

@@ -1,0 +1,664 @@
+"""MCAP recording of a run: the writer (in the telemetry worker) and the reader (``report``).
+
+One file per run, ``log_time`` = ``publish_time`` = Unix time in ns: in real time the Unix
+time of the loop's first cycle plus the loop's (monotonic) time since, so that the file lines
+up with ``candump -L`` logs and Foxglove shows the date of the run; in lock-step the Unix time
+at the start plus simulated time. The base is the ``tdarc.time`` metadata record
+(``{"epoch_ns"}``); every message also carries ``t_ns``, the loop time since its first cycle,
+which is what ``report`` uses, so recordings made before (log times from 0) read the same.
+Channels, for robot ``R`` and each leg ``L``::
+
+    /tdarc/R/L/state       every cycle   per joint: q_rad, dq_rad_s, q_d_rad, dq_d_rad_s,
+                                         e_rad (= q_d - q), tau_nm (the command)
+    /tdarc/R/L/gains       every cycle   beta0_hat, beta1_hat, c, s_norm, xi_norm, at_upper
+    /tdarc/R/timing        every cycle   state, lateness_ns, compute_ns, end_to_end_ns,
+                                         overruns, skipped_periods
+    /tdarc/R/state_changes on change     state, why
+    /tdarc/R/faults        on fault      reason, message
+    /tdarc/R/status        10 Hz         frame counters per leg, ring drops
+
+The per-cycle channels are ROS 2 messages in CDR (:mod:`tdarc_hil.telemetry.schemas`: ``ros2msg``
+schemas, fixed-size payloads, float32 values), written a block of cycles at a time by
+:class:`~tdarc_hil.telemetry.mcapwrite.McapWriter`; the rare ones are JSON with JSON-Schema schemas.
+Foxglove reads both natively. Recordings made before (JSON on every channel, with ``e_deg``)
+are read as well.
+
+Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
+with its phases; written first), ``tdarc.time`` (the time base, before the first cycle) and
+``tdarc.end`` (key ``json``: messages written per channel,
+cycles dropped by the ring; written by a clean stop only).
+
+The writer finishes a chunk at least every ``flush_s`` (<= 1 s) of wall-clock time and flushes
+the file, so a killed worker or daemon leaves everything up to the last flush readable.
+:func:`read_run` reads a complete or a truncated file: it stops at the first damaged record,
+keeps what precedes it and says what was lost.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tdarc_hil.analysis.record import GAIN_NAMES, RunRecorder
+from tdarc_hil.base.errors import RecordingError
+from tdarc_hil.loop.daemon import DaemonState
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.telemetry import schemas
+from tdarc_hil.telemetry.mcapwrite import McapWriter
+
+log = logging.getLogger(__name__)
+
+#: Metadata record names.
+META_RUN = "tdarc.run"
+META_END = "tdarc.end"
+#: Metadata of the time base: ``{"epoch_ns"}``, log_time = epoch_ns + t_ns.
+META_TIME = "tdarc.time"
+_STATE_NAMES = [s.name for s in sorted(DaemonState, key=int)]
+#: Cycles the writer gathers before it encodes them (a flush encodes what there is).
+BLOCK_CYCLES = 250
+#: Uncompressed bytes after which a chunk is finished and the file flushed, whatever the
+#: time (a block of 250 cycles of two legs is about 120 KiB): a lock-step run faster than
+#: real time still leaves a file readable up to a few hundred cycles from where it stops.
+CHUNK_BYTES = 64 * 1024
+
+
+def topic_state(robot: str, leg: str) -> str:
+    return f"/tdarc/{robot}/{leg}/state"
+
+
+def topic_gains(robot: str, leg: str) -> str:
+    return f"/tdarc/{robot}/{leg}/gains"
+
+
+def topic_timing(robot: str) -> str:
+    return f"/tdarc/{robot}/timing"
+
+
+def topic_state_changes(robot: str) -> str:
+    return f"/tdarc/{robot}/state_changes"
+
+
+def topic_faults(robot: str) -> str:
+    return f"/tdarc/{robot}/faults"
+
+
+def topic_status(robot: str) -> str:
+    return f"/tdarc/{robot}/status"
+
+
+# -- schemas ------------------------------------------------------------------------------
+
+def _num(desc: str) -> dict[str, str]:
+    return {"type": "number", "description": desc}
+
+
+def _int(desc: str) -> dict[str, str]:
+    return {"type": "integer", "description": desc}
+
+
+_HEAD = {"cycle": _int("loop cycle number"), "t_ns": _int("loop time since the first cycle")}
+
+
+def state_change_schema() -> dict[str, Any]:
+    return {"title": "tdarc.StateChange", "type": "object", "properties": {
+        **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
+        "why": {"type": "string"}}}
+
+
+def fault_schema() -> dict[str, Any]:
+    return {"title": "tdarc.Fault", "type": "object", "properties": {
+        **_HEAD, "reason": {"type": "string"}, "message": {"type": "string"}}}
+
+
+def status_schema() -> dict[str, Any]:
+    return {"title": "tdarc.Status", "type": "object", "properties": {
+        **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
+        "legs": {"type": "object", "description": "per leg: frame counters"},
+        "ring_dropped": _int("cycles the telemetry ring refused (worker behind)"),
+        "events_dropped": _int("events the telemetry ring refused"),
+        "late_cycles_by_cause": {"type": "object", "description": "cycles late by 1 ms or"
+                                 " more, by likely cause (tdarc_hil.loop.latency);"
+                                 " real time only"}}}
+
+
+# -- the channels, once: the recording's and the live server's ------------------------------
+
+@dataclass(frozen=True)
+class ChannelDef:
+    """One channel of a run: topic, schema and message encoding (MCAP's and Foxglove's)."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str  #: ``ros2msg`` or ``jsonschema``
+    schema_data: bytes
+    message_encoding: str  #: ``cdr`` or ``json``
+    mtype: schemas.MessageType | None = None  #: the CDR layout, per-cycle channels only
+
+
+def channel_definitions(meta: dict[str, Any]) -> list[ChannelDef]:
+    """The channels of a run described by ``meta`` (:func:`tdarc_hil.telemetry.sink.run_meta`):
+    per leg state and gains, then timing, state changes, faults and status.
+
+    Raises
+    ------
+    ConfigError
+        A leg or joint name cannot name a ROS 2 message field.
+    """
+    robot = str(meta["robot"])
+
+    def cdr(topic: str, mtype: schemas.MessageType) -> ChannelDef:
+        return ChannelDef(topic, mtype.name, schemas.SCHEMA_ENCODING, mtype.schema_data,
+                          schemas.MESSAGE_ENCODING, mtype)
+
+    def js(topic: str, schema: dict[str, Any]) -> ChannelDef:
+        return ChannelDef(topic, str(schema["title"]), "jsonschema",
+                          json.dumps(schema).encode(), "json")
+
+    out = []
+    for leg in meta["legs"]:
+        name = str(leg["name"])
+        out += [cdr(topic_state(robot, name), schemas.leg_state_type(name, list(leg["joints"]))),
+                cdr(topic_gains(robot, name), schemas.GAINS)]
+    return [*out, cdr(topic_timing(robot), schemas.TIMING),
+            js(topic_state_changes(robot), state_change_schema()),
+            js(topic_faults(robot), fault_schema()), js(topic_status(robot), status_schema())]
+
+
+def state_change_payload(cycle: int, t_ns: int, state: str, why: str) -> bytes:
+    return json.dumps({"cycle": cycle, "t_ns": t_ns, "state": state, "why": why}).encode()
+
+
+def fault_payload(cycle: int, t_ns: int, reason: str, message: str) -> bytes:
+    return json.dumps({"cycle": cycle, "t_ns": t_ns, "reason": reason,
+                       "message": message}).encode()
+
+
+def status_payload(cycle: int, t_ns: int, body: dict[str, Any]) -> bytes:
+    return json.dumps({"cycle": cycle, "t_ns": t_ns, **body}).encode()
+
+
+def encode_cycles(defs: list[ChannelDef], meta: dict[str, Any],
+                  recs: NDArray[Any]) -> list[tuple[ChannelDef, NDArray[Any]]]:
+    """The CDR payloads of a block of ring records, per per-cycle channel of ``defs``."""
+    joint_names: list[str] = list(meta["joint_names"])
+    out: list[tuple[ChannelDef, NDArray[Any]]] = []
+    for li, leg in enumerate(meta["legs"]):
+        state, gains = defs[2 * li], defs[2 * li + 1]
+        assert state.mtype is not None
+        idx = [joint_names.index(j) for j in leg["joints"]]
+        out += [(state, schemas.encode_leg_state(state.mtype, recs, idx)),
+                (gains, schemas.encode_gains(recs, li))]
+    return [*out, (defs[2 * len(meta["legs"])], schemas.encode_timing(recs))]
+
+
+# -- writer -------------------------------------------------------------------------------
+
+class McapRunWriter:
+    """Writes one run (see the module docstring); used by the telemetry worker.
+
+    Cycles handed to :meth:`write_cycles` are kept and encoded, a block at a time, when
+    :data:`BLOCK_CYCLES` have gathered or the chunk is flushed.
+
+    Parameters
+    ----------
+    path
+        The MCAP file (created or truncated).
+    meta
+        The run's description (:func:`tdarc_hil.telemetry.sink.run_meta`).
+    flush_s
+        Wall-clock seconds between two chunk flushes.
+    """
+
+    def __init__(self, path: Path, meta: dict[str, Any], *, flush_s: float = 0.5):
+        self.path = Path(path)
+        self.flush_s = flush_s
+        self.robot = str(meta["robot"])
+        self.legs: list[dict[str, Any]] = list(meta["legs"])
+        joint_names: list[str] = list(meta["joint_names"])
+        # checked before the file is created: a name ROS 2 cannot carry is a config error
+        self.defs = channel_definitions(meta)
+        #: Unix time (ns) of loop time 0: log_time = epoch_ns + t_ns (see set_epoch)
+        self.epoch_ns = 0
+        try:
+            self._file: IO[bytes] = self.path.open("wb")
+        except OSError as err:
+            raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
+        self._w = McapWriter(self._file, library="tdarc-hil", message_index=False)
+        self.counts: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+        for d in self.defs:
+            sid = self._w.register_schema(d.schema_name, d.schema_encoding, d.schema_data)
+            self._channels[d.topic] = self._w.register_channel(d.topic, d.message_encoding, sid)
+            self.counts[d.topic] = 0
+
+        self._legs: list[tuple[int, int, list[int], schemas.MessageType, str, str]] = []
+        for li, leg in enumerate(self.legs):
+            state, gains = self.defs[2 * li], self.defs[2 * li + 1]
+            assert state.mtype is not None
+            idx = [joint_names.index(j) for j in leg["joints"]]
+            self._legs.append((self._channels[state.topic], self._channels[gains.topic], idx,
+                               state.mtype, state.topic, gains.topic))
+        self._timing_topic = topic_timing(self.robot)
+        self._timing = self._channels[self._timing_topic]
+        self._changes = self._channels[topic_state_changes(self.robot)]
+        self._faults = self._channels[topic_faults(self.robot)]
+        self._status = self._channels[topic_status(self.robot)]
+        self._topic_of = {cid: topic for topic, cid in self._channels.items()}
+        self._pending: NDArray[Any] | None = None  # cycles not yet encoded: [:_pending_n]
+        self._pending_n = 0
+        self._w.add_metadata(META_RUN, {"json": json.dumps(meta)})
+        self._last_flush = time.monotonic()
+        self._unflushed = 0
+        self.flush()
+        self._closed = False
+
+    def set_epoch(self, epoch_ns: int) -> None:
+        """Log and publish times from now on: ``epoch_ns + t_ns`` (Unix time in ns).
+
+        Real time: the Unix time of the loop's first cycle; lock-step: the Unix time at
+        the start, plus simulated time. Recorded as the ``tdarc.time`` metadata record.
+        """
+        self._encode_pending()  # anything gathered so far keeps the time it was given
+        self.epoch_ns = int(epoch_ns)
+        self._w.add_metadata(META_TIME, {"json": json.dumps({"epoch_ns": self.epoch_ns})})
+
+    def _add(self, cid: int, t_ns: int, data: bytes) -> None:
+        self.counts[self._topic_of[cid]] += 1
+        self._w.add_message(cid, self.epoch_ns + max(0, t_ns), data)
+        self._unflushed += 1
+
+    def write_cycles(self, recs: NDArray[Any]) -> None:
+        """Take a block of ring records (``cycle_dtype``) for the state, gains and timing
+        channels; encoded at the latest by the next flush."""
+        n = int(recs.shape[0])
+        if n == 0:
+            return
+        k = self._pending_n
+        if self._pending is None or k + n > self._pending.shape[0]:
+            grown = np.empty(max(2 * BLOCK_CYCLES, k + n), dtype=recs.dtype)
+            if self._pending is not None:
+                grown[:k] = self._pending[:k]
+            self._pending = grown
+        self._pending[k:k + n] = recs
+        self._pending_n = k + n
+        for *_, ts, tg in self._legs:
+            self.counts[ts] += n
+            self.counts[tg] += n
+        self.counts[self._timing_topic] += n
+        self._unflushed += n
+        if self._pending_n >= BLOCK_CYCLES:
+            self._encode_pending()
+            if self._w.pending_bytes >= CHUNK_BYTES:
+                self.flush()
+
+    def _encode_pending(self) -> None:
+        if self._pending is None or not self._pending_n:
+            return
+        recs = self._pending[:self._pending_n]
+        self._pending_n = 0
+        t = np.maximum(recs["t_ns"], 0) + self.epoch_ns
+        w = self._w
+        w.add_block(self._timing, t, schemas.encode_timing(recs))
+        for li, (cs, cg, idx, mtype, _, _) in enumerate(self._legs):
+            w.add_block(cs, t, schemas.encode_leg_state(mtype, recs, idx))
+            w.add_block(cg, t, schemas.encode_gains(recs, li))
+
+    def write_state_change(self, cycle: int, t_ns: int, state: str, why: str) -> None:
+        self._add(self._changes, t_ns, state_change_payload(cycle, t_ns, state, why))
+
+    def write_fault(self, cycle: int, t_ns: int, reason: str, message: str) -> None:
+        self._add(self._faults, t_ns, fault_payload(cycle, t_ns, reason, message))
+
+    def write_status(self, cycle: int, t_ns: int, body: dict[str, Any]) -> None:
+        self._add(self._status, t_ns, status_payload(cycle, t_ns, body))
+
+    def maybe_flush(self, now: float | None = None) -> bool:
+        """Finish the chunk and flush the file if ``flush_s`` has passed since the last time."""
+        now = time.monotonic() if now is None else now
+        if self._unflushed and now - self._last_flush >= self.flush_s:
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> None:
+        """Encode what is pending, finish the chunk and flush the file."""
+        self._encode_pending()
+        self._w.flush()
+        self._last_flush = time.monotonic()
+        self._unflushed = 0
+
+    def close(self, end: dict[str, Any] | None = None) -> dict[str, int]:
+        """Write the end record and the summary (index, statistics); safe twice."""
+        if self._closed:
+            return dict(self.counts)
+        self._closed = True
+        try:
+            self._encode_pending()
+            body = {"messages": dict(self.counts), **(end or {})}
+            self._w.add_metadata(META_END, {"json": json.dumps(body)})
+            self._w.finish()
+        finally:
+            self._file.close()
+        return dict(self.counts)
+
+    def abandon(self) -> None:
+        """Close the file without a summary (after an error); what was flushed stays."""
+        if not self._closed:
+            self._closed = True
+            self._file.close()
+
+
+# -- reader -------------------------------------------------------------------------------
+
+@dataclass
+class RecordedRun:
+    """What :func:`read_run` found in one file."""
+
+    path: Path
+    meta: dict[str, Any]
+    recorder: RunRecorder
+    scenario: Scenario | None
+    counts: dict[str, int]
+    summary_counts: dict[str, int] | None
+    end: dict[str, Any] | None
+    complete: bool
+    problems: list[str]
+    state_changes: list[dict[str, Any]] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    statuses: list[dict[str, Any]] = field(default_factory=list)
+    cycles: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: Unix time (ns) of loop time 0 (the ``tdarc.time`` record); None in recordings made
+    #: before it, whose log times count from 0
+    epoch_ns: int | None = None
+
+    @property
+    def robot(self) -> str:
+        return str(self.meta.get("robot", "?"))
+
+    @property
+    def leg_names(self) -> tuple[str, ...]:
+        return tuple(str(leg["name"]) for leg in self.meta.get("legs", ()))
+
+    @property
+    def lost(self) -> str:
+        """A sentence on what the file lacks ('' when it is complete and consistent)."""
+        return "; ".join(self.problems)
+
+
+def _damage_errors() -> tuple[type[BaseException], ...]:
+    from mcap.exceptions import McapError
+
+    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError,
+                                         OSError, KeyError]
+    try:
+        import zstandard
+
+        errors.append(zstandard.ZstdError)
+    except ImportError:  # pragma: no cover - mcap's zstd support needs it
+        pass
+    return tuple(errors)
+
+
+@dataclass
+class _Scan:
+    """The raw content of a file, as far as it could be read."""
+
+    channels: dict[int, str] = field(default_factory=dict)
+    #: per topic: message encoding and schema name
+    encodings: dict[str, tuple[str, str]] = field(default_factory=dict)
+    schemas: dict[int, str] = field(default_factory=dict)
+    raw: dict[str, list[bytes]] = field(default_factory=dict)
+    meta: dict[str, Any] | None = None
+    end: dict[str, Any] | None = None
+    epoch_ns: int | None = None
+    stats: Any = None
+    complete: bool = False
+    problems: list[str] = field(default_factory=list)
+
+
+def _metadata(out: _Scan, name: str, metadata: dict[str, str]) -> None:
+    if name == META_RUN:
+        out.meta = json.loads(metadata["json"])
+    elif name == META_END:
+        out.end = json.loads(metadata["json"])
+    elif name == META_TIME:
+        out.epoch_ns = int(json.loads(metadata["json"])["epoch_ns"])
+
+
+def _scan(f: IO[bytes], size: int) -> _Scan:
+    from mcap.records import Channel, Footer, Message, Metadata, Schema, Statistics
+    from mcap.stream_reader import StreamReader
+
+    out = _Scan()
+    reader = StreamReader(f, record_size_limit=max(size, 1 << 20))
+    try:
+        for rec in reader.records:
+            if isinstance(rec, Message):
+                topic = out.channels.get(rec.channel_id)
+                if topic is not None:
+                    out.raw[topic].append(rec.data)
+            elif isinstance(rec, Channel):
+                if rec.id not in out.channels:
+                    out.channels[rec.id] = rec.topic
+                    out.encodings[rec.topic] = (rec.message_encoding,
+                                                out.schemas.get(rec.schema_id, ""))
+                    out.raw.setdefault(rec.topic, [])
+            elif isinstance(rec, Schema):
+                out.schemas[rec.id] = rec.name
+            elif isinstance(rec, Metadata):
+                _metadata(out, rec.name, rec.metadata)
+            elif isinstance(rec, Statistics):
+                out.stats = rec
+            elif isinstance(rec, Footer):
+                out.complete = True
+    except _damage_errors() as err:
+        out.problems.append(
+            f"file damaged or truncated near byte {f.tell()} of {size}"
+            f" ({type(err).__name__}{': ' + str(err) if str(err) else ''}): the writer did"
+            " not finish it (killed?), so messages after its last flush are lost")
+    return out
+
+
+#: The largest recording read back: a day at 1 kHz is about 10 GB.
+MAX_RECORDING_BYTES = 1 << 36
+
+
+def read_run(path: str | Path) -> RecordedRun:
+    """Read a recording, complete or truncated (it never blocks: it reads to end of file).
+
+    Raises
+    ------
+    RecordingError
+        The file cannot be opened, is not MCAP, or holds no ``tdarc.run`` metadata.
+    """
+    from tdarc_hil.base.errors import ConfigError
+    from tdarc_hil.base.inputs import check_file
+
+    path = Path(path)
+    try:
+        check_file(path, what="recording", max_bytes=MAX_RECORDING_BYTES)
+    except ConfigError as err:
+        raise RecordingError(str(err)) from err
+    try:
+        with path.open("rb") as f:
+            sc = _scan(f, path.stat().st_size)
+    except OSError as err:
+        raise RecordingError(f"cannot read {path}: {err.strerror}") from err
+    problems = sc.problems
+    if sc.meta is None:
+        raise RecordingError(f"{path}: not a tdarc-hil recording (no tdarc.run metadata"
+                             f"{'; ' + problems[0] if problems else ''})")
+    if not sc.complete and not problems:
+        problems.append("the file has no footer: the writer did not finish it")
+    if sc.complete and sc.end is None:
+        problems.append("no tdarc.end record: the writer did not stop cleanly")
+    counts = {topic: len(msgs) for topic, msgs in sc.raw.items()}
+    summary_counts = None
+    if sc.stats is not None:
+        summary_counts = {topic: int(sc.stats.channel_message_counts.get(cid, 0))
+                          for cid, topic in sc.channels.items()}
+    written = (sc.end or {}).get("messages")
+    if isinstance(written, dict):
+        for topic, n in written.items():
+            if counts.get(topic, 0) != n:
+                problems.append(f"{topic}: {counts.get(topic, 0)} messages read,"
+                                f" {n} written")
+    if sc.end and sc.end.get("cycles_dropped"):
+        problems.append(f"{sc.end['cycles_dropped']} cycles were dropped by the telemetry ring"
+                        " (the worker fell behind); they are missing from every channel")
+    run = _assemble(path, sc.meta, sc.raw, sc.encodings, counts, summary_counts, sc.end,
+                    sc.complete, problems)
+    run.epoch_ns = sc.epoch_ns
+    return run
+
+
+def _loads(msgs: list[bytes]) -> list[dict[str, Any]]:
+    return [json.loads(m) for m in msgs]
+
+
+@dataclass
+class _Columns:
+    """The per-cycle channels of a file as arrays, whatever their encoding."""
+
+    timing_cycle: NDArray[np.int64]
+    t_ns: NDArray[np.int64]
+    state: NDArray[np.int64]
+    lateness_ns: NDArray[np.int64]
+    compute_ns: NDArray[np.int64]
+    #: per leg: (cycles, q_d (n, joints), e = q_d - q, tau)
+    states: list[tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
+                       NDArray[np.float64]]]
+    #: per leg: (cycles, gains (n, 5))
+    gains: list[tuple[NDArray[np.int64], NDArray[np.float64]]]
+
+
+def _columns_cdr(robot: str, legs: list[dict[str, Any]],
+                 raw: dict[str, list[bytes]]) -> _Columns:
+    timing = schemas.decode(schemas.TIMING, raw.get(topic_timing(robot), []))
+    col = _Columns(timing["cycle"].astype(np.int64), timing["t_ns"].astype(np.int64),
+                   timing["state"].astype(np.int64),
+                   timing["timing"][:, 0].astype(np.int64),
+                   timing["timing"][:, 1].astype(np.int64), [], [])
+    e_col = schemas.JOINT_FIELDS.index("e_rad")
+    qd_col = schemas.JOINT_FIELDS.index("q_d_rad")
+    tau_col = schemas.JOINT_FIELDS.index("tau_nm")
+    for leg in legs:
+        mtype = schemas.leg_state_type(str(leg["name"]), list(leg["joints"]))
+        st = schemas.decode(mtype, raw.get(topic_state(robot, leg["name"]), []))
+        j = st["joints"].astype(np.float64)
+        col.states.append((st["cycle"].astype(np.int64), j[:, :, qd_col], j[:, :, e_col],
+                           j[:, :, tau_col]))
+        g = schemas.decode(schemas.GAINS, raw.get(topic_gains(robot, leg["name"]), []))
+        col.gains.append((g["cycle"].astype(np.int64), g["gains"].astype(np.float64)))
+    return col
+
+
+def _columns_json(robot: str, legs: list[dict[str, Any]],
+                  raw: dict[str, list[bytes]]) -> _Columns:
+    """Recordings written before the CDR channels: JSON on every channel."""
+    timing = _loads(raw.get(topic_timing(robot), []))
+    col = _Columns(
+        np.array([m["cycle"] for m in timing], dtype=np.int64),
+        np.array([m["t_ns"] for m in timing], dtype=np.int64),
+        np.array([DaemonState[m["state"]].value for m in timing], dtype=np.int64),
+        np.array([m["lateness_ns"] for m in timing], dtype=np.int64),
+        np.array([m["compute_ns"] for m in timing], dtype=np.int64), [], [])
+    for leg in legs:
+        msgs = _loads(raw.get(topic_state(robot, leg["name"]), []))
+        joints = list(leg["joints"])
+        cycles = np.array([m["cycle"] for m in msgs], dtype=np.int64)
+        vals = np.array([[[_num_or_nan(m["joints"][name][k])
+                           for k in ("q_d_rad", "q_rad", "tau_nm")] for name in joints]
+                         for m in msgs], dtype=np.float64).reshape(len(msgs), len(joints), 3)
+        col.states.append((cycles, vals[:, :, 0], vals[:, :, 0] - vals[:, :, 1],
+                           vals[:, :, 2]))
+        gmsgs = _loads(raw.get(topic_gains(robot, leg["name"]), []))
+        col.gains.append((
+            np.array([m["cycle"] for m in gmsgs], dtype=np.int64),
+            np.array([[_num_or_nan(m.get(g)) for g in GAIN_NAMES] for m in gmsgs],
+                     dtype=np.float64).reshape(len(gmsgs), len(GAIN_NAMES))))
+    return col
+
+
+def _assemble(
+    path: Path,
+    meta: dict[str, Any],
+    raw: dict[str, list[bytes]],
+    encodings: dict[str, tuple[str, str]],
+    counts: dict[str, int],
+    summary_counts: dict[str, int] | None,
+    end: dict[str, Any] | None,
+    complete: bool,
+    problems: list[str],
+) -> RecordedRun:
+    from tdarc_hil.telemetry.sink import scenario_from_dict
+
+    robot = str(meta["robot"])
+    joint_names: list[str] = list(meta["joint_names"])
+    legs = list(meta["legs"])
+    cdr = encodings.get(topic_timing(robot), ("json", ""))[0] == schemas.MESSAGE_ENCODING
+    try:
+        col = (_columns_cdr if cdr else _columns_json)(robot, legs, raw)
+    except ValueError as err:
+        raise RecordingError(f"{path}: a per-cycle message does not match its schema: {err}"
+                             ) from err
+    common = col.timing_cycle
+    for cycles, *_ in (*col.states, *col.gains):
+        common = np.intersect1d(common, cycles)
+    n = int(common.size)
+    rec = RunRecorder(n, n_joints=len(joint_names), n_legs=len(legs))
+
+    def rows(cycles: NDArray[np.int64]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """(rows of ``cycles`` that are common, their row in the recorder), first of each."""
+        _, first = np.unique(cycles, return_index=True)
+        keep = first[np.isin(cycles[first], common)]
+        return keep, np.searchsorted(common, cycles[keep])
+
+    src, dst = rows(col.timing_cycle)
+    rec.t_s[dst] = col.t_ns[src] * 1e-9
+    rec.state[dst] = col.state[src]
+    rec.lateness_ns[dst] = col.lateness_ns[src]
+    rec.compute_ns[dst] = col.compute_ns[src]
+    for li, leg in enumerate(legs):
+        idx = np.array([joint_names.index(j) for j in leg["joints"]], dtype=np.intp)
+        cycles, q_d, e, tau = col.states[li]
+        src, dst = rows(cycles)
+        # q from q_d and e: the error keeps the precision it was recorded with
+        rec.q_d[np.ix_(dst, idx)] = q_d[src]
+        rec.q[np.ix_(dst, idx)] = q_d[src] - e[src]
+        rec.tau[np.ix_(dst, idx)] = tau[src]
+        gcycles, g = col.gains[li]
+        src, dst = rows(gcycles)
+        rec.gains[dst, li] = g[src]
+    rec.n = n
+    lost_cycles = len(col.timing_cycle) - n
+    if lost_cycles:
+        problems.append(f"{lost_cycles} cycles lack a message on some channel and were left out")
+    scenario = None
+    if "scenario" in meta:
+        try:
+            scenario = scenario_from_dict(meta["scenario"])
+        except (KeyError, TypeError, ValueError) as err:
+            problems.append(f"the recorded scenario cannot be rebuilt: {err!r}")
+    return RecordedRun(
+        path=path, meta=meta, recorder=rec, scenario=scenario, counts=counts,
+        summary_counts=summary_counts, end=end, complete=complete, problems=problems,
+        state_changes=_loads(raw.get(topic_state_changes(robot), [])),
+        faults=_loads(raw.get(topic_faults(robot), [])),
+        statuses=_loads(raw.get(topic_status(robot), [])),
+        cycles=common,
+    )
+
+
+def _num_or_nan(v: Any) -> float:
+    return math.nan if v is None else float(v)

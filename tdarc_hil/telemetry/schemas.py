@@ -1,0 +1,220 @@
+"""The per-cycle messages of the loop: one definition for the recording and for live viewers.
+
+Every cycle the loop produces, per leg, a *state* message (per joint: measured and desired
+position and velocity, tracking error, commanded torque) and a *gains* message (the adaptive
+gains and the norms of s and xi), and once a *timing* message (state machine, lateness,
+compute, end-to-end, overruns). They are ROS 2 messages: the schema is a ``.msg`` definition
+(MCAP schema encoding ``ros2msg``), the payload plain little-endian CDR (message encoding
+``cdr``), which Foxglove and the ROS 2 tooling decode natively. Every message is fixed-size, so
+a block of cycles is encoded by numpy in one pass: :func:`leg_state_type` and friends give a
+packed :class:`numpy.dtype` whose bytes *are* the CDR payload (the 4-byte encapsulation header
+``00 01 00 00``, then the fields; CDR aligns each field to its size counted from after the
+header, which the field order here satisfies without padding).
+
+Values are ``float32`` (7 significant digits: 6e-8 rad at 1 rad, far below the 1 urad encoder
+LSB of the protocol); the tracking error ``e_rad`` is computed in double precision before it is
+rounded, so it keeps 7 significant digits of itself, not of q. Integers (cycle, loop time,
+timing) are ``int64``. The paths are those of the earlier JSON messages
+(``/tdarc/<robot>/<leg>/state.joints.<joint>.q_rad``, ``.../gains.c``); the error in degrees,
+once a field, is ``e_rad.@degrees`` in Foxglove.
+
+Used by :mod:`tdarc_hil.telemetry.recording` (MCAP) and by anything that serves the same topics
+live.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tdarc_hil.base.errors import ConfigError
+
+__all__ = [
+    "CDR_HEADER",
+    "GAINS",
+    "GAIN_FIELDS",
+    "JOINT_FIELDS",
+    "MESSAGE_ENCODING",
+    "SCHEMA_ENCODING",
+    "TIMING",
+    "TIMING_FIELDS",
+    "MessageType",
+    "decode",
+    "encode_gains",
+    "encode_leg_state",
+    "encode_timing",
+    "leg_state_type",
+]
+
+SCHEMA_ENCODING: Final = "ros2msg"
+MESSAGE_ENCODING: Final = "cdr"
+#: CDR encapsulation: representation CDR_LE (0x0001, big-endian on the wire), options 0.
+CDR_HEADER: Final = b"\x00\x01\x00\x00"
+_HEADER_U32: Final = int.from_bytes(CDR_HEADER, "little")
+#: Per-joint fields of a state message, in order (e_rad = q_d - q).
+JOINT_FIELDS: Final = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "tau_nm")
+#: Fields of a gains message after cycle and t_ns (as :data:`tdarc_hil.analysis.record.GAIN_NAMES`).
+GAIN_FIELDS: Final = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
+#: Fields of a timing message after cycle and t_ns, before the state.
+TIMING_FIELDS: Final = ("lateness_ns", "compute_ns", "end_to_end_ns", "overruns",
+                        "skipped_periods")
+#: The daemon's states, as the timing message's constants (DaemonState values).
+STATE_CONSTANTS: Final = ("DISARMED", "ARMED", "RUNNING", "FAULT")
+_SEPARATOR: Final = "=" * 80
+_FIELD_NAME: Final = re.compile(r"[a-z](?:[a-z0-9]|_(?!_))*(?<!_)")
+
+_HEAD = """int64 cycle          # loop cycle number (skips the periods an overrun skipped)
+int64 t_ns           # loop time since the first cycle, ns (= the MCAP log time)"""
+
+_JOINT_DEFINITION = """# tdarc-hil: one joint at one control cycle
+float32 q_rad        # measured position
+float32 dq_rad_s     # measured velocity
+float32 q_d_rad      # desired position
+float32 dq_d_rad_s   # desired velocity
+float32 e_rad        # tracking error q_d - q (computed in double precision)
+float32 tau_nm       # commanded torque, after the safety limits"""
+
+
+@dataclass(frozen=True)
+class MessageType:
+    """A fixed-size ROS 2 message: its name, its ``.msg`` definition, its CDR layout."""
+
+    name: str  #: ROS 2 type name, ``tdarc/msg/...``
+    definition: str  #: the ``ros2msg`` schema text (with its nested types)
+    dtype: np.dtype[Any]  #: packed layout of one CDR payload, header included
+
+    @property
+    def size(self) -> int:
+        """Bytes of one payload."""
+        return int(self.dtype.itemsize)
+
+    @property
+    def schema_data(self) -> bytes:
+        return self.definition.encode()
+
+
+def _check_field(name: str, what: str) -> None:
+    if not _FIELD_NAME.fullmatch(name):
+        raise ConfigError(f"{what} {name!r} cannot name a ROS 2 message field: use lower-case"
+                          " letters, digits and single underscores, starting with a letter")
+
+
+def leg_state_type(leg: str, joints: Sequence[str]) -> MessageType:
+    """The state message of a leg with ``joints`` (one nested JointSample per joint)."""
+    _check_field(leg, "leg name")
+    for joint in joints:
+        _check_field(joint, "joint name")
+    camel = "".join(part.capitalize() for part in leg.split("_"))
+    joints_type = f"tdarc/{camel}LegJoints"
+    definition = "\n".join([
+        f"# tdarc-hil: the {leg} leg's joints at one control cycle",
+        _HEAD,
+        f"{joints_type} joints",
+        _SEPARATOR,
+        f"MSG: {joints_type}",
+        *(f"tdarc/JointSample {j}" for j in joints),
+        _SEPARATOR,
+        "MSG: tdarc/JointSample",
+        _JOINT_DEFINITION,
+        "",
+    ])
+    dtype = np.dtype([("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
+                      ("joints", "<f4", (len(joints), len(JOINT_FIELDS)))])
+    return MessageType(f"tdarc/msg/{camel}LegState", definition, dtype)
+
+
+GAINS: Final = MessageType(
+    "tdarc/msg/Gains",
+    "\n".join([
+        "# tdarc-hil: one leg's adaptive gains at one control cycle",
+        _HEAD,
+        "float32 beta0_hat    # adaptive gain beta0_hat",
+        "float32 beta1_hat    # adaptive gain beta1_hat",
+        "float32 c            # switching gain c",
+        "float32 s_norm       # ||s||, the sliding variable",
+        "float32 xi_norm      # ||xi||",
+        "float32 at_upper     # gains on an upper bound: bit 0 beta0_hat (ARTDC: c) on beta_max,"
+        " bit 1 beta1_hat on beta_max, bit 2 c on c_max; 0 none",
+        "",
+    ]),
+    np.dtype([("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
+              ("gains", "<f4", (len(GAIN_FIELDS),))]),
+)
+
+TIMING: Final = MessageType(
+    "tdarc/msg/Timing",
+    "\n".join([
+        "# tdarc-hil: the loop's timing and state at one control cycle",
+        *(f"uint8 {name}={value}" for value, name in enumerate(STATE_CONSTANTS)),
+        _HEAD,
+        "int64 lateness_ns    # wake-up minus deadline",
+        "int64 compute_ns     # replies in to torque frames out",
+        "int64 end_to_end_ns  # SYNC sent to torque frames sent",
+        "int64 overruns       # overruns so far",
+        "int64 skipped_periods  # periods skipped so far",
+        "uint8 state          # the daemon's state (the constants above)",
+        "",
+    ]),
+    np.dtype([("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
+              ("timing", "<i8", (len(TIMING_FIELDS),)), ("state", "u1")]),
+)
+
+
+def _blank(mtype: MessageType, recs: NDArray[Any]) -> NDArray[Any]:
+    out = np.empty(recs.shape[0], dtype=mtype.dtype)
+    out["header"] = _HEADER_U32
+    out["cycle"] = recs["cycle"]
+    out["t_ns"] = recs["t_ns"]
+    return out
+
+
+def encode_leg_state(mtype: MessageType, recs: NDArray[Any],
+                     idx: Sequence[int] | slice) -> NDArray[Any]:
+    """State payloads of one leg for a block of ring records (``cycle_dtype``), one per row.
+
+    ``idx`` selects the leg's joints in the records' joint order.
+    """
+    out = _blank(mtype, recs)
+    j = out["joints"]
+    q, q_d = recs["q"][:, idx], recs["q_d"][:, idx]
+    j[:, :, 0] = q
+    j[:, :, 1] = recs["dq"][:, idx]
+    j[:, :, 2] = q_d
+    j[:, :, 3] = recs["dq_d"][:, idx]
+    j[:, :, 4] = q_d - q
+    j[:, :, 5] = recs["tau"][:, idx]
+    return out
+
+
+def encode_gains(recs: NDArray[Any], leg: int) -> NDArray[Any]:
+    """Gains payloads of leg number ``leg`` for a block of ring records."""
+    out = _blank(GAINS, recs)
+    out["gains"] = recs["gains"][:, leg, :]
+    return out
+
+
+def encode_timing(recs: NDArray[Any]) -> NDArray[Any]:
+    """Timing payloads for a block of ring records."""
+    out = _blank(TIMING, recs)
+    t = out["timing"]
+    for k, name in enumerate(TIMING_FIELDS):
+        t[:, k] = recs[name]
+    out["state"] = recs["state"]
+    return out
+
+
+def decode(mtype: MessageType, payloads: Sequence[bytes]) -> NDArray[Any]:
+    """Payloads of one type back into a structured array (a damaged one raises ValueError)."""
+    size = mtype.size
+    bad = [len(p) for p in payloads if len(p) != size]
+    if bad:
+        raise ValueError(f"{mtype.name}: a payload of {bad[0]} bytes, expected {size}")
+    out = np.frombuffer(b"".join(payloads), dtype=mtype.dtype)
+    if out.size and not (out["header"] == _HEADER_U32).all():
+        raise ValueError(f"{mtype.name}: a payload is not little-endian CDR")
+    return out

@@ -1,0 +1,530 @@
+"""The telemetry worker process: shared rings in, Zenoh batches and an MCAP file out.
+
+Started by :meth:`tdarc_hil.telemetry.sink.TelemetrySink.start` as ``python -m
+tdarc_hil.telemetry.worker`` (a fresh interpreter: no lock, thread or GIL shared with the
+control loop), its :class:`~tdarc_hil.telemetry.sink.WorkerSpec` arriving length-prefixed on
+stdin. It first leaves any real-time scheduling the daemon may have (``SCHED_OTHER``, nice +5,
+off the daemon's CPUs: those it is told, or the inherited affinity if that is restricted),
+opens the MCAP file and the Zenoh session, reports ``{"kind": "ready"}`` as a JSON line on
+stdout, then loops:
+
+- pop every cycle and event record the loop has written;
+- MCAP: every cycle on its channels, every event; a chunk flush at least every ``flush_s``;
+- Zenoh: per leg, state and gains in batches of ``batch_cycles`` (a partial batch after
+  ``batch_s``), the loop statistics at 10 Hz and the status at 2 Hz and on every event, all
+  with congestion control DROP: a slow subscriber costs samples, never a stall;
+- sleep until the next wake-up, every :data:`WAKE_PERIOD_S` (at once if it fell behind).
+
+It stops when the loop's side marks the rings finished (after draining them completely) or when
+the daemon's process is gone (end of file on stdin); either way it finishes the MCAP file
+(summary and index) and reports ``{"kind": "done", "body": stats}``. A failure is reported as
+``{"kind": "error", "body": traceback}`` and exit code 1.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import pickle
+import select
+import sys
+import time
+import traceback
+from multiprocessing import resource_tracker
+from typing import IO, TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tdarc_hil.loop.daemon import DaemonState
+from tdarc_hil.loop.latency import CAUSES
+from tdarc_hil.telemetry.recording import McapRunWriter
+from tdarc_hil.telemetry.shm import USER, ShmRing
+from tdarc_hil.telemetry.sink import (
+    _LEN,
+    EVENT_DTYPE,
+    GAIN_FIELDS,
+    SCHEMA_GAINS,
+    SCHEMA_LOOP,
+    SCHEMA_STATE,
+    SCHEMA_STATUS,
+    STATE_FIELDS,
+    EventKind,
+    WorkerSpec,
+    cycle_dtype,
+    gains_key,
+    loop_key,
+    percentiles_us,
+    state_key,
+    status_key,
+    zenoh_config,
+)
+
+if TYPE_CHECKING:
+    from tdarc_hil.telemetry.foxglove_live import FoxgloveLive
+
+log = logging.getLogger(__name__)
+
+#: The worker wakes this often and takes what the loop wrote meanwhile (20 cycles at 1 kHz):
+#: each wake costs tens of microseconds of Python whatever it finds, so it finds many cycles.
+#: A pop that comes back full (it fell behind) is followed at once by the next.
+WAKE_PERIOD_S = 0.02
+LOOP_PERIOD_S = 0.1
+STATUS_PERIOD_S = 0.5
+#: Cycles of the loop-statistics window.
+WINDOW_CYCLES = 1000
+POP_MAX = 4096
+_STATE_NAMES = {int(s): s.name for s in DaemonState}
+
+
+def leave_realtime(avoid_cpus: tuple[int, ...]) -> list[str]:
+    """Drop SCHED_FIFO/RR, lower the priority and move off the loop's CPUs; notes on failure."""
+    notes = []
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError as err:
+        notes.append(f"could not reset to SCHED_OTHER: {err.strerror}")
+    try:
+        os.nice(5)
+    except OSError as err:  # pragma: no cover - raising niceness is always allowed
+        notes.append(f"nice failed: {err.strerror}")
+    online = set(range(os.cpu_count() or 1))
+    inherited = set(os.sched_getaffinity(0))
+    # a restricted inherited affinity is the loop's pinning (the daemon set it before us)
+    avoid = set(avoid_cpus) or (inherited if inherited != online else set())
+    if avoid:
+        others = online - avoid
+        if others:
+            try:
+                os.sched_setaffinity(0, others)
+            except OSError as err:
+                notes.append(f"CPU affinity {sorted(others)} not set: {err.strerror}")
+    return notes
+
+
+def _clean(value: Any) -> Any:
+    """JSON has no NaN or infinity: such values become null, in nested lists and dicts too."""
+    if isinstance(value, list):
+        return [_clean(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class Worker:
+    """One worker's state; :meth:`run` is its loop (see the module docstring)."""
+
+    def __init__(self, spec: WorkerSpec) -> None:
+        self.spec = spec
+        self.opts = spec.options
+        self.meta = spec.meta
+        self.robot = str(spec.meta["robot"])
+        joint_names: list[str] = list(spec.meta["joint_names"])
+        self.legs: list[tuple[str, list[str], list[int]]] = [
+            (str(leg["name"]), list(leg["joints"]),
+             [joint_names.index(j) for j in leg["joints"]]) for leg in spec.meta["legs"]]
+        self.counter_fields: list[str] = list(spec.meta["counter_fields"])
+        self.cycles = _attach(cycle_dtype(spec.n_joints, spec.n_legs), spec.cycle_ring)
+        self.events = _attach(EVENT_DTYPE, spec.event_ring)
+        self.mcap: McapRunWriter | None = None
+        self.live: FoxgloveLive | None = None
+        self.epoch_ns = 0  # Unix time of loop time 0, from the ring's header (0: not yet)
+        self.session: Any = None
+        self.pubs: dict[str, Any] = {}
+        self.stats: dict[str, Any] = {
+            "cycles_read": 0, "events_read": 0, "zenoh_puts": 0, "zenoh_samples": 0,
+            "mcap_messages": 0, "mcap_flushes": 0, "busy_s": 0.0, "started": time.time(),
+        }
+        self.pending: list[NDArray[Any]] = []
+        self.pending_n = 0
+        self.pending_since = 0.0
+        #: the last WINDOW_CYCLES cycles' lateness, compute and end-to-end (a ring, rows)
+        self.window = np.zeros((3, WINDOW_CYCLES), dtype=np.int64)
+        self.window_n = 0
+        self.last: NDArray[Any] | None = None
+        self.state_changes: list[dict[str, Any]] = []
+        self.faults: list[dict[str, Any]] = []
+        self.counters: dict[str, Any] = {}
+        self.late_cycles: dict[str, int] = {}
+        self.status_dirty = True
+        self.next_loop = 0.0
+        self.next_status = 0.0
+        self.rate_mark = (time.monotonic(), 0)
+        self.cycles_per_s = 0.0
+        try:
+            if self.opts.record_path is not None:
+                self.mcap = McapRunWriter(self.opts.record_path, spec.meta,
+                                          flush_s=self.opts.flush_s)
+            if self.opts.foxglove_port is not None:
+                from tdarc_hil.telemetry.foxglove_live import FoxgloveLive
+
+                self.live = FoxgloveLive(spec.meta, self.opts.foxglove_port)
+            if self.opts.publish:
+                self._open_zenoh()
+        except BaseException:
+            self.close(finish=False)
+            raise
+
+    def _open_zenoh(self) -> None:
+        import zenoh
+
+        cfg = zenoh_config(listen=self.opts.listen, config_file=self.opts.zenoh_config,
+                           own_keys=f"tdarc/{self.robot}/**")
+        self.session = zenoh.open(cfg)
+        drop = zenoh.CongestionControl.DROP
+        keys = [loop_key(self.robot), status_key(self.robot)]
+        for leg, _, _ in self.legs:
+            keys += [state_key(self.robot, leg), gains_key(self.robot, leg)]
+        for key in keys:
+            self.pubs[key] = self.session.declare_publisher(
+                key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=drop)
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def run(self, parent_fd: int) -> dict[str, Any]:
+        """Loop until the rings are finished or ``parent_fd`` (the daemon's pipe) closes."""
+        parent_gone = False
+        cpu0 = time.process_time()
+        while True:
+            t0 = time.perf_counter()
+            got = self._step()
+            now = time.monotonic()
+            self._periodic(now, final=False)
+            if got:
+                self.stats["busy_s"] += time.perf_counter() - t0
+                if self.cycles.pending() >= POP_MAX:
+                    continue  # behind: take the rest now
+            elif self.cycles.stopped and self.cycles.pending() == 0:
+                break
+            if _closed(parent_fd):
+                parent_gone = True
+                break
+            time.sleep(max(0.0, t0 + WAKE_PERIOD_S - time.perf_counter()))
+        while self._step():  # whatever was written before the stop mark
+            pass
+        self._periodic(time.monotonic(), final=True)
+        self.stats["parent_gone"] = parent_gone
+        # CPU time of the loop, idle wake-ups included (busy_s is wall time while busy)
+        self.stats["cpu_s"] = time.process_time() - cpu0
+        return self._finish()
+
+    @property
+    def outputs(self) -> list[McapRunWriter | FoxgloveLive]:
+        """Where cycles and events go: the MCAP file and the live server, as configured."""
+        return [out for out in (self.mcap, self.live) if out is not None]
+
+    def _take_epoch(self) -> None:
+        """The time base, once the loop's side has written it (before its first record)."""
+        epoch = int(self.cycles.header[USER])
+        if epoch:
+            self.epoch_ns = epoch
+            for out in self.outputs:
+                out.set_epoch(epoch)
+
+    def _step(self) -> bool:
+        evs = self.events.pop(256) if self.events.pending() else None
+        recs = self.cycles.pop(POP_MAX)
+        if not self.epoch_ns:  # written before the first record was: there if records are
+            self._take_epoch()
+        if evs is not None and evs.size:
+            self._on_events(evs)
+        if recs.size:
+            self._on_cycles(recs)
+        return bool((evs is not None and evs.size) or recs.size)
+
+    def _on_cycles(self, recs: NDArray[Any]) -> None:
+        self.stats["cycles_read"] += int(recs.size)
+        for out in self.outputs:
+            out.write_cycles(recs)
+        self.last = recs[-1]  # recs is the worker's own copy
+        if self.session is not None:
+            self._window_add(recs)
+            if not self.pending:
+                self.pending_since = time.monotonic()
+            self.pending.append(recs)
+            self.pending_n += int(recs.size)
+            if self.pending_n >= self.opts.batch_cycles:
+                self._publish_batches(partial=False)
+
+    def _window_add(self, recs: NDArray[Any]) -> None:
+        """Into the loop-statistics window (only published: kept only with Zenoh on)."""
+        tail = recs[-WINDOW_CYCLES:]
+        k = int(tail.size)
+        at = np.arange(self.window_n, self.window_n + k) % WINDOW_CYCLES
+        for row, name in enumerate(("lateness_ns", "compute_ns", "end_to_end_ns")):
+            self.window[row, at] = tail[name]
+        self.window_n += k
+
+    def _windowed(self, row: int) -> NDArray[np.int64]:
+        return self.window[row, :min(self.window_n, WINDOW_CYCLES)]
+
+    def _on_events(self, evs: NDArray[Any]) -> None:
+        self.stats["events_read"] += int(evs.size)
+        for ev in evs:
+            kind, cycle, t_ns = int(ev["kind"]), int(ev["cycle"]), int(ev["t_ns"])
+            data = ev["data"][: int(ev["length"])].tobytes()
+            if kind == EventKind.COUNTERS:
+                self._on_counters(cycle, t_ns, np.frombuffer(data, dtype="<i8").tolist())
+                continue
+            body = json.loads(data.decode())
+            if kind == EventKind.STATE_CHANGE:
+                item = {"cycle": cycle, "t_ns": t_ns, **body}
+                self.state_changes.append(item)
+                self.state_changes = self.state_changes[-20:]
+                for out in self.outputs:
+                    out.write_state_change(cycle, t_ns, body["state"], body["why"])
+                self.status_dirty = True
+            elif kind == EventKind.FAULT:
+                self.faults.append({"cycle": cycle, "t_ns": t_ns, **body})
+                self.faults = self.faults[-50:]
+                for out in self.outputs:
+                    out.write_fault(cycle, t_ns, body["reason"], body["message"])
+                self.status_dirty = True
+
+    def _on_counters(self, cycle: int, t_ns: int, vals: list[int]) -> None:
+        state = _STATE_NAMES.get(vals[0], str(vals[0]))
+        k = len(self.counter_fields)
+        legs = {name: dict(zip(self.counter_fields, vals[3 + i * k: 3 + (i + 1) * k],
+                               strict=True))
+                for i, (name, _, _) in enumerate(self.legs) if len(vals) >= 3 + (i + 1) * k}
+        late = vals[3 + len(self.legs) * k:]
+        self.late_cycles = dict(zip(CAUSES, late, strict=True)) if len(late) == len(CAUSES) \
+            else {}
+        self.counters = {"state": state, "legs": legs, "ring_dropped": vals[1],
+                         "events_dropped": vals[2]}
+        body = {"state": state, "legs": {n: {"counters": c} for n, c in legs.items()},
+                "ring_dropped": vals[1], "events_dropped": vals[2],
+                "late_cycles_by_cause": self.late_cycles}
+        for out in self.outputs:
+            out.write_status(cycle, t_ns, body)
+
+    # -- zenoh ------------------------------------------------------------------------------
+
+    def _put(self, key: str, payload: dict[str, Any]) -> None:
+        try:
+            data = json.dumps(payload, allow_nan=False)
+        except ValueError:
+            data = json.dumps(_clean(payload), allow_nan=False)
+        self.pubs[key].put(data)
+        self.stats["zenoh_puts"] += 1
+
+    def _publish_batches(self, *, partial: bool) -> None:
+        if not self.pending:
+            return
+        recs = np.concatenate(self.pending) if len(self.pending) > 1 else self.pending[0]
+        b = self.opts.batch_cycles
+        n_full = (recs.size // b) * b
+        upto = recs.size if partial else n_full
+        for start in range(0, upto, b):
+            self._publish_batch(recs[start:min(start + b, upto)])
+        rest = recs[upto:]
+        self.pending = [rest] if rest.size else []
+        self.pending_n = int(rest.size)
+        self.pending_since = time.monotonic()
+
+    def _publish_batch(self, recs: NDArray[Any]) -> None:
+        cycles = recs["cycle"].tolist()
+        t_ns = recs["t_ns"].tolist()
+        dropped = self.cycles.dropped
+        head = {"robot": self.robot, "dropped_total": dropped}
+        for li, (leg, joints, idx) in enumerate(self.legs):
+            q, q_d = recs["q"][:, idx], recs["q_d"][:, idx]
+            cols = [q.tolist(), recs["dq"][:, idx].tolist(), q_d.tolist(),
+                    recs["dq_d"][:, idx].tolist(), (q_d - q).tolist(),
+                    recs["tau"][:, idx].tolist()]
+            samples = [[c, t, *(col[i] for col in cols)]
+                       for i, (c, t) in enumerate(zip(cycles, t_ns, strict=True))]
+            self._put(state_key(self.robot, leg), {
+                "schema": SCHEMA_STATE, **head, "leg": leg, "joints": joints,
+                "fields": ["cycle", "t_ns", *STATE_FIELDS], "samples": samples})
+            g = recs["gains"][:, li, :].tolist()
+            self._put(gains_key(self.robot, leg), {
+                "schema": SCHEMA_GAINS, **head, "leg": leg,
+                "fields": ["cycle", "t_ns", *GAIN_FIELDS],
+                "samples": [[c, t, *row] for c, t, row in zip(cycles, t_ns, g, strict=True)]})
+        self.stats["zenoh_samples"] += len(cycles)
+
+    def _loop_payload(self) -> dict[str, Any]:
+        last = self.last
+        return {
+            "schema": SCHEMA_LOOP, "robot": self.robot,
+            "cycle": None if last is None else int(last["cycle"]),
+            "t_ns": None if last is None else int(last["t_ns"]),
+            "state": None if last is None else _STATE_NAMES.get(int(last["state"]), "?"),
+            "window_cycles": min(self.window_n, WINDOW_CYCLES),
+            "lateness_us": percentiles_us(self._windowed(0)),
+            "compute_us": percentiles_us(self._windowed(1)),
+            "end_to_end_us": percentiles_us(self._windowed(2)),
+            "overruns": None if last is None else int(last["overruns"]),
+            "skipped_periods": None if last is None else int(last["skipped_periods"]),
+            "cycles_per_s": self.cycles_per_s,
+            "telemetry": self._telemetry_stats(),
+        }
+
+    def _telemetry_stats(self) -> dict[str, Any]:
+        return {"ring_dropped": self.cycles.dropped, "events_dropped": self.events.dropped,
+                "cycles_read": self.stats["cycles_read"],
+                "zenoh_puts": self.stats["zenoh_puts"],
+                "mcap_messages": self.mcap_count(), "worker_pid": os.getpid()}
+
+    def _status_payload(self) -> dict[str, Any]:
+        last = self.last
+        state = self.counters.get("state") if last is None else _STATE_NAMES.get(
+            int(last["state"]), "?")
+        if self.state_changes and (last is None
+                                   or self.state_changes[-1]["cycle"] > int(last["cycle"])):
+            state = self.state_changes[-1]["state"]
+        legs = {
+            leg["name"]: {"channel": leg["channel"], "controller": leg["controller"],
+                          "joints": leg["joints"],
+                          "counters": self.counters.get("legs", {}).get(leg["name"], {})}
+            for leg in self.meta["legs"]}
+        return {
+            "schema": SCHEMA_STATUS, "robot": self.robot,
+            "cycle": None if last is None else int(last["cycle"]),
+            "t_ns": None if last is None else int(last["t_ns"]),
+            "state": state,
+            "fault": self.faults[-1] if self.faults and state == "FAULT" else None,
+            "faults": self.faults, "state_changes": self.state_changes, "legs": legs,
+            "late_cycles_by_cause": self.late_cycles,
+            "lockstep": self.meta.get("lockstep"), "period_s": self.meta.get("period_s"),
+            "scenario": self.meta.get("scenario", {}).get("name"),
+            "torque_scale": self.meta.get("torque_scale", 1.0),
+            "telemetry": self._telemetry_stats(),
+        }
+
+    def mcap_count(self) -> int:
+        return 0 if self.mcap is None else sum(self.mcap.counts.values())
+
+    def _periodic(self, now: float, *, final: bool) -> None:
+        if self.session is not None:
+            if self.pending and (final or now - self.pending_since >= self.opts.batch_s):
+                self._publish_batches(partial=True)
+            if final or now >= self.next_loop:
+                t_mark, c_mark = self.rate_mark
+                if now > t_mark:
+                    self.cycles_per_s = (self.stats["cycles_read"] - c_mark) / (now - t_mark)
+                self.rate_mark = (now, self.stats["cycles_read"])
+                self._put(loop_key(self.robot), self._loop_payload())
+                self.next_loop = now + LOOP_PERIOD_S
+            if final or self.status_dirty or now >= self.next_status:
+                self._put(status_key(self.robot), self._status_payload())
+                self.status_dirty = False
+                self.next_status = now + STATUS_PERIOD_S
+        if self.mcap is not None and (self.mcap.maybe_flush(now) or final):
+            self.stats["mcap_flushes"] += 1
+
+    # -- end --------------------------------------------------------------------------------
+
+    def _finish(self) -> dict[str, Any]:
+        self.stats["ring_dropped"] = self.cycles.dropped
+        self.stats["events_dropped"] = self.events.dropped
+        if self.mcap is not None:
+            counts = self.mcap.close({"cycles_read": self.stats["cycles_read"],
+                                      "cycles_dropped": self.cycles.dropped,
+                                      "events_dropped": self.events.dropped})
+            self.stats["mcap_counts"] = counts
+            self.stats["mcap_messages"] = sum(counts.values())
+            self.stats["mcap_bytes"] = self.mcap.path.stat().st_size
+        self.stats["wall_s"] = time.time() - self.stats.pop("started")
+        return dict(self.stats)
+
+    def close(self, *, finish: bool = True) -> None:
+        if self.live is not None:
+            self.live.close()
+            self.live = None
+        if self.session is not None:
+            for pub in self.pubs.values():
+                pub.undeclare()
+            self.pubs.clear()
+            self.session.close()
+            self.session = None
+        if self.mcap is not None and not finish:
+            try:  # keep the file whole if the writer itself is fine
+                self.mcap.close({"error": "the telemetry worker failed (see its log)"})
+            except Exception:
+                log.exception("could not finish %s; it keeps what was flushed", self.mcap.path)
+                self.mcap.abandon()
+        self.cycles.close()
+        self.events.close()
+
+
+def _attach(dtype: np.dtype[Any], name: str) -> ShmRing:
+    """Attach to the daemon's ring; the daemon's side owns (and unlinks) the segment."""
+    ring = ShmRing(dtype, name=name)
+    # Python < 3.13 registers every attached segment with this process's resource tracker,
+    # which would unlink it when the worker exits (bpo-38119): the owner is the daemon.
+    resource_tracker.unregister(ring._shm._name, "shared_memory")  # type: ignore[attr-defined]
+    return ring
+
+
+def _closed(fd: int) -> bool:
+    """Whether the other end of pipe ``fd`` has gone (readable at end of file)."""
+    ready, _, _ = select.select([fd], [], [], 0)
+    return bool(ready) and os.read(fd, 4096) == b""
+
+
+def _send(out: IO[bytes], kind: str, body: Any) -> None:
+    try:
+        out.write(json.dumps({"kind": kind, "body": body}, default=str).encode() + b"\n")
+        out.flush()
+    except (BrokenPipeError, OSError):  # the daemon is gone; the file is finished anyway
+        pass
+
+
+def _read_spec(stream: IO[bytes]) -> WorkerSpec:
+    head = stream.read(_LEN.size)
+    if len(head) != _LEN.size:
+        raise SystemExit("tdarc_hil.telemetry.worker: no worker spec on stdin"
+                         " (it is started by the daemon, not by hand)")
+    (n,) = _LEN.unpack(head)
+    spec = pickle.loads(stream.read(n))
+    if not isinstance(spec, WorkerSpec):
+        raise SystemExit("tdarc_hil.telemetry.worker: stdin did not hold a WorkerSpec")
+    return spec
+
+
+def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
+    """The worker process (see the module docstring); returns its exit code."""
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+    spec = _read_spec(stdin)
+    notes = leave_realtime(spec.avoid_cpus)
+    try:
+        worker = Worker(spec)
+    except Exception as err:
+        _send(stdout, "error", f"{type(err).__name__}: {err}")
+        return 1
+    try:
+        _send(stdout, "ready", {"pid": os.getpid(), "notes": notes,
+                                "listen": list(spec.options.listen) if worker.session else [],
+                                "record": str(spec.options.record_path or ""),
+                                "foxglove": None if worker.live is None
+                                else f"ws://127.0.0.1:{worker.live.port}"})
+        stats = worker.run(stdin.fileno())
+    except OSError as err:
+        # the environment, not a bug (a full disk, say): one line for the daemon's status and
+        # log, the traceback in the worker's own log
+        where = f" {err.filename}" if err.filename else ""
+        _send(stdout, "error", f"recording or publishing stopped:{where} {err.strerror or err}"
+                               f" ({type(err).__name__})")
+        log.exception("telemetry worker stopped")
+        worker.close(finish=False)
+        return 1
+    except Exception:
+        _send(stdout, "error", traceback.format_exc())
+        log.exception("telemetry worker failed")
+        worker.close(finish=False)
+        return 1
+    worker.close()
+    _send(stdout, "done", stats)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(worker_main(sys.stdin.buffer, sys.stdout.buffer))

@@ -1,0 +1,88 @@
+"""The package layers of the README's layout: no module imports from a layer above its own.
+
+Every ``import`` and ``from ... import`` is read from the source (including imports inside
+functions, which run later but still make the dependency), so an upward import fails here
+before it becomes a cycle.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Bottom first; a package may import its own layer's modules and anything below it.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("tdarc_hil.base",),
+    ("drivers",),
+    ("tdarc_hil.model",),
+    ("tdarc_hil.control", "sim_joints"),
+    ("tdarc_hil.loop",),
+    ("tdarc_hil.analysis",),
+    ("tdarc_hil.telemetry",),
+    ("tdarc_hil.service",),
+    ("tdarc_hil.studies",),
+    ("tdarc_hil.cli",),
+)
+_LAYER_OF = {pkg: i for i, pkgs in enumerate(LAYERS) for pkg in pkgs}
+_TOP = {"tdarc_hil", "drivers", "sim_joints"}
+
+
+def _package(module: str) -> str | None:
+    """The layered package ``module`` belongs to (None for the top-level ``tdarc_hil``)."""
+    for pkg in sorted(_LAYER_OF, key=len, reverse=True):
+        if module == pkg or module.startswith(pkg + "."):
+            return pkg
+    return None
+
+
+def _modules() -> list[tuple[str, Path]]:
+    paths = [*ROOT.glob("tdarc_hil/**/*.py"), *ROOT.glob("drivers/*.py"),
+             *ROOT.glob("sim_joints/*.py")]
+    out = []
+    for path in sorted(paths):
+        name = ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        out.append((name, path))
+    return out
+
+
+def _imports(path: Path) -> set[str]:
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found.add(node.module)
+            found.update(f"{node.module}.{alias.name}" for alias in node.names)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+    return {m for m in found if m.split(".")[0] in _TOP}
+
+
+def test_every_module_belongs_to_a_layer() -> None:
+    loose = [name for name, _ in _modules()
+             if _package(name) is None and name not in {"tdarc_hil", "tdarc_hil.__main__"}]
+    assert loose == [], f"modules outside every layer of the README's layout: {loose}"
+
+
+@pytest.mark.parametrize(("name", "path"), _modules(), ids=[n for n, _ in _modules()])
+def test_no_import_from_a_layer_above(name: str, path: Path) -> None:
+    own = _package(name)
+    if own is None:
+        return  # tdarc_hil/__init__.py and __main__.py sit outside the layers
+    upward = sorted(m for m in _imports(path)
+                    if (pkg := _package(m)) is not None and _LAYER_OF[pkg] > _LAYER_OF[own])
+    assert upward == [], f"{name} (layer {_LAYER_OF[own]}) imports from above: {upward}"
+
+
+@pytest.mark.parametrize(("top", "allowed"), [
+    ("drivers", {"tdarc_hil.base", "drivers"}),
+    ("sim_joints", {"tdarc_hil.base", "tdarc_hil.model", "drivers", "sim_joints"}),
+])
+def test_drivers_and_the_emulator_use_nothing_of_the_daemon(top: str, allowed: set[str]) -> None:
+    for name, path in _modules():
+        if name.split(".")[0] != top:
+            continue
+        used = {pkg for m in _imports(path) if (pkg := _package(m)) is not None}
+        assert used <= allowed, f"{name} imports {sorted(used - allowed)}"
