@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import os
 import re
 import subprocess
@@ -109,16 +110,16 @@ def test_a_bad_desired_trajectory_faults_or_is_limited_and_nothing_non_finite_is
     running_with_history(r)
     knee = JOINT_NAMES.index("r_knee")
     which = ("q_d", "dq_d", "ddq_d").index(signal)
-    original = SmoothStart.desired
+    original = SmoothStart.desired_floats
     inject = [True]
 
-    def desired(self: SmoothStart, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def desired(self: SmoothStart, t_s: float) -> tuple[list[float], list[float], list[float]]:
         out = original(self, t_s)
         if inject[0]:
             out[which][knee] = BAD_VALUES[value]
         return out
 
-    monkeypatch.setattr(SmoothStart, "desired", desired)
+    monkeypatch.setattr(SmoothStart, "desired_floats", desired)
     frames = r.cycle(q_rad=0.005)
     assert_framed_within_limits(r, frames)
     if value in NON_FINITE:
@@ -147,14 +148,14 @@ def test_a_non_finite_desired_value_is_named_as_such(
 ) -> None:
     running_with_history(r)
     knee = JOINT_NAMES.index("r_knee")
-    original = SmoothStart.desired
+    original = SmoothStart.desired_floats
 
-    def desired(self: SmoothStart, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def desired(self: SmoothStart, t_s: float) -> tuple[list[float], list[float], list[float]]:
         out = original(self, t_s)
-        out[0][knee] = np.nan
+        out[0][knee] = math.nan
         return out
 
-    monkeypatch.setattr(SmoothStart, "desired", desired)
+    monkeypatch.setattr(SmoothStart, "desired_floats", desired)
     r.cycle(q_rad=0.005)
     assert r.daemon.fault is not None
     assert "r_knee" in r.daemon.fault.message and "desired" in r.daemon.fault.message

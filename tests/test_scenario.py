@@ -193,6 +193,26 @@ def test_smooth_start_derivatives_agree_with_finite_differences() -> None:
         assert ddq == pytest.approx((dqp - dqm) / (2 * h), abs=1e-6)
 
 
+@pytest.mark.parametrize("name", ["s1-slow", "s1-fast", "s2"])
+def test_the_daemons_float_trajectory_is_bit_for_bit_the_arrays(name: str) -> None:
+    """``desired_floats`` (the 1 kHz path) gives exactly ``desired``'s values, through the
+    blend, after it and where a limit holds a joint, and counts the holds alike."""
+    s = _load(name)
+    rng = np.random.default_rng(7)
+    q_meas = s.home_q_rad + rng.uniform(-0.2, 0.2, 6)
+    lo = s.home_q_rad - 0.05  # tight limits: the trajectory crosses them often
+    hi = s.home_q_rad + np.abs(s.amplitude_rad) * 0.5
+    arrays = s.smooth_start(q_meas, 0.7, q_min_rad=lo, q_max_rad=hi)
+    floats = s.smooth_start(q_meas, 0.7, q_min_rad=lo, q_max_rad=hi)
+    times = np.concatenate([[-1.0, 0.0, 0.7], rng.uniform(0.0, 12.0, 400)])
+    for t in times.tolist():
+        want = arrays.desired(t)
+        got = floats.desired_floats(t)
+        for g, w in zip(got, want, strict=True):
+            assert np.array(g).tobytes() == w.tobytes(), t  # the same bits, -0.0 too
+    assert floats.holds == arrays.holds > 0
+
+
 def test_smooth_start_defaults_to_the_files_blend_time() -> None:
     s = _load("s2")
     blend = SmoothStart(s, np.zeros(6), 0.0)

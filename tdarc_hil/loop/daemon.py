@@ -242,7 +242,10 @@ class Daemon:
         self._holds_before = 0  # envelope holds of the trajectories before this one
         self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
                                                   for leg in self.legs}
-        self._desired: tuple[FloatArray, FloatArray] = (self._qd_all, self._dqd_all)
+        # what _emit records as q_d, dq_d while RUNNING: the trajectory's, from the first cycle
+        # the law ran (the cycle that starts RUNNING keeps the previous cycle's record)
+        self._desired: tuple[list[float] | FloatArray, list[float] | FloatArray] = (
+            self._qd_all, self._dqd_all)
         self._buses = tuple(buses)
         #: nothing arrives on these buses while the loop does not wait (in-process lock-step)
         self._synchronous = all(b.synchronous for b in buses)
@@ -736,18 +739,19 @@ class Daemon:
     def _run_laws(self, sample_ns: int) -> None:
         """RUNNING: trajectory, then per leg estimation, law and safety (or hold)."""
         assert self._trajectory is not None
-        q_d, dq_d, ddq_d = self._trajectory.desired((sample_ns - self._t_run_ns) * 1e-9)
-        if not math.isfinite(float(q_d.sum() + dq_d.sum() + ddq_d.sum())):
-            bad = first_non_finite(JOINT_NAMES, **{"desired position": q_d,
-                                                   "desired velocity": dq_d,
-                                                   "desired acceleration": ddq_d})
+        # Python floats, as the kernel takes them (bit for bit the arrays of ``desired``)
+        q_d, dq_d, ddq_d = self._trajectory.desired_floats(
+            (sample_ns - self._t_run_ns) * 1e-9)
+        if not math.isfinite(sum(q_d) + sum(dq_d) + sum(ddq_d)):
+            bad = first_non_finite(JOINT_NAMES, **{"desired position": np.array(q_d),
+                                                   "desired velocity": np.array(dq_d),
+                                                   "desired acceleration": np.array(ddq_d)})
             self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")
             return
-        desired = (q_d.tolist(), dq_d.tolist(), ddq_d.tolist())  # the kernel's floats
         for leg in self.legs:
             if leg.n_fresh < len(leg.names):
                 leg.counters.held_cycles += 1
-            elif not self._run_leg(leg, sample_ns, *desired):
+            elif not self._run_leg(leg, sample_ns, q_d, dq_d, ddq_d):
                 return
         self._desired = (q_d, dq_d)
 

@@ -453,8 +453,8 @@ class SmoothStart:
     smoothly inwards; :attr:`holds` counts the calls that had to.
     """
 
-    __slots__ = ("_hi", "_lo", "_out", "blend_s", "holds", "q_start_rad", "scenario",
-                 "t_start_s")
+    __slots__ = ("_amp_f", "_hi", "_hi_f", "_home_f", "_lo", "_lo_f", "_out", "_q0_f",
+                 "blend_s", "holds", "q_start_rad", "scenario", "t_start_s")
 
     def __init__(
         self,
@@ -485,6 +485,12 @@ class SmoothStart:
         self._hi = np.broadcast_to(np.asarray(
             np.inf if q_max_rad is None else q_max_rad, dtype=np.float64), (N_JOINTS,))
         self.holds = 0
+        # the same, as Python floats, for :meth:`desired_floats`
+        self._amp_f: list[float] = scenario.amplitude_rad.tolist()
+        self._home_f: list[float] = scenario.home_q_rad.tolist()
+        self._lo_f: list[float] = self._lo.tolist()
+        self._hi_f: list[float] = self._hi.tolist()
+        self._q0_f: list[float] = q0.tolist()
 
     def desired(self, t_s: float) -> Desired:
         """Blended ``(q, dq, ddq)`` at ``t_s``; the arrays are reused by the next call."""
@@ -499,6 +505,41 @@ class SmoothStart:
             self.holds += 1
         return self.scenario.blend_into(out, t_s, self.q_start_rad, self.t_start_s,
                                         self.blend_s)
+
+    def desired_floats(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
+        """:meth:`desired` as three new lists of Python floats (the daemon's 1 kHz path).
+
+        The same operations in the same order on the same IEEE doubles, so the values are
+        bit for bit those of :meth:`desired` (``tests/test_scenario.py`` holds them to it),
+        without numpy's per-call cost on 6-element arrays; it counts :attr:`holds` alike.
+        """
+        g0, g1, g2 = self.scenario._shape(t_s)
+        amp, home, lo, hi = self._amp_f, self._home_f, self._lo_f, self._hi_f
+        q = [a * g0 + h for a, h in zip(amp, home, strict=True)]
+        dq = [a * g1 for a in amp]
+        ddq = [a * g2 for a in amp]
+        held = False
+        for i, x in enumerate(q):
+            if x < lo[i] or x > hi[i]:
+                q[i] = min(max(x, lo[i]), hi[i])  # np.clip
+                dq[i] = ddq[i] = 0.0
+                held = True
+        if held:
+            self.holds += 1
+        blend = self.blend_s
+        u = (t_s - self.t_start_s) / blend if blend > 0.0 else 1.0
+        if u >= 1.0:
+            return q, dq, ddq
+        b, b1, b2 = _smootherstep(u)
+        b1 /= blend
+        b2 /= blend * blend
+        k1 = 2.0 * b1  # :meth:`Scenario.blend_into`, element by element
+        for i, q0 in enumerate(self._q0_f):
+            e = q[i] - q0
+            ddq[i] = ddq[i] * b + k1 * dq[i] + b2 * e
+            dq[i] = dq[i] * b + b1 * e
+            q[i] = e * b + q0
+        return q, dq, ddq
 
 
 # -- strict parsing -----------------------------------------------------------------------
