@@ -48,6 +48,23 @@ def _product(rows: list[list[float]], x: list[float]) -> list[float]:
     return out
 
 
+def _sparse(rows: list[list[float]]) -> list[list[tuple[int, float]]]:
+    """Each row's nonzero entries ``(column, value)``, in column order."""
+    return [[(j, m) for j, m in enumerate(row) if m != 0.0] for row in rows]
+
+
+def _sparse_product(rows: list[list[tuple[int, float]]], x: list[float]) -> list[float]:
+    """``_product`` over the nonzero entries only: the same sums when every ``x`` is finite
+    (a term ``0 * x`` adds a signed zero, which leaves a sum begun at +0.0 unchanged)."""
+    out = []
+    for row in rows:
+        acc = 0.0
+        for j, m in row:
+            acc += m * x[j]
+        out.append(acc)
+    return out
+
+
 def _where(value: float, lower: float, upper: float) -> int:
     return AT_UPPER if value >= upper else (AT_LOWER if value <= lower else INSIDE)
 
@@ -75,6 +92,7 @@ class LegKernel:
         "_accel_cutoff_hz",
         "_alpha",
         "_btp",
+        "_btp_sparse",
         "_c_max",
         "_dq_max",
         "_eps",
@@ -146,12 +164,12 @@ class LegKernel:
         self._gains_dt = math.nan
         self._gv = self._ga = 1.0
         # KP, KD: their diagonals where diagonal (the cheap product), full rows otherwise
-        self._kp_full = params.kp_diag is None
-        self._kd_full = params.kd_diag is None
+        self._kp_full, self._kd_full = params.kp_diag is None, params.kd_diag is None
         self._kp: list[Any] = (params.kp if params.kp_diag is None else params.kp_diag).tolist()
         self._kd: list[Any] = (params.kd if params.kd_diag is None else params.kd_diag).tolist()
         self._mbar = params.mbar.tolist()
         self._btp = params.btp.tolist()
+        self._btp_sparse = _sparse(self._btp)  # B^T P of diagonal gains: 2 of 2n per row
         self._scale = params.error_scale
         self._alpha = params.alpha
         self._eps = params.eps
@@ -304,53 +322,65 @@ class LegKernel:
         self.samples = 3
         return True
 
+    def _pd(self, e: list[float], de: list[float], ddq_d: Sequence[float],
+            u: list[float]) -> None:
+        """``u = KP e + KD de + ddq_d`` (the diagonals' products where KP and KD are)."""
+        n, index = self._n, self._index
+        if self._kp_full or self._kd_full:
+            pe = _product(self._kp, e) if self._kp_full else [
+                k * x for k, x in zip(self._kp, e, strict=True)]
+            pd = _product(self._kd, de) if self._kd_full else [
+                k * x for k, x in zip(self._kd, de, strict=True)]
+            for i in range(n):
+                u[i] = pe[i] + pd[i] + ddq_d[index[i]]
+        else:
+            kp, kd = self._kp, self._kd
+            for i in range(n):
+                u[i] = kp[i] * e[i] + kd[i] * de[i] + ddq_d[index[i]]
+
     def _law(self, q: Sequence[float], q_d: Sequence[float], dq_d: Sequence[float],
              ddq_d: Sequence[float], dt_s: float, u: list[float]) -> None:
         """:func:`control_step` for this sample into ``u``."""
         n, index, v = self._n, self._index, self._v
-        e = [q_d[index[i]] - q[i] for i in range(n)]
-        de = [dq_d[index[i]] - v[i] for i in range(n)]
-        pe = _product(self._kp, e) if self._kp_full else [
-            k * x for k, x in zip(self._kp, e, strict=True)]
-        pd = _product(self._kd, de) if self._kd_full else [
-            k * x for k, x in zip(self._kd, de, strict=True)]
-        for i in range(n):
-            u[i] = pe[i] + pd[i] + ddq_d[index[i]]
-        if self._kind != _TDC:
-            scale = self._scale
-            xi = [x * scale for x in e]
-            xi += [x * scale for x in de]
-            s_prev = self._s
-            s = _product(self._btp, xi)
-            ss = 0.0
-            for x in s:
-                ss += x * x
-            s_norm = math.sqrt(ss)
-            xx = 0.0
-            for x in xi:
-                xx += x * x
-            xi_norm = math.sqrt(xx)
-            self.s_norm, self.xi_norm = s_norm, xi_norm
-            if self.has_s_prev:
-                if self._kind == _TDARC:
-                    self._adapt_tdarc(s, s_prev, dt_s)
-                else:
-                    self._adapt_artdc(s_prev, dt_s)
-            else:
-                self.branch = Branch.NONE
-                self.c = (self.beta0 + self.beta1 * xi_norm if self._kind == _TDARC
-                          else self.beta0)
-                self.has_s_prev = True
-            self.c_at_max = self.c > self._c_max
-            if self.c_at_max:
-                self.c = self._c_max
-            self._s = s
-            gain = self._alpha * self.c / math.sqrt(s_norm * s_norm + self._eps)
-            for i in range(n):
-                u[i] += s[i] * gain
+        e = [q_d[j] - qi for j, qi in zip(index, q, strict=True)]
+        de = [dq_d[j] - vi for j, vi in zip(index, v, strict=True)]
+        self._pd(e, de, ddq_d, u)
         a, mbar, tau_l = self._a, self._mbar, self.tau_applied
+        if self._kind == _TDC:
+            for i in range(n):
+                u[i] = (u[i] - a[i]) * mbar[i] + tau_l[i]
+            return
+        scale = self._scale
+        xi = [x * scale for x in e]
+        xi += [x * scale for x in de]
+        xx = 0.0
+        for x in xi:
+            xx += x * x
+        s = (_sparse_product(self._btp_sparse, xi) if math.isfinite(xx)
+             else _product(self._btp, xi))
+        ss = 0.0
+        for x in s:
+            ss += x * x
+        s_norm = math.sqrt(ss)
+        xi_norm = math.sqrt(xx)
+        self.s_norm, self.xi_norm = s_norm, xi_norm
+        if self.has_s_prev:
+            if self._kind == _TDARC:
+                self._adapt_tdarc(s, self._s, dt_s)
+            else:
+                self._adapt_artdc(self._s, dt_s)
+        else:
+            self.branch = Branch.NONE
+            self.c = (self.beta0 + self.beta1 * xi_norm if self._kind == _TDARC
+                      else self.beta0)
+            self.has_s_prev = True
+        self.c_at_max = self.c > self._c_max
+        if self.c_at_max:
+            self.c = self._c_max
+        self._s = s
+        gain = self._alpha * self.c / math.sqrt(s_norm * s_norm + self._eps)
         for i in range(n):
-            u[i] = (u[i] - a[i]) * mbar[i] + tau_l[i]
+            u[i] = (u[i] + s[i] * gain - a[i]) * mbar[i] + tau_l[i]
 
     def _adapt_tdarc(self, s: list[float], s_prev: list[float], dt_s: float) -> None:
         """Eq. (33) as :func:`tdarc_hil.control.laws._adapt_tdarc`."""
