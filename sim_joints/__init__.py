@@ -5,7 +5,7 @@ module                      concept
 ==========================  ================================================================
 :mod:`sim_joints.physics`   MuJoCo model of the cCub lower body (:class:`CcubPhysics`)
 :mod:`sim_joints.boards`    one joint board as a pure state machine (:class:`JointBoard`)
-:mod:`sim_joints.faults`    fault injection on the frames the boards send
+:mod:`sim_joints.injection`    fault injection on the frames the boards send
 :mod:`sim_joints.emulator`  boards + physics on the legs' buses, lock-step or real time
 :mod:`sim_joints.cli`       the ``sim-joints`` command (also ``python -m sim_joints``)
 ==========================  ================================================================

@@ -6,7 +6,7 @@ robot: it receives SYNC, TORQUE and COMMAND frames on each leg's bus and answers
 HEARTBEAT and EMCY frames, all built and parsed by :mod:`drivers.protocol`. The scenario's
 phases (hung, on the ground, payload) switch the physics by simulated time, its home pose is
 the initial pose, and its ``[[faults]]`` (plus those a test adds, :meth:`Emulator.inject`) go
-through a :class:`~sim_joints.faults.FaultInjector`.
+through a :class:`~sim_joints.injection.Injector`.
 
 Clocks
 ------
@@ -70,11 +70,11 @@ from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, InProcessBus, board_filters, open_bus, wait_any
 from sim_joints.boards import DEFAULT_DAMPING_NMS, JointBoard
 from sim_joints.drive import DriveParams, Drives
-from sim_joints.faults import FaultInjector, make_fault
+from sim_joints.injection import Injector, make_injection
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
 from tdarc_hil.base.errors import ConfigError, DecodeError, EmulatorError
 from tdarc_hil.model.config import RobotConfig
-from tdarc_hil.model.scenario import JOINT_NAMES, Fault, FaultKind, Mode, Phase, Scenario
+from tdarc_hil.model.scenario import JOINT_NAMES, Injection, InjectionKind, Mode, Phase, Scenario
 
 log = logging.getLogger(__name__)
 
@@ -249,8 +249,8 @@ class Emulator:
         self.stats = EmulatorStats()
 
         seeds = np.random.SeedSequence(seed).spawn(len(names) + 1)
-        self.faults = FaultInjector(
-            scenario.faults if scenario is not None else (), seed=seeds[-1], joint_names=names
+        self.injector = Injector(
+            scenario.injections if scenario is not None else (), seed=seeds[-1], joint_names=names
         )
 
         self.drives = _drives_of(robot, seed)
@@ -548,7 +548,7 @@ class Emulator:
                 s.tx_frames,
                 s.tx_dropped,
                 s.overruns,
-                self.faults.total(),
+                self.injector.total(),
             )
 
     # -- what tests see -------------------------------------------------------------------
@@ -569,9 +569,9 @@ class Emulator:
         return tuple(port.bus for port in self._ports)
 
     @property
-    def injected(self) -> Counter[tuple[FaultKind, str]]:
-        """Faults injected so far, by (kind, joint name); see :mod:`sim_joints.faults`."""
-        return self.faults.injected
+    def injected(self) -> Counter[tuple[InjectionKind, str]]:
+        """Faults injected so far, by (kind, joint name); see :mod:`sim_joints.injection`."""
+        return self.injector.injected
 
     @property
     def applied_tau_nm(self) -> FloatArray:
@@ -620,21 +620,21 @@ class Emulator:
 
     def inject(
         self,
-        kind: FaultKind | str,
+        kind: InjectionKind | str,
         target: str = "all",
         *,
         duration_s: float | None = None,
         fraction: float | None = None,
         delay_s: float | None = None,
         code: int | None = None,
-    ) -> Fault:
+    ) -> Injection:
         """Inject a fault from now (simulated time) for ``duration_s`` (None: for good).
 
         ``target`` is ``"all"``, a leg or a joint name; the parameters are those of the
-        scenario file (:func:`sim_joints.faults.make_fault`). Returns the entry added.
+        scenario file (:func:`sim_joints.injection.make_injection`). Returns the entry added.
         """
         t0 = self.time_s
-        fault = make_fault(
+        inj = make_injection(
             kind,
             target,
             t_start_s=t0,
@@ -643,12 +643,12 @@ class Emulator:
             delay_s=delay_s,
             code=code,
         )
-        self.faults.add(fault)
-        return fault
+        self.injector.add(inj)
+        return inj
 
-    def clear_faults(self) -> None:
-        """Remove every fault entry (the scenario's too); the counts are kept."""
-        self.faults.clear()
+    def clear_injections(self) -> None:
+        """Remove every injection (the scenario's too); the counts are kept."""
+        self.injector.clear()
 
     # -- the period: shared by both clocks -------------------------------------------------
 
@@ -664,7 +664,7 @@ class Emulator:
     def _begin_step(self, t_ns: int) -> None:
         """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""
         t_s = t_ns * 1e-9
-        for trig in self.faults.update(t_s):
+        for trig in self.injector.update(t_s):
             port = self._port_of_joint[trig.joint]
             for frame in self.boards[trig.joint].inject_fault(trig.fault, trig.detail):
                 self._send_other(port, trig.joint, frame)
@@ -713,7 +713,7 @@ class Emulator:
 
     def _send_other(self, port: _Port, joint: int, frame: p.Frame) -> None:
         """Send a HEARTBEAT or EMCY frame unless the board is silenced."""
-        if self.faults.other_frame(joint):
+        if self.injector.other_frame(joint):
             self._send(port, frame, p.frame_name(frame[0]) or "?")
 
     def _reply(
@@ -732,7 +732,7 @@ class Emulator:
             batch.append((joint, state))
         period = self._period_ns
         self.stats.sync_replies += 1
-        for delay_s, frame in self.faults.state_frames(batch):
+        for delay_s, frame in self.injector.state_frames(batch):
             wait_ns = latency_ns
             if delay_s:
                 if self.lockstep:  # whole periods of simulated time

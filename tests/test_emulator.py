@@ -25,7 +25,7 @@ from sim_joints.emulator import Emulator
 from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, EmulatorError
 from tdarc_hil.base.resources import config_path, resolve_named
 from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.model.scenario import JOINT_NAMES, FaultKind, Mode, Scenario
+from tdarc_hil.model.scenario import JOINT_NAMES, InjectionKind, Mode, Scenario
 
 TIMEOUT_S = 5.0
 NODES = (1, 2, 3)
@@ -294,7 +294,7 @@ def test_drop_state_frames(lockstep: tuple[Emulator, Master]) -> None:
     dropped = 200 - got.count(2)
     assert 60 < dropped < 140
     assert got.count(1) == got.count(3) == 200
-    assert emu.injected == Counter({(FaultKind.DROP_STATE, "r_knee"): dropped})
+    assert emu.injected == Counter({(InjectionKind.DROP_STATE, "r_knee"): dropped})
 
 
 def test_delay_replies_in_whole_periods(lockstep: tuple[Emulator, Master]) -> None:
@@ -304,8 +304,8 @@ def test_delay_replies_in_whole_periods(lockstep: tuple[Emulator, Master]) -> No
     assert seen[:3] == [[], [], []]
     assert seen[3] == [(1, 0), (2, 0), (3, 0)]
     assert seen[5] == [(1, 2), (2, 2), (3, 2)]
-    assert emu.injected[FaultKind.DELAY_REPLY, "l_hip_pitch"] == 6
-    assert emu.faults.total(FaultKind.DELAY_REPLY) == 18
+    assert emu.injected[InjectionKind.DELAY_REPLY, "l_hip_pitch"] == 6
+    assert emu.injector.total(InjectionKind.DELAY_REPLY) == 18
 
 
 def test_corrupt_frames_fail_to_decode(lockstep: tuple[Emulator, Master]) -> None:
@@ -321,7 +321,7 @@ def test_corrupt_frames_fail_to_decode(lockstep: tuple[Emulator, Master]) -> Non
             else:
                 p.decode(can_id, data)
     assert errors == 50
-    assert emu.injected == Counter({(FaultKind.CORRUPT, "r_ankle_pitch"): 50})
+    assert emu.injected == Counter({(InjectionKind.CORRUPT, "r_ankle_pitch"): 50})
 
 
 def test_duplicate_frames(lockstep: tuple[Emulator, Master]) -> None:
@@ -330,7 +330,7 @@ def test_duplicate_frames(lockstep: tuple[Emulator, Master]) -> None:
     left = states(master.cycle(0)[1])
     assert [s.node_id for s in left] == [1, 2, 2, 3]
     assert left[1] == left[2]
-    assert emu.injected == Counter({(FaultKind.DUPLICATE, "l_knee"): 1})
+    assert emu.injected == Counter({(InjectionKind.DUPLICATE, "l_knee"): 1})
 
 
 def test_reorder_frames(lockstep: tuple[Emulator, Master]) -> None:
@@ -338,7 +338,7 @@ def test_reorder_frames(lockstep: tuple[Emulator, Master]) -> None:
     emu.inject("reorder", "r_hip_pitch", fraction=1.0)
     assert [s.node_id for s in states(master.cycle(0)[0])] == [2, 1, 3]
     assert [s.node_id for s in states(master.cycle(1)[1])] == [1, 2, 3]
-    assert emu.injected == Counter({(FaultKind.REORDER, "r_hip_pitch"): 2})
+    assert emu.injected == Counter({(InjectionKind.REORDER, "r_hip_pitch"): 2})
 
 
 def test_silence_one_board(lockstep: tuple[Emulator, Master]) -> None:
@@ -350,7 +350,7 @@ def test_silence_one_board(lockstep: tuple[Emulator, Master]) -> None:
     # silent for 150 periods (STATE) and the heartbeats at 0 and 100 ms
     assert len([r for r in from_3 if p.frame_name(r[0]) == "STATE"]) == 50
     assert len([r for r in from_3 if p.frame_name(r[0]) == "HEARTBEAT"]) == 0
-    assert emu.injected == Counter({(FaultKind.SILENCE_BOARD, "l_ankle_pitch"): 152})
+    assert emu.injected == Counter({(InjectionKind.SILENCE_BOARD, "l_ankle_pitch"): 152})
     assert len(states([r for f in frames for r in f[0]])) == 600  # the other leg unaffected
 
 
@@ -360,7 +360,7 @@ def test_stop_answering_altogether(lockstep: tuple[Emulator, Master]) -> None:
     emu.inject("stop_answering")
     for k in range(1, 11):
         assert master.cycle(k) == [[], []]
-    assert emu.faults.total(FaultKind.STOP_ANSWERING) == 60
+    assert emu.injector.total(InjectionKind.STOP_ANSWERING) == 60
     assert emu.time_s == pytest.approx(0.011)  # it still simulates
 
 
@@ -380,7 +380,7 @@ def test_fault_frame_sends_emcy_then_fault_state(lockstep: tuple[Emulator, Maste
         p.StatusBits.ENABLED,
     ]
     assert list(emu.applied_tau_nm) == [2.0, 0.0, 2.0, 2.0, 2.0, 2.0]
-    assert emu.injected == Counter({(FaultKind.FAULT_FRAME, "r_knee"): 1})
+    assert emu.injected == Counter({(InjectionKind.FAULT_FRAME, "r_knee"): 1})
     assert of_kind(master.cycle(5)[0], p.EmcyFrame) == []  # once
 
 
@@ -425,10 +425,10 @@ def test_scenario_fault_entries_act_by_simulated_time(
     assert emcy_at == [30]
     assert emu.injected == Counter(
         {
-            (FaultKind.DROP_STATE, "r_hip_pitch"): 10,
-            (FaultKind.DROP_STATE, "r_knee"): 10,
-            (FaultKind.DROP_STATE, "r_ankle_pitch"): 10,
-            (FaultKind.FAULT_FRAME, "l_knee"): 1,
+            (InjectionKind.DROP_STATE, "r_hip_pitch"): 10,
+            (InjectionKind.DROP_STATE, "r_knee"): 10,
+            (InjectionKind.DROP_STATE, "r_ankle_pitch"): 10,
+            (InjectionKind.FAULT_FRAME, "l_knee"): 1,
         }
     )
 

@@ -19,7 +19,7 @@ from tdarc_hil.base.resources import config_path
 from tdarc_hil.loop.daemon import Daemon, DaemonState, FaultReason
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, load_robot
-from tdarc_hil.model.scenario import FaultKind, Scenario
+from tdarc_hil.model.scenario import InjectionKind, Scenario
 from tdarc_hil.service.runner import open_buses
 
 _n = itertools.count()
@@ -40,7 +40,7 @@ class Rig:
             self.daemon.step()
         assert self.daemon.state is DaemonState.RUNNING
 
-    def injected(self, kind: FaultKind) -> int:
+    def injected(self, kind: InjectionKind) -> int:
         return sum(n for (k, _), n in self.emu.injected.items() if k is kind)
 
     def counter(self, name: str) -> int:
@@ -71,9 +71,9 @@ def test_dropped_state_frames_are_all_counted_and_isolated_ones_do_not_trip(
 ) -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(FaultKind.DROP_STATE, fraction=fraction, duration_s=1.5)
+        r.emu.inject(InjectionKind.DROP_STATE, fraction=fraction, duration_s=1.5)
         r.run(1500)
-        dropped = r.injected(FaultKind.DROP_STATE)
+        dropped = r.injected(InjectionKind.DROP_STATE)
         assert dropped > 0
         assert r.counter("missed_replies") == dropped
         if fraction < 0.1:
@@ -87,15 +87,15 @@ def test_dropped_state_frames_are_all_counted_and_isolated_ones_do_not_trip(
 def test_corrupt_duplicate_and_reordered_frames_are_accounted_for() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(FaultKind.CORRUPT, fraction=0.01, duration_s=1.0)
-        r.emu.inject(FaultKind.DUPLICATE, fraction=0.02, duration_s=1.0)
-        r.emu.inject(FaultKind.REORDER, fraction=0.05, duration_s=1.0)
+        r.emu.inject(InjectionKind.CORRUPT, fraction=0.01, duration_s=1.0)
+        r.emu.inject(InjectionKind.DUPLICATE, fraction=0.02, duration_s=1.0)
+        r.emu.inject(InjectionKind.REORDER, fraction=0.05, duration_s=1.0)
         r.run(1200)
-        assert r.counter("decode_errors") == r.injected(FaultKind.CORRUPT) > 0
-        assert r.counter("duplicate_frames") == r.injected(FaultKind.DUPLICATE) > 0
-        assert r.injected(FaultKind.REORDER) > 0
+        assert r.counter("decode_errors") == r.injected(InjectionKind.CORRUPT) > 0
+        assert r.counter("duplicate_frames") == r.injected(InjectionKind.DUPLICATE) > 0
+        assert r.injected(InjectionKind.REORDER) > 0
         # a corrupt frame is a lost reply; a reordered or duplicated one is not
-        assert r.counter("missed_replies") == r.injected(FaultKind.CORRUPT)
+        assert r.counter("missed_replies") == r.injected(InjectionKind.CORRUPT)
         assert r.daemon.state is DaemonState.RUNNING, r.daemon.fault
 
 
@@ -103,9 +103,9 @@ def test_corrupt_duplicate_and_reordered_frames_are_accounted_for() -> None:
 def test_delayed_replies_arrive_late_and_are_not_used() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(FaultKind.DELAY_REPLY, "r_knee", delay_s=0.001, duration_s=0.002)
+        r.emu.inject(InjectionKind.DELAY_REPLY, "r_knee", delay_s=0.001, duration_s=0.002)
         r.run(20)
-        delayed = r.injected(FaultKind.DELAY_REPLY)
+        delayed = r.injected(InjectionKind.DELAY_REPLY)
         assert delayed >= 1
         assert r.counter("late_frames") == delayed
         assert r.counter("missed_replies") == delayed
@@ -116,7 +116,7 @@ def test_delayed_replies_arrive_late_and_are_not_used() -> None:
 def test_a_silent_board_trips_within_the_stale_periods_naming_its_joint() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(FaultKind.SILENCE_BOARD, "l_ankle_pitch")
+        r.emu.inject(InjectionKind.SILENCE_BOARD, "l_ankle_pitch")
         start = r.daemon.cycle
         r.run(10)
         f = r.daemon.fault
@@ -129,7 +129,7 @@ def test_a_silent_board_trips_within_the_stale_periods_naming_its_joint() -> Non
 def test_a_board_fault_frame_trips_naming_its_joint_and_boards_stay_safe() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(FaultKind.FAULT_FRAME, "r_hip_pitch", code=0x10)
+        r.emu.inject(InjectionKind.FAULT_FRAME, "r_hip_pitch", code=0x10)
         r.run(3)
         f = r.daemon.fault
         assert f is not None and f.reason is FaultReason.BOARD_FAULT
@@ -142,7 +142,7 @@ def test_a_board_fault_frame_trips_naming_its_joint_and_boards_stay_safe() -> No
 def test_an_emulator_that_stops_answering_trips_stale() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(FaultKind.STOP_ANSWERING)
+        r.emu.inject(InjectionKind.STOP_ANSWERING)
         r.run(6)
         f = r.daemon.fault
         assert f is not None and f.reason is FaultReason.STALE_FEEDBACK

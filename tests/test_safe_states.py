@@ -62,7 +62,7 @@ def _beyond_the_knee_limit() -> Scenario:
     home[knee], amp[knee] = 0.0, 1.55
     return Scenario(name="beyond", description="", duration_s=sc.duration_s, home_q_rad=home,
                     amplitude_rad=amp, period_s=0.2, ramp_s=0.05, start_blend_s=0.0,
-                    phases=sc.phases, faults=())
+                    phases=sc.phases, injections=())
 
 
 def test_a_desired_position_beyond_the_limit_is_held_at_the_limit() -> None:

@@ -12,8 +12,8 @@ import pytest
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.model.scenario import (
     JOINT_NAMES,
-    Fault,
-    FaultKind,
+    Injection,
+    InjectionKind,
     Mode,
     Scenario,
     SmoothStart,
@@ -255,16 +255,17 @@ t_start_s = 8.0
 
 def test_faults_parse_into_frozen_records(tmp_path: Path) -> None:
     s = Scenario.load(_write(tmp_path, BASE + FAULTS))
-    assert s.faults == (
-        Fault(FaultKind.DROP_STATE, 2.0, 3.0, "r_knee", (1,), fraction=0.25),
-        Fault(FaultKind.DELAY_REPLY, 4.0, 10.0, "left", (3, 4, 5), delay_s=0.0005),
-        Fault(FaultKind.FAULT_FRAME, 5.0, 5.5, "l_ankle_pitch", (5,), code=3),
-        Fault(FaultKind.STOP_ANSWERING, 8.0, 10.0, "all", (0, 1, 2, 3, 4, 5)),
+    assert s.injections == (
+        Injection(InjectionKind.DROP_STATE, 2.0, 3.0, "r_knee", (1,), fraction=0.25),
+        Injection(InjectionKind.DELAY_REPLY, 4.0, 10.0, "left", (3, 4, 5), delay_s=0.0005),
+        Injection(InjectionKind.FAULT_FRAME, 5.0, 5.5, "l_ankle_pitch", (5,), code=3),
+        Injection(InjectionKind.STOP_ANSWERING, 8.0, 10.0, "all", (0, 1, 2, 3, 4, 5)),
     )
-    assert [f.kind for f in s.faults_at(5.2)] == [FaultKind.DELAY_REPLY, FaultKind.FAULT_FRAME]
-    assert s.faults[0].active(2.0) and not s.faults[0].active(3.0)
+    assert [f.kind for f in s.injections_at(5.2)] == [InjectionKind.DELAY_REPLY,
+                                                      InjectionKind.FAULT_FRAME]
+    assert s.injections[0].active(2.0) and not s.injections[0].active(3.0)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        s.faults[0].fraction = 0.5  # type: ignore[misc]
+        s.injections[0].fraction = 0.5  # type: ignore[misc]
 
 
 @pytest.mark.parametrize(
@@ -273,15 +274,16 @@ def test_faults_parse_into_frozen_records(tmp_path: Path) -> None:
 )
 def test_fraction_kinds(kind: str, tmp_path: Path) -> None:
     text = f'[[faults]]\nkind = "{kind}"\nt_start_s = 1.0\nfraction = 1.0\n'
-    (fault,) = Scenario.load(_write(tmp_path, BASE + text)).faults
+    (fault,) = Scenario.load(_write(tmp_path, BASE + text)).injections
     assert (
-        fault.kind is FaultKind(kind) and fault.fraction == 1.0 and fault.joints == tuple(range(6))
+        fault.kind is InjectionKind(kind) and fault.fraction == 1.0
+        and fault.joints == tuple(range(6))
     )
 
 
 def test_silence_board_takes_one_joint(tmp_path: Path) -> None:
     text = '[[faults]]\nkind = "silence_board"\ntarget = "r_hip_pitch"\nt_start_s = 1.0\n'
-    (fault,) = Scenario.load(_write(tmp_path, BASE + text)).faults
+    (fault,) = Scenario.load(_write(tmp_path, BASE + text)).injections
     assert fault.joints == (0,)
     assert (fault.fraction, fault.delay_s, fault.code) == (None, None, None)
 

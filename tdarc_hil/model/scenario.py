@@ -83,8 +83,8 @@ class Mode(enum.Enum):
     GROUND = "ground"
 
 
-class FaultKind(enum.Enum):
-    """Faults the board emulator can inject (see the module docstring for their parameters)."""
+class InjectionKind(enum.Enum):
+    """The kinds of fault the board emulator can inject (their parameters: module docstring)."""
 
     DROP_STATE = "drop_state"
     DELAY_REPLY = "delay_reply"
@@ -97,17 +97,17 @@ class FaultKind(enum.Enum):
 
 
 # the parameter keys each kind requires (and the only ones it accepts)
-_FAULT_PARAMS: Mapping[FaultKind, tuple[str, ...]] = {
-    FaultKind.DROP_STATE: ("fraction",),
-    FaultKind.DELAY_REPLY: ("delay_s",),
-    FaultKind.CORRUPT: ("fraction",),
-    FaultKind.DUPLICATE: ("fraction",),
-    FaultKind.REORDER: ("fraction",),
-    FaultKind.SILENCE_BOARD: (),
-    FaultKind.STOP_ANSWERING: (),
-    FaultKind.FAULT_FRAME: ("code",),
+_FAULT_PARAMS: Mapping[InjectionKind, tuple[str, ...]] = {
+    InjectionKind.DROP_STATE: ("fraction",),
+    InjectionKind.DELAY_REPLY: ("delay_s",),
+    InjectionKind.CORRUPT: ("fraction",),
+    InjectionKind.DUPLICATE: ("fraction",),
+    InjectionKind.REORDER: ("fraction",),
+    InjectionKind.SILENCE_BOARD: (),
+    InjectionKind.STOP_ANSWERING: (),
+    InjectionKind.FAULT_FRAME: ("code",),
 }
-_JOINT_TARGET_KINDS = frozenset({FaultKind.SILENCE_BOARD, FaultKind.FAULT_FRAME})
+_JOINT_TARGET_KINDS = frozenset({InjectionKind.SILENCE_BOARD, InjectionKind.FAULT_FRAME})
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,14 +122,14 @@ class Phase:
 
 
 @dataclass(frozen=True, slots=True)
-class Fault:
-    """A fault to inject between ``t_start_s`` (inclusive) and ``t_end_s`` (exclusive).
+class Injection:
+    """A fault to inject on the boards (a ``[[faults]]`` entry), in [``t_start_s``, ``t_end_s``).
 
     ``joints`` holds the indices (into :data:`JOINT_NAMES`) of the boards ``target`` names.
     The parameters a kind does not take are ``None``.
     """
 
-    kind: FaultKind
+    kind: InjectionKind
     t_start_s: float
     t_end_s: float
     target: str
@@ -139,7 +139,7 @@ class Fault:
     code: int | None = None
 
     def active(self, t_s: float) -> bool:
-        """Whether the fault applies at scenario time ``t_s``."""
+        """Whether the injection applies at scenario time ``t_s``."""
         return self.t_start_s <= t_s < self.t_end_s
 
 
@@ -168,8 +168,8 @@ class Scenario:
         (6,) arrays of the trajectory, in :data:`JOINT_NAMES` order.
     period_s, ramp_s, start_blend_s
         From ``[trajectory]``.
-    phases, faults
-        Validated phases (covering ``[0, duration_s)``) and faults.
+    phases, injections
+        Validated phases (covering ``[0, duration_s)``) and injections (``[[faults]]``).
     """
 
     __slots__ = (
@@ -179,7 +179,7 @@ class Scenario:
         "_phase_starts",
         "description",
         "duration_s",
-        "faults",
+        "injections",
         "name",
         "period_s",
         "phases",
@@ -199,7 +199,7 @@ class Scenario:
         ramp_s: float,
         start_blend_s: float,
         phases: tuple[Phase, ...],
-        faults: tuple[Fault, ...],
+        injections: tuple[Injection, ...],
     ) -> None:
         self.name = name
         self.description = description
@@ -208,7 +208,7 @@ class Scenario:
         self.ramp_s = ramp_s
         self.start_blend_s = start_blend_s
         self.phases = phases
-        self.faults = faults
+        self.injections = injections
         self._home = np.array(home_q_rad, dtype=np.float64).reshape(N_JOINTS)
         self._amp = np.array(amplitude_rad, dtype=np.float64).reshape(N_JOINTS)
         self._home.flags.writeable = False
@@ -270,7 +270,7 @@ class Scenario:
     def repeated(self, seconds: float) -> Scenario:
         """This scenario played over and over for ``seconds`` (a long run); itself if shorter.
 
-        The phases and faults repeat every ``duration_s``; the trajectory is periodic anyway
+        The phases and injections repeat every ``duration_s``; the trajectory is periodic anyway
         (its start ramp plays once). A repetition's phase that continues the previous one
         (same name, mode and payload, as s1's single ``hung``) is merged with it.
         """
@@ -290,14 +290,14 @@ class Scenario:
                     phases[-1] = dataclasses.replace(last, t1_s=t1)
                 else:
                     phases.append(dataclasses.replace(ph, t0_s=t0, t1_s=t1))
-        faults = tuple(dataclasses.replace(f, t_start_s=f.t_start_s + i * d,
-                                           t_end_s=f.t_end_s + i * d)
-                       for i in range(reps) for f in self.faults)
+        injections = tuple(dataclasses.replace(f, t_start_s=f.t_start_s + i * d,
+                                               t_end_s=f.t_end_s + i * d)
+                           for i in range(reps) for f in self.injections)
         return Scenario(
             name=self.name, description=f"{self.description} (x{reps})",
             duration_s=reps * d, home_q_rad=self._home, amplitude_rad=self._amp,
             period_s=self.period_s, ramp_s=self.ramp_s, start_blend_s=self.start_blend_s,
-            phases=tuple(phases), faults=faults,
+            phases=tuple(phases), injections=injections,
         )
 
     # -- queries ----------------------------------------------------------------------------
@@ -317,9 +317,9 @@ class Scenario:
         i = bisect.bisect_right(self._phase_starts, t_s) - 1
         return self.phases[max(i, 0)]
 
-    def faults_at(self, t_s: float) -> tuple[Fault, ...]:
-        """The faults active at ``t_s``."""
-        return tuple(f for f in self.faults if f.active(t_s))
+    def injections_at(self, t_s: float) -> tuple[Injection, ...]:
+        """The injections active at ``t_s``."""
+        return tuple(f for f in self.injections if f.active(t_s))
 
     def _shape(self, t_s: float) -> tuple[float, float, float]:
         """The scalar ``g = r(t) (1 - cos wt) / 2`` and its first two time derivatives."""
@@ -545,9 +545,10 @@ class SmoothStart:
 # -- strict parsing -----------------------------------------------------------------------
 
 
-def parse_fault(row: Mapping[str, Any], *, source: str, where: str, duration_s: float) -> Fault:
+def parse_injection(row: Mapping[str, Any], *, source: str, where: str,
+                    duration_s: float) -> Injection:
     """One ``[[faults]]`` entry, checked as in a scenario file (also the emulator's injection)."""
-    return _Parser(source).fault(row, where, duration_s)
+    return _Parser(source).injection(row, where, duration_s)
 
 
 def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
@@ -731,8 +732,8 @@ class _Parser:
         self.check_limits(traj, home, amp, q_min_rad, q_max_rad)
 
         phases = self.phases(data, duration_s)
-        faults = tuple(
-            self.fault(f, f"faults[{i}]", duration_s)
+        injections = tuple(
+            self.injection(f, f"faults[{i}]", duration_s)
             for i, f in enumerate(self.array_of_tables(data, "faults"))
         )
         return Scenario(
@@ -745,7 +746,7 @@ class _Parser:
             ramp_s=ramp_s,
             start_blend_s=start_blend_s,
             phases=phases,
-            faults=faults,
+            injections=injections,
         )
 
     def check_limits(
@@ -805,10 +806,12 @@ class _Parser:
             for (n, t0, m, pl), t1 in zip(parsed, ends, strict=True)
         )
 
-    def fault(self, row: Mapping[str, Any], where: str, duration_s: float) -> Fault:
+    def injection(self, row: Mapping[str, Any], where: str, duration_s: float) -> Injection:
         if "kind" not in row:
-            raise self.missing(f"{where}.kind", f"one of {', '.join(k.value for k in FaultKind)}")
-        kind = FaultKind(self.string(row["kind"], f"{where}.kind", [k.value for k in FaultKind]))
+            raise self.missing(f"{where}.kind",
+                               f"one of {', '.join(k.value for k in InjectionKind)}")
+        kind = InjectionKind(self.string(row["kind"], f"{where}.kind",
+                                         [k.value for k in InjectionKind]))
         params = _FAULT_PARAMS[kind]
         for key, value in row.items():
             if key in ("fraction", "delay_s", "code") and key not in params:
@@ -858,7 +861,7 @@ class _Parser:
             )
         if "code" in params:
             code = self.integer(row["code"], f"{where}.code", 1, 255)
-        return Fault(
+        return Injection(
             kind=kind,
             t_start_s=t_start,
             t_end_s=t_end,

@@ -326,12 +326,12 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
                     "payload": p.payload} for p in sc.phases],
         "faults": [{"kind": f.kind.value, "t_start_s": f.t_start_s, "t_end_s": f.t_end_s,
                     "target": f.target, "joints": list(f.joints), "fraction": f.fraction,
-                    "delay_s": f.delay_s, "code": f.code} for f in sc.faults],
+                    "delay_s": f.delay_s, "code": f.code} for f in sc.injections],
     }
 
 
 def scenario_from_dict(d: dict[str, Any]) -> Scenario:
-    from tdarc_hil.model.scenario import Fault, FaultKind, Mode, Phase, Scenario
+    from tdarc_hil.model.scenario import Injection, InjectionKind, Mode, Phase, Scenario
 
     return Scenario(
         name=d["name"], description=d.get("description", ""), duration_s=d["duration_s"],
@@ -339,7 +339,7 @@ def scenario_from_dict(d: dict[str, Any]) -> Scenario:
         period_s=d["period_s"], ramp_s=d["ramp_s"], start_blend_s=d["start_blend_s"],
         phases=tuple(Phase(p["name"], p["t0_s"], float(p["t1_s"]), Mode(p["mode"]),
                            p["payload"]) for p in d["phases"]),
-        faults=tuple(Fault(FaultKind(f["kind"]), f["t_start_s"], float(f["t_end_s"]),
+        injections=tuple(Injection(InjectionKind(f["kind"]), f["t_start_s"], float(f["t_end_s"]),
                            f["target"], tuple(f["joints"]), f["fraction"], f["delay_s"],
                            f["code"]) for f in d["faults"]),
     )

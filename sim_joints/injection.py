@@ -1,10 +1,10 @@
 """Fault injection on the board side: what the emulator does to the frames it sends.
 
-:class:`FaultInjector` holds the fault entries of a scenario (``[[faults]]``, parsed by
-:mod:`tdarc_hil.model.scenario` into :class:`~tdarc_hil.model.scenario.Fault`) and those a test adds
-through :meth:`FaultInjector.add` (:func:`make_fault` builds one). It is pure apart from its
-seeded random generator: the emulator tells it the scenario time (:meth:`update`) and passes
-every outgoing frame through it. What each kind does, while its entry is active:
+:class:`Injector` holds the fault entries of a scenario (``[[faults]]``, parsed by
+:mod:`tdarc_hil.model.scenario` into :class:`~tdarc_hil.model.scenario.Injection`) and those a
+test adds through :meth:`Injector.add` (:func:`make_injection` builds one). It is pure apart
+from its seeded random generator: the emulator tells it the scenario time (:meth:`update`) and
+passes every outgoing frame through it. What each kind does, while its entry is active:
 
 ==================  ===================================================================
 kind                effect (on the boards its ``target`` names)
@@ -29,8 +29,8 @@ kind                effect (on the boards its ``target`` names)
 
 Only STATE frames are dropped, delayed, corrupted, duplicated or reordered; HEARTBEAT and
 EMCY frames are touched only by silence and stop. Every injected event is counted in
-:attr:`FaultInjector.injected`, a :class:`collections.Counter` keyed by
-``(FaultKind, joint name)``: one per dropped, delayed, corrupted or reordered frame, per extra
+:attr:`Injector.injected`, a :class:`collections.Counter` keyed by
+``(InjectionKind, joint name)``: one per dropped, delayed, corrupted or reordered frame, per extra
 copy, per frame withheld by a silence or a stop (whatever its type), per fault frame.
 """
 
@@ -48,14 +48,10 @@ import numpy as np
 
 from drivers import protocol as p
 from tdarc_hil.base.errors import ConfigError
-from tdarc_hil.model.scenario import JOINT_NAMES, Fault, FaultKind, parse_fault
+from tdarc_hil.model.scenario import JOINT_NAMES, Injection, InjectionKind, parse_injection
 
-__all__ = ["FaultInjector", "FaultTrigger", "Outgoing", "make_fault"]
+__all__ = ["FaultTrigger", "Injector", "Outgoing", "make_injection"]
 
-_FRACTION_KINDS: Final = frozenset(
-    {FaultKind.DROP_STATE, FaultKind.CORRUPT, FaultKind.DUPLICATE, FaultKind.REORDER}
-)
-_JOINT_KINDS: Final = frozenset({FaultKind.SILENCE_BOARD, FaultKind.FAULT_FRAME})
 #: The time horizon an injected fault is checked against (its start must lie before it).
 _INJECT_HORIZON_S: Final = 1e12
 _FAULT_CODES: Final = {int(c): c for c in p.FaultCode}
@@ -75,8 +71,8 @@ class FaultTrigger:
     detail: int
 
 
-def make_fault(
-    kind: FaultKind | str,
+def make_injection(
+    kind: InjectionKind | str,
     target: str = "all",
     *,
     t_start_s: float = 0.0,
@@ -84,44 +80,44 @@ def make_fault(
     fraction: float | None = None,
     delay_s: float | None = None,
     code: int | None = None,
-) -> Fault:
-    """Build and check a :class:`~tdarc_hil.model.scenario.Fault` (the API tests inject with).
+) -> Injection:
+    """Build and check an :class:`~tdarc_hil.model.scenario.Injection` (the API tests use).
 
     The arguments go through the scenario file's own ``[[faults]]`` reader
-    (:func:`tdarc_hil.model.scenario.parse_fault`): the same rules (``target`` ``"all"``, a leg or a
-    joint; ``fraction`` in (0, 1], ``delay_s`` in (0, 10], ``code`` in [1, 255]) and the same
-    message format, e.g. ``inject: fault.fraction = 1.5: out of range (0, 1]``.
+    (:func:`tdarc_hil.model.scenario.parse_injection`): the same rules (``target`` ``"all"``, a
+    leg or a joint; ``fraction`` in (0, 1], ``delay_s`` in (0, 10], ``code`` in [1, 255]) and
+    the same message format, e.g. ``inject: fault.fraction = 1.5: out of range (0, 1]``.
 
     Raises
     ------
     ConfigError
         An unknown kind or target, a missing or misplaced parameter, a value out of range.
     """
-    row: dict[str, object] = {"kind": kind.value if isinstance(kind, FaultKind) else kind,
+    row: dict[str, object] = {"kind": kind.value if isinstance(kind, InjectionKind) else kind,
                               "target": target, "t_start_s": t_start_s}
     if t_end_s != math.inf:
         row["t_end_s"] = t_end_s
     for key, value in (("fraction", fraction), ("delay_s", delay_s), ("code", code)):
         if value is not None:
             row[key] = value
-    fault = parse_fault(row, source="inject", where="fault", duration_s=_INJECT_HORIZON_S)
+    inj = parse_injection(row, source="inject", where="fault", duration_s=_INJECT_HORIZON_S)
     if t_end_s == math.inf:
-        fault = dataclasses.replace(fault, t_end_s=math.inf)
-    return fault
+        inj = dataclasses.replace(inj, t_end_s=math.inf)
+    return inj
 
 
 @dataclass(slots=True)
 class _Entry:
-    fault: Fault
+    inj: Injection
     fired: bool = False  # for fault_frame entries, which act once
 
 
-class FaultInjector:
+class Injector:
     """Applies fault entries to outgoing frames, and counts every event it injects.
 
     Parameters
     ----------
-    faults:
+    injections:
         The scenario's entries (more can be added with :meth:`add`).
     seed:
         Seed of the generator behind the ``fraction`` draws and the corruption patterns.
@@ -134,7 +130,7 @@ class FaultInjector:
 
     def __init__(
         self,
-        faults: Iterable[Fault] = (),
+        injections: Iterable[Injection] = (),
         *,
         seed: int | np.random.SeedSequence = 0,
         joint_names: Sequence[str] = JOINT_NAMES,
@@ -145,25 +141,25 @@ class FaultInjector:
         self._entries: list[_Entry] = []
         self._changed = True
         #: Events injected so far, keyed by (kind, joint name).
-        self.injected: Counter[tuple[FaultKind, str]] = Counter()
+        self.injected: Counter[tuple[InjectionKind, str]] = Counter()
         # the active set, rebuilt by update()
-        self._quiet: dict[int, FaultKind] = {}
-        self._fractions: tuple[tuple[FaultKind, dict[int, float]], ...] = ()
+        self._quiet: dict[int, InjectionKind] = {}
+        self._fractions: tuple[tuple[InjectionKind, dict[int, float]], ...] = ()
         self._delay: dict[int, float] = {}
         self._any_state = False
         self._t_s = -math.inf
-        for fault in faults:
-            self.add(fault)
+        for inj in injections:
+            self.add(inj)
 
     # -- entries --------------------------------------------------------------------------
 
-    def add(self, fault: Fault) -> None:
+    def add(self, inj: Injection) -> None:
         """Add an entry; it acts from the next :meth:`update` on."""
-        for j in fault.joints:
+        for j in inj.joints:
             if not 0 <= j < len(self._names):
-                raise ConfigError(f"fault {fault.kind.value}: joint index {j} out of range")
+                raise ConfigError(f"injection {inj.kind.value}: joint index {j} out of range")
         with self._lock:
-            self._entries.append(_Entry(fault))
+            self._entries.append(_Entry(inj))
             self._changed = True
 
     def clear(self) -> None:
@@ -173,12 +169,12 @@ class FaultInjector:
             self._changed = True
 
     @property
-    def faults(self) -> tuple[Fault, ...]:
+    def injections(self) -> tuple[Injection, ...]:
         """The entries, scenario's and added ones."""
         with self._lock:
-            return tuple(e.fault for e in self._entries)
+            return tuple(e.inj for e in self._entries)
 
-    def total(self, kind: FaultKind | None = None, joint: str | None = None) -> int:
+    def total(self, kind: InjectionKind | None = None, joint: str | None = None) -> int:
         """Events injected, optionally of one kind and/or of one joint."""
         return sum(
             n
@@ -193,35 +189,36 @@ class FaultInjector:
         if not self._entries and not self._changed:
             return []
         triggers: list[FaultTrigger] = []
-        quiet: dict[int, FaultKind] = {}
-        fractions: dict[FaultKind, dict[int, float]] = {}
+        quiet: dict[int, InjectionKind] = {}
+        fractions: dict[InjectionKind, dict[int, float]] = {}
         delay: dict[int, float] = {}
         with self._lock:
             self._changed = False
             for entry in self._entries:
-                fault = entry.fault
-                if fault.kind is FaultKind.FAULT_FRAME:
+                inj = entry.inj
+                if inj.kind is InjectionKind.FAULT_FRAME:
                     triggers += self._due(entry, t_s)
                     continue
-                if not fault.active(t_s):
+                if not inj.active(t_s):
                     continue
-                if fault.kind in (FaultKind.SILENCE_BOARD, FaultKind.STOP_ANSWERING):
-                    for j in fault.joints:
+                if inj.kind in (InjectionKind.SILENCE_BOARD, InjectionKind.STOP_ANSWERING):
+                    for j in inj.joints:
                         # a stop outranks a silence when both hold
-                        if quiet.get(j) is not FaultKind.STOP_ANSWERING:
-                            quiet[j] = fault.kind
-                elif fault.kind is FaultKind.DELAY_REPLY:
-                    for j in fault.joints:
-                        delay[j] = max(delay.get(j, 0.0), fault.delay_s or 0.0)
+                        if quiet.get(j) is not InjectionKind.STOP_ANSWERING:
+                            quiet[j] = inj.kind
+                elif inj.kind is InjectionKind.DELAY_REPLY:
+                    for j in inj.joints:
+                        delay[j] = max(delay.get(j, 0.0), inj.delay_s or 0.0)
                 else:
-                    table = fractions.setdefault(fault.kind, {})
-                    for j in fault.joints:
-                        table[j] = max(table.get(j, 0.0), fault.fraction or 0.0)
+                    table = fractions.setdefault(inj.kind, {})
+                    for j in inj.joints:
+                        table[j] = max(table.get(j, 0.0), inj.fraction or 0.0)
         for trig in triggers:
-            self.injected[FaultKind.FAULT_FRAME, self._names[trig.joint]] += 1
+            self.injected[InjectionKind.FAULT_FRAME, self._names[trig.joint]] += 1
         self._t_s = t_s
         self._quiet = quiet
-        order = (FaultKind.DROP_STATE, FaultKind.CORRUPT, FaultKind.DUPLICATE, FaultKind.REORDER)
+        order = (InjectionKind.DROP_STATE, InjectionKind.CORRUPT, InjectionKind.DUPLICATE,
+                 InjectionKind.REORDER)
         self._fractions = tuple((k, fractions[k]) for k in order if k in fractions)
         self._delay = delay
         self._any_state = bool(quiet or fractions or delay)
@@ -229,15 +226,15 @@ class FaultInjector:
 
     @staticmethod
     def _due(entry: _Entry, t_s: float) -> list[FaultTrigger]:
-        fault = entry.fault
-        if entry.fired or t_s < fault.t_start_s:
+        inj = entry.inj
+        if entry.fired or t_s < inj.t_start_s:
             return []
         entry.fired = True
-        if t_s >= fault.t_end_s:  # the window passed while nobody was looking
+        if t_s >= inj.t_end_s:  # the window passed while nobody was looking
             return []
-        code = fault.code or 0
+        code = inj.code or 0
         fault_code = _FAULT_CODES.get(code, p.FaultCode.INTERNAL)
-        return [FaultTrigger(j, fault_code, code) for j in fault.joints]
+        return [FaultTrigger(j, fault_code, code) for j in inj.joints]
 
     # -- frames ---------------------------------------------------------------------------
 
@@ -277,7 +274,7 @@ class FaultInjector:
         for joint, frame in rows:
             d = delay.get(joint, 0.0)
             if d:
-                count[FaultKind.DELAY_REPLY, names[joint]] += 1
+                count[InjectionKind.DELAY_REPLY, names[joint]] += 1
             out.append((d, frame))
         return out
 
@@ -285,22 +282,22 @@ class FaultInjector:
         return joint in table and self._rng.random() < table[joint]
 
     def _apply(
-        self, kind: FaultKind, table: dict[int, float], rows: list[tuple[int, p.Frame]]
+        self, kind: InjectionKind, table: dict[int, float], rows: list[tuple[int, p.Frame]]
     ) -> list[tuple[int, p.Frame]]:
         """One fraction kind over the frames of a batch, in order."""
         count = self.injected
         names = self._names
         out: list[tuple[int, p.Frame]] = []
-        if kind is FaultKind.REORDER:
+        if kind is InjectionKind.REORDER:
             return self._reorder(table, rows)
         for joint, frame in rows:
             if not self._hit(table, joint):
                 out.append((joint, frame))
                 continue
             count[kind, names[joint]] += 1
-            if kind is FaultKind.CORRUPT:
+            if kind is InjectionKind.CORRUPT:
                 out.append((joint, self._corrupt(frame)))
-            elif kind is FaultKind.DUPLICATE:
+            elif kind is InjectionKind.DUPLICATE:
                 out += [(joint, frame), (joint, frame)]
             # DROP_STATE: nothing goes out
         return out
@@ -315,7 +312,7 @@ class FaultInjector:
             joint = out[i][0]
             if self._hit(table, joint):
                 k = i + 1 if i + 1 < len(out) else i - 1
-                self.injected[FaultKind.REORDER, self._names[joint]] += 1
+                self.injected[InjectionKind.REORDER, self._names[joint]] += 1
                 out[i], out[k] = out[k], out[i]
                 i += 2  # the swapped pair is settled
             else:
