@@ -3,6 +3,7 @@ error of accept, recv or send that ends the loop. Real UNIX sockets in tmp paths
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -379,3 +380,58 @@ def test_a_request_not_read_yet_is_not_taken_for_an_idle_connection(
         assert json.loads(c.recv(65536))["did"] == "status"
         c.close()
     extra.close()
+
+
+def test_with_no_time_left_before_the_deadline_the_handler_waits_but_not_forever(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, rec = served
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.connect(str(server.path))
+    c.sendall(b"status\n")
+    c.settimeout(0.001)
+    polls = 0
+    data = b""
+    while not data and polls < 100:
+        now = time.monotonic_ns()
+        server.poll(now, deadline_ns=now)  # the loop's next deadline is now: no slack at all
+        polls += 1
+        with contextlib.suppress(TimeoutError):
+            data = c.recv(65536)
+    # accepted and read at once (a few microseconds each, one per poll regardless), the status
+    # built only once it had waited HANDLER_MAX_DEFERRALS polls for time that never came
+    assert json.loads(data)["did"] == "status"
+    assert rec.calls == ["status"]
+    assert server.stats["deferred"] == ctlsocket.HANDLER_MAX_DEFERRALS
+    assert polls == ctlsocket.HANDLER_MAX_DEFERRALS + 1
+    # with time left, it is answered in the poll that reads it
+    later = time.monotonic_ns() + round(ctlsocket.STATUS_MAX_AGE_S * 1e9)
+    got = _exchange(server, b"status\n", polls=1, now_ns=later)
+    assert got and got[0]["did"] == "status" and rec.calls == ["status", "status"]
+    c.close()
+
+
+def test_the_loop_calls_the_handler_half_way_between_two_polls_of_the_sockets(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, rec = served
+    clients = []
+    for command in (b"arm\n", b"status\n", b"disarm\n"):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        c.sendall(command)
+        c.settimeout(1.0)
+        clients.append(c)
+    calls_at: list[int] = []
+    for cycle in range(1, 4 * ctlsocket.CYCLES_PER_POLL + 1):
+        before = len(rec.calls)
+        server.on_cycle(cycle, time.monotonic_ns())
+        if len(rec.calls) > before:
+            calls_at.append(cycle)
+    # one call per handler phase, never in the cycle that accepts and reads
+    assert rec.calls == ["arm", "status", "disarm"]
+    assert all(c % ctlsocket.CYCLES_PER_POLL == ctlsocket.HANDLER_PHASE for c in calls_at)
+    assert len(calls_at) == 3
+    for c in clients:  # and every request has its answer, in order
+        assert json.loads(c.recv(65536))["ok"] is True
+        c.close()

@@ -11,9 +11,9 @@ against the same responder, one after the other in one process:
 ``bare``
     the controller replaced by a constant (zero) torque: the bare frame exchange;
 ``tdarc+ctl-flood``
-    ``tdarc`` with its control socket served as ``run`` serves it (a poll every
-    ``CONTROL_POLL_CYCLES`` cycles) while another process holds :data:`FLOOD_IDLE` idle
-    connections open and asks ``status`` :data:`FLOOD_STATUS_HZ` times a second
+    ``tdarc`` with its control socket served as ``run`` serves it (``ControlServer.on_cycle``
+    every cycle) while another process holds :data:`FLOOD_IDLE` idle connections open and
+    asks ``status`` :data:`FLOOD_STATUS_HZ` times a second
     (``ratios.lateness_p99_ctl_flood_over_quiet``, ``ratios.overruns_ctl_flood_extra``).
 
 ``--interface echo`` replaces the bus by :class:`EchoBus`, which answers inside ``send``: the
@@ -49,7 +49,7 @@ from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
-from tdarc_hil.service.runner import CONTROL_POLL_CYCLES, open_buses
+from tdarc_hil.service.runner import open_buses
 
 #: Seconds a variant runs before its figures are taken (arming, settling).
 WARMUP_S = 0.3
@@ -296,8 +296,7 @@ def run_variant(
 
             def step() -> None:
                 daemon.step()
-                if daemon.cycle % CONTROL_POLL_CYCLES == 0:
-                    control.poll(daemon.clock.now_ns())
+                control.on_cycle(daemon.cycle, daemon.clock.now_ns(), daemon.deadline_ns)
 
         warm_end = time.monotonic() + WARMUP_S
         while time.monotonic() < warm_end or daemon.state is not DaemonState.RUNNING:

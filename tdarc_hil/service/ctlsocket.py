@@ -14,15 +14,28 @@ lines are answered with an error and the connection is closed. A connection live
 :data:`CONNECTION_LIFETIME_S`.
 
 The daemon's side, :class:`ControlServer`, never blocks and its cost per call of
-:meth:`ControlServer.poll` is bounded whatever the clients do: at most
-:data:`ACCEPTS_PER_POLL` connections accepted and :data:`REQUESTS_PER_POLL` lines answered per
-poll (the rest wait for the next one, served in the order they arrived), readiness from one
-``epoll`` (no per-connection system call for idle clients), ``status`` built at most once per
-:data:`STATUS_MAX_AGE_S` (a status answer is at most that old; any other command refreshes it),
-at most :data:`MAX_CONNECTIONS` open at once: beyond, the oldest connection that has sent nothing
-yet is closed to make room (idle connections cannot crowd out a client that asks something),
-and only when every one holds a request is the new connection answered "busy" and closed. No
-error of accept, recv or send ends the loop: it costs that one connection.
+:meth:`ControlServer.poll` is bounded whatever the clients do:
+
+- readiness of the listening socket and of every connection from one ``epoll_wait`` (no
+  system call for an idle client, no ``accept`` attempt when nobody connects);
+- at most :data:`ACCEPTS_PER_POLL` connections accepted, :data:`REQUESTS_PER_POLL` lines
+  answered and :data:`HANDLER_CALLS_PER_POLL` call of the handler (a command, or a ``status``
+  not cached: each builds a full status answer, the one costly thing a poll does) per poll; the
+  rest wait for the next one, served in the order they arrived;
+- ``status`` built at most once per :data:`STATUS_MAX_AGE_S` (a status answer is at most that
+  old; any other command refreshes it), its bytes sent as they are to every asker meanwhile;
+- given the loop's next deadline (``poll(now, deadline_ns)``), nothing is started that could
+  run past it less :data:`DEADLINE_MARGIN_NS`: an accept, a read or a cached answer needs
+  :data:`UNIT_NS` left, a handler call the CPU time of the slowest of the recent ones
+  (between :data:`HANDLER_MIN_NS` and :data:`HANDLER_MAX_NS`); a request deferred so for
+  :data:`HANDLER_MAX_DEFERRALS` polls in a row is served regardless, so that a loop with
+  little slack still answers;
+- at most :data:`MAX_CONNECTIONS` open at once: beyond, the oldest connection that has sent
+  nothing yet is closed to make room (idle connections cannot crowd out a client that asks
+  something), and only when every one holds a request is the new connection answered "busy"
+  and closed.
+
+No error of accept, recv or send ends the loop: it costs that one connection.
 
 The client side is :func:`request`; it retries a full listen queue (EAGAIN) until its timeout.
 """
@@ -65,8 +78,26 @@ REQUESTS_PER_POLL = 8
 CONNECTION_LIFETIME_S = 2.0
 #: The listen queue: connections waiting beyond it are refused by the kernel (EAGAIN).
 LISTEN_BACKLOG = 128
-#: How long one ``status`` answer is reused (its timing percentiles sort 4 x 10,000 samples).
+#: How long one ``status`` answer is reused (its timing percentiles sort 4 x 1,000 samples).
 STATUS_MAX_AGE_S = 0.1
+#: Handler calls per poll (a command, or a status not cached: a full status answer each).
+HANDLER_CALLS_PER_POLL = 1
+#: ``on_cycle``: cycles between two polls of the sockets, and the phase (cycle number modulo
+#: CYCLES_PER_POLL) of the cycle that makes the handler calls they left waiting.
+CYCLES_PER_POLL = 10
+HANDLER_PHASE = CYCLES_PER_POLL // 2
+#: With a deadline: what a poll leaves free before it (the loop's own way back to sleep).
+DEADLINE_MARGIN_NS = 50_000
+#: With a deadline: the time left an accept, a read or a cached answer needs to be started
+#: (each costs 2-30 us on the development VM, most when its caches are cold).
+UNIT_NS = 50_000
+#: With a deadline: the time left a handler call needs, at least and at most (between them,
+#: the CPU time of the slowest of the last :data:`HANDLER_COSTS_KEPT` calls).
+HANDLER_MIN_NS = 100_000
+HANDLER_MAX_NS = 600_000
+HANDLER_COSTS_KEPT = 8
+#: Polls in a row a handler call may be deferred for lack of time before it is made anyway.
+HANDLER_MAX_DEFERRALS = 10
 #: The longest wait ``request`` accepts (a typo such as 1e9 would hang a script for years).
 MAX_CLIENT_TIMEOUT_S = 3600.0
 
@@ -87,7 +118,7 @@ def _encode(reply: dict[str, Any]) -> bytes:
 
 
 class _Conn:
-    __slots__ = ("buf", "eof", "expires_ns", "lines", "sock")
+    __slots__ = ("buf", "eof", "expires_ns", "fresh", "lines", "queued", "sock")
 
     def __init__(self, sock: socket.socket, expires_ns: int):
         self.sock = sock
@@ -95,6 +126,8 @@ class _Conn:
         self.expires_ns = expires_ns
         self.lines = 0
         self.eof = False  # the client has closed its end
+        self.queued = False  # in the server's queue of complete lines waiting
+        self.fresh = True  # accepted after the poll's readiness was read: peek before evicting
 
 
 class ControlServer:
@@ -108,7 +141,7 @@ class ControlServer:
         #: bad_lines, errors (accept/recv/send failures, each costing one connection).
         self.stats: dict[str, int] = dict.fromkeys(
             ("accepted", "refused_busy", "evicted_idle", "answered", "bad_lines", "errors",
-             "expired"), 0)
+             "expired", "deferred", "handler_calls"), 0)
         #: Open connections by descriptor, oldest first (a dict keeps insertion order, and all
         #: live as long: the first one is the next to expire).
         self._conns: dict[int, _Conn] = {}
@@ -116,6 +149,12 @@ class ControlServer:
         self._status_cache: bytes | None = None
         self._status_until_ns = 0
         self._now_ns = 0
+        self._until_ns: int | None = None  # this poll's end (deadline less the margin)
+        self._handler_calls = HANDLER_CALLS_PER_POLL  # left in this poll
+        self._handler_costs: collections.deque[int] = collections.deque(
+            [HANDLER_MIN_NS], maxlen=HANDLER_COSTS_KEPT)
+        self._deferrals = 0  # polls in a row that deferred a handler call for lack of time
+        self._readable: set[int] = set()  # descriptors epoll found readable in this poll
         sock_path = str(self.path)
         if len(os.fsencode(sock_path)) > 107:
             raise ConfigError(f"control socket {self.path}: path of {len(sock_path)} characters,"
@@ -146,58 +185,107 @@ class ControlServer:
         sock.listen(LISTEN_BACKLOG)
         sock.setblocking(False)
         self._sock: socket.socket | None = sock
+        self._listen_fd = sock.fileno()
         self._epoll = select.epoll()
+        self._epoll.register(self._listen_fd, select.EPOLLIN)
 
     @property
     def connections(self) -> int:
         """Connections open now."""
         return len(self._conns)
 
-    def poll(self, now_ns: int) -> None:
-        """Accept and answer what has arrived, within the per-poll bounds; never blocks."""
+    def on_cycle(self, cycle: int, now_ns: int, deadline_ns: int | None = None) -> None:
+        """The loop's call, once per cycle once its torque frames are sent.
+
+        The sockets are polled every :data:`CYCLES_PER_POLL` cycles without calling the
+        handler; what needs it waits for the cycle half-way between two polls, which makes
+        that call (at most :data:`HANDLER_CALLS_PER_POLL`) and nothing else: the costly
+        status answer never shares a cycle with the accepts. Every other cycle costs nothing.
+        """
+        phase = cycle % CYCLES_PER_POLL
+        if phase == 0:
+            self.poll(now_ns, deadline_ns, handler_calls=0)
+        elif phase == HANDLER_PHASE and self._ready:
+            self._begin(now_ns, deadline_ns, HANDLER_CALLS_PER_POLL)
+            self._serve_ready(REQUESTS_PER_POLL)
+
+    def poll(self, now_ns: int, deadline_ns: int | None = None, *,
+             handler_calls: int = HANDLER_CALLS_PER_POLL) -> None:
+        """Accept and answer what has arrived, within the per-poll bounds; never blocks.
+
+        ``deadline_ns`` (``time.monotonic_ns`` time): the loop's next deadline; nothing is
+        started that could run past it (module docstring). Without it only the counts bound
+        the poll (lock-step runs, tests). ``handler_calls``: how many this poll may make.
+        """
         if self._sock is None:
             return
-        self._now_ns = now_ns
-        if now_ns >= self._status_until_ns:
-            self._status_cache = None
-        self._accept(now_ns)
+        self._begin(now_ns, deadline_ns, handler_calls)
         self._expire(now_ns)
+        events = self._wait_events()
+        if events is None:
+            return
+        self._readable = {fd for fd, _ in events}
+        if self._listen_fd in self._readable:
+            for old in self._conns.values():  # the readiness just read covers each of them
+                old.fresh = False
+            if self._accept(now_ns):
+                events = self._wait_events()  # the new connections' first requests, if any
+                if events is None:
+                    return
         if not self._conns:
             return
-        budget = REQUESTS_PER_POLL
-        budget = self._serve_ready(budget)
-        if budget <= 0:
-            return
-        try:
-            events = self._epoll.poll(0, REQUESTS_PER_POLL)
-        except OSError:
-            self.stats["errors"] += 1
-            return
+        budget = self._serve_ready(REQUESTS_PER_POLL)
+        first = True
         for fd, _ in events:
+            if budget <= 0 or not (first or self._time_left(UNIT_NS)):
+                break
             conn = self._conns.get(fd)
-            if conn is None or conn in self._ready:
+            if conn is None or conn.queued:
                 continue
+            first = False
             self._receive(conn)
             if conn.sock.fileno() >= 0:
                 budget = self._answer_lines(conn, budget)
-            if budget <= 0:
-                break
+
+    def _begin(self, now_ns: int, deadline_ns: int | None, handler_calls: int) -> None:
+        self._now_ns = now_ns
+        self._until_ns = None if deadline_ns is None else deadline_ns - DEADLINE_MARGIN_NS
+        self._handler_calls = handler_calls
+        if now_ns >= self._status_until_ns:
+            self._status_cache = None
+
+    def _wait_events(self) -> list[tuple[int, int]] | None:
+        try:
+            return self._epoll.poll(0, MAX_CONNECTIONS + 1)
+        except OSError:
+            self.stats["errors"] += 1
+            return None
+
+    def _time_left(self, cost_ns: int) -> bool:
+        """Whether work of ``cost_ns`` would end before this poll's end. The first accept,
+        the first read and the first queued line of a poll are started regardless (a few
+        microseconds each): a loop with no slack at all still gets to its control socket."""
+        return self._until_ns is None or time.monotonic_ns() + cost_ns <= self._until_ns
 
     # -- connections ----------------------------------------------------------------------
 
-    def _accept(self, now_ns: int) -> None:
+    def _accept(self, now_ns: int) -> int:
+        """Take up to ACCEPTS_PER_POLL connections from the listen queue; how many were."""
         assert self._sock is not None
-        for _ in range(ACCEPTS_PER_POLL):
+        taken = 0
+        for i in range(ACCEPTS_PER_POLL):
+            if i and not self._time_left(UNIT_NS):
+                break
             try:
                 sock, _ = self._sock.accept()
             except (BlockingIOError, InterruptedError):
-                return
+                break
             except OSError as err:  # EMFILE, ENFILE, ENOBUFS...: try again next poll
                 self.stats["errors"] += 1
                 if err.errno not in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM,
                                      errno.ECONNABORTED, errno.EPROTO):
                     log.warning("control socket accept: %s", err)
-                return
+                break
             if len(self._conns) >= MAX_CONNECTIONS and not self._evict_idle():
                 self.stats["refused_busy"] += 1
                 with contextlib.suppress(OSError):
@@ -216,20 +304,30 @@ class ControlServer:
             conn = _Conn(sock, now_ns + round(CONNECTION_LIFETIME_S * 1e9))
             self._conns[sock.fileno()] = conn
             self.stats["accepted"] += 1
+            taken += 1
+        return taken
 
     def _evict_idle(self) -> bool:
-        """Close the oldest open connection that has sent nothing; False if there is none."""
-        for conn in self._conns.values():  # oldest first; at most MAX_CONNECTIONS
-            if conn.buf or conn.eof:
+        """Close the oldest open connection that has sent nothing; False if there is none.
+
+        "Sent nothing": nothing received, and not readable when this poll read the readiness
+        of every connection; one accepted since (``fresh``) is peeked instead, so that a
+        request waiting unread in its socket is not mistaken for idleness. At most
+        ACCEPTS_PER_POLL peeks per poll, not one per open connection.
+        """
+        readable = self._readable
+        for fd, conn in self._conns.items():  # oldest first; at most MAX_CONNECTIONS
+            if conn.buf or conn.eof or fd in readable:
                 continue
-            try:  # a request may be waiting in the socket, not read yet: that is not idle
-                waiting = conn.sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
-            except BlockingIOError:
-                waiting = False
-            except OSError:
-                waiting = False  # broken: as good as idle
-            if waiting:
-                continue
+            if conn.fresh:
+                try:
+                    waiting = conn.sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+                except BlockingIOError:
+                    waiting = False
+                except OSError:
+                    waiting = False  # broken: as good as idle
+                if waiting:
+                    continue
             self.stats["evicted_idle"] += 1
             self._close(conn)
             return True
@@ -249,9 +347,7 @@ class ControlServer:
         fd = conn.sock.fileno()
         if fd >= 0:
             self._conns.pop(fd, None)
-            with contextlib.suppress(OSError, ValueError):
-                self._epoll.unregister(fd)
-            conn.sock.close()
+            conn.sock.close()  # the last reference to the socket: epoll forgets it by itself
 
     # -- requests -------------------------------------------------------------------------
 
@@ -273,11 +369,19 @@ class ControlServer:
 
     def _serve_ready(self, budget: int) -> int:
         """Answer lines already received by earlier polls (in the order they arrived)."""
-        while budget > 0 and self._ready:
+        for i in range(len(self._ready)):  # each once: a deferred one goes back at the end
+            if budget <= 0 or (i and not self._time_left(UNIT_NS)):
+                break
             conn = self._ready.popleft()
+            conn.queued = False
             if conn.sock.fileno() >= 0:
                 budget = self._answer_lines(conn, budget)
         return budget
+
+    def _queue(self, conn: _Conn) -> None:
+        if not conn.queued:
+            conn.queued = True
+            self._ready.append(conn)
 
     def _answer_lines(self, conn: _Conn, budget: int) -> int:
         buf = conn.buf
@@ -296,17 +400,21 @@ class ControlServer:
                                            " \\n; nothing done"})
                     self._close(conn)
                 return budget
-            line = bytes(buf[:end])
-            del buf[: end + 1]
-            budget -= 1
-            conn.lines += 1
             if end + 1 > MAX_LINE_BYTES:
+                del buf[: end + 1]
                 self.stats["bad_lines"] += 1
                 self._reply(conn, {"ok": False, "error": f"request line longer than"
                                    f" {MAX_LINE_BYTES} bytes"})
                 self._close(conn)
+                return budget - 1
+            reply = self._execute(bytes(buf[:end]))
+            if reply is None:  # it needs the handler, spent for this poll: the next one
+                self._queue(conn)
                 return budget
-            self._reply(conn, self._execute(line))
+            del buf[: end + 1]
+            budget -= 1
+            conn.lines += 1
+            self._reply(conn, reply)
             if conn.lines >= MAX_LINES_PER_CONNECTION:
                 if buf:
                     self._reply(conn, {"ok": False, "error": "more than"
@@ -314,10 +422,11 @@ class ControlServer:
                 self._close(conn)
                 return budget
         if conn.sock.fileno() >= 0 and buf.find(b"\n") >= 0:
-            self._ready.append(conn)  # more complete lines than this poll's budget
+            self._queue(conn)  # more complete lines than this poll's budget
         return budget
 
-    def _execute(self, line: bytes) -> dict[str, Any] | bytes:
+    def _execute(self, line: bytes) -> dict[str, Any] | bytes | None:
+        """The reply to one line; None if it needs a handler call this poll cannot make."""
         command = _COMMAND_LINES.get(line)
         if command is None:
             self.stats["bad_lines"] += 1
@@ -329,14 +438,35 @@ class ControlServer:
             return {"ok": False, "error": "the daemon is starting"}
         if command == "status" and self._status_cache is not None:
             return self._status_cache
+        if not self._may_call_handler():
+            return None
+        cpu0 = time.thread_time_ns()
         try:
             reply = _encode(self.handler(command))
         except Exception:  # a bug in a handler must not stop the loop; it is logged in full
             log.exception("control command %r failed", command)
             return {"ok": False, "error": f"internal error handling {command!r} (see the log)"}
+        finally:
+            self._handler_costs.append(max(HANDLER_MIN_NS, time.thread_time_ns() - cpu0))
         self._status_cache = reply if command == "status" else None
         self._status_until_ns = self._now_ns + round(STATUS_MAX_AGE_S * 1e9)
         return reply
+
+    def _may_call_handler(self) -> bool:
+        """Whether this poll may call the handler now (and if so, it counts the call)."""
+        if self._handler_calls <= 0 or self._sock is None:
+            return False
+        cost_ns = min(HANDLER_MAX_NS, max(self._handler_costs))
+        if (self._until_ns is not None and time.monotonic_ns() + cost_ns > self._until_ns
+                and self._deferrals < HANDLER_MAX_DEFERRALS):
+            self._deferrals += 1
+            self.stats["deferred"] += 1
+            self._handler_calls = 0  # the same answer for every other line of this poll
+            return False
+        self._handler_calls -= 1
+        self._deferrals = 0
+        self.stats["handler_calls"] += 1
+        return True
 
     def _reply(self, conn: _Conn, reply: dict[str, Any] | bytes) -> None:
         data = reply if isinstance(reply, bytes) else _encode(reply)

@@ -25,7 +25,7 @@ from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.runner import CONTROL_POLL_CYCLES, open_buses
+from tdarc_hil.service.runner import open_buses
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
@@ -72,7 +72,7 @@ def run_in_process(
     ``noise_rad`` overrides the config's ``plant.encoder_noise_rad``.
 
     With ``control`` (opened by the caller, who closes it), the daemon answers ``tdarc-hil ctl``
-    on it as in ``tdarc-hil run``: a poll every ``CONTROL_POLL_CYCLES`` cycles.
+    on it as in ``tdarc-hil run`` (:meth:`ControlServer.on_cycle`).
     """
     from sim_joints.emulator import Emulator
 
@@ -113,8 +113,8 @@ def run_in_process(
                     control.handler = daemon.request
                 while daemon.cycle < cycles:
                     daemon.step()
-                    if control is not None and daemon.cycle % CONTROL_POLL_CYCLES == 0:
-                        control.poll(time.monotonic_ns())
+                    if control is not None:
+                        control.on_cycle(daemon.cycle, time.monotonic_ns())
                 daemon.shutdown()
             finally:
                 for leg_bus in buses:

@@ -40,8 +40,6 @@ log = logging.getLogger(__name__)
 #: Exit status when a run ends (``--seconds``) with a latched safety fault; the systemd unit
 #: lists it in RestartPreventExitStatus so that a faulted robot is not restarted blindly.
 EXIT_SAFETY_FAULT = 3
-#: Cycles between two polls of the control socket.
-CONTROL_POLL_CYCLES = 10
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,8 +215,9 @@ def _loop(
         while stop.signal is None and (end_cycle is None or daemon.cycle < end_cycle):
             daemon.step()
             cycle = daemon.cycle
-            if server is not None and cycle % CONTROL_POLL_CYCLES == 0:
-                server.poll(daemon.clock.now_ns())
+            if server is not None:  # in the cycle's slack: never past the next deadline
+                server.on_cycle(cycle, daemon.clock.now_ns(),
+                                None if daemon.lockstep else daemon.deadline_ns)
             if not ready_sent and all(bool(leg.heard.all()) for leg in daemon.legs):
                 ready_sent = True
                 log.info("every board heard after %d cycles", cycle)
