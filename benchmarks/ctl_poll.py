@@ -1,13 +1,14 @@
-"""Cost of the control socket per poll with N requests pending, against a real daemon's status.
+"""Cost of the control socket per cycle with N requests pending, against a real daemon's status.
 
-For each N, N clients connect and send ``status`` before the server is polled; the loop's
-poll is then called (as ``tdarc-hil run`` calls it, once per ``CONTROL_POLL_CYCLES`` cycles)
-until every client has its answer or its "busy" refusal. Reported per N: the first poll's
-duration, the slowest poll (wall time, and CPU time of the polling thread, which leaves out
-the time the process was descheduled), the median poll, the number of polls, and how many
-clients were answered and refused. The handler is a real :class:`~tdarc_hil.loop.daemon.Daemon`'s
-``request`` (two legs on virtual buses, no boards: DISARMED), so that ``status`` costs what it
-costs.
+For each N, N clients connect and send ``status`` before the server is served; the loop's
+call is then made once per cycle (``ControlServer.on_cycle`` with the next deadline
+:data:`SLACK_NS` ahead: a 1 ms period less the cycle's own work, as ``tdarc-hil run``
+makes it) until every client has its answer or its "busy" refusal. Reported per N: the first
+socket poll's duration, the slowest cycle (wall time, and CPU time of the calling thread,
+which leaves out the time the process was descheduled), the median of the cycles that did
+something, the number of cycles to drain, and how many clients were answered and refused.
+The handler is a real :class:`~tdarc_hil.loop.daemon.Daemon`'s ``request`` (two legs on virtual
+buses, no boards: DISARMED), so that ``status`` costs what it costs.
 
 Usage: ``python benchmarks/ctl_poll.py [--repeat 11] [--json]`` (medians over the repeats).
 """
@@ -27,10 +28,13 @@ from tdarc_hil.loop.daemon import Daemon
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, load_robot
 from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service import ctlsocket
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.runner import open_buses
 
 PENDING = (1, 10, 100, 1000)
+#: The next deadline as the loop passes it: a 1 ms period less the cycle's own work.
+SLACK_NS = 850_000
 
 
 def measure(server: ControlServer, n: int) -> dict[str, float]:
@@ -49,11 +53,17 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
     answered = refused = 0
     polls: list[float] = []
     cpu: list[float] = []
-    while waiting and len(polls) < 10_000:
+    cycle = 0
+    while waiting and cycle < 100_000:
+        now = time.monotonic_ns()
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        server.poll(time.monotonic_ns())
-        cpu.append((time.thread_time_ns() - c0) / 1e3)
-        polls.append((time.perf_counter_ns() - t0) / 1e3)
+        server.on_cycle(cycle, now, now + SLACK_NS)
+        cpu_us = (time.thread_time_ns() - c0) / 1e3
+        wall_us = (time.perf_counter_ns() - t0) / 1e3
+        if cycle % ctlsocket.CYCLES_PER_POLL in (0, ctlsocket.HANDLER_PHASE):
+            cpu.append(cpu_us)
+            polls.append(wall_us)
+        cycle += 1
         for c in list(waiting):
             try:
                 data = c.recv(65536)
@@ -68,10 +78,11 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
         c.close()
     for _ in range(50):  # let the server close what is left before the next N
         server.poll(time.monotonic_ns() + 10**10)
+    busy = [p for p in polls if p > 0] or [0.0]
     return {"pending": n, "queued": len(clients), "first_poll_us": polls[0],
-            "max_poll_us": max(polls), "median_poll_us": statistics.median(polls),
+            "max_poll_us": max(polls), "median_poll_us": statistics.median(busy),
             "max_poll_cpu_us": max(cpu), "first_poll_cpu_us": cpu[0],
-            "polls": len(polls), "answered": answered, "refused": refused}
+            "polls": cycle, "answered": answered, "refused": refused}
 
 
 def main() -> None:
@@ -108,8 +119,9 @@ def main() -> None:
         print(json.dumps(rows, indent=1))
         return
     print(f"medians over {args.repeat} repeats (worst of all repeats in brackets)")
-    print("| pending | queued | first poll (us) | slowest poll (us) | median poll (us) |"
-          " slowest poll, CPU time (us) | polls | answered | refused |")
+    print("| pending | queued | first socket poll (us) | slowest cycle (us) |"
+          " median busy cycle (us) | slowest cycle, CPU time (us) | cycles to drain |"
+          " answered | refused |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['pending']} | {r['queued']} | {r['first_poll_us']:.0f} |"

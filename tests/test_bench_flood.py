@@ -22,3 +22,8 @@ def test_bench_reports_the_ctl_flood_ratio_and_extra_overruns() -> None:
     assert flood["server"]["evicted_idle"] + flood["server"]["refused_busy"] > 0
     assert flood["server"]["errors"] == 0
     assert result["variants"]["tdarc+ctl-flood"]["cycles"] > 0
+    # the socket's share of each cycle is measured (its figures are the benchmark's to judge)
+    cost = result["variants"]["tdarc+ctl-flood"]["control_cost"]
+    assert cost["count"] == result["variants"]["tdarc+ctl-flood"]["cycles"]
+    assert cost["max_us"] > 0
+    assert "control_cost" not in result["variants"]["tdarc"]

@@ -44,7 +44,7 @@ from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.base.errors import TdarcError
 from tdarc_hil.loop.daemon import Daemon, DaemonState, Sink
 from tdarc_hil.loop.latency import GcPolicy
-from tdarc_hil.loop.timing import MonotonicClock
+from tdarc_hil.loop.timing import MonotonicClock, Window
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
@@ -262,9 +262,16 @@ class VariantResult:
     late_cycles: dict[str, int] = field(default_factory=dict)
     #: garbage collections while RUNNING, by generation
     gc_while_running: list[int] = field(default_factory=list)
+    #: with a control socket: the wall time of its share of each cycle (``on_cycle``), and
+    #: the cycles in which it ended past the next deadline
+    control_cost: dict[str, float] | None = None
+    control_past_deadline: int = 0
 
     def as_dict(self) -> dict[str, object]:
-        return {"cycles": self.cycles, "overruns": self.overruns,
+        extra: dict[str, object] = {} if self.control_cost is None else {
+            "control_cost": self.control_cost,
+            "control_past_deadline": self.control_past_deadline}
+        return {**extra, "cycles": self.cycles, "overruns": self.overruns,
                 "skipped_periods": self.skipped_periods, "lateness": self.lateness,
                 "compute": self.compute, "reply_latency": self.reply_latency,
                 "end_to_end": self.end_to_end, "missed_replies": self.missed_replies,
@@ -291,12 +298,20 @@ def run_variant(
         daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_ns), auto_arm=True,
                         sink=sink, bypass_law=bypass_law, gc_policy=GcPolicy())
         step = daemon.step
+        ctl_cost = Window()
+        past = [0]
         if control is not None:
             control.handler = daemon.request
+            now_ns = daemon.clock.now_ns
 
             def step() -> None:
                 daemon.step()
-                control.on_cycle(daemon.cycle, daemon.clock.now_ns(), daemon.deadline_ns)
+                t0 = now_ns()
+                control.on_cycle(daemon.cycle, t0, daemon.deadline_ns)
+                t1 = now_ns()
+                ctl_cost.add(t1 - t0)
+                if t1 > daemon.deadline_ns:
+                    past[0] += 1
 
         warm_end = time.monotonic() + WARMUP_S
         while time.monotonic() < warm_end or daemon.state is not DaemonState.RUNNING:
@@ -305,8 +320,10 @@ def run_variant(
                 raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault}")
             if time.monotonic() > warm_end + 5.0:
                 raise TdarcError(f"benchmark {name}: not RUNNING after {WARMUP_S + 5} s")
-        for w in (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end):
+        for w in (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end,
+                  ctl_cost):
             w.reset()
+        past[0] = 0
         overruns0, skipped0, cycle0 = daemon.overruns, daemon.skipped_periods, daemon.cycle
         missed0 = sum(leg.counters.missed_replies for leg in daemon.legs)
         assert daemon.latency is not None  # real time
@@ -329,6 +346,8 @@ def run_variant(
             late_cycles={c: n - late0[c] for c, n in daemon.latency.counts().items()},
             gc_while_running=[n - n0 for n, n0 in zip(daemon.latency.gc.runs_running, gc0,
                                                       strict=True)],
+            control_cost=None if control is None else ctl_cost.percentiles().as_dict(),
+            control_past_deadline=past[0],
         )
     finally:
         for bus in buses:
