@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,14 +90,16 @@ class Drives:
         Seeds the ripple phases.
     """
 
-    __slots__ = ("_delay", "_lagged", "_phase", "_started", "_work", "n", "params")
+    __slots__ = ("_delay", "_lagged", "_phase", "_phase_f", "_started", "_work", "n",
+                 "params")
 
     def __init__(self, params: DriveParams, n: int = 6, *, seed: int = 0) -> None:
         self.params = params
         self.n = n
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x44525645]))
         self._phase = rng.uniform(0.0, 2.0 * math.pi, n)
-        self._lagged = np.zeros(n)
+        self._phase_f: list[float] = self._phase.tolist()
+        self._lagged = [0.0] * n  # the lag's state, Python floats (see :meth:`motor`)
         self._work = np.zeros(n)
         self._delay: deque[FloatArray] = deque()
         self._started = False
@@ -104,7 +107,7 @@ class Drives:
     def reset(self) -> None:
         """Forget the delay line and the lag's state (the next setpoint starts them)."""
         self._delay.clear()
-        self._lagged.fill(0.0)
+        self._lagged[:] = [0.0] * self.n
         self._started = False
 
     def delayed(self, tau_nm: FloatArray, steps_per_period: int = 1) -> FloatArray:
@@ -125,23 +128,32 @@ class Drives:
     def substep(self, tau_nm: FloatArray, q_rad: FloatArray, h_s: float,
                 out: FloatArray) -> None:
         """The motor torque over one MuJoCo sub-step of ``h_s`` into ``out`` (n,)."""
+        out[:] = self.motor(tau_nm.tolist(), q_rad.tolist(), h_s)
+
+    def motor(self, tau_nm: Sequence[float], q_rad: Sequence[float], h_s: float) -> list[float]:
+        """:meth:`substep` on Python floats (the physics' stepping loop): the motor torques.
+
+        Element by element the operations of the array form (``lag += k (tau - lag)``,
+        ``+ ripple_nm sin(cycles q + phi)``), without numpy's cost per call on six values.
+        """
         prm = self.params
         if prm.torque_lag_s > 0.0:
             lag = self._lagged
             if not self._started:
-                lag[:] = 0.0
+                lag[:] = [0.0] * self.n
                 self._started = True
-            lag += (1.0 - math.exp(-h_s / prm.torque_lag_s)) * (tau_nm - lag)
-            out[:] = lag
+            k = 1.0 - math.exp(-h_s / prm.torque_lag_s)
+            for i, t in enumerate(tau_nm):
+                lag[i] += k * (t - lag[i])
+            out = list(lag)
         else:
-            out[:] = tau_nm
+            out = list(tau_nm)
         if prm.ripple_nm > 0.0:
-            w = self._work
-            np.multiply(q_rad, prm.ripple_cycles_per_rev, out=w)
-            w += self._phase
-            np.sin(w, out=w)
-            w *= prm.ripple_nm
-            out += w
+            cycles, ripple = prm.ripple_cycles_per_rev, prm.ripple_nm
+            sin = math.sin
+            out = [o + sin(q * cycles + phi) * ripple
+                   for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
+        return out
 
     def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
                      out: FloatArray) -> None:

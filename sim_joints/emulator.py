@@ -653,12 +653,8 @@ class Emulator:
     # -- the period: shared by both clocks -------------------------------------------------
 
     def _measure(self) -> None:
-        phys = self.physics
-        for (q, dq), board in zip(
-            zip(phys.q_rad.tolist(), phys.dq_rad_s.tolist(), strict=True),
-            self.boards,
-            strict=True,
-        ):
+        qs, dqs = self.physics.joint_state()
+        for q, dq, board in zip(qs, dqs, self.boards, strict=True):
             board.set_joint_state(q, dq)
 
     def _begin_step(self, t_ns: int) -> None:

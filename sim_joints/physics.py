@@ -172,8 +172,13 @@ class CcubPhysics:
         self._bias = np.zeros(m.nv)
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         self._drives: Drives | None = None
-        self._cmd = np.zeros(6)
         self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
+        # views into the model and data, taken once: MuJoCo's accessors cost 0.1-0.8 us each
+        d = self._data
+        self._h_s = float(m.opt.timestep)
+        self._ctrl, self._qpos_j = d.ctrl, d.qpos[self._q]
+        self._qvel_j, self._friction_j = d.qvel[self._v], m.dof_frictionloss[self._v]
+        self._badqacc_stat = d.warning[self._badqacc]
 
         self._mode = Mode.HUNG
         self._payload = False
@@ -313,39 +318,41 @@ class CcubPhysics:
         """
         m, d = self._model, self._data
         n = self._substeps if dt_s is None else self._steps_for(dt_s)
+        ctrl = self._ctrl
         try:
-            d.ctrl[:] = tau_nm
+            ctrl[:] = tau_nm
         except (ValueError, TypeError) as err:
             raise ValueError(
                 f"tau_nm must be 6 finite torques ({', '.join(JOINT_NAMES)}), "
                 f"got {np.asarray(tau_nm)!r}"
             ) from err
-        if not np.isfinite(d.ctrl).all():
+        cmd = ctrl.tolist()
+        if not all(map(math.isfinite, cmd)):
             bad = np.asarray(tau_nm)
-            d.ctrl[:] = 0.0
+            ctrl[:] = 0.0
             raise ValueError(f"tau_nm must be 6 finite torques, got {bad!r}")
-        bad_before = d.warning[self._badqacc].number
+        warning = self._badqacc_stat
+        bad_before = warning.number
         crane = self._crane
         drives = self._drives
         if crane is None and drives is None:
             mujoco.mj_step(m, d, n)
         else:
             if drives is not None:
-                self._cmd[:] = d.ctrl
-                h = float(m.opt.timestep)
-                friction = m.dof_frictionloss[self._v] if drives.params.stribeck_nm else None
+                h, q = self._h_s, self._qpos_j
+                friction = self._friction_j if drives.params.stribeck_nm else None
             for _ in range(n):
                 if crane is not None:
                     self._set_stop(crane.position(d.time))
                 if drives is not None:
-                    drives.substep(self._cmd, d.qpos[self._q], h, d.ctrl)
+                    ctrl[:] = drives.motor(cmd, q.tolist(), h)
                     if friction is not None:
-                        drives.frictionloss(self._coulomb, d.qvel[self._v], friction)
+                        drives.frictionloss(self._coulomb, self._qvel_j, friction)
                 mujoco.mj_step(m, d)
             if crane is not None and d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
                 self._crane = None
-        if d.warning[self._badqacc].number != bad_before:
+        if warning.number != bad_before:
             raise SimulationDivergedError(
                 f"MuJoCo reported unstable accelerations at t = {d.time:.4f} s "
                 f"(tau_nm = {np.asarray(tau_nm)!r}); the state was reset by MuJoCo"
@@ -371,6 +378,10 @@ class CcubPhysics:
     def q_rad(self) -> FloatArray:
         """Joint angles (6,), rad (a copy)."""
         return np.array(self._data.qpos[self._q], dtype=np.float64)
+
+    def joint_state(self) -> tuple[list[float], list[float]]:
+        """``q_rad`` and ``dq_rad_s`` as lists of Python floats (the boards' sampling)."""
+        return self._qpos_j.tolist(), self._qvel_j.tolist()
 
     @property
     def dq_rad_s(self) -> FloatArray:
