@@ -117,7 +117,10 @@ class EmulatorStats:
     physics_steps: int = 0  #: calls of the physics step (periods, or real-time sub-steps)
     lockstep_periods: int = 0  #: lock-step periods simulated and answered on every bus
     overruns: int = 0  #: real time: times the physics fell behind and dropped time
-    cpu_s: float = 0.0  #: CPU time of the thread(s) that ran :meth:`Emulator.run`, s
+    #: CPU time of the thread(s) that ran :meth:`Emulator.run`, s; served in-process, the
+    #: time of its turns in the caller's thread (no system call per turn: a CPU-time clock
+    #: costs a few microseconds a call there, a measurable share of a lock-step period)
+    cpu_s: float = 0.0
     rx_by_kind: Counter[str] = field(default_factory=Counter)  #: frames received, by type
     tx_by_kind: Counter[str] = field(default_factory=Counter)  #: frames sent, by type
 
@@ -430,7 +433,7 @@ class Emulator:
         """
         if not self._served:
             return
-        cpu0 = time.thread_time()
+        t0_ns = time.perf_counter_ns()
         try:
             with self._lock:
                 while (got := self._poll(self._waiting)) is not None:
@@ -440,7 +443,7 @@ class Emulator:
             self._unserve()
             log.debug("emulator service failed", exc_info=True)
         finally:
-            self.stats.cpu_s += time.thread_time() - cpu0
+            self.stats.cpu_s += (time.perf_counter_ns() - t0_ns) * 1e-9
 
     def check(self) -> None:
         """Re-raise the error that ended the background thread, if one did (once)."""
