@@ -51,6 +51,8 @@ _TWO_PI: Final = 2.0 * math.pi
 _Q_LIMIT_RAD: Final = p.SCALES["Position"].maximum
 _DQ_MIN: Final = p.SCALES["Velocity"].minimum
 _DQ_MAX: Final = p.SCALES["Velocity"].maximum
+#: Encoder-noise draws taken from the generator at a time (see ``JointBoard._normals``).
+_NOISE_BLOCK: Final = 1024
 _LATCHED: Final = frozenset({p.BoardState.FAULT, p.BoardState.WATCHDOG_TIMEOUT})
 # status bits of each state, and the two flags, as plain ints (the 1 kHz path)
 _STATE_BITS: Final = {
@@ -89,7 +91,8 @@ class JointBoard:
         Standard deviation of Gaussian position noise added before quantisation, rad.
     rng:
         Random generator of the noise (required for reproducible noise; a fresh unseeded
-        one is made when noise is on and none is given).
+        one is made when noise is on and none is given). The board's own: it draws from it
+        in blocks.
     """
 
     __slots__ = (
@@ -103,6 +106,7 @@ class JointBoard:
         "_last_sync8",
         "_last_torque_ns",
         "_noise",
+        "_normals",
         "_q_rad",
         "_rad_per_count",
         "_rng",
@@ -162,6 +166,10 @@ class JointBoard:
         self._rad_per_count = _TWO_PI / encoder_counts_per_rev
         self._noise = float(noise_rad)
         self._rng = rng if rng is not None or noise_rad == 0.0 else np.random.default_rng()
+        #: standard normal draws of ``rng`` not used yet, newest last (drawn in blocks: one
+        #: scalar draw costs about 0.5 us, a block of them a tenth of that each; the sequence
+        #: is the same, so ``rng`` must be this board's own)
+        self._normals: list[float] = []
         #: The board's state (:class:`~drivers.protocol.BoardState`).
         self.state = p.BoardState.DISABLED
         #: The latched fault code (NONE unless FAULT or WATCHDOG_TIMEOUT).
@@ -279,8 +287,11 @@ class JointBoard:
         """The encoder reading now: angle plus noise, quantised to whole counts, rad."""
         q = self._q_rad
         if self._noise:
-            assert self._rng is not None
-            q += self._noise * float(self._rng.standard_normal())
+            normals = self._normals
+            if not normals:
+                assert self._rng is not None
+                normals[:] = self._rng.standard_normal(_NOISE_BLOCK)[::-1].tolist()
+            q += self._noise * normals.pop()
         q = round(q * self._counts_per_rad) * self._rad_per_count
         return q if -_Q_LIMIT_RAD <= q <= _Q_LIMIT_RAD else math.copysign(_Q_LIMIT_RAD, q)
 
