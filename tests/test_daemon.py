@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.loop.daemon import DaemonState, FaultReason
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
@@ -179,20 +178,14 @@ def test_rearming_after_a_clear_is_bumpless(r: Rig) -> None:
     assert all(abs(x) < 0.05 for ts in first for t in ts for x in t.tau_nm)
 
 
-def test_non_finite_torque_is_a_fault_and_is_never_framed(
-    r: Rig, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_non_finite_torque_is_a_fault_and_is_never_framed(r: Rig) -> None:
     r.run_to_running()
     for _ in range(3):
         r.cycle()  # the estimation history is complete: the law runs
     assert r.daemon.legs[0].kernel.ready
 
-    def nan_law(self: LegKernel, *args: object) -> None:
-        u = args[-1]
-        assert isinstance(u, list)
-        u[:] = [0.0, math.nan, 0.0]
-
-    monkeypatch.setattr(LegKernel, "_law", nan_law)
+    # the knee's law turns non-finite (Mbar's entry, which every path of the kernel reads)
+    r.daemon.legs[0].kernel._mbar[1] = math.nan
     frames = r.cycle()
     assert state(r) is DaemonState.FAULT
     assert r.daemon.fault is not None and r.daemon.fault.reason is FaultReason.NON_FINITE

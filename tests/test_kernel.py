@@ -123,10 +123,11 @@ small = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
 
 
 @st.composite
-def spd(draw: st.DrawFn, n: int, lo: float, hi: float) -> list[list[float]] | list[float]:
+def spd(draw: st.DrawFn, n: int, lo: float, hi: float,
+        diagonal: bool = False) -> list[list[float]] | list[float]:
     """A diagonal (vector) or a full symmetric positive definite matrix."""
     diag = [draw(st.floats(lo, hi)) for _ in range(n)]
-    if n == 1 or draw(st.booleans()):
+    if n == 1 or diagonal or draw(st.booleans()):
         return diag
     m = np.diag(diag)
     for i in range(n):
@@ -137,8 +138,9 @@ def spd(draw: st.DrawFn, n: int, lo: float, hi: float) -> list[list[float]] | li
 
 
 @st.composite
-def law(draw: st.DrawFn) -> tuple[ControlParams, JointLimits, float, float, float]:
-    n = draw(st.integers(1, 3))
+def law(draw: st.DrawFn, n: int | None = None,
+        diagonal: bool = False) -> tuple[ControlParams, JointLimits, float, float, float]:
+    n = draw(st.integers(1, 3)) if n is None else n
     kind = draw(st.sampled_from(list(ControllerKind)))
     lower = [draw(st.floats(0.0, 0.5)), draw(st.floats(0.0, 0.5))]
     init = [lo + draw(st.floats(0.0, 1.0)) for lo in lower]
@@ -147,7 +149,7 @@ def law(draw: st.DrawFn) -> tuple[ControlParams, JointLimits, float, float, floa
     params = ControlParams.build(
         kind, n,
         mbar=[draw(st.floats(0.005, 2.0)) for _ in range(n)],
-        kp=draw(spd(n, 1.0, 400.0)), kd=draw(spd(n, 1.0, 60.0)),
+        kp=draw(spd(n, 1.0, 400.0, diagonal)), kd=draw(spd(n, 1.0, 60.0, diagonal)),
         q=draw(st.floats(0.2, 5.0)), eps=draw(st.floats(1e-6, 1.0)),
         alpha=draw(st.floats(1.01, 10.0)),
         gamma=[draw(st.floats(0.01, 50.0)), draw(st.floats(0.01, 50.0))],
@@ -194,6 +196,38 @@ def samples(draw: st.DrawFn, n: int) -> list[Sample]:
 def test_the_kernel_equals_the_reference_chain(data: st.DataObject) -> None:
     params, limits, vc, ac, scale = data.draw(law())
     run_both(params, limits, data.draw(samples(params.n)), vc, ac, scale)
+
+
+def _bits(values: object) -> bytes:
+    return np.array(values, dtype=np.float64).tobytes()
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_the_unrolled_leg_of_three_joints_is_the_general_path_bit_for_bit(
+        data: st.DataObject) -> None:
+    """A leg of three joints with diagonal gains (the robot's) runs an unrolled copy of the
+    kernel's loops; it must give the very same doubles, state included, sample for sample."""
+    params, limits, vc, ac, scale = data.draw(law(n=3, diagonal=True))
+    fast, general = (LegKernel(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
+                               torque_scale=scale) for _ in range(2))
+    general._fast3 = False
+    assert fast._fast3
+    for s in data.draw(samples(3)):
+        got, want = (k.step(s.q, s.dq, s.q_d, s.dq_d, s.ddq_d, s.dt_s)
+                     for k in (fast, general))
+        assert (got is None) == (want is None)
+        if got is not None and want is not None:
+            assert _bits(got) == _bits(want)
+        for k in (fast, general):
+            if got is None:
+                k.reset()
+        assert _bits(fast.raw_tau) == _bits(general.raw_tau)
+        assert _bits(fast.gains) == _bits(general.gains)
+        assert _bits(fast.velocity + fast.accel_delayed + fast.tau_applied) == _bits(
+            general.velocity + general.accel_delayed + general.tau_applied)
+        assert (fast.branch, fast.at_bound, fast.samples) == (
+            general.branch, general.at_bound, general.samples)
 
 
 # -- every branch, forced ---------------------------------------------------------------------

@@ -16,7 +16,10 @@ projection, saturation and the envelopes. Measured (``benchmarks/kernel_speed.py
 README's benchmark table.
 
 Nothing is allocated per call but the returned list of torques; the state is Python floats
-and lists updated in place.
+and lists updated in place. A leg of three joints (the TORQUE frame's) with diagonal KP and
+KD, the robot's case, runs :meth:`LegKernel._step3`, the same operations in the same order
+unrolled on local variables: bit for bit the general path (a test holds them equal), at about
+60 % of its cost.
 """
 
 from __future__ import annotations
@@ -65,6 +68,19 @@ def _sparse_product(rows: list[list[tuple[int, float]]], x: list[float]) -> list
     return out
 
 
+def _limit(t: float, m: float, q: float, dq: float, lo: float, hi: float, dm: float) -> float:
+    """One joint's torque ``t`` saturated to ``+-m``, without the component that pushes
+    further out at or beyond a position limit ``lo``/``hi`` or the velocity limit ``dm``."""
+    t = m if t > m else t
+    t = -m if t < -m else t
+    if not (lo < q < hi and -dm < dq < dm):
+        if (q >= hi or dq >= dm) and t > 0.0:
+            t = 0.0
+        if (q <= lo or dq <= -dm) and t < 0.0:
+            t = 0.0
+    return t
+
+
 def _where(value: float, lower: float, upper: float) -> int:
     return AT_UPPER if value >= upper else (AT_LOWER if value <= lower else INSIDE)
 
@@ -96,6 +112,7 @@ class LegKernel:
         "_c_max",
         "_dq_max",
         "_eps",
+        "_fast3",
         "_ga",
         "_gains_dt",
         "_gamma0",
@@ -159,8 +176,8 @@ class LegKernel:
         if len(self._index) != n:
             raise ParameterError(f"index {self._index} has {len(self._index)} joints, not {n}")
         self._kind = _KINDS[params.kind]
-        self._velocity_cutoff_hz = float(velocity_cutoff_hz)
-        self._accel_cutoff_hz = float(accel_cutoff_hz)
+        self._velocity_cutoff_hz, self._accel_cutoff_hz = (float(velocity_cutoff_hz),
+                                                           float(accel_cutoff_hz))
         self._gains_dt = math.nan
         self._gv = self._ga = 1.0
         # KP, KD: their diagonals where diagonal (the cheap product), full rows otherwise
@@ -170,6 +187,10 @@ class LegKernel:
         self._mbar = params.mbar.tolist()
         self._btp = params.btp.tolist()
         self._btp_sparse = _sparse(self._btp)  # B^T P of diagonal gains: 2 of 2n per row
+        #: a leg of three joints (the TORQUE frame's) with diagonal KP, KD and B^T P row r
+        #: nonzero at columns r and r + 3 only: :meth:`_step3`, the same operations unrolled
+        self._fast3 = (n == 3 and not self._kp_full and not self._kd_full and all(
+            [j for j, _ in row] == [r, r + 3] for r, row in enumerate(self._btp_sparse)))
         self._scale = params.error_scale
         self._alpha = params.alpha
         self._eps = params.eps
@@ -257,6 +278,8 @@ class LegKernel:
         ``index``. Returns None, with nothing applied, when the law's torque is not finite
         (or so large that its sum overflows): :attr:`raw_tau` then holds it.
         """
+        if self._fast3 and self.samples >= 2:
+            return self._step3(q, dq, q_d, dq_d, ddq_d, dt_s)
         n = self._n
         raw = self.raw_tau
         if self._estimate(q, dt_s):
@@ -269,19 +292,92 @@ class LegKernel:
         if not math.isfinite(total):
             return None
         tau_max, lo, hi, dq_max = self._tau_max, self._lo, self._hi, self._dq_max
-        out = [0.0] * n
-        for i in range(n):
-            t = raw[i]
-            m = tau_max[i]
-            t = m if t > m else t
-            t = -m if t < -m else t
-            qi, dqi, dm = q[i], dq[i], dq_max[i]
-            if not (lo[i] < qi < hi[i] and -dm < dqi < dm):
-                if (qi >= hi[i] or dqi >= dm) and t > 0.0:
-                    t = 0.0
-                if (qi <= lo[i] or dqi <= -dm) and t < 0.0:
-                    t = 0.0
-            out[i] = t
+        out = [_limit(raw[i], tau_max[i], q[i], dq[i], lo[i], hi[i], dq_max[i])
+               for i in range(n)]
+        if self._torque_scale != 1.0:
+            scale = self._torque_scale
+            out = [t * scale for t in out]
+        self.tau_applied[:] = out
+        return out
+
+    def _step3(self, q: Sequence[float], dq: Sequence[float], q_d: Sequence[float],  # noqa: PLR0915
+               dq_d: Sequence[float], ddq_d: Sequence[float], dt_s: float) -> list[float] | None:
+        """:meth:`step` once the estimator has two samples, for the leg :attr:`_fast3`
+        describes: :meth:`_estimate`, :meth:`_law` and the limits written out for three
+        joints on local variables, operation for operation (so bit for bit) the general
+        path, at about half its cost (``tests/test_kernel.py`` holds the two equal)."""
+        if not dt_s > 0.0:
+            raise ParameterError(f"estimator sample interval dt_s = {dt_s!r} must be > 0")
+        if dt_s != self._gains_dt:
+            self._gains_dt = dt_s
+            self._gv = lowpass_gain(dt_s, self._velocity_cutoff_hz)
+            self._ga = lowpass_gain(dt_s, self._accel_cutoff_hz)
+        gv = self._gv
+        ga = self._ga if self.samples > 2 else 1.0
+        q0, q1, q2 = q
+        qp, v, a = self._q_prev, self._v, self._a
+        # estimation
+        vp0, vp1, vp2 = v
+        a0, a1, a2 = a
+        r0 = (q0 - qp[0]) / dt_s
+        r1 = (q1 - qp[1]) / dt_s
+        r2 = (q2 - qp[2]) / dt_s
+        if gv < 1.0:
+            r0 = vp0 + (r0 - vp0) * gv
+            r1 = vp1 + (r1 - vp1) * gv
+            r2 = vp2 + (r2 - vp2) * gv
+        v0, v1, v2 = r0, r1, r2
+        r0 = (v0 - vp0) / dt_s
+        r1 = (v1 - vp1) / dt_s
+        r2 = (v2 - vp2) / dt_s
+        if ga < 1.0:
+            r0 = a0 + (r0 - a0) * ga
+            r1 = a1 + (r1 - a1) * ga
+            r2 = a2 + (r2 - a2) * ga
+        a0, a1, a2 = r0, r1, r2
+        v[0], v[1], v[2] = v0, v1, v2
+        a[0], a[1], a[2] = a0, a1, a2
+        qp[0], qp[1], qp[2] = q0, q1, q2
+        self.samples = 3
+        # the law: u = KP e + KD de + ddq_d, the robust term, then Mbar (u - qdd_L) + tau_L
+        i0, i1, i2 = self._index
+        e0, e1, e2 = q_d[i0] - q0, q_d[i1] - q1, q_d[i2] - q2
+        d0, d1, d2 = dq_d[i0] - v0, dq_d[i1] - v1, dq_d[i2] - v2
+        kp, kd = self._kp, self._kd
+        u0 = kp[0] * e0 + kd[0] * d0 + ddq_d[i0]
+        u1 = kp[1] * e1 + kd[1] * d1 + ddq_d[i1]
+        u2 = kp[2] * e2 + kd[2] * d2 + ddq_d[i2]
+        if self._kind != _TDC:
+            sc = self._scale
+            x0, x1, x2, x3, x4, x5 = e0 * sc, e1 * sc, e2 * sc, d0 * sc, d1 * sc, d2 * sc
+            xx = 0.0 + x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3 + x4 * x4 + x5 * x5
+            if math.isfinite(xx):
+                (_, p0), (_, w0) = self._btp_sparse[0]
+                (_, p1), (_, w1) = self._btp_sparse[1]
+                (_, p2), (_, w2) = self._btp_sparse[2]
+                s = [0.0 + p0 * x0 + w0 * x3, 0.0 + p1 * x1 + w1 * x4, 0.0 + p2 * x2 + w2 * x5]
+            else:
+                s = _product(self._btp, [x0, x1, x2, x3, x4, x5])
+            s0, s1, s2 = s
+            s_norm = math.sqrt(0.0 + s0 * s0 + s1 * s1 + s2 * s2)
+            xi_norm = math.sqrt(xx)
+            gain = self._adapt(s, s_norm, xi_norm, dt_s)
+            u0 += s0 * gain
+            u1 += s1 * gain
+            u2 += s2 * gain
+        mbar, tau_l = self._mbar, self.tau_applied
+        u0 = (u0 - a0) * mbar[0] + tau_l[0]
+        u1 = (u1 - a1) * mbar[1] + tau_l[1]
+        u2 = (u2 - a2) * mbar[2] + tau_l[2]
+        raw = self.raw_tau
+        raw[0], raw[1], raw[2] = u0, u1, u2
+        if not math.isfinite(0.0 + u0 + u1 + u2):
+            return None
+        # saturation and envelopes, as :meth:`step`
+        tau_max, lo, hi, dq_max = self._tau_max, self._lo, self._hi, self._dq_max
+        out = [_limit(u0, tau_max[0], q0, dq[0], lo[0], hi[0], dq_max[0]),
+               _limit(u1, tau_max[1], q1, dq[1], lo[1], hi[1], dq_max[1]),
+               _limit(u2, tau_max[2], q2, dq[2], lo[2], hi[2], dq_max[2])]
         if self._torque_scale != 1.0:
             scale = self._torque_scale
             out = [t * scale for t in out]
@@ -363,6 +459,13 @@ class LegKernel:
             ss += x * x
         s_norm = math.sqrt(ss)
         xi_norm = math.sqrt(xx)
+        gain = self._adapt(s, s_norm, xi_norm, dt_s)
+        for i in range(n):
+            u[i] = (u[i] + s[i] * gain - a[i]) * mbar[i] + tau_l[i]
+
+    def _adapt(self, s: list[float], s_norm: float, xi_norm: float, dt_s: float) -> float:
+        """The adaptive law of this sample, ``c`` capped at ``c_max``; the robust term's
+        gain ``alpha c / sqrt(||s||^2 + eps)``."""
         self.s_norm, self.xi_norm = s_norm, xi_norm
         if self.has_s_prev:
             if self._kind == _TDARC:
@@ -378,9 +481,7 @@ class LegKernel:
         if self.c_at_max:
             self.c = self._c_max
         self._s = s
-        gain = self._alpha * self.c / math.sqrt(s_norm * s_norm + self._eps)
-        for i in range(n):
-            u[i] = (u[i] + s[i] * gain - a[i]) * mbar[i] + tau_l[i]
+        return self._alpha * self.c / math.sqrt(s_norm * s_norm + self._eps)
 
     def _adapt_tdarc(self, s: list[float], s_prev: list[float], dt_s: float) -> None:
         """Eq. (33) as :func:`tdarc_hil.control.laws._adapt_tdarc`."""
