@@ -102,7 +102,7 @@ CASES = [
     ("wrong-type", lambda t: ["--config", variant(t, "alpha = 4.0", 'alpha = "four"')],
      "{t}/robot.toml: controller.alpha = \"four\": must be a number"),
     ("negative-gain", lambda t: ["--config", variant(t, "kd = 24.0", "kd = -24.0")],
-     "{t}/robot.toml: controller.kd = -24.0: must be > 0 1/s"),
+     "{t}/robot.toml: controller.kd = -24.0: out of range (0, 2000] 1/s"),
     ("duplicate-node", lambda t: ["--config", variant(t, "node_id = 3", "node_id = 2")],
      "{t}/robot.toml: legs[0].joints[2].node_id = 2: duplicates joint 'r_knee' on channel"),
     ("unknown-scenario", lambda t: ["--scenario", "s9"],

@@ -142,4 +142,4 @@ def test_cli_reports_errors_with_exit_code_2(tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["paper", "fig1", "--scenarios", str(tmp_path / "missing.toml")])
     assert rc == 2
-    assert "missing.toml: no such config file" in capsys.readouterr().err
+    assert "missing.toml: no such figure file" in capsys.readouterr().err

@@ -349,7 +349,7 @@ def test_an_emulator_override_that_the_config_refuses_is_named(tmp_path: Path) -
         param = "controller.kp"
         values = [100.0, -1.0]
         """)
-    with pytest.raises(SweepError, match=r"controller.kp = -1.0: must be > 0"):
+    with pytest.raises(SweepError, match=r"controller.kp = -1.0: out of range \(0, 1e\+06\]"):
         sweep.load_spec(path)
 
 

@@ -12,11 +12,14 @@ a "did you mean" when one is close. Every problem is a :class:`~tdarc_hil.base.e
 of one line in one format::
 
     <file>: <key> = <value>: <problem, with the limit>[; <hint>]
-    configs/ccub.toml: controller.kp = -1.0: must be > 0
-    ccub.toml: legs[0].joints[1].name = "r_kne": not a joint of leg 'right' (...); did you
-    mean r_knee?
+    configs/ccub.toml: controller.kp = -1.0: out of range (0, 1e+06] 1/s^2
+    s1.toml: faults[0].kind = "drop_stat": must be one of drop_state, ...; did you mean
+    drop_state?
+    s1.toml: trajectory.home_rad[1] = -4.0: out of range [-3.14159, 3.14159] rad
+    s1.toml: phases: missing; the file needs at least one [[phases]] entry
 
-and a problem with the file itself reads ``<file>: <problem>``.
+A range with both ends reads ``out of range [lo, hi]`` (a round bracket for an open end), one
+with a single end ``must be > lo``; a problem with the file itself reads ``<file>: <problem>``.
 """
 
 from __future__ import annotations
@@ -83,6 +86,39 @@ def did_you_mean(word: str, known: Sequence[str], *, list_known: bool = True) ->
     if close:
         return f"did you mean {close[0]}?"
     return f"known: {', '.join(sorted(known))}" if known and list_known else ""
+
+
+def range_text(
+    gt: float | None = None,
+    ge: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    unit: str = "",
+) -> str:
+    """The limit in words: ``out of range (0, 1] s`` or, with one end, ``must be >= 0 s``."""
+    u = f" {unit}" if unit else ""
+    lo, lo_open = (gt, True) if gt is not None else (ge, False)
+    hi, hi_open = (lt, True) if lt is not None else (le, False)
+    if lo is not None and hi is not None:
+        return (f"out of range {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+                f"{u}")
+    if lo is not None:
+        return f"must be {'>' if lo_open else '>='} {lo:g}{u}"
+    if hi is not None:
+        return f"must be {'<' if hi_open else '<='} {hi:g}{u}"
+    return ""
+
+
+def in_range(
+    x: float,
+    gt: float | None = None,
+    ge: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> bool:
+    """Whether ``x`` lies within the given ends (None: no end on that side)."""
+    return ((gt is None or x > gt) and (ge is None or x >= ge)
+            and (le is None or x <= le) and (lt is None or x < lt))
 
 
 def _kind_of(mode: int) -> str | None:
@@ -181,6 +217,29 @@ def read_toml(path: str | Path, *, what: str = "config") -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: nested too deep") from err
 
 
+def _number_problem(
+    value: object,
+    gt: float | None,
+    ge: float | None,
+    le: float | None,
+    lt: float | None,
+    unit: str,
+) -> str:
+    """What is wrong with ``value`` as a number within the ends ("" if nothing)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return "must be a number"
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond any float
+        x = math.inf
+    two_ends = (gt is not None or ge is not None) and (le is not None or lt is not None)
+    if math.isnan(x) or (math.isinf(x) and not two_ends):
+        return "must be finite"
+    if not in_range(x, gt, ge, le, lt):
+        return range_text(gt, ge, le, lt, unit)
+    return ""
+
+
 class Table:
     """A strict view of one TOML table: every key must be read, and read with its type.
 
@@ -206,14 +265,33 @@ class Table:
         return ConfigError(f"{self.file}: {self.where(key)}: {problem}"
                            + (f"; {hint}" if hint else ""))
 
-    def get(self, key: str, default: object = MISSING) -> Any:
-        """The raw value of ``key`` (marked as read); a missing required key is an error."""
+    def get(self, key: str, default: object = MISSING, *, hint: str = "") -> Any:
+        """The raw value of ``key`` (marked as read); a missing required key is an error.
+
+        ``hint`` says, when the key is missing, what it should hold.
+        """
         self._seen.add(key)
         if key in self._data:
             return self._data[key]
         if default is MISSING:
-            raise ConfigError(f"{self.file}: {self.where(key)}: missing")
+            raise self._missing(key, hint)
         return default
+
+    def _missing(self, key: str, hint: str) -> ConfigError:
+        """A missing key; a misspelling of it, if the table holds one, is named instead."""
+        typo = difflib.get_close_matches(key, [k for k in self._data if k not in self._seen],
+                                         n=1, cutoff=0.85)
+        if typo:
+            return self.error(typo[0], "unknown key", f"did you mean {key}?")
+        return self.error(key, "missing", hint)
+
+    def need(self, key: str, hint: str) -> None:
+        """Fail unless ``key`` is present, saying what it should hold (``hint``)."""
+        if key not in self._data:
+            raise self._missing(key, hint)
+
+    def keys(self) -> list[str]:
+        return list(self._data)
 
     def has(self, key: str) -> bool:
         return key in self._data
@@ -228,45 +306,45 @@ class Table:
         le: float | None = None,
         lt: float | None = None,
         unit: str = "",
+        hint: str = "",
     ) -> float:
-        """A finite float (ints accepted, bools not) within the given bounds."""
-        value = self.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.error(key, "must be a number")
-        try:
-            v = float(value)
-        except OverflowError as err:
-            raise self.error(key, "must be finite") from err
-        if not math.isfinite(v):
-            raise self.error(key, "must be finite")
-        u = f" {unit}" if unit else ""
-        for bound, text in ((gt, ">"), (ge, ">="), (le, "<="), (lt, "<")):
-            if bound is None:
-                continue
-            ok = {">": v > bound, ">=": v >= bound, "<=": v <= bound, "<": v < bound}[text]
-            if not ok:
-                raise self.error(key, f"must be {text} {bound:g}{u}")
-        return v
+        """A finite float (ints accepted, bools not) within the given ends."""
+        value = self.get(key, default, hint=hint)
+        problem = _number_problem(value, gt, ge, le, lt, unit)
+        if problem:
+            raise self.error(key, problem)
+        return float(value)
 
     def integer(
-        self, key: str, default: object = MISSING, *, ge: int | None = None, le: int | None = None
+        self, key: str, default: object = MISSING, *, ge: int | None = None,
+        le: int | None = None, hint: str = "",
     ) -> int:
-        value = self.get(key, default)
+        value = self.get(key, default, hint=hint)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(key, "must be an integer")
-        if ge is not None and value < ge:
-            raise self.error(key, f"must be >= {ge}")
-        if le is not None and value > le:
-            raise self.error(key, f"must be <= {le}")
+        if not in_range(value, ge=ge, le=le):
+            raise self.error(key, range_text(ge=ge, le=le))
         return value
 
-    def string(self, key: str, default: object = MISSING, *, max_len: int = 200) -> str:
-        value = self.get(key, default)
-        if not isinstance(value, str) or not value.strip():
-            raise self.error(key, "must be a non-empty string")
+    def string(self, key: str, default: object = MISSING, *, max_len: int = 200,
+               hint: str = "") -> str:
+        value = self.get(key, default, hint=hint)
+        if not isinstance(value, str):
+            raise self.error(key, "must be a string")
+        if not value.strip():
+            raise self.error(key, "must not be empty")
         if len(value) > max_len:
             raise self.error(key, f"{len(value)} characters, more than {max_len}")
         return value
+
+    def one_of(self, key: str, choices: Sequence[str], default: object = MISSING, *,
+               hint: str = "") -> str:
+        """A string among ``choices`` (with a "did you mean" for a near miss)."""
+        value = self.get(key, default, hint=hint)
+        if isinstance(value, str) and value in choices:
+            return value
+        near = did_you_mean(value, choices, list_known=False) if isinstance(value, str) else ""
+        raise self.error(key, f"must be one of {', '.join(choices)}", near)
 
     def name(self, key: str, default: object = MISSING) -> str:
         """A name from the safe set :data:`NAME_RE` (it becomes paths, keys and topics)."""
@@ -286,46 +364,49 @@ class Table:
         value = self.get(key, default)
         if isinstance(value, enum_type):
             return value
-        known = [str(m.value) for m in enum_type]
-        if isinstance(value, str) and value in known:
-            return enum_type(value)
-        hint = did_you_mean(value, known, list_known=False) if isinstance(value, str) else ""
-        raise self.error(key, f"must be one of {', '.join(known)}", hint)
+        return enum_type(self.one_of(key, [str(m.value) for m in enum_type], default))
 
     def numbers(
-        self, key: str, count: int, default: object = MISSING, *, ge: float,
-        le: float | None = None, allow_inf: bool = False,
+        self, key: str, count: int | tuple[int, ...], default: object = MISSING, *,
+        gt: float | None = None, ge: float | None = None, le: float | None = None,
+        lt: float | None = None, unit: str = "", allow_inf: bool = False, what: str = "",
+        hint: str = "",
     ) -> tuple[float, ...]:
-        """``count`` finite numbers in ``[ge, le]`` (with ``allow_inf``, +inf too: no bound)."""
-        value = self.get(key, default)
-        if (
-            not isinstance(value, list | tuple)
-            or len(value) != count
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
-        ):
-            raise self.error(key, f"must be a list of {count} numbers")
-        try:
-            out = tuple(float(x) for x in value)
-        except OverflowError as err:
-            raise self.error(key, "must be finite") from err
-        top = math.inf if le is None else le
-        if allow_inf:
-            if not all(x == math.inf or (math.isfinite(x) and ge <= x <= top) for x in out):
-                raise self.error(key, f"each must be >= {ge:g} (or inf)")
-        elif not all(math.isfinite(x) and ge <= x <= top for x in out):
-            limit = f"in [{ge:g}, {le:g}]" if le is not None else f">= {ge:g}"
-            raise self.error(key, f"each must be finite and {limit}")
-        return out
+        """A list of ``count`` numbers (or of one of the counts given), each within the ends.
 
-    def table(self, key: str, default: object = MISSING) -> Table:
+        With ``allow_inf`` an element may also be +inf (no bound). A bad element is named
+        with its index: ``trajectory.home_rad[1] = -4.0: out of range [-3.14159, 3.14159] rad``.
+        ``what`` describes the list in the message for a wrong length.
+        """
+        value = self.get(key, default, hint=hint)
+        counts = (count,) if isinstance(count, int) else count
+        if not isinstance(value, list | tuple) or len(value) not in counts:
+            raise self.error(key, f"must be a list of {what or f'{count} numbers'}")
+        for i, x in enumerate(value):
+            if allow_inf and not isinstance(x, bool) and x == math.inf:
+                continue
+            problem = _number_problem(x, gt, ge, le, lt, unit)
+            if problem:
+                if allow_inf and problem != "must be a number":
+                    problem += " (or inf)"
+                raise value_error(self.file, f"{self.where(key)}[{i}]", x, problem)
+        return tuple(float(x) for x in value)
+
+    def table(self, key: str, default: object = MISSING, *, hint: str = "") -> Table:
         """A sub-table; with any ``default`` a missing one is an empty table."""
-        value = self.get(key, {} if default is not MISSING else MISSING)
+        value = self.get(key, {} if default is not MISSING else MISSING, hint=hint)
+        if not isinstance(value, dict):
+            raise self.error(key, f"must be a table [{self.where(key)}]")
         return Table(value, self.file, self.where(key))
 
-    def tables(self, key: str, *, min_count: int = 1, max_count: int = 64) -> Iterator[Table]:
-        value = self.get(key, [] if min_count == 0 else MISSING)
-        if not isinstance(value, list) or len(value) < min_count:
-            raise self.error(key, "must be a non-empty array of tables ([[...]])")
+    def tables(self, key: str, *, min_count: int = 1, max_count: int = 64,
+               hint: str = "") -> Iterator[Table]:
+        value = self.get(key, [] if min_count == 0 else MISSING, hint=hint)
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise self.error(key, f"must be an array of tables [[{key}]]")
+        if len(value) < min_count:
+            raise self.error(key, f"needs at least {'one' if min_count == 1 else min_count}"
+                                  f" [[{key}]] entry")
         if len(value) > max_count:
             raise self.error(key, f"{len(value)} entries, more than {max_count}")
         for i, item in enumerate(value):

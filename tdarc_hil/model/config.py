@@ -3,7 +3,7 @@
 Every key is checked: an unknown key, a wrong type or an out-of-range value is a
 :class:`~tdarc_hil.base.errors.ConfigError` naming the file, the key and the value, e.g.::
 
-    configs/ccub.toml: controller.kp = -1.0: must be > 0 1/s^2
+    configs/ccub.toml: controller.kp = -1.0: out of range (0, 1e+06] 1/s^2
 
 The file is read through :mod:`tdarc_hil.base.inputs` (file checks, one message format, "did you
 mean"); :func:`load_robot` reads a robot description such as ``configs/ccub.toml`` into a
@@ -28,9 +28,6 @@ from tdarc_hil.base.inputs import CHANNEL_RE, Table, did_you_mean
 from tdarc_hil.base.inputs import read_toml as _read_toml
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind, ControlParams
 from tdarc_hil.model.scenario import JOINT_NAMES, LEG_JOINTS
-
-#: Kept under its old name: the strict table reader of :mod:`tdarc_hil.base.inputs`.
-Section = Table
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -359,7 +356,7 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         q=c.number("q", 1.0, gt=0.0, le=1e3),
         eps=c.number("eps", gt=0.0, le=1.0),
         alpha=c.number("alpha", gt=0.0, le=1e3),
-        gamma=c.numbers("gamma", 2, ge=0.0, le=1e3),  # type: ignore[arg-type]
+        gamma=c.numbers("gamma", 2, gt=0.0, le=1e3),  # type: ignore[arg-type]
         beta_lower=c.numbers("beta_lower", 2, (0.0, 0.0), ge=0.0, le=1e3),  # type: ignore[arg-type]
         beta_init=c.numbers("beta_init", 2, (0.0, 0.0), ge=0.0, le=1e3),  # type: ignore[arg-type]
         accel_cutoff_hz=c.number("accel_cutoff_hz", 0.0, ge=0.0, lt=nyquist_hz, unit="Hz"),
@@ -374,8 +371,6 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         c_max=math.inf if c.get("c_max", math.inf) == math.inf
         else c.number("c_max", gt=0.0, le=1e6),
     )
-    if min(controller.gamma) <= 0.0:
-        raise c.error("gamma", "each must be > 0")
     c.done()
 
     s = top.table("safety")

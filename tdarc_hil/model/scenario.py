@@ -48,8 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tdarc_hil.base.errors import ConfigError
-from tdarc_hil.base.inputs import did_you_mean, value_error
+from tdarc_hil.base.inputs import Table, value_error
 
 FloatArray = NDArray[np.float64]
 Desired = tuple[FloatArray, FloatArray, FloatArray]
@@ -96,8 +95,11 @@ class InjectionKind(enum.Enum):
     FAULT_FRAME = "fault_frame"
 
 
+#: The most [[phases]] or [[faults]] entries a scenario may have.
+_MAX_ROWS = 100_000
+
 # the parameter keys each kind requires (and the only ones it accepts)
-_FAULT_PARAMS: Mapping[InjectionKind, tuple[str, ...]] = {
+_INJECTION_PARAMS: Mapping[InjectionKind, tuple[str, ...]] = {
     InjectionKind.DROP_STATE: ("fraction",),
     InjectionKind.DELAY_REPLY: ("delay_s",),
     InjectionKind.CORRUPT: ("fraction",),
@@ -261,7 +263,7 @@ class Scenario:
         dq_max_rad_s: ArrayLike | None = None,
     ) -> Scenario:
         """Validate an already parsed scenario (``source`` names it in error messages)."""
-        sc = _Parser(source).scenario(data, q_min_rad, q_max_rad)
+        sc = _scenario(data, source, q_min_rad, q_max_rad)
         if dq_max_rad_s is not None:
             _check_velocity(sc, source, data, np.broadcast_to(
                 np.asarray(dq_max_rad_s, dtype=np.float64), (N_JOINTS,)))
@@ -542,13 +544,13 @@ class SmoothStart:
         return q, dq, ddq
 
 
-# -- strict parsing -----------------------------------------------------------------------
+# -- strict parsing (through :class:`tdarc_hil.base.inputs.Table`) ---------------------------
 
 
 def parse_injection(row: Mapping[str, Any], *, source: str, where: str,
                     duration_s: float) -> Injection:
     """One ``[[faults]]`` entry, checked as in a scenario file (also the emulator's injection)."""
-    return _Parser(source).injection(row, where, duration_s)
+    return _injection(Table(dict(row), source, where), duration_s, JOINT_NAMES, LEG_JOINTS)
 
 
 def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
@@ -565,309 +567,143 @@ def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
                 f" {dq_max[j]:g} rad/s", "a longer period_s or ramp_s, or a smaller amplitude")
 
 
-class _Parser:
-    """Validates one scenario document, naming ``source`` in every error."""
+def _joint_vector(traj: Table, key: str, n_joints: int, per_leg: int) -> FloatArray:
+    """``per_leg`` values (hip, knee, ankle of every leg alike) or one per joint."""
+    xs = traj.numbers(key, (per_leg, n_joints), ge=-_MAX_ANGLE_RAD, le=_MAX_ANGLE_RAD,
+                      unit="rad", hint=f"{per_leg} or {n_joints} angles",
+                      what=f"{per_leg} (hip, knee, ankle) or {n_joints} (right, left) numbers")
+    if len(xs) == per_leg:
+        xs = xs * (n_joints // per_leg)
+    return np.array(xs, dtype=np.float64)
 
-    def __init__(self, source: str) -> None:
-        self.source = source
 
-    def error(self, key: str, value: object, problem: str, hint: str = "") -> ConfigError:
-        return value_error(self.source, key, value, problem, hint)
+def _scenario(
+    data: Mapping[str, Any],
+    source: str,
+    q_min_rad: ArrayLike | None,
+    q_max_rad: ArrayLike | None,
+    *,
+    recorded: bool = False,
+) -> Scenario:
+    """Validate a scenario document (``recorded``: a run's, whose phases may repeat)."""
+    top = Table(dict(data), source)
+    head = top.table("scenario", hint="the file needs a [scenario] table")
+    name = head.string("name", hint="a string")
+    description = head.get("description", "")
+    if not isinstance(description, str):
+        raise head.error("description", "must be a string")
+    duration_s = head.number("duration_s", gt=0.0, le=86400.0, unit="s",
+                             hint="the run length in seconds")
+    head.done()
 
-    def missing(self, key: str, hint: str) -> ConfigError:
-        return ConfigError(f"{self.source}: {key}: missing; {hint}")
+    traj = top.table("trajectory", hint="the file needs a [trajectory] table")
+    period_s = traj.number("period_s", ge=0.1, le=600.0, unit="s",
+                           hint="the squat period in seconds")
+    ramp_s = traj.number("ramp_s", period_s, gt=0.0, le=600.0, unit="s")
+    start_blend_s = traj.number("start_blend_s", DEFAULT_START_BLEND_S, ge=0.0, le=60.0,
+                                unit="s")
+    home = _joint_vector(traj, "home_rad", N_JOINTS, 3)
+    amp = _joint_vector(traj, "amplitude_rad", N_JOINTS, 3)
+    _check_limits(traj, home, amp, q_min_rad, q_max_rad)
+    traj.done()
 
-    def table(
-        self,
-        data: Mapping[str, Any],
-        where: str,
-        required: Mapping[str, str],
-        optional: Sequence[str] = (),
-    ) -> Mapping[str, Any]:
-        """Check a table's keys: all ``required`` present, nothing outside required/optional."""
-        known = (*required, *optional)
-        prefix = f"{where}." if where else ""
-        for key, value in data.items():
-            if key not in known:
-                raise self.error(f"{prefix}{key}", value, "unknown key",
-                                 did_you_mean(str(key), sorted(known)))
-        for key, hint in required.items():
-            if key not in data:
-                raise self.missing(f"{prefix}{key}", hint)
-        return data
+    phases = _phases(top, duration_s, recorded=recorded)
+    injections = tuple(_injection(row, duration_s, JOINT_NAMES, LEG_JOINTS)
+                       for row in top.tables("faults", min_count=0, max_count=_MAX_ROWS))
+    top.done()
+    return Scenario(
+        name=name,
+        description=description.strip(),
+        duration_s=duration_s,
+        home_q_rad=home,
+        amplitude_rad=amp,
+        period_s=period_s,
+        ramp_s=ramp_s,
+        start_blend_s=start_blend_s,
+        phases=phases,
+        injections=injections,
+    )
 
-    def sub_table(self, data: Mapping[str, Any], key: str) -> Mapping[str, Any]:
-        if key not in data:
-            raise self.missing(key, f"the file needs a [{key}] table")
-        value = data[key]
-        if not isinstance(value, Mapping):
-            raise self.error(key, value, f"must be a table [{key}]")
-        return value
 
-    def array_of_tables(self, data: Mapping[str, Any], key: str) -> list[Mapping[str, Any]]:
-        value = data.get(key, [])
-        if not isinstance(value, list) or not all(isinstance(v, Mapping) for v in value):
-            raise self.error(key, value, f"must be an array of tables [[{key}]]")
-        return value
+def _check_limits(
+    traj: Table,
+    home: FloatArray,
+    amp: FloatArray,
+    q_min_rad: ArrayLike | None,
+    q_max_rad: ArrayLike | None,
+) -> None:
+    """The trajectory spans ``home`` .. ``home + amp``: both ends inside the limits."""
+    if q_min_rad is None and q_max_rad is None:
+        return
+    lo = np.broadcast_to(np.asarray(-np.inf if q_min_rad is None else q_min_rad), home.shape)
+    hi = np.broadcast_to(np.asarray(np.inf if q_max_rad is None else q_max_rad), home.shape)
+    for j, joint in enumerate(JOINT_NAMES):
+        for key, q in (("home_rad", home[j]), ("amplitude_rad", home[j] + amp[j])):
+            if not lo[j] <= q <= hi[j]:
+                raise traj.error(key, f"joint {joint} reaches {q:.3f} rad, outside its limits "
+                                      f"[{lo[j]:g}, {hi[j]:g}] rad")
 
-    def string(self, value: object, key: str, choices: Sequence[str] = ()) -> str:
-        if not isinstance(value, str):
-            raise self.error(key, value, "must be a string")
-        if choices and value not in choices:
-            raise self.error(key, value, f"must be one of {', '.join(choices)}",
-                             did_you_mean(value, choices, list_known=False))
-        if not choices and not value.strip():
-            raise self.error(key, value, "must not be empty")
-        return value
 
-    def boolean(self, value: object, key: str) -> bool:
-        if not isinstance(value, bool):
-            raise self.error(key, value, "must be true or false")
-        return value
+def _phases(top: Table, duration_s: float, *, recorded: bool) -> tuple[Phase, ...]:
+    parsed: list[tuple[str, float, Mode, bool]] = []
+    for i, row in enumerate(top.tables("phases", max_count=_MAX_ROWS,
+                                       hint="the file needs at least one [[phases]] entry")):
+        name = row.string("name", hint="a string")
+        # a recorded run played its scenario over and over: its phases repeat
+        if not recorded and any(name == p[0] for p in parsed):
+            raise row.error("name", "duplicate phase name")
+        t0 = row.number("t0_s", ge=0.0, lt=duration_s, unit="s",
+                        hint="the phase start in seconds")
+        if i == 0 and t0 != 0.0:
+            raise row.error("t0_s", "the first phase must start at 0")
+        if parsed and t0 <= parsed[-1][1]:
+            raise row.error("t0_s", "must be later than the previous phase's start"
+                                    f" {parsed[-1][1]:g} s")
+        mode = Mode(row.one_of("mode", [m.value for m in Mode], hint="hung/ground"))
+        payload = row.boolean("payload", False)
+        row.done()
+        parsed.append((name, t0, mode, payload))
+    ends = [p[1] for p in parsed[1:]] + [duration_s]
+    return tuple(
+        Phase(name=n, t0_s=t0, t1_s=t1, mode=m, payload=pl)
+        for (n, t0, m, pl), t1 in zip(parsed, ends, strict=True)
+    )
 
-    def number(
-        self,
-        value: object,
-        key: str,
-        lo: float,
-        hi: float,
-        *,
-        lo_open: bool = False,
-        hi_open: bool = False,
-        unit: str = "",
-    ) -> float:
-        """A finite float in the interval ``lo..hi`` (ints accepted, bools not)."""
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.error(key, value, "must be a number")
-        try:
-            x = float(value)
-        except OverflowError:  # an integer beyond any float
-            x = math.inf
-        below = x <= lo if lo_open else x < lo
-        above = x >= hi if hi_open else x > hi
-        if not math.isfinite(x) or below or above:
-            interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-            raise self.error(key, value, f"out of range {interval}{unit}")
-        return x
 
-    def integer(self, value: object, key: str, lo: int, hi: int) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, value, "must be an integer")
-        if not lo <= value <= hi:
-            raise self.error(key, value, f"out of range [{lo}, {hi}]")
-        return value
-
-    def joint_vector(self, value: object, key: str, lo: float, hi: float) -> FloatArray:
-        """3 values (hip, knee, ankle of both legs) or 6 (right leg, then left leg)."""
-        if not isinstance(value, list) or len(value) not in (3, N_JOINTS):
-            raise self.error(
-                key, value, "must be a list of 3 (hip, knee, ankle) or 6 (right, left) numbers"
-            )
-        xs = [self.number(v, f"{key}[{i}]", lo, hi, unit=" rad") for i, v in enumerate(value)]
-        if len(xs) == 3:
-            xs = xs * 2
-        return np.array(xs, dtype=np.float64)
-
-    # -- the document -----------------------------------------------------------------------
-
-    def scenario(
-        self,
-        data: Mapping[str, Any],
-        q_min_rad: ArrayLike | None,
-        q_max_rad: ArrayLike | None,
-    ) -> Scenario:
-        self.table(
-            data,
-            "",
-            {
-                "scenario": "the file needs a [scenario] table",
-                "trajectory": "the file needs a [trajectory] table",
-                "phases": "the file needs at least one [[phases]] entry",
-            },
-            ("faults",),
-        )
-        head = self.table(
-            self.sub_table(data, "scenario"),
-            "scenario",
-            {"name": "a string", "duration_s": "the run length in seconds"},
-            ("description",),
-        )
-        name = self.string(head["name"], "scenario.name")
-        description = ""
-        if "description" in head:
-            if not isinstance(head["description"], str):
-                raise self.error("scenario.description", head["description"], "must be a string")
-            description = head["description"].strip()
-        duration_s = self.number(
-            head["duration_s"], "scenario.duration_s", 0.0, 86400.0, lo_open=True, unit=" s"
-        )
-
-        traj = self.table(
-            self.sub_table(data, "trajectory"),
-            "trajectory",
-            {
-                "period_s": "the squat period in seconds",
-                "home_rad": "3 or 6 angles",
-                "amplitude_rad": "3 or 6 angles",
-            },
-            ("ramp_s", "start_blend_s"),
-        )
-        period_s = self.number(traj["period_s"], "trajectory.period_s", 0.1, 600.0, unit=" s")
-        ramp_s = self.number(
-            traj.get("ramp_s", period_s), "trajectory.ramp_s", 0.0, 600.0, lo_open=True, unit=" s"
-        )
-        start_blend_s = self.number(
-            traj.get("start_blend_s", DEFAULT_START_BLEND_S),
-            "trajectory.start_blend_s",
-            0.0,
-            60.0,
-            unit=" s",
-        )
-        home = self.joint_vector(
-            traj["home_rad"], "trajectory.home_rad", -_MAX_ANGLE_RAD, _MAX_ANGLE_RAD
-        )
-        amp = self.joint_vector(
-            traj["amplitude_rad"], "trajectory.amplitude_rad", -_MAX_ANGLE_RAD, _MAX_ANGLE_RAD
-        )
-        self.check_limits(traj, home, amp, q_min_rad, q_max_rad)
-
-        phases = self.phases(data, duration_s)
-        injections = tuple(
-            self.injection(f, f"faults[{i}]", duration_s)
-            for i, f in enumerate(self.array_of_tables(data, "faults"))
-        )
-        return Scenario(
-            name=name,
-            description=description,
-            duration_s=duration_s,
-            home_q_rad=home,
-            amplitude_rad=amp,
-            period_s=period_s,
-            ramp_s=ramp_s,
-            start_blend_s=start_blend_s,
-            phases=phases,
-            injections=injections,
-        )
-
-    def check_limits(
-        self,
-        traj: Mapping[str, Any],
-        home: FloatArray,
-        amp: FloatArray,
-        q_min_rad: ArrayLike | None,
-        q_max_rad: ArrayLike | None,
-    ) -> None:
-        """The trajectory spans ``home`` .. ``home + amp``: both ends inside the limits."""
-        if q_min_rad is None and q_max_rad is None:
-            return
-        lo = np.broadcast_to(np.asarray(-np.inf if q_min_rad is None else q_min_rad), home.shape)
-        hi = np.broadcast_to(np.asarray(np.inf if q_max_rad is None else q_max_rad), home.shape)
-        for j, joint in enumerate(JOINT_NAMES):
-            for key, q in (("home_rad", home[j]), ("amplitude_rad", home[j] + amp[j])):
-                if not lo[j] <= q <= hi[j]:
-                    raise self.error(
-                        f"trajectory.{key}",
-                        traj[key],
-                        f"joint {joint} reaches {q:.3f} rad, outside its limits "
-                        f"[{lo[j]:g}, {hi[j]:g}] rad",
-                    )
-
-    def phases(self, data: Mapping[str, Any], duration_s: float) -> tuple[Phase, ...]:
-        rows = self.array_of_tables(data, "phases")
-        if not rows:
-            raise self.error("phases", [], "needs at least one [[phases]] entry")
-        parsed: list[tuple[str, float, Mode, bool]] = []
-        for i, row in enumerate(rows):
-            where = f"phases[{i}]"
-            self.table(
-                row,
-                where,
-                {"name": "a string", "t0_s": "the phase start in seconds", "mode": "hung/ground"},
-                ("payload",),
-            )
-            name = self.string(row["name"], f"{where}.name")
-            if any(name == p[0] for p in parsed):
-                raise self.error(f"{where}.name", name, "duplicate phase name")
-            t0 = self.number(row["t0_s"], f"{where}.t0_s", 0.0, duration_s, hi_open=True, unit=" s")
-            if i == 0 and t0 != 0.0:
-                raise self.error(f"{where}.t0_s", row["t0_s"], "the first phase must start at 0")
-            if parsed and t0 <= parsed[-1][1]:
-                raise self.error(
-                    f"{where}.t0_s",
-                    row["t0_s"],
-                    f"must be later than the previous phase's start {parsed[-1][1]:g} s",
-                )
-            mode = Mode(self.string(row["mode"], f"{where}.mode", [m.value for m in Mode]))
-            payload = self.boolean(row.get("payload", False), f"{where}.payload")
-            parsed.append((name, t0, mode, payload))
-        ends = [p[1] for p in parsed[1:]] + [duration_s]
-        return tuple(
-            Phase(name=n, t0_s=t0, t1_s=t1, mode=m, payload=pl)
-            for (n, t0, m, pl), t1 in zip(parsed, ends, strict=True)
-        )
-
-    def injection(self, row: Mapping[str, Any], where: str, duration_s: float) -> Injection:
-        if "kind" not in row:
-            raise self.missing(f"{where}.kind",
-                               f"one of {', '.join(k.value for k in InjectionKind)}")
-        kind = InjectionKind(self.string(row["kind"], f"{where}.kind",
-                                         [k.value for k in InjectionKind]))
-        params = _FAULT_PARAMS[kind]
-        for key, value in row.items():
-            if key in ("fraction", "delay_s", "code") and key not in params:
-                raise self.error(
-                    f"{where}.{key}",
-                    value,
-                    f"not a parameter of {kind.value} (it takes: {', '.join(params) or 'none'})",
-                )
-        self.table(
-            row,
-            where,
-            {
-                "t_start_s": "the start time in seconds",
-                **dict.fromkeys(params, f"for {kind.value}"),
-            },
-            ("kind", "t_end_s", "target"),
-        )
-        t_start = self.number(
-            row["t_start_s"], f"{where}.t_start_s", 0.0, duration_s, hi_open=True, unit=" s"
-        )
-        t_end = self.number(
-            row.get("t_end_s", duration_s),
-            f"{where}.t_end_s",
-            t_start,
-            duration_s,
-            lo_open=True,
-            unit=" s",
-        )
-        joint_only = kind in _JOINT_TARGET_KINDS
-        choices = list(JOINT_NAMES) if joint_only else ["all", *LEG_JOINTS, *JOINT_NAMES]
-        if "target" not in row and joint_only:
-            raise self.missing(f"{where}.target", f"{kind.value} needs the joint of one board")
-        target = self.string(row.get("target", "all"), f"{where}.target", choices)
-        if target == "all":
-            joints: tuple[int, ...] = tuple(range(N_JOINTS))
-        elif target in LEG_JOINTS:
-            joints = LEG_JOINTS[target]
-        else:
-            joints = (JOINT_NAMES.index(target),)
-        fraction = delay_s = None
-        code = None
-        if "fraction" in params:
-            fraction = self.number(row["fraction"], f"{where}.fraction", 0.0, 1.0, lo_open=True)
-        if "delay_s" in params:
-            delay_s = self.number(
-                row["delay_s"], f"{where}.delay_s", 0.0, _MAX_DELAY_S, lo_open=True, unit=" s"
-            )
-        if "code" in params:
-            code = self.integer(row["code"], f"{where}.code", 1, 255)
-        return Injection(
-            kind=kind,
-            t_start_s=t_start,
-            t_end_s=t_end,
-            target=target,
-            joints=joints,
-            fraction=fraction,
-            delay_s=delay_s,
-            code=code,
-        )
+def _injection(
+    row: Table,
+    duration_s: float,
+    joint_names: Sequence[str],
+    legs: Mapping[str, tuple[int, ...]],
+) -> Injection:
+    """One ``[[faults]]`` entry; ``target`` resolved against the robot's joints and legs."""
+    kinds = [k.value for k in InjectionKind]
+    kind = InjectionKind(row.one_of("kind", kinds, hint=f"one of {', '.join(kinds)}"))
+    params = _INJECTION_PARAMS[kind]
+    for key in ("fraction", "delay_s", "code"):
+        if row.has(key) and key not in params:
+            raise row.error(key, f"not a parameter of {kind.value} (it takes:"
+                                 f" {', '.join(params) or 'none'})")
+    t_start = row.number("t_start_s", ge=0.0, lt=duration_s, unit="s",
+                         hint="the start time in seconds")
+    t_end = row.number("t_end_s", duration_s, gt=t_start, le=duration_s, unit="s")
+    if kind in _JOINT_TARGET_KINDS:
+        row.need("target", f"{kind.value} needs the joint of one board")
+        target = row.one_of("target", list(joint_names))
+    else:
+        target = row.one_of("target", ["all", *legs, *joint_names], "all")
+    if target == "all":
+        joints: tuple[int, ...] = tuple(range(len(joint_names)))
+    elif target in legs:
+        joints = tuple(legs[target])
+    else:
+        joints = (list(joint_names).index(target),)
+    hint = f"for {kind.value}"
+    fraction = (row.number("fraction", gt=0.0, le=1.0, hint=hint)
+                if "fraction" in params else None)
+    delay_s = (row.number("delay_s", gt=0.0, le=_MAX_DELAY_S, unit="s", hint=hint)
+               if "delay_s" in params else None)
+    code = row.integer("code", ge=1, le=255, hint=hint) if "code" in params else None
+    row.done()
+    return Injection(kind=kind, t_start_s=t_start, t_end_s=t_end, target=target, joints=joints,
+                     fraction=fraction, delay_s=delay_s, code=code)

@@ -207,9 +207,9 @@ class FigureSpec:
 
 def load_figure(path: str | Path) -> FigureSpec:
     """Load a figure's scenario file (strict: unknown keys and bad values are errors)."""
-    from tdarc_hil.model.config import Section, read_toml
+    from tdarc_hil.base.inputs import Table, read_toml
 
-    top = Section(read_toml(path), path)
+    top = Table(read_toml(path, what="figure"), path)
     title = top.string("title")
     T = top.number("T", gt=0.0, le=600.0)
     scenarios = []
