@@ -136,6 +136,21 @@ def test_a_recording_made_before_the_cdr_channels_still_reads() -> None:
     np.testing.assert_allclose(rec.recorder.view("gains")[:, 1, 4], 5e-3 * k)
     assert rec.recorder.view("lateness_ns").tolist() == (1000 + k).tolist()
     assert [c["state"] for c in rec.state_changes] == ["ARMED"]
+    # its scenario, in the form recordings had then, goes through the scenario reader too
+    assert rec.scenario is not None and rec.problems == []
+
+
+def test_a_recorded_scenario_is_checked_like_a_file(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    meta = run_meta(cfg, sc, lockstep=True)
+    meta["scenario"]["faults"] = [{"kind": "drop_state", "t_start_s": 1.0, "fraction": 1.5}]
+    path = tmp_path / "bad.mcap"
+    McapRunWriter(path, meta).close()
+    rec = read_run(path)
+    assert rec.scenario is None
+    assert rec.problems == [f"the recorded scenario cannot be rebuilt: {path} (recorded"
+                            " scenario): faults[0].fraction = 1.5: out of range (0, 1]"]
 
 
 def _synthetic(path: Path, cycles: int, robot: tuple[RobotConfig, Scenario], *,

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -507,3 +509,46 @@ def test_a_long_run_repeats_the_phases_and_faults_of_the_scenario() -> None:
     assert hour.phases[0].t1_s == 3600.0
     with pytest.raises(ValueError, match=r"seconds = 0.0 must be finite and > 0"):
         s1.repeated(0.0)
+
+
+@pytest.mark.parametrize("seconds", [None, 200.0], ids=["as-loaded", "repeated"])
+def test_a_recorded_scenario_reads_back_equal(seconds: float | None) -> None:
+    from tdarc_hil.base.resources import config_path
+
+    sc = Scenario.load(config_path("scenarios/s2.toml"))
+    if seconds is not None:
+        sc = sc.repeated(seconds)  # its phases repeat their names: a run's, not a file's
+    doc = json.loads(json.dumps(sc.to_document()))  # what a recording's metadata holds
+    back = Scenario.from_record(doc, source="run.mcap")
+    assert (back.name, back.description, back.duration_s) == (
+        sc.name, sc.description, sc.duration_s)
+    assert back.phases == sc.phases and back.injections == sc.injections
+    np.testing.assert_array_equal(back.home_q_rad, sc.home_q_rad)
+    np.testing.assert_array_equal(back.amplitude_rad, sc.amplitude_rad)
+    for t in (0.3, 17.2, 79.9):
+        for a, b in zip(back.desired(t), sc.desired(t), strict=True):
+            np.testing.assert_array_equal(a, b)
+    if seconds is None:
+        assert Scenario.from_dict(doc).phases == sc.phases  # a file's document as well
+    else:
+        with pytest.raises(ConfigError, match=r"phases\[5\].name = \"hung\": duplicate"):
+            Scenario.from_dict(doc)
+
+
+def test_a_recorded_scenario_of_the_older_form_is_checked() -> None:
+    old: dict[str, Any] = {
+           "name": "s", "description": "", "duration_s": 10.0, "home_q_rad": [0.0] * 6,
+           "amplitude_rad": [0.1] * 6, "period_s": 2.0, "ramp_s": 2.0, "start_blend_s": 1.0,
+           "phases": [{"name": "hung", "t0_s": 0.0, "t1_s": 10.0, "mode": "hung",
+                       "payload": False}],
+           "faults": [{"kind": "silence_board", "t_start_s": 1.0, "t_end_s": 2.0,
+                       "target": "l_knee", "joints": [4], "fraction": None,
+                       "delay_s": None, "code": None}]}
+    sc = Scenario.from_record(old, source="old.mcap")
+    assert sc.injections[0].joints == (4,) and sc.phases[0].t1_s == 10.0
+    old["faults"][0]["target"] = "l_kne"
+    with pytest.raises(ConfigError) as info:
+        Scenario.from_record(old, source="old.mcap")
+    assert str(info.value) == (
+        'old.mcap: faults[0].target = "l_kne": must be one of r_hip_pitch, r_knee,'
+        " r_ankle_pitch, l_hip_pitch, l_knee, l_ankle_pitch; did you mean l_knee?")

@@ -269,6 +269,45 @@ class Scenario:
                 np.asarray(dq_max_rad_s, dtype=np.float64), (N_JOINTS,)))
         return sc
 
+    @classmethod
+    def from_record(cls, data: Mapping[str, Any], *, source: str = "<recording>") -> Scenario:
+        """Rebuild the scenario a recording ran (:meth:`to_document`), validated like a file.
+
+        The document is checked by the scenario file's own reader; only a run's phases may
+        repeat their names (a long run plays its scenario over and over, see
+        :meth:`repeated`). The form recordings had before (``home_q_rad``, phases with
+        ``t1_s``, faults with their ``joints``) is read too.
+        """
+        doc = data if "scenario" in data else _document_of_old_record(data, source)
+        return _scenario(doc, source, None, None, recorded=True)
+
+    def to_document(self) -> dict[str, Any]:
+        """This scenario as the document of a scenario file (JSON-able; what a run records).
+
+        :meth:`from_record` (or, for a scenario that does not repeat, :meth:`from_dict`)
+        reads it back to an equal scenario.
+        """
+        faults: list[dict[str, Any]] = []
+        for inj in self.injections:
+            row: dict[str, Any] = {"kind": inj.kind.value, "t_start_s": inj.t_start_s,
+                                   "target": inj.target}
+            if math.isfinite(inj.t_end_s):
+                row["t_end_s"] = inj.t_end_s
+            for key in _INJECTION_PARAMS[inj.kind]:
+                row[key] = getattr(inj, key)
+            faults.append(row)
+        return {
+            "scenario": {"name": self.name, "description": self.description,
+                         "duration_s": self.duration_s},
+            "trajectory": {"period_s": self.period_s, "ramp_s": self.ramp_s,
+                           "start_blend_s": self.start_blend_s,
+                           "home_rad": self._home.tolist(),
+                           "amplitude_rad": self._amp.tolist()},
+            "phases": [{"name": p.name, "t0_s": p.t0_s, "mode": p.mode.value,
+                        "payload": p.payload} for p in self.phases],
+            "faults": faults,
+        }
+
     def repeated(self, seconds: float) -> Scenario:
         """This scenario played over and over for ``seconds`` (a long run); itself if shorter.
 
@@ -282,10 +321,11 @@ class Scenario:
             return self
         reps = math.ceil(seconds / self.duration_s - 1e-9)
         d = self.duration_s
+        total = reps * d  # a time shifted by i * d ends there, not an ulp beyond
         phases: list[Phase] = []
         for i in range(reps):
             for ph in self.phases:
-                t0, t1 = ph.t0_s + i * d, ph.t1_s + i * d
+                t0, t1 = ph.t0_s + i * d, min(ph.t1_s + i * d, total)
                 last = phases[-1] if phases else None
                 if last is not None and (last.name, last.mode, last.payload) == (
                         ph.name, ph.mode, ph.payload):
@@ -293,11 +333,11 @@ class Scenario:
                 else:
                     phases.append(dataclasses.replace(ph, t0_s=t0, t1_s=t1))
         injections = tuple(dataclasses.replace(f, t_start_s=f.t_start_s + i * d,
-                                               t_end_s=f.t_end_s + i * d)
+                                               t_end_s=min(f.t_end_s + i * d, total))
                            for i in range(reps) for f in self.injections)
         return Scenario(
             name=self.name, description=f"{self.description} (x{reps})",
-            duration_s=reps * d, home_q_rad=self._home, amplitude_rad=self._amp,
+            duration_s=total, home_q_rad=self._home, amplitude_rad=self._amp,
             period_s=self.period_s, ramp_s=self.ramp_s, start_blend_s=self.start_blend_s,
             phases=tuple(phases), injections=injections,
         )
@@ -565,6 +605,27 @@ def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
                 source, "trajectory.period_s", data["trajectory"]["period_s"],
                 f"joint {joint} would move at up to {peak[j]:.3g} rad/s, beyond its limit"
                 f" {dq_max[j]:g} rad/s", "a longer period_s or ramp_s, or a smaller amplitude")
+
+
+def _document_of_old_record(d: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """The scenario document of a recording made before :meth:`Scenario.to_document`."""
+    top = Table(dict(d), source)
+    try:
+        doc = {
+            "scenario": {k: d[k] for k in ("name", "description", "duration_s") if k in d},
+            "trajectory": {"period_s": d["period_s"], "ramp_s": d["ramp_s"],
+                           "start_blend_s": d["start_blend_s"], "home_rad": d["home_q_rad"],
+                           "amplitude_rad": d["amplitude_rad"]},
+            "phases": [{k: p[k] for k in ("name", "t0_s", "mode", "payload")}
+                       for p in d["phases"]],
+            "faults": [{k: v for k, v in f.items() if k != "joints" and v is not None}
+                       for f in d.get("faults", [])],
+        }
+    except KeyError as err:
+        raise top.error(str(err.args[0]), "missing") from err
+    except (TypeError, AttributeError) as err:
+        raise top.error("phases", "must be an array of tables") from err
+    return doc
 
 
 def _joint_vector(traj: Table, key: str, n_joints: int, per_leg: int) -> FloatArray:

@@ -647,9 +647,9 @@ def _assemble(
     scenario = None
     if "scenario" in meta:
         try:
-            scenario = scenario_from_dict(meta["scenario"])
-        except (KeyError, TypeError, ValueError) as err:
-            problems.append(f"the recorded scenario cannot be rebuilt: {err!r}")
+            scenario = scenario_from_dict(meta["scenario"], f"{path} (recorded scenario)")
+        except ValueError as err:  # ConfigError: named file, key, value and limit
+            problems.append(f"the recorded scenario cannot be rebuilt: {err}")
     return RecordedRun(
         path=path, meta=meta, recorder=rec, scenario=scenario, counts=counts,
         summary_counts=summary_counts, end=end, complete=complete, problems=problems,

@@ -317,32 +317,18 @@ def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[st
 
 
 def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
-    """A JSON-able copy of a scenario, from which :func:`scenario_from_dict` rebuilds it."""
-    return {
-        "name": sc.name, "description": sc.description, "duration_s": sc.duration_s,
-        "home_q_rad": sc.home_q_rad.tolist(), "amplitude_rad": sc.amplitude_rad.tolist(),
-        "period_s": sc.period_s, "ramp_s": sc.ramp_s, "start_blend_s": sc.start_blend_s,
-        "phases": [{"name": p.name, "t0_s": p.t0_s, "t1_s": p.t1_s, "mode": p.mode.value,
-                    "payload": p.payload} for p in sc.phases],
-        "faults": [{"kind": f.kind.value, "t_start_s": f.t_start_s, "t_end_s": f.t_end_s,
-                    "target": f.target, "joints": list(f.joints), "fraction": f.fraction,
-                    "delay_s": f.delay_s, "code": f.code} for f in sc.injections],
-    }
+    """The run's scenario as a scenario file's document (:meth:`Scenario.to_document`)."""
+    return sc.to_document()
 
 
-def scenario_from_dict(d: dict[str, Any]) -> Scenario:
-    from tdarc_hil.model.scenario import Injection, InjectionKind, Mode, Phase, Scenario
+def scenario_from_dict(d: dict[str, Any], source: str = "<recording>") -> Scenario:
+    """A recorded scenario, validated by the scenario reader (:meth:`Scenario.from_record`).
 
-    return Scenario(
-        name=d["name"], description=d.get("description", ""), duration_s=d["duration_s"],
-        home_q_rad=np.array(d["home_q_rad"]), amplitude_rad=np.array(d["amplitude_rad"]),
-        period_s=d["period_s"], ramp_s=d["ramp_s"], start_blend_s=d["start_blend_s"],
-        phases=tuple(Phase(p["name"], p["t0_s"], float(p["t1_s"]), Mode(p["mode"]),
-                           p["payload"]) for p in d["phases"]),
-        injections=tuple(Injection(InjectionKind(f["kind"]), f["t_start_s"], float(f["t_end_s"]),
-                           f["target"], tuple(f["joints"]), f["fraction"], f["delay_s"],
-                           f["code"]) for f in d["faults"]),
-    )
+    ``source`` names the recording in the error (a :class:`ConfigError`).
+    """
+    from tdarc_hil.model.scenario import Scenario
+
+    return Scenario.from_record(d, source=source)
 
 
 @dataclass(slots=True)
