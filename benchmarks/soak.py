@@ -61,7 +61,7 @@ from benchmarks.census import Census, RtNote, competitors
 from benchmarks.witness import Witnesses, WitnessReport, overlap
 from tdarc_hil.base.errors import TdarcError
 from tdarc_hil.base.resources import config_path
-from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonState, Sink, combine_sinks
+from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import CAUSES, GcPolicy, LateCycle
 from tdarc_hil.loop.timing import MonotonicClock
 from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
@@ -81,7 +81,7 @@ MAX_LISTED_OVERRUNS = 2000
 LARGEST_KEPT = 10
 
 
-class CycleLog:
+class CycleLog(DaemonSink):
     """A daemon sink keeping every cycle's timing in preallocated arrays (no allocation)."""
 
     def __init__(self, capacity: int) -> None:
@@ -92,7 +92,7 @@ class CycleLog:
         self.n = 0
         self.recording = False
 
-    def __call__(self, s: CycleSample) -> None:
+    def on_cycle(self, s: CycleSample) -> None:
         if not self.recording or self.n >= self.cycle.size:
             return
         i = self.n
@@ -338,7 +338,6 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
                      [os.getpid()]) if witness and rt_priority > 0 else None)
     census_notes: list[RtNote] = []
     stress = start_stress(stress_cpus, seconds + WARMUP_S + 30)
-    tele_sink: Sink | None = None
     tele_close: TelemetrySink | None = None
     tele_dir: Path | None = None
     responder = Responder(cfg)  # started before the loop's real time
@@ -347,14 +346,12 @@ def soak(cfg: RobotConfig, scenario: Scenario, seconds: float, *, rt_priority: i
         if telemetry:
             tele_dir = Path(tempfile.mkdtemp(prefix="tdarc-soak-"))
             tele_close = start_recording(cfg, scenario, tele_dir / "soak.mcap", cpus)
-            tele_sink = tele_close
         rt = setup_realtime(priority=rt_priority, lock_memory=lock_memory, cpus=cpus)
         buses = open_buses(cfg)
         try:
             daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_us * 1000), auto_arm=True,
-                            sink=combine_sinks(log, tele_sink), gc_policy=GcPolicy())
-            if tele_close is not None:
-                tele_close.attach(daemon)
+                            sinks=[log] if tele_close is None else [log, tele_close],
+                            gc_policy=GcPolicy())
             warm_up(daemon)
             assert daemon.latency is not None
             late0 = list(daemon.latency.by_cause)

@@ -10,7 +10,18 @@ import numpy as np
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.loop.daemon import DaemonState, FaultReason
+from tdarc_hil.loop.daemon import (
+    COUNTER_FIELDS,
+    CounterSnapshot,
+    CycleSample,
+    DaemonEvent,
+    DaemonSink,
+    DaemonState,
+    FaultReason,
+    LoopStarted,
+    OnCycle,
+    StateChange,
+)
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
 from tests.scripted import Rig, rig, virtual_robot
@@ -242,7 +253,7 @@ class WorkClock(SimulatedClock):
 
 def test_overruns_are_counted_and_missed_periods_skipped() -> None:
     clock = WorkClock()
-    for rg in rig(virtual_robot(), clock, sink=clock.work):
+    for rg in rig(virtual_robot(), clock, sinks=[OnCycle(clock.work)]):
         for _ in range(5):
             rg.cycle()
         assert rg.daemon.overruns == 0
@@ -258,7 +269,7 @@ def test_overruns_are_counted_and_missed_periods_skipped() -> None:
 
 def test_overruns_beyond_the_threshold_fault() -> None:
     clock = WorkClock()
-    for rg in rig(virtual_robot(), clock, sink=clock.work):
+    for rg in rig(virtual_robot(), clock, sinks=[OnCycle(clock.work)]):
         rg.run_to_running()
         clock.work_ns = 1_500_000
         limit = rg.cfg.safety.max_overruns
@@ -318,3 +329,53 @@ def test_the_first_fault_stays_the_reported_one_when_the_disarm_send_fails_too()
         rg.daemon.raise_fault(FaultReason.OVERRUNS, "first")
         assert rg.daemon.fault is not None and rg.daemon.fault.reason is FaultReason.OVERRUNS
         assert [f.reason for f in rg.daemon.faults] == [FaultReason.OVERRUNS]
+
+
+class Probe(DaemonSink):
+    """Keeps what the daemon pushes: the cycles' numbers and the events, in order."""
+
+    def __init__(self) -> None:
+        self.cycles: list[int] = []
+        self.log: list[object] = []
+
+    def on_cycle(self, sample: CycleSample) -> None:
+        self.cycles.append(sample.cycle)
+        self.log.append(sample.cycle)
+
+    def on_event(self, event: DaemonEvent) -> None:
+        self.log.append(event)
+
+
+def test_the_daemon_pushes_its_events_and_counters_to_every_sink_as_they_happen() -> None:
+    probes = [Probe(), Probe()]
+    for rg in rig(sinks=probes, counters_every_cycles=3):
+        rg.run_to_running()
+        rg.boards.send(0, (p.STATE_BASE + 3, b"\x00\x01"))  # a decode error, counted
+        for _ in range(8):
+            rg.cycle(skip=["r_knee"])
+        rg.daemon.shutdown()
+        fault = rg.daemon.fault
+        assert fault is not None and fault.reason is FaultReason.STALE_FEEDBACK
+    a, b = probes
+    assert fault is not None
+    assert a.log == b.log  # the same, in the order given
+    log = a.log
+    assert isinstance(log[0], LoopStarted) and log[0].lockstep
+    changes = [e for e in log if isinstance(e, StateChange)]
+    assert [c.state for c in changes] == [DaemonState.ARMED, DaemonState.RUNNING,
+                                          DaemonState.FAULT]
+    assert [c.t_ns for c in changes] == [c.cycle * 1_000_000 for c in changes]
+    assert changes[0].why.startswith("arm") and changes[2].why.startswith("STALE_FEEDBACK")
+    # the fault right after the state change it caused, before that cycle's sample
+    i = log.index(changes[2])
+    assert log[i + 1] is fault and log[i + 2] == fault.cycle
+    snaps = [e for e in log if isinstance(e, CounterSnapshot)]
+    # every third sample, stamped as it; then the final counts at shutdown
+    assert [s.cycle for s in snaps[:-1]] == a.cycles[2::3]
+    assert all(log[log.index(s) - 1] == s.cycle for s in snaps[:-1])
+    final = snaps[-1]
+    assert log[-1] is final and final.state is DaemonState.FAULT
+    legs = [dict(zip(COUNTER_FIELDS, leg, strict=True)) for leg in final.legs]
+    assert legs[0]["decode_errors"] == 1 and legs[1]["decode_errors"] == 0
+    assert legs[0]["state_frames"] == rg.daemon.legs[0].counters.state_frames > 0
+    assert final.late_by_cause == ()  # lock-step: never late

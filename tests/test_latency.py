@@ -15,14 +15,14 @@ import logging
 import subprocess
 import sys
 import tracemalloc
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli.commands import run as run_command
-from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonState, Sink
+from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonState, OnCycle
 from tdarc_hil.loop.latency import Cause, GcPolicy, LateCycle, classify
 from tdarc_hil.loop.timing import Clock, MonotonicClock, SimulatedClock
 from tdarc_hil.model.config import load_robot
@@ -53,7 +53,7 @@ def restore_gc() -> Iterator[None]:
         gc.disable()
 
 
-def echo_daemon(clock: Clock, sink: Sink | None = None,
+def echo_daemon(clock: Clock, sink: Callable[[CycleSample], None] | None = None,
                 gc_policy: GcPolicy | None = None) -> Daemon:
     """The shipped robot on echo buses; the staleness and overrun limits lifted, so that a
     machine busy with other work delays these tests instead of faulting them."""
@@ -62,7 +62,8 @@ def echo_daemon(clock: Clock, sink: Sink | None = None,
         cfg.safety, max_overruns=1 << 30, stale_periods=1 << 20))
     buses = [EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
     scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
-    return Daemon(cfg, scenario, buses, clock, auto_arm=True, sink=sink, gc_policy=gc_policy)
+    return Daemon(cfg, scenario, buses, clock, auto_arm=True,
+                  sinks=() if sink is None else (OnCycle(sink),), gc_policy=gc_policy)
 
 
 def run_until_running(d: Daemon, limit: int = 200) -> None:

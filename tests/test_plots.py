@@ -20,7 +20,7 @@ def _recorder(left_offset: float) -> RunRecorder:
         leg = np.array([0.1, -0.2, 0.1]) * np.sin(k / 10)
         q = np.concatenate([leg, leg + left_offset])
         gains = np.tile([1e-3 * k, 2e-4 * k, 3e-3 * k, 0.0, 0.0, 0.0], (2, 1))  # GAIN_NAMES
-        rec(CycleSample(cycle=k, t_ns=k * 1_000_000, state=DaemonState.RUNNING, q=q,
+        rec.on_cycle(CycleSample(cycle=k, t_ns=k * 1_000_000, state=DaemonState.RUNNING, q=q,
                         q_d=q + 1e-4, dq=q * 0, dq_d=q * 0, tau=2 * q, gains=gains,
                         lateness_ns=0, compute_ns=0, end_to_end_ns=0))
     return rec

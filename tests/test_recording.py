@@ -18,8 +18,9 @@ from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.model.config import RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import InProcessRun, run_in_process
+from tdarc_hil.telemetry.contract import cycle_dtype, run_meta
 from tdarc_hil.telemetry.recording import McapRunWriter, read_run
-from tdarc_hil.telemetry.sink import TelemetryOptions, cycle_dtype, run_meta
+from tdarc_hil.telemetry.sink import TelemetryOptions
 
 TOPICS = {"/tdarc/ccub/right/state", "/tdarc/ccub/right/gains", "/tdarc/ccub/left/state",
           "/tdarc/ccub/left/gains", "/tdarc/ccub/timing", "/tdarc/ccub/state_changes",
@@ -271,3 +272,4 @@ def test_the_in_process_and_the_virtual_bus_record_the_same_run(
     # channel names, differ); per channel, since the worker interleaves the channels of one
     # cycle as its two rings (cycles, events) happen to be read, which a loaded machine changes
     assert sorted(recorded["inprocess"]) == sorted(recorded["virtual"])
+

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.loop.daemon import CycleSample, DaemonState, FaultReason
+from tdarc_hil.loop.daemon import CycleSample, DaemonState, FaultReason, OnCycle
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
 from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
@@ -75,7 +75,7 @@ def test_a_desired_position_beyond_the_limit_is_held_at_the_limit() -> None:
 
     cfg = virtual_robot()
     q_max = cfg.legs[0].joints[1].q_max_rad
-    for r in rig(cfg, SimulatedClock(), sink=sink):
+    for r in rig(cfg, SimulatedClock(), sinks=[OnCycle(sink)]):
         r.daemon.scenario = _beyond_the_knee_limit()
         r.run_to_running()
         for _ in range(200):  # the knee sits exactly at its limit, as a held joint would

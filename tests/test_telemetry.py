@@ -23,13 +23,10 @@ from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry.contract import SCHEMA_GAINS, SCHEMA_LOOP, SCHEMA_STATE, SCHEMA_STATUS
 from tdarc_hil.telemetry.recording import read_run
 from tdarc_hil.telemetry.shm import ShmRing
 from tdarc_hil.telemetry.sink import (
-    SCHEMA_GAINS,
-    SCHEMA_LOOP,
-    SCHEMA_STATE,
-    SCHEMA_STATUS,
     TelemetryOptions,
     TelemetrySink,
     free_loopback_port,

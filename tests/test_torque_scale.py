@@ -14,7 +14,7 @@ from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.model.config import RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
-from tdarc_hil.telemetry.sink import run_meta
+from tdarc_hil.telemetry.contract import run_meta
 
 
 @pytest.fixture(scope="module")

@@ -15,20 +15,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tdarc_hil.loop.daemon import CycleSample, DaemonState
+from tdarc_hil.control.kernel import GAIN_NAMES
+from tdarc_hil.loop.daemon import CycleSample, DaemonSink, DaemonState
 from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
 
 FloatArray = NDArray[np.float64]
 
-#: The columns of :attr:`RunRecorder.gains`, per leg.
-#: ``at_upper``: 0, or which gains sit on their upper bound (bit 0: beta0_hat or ARTDC's c on
-#: beta_max, bit 1: beta1_hat on beta_max, bit 2: c capped at c_max), so that a gain held by
-#: a bound is seen, never silent.
-GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 
 
-class RunRecorder:
-    """Keeps every cycle of a run; pass it as the daemon's ``sink``."""
+class RunRecorder(DaemonSink):
+    """Keeps every cycle of a run; one of the daemon's ``sinks`` (the columns of
+    :attr:`gains` per leg: :data:`GAIN_NAMES`)."""
 
     def __init__(self, expected_cycles: int = 1024, n_joints: int = len(JOINT_NAMES),
                  n_legs: int = 2):
@@ -50,7 +47,7 @@ class RunRecorder:
             new[: old.shape[0]] = old
             setattr(self, name, new)
 
-    def __call__(self, s: CycleSample) -> None:
+    def on_cycle(self, s: CycleSample) -> None:
         i = self.n
         if i == self.t_s.shape[0]:
             self._grow()

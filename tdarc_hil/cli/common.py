@@ -14,7 +14,8 @@ from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
 from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
 from tdarc_hil.service.runner import parse_channels
-from tdarc_hil.telemetry.sink import DEFAULT_PORT, TelemetryOptions
+from tdarc_hil.telemetry.contract import DEFAULT_PORT
+from tdarc_hil.telemetry.sink import TelemetryOptions
 
 
 def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: str,

@@ -34,6 +34,12 @@ from tdarc_hil.control.laws import AT_LOWER, AT_UPPER, INSIDE, Branch
 from tdarc_hil.control.safety import JointLimits
 from tdarc_hil.model.params import ControllerKind, ControlParams
 
+#: The columns of :attr:`LegKernel.gains` (a leg's row of the daemon's per-cycle gains, the
+#: recorder's and the telemetry's): ``at_upper`` is 0, or which gains sit on their upper bound
+#: (bit 0: beta0_hat or ARTDC's c on beta_max, bit 1: beta1_hat on beta_max, bit 2: c capped
+#: at c_max), so that a gain held by a bound is seen, never silent.
+GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
+
 __all__ = ["LegKernel"]
 
 _TDC, _ARTDC, _TDARC = 0, 1, 2
@@ -244,7 +250,7 @@ class LegKernel:
     def gains(self) -> tuple[float, float, float, float, float, float]:
         """beta0_hat, beta1_hat, c, ||s||, ||xi|| of the last sample and ``at_upper`` (bit 0:
         beta0_hat or ARTDC's c on beta_max, bit 1: beta1_hat on beta_max, bit 2: c on c_max),
-        as :data:`tdarc_hil.analysis.record.GAIN_NAMES` (the daemon's telemetry)."""
+        as :data:`GAIN_NAMES` (the daemon's telemetry)."""
         bound = self.at_bound
         at_upper = ((bound[0] == AT_UPPER) + 2 * (bound[1] == AT_UPPER)
                     + 4 * self.c_at_max)

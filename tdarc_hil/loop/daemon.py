@@ -27,6 +27,12 @@ commands safe torque (zero and disabled, or damping), resets the adaptive gains 
 estimation history, and is left only by an explicit clear (to DISARMED, boards cleared).
 Nothing received over the bus or the control socket can re-enable a faulted daemon by itself.
 
+What the loop did goes out by push, never by polling: every cycle's :class:`CycleSample` to
+each of the daemon's ``sinks`` (:class:`DaemonSink`: the telemetry sink, the in-memory recorder,
+the tracking statistics), and its events as they happen (:data:`DaemonEvent`: the loop's start,
+each state change, each fault, a :class:`CounterSnapshot` every ``counters_every_cycles``
+cycles and one at shutdown). A sink needs nothing else of the daemon.
+
 Desired positions beyond a joint's limits are *held at the limit*: the scenario loader refuses
 a trajectory outside the envelope, and should one still ask for more (a scenario built without
 the limits), the trajectory's position is clipped to ``[q_min_rad, q_max_rad]`` with zero
@@ -43,10 +49,11 @@ import dataclasses
 import enum
 import logging
 import math
+import operator
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,6 +87,8 @@ _STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
 _STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
+#: Cycles between two :class:`CounterSnapshot` events (10 Hz at 1 kHz).
+COUNTERS_EVERY_CYCLES = 100
 
 
 class DaemonState(enum.IntEnum):
@@ -126,6 +135,11 @@ class FrameCounters:
     tx_failed: int = 0  # frames the bus refused (full queue) or could not send
 
 
+#: The fields of :class:`FrameCounters`, in order (a snapshot's order).
+COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
+_read_counters: Callable[[FrameCounters], tuple[int, ...]] = operator.attrgetter(*COUNTER_FIELDS)
+
+
 @dataclass(slots=True)
 class Leg:
     """Runtime of one leg: its bus, joints, controller, latest feedback and command."""
@@ -157,7 +171,11 @@ class Leg:
 
 @dataclass(slots=True)
 class CycleSample:
-    """What one cycle did, handed to the optional sink (recorder, demo, tests)."""
+    """What one cycle did, handed to every sink's :meth:`DaemonSink.on_cycle`.
+
+    The arrays are the daemon's own buffers, overwritten by the next cycle: a sink copies
+    what it keeps.
+    """
 
     cycle: int
     t_ns: int
@@ -171,22 +189,70 @@ class CycleSample:
     lateness_ns: int  # wake-up - deadline
     compute_ns: int  # replies in -> torque frames out: estimation, law, safety, codec
     end_to_end_ns: int  # SYNC sent -> torque frames sent
+    overruns: int = 0  # overruns so far
+    skipped_periods: int = 0  # periods skipped so far
 
 
-Sink = Callable[[CycleSample], None]
+@dataclass(frozen=True, slots=True)
+class LoopStarted:
+    """The first cycle's deadline on the loop's clock: loop time 0 (``t_ns`` counts from it)."""
+
+    t_start_ns: int
+    lockstep: bool
 
 
-def combine_sinks(*sinks: Sink | None) -> Sink | None:
-    """One sink calling each of ``sinks`` in order (``None`` entries skipped; None if none)."""
-    live = [s for s in sinks if s is not None]
-    if len(live) <= 1:
-        return live[0] if live else None
+@dataclass(frozen=True, slots=True)
+class StateChange:
+    """The state machine moved to ``state`` at ``cycle`` (loop time ``t_ns``), and why."""
 
-    def each(sample: CycleSample) -> None:
-        for sink in live:
-            sink(sample)
+    cycle: int
+    t_ns: int
+    state: DaemonState
+    why: str
 
-    return each
+
+@dataclass(frozen=True, slots=True)
+class CounterSnapshot:
+    """Every :data:`COUNTERS_EVERY_CYCLES` emitted cycles and at shutdown: the frame counters
+    of every leg (:data:`COUNTER_FIELDS` order) and the late cycles by likely cause
+    (:data:`tdarc_hil.loop.latency.CAUSES` order; empty in lock-step)."""
+
+    cycle: int
+    t_ns: int
+    state: DaemonState
+    legs: tuple[tuple[int, ...], ...]
+    late_by_cause: tuple[int, ...]
+
+
+#: What the daemon tells its sinks besides the cycles (a :class:`Fault` as it is latched).
+DaemonEvent = LoopStarted | StateChange | Fault | CounterSnapshot
+
+
+class DaemonSink(Protocol):
+    """What the daemon pushes to: every cycle's sample, and its events as they happen.
+
+    The telemetry sink, the in-memory recorder, the tracking statistics and the tests' probes
+    implement it; the daemon calls them in the order given, from the loop (so a sink must be
+    cheap: microseconds). Nothing else of the daemon is read by a sink.
+    """
+
+    def on_cycle(self, sample: CycleSample) -> None:
+        """One cycle, after its torque frames are out."""
+        raise NotImplementedError
+
+    def on_event(self, event: DaemonEvent) -> None:
+        """A rare event (start, state change, fault, counter snapshot); ignored by default."""
+        return None
+
+
+class OnCycle(DaemonSink):
+    """A function of each cycle's sample as a sink (progress reports, tests)."""
+
+    def __init__(self, fn: Callable[[CycleSample], object]) -> None:
+        self._fn = fn
+
+    def on_cycle(self, sample: CycleSample) -> None:
+        self._fn(sample)
 
 
 class Daemon:
@@ -200,11 +266,12 @@ class Daemon:
         clock: Clock,
         *,
         auto_arm: bool = False,
-        sink: Sink | None = None,
+        sinks: Sequence[DaemonSink] = (),
         lockstep_reply_timeout_s: float = LOCKSTEP_REPLY_TIMEOUT_S,
         bypass_law: bool = False,
         lockstep_peer_done: Callable[[int], bool] | None = None,
         gc_policy: GcPolicy | None = None,
+        counters_every_cycles: int = COUNTERS_EVERY_CYCLES,
     ):
         if len(buses) != len(cfg.legs):
             raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
@@ -213,7 +280,11 @@ class Daemon:
         self.clock = clock
         self.lockstep = clock.simulated
         self.auto_arm = auto_arm
-        self.sink = sink
+        #: Where every cycle and event goes (:class:`DaemonSink`), in this order.
+        self.sinks = tuple(sinks)
+        self._on_cycle = tuple(sink.on_cycle for sink in self.sinks)
+        # snapshots every so many samples emitted (CounterSnapshot)
+        self._counters_every, self._emitted = max(1, counters_every_cycles), 0
         #: Benchmarks only: RUNNING commands zero torque without estimation, law or safety,
         #: so that the bare frame exchange can be timed on the same loop.
         self.bypass_law = bypass_law
@@ -255,8 +326,7 @@ class Daemon:
         self.cycle = 0
         self.t_start_ns = 0
         self.deadline_ns = 0
-        self.overruns = 0
-        self.skipped_periods = 0
+        self.overruns = self.skipped_periods = 0
         self._overruns_window: list[int] = []
         self._armed_at_cycle = 0
         self._trajectory: SmoothStart | None = None
@@ -405,6 +475,8 @@ class Daemon:
             log.info("state %s -> %s: %s", self.state.name, new.name, why)
             self.state_changes.append((self.cycle, new, why))
             self.state = new
+            if self.sinks:
+                self._event(StateChange(self.cycle, self.cycle * self.period_ns, new, why))
             running = new is DaemonState.RUNNING
             if self.latency is not None:
                 self.latency.gc.running = running
@@ -464,6 +536,7 @@ class Daemon:
         log.error("FAULT %s: %s", reason.name, message)
         # FAULT first: a send that fails below must not latch a second, later fault over it
         self._set_state(DaemonState.FAULT, f"{reason.name}: {message}")
+        self._event(f)
         for leg in self.legs:
             leg.kernel.reset()
             leg.tau_cmd.fill(0.0)
@@ -650,6 +723,7 @@ class Daemon:
         """Run one cycle at the current deadline (sleeping until it in real time)."""
         if self.cycle == 0 and self.deadline_ns == 0:
             self.t_start_ns = self.deadline_ns = self.clock.now_ns()
+            self._event(LoopStarted(self.t_start_ns, self.lockstep))
         wake = self.clock.sleep_until(self.deadline_ns)
         self.lateness.add(wake - self.deadline_ns)
         counter = self._counter16
@@ -797,8 +871,21 @@ class Daemon:
             else:
                 leg.tau_cmd.fill(0.0)
 
+    def _event(self, event: DaemonEvent) -> None:
+        for sink in self.sinks:
+            sink.on_event(event)
+
+    def counter_snapshot(self, t_ns: int | None = None) -> CounterSnapshot:
+        """The frame counters of every leg and the late cycles by cause, as of now, stamped
+        with the current cycle and loop time ``t_ns`` (default: the cycle's nominal time)."""
+        return CounterSnapshot(
+            self.cycle, self.cycle * self.period_ns if t_ns is None else t_ns, self.state,
+            # no nested generators: their cells make cycles that only a full collection frees
+            tuple([_read_counters(leg.counters) for leg in self.legs]),
+            () if self.latency is None else tuple(self.latency.by_cause))
+
     def _emit(self, wake_ns: int, done_ns: int, compute_ns: int) -> None:
-        if self.sink is None:
+        if not self._on_cycle:
             return
         for li, leg in enumerate(self.legs):
             self._q_all[leg.sel] = leg.q
@@ -810,12 +897,19 @@ class Daemon:
         else:
             self._qd_all[:] = self._q_all
             self._dqd_all.fill(0.0)
-        self.sink(CycleSample(
-            cycle=self.cycle, t_ns=wake_ns - self.t_start_ns, state=self.state,
+        t_ns = wake_ns - self.t_start_ns
+        sample = CycleSample(
+            cycle=self.cycle, t_ns=t_ns, state=self.state,
             q=self._q_all, q_d=self._qd_all, dq=self._dq_all, dq_d=self._dqd_all,
             tau=self._tau_all, gains=self._gains, lateness_ns=wake_ns - self.deadline_ns,
             compute_ns=compute_ns, end_to_end_ns=done_ns - wake_ns,
-        ))
+            overruns=self.overruns, skipped_periods=self.skipped_periods,
+        )
+        for on_cycle in self._on_cycle:
+            on_cycle(sample)
+        self._emitted += 1
+        if self._emitted % self._counters_every == 0:
+            self._event(self.counter_snapshot(t_ns))  # stamped as the sample just emitted
 
     def _advance(self, done_ns: int) -> None:
         self.cycle += 1
@@ -849,6 +943,8 @@ class Daemon:
             self._send_quiet(leg, *p.make_command_frame(p.Command.DISARM, 0))
         if self.state is not DaemonState.FAULT:
             self._set_state(DaemonState.DISARMED, "shutdown")
+        if self.sinks:
+            self._event(self.counter_snapshot())  # the final counts, torque frames included
         if self.gc_policy is not None:
             self.gc_policy.running(False)
         if self.latency is not None:
@@ -861,9 +957,6 @@ class Daemon:
             log.warning("could not send the shutdown frames on %s: %s", leg.cfg.channel, err)
 
 
-_COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
-
-
 def _counters_dict(c: FrameCounters) -> dict[str, int]:
     # not dataclasses.asdict: it deep-copies, ten times the cost, in a status answer
-    return {name: getattr(c, name) for name in _COUNTER_FIELDS}
+    return {name: getattr(c, name) for name in COUNTER_FIELDS}

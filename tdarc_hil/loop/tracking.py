@@ -1,4 +1,4 @@
-"""Running tracking statistics per joint, cheap enough for the loop (a sink, no history)."""
+"""Running tracking statistics per joint, cheap enough for the loop (a daemon sink, no history)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 
-from tdarc_hil.loop.daemon import CycleSample, DaemonState
+from tdarc_hil.loop.daemon import CycleSample, DaemonSink, DaemonState
 from tdarc_hil.model.scenario import JOINT_NAMES
 
 
-class TrackingStats:
+class TrackingStats(DaemonSink):
     """RMS and maximum absolute tracking error and RMS torque over the RUNNING cycles."""
 
     def __init__(self, n_joints: int = len(JOINT_NAMES)):
@@ -20,7 +20,7 @@ class TrackingStats:
         self._tau_sq = np.zeros(n_joints)
         self._e = np.zeros(n_joints)
 
-    def __call__(self, s: CycleSample) -> None:
+    def on_cycle(self, s: CycleSample) -> None:
         if s.state is not DaemonState.RUNNING:
             return
         e = self._e

@@ -42,7 +42,7 @@ from typing import Any
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.base.errors import TdarcError
-from tdarc_hil.loop.daemon import Daemon, DaemonState, Sink
+from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, Window
 from tdarc_hil.model.config import BusInterface, RobotConfig
@@ -280,12 +280,13 @@ class VariantResult:
                 "gc_while_running_by_generation": self.gc_while_running}
 
 
-SinkFactory = Callable[[RobotConfig, Scenario], tuple[Sink, Callable[[], None]]]
+SinkFactory = Callable[[RobotConfig, Scenario], tuple[DaemonSink, Callable[[], None]]]
 
 
 def run_variant(
     cfg: RobotConfig, scenario: Scenario, name: str, seconds: float, *,
-    bypass_law: bool = False, sink: Sink | None = None, spin_ns: int = 0, echo: bool = False,
+    bypass_law: bool = False, sink: DaemonSink | None = None, spin_ns: int = 0,
+    echo: bool = False,
     control: ControlServer | None = None,
 ) -> VariantResult:
     """Run one variant for ``seconds`` after the warm-up; figures from the measured part.
@@ -296,7 +297,8 @@ def run_variant(
                            else open_buses(cfg))
     try:
         daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_ns), auto_arm=True,
-                        sink=sink, bypass_law=bypass_law, gc_policy=GcPolicy())
+                        sinks=() if sink is None else (sink,), bypass_law=bypass_law,
+                        gc_policy=GcPolicy())
         step = daemon.step
         ctl_cost = Window()
         past = [0]

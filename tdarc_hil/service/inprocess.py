@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from drivers.bus import CanBus, InProcessNetwork, daemon_filters
 from tdarc_hil.analysis.record import RunRecorder
-from tdarc_hil.loop.daemon import CycleSample, Daemon, combine_sinks
+from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonSink, OnCycle
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
@@ -83,10 +83,6 @@ def run_in_process(
     rec = RunRecorder(cycles + 8, n_legs=len(cfg.legs))
     every = max(1, cycles // 200)
 
-    def sink(sample: CycleSample) -> None:
-        rec(sample)
-        if progress is not None and sample.cycle % every == 0:
-            progress(sample.t_ns * 1e-9, seconds)
 
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
@@ -105,10 +101,13 @@ def run_in_process(
                 open_buses(cfg) if net is None else
                 [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in cfg.legs])
             try:
-                daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
-                                sink=combine_sinks(sink, tele))
+                sinks: list[DaemonSink] = [rec]
+                if progress is not None:
+                    sinks.append(_progress_sink(progress, every, seconds))
                 if tele is not None:
-                    tele.attach(daemon)
+                    sinks.append(tele)
+                daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
+                                sinks=sinks)
                 if control is not None:
                     control.handler = daemon.request
                 while daemon.cycle < cycles:
@@ -126,6 +125,14 @@ def run_in_process(
     if progress is not None:
         progress(seconds, seconds)
     return InProcessRun(daemon, rec, wall, seconds, stats)
+
+
+def _progress_sink(progress: Progress, every: int, seconds: float) -> DaemonSink:
+    def report(sample: CycleSample) -> None:
+        if sample.cycle % every == 0:
+            progress(sample.t_ns * 1e-9, seconds)
+
+    return OnCycle(report)
 
 
 def progress_bar(label: str, *, quiet: bool = False) -> Progress | None:

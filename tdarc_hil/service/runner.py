@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from drivers.bus import CanBus, daemon_filters, open_bus
 from tdarc_hil.base.errors import TdarcError
-from tdarc_hil.loop.daemon import Daemon, DaemonState, Sink, combine_sinks
+from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, SimulatedClock
 from tdarc_hil.loop.tracking import TrackingStats
@@ -106,7 +106,7 @@ def run(
     opts: RunOptions,
     *,
     buses: Sequence[CanBus] | None = None,
-    sink: Sink | None = None,
+    sinks: Sequence[DaemonSink] = (),
 ) -> int:
     """Run the daemon until ``opts.seconds`` pass or a signal arrives; return the exit code."""
     check_startup(cfg)
@@ -130,9 +130,7 @@ def run(
                                        avoid_cpus=opts.cpus)
         daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm,
                         gc_policy=None if opts.lockstep else GcPolicy(),
-                        sink=combine_sinks(sink, tracking, tele))
-        if tele is not None:
-            tele.attach(daemon)
+                        sinks=[s for s in (*sinks, tracking, tele) if s is not None])
         if server is not None:
             server.handler = _with_telemetry(daemon.request, tele)
         rt = (RealtimeReport() if opts.lockstep else

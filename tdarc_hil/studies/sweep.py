@@ -806,7 +806,8 @@ class _EmulatorKind(_Kind):
 
     def run(self, params: Params, context: Mapping[str, Any], groups: Sequence[str],
             function: str) -> dict[str, Scalar | None]:
-        from tdarc_hil.analysis.record import GAIN_NAMES, joint_metrics
+        from tdarc_hil.analysis.record import joint_metrics
+        from tdarc_hil.control.kernel import GAIN_NAMES
         from tdarc_hil.loop.daemon import DaemonState
         from tdarc_hil.service.inprocess import run_in_process
 

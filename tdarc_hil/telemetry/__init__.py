@@ -1,6 +1,8 @@
 """Telemetry and recording, kept off the control process's GIL: shared rings, the worker, Zenoh,
 MCAP.
 
+* :mod:`tdarc_hil.telemetry.contract`: The telemetry contract: keys, topics, schema ids, field
+  lists, the ring records, the event kinds and the worker pipe's framing, defined once.
 * :mod:`tdarc_hil.telemetry.foxglove_live`: The run, live, over the Foxglove WebSocket protocol:
   the recording's channels, as they happen.
 * :mod:`tdarc_hil.telemetry.mcapwrite`: A small MCAP writer that adds a block of fixed-size

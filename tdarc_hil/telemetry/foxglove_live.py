@@ -22,15 +22,13 @@ from numpy.typing import NDArray
 
 from tdarc_hil.base.errors import FoxgloveError
 from tdarc_hil.base.extras import require
+from tdarc_hil.telemetry.contract import topic_faults, topic_state_changes, topic_status
 from tdarc_hil.telemetry.recording import (
     channel_definitions,
     encode_cycles,
     fault_payload,
     state_change_payload,
     status_payload,
-    topic_faults,
-    topic_state_changes,
-    topic_status,
 )
 
 log = logging.getLogger(__name__)

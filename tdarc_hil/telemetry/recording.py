@@ -6,7 +6,8 @@ up with ``candump -L`` logs and Foxglove shows the date of the run; in lock-step
 at the start plus simulated time. The base is the ``tdarc.time`` metadata record
 (``{"epoch_ns"}``); every message also carries ``t_ns``, the loop time since its first cycle,
 which is what ``report`` uses, so recordings made before (log times from 0) read the same.
-Channels, for robot ``R`` and each leg ``L``::
+Channels, for robot ``R`` and each leg ``L`` (names, fields and metadata records:
+:mod:`tdarc_hil.telemetry.contract`)::
 
     /tdarc/R/L/state       every cycle   per joint: q_rad, dq_rad_s, q_d_rad, dq_d_rad_s,
                                          e_rad (= q_d - q), tau_nm (the command)
@@ -48,51 +49,36 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tdarc_hil.analysis.record import GAIN_NAMES, RunRecorder
+from tdarc_hil.analysis.record import RunRecorder
 from tdarc_hil.base.errors import RecordingError
 from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.telemetry import schemas
+from tdarc_hil.telemetry.contract import (
+    GAIN_FIELDS,
+    JOINT_FIELDS,
+    META_END,
+    META_RUN,
+    META_TIME,
+    STATE_NAMES,
+    scenario_from_dict,
+    topic_faults,
+    topic_gains,
+    topic_state,
+    topic_state_changes,
+    topic_status,
+    topic_timing,
+)
 from tdarc_hil.telemetry.mcapwrite import McapWriter
 
 log = logging.getLogger(__name__)
 
-#: Metadata record names.
-META_RUN = "tdarc.run"
-META_END = "tdarc.end"
-#: Metadata of the time base: ``{"epoch_ns"}``, log_time = epoch_ns + t_ns.
-META_TIME = "tdarc.time"
-_STATE_NAMES = [s.name for s in sorted(DaemonState, key=int)]
 #: Cycles the writer gathers before it encodes them (a flush encodes what there is).
 BLOCK_CYCLES = 250
 #: Uncompressed bytes after which a chunk is finished and the file flushed, whatever the
 #: time (a block of 250 cycles of two legs is about 120 KiB): a lock-step run faster than
 #: real time still leaves a file readable up to a few hundred cycles from where it stops.
 CHUNK_BYTES = 64 * 1024
-
-
-def topic_state(robot: str, leg: str) -> str:
-    return f"/tdarc/{robot}/{leg}/state"
-
-
-def topic_gains(robot: str, leg: str) -> str:
-    return f"/tdarc/{robot}/{leg}/gains"
-
-
-def topic_timing(robot: str) -> str:
-    return f"/tdarc/{robot}/timing"
-
-
-def topic_state_changes(robot: str) -> str:
-    return f"/tdarc/{robot}/state_changes"
-
-
-def topic_faults(robot: str) -> str:
-    return f"/tdarc/{robot}/faults"
-
-
-def topic_status(robot: str) -> str:
-    return f"/tdarc/{robot}/status"
 
 
 # -- schemas ------------------------------------------------------------------------------
@@ -110,7 +96,7 @@ _HEAD = {"cycle": _int("loop cycle number"), "t_ns": _int("loop time since the f
 
 def state_change_schema() -> dict[str, Any]:
     return {"title": "tdarc.StateChange", "type": "object", "properties": {
-        **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
+        **_HEAD, "state": {"type": "string", "enum": list(STATE_NAMES)},
         "why": {"type": "string"}}}
 
 
@@ -121,7 +107,7 @@ def fault_schema() -> dict[str, Any]:
 
 def status_schema() -> dict[str, Any]:
     return {"title": "tdarc.Status", "type": "object", "properties": {
-        **_HEAD, "state": {"type": "string", "enum": _STATE_NAMES},
+        **_HEAD, "state": {"type": "string", "enum": list(STATE_NAMES)},
         "legs": {"type": "object", "description": "per leg: frame counters"},
         "ring_dropped": _int("cycles the telemetry ring refused (worker behind)"),
         "events_dropped": _int("events the telemetry ring refused"),
@@ -145,7 +131,7 @@ class ChannelDef:
 
 
 def channel_definitions(meta: dict[str, Any]) -> list[ChannelDef]:
-    """The channels of a run described by ``meta`` (:func:`tdarc_hil.telemetry.sink.run_meta`):
+    """The channels of a run described by ``meta`` (:func:`tdarc_hil.telemetry.contract.run_meta`):
     per leg state and gains, then timing, state changes, faults and status.
 
     Raises
@@ -213,7 +199,7 @@ class McapRunWriter:
     path
         The MCAP file (created or truncated).
     meta
-        The run's description (:func:`tdarc_hil.telemetry.sink.run_meta`).
+        The run's description (:func:`tdarc_hil.telemetry.contract.run_meta`).
     flush_s
         Wall-clock seconds between two chunk flushes.
     """
@@ -549,9 +535,9 @@ def _columns_cdr(robot: str, legs: list[dict[str, Any]],
                    timing["state"].astype(np.int64),
                    timing["timing"][:, 0].astype(np.int64),
                    timing["timing"][:, 1].astype(np.int64), [], [])
-    e_col = schemas.JOINT_FIELDS.index("e_rad")
-    qd_col = schemas.JOINT_FIELDS.index("q_d_rad")
-    tau_col = schemas.JOINT_FIELDS.index("tau_nm")
+    e_col = JOINT_FIELDS.index("e_rad")
+    qd_col = JOINT_FIELDS.index("q_d_rad")
+    tau_col = JOINT_FIELDS.index("tau_nm")
     for leg in legs:
         mtype = schemas.leg_state_type(str(leg["name"]), list(leg["joints"]))
         st = schemas.decode(mtype, raw.get(topic_state(robot, leg["name"]), []))
@@ -585,8 +571,8 @@ def _columns_json(robot: str, legs: list[dict[str, Any]],
         gmsgs = _loads(raw.get(topic_gains(robot, leg["name"]), []))
         col.gains.append((
             np.array([m["cycle"] for m in gmsgs], dtype=np.int64),
-            np.array([[_num_or_nan(m.get(g)) for g in GAIN_NAMES] for m in gmsgs],
-                     dtype=np.float64).reshape(len(gmsgs), len(GAIN_NAMES))))
+            np.array([[_num_or_nan(m.get(g)) for g in GAIN_FIELDS] for m in gmsgs],
+                     dtype=np.float64).reshape(len(gmsgs), len(GAIN_FIELDS))))
     return col
 
 
@@ -601,8 +587,6 @@ def _assemble(
     complete: bool,
     problems: list[str],
 ) -> RecordedRun:
-    from tdarc_hil.telemetry.sink import scenario_from_dict
-
     robot = str(meta["robot"])
     joint_names: list[str] = list(meta["joint_names"])
     legs = list(meta["legs"])
@@ -647,7 +631,7 @@ def _assemble(
     scenario = None
     if "scenario" in meta:
         try:
-            scenario = scenario_from_dict(meta["scenario"], f"{path} (recorded scenario)")
+            scenario = scenario_from_dict(meta["scenario"], source=f"{path} (recorded scenario)")
         except ValueError as err:  # ConfigError: named file, key, value and limit
             problems.append(f"the recorded scenario cannot be rebuilt: {err}")
     return RecordedRun(

@@ -18,8 +18,8 @@ timing) are ``int64``. The paths are those of the earlier JSON messages
 (``/tdarc/<robot>/<leg>/state.joints.<joint>.q_rad``, ``.../gains.c``); the error in degrees,
 once a field, is ``e_rad.@degrees`` in Foxglove.
 
-Used by :mod:`tdarc_hil.telemetry.recording` (MCAP) and by anything that serves the same topics
-live.
+The field lists are :mod:`tdarc_hil.telemetry.contract`'s. Used by
+:mod:`tdarc_hil.telemetry.recording` (MCAP) and :mod:`tdarc_hil.telemetry.foxglove_live`.
 """
 
 from __future__ import annotations
@@ -33,16 +33,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.telemetry.contract import GAIN_FIELDS, JOINT_FIELDS, STATE_NAMES, TIMING_FIELDS
 
 __all__ = [
     "CDR_HEADER",
     "GAINS",
-    "GAIN_FIELDS",
-    "JOINT_FIELDS",
     "MESSAGE_ENCODING",
     "SCHEMA_ENCODING",
     "TIMING",
-    "TIMING_FIELDS",
     "MessageType",
     "decode",
     "encode_gains",
@@ -56,15 +54,6 @@ MESSAGE_ENCODING: Final = "cdr"
 #: CDR encapsulation: representation CDR_LE (0x0001, big-endian on the wire), options 0.
 CDR_HEADER: Final = b"\x00\x01\x00\x00"
 _HEADER_U32: Final = int.from_bytes(CDR_HEADER, "little")
-#: Per-joint fields of a state message, in order (e_rad = q_d - q).
-JOINT_FIELDS: Final = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "tau_nm")
-#: Fields of a gains message after cycle and t_ns (as :data:`tdarc_hil.analysis.record.GAIN_NAMES`).
-GAIN_FIELDS: Final = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
-#: Fields of a timing message after cycle and t_ns, before the state.
-TIMING_FIELDS: Final = ("lateness_ns", "compute_ns", "end_to_end_ns", "overruns",
-                        "skipped_periods")
-#: The daemon's states, as the timing message's constants (DaemonState values).
-STATE_CONSTANTS: Final = ("DISARMED", "ARMED", "RUNNING", "FAULT")
 _SEPARATOR: Final = "=" * 80
 _FIELD_NAME: Final = re.compile(r"[a-z](?:[a-z0-9]|_(?!_))*(?<!_)")
 
@@ -150,7 +139,7 @@ TIMING: Final = MessageType(
     "tdarc/msg/Timing",
     "\n".join([
         "# tdarc-hil: the loop's timing and state at one control cycle",
-        *(f"uint8 {name}={value}" for value, name in enumerate(STATE_CONSTANTS)),
+        *(f"uint8 {name}={value}" for value, name in enumerate(STATE_NAMES)),
         _HEAD,
         "int64 lateness_ns    # wake-up minus deadline",
         "int64 compute_ns     # replies in to torque frames out",

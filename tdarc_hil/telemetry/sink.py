@@ -1,10 +1,11 @@
 """Telemetry and recording of the control loop, kept off the control process's GIL.
 
-The loop's side (:class:`TelemetrySink`, a daemon sink) writes one fixed-size record per cycle
-(:func:`cycle_dtype`) into a shared-memory ring (:mod:`tdarc_hil.telemetry.shm`), and rare
-events (state changes, faults, a frame-counter snapshot every
-:attr:`TelemetryOptions.status_every_cycles`) into a second, small ring. That costs the loop a
-few microseconds and never blocks: a full ring counts a drop. A worker *process*
+The loop's side (:class:`TelemetrySink`, a :class:`~tdarc_hil.loop.daemon.DaemonSink`) writes
+one fixed-size record per cycle (:func:`~tdarc_hil.telemetry.contract.cycle_dtype`) into a
+shared-memory ring (:mod:`tdarc_hil.telemetry.shm`), and the daemon's rare events (state
+changes, faults, its frame-counter snapshots) into a second, small ring, as the daemon pushes
+them: nothing of the daemon is read. That costs the loop a few microseconds and never blocks:
+a full ring counts a drop. A worker *process*
 (:mod:`tdarc_hil.telemetry.worker`, started as ``python -m tdarc_hil.telemetry.worker`` and
 reset to ``SCHED_OTHER``) reads both rings, publishes batches over Zenoh with the DROP congestion
 policy, and writes the MCAP file (:mod:`tdarc_hil.telemetry.recording`).
@@ -13,12 +14,8 @@ Safety does not depend on telemetry: the worker's death is logged once and repor
 :meth:`TelemetrySink.status`; the loop carries on. The daemon's process holds no Zenoh session
 at all, so nothing received over Zenoh can reach the control law.
 
-Zenoh key expressions (payloads: ``docs/telemetry.md``)::
-
-    tdarc/<robot>/<leg>/state    tdarc.state/1   q, dq, q_d, dq_d, e, tau per joint, batched
-    tdarc/<robot>/<leg>/gains    tdarc.gains/1   beta0_hat, beta1_hat, c, ||s||, ||xi||, at_upper
-    tdarc/<robot>/loop           tdarc.loop/1    lateness/compute p50/p99/max, overruns, drops
-    tdarc/<robot>/status         tdarc.status/1  state machine, faults, frame counters
+The keys, topics, payload schemas and record layouts are :mod:`tdarc_hil.telemetry.contract`'s
+(payloads: ``docs/telemetry.md``).
 
 Default Zenoh configuration (:func:`zenoh_config`): peer mode, listening on
 ``tcp/127.0.0.1:7460`` only, multicast scouting and gossip off, no connect endpoints, and
@@ -30,14 +27,11 @@ same ``access_control`` block, plus authentication where the network is not loop
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
-import math
 import os
 import pickle
 import select
-import struct
 import subprocess
 import sys
 import time
@@ -49,79 +43,42 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tdarc_hil.base.errors import TelemetryError
-from tdarc_hil.loop.daemon import CycleSample, FrameCounters
+from tdarc_hil.loop.daemon import (
+    CounterSnapshot,
+    CycleSample,
+    DaemonEvent,
+    DaemonSink,
+    Fault,
+    LoopStarted,
+    StateChange,
+)
 from tdarc_hil.loop.timing import Window
+from tdarc_hil.telemetry.contract import (
+    CYCLE_ARRAY_FIELDS,
+    CYCLE_INT_FIELDS,
+    DEFAULT_PORT,
+    EVENT_DTYPE,
+    EventKind,
+    PipeKind,
+    counters_record,
+    cycle_dtype,
+    event_json,
+    frame,
+    parse_pipe_line,
+    run_meta,
+)
 from tdarc_hil.telemetry.shm import DROPPED, HEAD, TAIL, USER, ShmRing
 
 if TYPE_CHECKING:
-    from tdarc_hil.loop.daemon import Daemon, Sink
     from tdarc_hil.model.config import RobotConfig
     from tdarc_hil.model.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
-#: The TCP port the worker listens on by default (on 127.0.0.1 only).
-DEFAULT_PORT = 7460
-#: Payload schema identifiers; the number after the slash is the payload version.
-SCHEMA_STATE = "tdarc.state/1"
-SCHEMA_GAINS = "tdarc.gains/1"
-SCHEMA_LOOP = "tdarc.loop/1"
-SCHEMA_STATUS = "tdarc.status/1"
-#: The columns of the per-leg gains, as in :data:`tdarc_hil.analysis.record.GAIN_NAMES`.
-GAIN_FIELDS = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
-#: Per-joint fields of a state sample, after ``cycle`` and ``t_ns``; e = q_d - q.
-STATE_FIELDS = ("q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad", "tau_nm")
-COUNTER_FIELDS = tuple(f.name for f in dataclasses.fields(FrameCounters))
-#: Bytes of JSON one event slot carries (longer payloads are cut, and say so).
-EVENT_PAYLOAD_BYTES = 984
 #: Zenoh transmission queue of the data priority, in batches of up to 64 KiB.
 TX_QUEUE_BATCHES = 16
 #: Wall-clock seconds :meth:`TelemetrySink.start` waits for the worker to report ready.
 START_TIMEOUT_S = 30.0
-
-
-class EventKind:
-    """Event record kinds (ints in shared memory)."""
-
-    STATE_CHANGE = 1  # JSON {"state", "why"}
-    FAULT = 2  # JSON {"reason", "message"}
-    COUNTERS = 3  # binary int64, see TelemetrySink._push_counters
-
-
-def state_key(robot: str, leg: str) -> str:
-    return f"tdarc/{robot}/{leg}/state"
-
-
-def gains_key(robot: str, leg: str) -> str:
-    return f"tdarc/{robot}/{leg}/gains"
-
-
-def loop_key(robot: str) -> str:
-    return f"tdarc/{robot}/loop"
-
-
-def status_key(robot: str) -> str:
-    return f"tdarc/{robot}/status"
-
-
-def cycle_dtype(n_joints: int, n_legs: int) -> np.dtype[Any]:
-    """The per-cycle ring record: integers first, then the float arrays of one cycle."""
-    return np.dtype([
-        ("seq", "<u8"), ("cycle", "<i8"), ("t_ns", "<i8"), ("lateness_ns", "<i8"),
-        ("compute_ns", "<i8"), ("end_to_end_ns", "<i8"), ("overruns", "<i8"),
-        ("skipped_periods", "<i8"), ("state", "<i8"),
-        ("q", "<f8", (n_joints,)), ("q_d", "<f8", (n_joints,)), ("dq", "<f8", (n_joints,)),
-        ("dq_d", "<f8", (n_joints,)), ("tau", "<f8", (n_joints,)),
-        ("gains", "<f8", (n_legs, len(GAIN_FIELDS))),
-    ])
-
-
-_N_INTS = 9  # leading int64 fields of cycle_dtype, written in one assignment
-
-EVENT_DTYPE = np.dtype([
-    ("seq", "<u8"), ("kind", "<i8"), ("cycle", "<i8"), ("t_ns", "<i8"), ("length", "<i8"),
-    ("data", "u1", (EVENT_PAYLOAD_BYTES,)),
-])
 
 
 def access_control_json(own_keys: str) -> dict[str, Any]:
@@ -224,8 +181,6 @@ class TelemetryOptions:
         Ring capacity in cycles (a power of two): how far the worker may fall behind.
     flush_s
         Wall-clock seconds between MCAP chunk flushes (at most 1 s of data lost on a crash).
-    status_every_cycles
-        Cycles between two frame-counter snapshots (status messages).
     measure_cost
         Time every sink call (adds about 0.2 us) into :attr:`TelemetrySink.cost`.
     """
@@ -239,7 +194,6 @@ class TelemetryOptions:
     ring_cycles: int = 1 << 14
     event_slots: int = 256
     flush_s: float = 0.5
-    status_every_cycles: int = 100
     #: Serve the run live over the Foxglove WebSocket protocol on 127.0.0.1:<port>.
     foxglove_port: int | None = None
     measure_cost: bool = False
@@ -285,52 +239,6 @@ class WorkerSpec:
     avoid_cpus: tuple[int, ...] = ()
 
 
-def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[str, Any]:
-    """The run's description, recorded in the MCAP file and used by ``report``."""
-    from tdarc_hil import __version__
-    from tdarc_hil.model.scenario import JOINT_NAMES
-
-    c = cfg.controller
-    return {
-        "robot": cfg.name,
-        "period_s": cfg.period_s,
-        "lockstep": lockstep,
-        "joint_names": list(JOINT_NAMES),
-        "legs": [{"name": leg.name, "channel": leg.channel, "controller": leg.controller.value,
-                  "joints": [j.name for j in leg.joints]} for leg in cfg.legs],
-        "controller": {"mbar": c.mbar, "kp": c.kp, "kd": c.kd, "q": c.q, "eps": c.eps,
-                       "alpha": c.alpha, "gamma": list(c.gamma),
-                       "beta_lower": list(c.beta_lower), "beta_init": list(c.beta_init),
-                       "accel_cutoff_hz": c.accel_cutoff_hz,
-                       "adaptive_units": c.adaptive_units.value, "deadzone": c.deadzone,
-                       "leakage": list(c.leakage),
-                       # JSON has no inf: null is "no upper bound"
-                       "beta_max": [b if math.isfinite(b) else None for b in c.beta_max],
-                       "c_max": c.c_max if math.isfinite(c.c_max) else None},
-        "plant": dataclasses.asdict(cfg.plant),
-        "scenario": scenario_to_dict(scenario),
-        "counter_fields": list(COUNTER_FIELDS),
-        "torque_scale": cfg.safety.torque_scale,
-        "started_unix_ns": time.time_ns(),
-        "tdarc_hil_version": __version__,
-    }
-
-
-def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
-    """The run's scenario as a scenario file's document (:meth:`Scenario.to_document`)."""
-    return sc.to_document()
-
-
-def scenario_from_dict(d: dict[str, Any], source: str = "<recording>") -> Scenario:
-    """A recorded scenario, validated by the scenario reader (:meth:`Scenario.from_record`).
-
-    ``source`` names the recording in the error (a :class:`ConfigError`).
-    """
-    from tdarc_hil.model.scenario import Scenario
-
-    return Scenario.from_record(d, source=source)
-
-
 @dataclass(slots=True)
 class _WorkerState:
     alive: bool = True
@@ -338,13 +246,13 @@ class _WorkerState:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
-class TelemetrySink:
+class TelemetrySink(DaemonSink):
     """The loop's side of telemetry and recording: a daemon sink writing the shared rings.
 
-    Build it with :meth:`start` (which starts the worker and waits until it is ready), pass it
-    as (part of) the daemon's ``sink``, call :meth:`attach` with the daemon once it exists, and
-    :meth:`close` it after ``daemon.shutdown()``: the worker then drains both rings, finishes
-    the MCAP file and exits. A context manager; ``close()`` is safe twice.
+    Build it with :meth:`start` (which starts the worker and waits until it is ready), give it
+    to the daemon as one of its ``sinks``, and :meth:`close` it after ``daemon.shutdown()``:
+    the worker then drains both rings, finishes the MCAP file and exits. A context manager;
+    ``close()`` is safe twice.
     """
 
     #: Calls between two checks that the worker is alive (about 1 s at 1 kHz).
@@ -359,11 +267,8 @@ class TelemetrySink:
         self._proc = proc
         self._pipe = _LineReader(proc.stdout.fileno() if proc.stdout else -1)
         self._worker = _WorkerState()
-        self._daemon: Daemon | None = None
-        self._n_changes = 0
-        self._n_faults = 0
-        self._period_ns = round(float(spec.meta["period_s"]) * 1e9)
-        self._status_every = spec.options.status_every_cycles
+        #: the loop's clock at loop time 0 (LoopStarted; None before the loop starts)
+        self._t_start_ns: int | None = None
         self._calls = 0
         self.written = 0
         self.dropped = 0
@@ -380,9 +285,9 @@ class TelemetrySink:
         self._mask = cycles.mask
         self._hdr = cycles.header
         recs = cycles.records
-        self._ints = np.ndarray((self._cap, _N_INTS), dtype="<i8", buffer=recs,
+        self._ints = np.ndarray((self._cap, len(CYCLE_INT_FIELDS)), dtype="<i8", buffer=recs,
                                 strides=(recs.dtype.itemsize, 8))
-        self._f = [recs[name] for name in ("q", "q_d", "dq", "dq_d", "tau", "gains")]
+        self._f = [recs[name] for name in CYCLE_ARRAY_FIELDS]
 
     # -- construction -------------------------------------------------------------------
 
@@ -433,21 +338,21 @@ class TelemetrySink:
         while time.monotonic() < deadline:
             for kind, body in self._pipe.read(0.05):
                 self._note(kind, body)
-                if kind == "ready":
+                if kind is PipeKind.READY:
                     self.ready = dict(body)
                     log.info("telemetry worker pid %s ready: %s", self._proc.pid, body)
                     return
-                if kind == "error":
+                if kind is PipeKind.ERROR:
                     raise TelemetryError(f"telemetry worker failed to start: {body}")
             if self._proc.poll() is not None:
                 raise TelemetryError(f"telemetry worker exited with code {self._proc.returncode}"
                                      " before it was ready (see its log above)")
         raise TelemetryError(f"telemetry worker not ready within {START_TIMEOUT_S:.0f} s")
 
-    def _note(self, kind: str, body: Any) -> None:
-        if kind == "error":
+    def _note(self, kind: PipeKind, body: Any) -> None:
+        if kind is PipeKind.ERROR:
             self._worker.error = str(body)
-        elif kind == "done":
+        elif kind is PipeKind.DONE:
             self._worker.stats = dict(body)
 
     def _drain_pipe(self, timeout_s: float = 0.0) -> None:
@@ -458,15 +363,9 @@ class TelemetrySink:
     def pid(self) -> int | None:
         return self._proc.pid
 
-    def attach(self, daemon: Daemon) -> None:
-        """Follow this daemon's state changes, faults and frame counters."""
-        self._daemon = daemon
-        self._n_changes = 0
-        self._n_faults = 0
-
     # -- the hot path -----------------------------------------------------------------------
 
-    def __call__(self, s: CycleSample) -> None:
+    def on_cycle(self, s: CycleSample) -> None:
         if self.cost is not None:
             t0 = time.perf_counter_ns()
             self._write(s)
@@ -486,11 +385,9 @@ class TelemetrySink:
             self._hdr[DROPPED] = self.dropped
         else:
             j = head & self._mask
-            d = self._daemon
-            overruns, skipped = (d.overruns, d.skipped_periods) if d is not None else (0, 0)
+            # CYCLE_INT_FIELDS, in order
             self._ints[j] = (head, s.cycle, s.t_ns, s.lateness_ns, s.compute_ns,
-                             s.end_to_end_ns, overruns, skipped,
-                             s.state)
+                             s.end_to_end_ns, s.overruns, s.skipped_periods, s.state)
             f = self._f
             f[0][j] = s.q
             f[1][j] = s.q_d
@@ -503,12 +400,6 @@ class TelemetrySink:
             self._head = head + 1
             self._hdr[HEAD] = head + 1
             self.written += 1
-        d = self._daemon
-        if d is not None and (len(d.state_changes) != self._n_changes
-                              or len(d.faults) != self._n_faults):
-            self._push_events(d)
-        if self._calls % self._status_every == 0 and d is not None:
-            self._push_counters(d, s.cycle, s.t_ns)
         if self._calls % self.CHECK_EVERY == 0:
             self.check()
 
@@ -522,23 +413,31 @@ class TelemetrySink:
         """
         if self.spec.meta.get("lockstep"):
             return int(self.spec.meta["started_unix_ns"])
-        d = self._daemon
-        mono0 = d.t_start_ns if d is not None else time.monotonic_ns() - t_ns
+        mono0 = self._t_start_ns if self._t_start_ns is not None else time.monotonic_ns() - t_ns
         return time.time_ns() - time.monotonic_ns() + mono0
 
     # -- events -----------------------------------------------------------------------------
 
-    def _push_event(self, kind: int, cycle: int, t_ns: int, payload: dict[str, Any]) -> None:
-        data = json.dumps(payload, allow_nan=False).encode()
-        if len(data) > EVENT_PAYLOAD_BYTES:
-            payload = {**payload, "truncated": True}
-            for key in ("why", "message"):
-                if key in payload:
-                    payload[key] = str(payload[key])[: EVENT_PAYLOAD_BYTES // 2]
-            data = json.dumps(payload).encode()[:EVENT_PAYLOAD_BYTES]
-        self._write_event(kind, cycle, t_ns, data)
+    def on_event(self, event: DaemonEvent) -> None:
+        """The daemon's events into the event ring (see :class:`EventKind`)."""
+        if isinstance(event, LoopStarted):
+            self._t_start_ns = event.t_start_ns
+        elif not self._worker.alive or self._closed:
+            return
+        elif isinstance(event, StateChange):
+            self._write_event(EventKind.STATE_CHANGE, event.cycle, event.t_ns,
+                              event_json({"state": event.state.name, "why": event.why}))
+        elif isinstance(event, Fault):
+            t0 = self._t_start_ns or 0
+            self._write_event(EventKind.FAULT, event.cycle, event.t_ns - t0,
+                              event_json({"reason": event.reason.name,
+                                          "message": event.message}))
+        elif isinstance(event, CounterSnapshot):
+            self._write_event(EventKind.COUNTERS, event.cycle, event.t_ns, counters_record(
+                int(event.state), self.dropped, self.events_dropped, event.legs,
+                event.late_by_cause))
 
-    def _write_event(self, kind: int, cycle: int, t_ns: int, data: bytes) -> None:
+    def _write_event(self, kind: EventKind, cycle: int, t_ns: int, data: bytes) -> None:
         ev = self._events
         head = ev.head
         if head - ev.tail >= ev.capacity:
@@ -551,30 +450,6 @@ class TelemetrySink:
         rec["seq"] = head
         ev.header[HEAD] = head + 1
         self.events_written += 1
-
-    def _push_events(self, d: Daemon) -> None:
-        t0 = d.t_start_ns
-        for cycle, state, why in d.state_changes[self._n_changes:]:
-            self._push_event(EventKind.STATE_CHANGE, cycle, cycle * self._period_ns,
-                             {"state": state.name, "why": why})
-        self._n_changes = len(d.state_changes)
-        for f in d.faults[self._n_faults:]:
-            self._push_event(EventKind.FAULT, f.cycle, f.t_ns - t0,
-                             {"reason": f.reason.name, "message": f.message})
-        self._n_faults = len(d.faults)
-
-    def _push_counters(self, d: Daemon, cycle: int, t_ns: int) -> None:
-        """A frame-counter snapshot, binary: int64 [state, ring drops, event drops, counters
-        of leg 0 in COUNTER_FIELDS order, of leg 1, ..., late cycles by cause in
-        :data:`tdarc_hil.loop.latency.CAUSES` order (real time only)] (JSON would cost 20 us)."""
-        vals = [int(d.state), self.dropped, self.events_dropped]
-        for leg in d.legs:
-            c = leg.counters
-            vals += [getattr(c, n) for n in COUNTER_FIELDS]
-        if d.latency is not None:
-            vals += d.latency.by_cause
-        self._write_event(EventKind.COUNTERS, cycle, t_ns,
-                          np.array(vals, dtype="<i8").tobytes())
 
     # -- supervision ------------------------------------------------------------------------
 
@@ -625,10 +500,6 @@ class TelemetrySink:
         if self._closed:
             return self._worker.stats
         self._closed = True
-        if self._daemon is not None and self._worker.alive:
-            self._push_events(self._daemon)
-            self._push_counters(self._daemon, self._daemon.cycle,
-                                self._daemon.cycle * self._period_ns)
         self._events.finish()
         self._cycles.finish()
         deadline = time.monotonic() + timeout_s
@@ -653,7 +524,7 @@ class TelemetrySink:
             if stream is not None:
                 stream.close()
         self._f = []
-        self._ints = np.zeros((0, _N_INTS), dtype="<i8")
+        self._ints = np.zeros((0, len(CYCLE_INT_FIELDS)), dtype="<i8")
         self._hdr = np.zeros(8, dtype="<u8")
         self._cycles.close()
         self._events.close()
@@ -674,14 +545,12 @@ def percentiles_us(values_ns: np.ndarray[Any, Any]) -> dict[str, float | None]:
     return {"p50": float(p50), "p99": float(p99), "max": float(values_ns.max()) / 1e3}
 
 
-_LEN = struct.Struct("<Q")
-
-
 def spawn_worker(spec: WorkerSpec) -> subprocess.Popen[bytes]:
     """Start ``python -m tdarc_hil.telemetry.worker`` and hand it ``spec`` on its stdin.
 
     The worker keeps its stdin open: end of file there means the daemon's process is gone.
-    It answers on its stdout with one JSON line per message; its log goes to stderr.
+    It answers on its stdout with one line per message
+    (:func:`~tdarc_hil.telemetry.contract.pipe_line`); its log goes to stderr.
     """
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ)
@@ -692,7 +561,7 @@ def spawn_worker(spec: WorkerSpec) -> subprocess.Popen[bytes]:
     assert proc.stdin is not None
     data = pickle.dumps(spec)
     try:
-        proc.stdin.write(_LEN.pack(len(data)) + data)
+        proc.stdin.write(frame(data))
         proc.stdin.flush()
     except BrokenPipeError as err:
         proc.wait()
@@ -701,15 +570,15 @@ def spawn_worker(spec: WorkerSpec) -> subprocess.Popen[bytes]:
 
 
 class _LineReader:
-    """JSON lines from a pipe, read without blocking past ``timeout_s``."""
+    """The worker's messages from its pipe, read without blocking past ``timeout_s``."""
 
     def __init__(self, fd: int):
         self.fd = fd
         self.buf = b""
         self.eof = False
 
-    def read(self, timeout_s: float) -> list[tuple[str, Any]]:
-        out: list[tuple[str, Any]] = []
+    def read(self, timeout_s: float) -> list[tuple[PipeKind, Any]]:
+        out: list[tuple[PipeKind, Any]] = []
         while not self.eof and self.fd >= 0:
             ready, _, _ = select.select([self.fd], [], [], timeout_s)
             if not ready:
@@ -723,9 +592,8 @@ class _LineReader:
         *lines, self.buf = self.buf.split(b"\n")
         for line in lines:
             try:
-                msg = json.loads(line)
-                out.append((str(msg["kind"]), msg.get("body")))
-            except (ValueError, KeyError, TypeError):
+                out.append(parse_pipe_line(line))
+            except ValueError:
                 log.warning("telemetry worker wrote an unexpected line: %r", line[:200])
         return out
 
@@ -740,7 +608,8 @@ def free_loopback_port() -> int:
         return port
 
 
-def bench_sink_factory(cfg: RobotConfig, scenario: Scenario) -> tuple[Sink, Callable[[], None]]:
+def bench_sink_factory(cfg: RobotConfig,
+                       scenario: Scenario) -> tuple[DaemonSink, Callable[[], None]]:
     """For ``tdarc-hil bench``: publishing (free loopback port) and recording (temp file) on.
 
     The sink times its own calls; ``close()`` logs that cost and the worker's statistics.

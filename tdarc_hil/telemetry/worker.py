@@ -2,11 +2,12 @@
 
 Started by :meth:`tdarc_hil.telemetry.sink.TelemetrySink.start` as ``python -m
 tdarc_hil.telemetry.worker`` (a fresh interpreter: no lock, thread or GIL shared with the
-control loop), its :class:`~tdarc_hil.telemetry.sink.WorkerSpec` arriving length-prefixed on
-stdin. It first leaves any real-time scheduling the daemon may have (``SCHED_OTHER``, nice +5,
-off the daemon's CPUs: those it is told, or the inherited affinity if that is restricted),
-opens the MCAP file and the Zenoh session, reports ``{"kind": "ready"}`` as a JSON line on
-stdout, then loops:
+control loop), its :class:`~tdarc_hil.telemetry.sink.WorkerSpec` arriving on stdin as a
+:func:`~tdarc_hil.telemetry.contract.frame`. It first leaves any real-time scheduling the daemon
+may have (``SCHED_OTHER``, nice +5, off the daemon's CPUs: those it is told, or the inherited
+affinity if that is restricted), opens the MCAP file and the Zenoh session, reports
+:attr:`~tdarc_hil.telemetry.contract.PipeKind.READY` on stdout
+(:func:`~tdarc_hil.telemetry.contract.pipe_line`), then loops:
 
 - pop every cycle and event record the loop has written;
 - MCAP: every cycle on its channels, every event; a chunk flush at least every ``flush_s``;
@@ -17,8 +18,8 @@ stdout, then loops:
 
 It stops when the loop's side marks the rings finished (after draining them completely) or when
 the daemon's process is gone (end of file on stdin); either way it finishes the MCAP file
-(summary and index) and reports ``{"kind": "done", "body": stats}``. A failure is reported as
-``{"kind": "error", "body": traceback}`` and exit code 1.
+(summary and index) and reports ``DONE`` with its statistics. A failure is reported as
+``ERROR`` with the traceback, and exit code 1.
 """
 
 from __future__ import annotations
@@ -38,29 +39,30 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tdarc_hil.loop.daemon import DaemonState
-from tdarc_hil.loop.latency import CAUSES
-from tdarc_hil.telemetry.recording import McapRunWriter
-from tdarc_hil.telemetry.shm import USER, ShmRing
-from tdarc_hil.telemetry.sink import (
-    _LEN,
+from tdarc_hil.telemetry.contract import (
     EVENT_DTYPE,
     GAIN_FIELDS,
+    JOINT_FIELDS,
     SCHEMA_GAINS,
     SCHEMA_LOOP,
     SCHEMA_STATE,
     SCHEMA_STATUS,
-    STATE_FIELDS,
+    STATE_NAMES,
     EventKind,
-    WorkerSpec,
+    PipeKind,
     cycle_dtype,
     gains_key,
     loop_key,
-    percentiles_us,
+    parse_counters,
+    pipe_line,
+    read_frame,
+    robot_keys,
     state_key,
     status_key,
-    zenoh_config,
 )
+from tdarc_hil.telemetry.recording import McapRunWriter
+from tdarc_hil.telemetry.shm import USER, ShmRing
+from tdarc_hil.telemetry.sink import WorkerSpec, percentiles_us, zenoh_config
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.foxglove_live import FoxgloveLive
@@ -76,7 +78,6 @@ STATUS_PERIOD_S = 0.5
 #: Cycles of the loop-statistics window.
 WINDOW_CYCLES = 1000
 POP_MAX = 4096
-_STATE_NAMES = {int(s): s.name for s in DaemonState}
 
 
 def leave_realtime(avoid_cpus: tuple[int, ...]) -> list[str]:
@@ -128,7 +129,6 @@ class Worker:
         self.legs: list[tuple[str, list[str], list[int]]] = [
             (str(leg["name"]), list(leg["joints"]),
              [joint_names.index(j) for j in leg["joints"]]) for leg in spec.meta["legs"]]
-        self.counter_fields: list[str] = list(spec.meta["counter_fields"])
         self.cycles = _attach(cycle_dtype(spec.n_joints, spec.n_legs), spec.cycle_ring)
         self.events = _attach(EVENT_DTYPE, spec.event_ring)
         self.mcap: McapRunWriter | None = None
@@ -174,7 +174,7 @@ class Worker:
         import zenoh
 
         cfg = zenoh_config(listen=self.opts.listen, config_file=self.opts.zenoh_config,
-                           own_keys=f"tdarc/{self.robot}/**")
+                           own_keys=robot_keys(self.robot))
         self.session = zenoh.open(cfg)
         drop = zenoh.CongestionControl.DROP
         keys = [loop_key(self.robot), status_key(self.robot)]
@@ -269,7 +269,7 @@ class Worker:
             kind, cycle, t_ns = int(ev["kind"]), int(ev["cycle"]), int(ev["t_ns"])
             data = ev["data"][: int(ev["length"])].tobytes()
             if kind == EventKind.COUNTERS:
-                self._on_counters(cycle, t_ns, np.frombuffer(data, dtype="<i8").tolist())
+                self._on_counters(cycle, t_ns, data)
                 continue
             body = json.loads(data.decode())
             if kind == EventKind.STATE_CHANGE:
@@ -286,19 +286,13 @@ class Worker:
                     out.write_fault(cycle, t_ns, body["reason"], body["message"])
                 self.status_dirty = True
 
-    def _on_counters(self, cycle: int, t_ns: int, vals: list[int]) -> None:
-        state = _STATE_NAMES.get(vals[0], str(vals[0]))
-        k = len(self.counter_fields)
-        legs = {name: dict(zip(self.counter_fields, vals[3 + i * k: 3 + (i + 1) * k],
-                               strict=True))
-                for i, (name, _, _) in enumerate(self.legs) if len(vals) >= 3 + (i + 1) * k}
-        late = vals[3 + len(self.legs) * k:]
-        self.late_cycles = dict(zip(CAUSES, late, strict=True)) if len(late) == len(CAUSES) \
-            else {}
-        self.counters = {"state": state, "legs": legs, "ring_dropped": vals[1],
-                         "events_dropped": vals[2]}
-        body = {"state": state, "legs": {n: {"counters": c} for n, c in legs.items()},
-                "ring_dropped": vals[1], "events_dropped": vals[2],
+    def _on_counters(self, cycle: int, t_ns: int, data: bytes) -> None:
+        c = parse_counters(data, [name for name, _, _ in self.legs])
+        self.late_cycles = c.late_cycles_by_cause
+        self.counters = {"state": c.state, "legs": c.legs, "ring_dropped": c.ring_dropped,
+                         "events_dropped": c.events_dropped}
+        body = {"state": c.state, "legs": {n: {"counters": v} for n, v in c.legs.items()},
+                "ring_dropped": c.ring_dropped, "events_dropped": c.events_dropped,
                 "late_cycles_by_cause": self.late_cycles}
         for out in self.outputs:
             out.write_status(cycle, t_ns, body)
@@ -341,7 +335,7 @@ class Worker:
                        for i, (c, t) in enumerate(zip(cycles, t_ns, strict=True))]
             self._put(state_key(self.robot, leg), {
                 "schema": SCHEMA_STATE, **head, "leg": leg, "joints": joints,
-                "fields": ["cycle", "t_ns", *STATE_FIELDS], "samples": samples})
+                "fields": ["cycle", "t_ns", *JOINT_FIELDS], "samples": samples})
             g = recs["gains"][:, li, :].tolist()
             self._put(gains_key(self.robot, leg), {
                 "schema": SCHEMA_GAINS, **head, "leg": leg,
@@ -355,7 +349,7 @@ class Worker:
             "schema": SCHEMA_LOOP, "robot": self.robot,
             "cycle": None if last is None else int(last["cycle"]),
             "t_ns": None if last is None else int(last["t_ns"]),
-            "state": None if last is None else _STATE_NAMES.get(int(last["state"]), "?"),
+            "state": None if last is None else _state_name(int(last["state"])),
             "window_cycles": min(self.window_n, WINDOW_CYCLES),
             "lateness_us": percentiles_us(self._windowed(0)),
             "compute_us": percentiles_us(self._windowed(1)),
@@ -374,8 +368,7 @@ class Worker:
 
     def _status_payload(self) -> dict[str, Any]:
         last = self.last
-        state = self.counters.get("state") if last is None else _STATE_NAMES.get(
-            int(last["state"]), "?")
+        state = self.counters.get("state") if last is None else _state_name(int(last["state"]))
         if self.state_changes and (last is None
                                    or self.state_changes[-1]["cycle"] > int(last["cycle"])):
             state = self.state_changes[-1]["state"]
@@ -454,6 +447,10 @@ class Worker:
         self.events.close()
 
 
+def _state_name(value: int) -> str:
+    return STATE_NAMES[value] if 0 <= value < len(STATE_NAMES) else "?"
+
+
 def _attach(dtype: np.dtype[Any], name: str) -> ShmRing:
     """Attach to the daemon's ring; the daemon's side owns (and unlinks) the segment."""
     ring = ShmRing(dtype, name=name)
@@ -469,21 +466,20 @@ def _closed(fd: int) -> bool:
     return bool(ready) and os.read(fd, 4096) == b""
 
 
-def _send(out: IO[bytes], kind: str, body: Any) -> None:
+def _send(out: IO[bytes], kind: PipeKind, body: Any) -> None:
     try:
-        out.write(json.dumps({"kind": kind, "body": body}, default=str).encode() + b"\n")
+        out.write(pipe_line(kind, body))
         out.flush()
     except (BrokenPipeError, OSError):  # the daemon is gone; the file is finished anyway
         pass
 
 
 def _read_spec(stream: IO[bytes]) -> WorkerSpec:
-    head = stream.read(_LEN.size)
-    if len(head) != _LEN.size:
+    data = read_frame(stream)
+    if data is None:
         raise SystemExit("tdarc_hil.telemetry.worker: no worker spec on stdin"
                          " (it is started by the daemon, not by hand)")
-    (n,) = _LEN.unpack(head)
-    spec = pickle.loads(stream.read(n))
+    spec = pickle.loads(data)
     if not isinstance(spec, WorkerSpec):
         raise SystemExit("tdarc_hil.telemetry.worker: stdin did not hold a WorkerSpec")
     return spec
@@ -498,10 +494,10 @@ def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     try:
         worker = Worker(spec)
     except Exception as err:
-        _send(stdout, "error", f"{type(err).__name__}: {err}")
+        _send(stdout, PipeKind.ERROR, f"{type(err).__name__}: {err}")
         return 1
     try:
-        _send(stdout, "ready", {"pid": os.getpid(), "notes": notes,
+        _send(stdout, PipeKind.READY, {"pid": os.getpid(), "notes": notes,
                                 "listen": list(spec.options.listen) if worker.session else [],
                                 "record": str(spec.options.record_path or ""),
                                 "foxglove": None if worker.live is None
@@ -511,18 +507,18 @@ def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
         # the environment, not a bug (a full disk, say): one line for the daemon's status and
         # log, the traceback in the worker's own log
         where = f" {err.filename}" if err.filename else ""
-        _send(stdout, "error", f"recording or publishing stopped:{where} {err.strerror or err}"
-                               f" ({type(err).__name__})")
+        _send(stdout, PipeKind.ERROR, f"recording or publishing stopped:{where}"
+                                      f" {err.strerror or err} ({type(err).__name__})")
         log.exception("telemetry worker stopped")
         worker.close(finish=False)
         return 1
     except Exception:
-        _send(stdout, "error", traceback.format_exc())
+        _send(stdout, PipeKind.ERROR, traceback.format_exc())
         log.exception("telemetry worker failed")
         worker.close(finish=False)
         return 1
     worker.close()
-    _send(stdout, "done", stats)
+    _send(stdout, PipeKind.DONE, stats)
     return 0
 
 

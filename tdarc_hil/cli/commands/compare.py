@@ -74,7 +74,7 @@ def whole_run_metrics(recorder: Any, joint_names: tuple[str, ...]) -> dict[str, 
 def _child(kind: str, args: dict[str, Any], out: Any) -> None:
     """One law's run in its own process; reports progress and the result on ``out``."""
     try:
-        from tdarc_hil.analysis.record import GAIN_NAMES
+        from tdarc_hil.control.kernel import GAIN_NAMES
         from tdarc_hil.model.params import ControllerKind
         from tdarc_hil.model.scenario import JOINT_NAMES
         from tdarc_hil.service.inprocess import run_in_process

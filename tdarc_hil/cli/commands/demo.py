@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from tdarc_hil.analysis.plots import plot_run
-from tdarc_hil.analysis.record import GAIN_NAMES, long_run_summary, metrics_table, phase_metrics
+from tdarc_hil.analysis.record import long_run_summary, metrics_table, phase_metrics
 from tdarc_hil.base.errors import ConfigError, MissingExtraError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import (
@@ -19,6 +19,7 @@ from tdarc_hil.cli.common import (
     load_robot_and_scenario,
     telemetry_options,
 )
+from tdarc_hil.control.kernel import GAIN_NAMES
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.inprocess import progress_bar, run_in_process
 

@@ -20,11 +20,22 @@ from typing import Any
 
 from tdarc_hil.base.errors import TdarcError, TelemetryError
 from tdarc_hil.cli import argtypes
-from tdarc_hil.telemetry.sink import DEFAULT_PORT, zenoh_config
+from tdarc_hil.telemetry.contract import (
+    DEFAULT_PORT,
+    SCHEMA_GAINS,
+    SCHEMA_LOOP,
+    SCHEMA_STATE,
+    SCHEMA_STATUS,
+    robot_keys,
+    schema_family,
+)
+from tdarc_hil.telemetry.sink import zenoh_config
 
 NAME = "watch"
 HELP = "live terminal view of a running daemon's telemetry (Zenoh subscriber)"
 _CLEAR = "\x1b[H\x1b[2J"
+_STATUS, _LOOP, _STATE, _GAINS = (schema_family(s) for s in (SCHEMA_STATUS, SCHEMA_LOOP,
+                                                              SCHEMA_STATE, SCHEMA_GAINS))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,17 +90,17 @@ class View:
                 return
             self.received += 1
             self.last_rx = time.monotonic()
-            schema = str(msg.get("schema", ""))
-            if schema.startswith("tdarc.status/"):
+            family = schema_family(str(msg.get("schema", "")))
+            if family == _STATUS:
                 self.status = msg
-            elif schema.startswith("tdarc.loop/"):
+            elif family == _LOOP:
                 self.loop = msg
-            elif schema.startswith("tdarc.state/") and len(parts) == 4:
+            elif family == _STATE and len(parts) == 4:
                 self.state[parts[2]] = msg
                 i = msg["fields"].index("e_rad")
                 errs = self.errors.setdefault(parts[2], collections.deque(maxlen=self.window))
                 errs.extend(row[i] for row in msg["samples"])
-            elif schema.startswith("tdarc.gains/") and len(parts) == 4:
+            elif family == _GAINS and len(parts) == 4:
                 self.gains[parts[2]] = msg
 
     def complete(self) -> bool:
@@ -220,7 +231,7 @@ def subscribe(view: View, connect: str, config_file: Path | None) -> tuple[Any, 
     except zenoh.ZError as err:
         raise TelemetryError(f"cannot reach {connect}: {_one_line(err)} (is the daemon"
                              " running with --telemetry, on this port?)") from err
-    key = f"tdarc/{view.robot}/**"
+    key = robot_keys(view.robot)
 
     def on_sample(sample: Any) -> None:
         view.feed(str(sample.key_expr), sample.payload.to_bytes())
