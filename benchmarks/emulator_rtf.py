@@ -7,8 +7,8 @@ Three figures, each the simulated time divided by the wall time it took:
     SYNC (pure :class:`~sim_joints.boards.JointBoard` calls), the physics steps, the STATE
     frames are built. The ceiling of everything else.
 ``step``
-    :meth:`Emulator.step_lockstep` on python-can virtual buses: the same plus the sends of
-    the six STATE frames (nobody reads them but a discarding peer).
+    :func:`sim_joints.testing.step_lockstep` on python-can virtual buses: the same plus the
+    sends of the six STATE frames (nobody reads them but a discarding peer).
 ``bus``
     The emulator's own loop in a background thread, driven through python-can virtual
     buses by a minimal master in this thread that plays the daemon's frames per period:
@@ -27,6 +27,7 @@ import uuid
 
 from drivers import protocol as p
 from drivers.bus import daemon_filters, open_bus
+from sim_joints import testing
 from sim_joints.boards import JointBoard
 from sim_joints.emulator import Emulator
 from sim_joints.physics import CcubPhysics
@@ -79,7 +80,7 @@ def _step(seconds: float) -> float:
     n = round(seconds / robot.period_s)
     t0 = time.perf_counter()
     for k in range(n):
-        emu.step_lockstep(k & 0xFFFF)
+        testing.step_lockstep(emu, k & 0xFFFF)
     rtf = seconds / (time.perf_counter() - t0)
     emu.close()
     return rtf

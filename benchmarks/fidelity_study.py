@@ -89,7 +89,7 @@ def robot_for(case: Case) -> RobotConfig:
 def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0912, PLR0915 - one loop in one piece
     """Run one case; metrics (and the time series if ``case.keep``)."""
     from sim_joints.boards import JointBoard
-    from sim_joints.emulator import _drives_of, _physics_for
+    from sim_joints.core import drives_of, physics_for
 
     cfg = robot_for(case)
     scen = Scenario.load(resolve_named(case.scenario, "scenarios"),
@@ -97,8 +97,8 @@ def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0912, PLR0915 - one loop
                          q_max_rad=[j.q_max_rad for j in cfg.joints])
     if case.seconds > scen.duration_s:
         scen = scen.repeated(case.seconds) if hasattr(scen, "repeated") else scen
-    drives = _drives_of(cfg, case.seed)
-    phys = _physics_for(cfg, None, drives)
+    drives = drives_of(cfg, case.seed)
+    phys = physics_for(cfg, None, drives)
     seeds = np.random.SeedSequence(case.seed).spawn(len(JOINT_NAMES) + 1)
     boards = [JointBoard(1, 0, 0, j.tau_max_nm, 1.0, 1.0, 0.0, cfg.boards.encoder_counts_per_rev,
                          noise_rad=cfg.plant.encoder_noise_rad,

@@ -21,6 +21,7 @@ import pytest
 
 from drivers import protocol as p
 from drivers.bus import CanBus, InProcessNetwork, daemon_filters, open_bus, wait_any
+from sim_joints import testing
 from sim_joints.emulator import Emulator
 from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, EmulatorError
 from tdarc_hil.base.resources import config_path, resolve_named
@@ -102,7 +103,7 @@ class Master:
         if self.emu.lockstep and len(buses) == len(self.buses):
             self.answered += len(buses)
             want = self.answered
-            assert self.emu.wait(lambda e: e.stats.sync_replies >= want, TIMEOUT_S)
+            assert testing.wait(self.emu, lambda e: e.stats.sync_replies >= want, TIMEOUT_S)
         return self.drain()
 
     def drain(self) -> list[list[Raw]]:
@@ -186,7 +187,7 @@ def test_lockstep_waits_for_the_sync_of_every_bus(lockstep: tuple[Emulator, Mast
     assert emu.time_s == 0.0
     master.answered += 2
     frames = master.sync(0, buses=[1])
-    assert emu.wait(lambda e: e.stats.sync_replies >= 2, TIMEOUT_S)
+    assert testing.wait(emu, lambda e: e.stats.sync_replies >= 2, TIMEOUT_S)
     frames = [a + b for a, b in zip(frames, master.drain(), strict=True)]
     assert [len(states(f)) for f in frames] == [3, 3]
     assert emu.time_s == pytest.approx(0.001)
@@ -201,7 +202,7 @@ def test_frames_after_a_sync_belong_to_the_next_period(lockstep: tuple[Emulator,
     master.buses[0].send(*p.make_torque_frame(0, (5.0, 0.0, 0.0), 1, enable=True))
     time.sleep(0.02)
     master.buses[1].send(*p.make_sync_frame(1))
-    assert emu.wait(lambda e: e.stats.sync_replies >= 4, TIMEOUT_S)
+    assert testing.wait(emu, lambda e: e.stats.sync_replies >= 4, TIMEOUT_S)
     assert emu.applied_tau_nm[0] == 0.0
     master.answered = 4
     master.sync(2)
@@ -289,7 +290,7 @@ def test_heartbeats_at_their_period(lockstep: tuple[Emulator, Master]) -> None:
 
 def test_drop_state_frames(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
-    emu.inject("drop_state", "r_knee", fraction=0.5)
+    testing.inject(emu, "drop_state", "r_knee", fraction=0.5)
     got = [s.node_id for k in range(200) for s in states(master.cycle(k)[0])]
     dropped = 200 - got.count(2)
     assert 60 < dropped < 140
@@ -299,7 +300,7 @@ def test_drop_state_frames(lockstep: tuple[Emulator, Master]) -> None:
 
 def test_delay_replies_in_whole_periods(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
-    emu.inject("delay_reply", "left", delay_s=0.0025)  # 3 periods in lock-step
+    testing.inject(emu, "delay_reply", "left", delay_s=0.0025)  # 3 periods in lock-step
     seen = [[(s.node_id, s.counter) for s in states(master.cycle(k)[1])] for k in range(6)]
     assert seen[:3] == [[], [], []]
     assert seen[3] == [(1, 0), (2, 0), (3, 0)]
@@ -310,7 +311,7 @@ def test_delay_replies_in_whole_periods(lockstep: tuple[Emulator, Master]) -> No
 
 def test_corrupt_frames_fail_to_decode(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
-    emu.inject("corrupt", "r_ankle_pitch", fraction=1.0)
+    testing.inject(emu, "corrupt", "r_ankle_pitch", fraction=1.0)
     errors = 0
     for k in range(50):
         for can_id, data in master.cycle(k)[0]:
@@ -326,7 +327,7 @@ def test_corrupt_frames_fail_to_decode(lockstep: tuple[Emulator, Master]) -> Non
 
 def test_duplicate_frames(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
-    emu.inject("duplicate", "l_knee", fraction=1.0)
+    testing.inject(emu, "duplicate", "l_knee", fraction=1.0)
     left = states(master.cycle(0)[1])
     assert [s.node_id for s in left] == [1, 2, 2, 3]
     assert left[1] == left[2]
@@ -335,7 +336,7 @@ def test_duplicate_frames(lockstep: tuple[Emulator, Master]) -> None:
 
 def test_reorder_frames(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
-    emu.inject("reorder", "r_hip_pitch", fraction=1.0)
+    testing.inject(emu, "reorder", "r_hip_pitch", fraction=1.0)
     assert [s.node_id for s in states(master.cycle(0)[0])] == [2, 1, 3]
     assert [s.node_id for s in states(master.cycle(1)[1])] == [1, 2, 3]
     assert emu.injected == Counter({(InjectionKind.REORDER, "r_hip_pitch"): 2})
@@ -343,7 +344,7 @@ def test_reorder_frames(lockstep: tuple[Emulator, Master]) -> None:
 
 def test_silence_one_board(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
-    emu.inject("silence_board", "l_ankle_pitch", duration_s=0.150)
+    testing.inject(emu, "silence_board", "l_ankle_pitch", duration_s=0.150)
     frames = [master.cycle(k) for k in range(200)]
     left = [raw for f in frames for raw in f[1]]
     from_3 = [raw for raw in left if raw[0] - p.STATE_BASE == 3 or raw[0] - p.HEARTBEAT_BASE == 3]
@@ -357,7 +358,7 @@ def test_silence_one_board(lockstep: tuple[Emulator, Master]) -> None:
 def test_stop_answering_altogether(lockstep: tuple[Emulator, Master]) -> None:
     emu, master = lockstep
     master.cycle(0)
-    emu.inject("stop_answering")
+    testing.inject(emu, "stop_answering")
     for k in range(1, 11):
         assert master.cycle(k) == [[], []]
     assert emu.injector.total(InjectionKind.STOP_ANSWERING) == 60
@@ -368,7 +369,7 @@ def test_fault_frame_sends_emcy_then_fault_state(lockstep: tuple[Emulator, Maste
     emu, master = lockstep
     master.command(p.Command.ARM)
     run_armed(master, 3, tau=(2.0,) * 6)
-    emu.inject("fault_frame", "r_knee", code=int(p.FaultCode.OVER_CURRENT))
+    testing.inject(emu, "fault_frame", "r_knee", code=int(p.FaultCode.OVER_CURRENT))
     frames = master.cycle(3, (2.0,) * 6)
     assert of_kind(frames[0], p.EmcyFrame) == [
         p.EmcyFrame(2, p.FaultCode.OVER_CURRENT, p.BoardState.FAULT, 0x10)
@@ -388,7 +389,7 @@ def test_unknown_fault_code_is_internal_with_the_code_as_detail(
     lockstep: tuple[Emulator, Master],
 ) -> None:
     emu, master = lockstep
-    emu.inject("fault_frame", "l_hip_pitch", code=0x77)
+    testing.inject(emu, "fault_frame", "l_hip_pitch", code=0x77)
     assert of_kind(master.cycle(0)[1], p.EmcyFrame) == [
         p.EmcyFrame(1, p.FaultCode.INTERNAL, p.BoardState.FAULT, 0x77)
     ]
@@ -453,7 +454,7 @@ def test_inject_checks_its_arguments(
     emu, _ = lockstep
     kw = args[2] if len(args) > 2 else {}
     with pytest.raises(ConfigError, match=message):
-        emu.inject(args[0], args[1], **kw)
+        testing.inject(emu, args[0], args[1], **kw)
 
 
 # -- determinism -----------------------------------------------------------------------------
@@ -467,8 +468,8 @@ def _lockstep_run(robot: RobotConfig, scen: Scenario, seed: int, transport: str)
     out: list[Raw] = []
     try:
         with emu:
-            emu.inject("drop_state", "all", fraction=0.2)
-            emu.inject("duplicate", "left", fraction=0.2)
+            testing.inject(emu, "drop_state", "all", fraction=0.2)
+            testing.inject(emu, "duplicate", "left", fraction=0.2)
             master.command(p.Command.ARM)
             for k in range(300):
                 tau = [3.0 * math.sin(0.02 * k + j) for j in range(6)]
@@ -502,10 +503,10 @@ def test_direct_stepping_without_the_loop(
     master = Master(robot, emu, net)
     try:
         master.command(p.Command.ARM)
-        assert emu.process_frames() == 2
+        assert testing.process_frames(emu, ) == 2
         master.torque(0, (1.0,) * 6)
-        emu.process_frames()
-        emu.step_lockstep(0)
+        testing.process_frames(emu, )
+        testing.step_lockstep(emu, 0)
         frames = master.drain()
         assert [len(states(f)) for f in frames] == [3, 3]
         assert list(emu.applied_tau_nm) == [1.0] * 6  # TORQUE 0, received after arming
@@ -580,10 +581,10 @@ def test_real_time_watchdog_latches_without_torque_frames(robot: RobotConfig, s1
     try:
         with emu:
             master.command(p.Command.ARM)
-            assert emu.wait(lambda e: p.BoardState.ENABLED in e.snapshot().board_states, 1.0)
-            assert emu.wait(
-                lambda e: set(e.snapshot().board_states) == {p.BoardState.WATCHDOG_TIMEOUT}, 2.0
-            )
+            assert testing.wait(
+                emu, lambda e: p.BoardState.ENABLED in e.snapshot().board_states, 1.0)
+            latched = {p.BoardState.WATCHDOG_TIMEOUT}
+            assert testing.wait(emu, lambda e: set(e.snapshot().board_states) == latched, 2.0)
             time.sleep(0.01)
             emcy = [f for fs in master.drain() for f in of_kind(fs, p.EmcyFrame)]
             assert len(emcy) == 6

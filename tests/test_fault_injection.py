@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import pytest
 
+from sim_joints import testing
 from sim_joints.emulator import Emulator
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.loop.daemon import Daemon, DaemonState, FaultReason
@@ -71,7 +72,7 @@ def test_dropped_state_frames_are_all_counted_and_isolated_ones_do_not_trip(
 ) -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(InjectionKind.DROP_STATE, fraction=fraction, duration_s=1.5)
+        testing.inject(r.emu, InjectionKind.DROP_STATE, fraction=fraction, duration_s=1.5)
         r.run(1500)
         dropped = r.injected(InjectionKind.DROP_STATE)
         assert dropped > 0
@@ -87,9 +88,9 @@ def test_dropped_state_frames_are_all_counted_and_isolated_ones_do_not_trip(
 def test_corrupt_duplicate_and_reordered_frames_are_accounted_for() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(InjectionKind.CORRUPT, fraction=0.01, duration_s=1.0)
-        r.emu.inject(InjectionKind.DUPLICATE, fraction=0.02, duration_s=1.0)
-        r.emu.inject(InjectionKind.REORDER, fraction=0.05, duration_s=1.0)
+        testing.inject(r.emu, InjectionKind.CORRUPT, fraction=0.01, duration_s=1.0)
+        testing.inject(r.emu, InjectionKind.DUPLICATE, fraction=0.02, duration_s=1.0)
+        testing.inject(r.emu, InjectionKind.REORDER, fraction=0.05, duration_s=1.0)
         r.run(1200)
         assert r.counter("decode_errors") == r.injected(InjectionKind.CORRUPT) > 0
         assert r.counter("duplicate_frames") == r.injected(InjectionKind.DUPLICATE) > 0
@@ -103,7 +104,7 @@ def test_corrupt_duplicate_and_reordered_frames_are_accounted_for() -> None:
 def test_delayed_replies_arrive_late_and_are_not_used() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(InjectionKind.DELAY_REPLY, "r_knee", delay_s=0.001, duration_s=0.002)
+        testing.inject(r.emu, InjectionKind.DELAY_REPLY, "r_knee", delay_s=0.001, duration_s=0.002)
         r.run(20)
         delayed = r.injected(InjectionKind.DELAY_REPLY)
         assert delayed >= 1
@@ -116,7 +117,7 @@ def test_delayed_replies_arrive_late_and_are_not_used() -> None:
 def test_a_silent_board_trips_within_the_stale_periods_naming_its_joint() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(InjectionKind.SILENCE_BOARD, "l_ankle_pitch")
+        testing.inject(r.emu, InjectionKind.SILENCE_BOARD, "l_ankle_pitch")
         start = r.daemon.cycle
         r.run(10)
         f = r.daemon.fault
@@ -129,7 +130,7 @@ def test_a_silent_board_trips_within_the_stale_periods_naming_its_joint() -> Non
 def test_a_board_fault_frame_trips_naming_its_joint_and_boards_stay_safe() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(InjectionKind.FAULT_FRAME, "r_hip_pitch", code=0x10)
+        testing.inject(r.emu, InjectionKind.FAULT_FRAME, "r_hip_pitch", code=0x10)
         r.run(3)
         f = r.daemon.fault
         assert f is not None and f.reason is FaultReason.BOARD_FAULT
@@ -142,7 +143,7 @@ def test_a_board_fault_frame_trips_naming_its_joint_and_boards_stay_safe() -> No
 def test_an_emulator_that_stops_answering_trips_stale() -> None:
     with rig() as r:
         r.run_to_running()
-        r.emu.inject(InjectionKind.STOP_ANSWERING)
+        testing.inject(r.emu, InjectionKind.STOP_ANSWERING)
         r.run(6)
         f = r.daemon.fault
         assert f is not None and f.reason is FaultReason.STALE_FEEDBACK

@@ -1,0 +1,352 @@
+"""The emulator's core: the boards, the physics and the fault injection, as both clocks drive them.
+
+:class:`EmulatorCore` holds the state of the board side (the joint boards on their
+:class:`~sim_joints.ports.Port` s, the :class:`~sim_joints.physics.CcubPhysics` and its
+drives, the :class:`~sim_joints.injection.Injector`, the simulated time) and the steps of a
+period that the lock-step driver (:mod:`sim_joints.lockstep`) and the real-time driver
+(:mod:`sim_joints.realtime`) share: faults, timers and phase before a step, one physics step,
+a SYNC's replies, delayed replies due, a received frame decoded and delivered. It has no clock
+and no loop of its own: the drivers call it, holding :attr:`EmulatorCore.lock`.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import threading
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers import protocol as p
+from drivers.bus import CanBus
+from sim_joints.boards import JointBoard
+from sim_joints.drive import DriveParams, Drives
+from sim_joints.injection import Injector
+from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
+from sim_joints.ports import BusFactory, Port, leg_slots, open_ports
+from tdarc_hil.base.errors import ConfigError, DecodeError
+from tdarc_hil.model.config import RobotConfig
+from tdarc_hil.model.scenario import Mode, Phase, Scenario
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EmulatorCore", "EmulatorSnapshot", "EmulatorStats", "drives_of", "physics_for"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(slots=True)
+class EmulatorStats:
+    """Counters of the emulator, for tests and the closing log line; never reset."""
+
+    rx_frames: int = 0  #: frames read from the buses
+    rx_decode_errors: int = 0  #: frames that failed to decode (not protocol frames)
+    rx_ignored: int = 0  #: decoded frames boards do not act on (STATE, HEARTBEAT, EMCY)
+    syncs: int = 0  #: SYNC frames received
+    sync_replies: int = 0  #: SYNC frames answered (one per bus per SYNC; replies may be delayed)
+    sync_mismatches: int = 0  #: lock-step periods whose buses sent different counters
+    tx_frames: int = 0  #: frames the buses accepted
+    tx_dropped: int = 0  #: frames refused by a full transmit queue
+    physics_steps: int = 0  #: calls of the physics step (periods, or real-time sub-steps)
+    lockstep_periods: int = 0  #: lock-step periods simulated and answered on every bus
+    overruns: int = 0  #: real time: times the physics fell behind and dropped time
+    #: CPU time of the thread(s) that ran :meth:`Emulator.run`, s; served in-process, the
+    #: time of its turns in the caller's thread (no system call per turn: a CPU-time clock
+    #: costs a few microseconds a call there, a measurable share of a lock-step period)
+    cpu_s: float = 0.0
+    rx_by_kind: Counter[str] = field(default_factory=Counter)  #: frames received, by type
+    tx_by_kind: Counter[str] = field(default_factory=Counter)  #: frames sent, by type
+
+
+@dataclass(frozen=True, slots=True)
+class EmulatorSnapshot:
+    """The emulator's state at one instant (arrays are copies), joint order of JOINT_NAMES."""
+
+    time_s: float  #: simulated time
+    q_rad: FloatArray  #: true joint angles
+    dq_rad_s: FloatArray  #: true joint velocities
+    tau_nm: FloatArray  #: torques the boards applied in the last physics step
+    board_states: tuple[p.BoardState, ...]
+    board_faults: tuple[p.FaultCode, ...]
+    phase: str  #: name of the scenario phase
+    mode: Mode
+    payload: bool
+    pelvis_height_m: float
+
+
+def drives_of(robot: RobotConfig, seed: int) -> Drives | None:
+    """The drive model of ``robot.plant``; None for an ideal drive."""
+    plant = robot.plant
+    drive = DriveParams(
+        torque_lag_s=plant.torque_lag_s,
+        transport_delay_periods=plant.transport_delay_periods,
+        ripple_nm=plant.ripple_nm,
+        ripple_cycles_per_rev=plant.ripple_cycles_per_rev,
+        stribeck_nm=plant.stribeck_nm,
+        stribeck_velocity_rad_s=plant.stribeck_velocity_rad_s,
+    )
+    return None if drive.ideal else Drives(drive, len(robot.joints), seed=seed)
+
+
+def physics_for(robot: RobotConfig, physics: CcubPhysics | None,
+                 drives: Drives | None) -> CcubPhysics:
+    """The physics of one control period of ``robot``, with its drives and payload."""
+    period_s = robot.period_s
+    if physics is None:
+        physics = CcubPhysics(timestep_s=period_s / DEFAULT_SUBSTEPS, substeps=DEFAULT_SUBSTEPS)
+    if abs(physics.period_s - period_s) > 1e-12:
+        raise ConfigError(
+            f"physics period {physics.period_s!r} s differs from robot.period_s"
+            f" = {period_s!r} s"
+        )
+    physics.set_drives(drives)
+    physics.set_payload_mass(robot.plant.payload_mass_kg)
+    return physics
+
+
+class EmulatorCore:
+    """The board side of the cCub for one emulator: see the module docstring.
+
+    The parameters are those of :class:`sim_joints.emulator.Emulator` (checked there).
+    """
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        scenario: Scenario | None,
+        buses: Sequence[CanBus] | BusFactory | None,
+        *,
+        lockstep: bool,
+        seed: int,
+        noise_rad: float,
+        damping_nms: float,
+        physics: CcubPhysics | None,
+    ) -> None:
+        names = tuple(j.name for j in robot.joints)
+        self.robot = robot
+        self.scenario = scenario
+        self.lockstep = lockstep
+        self.stats = EmulatorStats()
+
+        seeds = np.random.SeedSequence(seed).spawn(len(names) + 1)
+        self.injector = Injector(
+            scenario.injections if scenario is not None else (), seed=seeds[-1], joint_names=names
+        )
+
+        self.drives = drives_of(robot, seed)
+        self.physics = physics_for(robot, physics, self.drives)
+        self.period_ns = round(robot.period_s * 1e9)
+        self.sub_ns = round(self.physics.timestep_s * 1e9)
+
+        channels, slots = leg_slots(robot)
+        self.ports = open_ports(robot, channels, slots, buses)
+
+        #: The boards, in joint order (:data:`JOINT_NAMES`).
+        self.boards = self._make_boards(slots, damping_nms, noise_rad, seeds)
+        self.port_of_joint = {j: port for port in self.ports for j, _ in port.boards}
+
+        self.phases: tuple[Phase, ...] = scenario.phases if scenario is not None else ()
+        self.phase_index = 0
+        self.tau = np.zeros(len(self.boards))
+        self.t_ns = 0
+        #: Replies waiting for their time: (due ns, seq, port index, frame).
+        self.pending: list[tuple[float, int, int, p.Frame]] = []
+        self._pending_seq = 0
+        #: Held by whoever drives the core (a loop, a test, :meth:`snapshot`).
+        self.lock = threading.RLock()
+        self.reset_physics()
+
+    def _make_boards(
+        self,
+        slots: Sequence[tuple[int, int]],
+        damping_nms: float,
+        noise_rad: float,
+        seeds: Sequence[np.random.SeedSequence],
+    ) -> tuple[JointBoard, ...]:
+        robot = self.robot
+        boards: list[JointBoard] = []
+        for leg, (port_index, leg_slot) in zip(robot.legs, slots, strict=True):
+            for k, joint in enumerate(leg.joints):
+                j = len(boards)
+                board = JointBoard(
+                    joint.node_id,
+                    leg_slot,
+                    k,
+                    joint.tau_max_nm,
+                    robot.boards.watchdog_s,
+                    robot.boards.heartbeat_period_s,
+                    damping_nms,
+                    robot.boards.encoder_counts_per_rev,
+                    noise_rad=noise_rad,
+                    rng=np.random.default_rng(seeds[j]),
+                )
+                boards.append(board)
+                self.ports[port_index].boards.append((j, board))
+        return tuple(boards)
+
+    def reset_physics(self) -> None:
+        """The physics at the scenario's home pose and first phase; the boards sample it."""
+        scen = self.scenario
+        home = scen.home_q_rad if scen is not None else np.zeros(len(self.boards))
+        first = scen.phase_at(0.0) if scen is not None else None
+        phys = self.physics
+        phys.set_payload(first.payload if first is not None else False)
+        phys.reset(home, mode=first.mode if first is not None else Mode.HUNG)
+        if self.drives is not None:
+            self.drives.reset()
+        self.phase_index = 0
+        self.measure()
+
+    def measure(self) -> None:
+        """The boards sample the physics' joint state."""
+        qs, dqs = self.physics.joint_state()
+        for q, dq, board in zip(qs, dqs, self.boards, strict=True):
+            board.set_joint_state(q, dq)
+
+    def begin_step(self, t_ns: int) -> None:
+        """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""
+        t_s = t_ns * 1e-9
+        for trig in self.injector.update(t_s):
+            port = self.port_of_joint[trig.joint]
+            for frame in self.boards[trig.joint].inject_fault(trig.fault, trig.detail):
+                self.send_other(port, trig.joint, frame)
+        for port in self.ports:
+            for joint, board in port.boards:
+                for frame in board.tick(t_ns):
+                    self.send_other(port, joint, frame)
+        phases = self.phases
+        i = self.phase_index
+        if i + 1 < len(phases) and t_s >= phases[i + 1].t0_s:
+            while i + 1 < len(phases) and t_s >= phases[i + 1].t0_s:
+                i += 1
+            self.phase_index = i
+            phase = phases[i]
+            log.info(
+                "t = %.3f s: phase %r (%s%s)",
+                t_s,
+                phase.name,
+                phase.mode.value,
+                ", payload" if phase.payload else "",
+            )
+            self.physics.set_mode(phase.mode)
+            self.physics.set_payload(phase.payload)
+
+    def step(self, dt_ns: int) -> None:
+        """One physics step of ``dt_ns`` with the torques the boards apply now."""
+        tau = self.tau
+        for j, board in enumerate(self.boards):
+            tau[j] = board.applied_torque()
+        whole = dt_ns == self.period_ns
+        motor = tau if self.drives is None else self.drives.delayed(
+            tau, 1 if whole else self.physics.substeps)
+        if whole:
+            self.physics.step(motor)
+        else:
+            self.physics.step(motor, dt_ns * 1e-9)
+        self.t_ns += dt_ns
+        self.stats.physics_steps += 1
+        self.measure()
+
+    def send(self, port: Port, frame: p.Frame, kind: str) -> None:
+        """Send ``frame`` on ``port``, counted by ``kind`` (or as dropped by a full queue)."""
+        if port.bus.send(frame[0], frame[1]):
+            self.stats.tx_frames += 1
+            self.stats.tx_by_kind[kind] += 1
+        else:
+            self.stats.tx_dropped += 1
+
+    def send_other(self, port: Port, joint: int, frame: p.Frame) -> None:
+        """Send a HEARTBEAT or EMCY frame unless the board is silenced."""
+        if self.injector.other_frame(joint):
+            self.send(port, frame, p.frame_name(frame[0]) or "?")
+
+    def reply(
+        self, port: Port, counter: int, now_ns: int, base_ns: int, latency_ns: float
+    ) -> None:
+        """Every board of ``port`` answers SYNC ``counter`` (board time ``now_ns``).
+
+        The replies go out now, or ``latency_ns`` plus any injected delay after ``base_ns``
+        (simulated ns in lock-step, the SYNC's monotonic receipt stamp in real time).
+        """
+        batch = []
+        for joint, board in port.boards:
+            pre, state = board.sync(counter, now_ns)
+            for frame in pre:
+                self.send_other(port, joint, frame)
+            batch.append((joint, state))
+        period = self.period_ns
+        self.stats.sync_replies += 1
+        for delay_s, frame in self.injector.state_frames(batch):
+            wait_ns = latency_ns
+            if delay_s:
+                if self.lockstep:  # whole periods of simulated time
+                    wait_ns += math.ceil(delay_s * 1e9 / period - 1e-9) * period
+                else:
+                    wait_ns += delay_s * 1e9
+            if wait_ns <= 0:
+                self.send(port, frame, "STATE")
+            else:
+                self._pending_seq += 1
+                heapq.heappush(
+                    self.pending, (base_ns + wait_ns, self._pending_seq, port.index, frame)
+                )
+
+    def flush_due(self, now_ns: float) -> None:
+        """Send the delayed replies due at ``now_ns``."""
+        pending = self.pending
+        while pending and pending[0][0] <= now_ns:
+            _, _, index, frame = heapq.heappop(pending)
+            self.send(self.ports[index], frame, "STATE")
+
+    def receive(self, port: Port, can_id: int, data: bytes) -> p.DecodedFrame | None:
+        """Decode and count a received frame; None when boards have nothing to do with it."""
+        stats = self.stats
+        stats.rx_frames += 1
+        try:
+            frame = p.decode(can_id, data)
+        except DecodeError:
+            stats.rx_decode_errors += 1
+            return None
+        if isinstance(frame, p.SyncFrame):
+            stats.syncs += 1
+            stats.rx_by_kind["SYNC"] += 1
+            return frame
+        if isinstance(frame, p.TorqueFrame):
+            stats.rx_by_kind["TORQUE"] += 1
+            return frame
+        if isinstance(frame, p.CommandFrame):
+            stats.rx_by_kind["COMMAND"] += 1
+            return frame
+        stats.rx_ignored += 1
+        return None
+
+    def deliver(self, port: Port, frame: p.DecodedFrame, now_ns: int) -> None:
+        """A TORQUE or COMMAND frame to every board of the bus."""
+        for joint, board in port.boards:
+            for out in board.receive(frame, now_ns):
+                self.send_other(port, joint, out)
+
+    # -- what the facade shows ------------------------------------------------------------
+
+    def snapshot(self) -> EmulatorSnapshot:
+        """A consistent copy of the state (between two frames or steps of the loop)."""
+        with self.lock:
+            phys = self.physics
+            return EmulatorSnapshot(
+                time_s=self.t_ns * 1e-9,
+                q_rad=phys.q_rad,
+                dq_rad_s=phys.dq_rad_s,
+                tau_nm=self.tau.copy(),
+                board_states=tuple(b.state for b in self.boards),
+                board_faults=tuple(b.fault for b in self.boards),
+                phase=self.phases[self.phase_index].name if self.phases else "",
+                mode=phys.mode,
+                payload=phys.payload_attached,
+                pelvis_height_m=phys.pelvis_height_m,
+            )
+

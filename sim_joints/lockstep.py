@@ -1,0 +1,107 @@
+"""The lock-step clock: the physics advances one control period per SYNC of every bus.
+
+:class:`LockstepDriver` drives an :class:`~sim_joints.core.EmulatorCore` on simulated time
+(see :mod:`sim_joints.emulator` for the order of one period): from its own loop
+(:meth:`LockstepDriver.run`, in a thread), as the service of in-process buses
+(:meth:`LockstepDriver.serve_queued`, run whenever the other side waits), or one period at a
+time without a loop (:meth:`LockstepDriver.step`, :meth:`LockstepDriver.drain`; for tests and
+benchmarks, through :mod:`sim_joints.testing`).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from typing import Final
+
+from drivers import protocol as p
+from sim_joints.core import EmulatorCore
+from sim_joints.ports import FrameWait, Port
+
+__all__ = ["IDLE_WAIT_S", "LockstepDriver"]
+
+#: Longest single wait for a frame, s: how quickly the loop notices its stop event.
+IDLE_WAIT_S: Final = 0.05
+
+
+class LockstepDriver:
+    """Lock-step on one core: a SYNC holds its bus until every bus has sent one."""
+
+    def __init__(self, core: EmulatorCore) -> None:
+        self.core = core
+        self.frames = FrameWait()
+        self.waiting = list(core.ports)  # the buses whose SYNC has not come yet
+
+    def run(self, stop: threading.Event, until_ns: float) -> None:
+        """Serve the buses until ``stop`` is set or the simulated time reaches ``until_ns``."""
+        core = self.core
+        self.waiting = list(core.ports)
+        lock = core.lock
+        while not stop.is_set() and core.t_ns < until_ns:
+            got = self.frames.next_frame(self.waiting, IDLE_WAIT_S)
+            if got is None:
+                continue
+            with lock:
+                self.take(*got)
+
+    def serve_queued(self) -> None:
+        """Take every frame queued on the buses, as the loop would take them (lock held)."""
+        while (got := self.frames.poll(self.waiting)) is not None:
+            self.take(*got)
+
+    def take(self, port: Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
+        """One frame in lock-step: a SYNC holds its bus until every bus has sent one."""
+        core = self.core
+        frame = core.receive(port, can_id, data)
+        if frame is None:
+            return
+        if isinstance(frame, p.SyncFrame):
+            port.sync = frame.counter
+            self.waiting.remove(port)
+            if not self.waiting:
+                self.period()
+                self.waiting = list(core.ports)
+        else:
+            core.deliver(port, frame, core.t_ns)
+
+    def period(self) -> None:
+        """Every bus has sent its SYNC: simulate one period, then answer them all."""
+        core = self.core
+        core.begin_step(core.t_ns)
+        core.step(core.period_ns)
+        now = core.t_ns
+        core.flush_due(now)
+        counters = {port.sync for port in core.ports}
+        if len(counters) > 1:
+            core.stats.sync_mismatches += 1
+        for port in core.ports:
+            assert port.sync is not None
+            core.reply(port, port.sync, now, now, 0.0)
+            port.sync = None
+        core.stats.lockstep_periods += 1  # after every reply of the period has been sent
+
+    def step(self, counters: Sequence[int] | int) -> None:
+        """Simulate one period as if SYNC ``counters`` (one per bus) had arrived."""
+        core = self.core
+        values = [counters] * len(core.ports) if isinstance(counters, int) else counters
+        with core.lock:
+            for port, counter in zip(core.ports, values, strict=True):
+                port.sync = counter & p.COUNTER_MASK
+                core.stats.syncs += 1
+            self.period()
+
+    def drain(self) -> int:
+        """Handle the TORQUE/COMMAND frames already received; the number of frames read.
+
+        Reads every bus until it is empty (a SYNC read here is counted and ignored).
+        """
+        core = self.core
+        n = 0
+        with core.lock:
+            for port in core.ports:
+                for rx in port.bus.drain():
+                    n += 1
+                    frame = core.receive(port, rx.can_id, rx.data)
+                    if frame is not None and not isinstance(frame, p.SyncFrame):
+                        core.deliver(port, frame, core.t_ns)
+        return n
