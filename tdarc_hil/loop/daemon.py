@@ -151,16 +151,17 @@ class Leg:
     limits: JointLimits
     kernel: LegKernel  # estimation, control law and safety limits, fused
     node_slot: dict[int, int]
-    feedback: FloatArray  # (2n,): q then dq, one buffer so one finiteness check covers both
-    q: FloatArray  # view of feedback[:n]
-    dq: FloatArray  # view of feedback[n:]
-    stamp_ns: NDArray[np.int64]
+    # Per joint, as Python lists: the loop reads and writes them element by element, which
+    # costs a tenth of a numpy array's item access
+    q: list[float]  # the latest valid state
+    dq: list[float]
+    stamp_ns: list[int]  # when it arrived (the loop's clock)
     status: list[int]  # the last StatusBits of each joint, as an int
-    fresh: NDArray[np.bool_]  # replied to this cycle's SYNC
-    n_fresh: int  # how many have (a plain count: cheaper than reducing the array each time)
-    heard: NDArray[np.bool_]  # any state frame ever
+    fresh: list[bool]  # replied to this cycle's SYNC
+    n_fresh: int  # how many have (a plain count: cheaper than reducing the list each time)
+    heard: list[bool]  # any state frame ever
     board_state: list[p.BoardState | None]
-    tau_cmd: FloatArray
+    tau_cmd: list[float]  # the command framed while enabled
     last_sample_ns: int = -1
     counters: FrameCounters = field(default_factory=FrameCounters)
 
@@ -367,17 +368,15 @@ class Daemon:
                            accel_cutoff_hz=c.accel_cutoff_hz,
                            torque_scale=self.cfg.safety.torque_scale)
         contiguous = index == tuple(range(index[0], index[0] + n))
-        feedback = np.zeros(2 * n)
         return Leg(
             cfg=leg, bus=bus, index=index,
             sel=slice(index[0], index[0] + n) if contiguous else np.array(index, dtype=np.intp),
             limits=limits, kernel=kernel,
             node_slot={j.node_id: i for i, j in enumerate(leg.joints)},
-            feedback=feedback, q=feedback[:n], dq=feedback[n:],
-            stamp_ns=np.full(n, -(1 << 62), dtype=np.int64),
-            status=[0] * n, fresh=np.zeros(n, dtype=bool), n_fresh=0,
-            heard=np.zeros(n, dtype=bool), board_state=[None] * n,
-            tau_cmd=np.zeros(n),
+            q=[0.0] * n, dq=[0.0] * n, stamp_ns=[-(1 << 62)] * n,
+            status=[0] * n, fresh=[False] * n, n_fresh=0,
+            heard=[False] * n, board_state=[None] * n,
+            tau_cmd=[0.0] * n,
         )
 
     # -- commands (control socket, CLI, tests) --------------------------------------------
@@ -511,7 +510,7 @@ class Daemon:
     def _start_running(self, now_ns: int) -> None:
         for leg in self.legs:
             leg.kernel.reset()
-            leg.tau_cmd.fill(0.0)
+            leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
             leg.last_sample_ns = -1
             self._q_all[leg.sel] = leg.q
         self._t_run_ns = now_ns
@@ -523,7 +522,7 @@ class Daemon:
     def _disarm(self, why: str) -> None:
         self._command_all(p.Command.DISARM)
         for leg in self.legs:
-            leg.tau_cmd.fill(0.0)
+            leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
         self._set_state(DaemonState.DISARMED, why)
 
     def raise_fault(self, reason: FaultReason, message: str) -> None:
@@ -539,7 +538,7 @@ class Daemon:
         self._event(f)
         for leg in self.legs:
             leg.kernel.reset()
-            leg.tau_cmd.fill(0.0)
+            leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
             leg.last_sample_ns = -1
         self._holds_before = self.envelope_holds
         self._trajectory = None
@@ -550,7 +549,8 @@ class Daemon:
         self._command_all(p.Command.CLEAR_FAULT)
         self._command_all(p.Command.DISARM)
         for leg in self.legs:
-            leg.tau_cmd.fill(0.0)  # the last damping command must not outlive the fault
+            # the last damping command must not outlive the fault
+            leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
         self.fault = None
         self._set_state(DaemonState.DISARMED, "fault cleared")
 
@@ -658,7 +658,7 @@ class Daemon:
         """Gather this cycle's state frames (see the module docstring, step 2)."""
         legs = self.legs
         for leg in legs:
-            leg.fresh.fill(False)
+            leg.fresh[:] = [False] * len(leg.fresh)
             leg.n_fresh = 0
         total = sum(len(leg.names) for leg in legs)
         wall_deadline = time.monotonic() + self._lockstep_timeout_s
@@ -680,7 +680,7 @@ class Daemon:
         if all(leg.n_fresh == len(leg.names) for leg in legs):
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
             # in missed_replies instead)
-            self.reply_latency.add(max(int(leg.stamp_ns.max()) for leg in legs) - sync_ns)
+            self.reply_latency.add(max(max(leg.stamp_ns) for leg in legs) - sync_ns)
         for leg in legs:
             leg.counters.missed_replies += len(leg.names) - leg.n_fresh
 
@@ -742,7 +742,7 @@ class Daemon:
         )
         for leg in self.legs:
             # outside the enabled states the frame is zero whatever tau_cmd holds
-            tau = leg.tau_cmd.tolist() if enable else self._zero_tau[len(leg.names)]
+            tau = leg.tau_cmd if enable else self._zero_tau[len(leg.names)]
             self._send(leg, *p.make_torque_frame(0, tau, counter, enable=enable))
         done = self.clock.now_ns()
         self.compute.add(done - now)
@@ -759,10 +759,10 @@ class Daemon:
         if self.state is DaemonState.FAULT:
             return
         for leg in self.legs:
-            for i in range(len(leg.names)):
-                if not leg.heard[i]:
+            for i, (heard, stamp_ns) in enumerate(zip(leg.heard, leg.stamp_ns, strict=True)):
+                if not heard:
                     continue
-                age = now_ns - int(leg.stamp_ns[i])
+                age = now_ns - stamp_ns
                 if age > self.stale_ns and self.state is not DaemonState.DISARMED:
                     node = leg.cfg.joints[i].node_id
                     self.raise_fault(
@@ -791,7 +791,7 @@ class Daemon:
         problem = self._not_ready()
         if not problem:
             self._arm()
-        elif all(bool(leg.heard.all()) for leg in self.legs):
+        elif all(all(leg.heard) for leg in self.legs):
             # every board heard, one latched: --arm is for a clean start only
             self.auto_arm = False
             log.warning("--arm cancelled: %s; arm explicitly once it is cleared", problem)
@@ -833,8 +833,9 @@ class Daemon:
                  ddq_d: list[float]) -> bool:
         """One leg's command into ``leg.tau_cmd``; False once it had to fault."""
         # a sum is finite only if every term is (decoded feedback is far from overflow)
-        if not math.isfinite(float(leg.feedback.sum())):
-            bad = first_non_finite(leg.names, position=leg.q, velocity=leg.dq)
+        if not math.isfinite(sum(leg.q) + sum(leg.dq)):
+            bad = first_non_finite(leg.names, position=np.array(leg.q),
+                                   velocity=np.array(leg.dq))
             self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
             return False
         dt_s = (self.period_ns if leg.last_sample_ns < 0
@@ -846,7 +847,7 @@ class Daemon:
             return False
         leg.last_sample_ns = sample_ns
         # estimation, law, saturation and envelopes (:mod:`tdarc_hil.control.kernel`)
-        tau = leg.kernel.step(leg.q.tolist(), leg.dq.tolist(), q_d, dq_d, ddq_d, dt_s)
+        tau = leg.kernel.step(leg.q, leg.dq, q_d, dq_d, ddq_d, dt_s)
         if tau is None:
             # a non-finite entry, or finite ones so huge that they overflow: no command
             raw = leg.kernel.raw_tau
@@ -863,13 +864,14 @@ class Daemon:
         d = self.cfg.safety.fault_damping_nms
         for leg in self.legs:
             if damping:
-                np.multiply(leg.dq, -d, out=leg.tau_cmd)
+                dq = np.array(leg.dq)
+                tau = dq * -d
                 # no damping from a joint without fresh, finite feedback
-                leg.tau_cmd[~(leg.fresh & np.isfinite(leg.dq))] = 0.0
-                np.clip(leg.tau_cmd, -leg.limits.tau_max_nm, leg.limits.tau_max_nm,
-                        out=leg.tau_cmd)
+                tau[~(np.array(leg.fresh) & np.isfinite(dq))] = 0.0
+                np.clip(tau, -leg.limits.tau_max_nm, leg.limits.tau_max_nm, out=tau)
+                leg.tau_cmd[:] = tau.tolist()
             else:
-                leg.tau_cmd.fill(0.0)
+                leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
 
     def _event(self, event: DaemonEvent) -> None:
         for sink in self.sinks:
@@ -937,8 +939,8 @@ class Daemon:
         """Leave the robot safe: zero, disabled torque frames, then DISARM, on every bus."""
         counter = self._counter16
         for leg in self.legs:
-            leg.tau_cmd.fill(0.0)
-            frame = p.make_torque_frame(0, leg.tau_cmd.tolist(), counter, enable=False)
+            leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
+            frame = p.make_torque_frame(0, leg.tau_cmd, counter, enable=False)
             self._send_quiet(leg, *frame)
             self._send_quiet(leg, *p.make_command_frame(p.Command.DISARM, 0))
         if self.state is not DaemonState.FAULT:

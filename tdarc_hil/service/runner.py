@@ -216,7 +216,7 @@ def _loop(
             if server is not None:  # in the cycle's slack: never past the next deadline
                 server.on_cycle(cycle, daemon.clock.now_ns(),
                                 None if daemon.lockstep else daemon.deadline_ns)
-            if not ready_sent and all(bool(leg.heard.all()) for leg in daemon.legs):
+            if not ready_sent and all(all(leg.heard) for leg in daemon.legs):
                 ready_sent = True
                 log.info("every board heard after %d cycles", cycle)
                 notifier.ready(f"{daemon.state.name}, boards heard")
