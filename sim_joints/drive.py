@@ -155,6 +155,17 @@ class Drives:
                    for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
         return out
 
+    def friction(self, coulomb_nm: Sequence[float], dq_rad_s: Sequence[float]) -> list[float]:
+        """:meth:`frictionloss` on Python floats (the physics' stepping loop), the same
+        operations element by element; the exponential is numpy's, on the six at once (the
+        same values as the array form: ``math.exp`` may differ from it in the last bit)."""
+        prm = self.params
+        sv = prm.stribeck_velocity_rad_s
+        w = [x / sv for x in dq_rad_s]
+        e = np.exp([-(x * x) for x in w]).tolist()
+        sn = prm.stribeck_nm
+        return [c + x * sn for c, x in zip(coulomb_nm, e, strict=True)]
+
     def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
                      out: FloatArray) -> None:
         """The dry-friction limit of each joint at velocity ``dq_rad_s`` into ``out``."""

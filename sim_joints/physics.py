@@ -341,13 +341,14 @@ class CcubPhysics:
             if drives is not None:
                 h, q = self._h_s, self._qpos_j
                 friction = self._friction_j if drives.params.stribeck_nm else None
+                coulomb = self._coulomb.tolist()
             for _ in range(n):
                 if crane is not None:
                     self._set_stop(crane.position(d.time))
                 if drives is not None:
                     ctrl[:] = drives.motor(cmd, q.tolist(), h)
                     if friction is not None:
-                        drives.frictionloss(self._coulomb, self._qvel_j, friction)
+                        friction[:] = drives.friction(coulomb, self._qvel_j.tolist())
                 mujoco.mj_step(m, d)
             if crane is not None and d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
