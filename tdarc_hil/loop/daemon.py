@@ -306,8 +306,9 @@ class Daemon:
         self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
         self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
         self._gains = np.zeros((len(self.legs), 6))
-        self._q_lo = np.full(n, -np.inf)
-        self._q_hi = np.full(n, np.inf)
+        #: the legs' joints, one leg after the other, are the scenario's order
+        self._legs_in_order = [i for leg in self.legs for i in leg.index] == list(range(n))
+        self._q_lo, self._q_hi = np.full(n, -np.inf), np.full(n, np.inf)
         for leg in self.legs:
             self._q_lo[leg.sel] = leg.limits.q_min_rad
             self._q_hi[leg.sel] = leg.limits.q_max_rad
@@ -889,11 +890,17 @@ class Daemon:
     def _emit(self, wake_ns: int, done_ns: int, compute_ns: int) -> None:
         if not self._on_cycle:
             return
-        for li, leg in enumerate(self.legs):
-            self._q_all[leg.sel] = leg.q
-            self._dq_all[leg.sel] = leg.dq
-            self._tau_all[leg.sel] = leg.tau_cmd
-            self._gains[li] = leg.kernel.gains
+        legs = self.legs
+        if self._legs_in_order:  # one conversion per array, not one per leg
+            self._q_all[:] = [x for leg in legs for x in leg.q]
+            self._dq_all[:] = [x for leg in legs for x in leg.dq]
+            self._tau_all[:] = [x for leg in legs for x in leg.tau_cmd]
+        else:
+            for leg in legs:
+                self._q_all[leg.sel] = leg.q
+                self._dq_all[leg.sel] = leg.dq
+                self._tau_all[leg.sel] = leg.tau_cmd
+        self._gains[:] = [leg.kernel.gains for leg in legs]
         if self.state is DaemonState.RUNNING:
             self._qd_all[:], self._dqd_all[:] = self._desired
         else:
