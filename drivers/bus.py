@@ -836,6 +836,17 @@ class InProcessBus(CanBus):
         self.stats.rx_frames += 1
         return RxFrame(can_id, data, time.monotonic_ns())
 
+    def take(self) -> tuple[int, bytes] | None:
+        """The next queued frame as ``(can_id, data)`` (no stamp, no service turn), or None:
+        what a service on this bus reads in lock-step, where a receipt time means nothing."""
+        if self._closed:
+            raise self._closed_error()
+        queue = self._queue
+        if not queue:
+            return None
+        self.stats.rx_frames += 1
+        return queue.popleft()
+
     def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
         if self._closed:
             raise self._closed_error()

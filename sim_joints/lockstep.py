@@ -45,9 +45,21 @@ class LockstepDriver:
                 self.take(*got)
 
     def serve_queued(self) -> None:
-        """Take every frame queued on the buses, as the loop would take them (lock held)."""
-        while (got := self.frames.poll(self.waiting)) is not None:
-            self.take(*got)
+        """Take every frame queued on the in-process buses, as the loop would take them
+        (lock held): bus by bus, each up to its SYNC, until a pass finds nothing. The order
+        within a bus is what matters (a frame acts on that bus's boards only), and
+        :meth:`~drivers.bus.InProcessBus.take` hands a frame over without a receipt stamp or
+        a frame object."""
+        took = True
+        while took:
+            took = False
+            for port in tuple(self.waiting):
+                pop = port.bus.take  # type: ignore[attr-defined]
+                while (frame := pop()) is not None:
+                    took = True
+                    self.take(port, frame[1], frame[0], 0)
+                    if frame[0] == p.SYNC_ID:
+                        break
 
     def take(self, port: Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
         """One frame in lock-step: a SYNC holds its bus until every bus has sent one."""
