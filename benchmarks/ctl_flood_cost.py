@@ -114,21 +114,22 @@ def main() -> None:  # noqa: PLR0915 - one measurement, read top to bottom
         lateness = np.zeros(n, dtype=np.int64)
         share = np.zeros(n, dtype=np.int64)  # the socket's wall time in cycle i
         kind = np.zeros(n, dtype=np.int8)  # 1: a socket poll ran in cycle i, 2: a handler call
-        past = 0
+        past: list[tuple[int, int, int, int]] = []  # (cycle kind, wall, CPU, slack at start)
         overruns0 = daemon.overruns
         for i in range(n):
             daemon.step()
             lateness[i] = daemon.lateness.values_ns(1)[0]
             handler0 = len(calls["handler"])
-            t0 = time.monotonic_ns()
+            t0, c0 = time.monotonic_ns(), time.thread_time_ns()
             server.on_cycle(daemon.cycle, t0, daemon.deadline_ns)
-            t1 = time.monotonic_ns()
+            t1, c1 = time.monotonic_ns(), time.thread_time_ns()
             share[i] = t1 - t0
-            past += t1 > daemon.deadline_ns
             if len(calls["handler"]) > handler0:
                 kind[i] = 2
             elif daemon.cycle % ctlsocket.CYCLES_PER_POLL == 0:
                 kind[i] = 1
+            if t1 > daemon.deadline_ns:
+                past.append((int(kind[i]), t1 - t0, c1 - c0, daemon.deadline_ns - t0))
         overruns = daemon.overruns - overruns0
         daemon.shutdown()
         stop.set()
@@ -137,7 +138,7 @@ def main() -> None:  # noqa: PLR0915 - one measurement, read top to bottom
         stats = dict(server.stats)
         server.close()
     print(f"{n} cycles, flood {'off' if args.no_flood else 'on'}: overruns {overruns}, socket"
-          f" past the next deadline in {past} cycles; server {stats};"
+          f" past the next deadline in {len(past)} cycles; server {stats};"
           f" flood status answered {counts[0]}, refused {counts[1]}, queue full {counts[2]}")
     print("\n| part | calls | p50 wall / CPU (us) | p99 wall / CPU (us) | max wall / CPU (us) |")
     print("|---|---|---|---|---|")
@@ -149,6 +150,10 @@ def main() -> None:  # noqa: PLR0915 - one measurement, read top to bottom
                     zip(EDGES_US, [*EDGES_US[1:], "inf"], hist.tolist(), strict=True)))
     print(f"max {share.max() / 1e3:.1f} us, total {share.sum() / 1e6:.1f} ms"
           f" ({share.sum() / n / 1e3:.1f} us per cycle on average)")
+    names = {0: "idle", 1: "socket poll", 2: "handler call"}
+    for k, wall, cpu, slack in past:
+        print(f"past the deadline: a {names[k]} cycle, {wall / 1e3:.0f} us wall,"
+              f" {cpu / 1e3:.0f} us CPU, {slack / 1e3:.0f} us left when it started")
     after = np.roll(kind, 1)
     after[0] = 0
     print("\n| the cycle after | cycles | lateness p50 (us) | p99 (us) | max (us) |")

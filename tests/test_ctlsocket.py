@@ -420,18 +420,44 @@ def test_the_loop_calls_the_handler_half_way_between_two_polls_of_the_sockets(
         c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         c.connect(str(server.path))
         c.sendall(command)
-        c.settimeout(1.0)
+        c.setblocking(False)
         clients.append(c)
     calls_at: list[int] = []
+    answered_at: dict[int, int] = {}
     for cycle in range(1, 4 * ctlsocket.CYCLES_PER_POLL + 1):
         before = len(rec.calls)
         server.on_cycle(cycle, time.monotonic_ns())
         if len(rec.calls) > before:
             calls_at.append(cycle)
-    # one call per handler phase, never in the cycle that accepts and reads
+        for i, c in enumerate(clients):
+            with contextlib.suppress(BlockingIOError):
+                if i not in answered_at and json.loads(c.recv(65536))["ok"] is True:
+                    answered_at[i] = cycle
+    # one call per handler phase, never in the cycle that accepts and reads; each answer
+    # encoded and sent in the cycle after its call, in order
     assert rec.calls == ["arm", "status", "disarm"]
     assert all(c % ctlsocket.CYCLES_PER_POLL == ctlsocket.HANDLER_PHASE for c in calls_at)
     assert len(calls_at) == 3
-    for c in clients:  # and every request has its answer, in order
-        assert json.loads(c.recv(65536))["ok"] is True
+    assert [answered_at[i] for i in range(3)] == [c + 1 for c in calls_at]
+    for c in clients:
         c.close()
+
+
+def test_an_answer_held_for_the_next_cycle_is_sent_when_cycles_were_skipped(
+    served: tuple[ControlServer, Recorder],
+) -> None:
+    server, rec = served
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.connect(str(server.path))
+    c.sendall(b"arm\nstatus\n")
+    c.settimeout(1.0)
+    server.on_cycle(0, time.monotonic_ns())  # accepted and read
+    server.on_cycle(ctlsocket.HANDLER_PHASE, time.monotonic_ns())  # arm handled
+    assert rec.calls == ["arm"]
+    # an overrun skips the cycles up to the next poll: the answer goes out there, in order
+    server.on_cycle(ctlsocket.CYCLES_PER_POLL, time.monotonic_ns())
+    assert json.loads(c.recv(65536).split(b"\n")[0])["did"] == "arm"
+    server.on_cycle(ctlsocket.CYCLES_PER_POLL + ctlsocket.HANDLER_PHASE, time.monotonic_ns())
+    server.on_cycle(ctlsocket.CYCLES_PER_POLL + ctlsocket.HANDLER_PHASE + 1, time.monotonic_ns())
+    assert json.loads(c.recv(65536))["did"] == "status" and rec.calls == ["arm", "status"]
+    c.close()

@@ -155,6 +155,10 @@ class ControlServer:
             [HANDLER_MIN_NS], maxlen=HANDLER_COSTS_KEPT)
         self._deferrals = 0  # polls in a row that deferred a handler call for lack of time
         self._readable: set[int] = set()  # descriptors epoll found readable in this poll
+        #: on_cycle's handler phase: the handler's answer is kept, not encoded, until the
+        #: next cycle (``_staged``: the connection, its line, the command and the answer)
+        self._split = False
+        self._staged: tuple[_Conn, bytes, str, dict[str, Any]] | None = None
         sock_path = str(self.path)
         if len(os.fsencode(sock_path)) > 107:
             raise ConfigError(f"control socket {self.path}: path of {len(sock_path)} characters,"
@@ -199,15 +203,26 @@ class ControlServer:
 
         The sockets are polled every :data:`CYCLES_PER_POLL` cycles without calling the
         handler; what needs it waits for the cycle half-way between two polls, which makes
-        that call (at most :data:`HANDLER_CALLS_PER_POLL`) and nothing else: the costly
-        status answer never shares a cycle with the accepts. Every other cycle costs nothing.
+        that call (at most :data:`HANDLER_CALLS_PER_POLL`) and nothing else; the cycle after
+        it encodes and sends its answer: the costly status answer never shares a cycle with
+        the accepts, and its two halves (building the dict, encoding it) not with each other.
+        Every other cycle costs one method call.
         """
         phase = cycle % CYCLES_PER_POLL
+        if self._staged is not None and phase != HANDLER_PHASE:
+            # the cycle after a handler call: its answer encoded and sent, then the others
+            self._begin(now_ns, deadline_ns, 0)
+            self._serve_ready(REQUESTS_PER_POLL)
+            self._staged = None  # not taken: its connection closed meanwhile
         if phase == 0:
             self.poll(now_ns, deadline_ns, handler_calls=0)
-        elif phase == HANDLER_PHASE and self._ready:
+        elif phase == HANDLER_PHASE and self._ready and self._sock is not None:
             self._begin(now_ns, deadline_ns, HANDLER_CALLS_PER_POLL)
-            self._serve_ready(REQUESTS_PER_POLL)
+            self._split = True
+            try:
+                self._serve_ready(REQUESTS_PER_POLL)
+            finally:
+                self._split = False
 
     def poll(self, now_ns: int, deadline_ns: int | None = None, *,
              handler_calls: int = HANDLER_CALLS_PER_POLL) -> None:
@@ -370,7 +385,8 @@ class ControlServer:
     def _serve_ready(self, budget: int) -> int:
         """Answer lines already received by earlier polls (in the order they arrived)."""
         for i in range(len(self._ready)):  # each once: a deferred one goes back at the end
-            if budget <= 0 or (i and not self._time_left(UNIT_NS)):
+            if budget <= 0 or (i and not self._time_left(UNIT_NS)) or (
+                    self._split and self._staged is not None):
                 break
             conn = self._ready.popleft()
             conn.queued = False
@@ -407,9 +423,13 @@ class ControlServer:
                                    f" {MAX_LINE_BYTES} bytes"})
                 self._close(conn)
                 return budget - 1
-            reply = self._execute(bytes(buf[:end]))
+            reply = self._execute(bytes(buf[:end]), conn)
             if reply is None:  # it needs the handler, spent for this poll: the next one
-                self._queue(conn)
+                if self._staged is not None and self._staged[0] is conn:
+                    conn.queued = True  # its answer is ready: the first one served next
+                    self._ready.appendleft(conn)
+                else:
+                    self._queue(conn)
                 return budget
             del buf[: end + 1]
             budget -= 1
@@ -425,8 +445,13 @@ class ControlServer:
             self._queue(conn)  # more complete lines than this poll's budget
         return budget
 
-    def _execute(self, line: bytes) -> dict[str, Any] | bytes | None:
-        """The reply to one line; None if it needs a handler call this poll cannot make."""
+    def _execute(self, line: bytes, conn: _Conn | None = None) -> dict[str, Any] | bytes | None:
+        """The reply to one line; None if it needs a handler call this poll cannot make, or
+        (on_cycle's handler phase) made it and keeps the answer for the next cycle."""
+        staged = self._staged
+        if staged is not None and staged[0] is conn and staged[1] == line:
+            self._staged = None
+            return self._encoded(staged[2], staged[3])
         command = _COMMAND_LINES.get(line)
         if command is None:
             self.stats["bad_lines"] += 1
@@ -440,14 +465,30 @@ class ControlServer:
             return self._status_cache
         if not self._may_call_handler():
             return None
+        return self._call_handler(self.handler, command, line, conn)
+
+    def _call_handler(self, handler: Handler, command: str, line: bytes,
+                      conn: _Conn | None) -> dict[str, Any] | bytes | None:
         cpu0 = time.thread_time_ns()
         try:
-            reply = _encode(self.handler(command))
+            answer = handler(command)
         except Exception:  # a bug in a handler must not stop the loop; it is logged in full
             log.exception("control command %r failed", command)
             return {"ok": False, "error": f"internal error handling {command!r} (see the log)"}
         finally:
             self._handler_costs.append(max(HANDLER_MIN_NS, time.thread_time_ns() - cpu0))
+        if not self._split or conn is None:
+            return self._encoded(command, answer)
+        self._staged = (conn, line, command, answer)
+        self._status_cache = None  # until this one is encoded
+        return None
+
+    def _encoded(self, command: str, answer: dict[str, Any]) -> bytes | dict[str, Any]:
+        try:
+            reply = _encode(answer)
+        except (TypeError, ValueError):  # a handler's answer JSON cannot hold: logged in full
+            log.exception("control command %r: answer not encodable", command)
+            return {"ok": False, "error": f"internal error handling {command!r} (see the log)"}
         self._status_cache = reply if command == "status" else None
         self._status_until_ns = self._now_ns + round(STATUS_MAX_AGE_S * 1e9)
         return reply
@@ -484,6 +525,7 @@ class ControlServer:
         for conn in list(self._conns.values()):
             self._close(conn)
         self._ready.clear()
+        self._staged = None
         if self._sock is not None:
             self._sock.close()
             self._sock = None
