@@ -12,6 +12,7 @@ from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli.main import main
 from tdarc_hil.model.config import load_robot
+from tests.helpers.configs import variant
 
 CCUB = config_path("ccub.toml")
 
@@ -71,16 +72,8 @@ def test_two_legs_on_one_bus_do_not_fit_1_khz() -> None:
     )
 
 
-def _config_with(tmp_path: Path, old: str, new: str) -> Path:
-    text = CCUB.read_text()
-    assert old in text
-    path = tmp_path / "robot.toml"
-    path.write_text(text.replace(old, new))
-    return path
-
-
 def test_daemon_check_refuses_a_slow_bus(tmp_path: Path) -> None:
-    config = load_robot(_config_with(tmp_path, "bitrate = 1_000_000", "bitrate = 500_000"))
+    config = load_robot(variant(tmp_path, ("bitrate = 1_000_000", "bitrate = 500_000")))
     with pytest.raises(ConfigError, match=r"bus can0: 123\.6 % > limit 80 %.*bus can1: 123\.6 %"):
         bl.check_bus_load(config)
     # a caller may pass its own limit
@@ -111,7 +104,7 @@ def test_cli_table_and_exit_status(tmp_path: Path, capsys: pytest.CaptureFixture
     assert main(["busload"]) == 0
     out = capsys.readouterr().out
     assert "can0  1000 kbit/s  3       5.03          617.9       618 us     61.8 %  ok" in out
-    slow = _config_with(tmp_path, "bitrate = 1_000_000", "bitrate = 500_000")
+    slow = variant(tmp_path, ("bitrate = 1_000_000", "bitrate = 500_000"))
     assert main(["busload", "--config", str(slow)]) == 1
     assert "123.6 %  OVER LIMIT" in capsys.readouterr().out
 

@@ -13,7 +13,8 @@ import pytest
 from drivers.bus import CanBus, open_bus
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli.main import main
-from tests.scripted import Served
+from tests.helpers.configs import variant
+from tests.helpers.peers import Served
 
 _n = itertools.count()
 CCUB = config_path("ccub.toml").read_text()
@@ -28,11 +29,8 @@ def listener() -> Iterator[tuple[str, CanBus]]:
     bus.close()
 
 
-def variant(tmp_path: Path, old: str, new: str) -> str:
-    assert old in CCUB, old
-    path = tmp_path / "robot.toml"
-    path.write_text(CCUB.replace(old, new, 1))
-    return str(path)
+def modified(tmp_path: Path, old: str, new: str) -> str:
+    return str(variant(tmp_path, (old, new)))
 
 
 def fifo(t: Path) -> str:
@@ -88,29 +86,29 @@ FILE_KINDS = [
 
 CASES = [
     *FILE_KINDS,
-    ("joint-not-the-robots", lambda t: ["--config", variant(t, 'name = "r_knee"',
+    ("joint-not-the-robots", lambda t: ["--config", modified(t, 'name = "r_knee"',
                                                            'name = "r_knee_x"')],
      '{t}/robot.toml: legs[0].joints[1].name = "r_knee_x": not a joint of the robot'),
-    ("robot-name-a-path", lambda t: ["--config", variant(t, 'name = "ccub"', 'name = "../../x"')],
+    ("robot-name-a-path", lambda t: ["--config", modified(t, 'name = "ccub"', 'name = "../../x"')],
      '{t}/robot.toml: robot.name = "../../x": must be a name'),
     ("spin-beyond-the-period", lambda t: ["--spin-us", "1000"],
      "--spin-us 1000 must be < the control period 1000 us"),
     ("missing-file", lambda t: ["--config", str(t / "nope.toml")],
      "{t}/nope.toml: no such config file"),
-    ("unknown-key", lambda t: ["--config", variant(t, "[safety]\n", "[safety]\nbrakes = 1\n")],
+    ("unknown-key", lambda t: ["--config", modified(t, "[safety]\n", "[safety]\nbrakes = 1\n")],
      "{t}/robot.toml: safety.brakes = 1: unknown key; known: arm_timeout_s,"),
-    ("wrong-type", lambda t: ["--config", variant(t, "alpha = 4.0", 'alpha = "four"')],
+    ("wrong-type", lambda t: ["--config", modified(t, "alpha = 4.0", 'alpha = "four"')],
      "{t}/robot.toml: controller.alpha = \"four\": must be a number"),
-    ("negative-gain", lambda t: ["--config", variant(t, "kd = 24.0", "kd = -24.0")],
+    ("negative-gain", lambda t: ["--config", modified(t, "kd = 24.0", "kd = -24.0")],
      "{t}/robot.toml: controller.kd = -24.0: out of range (0, 2000] 1/s"),
-    ("duplicate-node", lambda t: ["--config", variant(t, "node_id = 3", "node_id = 2")],
+    ("duplicate-node", lambda t: ["--config", modified(t, "node_id = 3", "node_id = 2")],
      "{t}/robot.toml: legs[0].joints[2].node_id = 2: duplicates joint 'r_knee' on channel"),
     ("unknown-scenario", lambda t: ["--scenario", "s9"],
      "scenario 's9' is neither a file nor a shipped name; shipped: s1-fast, s1-slow, s2"),
     ("one-channel-for-two-legs", lambda t: ["--channel", "vcan0"],
      "--channel gives 1 channel(s) (vcan0) for 2 legs (right, left)"),
     ("bus-over-its-load-budget",
-     lambda t: ["--config", variant(t, "bitrate = 1_000_000", "bitrate = 500_000")],
+     lambda t: ["--config", modified(t, "bitrate = 1_000_000", "bitrate = 500_000")],
      "CAN bus load over the limit: bus {ch}: 123.6 % > limit 80 % (618 bits = 1236 us of"
      " 1000 us per cycle at 500000 bit/s, 3 boards, 1 torque frame(s)); bus {ch}-l:"),
 ]

@@ -14,6 +14,7 @@ from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path, resolve_named
 from tdarc_hil.model.config import BusInterface, FaultTorque, load_robot
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
+from tests.helpers.configs import variant
 
 CCUB = config_path("ccub.toml")
 
@@ -43,14 +44,6 @@ def test_channel_and_interface_overrides() -> None:
         load_robot(CCUB).with_channels(["vcan0"])
     with pytest.raises(ConfigError, match="--channel names a channel twice: vcan0,vcan0"):
         load_robot(CCUB).with_channels(["vcan0", "vcan0"])
-
-
-def _variant(tmp_path: Path, old: str, new: str) -> Path:
-    text = CCUB.read_text()
-    assert old in text, old
-    path = tmp_path / "robot.toml"
-    path.write_text(text.replace(old, new, 1))
-    return path
 
 
 NAME = "must be a name: a letter, then up to 31 letters, digits, _ or -"
@@ -132,7 +125,7 @@ BAD_INPUTS = [
                          ids=[b[0] for b in BAD_INPUTS])
 def test_bad_inputs_name_file_key_and_value(tmp_path: Path, old: str, new: str,
                                             message: str) -> None:
-    path = _variant(tmp_path, old, new)
+    path = variant(tmp_path, (old, new))
     with pytest.raises(ConfigError) as info:
         load_robot(path)
     assert str(info.value) == f"{path}: {message}"
@@ -156,7 +149,7 @@ def test_missing_and_broken_files(tmp_path: Path) -> None:
     broken.write_text("[robot\n")
     with pytest.raises(ConfigError, match=r"broken.toml: not valid TOML"):
         load_robot(broken)
-    missing = _variant(tmp_path, 'name = "ccub"\n', "")
+    missing = variant(tmp_path, ('name = "ccub"\n', ""))
     with pytest.raises(ConfigError, match=r"robot.toml: robot.name: missing$"):
         load_robot(missing)
 
@@ -207,15 +200,11 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
 def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away(
     tmp_path: Path,
 ) -> None:
-    text = CCUB.read_text()
-    for old, new in (('adaptive_units = "deg"', 'adaptive_units = "deg"'),
-                     ("deadzone = 0.035", "deadzone = 0.02"),
-                     ("leakage = [0.1, 0.1]", "leakage = [0.05, 0.1]"),
-                     ("beta_max = [2.1, 2.1]", "beta_max = [50.0, inf]")):
-        assert old in text, old
-        text = text.replace(old, new, 1)
-    path = tmp_path / "robot.toml"
-    path.write_text(text)
+    changes = (('adaptive_units = "deg"', 'adaptive_units = "deg"'),
+               ("deadzone = 0.035", "deadzone = 0.02"),
+               ("leakage = [0.1, 0.1]", "leakage = [0.05, 0.1]"),
+               ("beta_max = [2.1, 2.1]", "beta_max = [50.0, inf]"))
+    path = variant(tmp_path, *changes)
     c = load_robot(path).controller
     assert c.adaptive_units is AdaptiveUnits.DEG
     assert (c.deadzone, c.leakage, c.beta_max) == (0.02, (0.05, 0.1), (50.0, math.inf))
@@ -228,7 +217,7 @@ def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away
     rad = load_robot(path).with_adaptive_units(AdaptiveUnits.RAD).controller
     assert rad.adaptive_units is AdaptiveUnits.RAD and rad.deadzone == 0.02
     # a bound below the initial gain is refused with both values
-    path.write_text(text.replace("beta_init = [0.0, 0.0]", "beta_init = [60.0, 0.0]", 1))
+    variant(tmp_path, *changes, ("beta_init = [0.0, 0.0]", "beta_init = [60.0, 0.0]"))
     with pytest.raises(ConfigError) as info:
         load_robot(path)
     assert str(info.value) == (f"{path}: controller for leg 'right': beta_max [50.0, inf]"

@@ -347,7 +347,7 @@ def test_near_misses_of_arm_never_arm(served: tuple[ControlServer, Recorder]) ->
 
 def test_the_daemons_answer_reports_the_newest_cycles_its_summary_all() -> None:
     from tdarc_hil.loop.daemon import STATUS_TIMING_CYCLES
-    from tests.scripted import rig
+    from tests.helpers.peers import rig
 
     for r in rig():
         for _ in range(STATUS_TIMING_CYCLES + 50):

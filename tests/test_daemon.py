@@ -24,7 +24,8 @@ from tdarc_hil.loop.daemon import (
 )
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
-from tests.scripted import Rig, rig, virtual_robot
+from tests.helpers.peers import Rig, rig
+from tests.helpers.robot import virtual_robot
 
 
 @pytest.fixture

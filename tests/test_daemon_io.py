@@ -19,7 +19,8 @@ from tdarc_hil.cli.main import main
 from tdarc_hil.service import runner
 from tdarc_hil.service.ctlsocket import ControlServer, request
 from tdarc_hil.service.sdnotify import Notifier
-from tests.scripted import Served, scenario, virtual_robot
+from tests.helpers.peers import Served
+from tests.helpers.robot import scenario, virtual_robot
 
 
 @pytest.fixture

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-import uuid
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -24,30 +23,23 @@ from drivers.bus import CanBus, InProcessNetwork, daemon_filters, open_bus, wait
 from sim_joints import testing
 from sim_joints.emulator import Emulator
 from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, EmulatorError
-from tdarc_hil.base.resources import config_path, resolve_named
-from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import JOINT_NAMES, InjectionKind, Mode, Scenario
+from tests.helpers.robot import scenario, virtual_robot
 
 TIMEOUT_S = 5.0
 NODES = (1, 2, 3)
 THREADS_AT_IMPORT = threading.active_count()
 
 
-@pytest.fixture(scope="module")
-def base_robot() -> RobotConfig:
-    return load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
-
-
 @pytest.fixture
-def robot(base_robot: RobotConfig) -> RobotConfig:
-    # fresh virtual channels per test: frames of one test never reach another
-    tag = uuid.uuid4().hex[:8]
-    return base_robot.with_channels([f"emu-{tag}-r", f"emu-{tag}-l"])
+def robot() -> RobotConfig:
+    return virtual_robot("emu")  # fresh channels: frames of one test never reach another
 
 
 @pytest.fixture(scope="module")
 def s1() -> Scenario:
-    return Scenario.load(resolve_named("s1-slow", "scenarios"))
+    return scenario("s1-slow")
 
 
 def scenario_with(
@@ -481,12 +473,10 @@ def _lockstep_run(robot: RobotConfig, scen: Scenario, seed: int, transport: str)
 
 
 def test_lockstep_runs_with_the_same_seed_are_identical_on_either_transport(
-    base_robot: RobotConfig, s1: Scenario
+    s1: Scenario
 ) -> None:
     def run(seed: int, transport: str = "inprocess") -> list[Raw]:
-        tag = uuid.uuid4().hex[:8]
-        return _lockstep_run(base_robot.with_channels([f"d-{tag}-r", f"d-{tag}-l"]), s1, seed,
-                             transport)
+        return _lockstep_run(virtual_robot("det"), s1, seed, transport)
 
     a, b, c = run(7), run(7), run(8)
     assert len(a) > 1500

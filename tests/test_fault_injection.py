@@ -7,62 +7,18 @@ known at once and the counts are exact.
 
 from __future__ import annotations
 
-import itertools
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
+from contextlib import AbstractContextManager
 
 import pytest
 
 from sim_joints import testing
-from sim_joints.emulator import Emulator
-from tdarc_hil.base.resources import config_path
-from tdarc_hil.loop.daemon import Daemon, DaemonState, FaultReason
-from tdarc_hil.loop.timing import SimulatedClock
-from tdarc_hil.model.config import BusInterface, load_robot
-from tdarc_hil.model.scenario import InjectionKind, Scenario
-from tdarc_hil.service.runner import open_buses
-
-_n = itertools.count()
+from tdarc_hil.loop.daemon import DaemonState, FaultReason
+from tdarc_hil.model.scenario import InjectionKind
+from tests.helpers.robot import EmulatedRobot, emulated_robot, virtual_robot
 
 
-@dataclass
-class Rig:
-    daemon: Daemon
-    emu: Emulator
-
-    def run(self, cycles: int) -> None:
-        end = self.daemon.cycle + cycles
-        while self.daemon.cycle < end:
-            self.daemon.step()
-
-    def run_to_running(self) -> None:
-        for _ in range(20):
-            self.daemon.step()
-        assert self.daemon.state is DaemonState.RUNNING
-
-    def injected(self, kind: InjectionKind) -> int:
-        return sum(n for (k, _), n in self.emu.injected.items() if k is kind)
-
-    def counter(self, name: str) -> int:
-        return sum(getattr(leg.counters, name) for leg in self.daemon.legs)
-
-
-@contextmanager
-def rig(seed: int = 1) -> Iterator[Rig]:
-    tag = f"faults{next(_n)}"
-    cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
-    cfg = cfg.with_channels([f"{tag}-right", f"{tag}-left"])
-    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
-    with Emulator(cfg, sc, lockstep=True, seed=seed) as emu:
-        buses = open_buses(cfg)
-        try:
-            daemon = Daemon(cfg, sc, buses, SimulatedClock(), auto_arm=True,
-                            lockstep_peer_done=lambda k: emu.stats.lockstep_periods > k)
-            yield Rig(daemon, emu)
-        finally:
-            for bus in buses:
-                bus.close()
+def rig(seed: int = 1) -> AbstractContextManager[EmulatedRobot]:
+    return emulated_robot(virtual_robot("faults"), seed=seed)
 
 
 @pytest.mark.slow

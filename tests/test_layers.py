@@ -50,6 +50,10 @@ def _modules() -> list[tuple[str, Path]]:
 
 
 def _imports(path: Path) -> set[str]:
+    return {m for m in _all_imports(path) if m.split(".")[0] in _TOP}
+
+
+def _all_imports(path: Path) -> set[str]:
     found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.ImportFrom) and node.module and not node.level:
@@ -57,7 +61,7 @@ def _imports(path: Path) -> set[str]:
             found.update(f"{node.module}.{alias.name}" for alias in node.names)
         elif isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
-    return {m for m in found if m.split(".")[0] in _TOP}
+    return found
 
 
 def test_every_module_belongs_to_a_layer() -> None:
@@ -86,3 +90,15 @@ def test_drivers_and_the_emulator_use_nothing_of_the_daemon(top: str, allowed: s
             continue
         used = {pkg for m in _imports(path) if (pkg := _package(m)) is not None}
         assert used <= allowed, f"{name} imports {sorted(used - allowed)}"
+
+
+def _test_modules() -> list[Path]:
+    return sorted(p for p in (ROOT / "tests").rglob("*.py") if "__pycache__" not in p.parts)
+
+
+@pytest.mark.parametrize("path", _test_modules(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_test_module_is_imported_by_another(path: Path) -> None:
+    """What tests share lives in ``tests.helpers``; a test module is nobody's library."""
+    borrowed = sorted(m for m in _all_imports(path)
+                      if m.startswith("tests.") and m.rpartition(".")[2].startswith("test_"))
+    assert borrowed == [], f"{path.relative_to(ROOT)} imports test module(s) {borrowed}"

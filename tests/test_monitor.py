@@ -6,10 +6,8 @@ channels sees every frame anyone sends, so "nothing sent" is checked on the wire
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
-import os
 import time
 from collections.abc import Iterator
 
@@ -21,19 +19,17 @@ from sim_joints.emulator import Emulator
 from tdarc_hil.base.errors import ListenOnlyError
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli.main import main
-from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
+from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.monitor import BusMonitor, open_monitor_buses, render
+from tests.helpers.robot import scenario, virtual_robot
 
-_ids = itertools.count()
 BOARD_FRAMES = {"STATE", "HEARTBEAT", "EMCY"}
 
 
 @pytest.fixture
 def cfg() -> RobotConfig:
-    tag = f"mon{os.getpid()}-{next(_ids)}"
-    return load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL) \
-        .with_channels([f"{tag}-r", f"{tag}-l"])
+    return virtual_robot("mon")
 
 
 @pytest.fixture
@@ -41,8 +37,7 @@ def boards(cfg: RobotConfig) -> Iterator[list[CanBus]]:
     """The emulated boards (real time) and one spy bus per channel."""
     spies = [open_bus("virtual", leg.channel) for leg in cfg.legs]
     try:
-        with Emulator(cfg, Scenario.load(config_path("scenarios/s1-slow.toml")),
-                      lockstep=False):
+        with Emulator(cfg, scenario("s1-slow"), lockstep=False):
             yield spies
     finally:
         for spy in spies:

@@ -15,12 +15,13 @@ from mcap_ros2.decoder import DecoderFactory
 from tdarc_hil.base.errors import RecordingError
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.loop.daemon import DaemonState
-from tdarc_hil.model.config import RobotConfig, load_robot
+from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import InProcessRun, run_in_process
 from tdarc_hil.telemetry.contract import cycle_dtype, run_meta
 from tdarc_hil.telemetry.recording import McapRunWriter, read_run
 from tdarc_hil.telemetry.sink import TelemetryOptions
+from tests.helpers.robot import recorded_run, scenario, shipped_robot
 
 TOPICS = {"/tdarc/ccub/right/state", "/tdarc/ccub/right/gains", "/tdarc/ccub/left/state",
           "/tdarc/ccub/left/gains", "/tdarc/ccub/timing", "/tdarc/ccub/state_changes",
@@ -29,18 +30,14 @@ TOPICS = {"/tdarc/ccub/right/state", "/tdarc/ccub/right/gains", "/tdarc/ccub/lef
 
 @pytest.fixture(scope="module")
 def robot() -> tuple[RobotConfig, Scenario]:
-    return (load_robot(config_path("ccub.toml")),
-            Scenario.load(config_path("scenarios/s1-slow.toml")))
+    return shipped_robot(), scenario()
 
 
 @pytest.fixture(scope="module")
 def recorded(robot: tuple[RobotConfig, Scenario],
              tmp_path_factory: pytest.TempPathFactory) -> tuple[InProcessRun, Path]:
-    cfg, sc = robot
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
-    run = run_in_process(cfg, sc, 1.0, telemetry=TelemetryOptions(publish=False,
-                                                                 record_path=path))
-    return run, path
+    return recorded_run(path), path
 
 
 def test_clean_stop_reads_back_every_message_per_channel(

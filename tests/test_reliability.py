@@ -40,7 +40,8 @@ from tdarc_hil.service.bench import Responder
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry.recording import read_run
 from tdarc_hil.telemetry.sink import TelemetryOptions
-from tests.scripted import Rig, rig, scenario, virtual_robot
+from tests.helpers.peers import Rig, rig
+from tests.helpers.robot import scenario, virtual_robot
 
 FloatArray = NDArray[np.float64]
 

@@ -8,22 +8,16 @@ from pathlib import Path
 import pytest
 
 from tdarc_hil.analysis.record import phase_metrics
-from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli.main import main
-from tdarc_hil.model.config import load_robot
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
-from tdarc_hil.service.inprocess import InProcessRun, run_in_process
-from tdarc_hil.telemetry.sink import TelemetryOptions
+from tdarc_hil.model.scenario import JOINT_NAMES
+from tdarc_hil.service.inprocess import InProcessRun
+from tests.helpers.robot import recorded_run
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[InProcessRun, Path]:
-    cfg = load_robot(config_path("ccub.toml"))
-    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
     path = tmp_path_factory.mktemp("report") / "run.mcap"
-    run = run_in_process(cfg, sc, 1.0, telemetry=TelemetryOptions(publish=False,
-                                                                 record_path=path))
-    return run, path
+    return recorded_run(path), path
 
 
 def test_report_json_has_the_tables_columns_and_matches_the_loop(

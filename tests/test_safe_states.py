@@ -13,7 +13,8 @@ from tdarc_hil.loop.daemon import CycleSample, DaemonState, FaultReason, OnCycle
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
 from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
-from tests.scripted import rig, scenario, virtual_robot
+from tests.helpers.peers import rig
+from tests.helpers.robot import scenario, virtual_robot
 
 
 def _torques(frames: list[list[p.DecodedFrame]]) -> list[p.TorqueFrame]:

@@ -278,7 +278,7 @@ def test_a_failed_run_is_recorded_with_its_error_and_retried_only_when_asked(
         [sweep]
         name = "squares"
         kind = "function"
-        function = "tests.sweep_tasks:square"
+        function = "tests.helpers.sweep_tasks:square"
         metrics = ["y"]
         [[axes]]
         param = "x"
@@ -403,7 +403,7 @@ def test_a_monte_carlo_distribution_plot_counts_every_run(tmp_path: Path) -> Non
         [sweep]
         name = "mc"
         kind = "function"
-        function = "tests.sweep_tasks:square"
+        function = "tests.helpers.sweep_tasks:square"
         metrics = ["y"]
         [[axes]]
         param = "delay_s"

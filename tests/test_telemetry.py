@@ -19,8 +19,7 @@ import pytest
 import zenoh
 
 from tdarc_hil.base.errors import RingError, TelemetryError
-from tdarc_hil.base.resources import config_path
-from tdarc_hil.model.config import RobotConfig, load_robot
+from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry.contract import SCHEMA_GAINS, SCHEMA_LOOP, SCHEMA_STATE, SCHEMA_STATUS
@@ -32,14 +31,14 @@ from tdarc_hil.telemetry.sink import (
     free_loopback_port,
     zenoh_config,
 )
+from tests.helpers.robot import scenario, shipped_robot
 
 LEGS = ("right", "left")
 
 
 @pytest.fixture(scope="module")
 def robot() -> tuple[RobotConfig, Scenario]:
-    return (load_robot(config_path("ccub.toml")),
-            Scenario.load(config_path("scenarios/s1-slow.toml")))
+    return shipped_robot(), scenario()
 
 
 class Collector:

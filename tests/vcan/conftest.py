@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.vcan.test_e2e import Procs
+from tests.helpers.vcan import Procs
 
 
 @pytest.fixture

@@ -8,15 +8,11 @@ relaxed overrun and staleness limits and report, rather than assert, the loop's 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import re
 import signal
 import subprocess
-import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,153 +20,20 @@ import cantools
 import pytest
 
 from drivers import protocol as p
-from tdarc_hil.base.errors import TdarcError
-from tdarc_hil.base.resources import config_path
 from tdarc_hil.service.ctlsocket import request
 from tdarc_hil.telemetry.recording import read_run
+from tests.helpers.configs import IN_UML, WATCHDOG_S, relaxed_config, variant
+from tests.helpers.vcan import (
+    DBC,
+    VCAN0,
+    VCAN1,
+    Proc,
+    Procs,
+    stop_candump,
+    wait_state,
+)
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
-
-VCAN0 = os.environ.get("TDARC_VCAN0") or "vcan0"
-VCAN1 = os.environ.get("TDARC_VCAN1") or "vcan1"
-CHANNELS = f"{VCAN0},{VCAN1}"
-DBC = Path(__file__).resolve().parents[2] / "drivers" / "joint_board.dbc"
-START_TIMEOUT_S = 60.0
-
-
-IN_UML = bool(os.environ.get("TDARC_IN_UML"))
-#: The boards' watchdog in the relaxed config: the robot's 20 ms natively; inside UML, where
-#: the guest stalls for 10-20 ms at times (more on a loaded host), 250 ms.
-WATCHDOG_S = 0.25 if IN_UML else 0.020
-
-
-def relaxed_config(tmp_path: Path) -> Path:
-    """ccub.toml with limits for a slow guest: a scheduling hiccup of the guest must not look
-    like a robot fault. Inside User-Mode Linux (one CPU, every system call ~10 us, wake-ups in
-    milliseconds) a SYNC-to-reply round trip rarely fits 1 ms, so the tests that need the
-    robot RUNNING in real time run at 250 Hz there; natively they run at the robot's 1 kHz."""
-    text = config_path("ccub.toml").read_text()
-    text = text.replace("stale_periods = 3 ", f"stale_periods = {250 if IN_UML else 50} ")
-    # the most the config allows: only more overruns than cycles without one would fault
-    text = text.replace("max_overruns = 20 ", "max_overruns = 499 ")
-    text = text.replace("arm_timeout_s = 0.1 ", "arm_timeout_s = 10.0 ")
-    if IN_UML:
-        text = text.replace("period_s = 0.001 ", "period_s = 0.004 ")
-        text = text.replace("reply_deadline_s = 0.0006 ", "reply_deadline_s = 0.0035 ")
-        # below the 125 Hz Nyquist frequency of 250 Hz sampling
-        text = text.replace("velocity_cutoff_hz = 200.0 ", "velocity_cutoff_hz = 100.0 ")
-        text = text.replace("watchdog_s = 0.020 ", f"watchdog_s = {WATCHDOG_S} ")
-    path = tmp_path / "ccub-relaxed.toml"
-    path.write_text(text)
-    return path
-
-
-@dataclass
-class Proc:
-    name: str
-    popen: subprocess.Popen[str]
-    log: Path
-
-    def text(self) -> str:
-        return self.log.read_text(errors="replace")
-
-    def wait_for(self, pattern: str, timeout_s: float = START_TIMEOUT_S) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if re.search(pattern, self.text()):
-                return
-            if self.popen.poll() is not None:
-                pytest.fail(f"{self.name} exited {self.popen.returncode}:\n{self.text()}")
-            time.sleep(0.05)
-        pytest.fail(f"{self.name}: no {pattern!r} within {timeout_s} s:\n{self.text()}")
-
-    def wait(self, timeout_s: float = 120.0) -> int:
-        try:
-            return self.popen.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            self.popen.wait()
-            pytest.fail(f"{self.name} did not exit within {timeout_s} s:\n{self.text()}")
-
-
-class Procs:
-    """Child processes of a test, all killed and reaped at its end."""
-
-    def __init__(self, tmp_path: Path) -> None:
-        self.tmp_path = tmp_path
-        self.procs: list[Proc] = []
-
-    def start(self, name: str, *args: str) -> Proc:
-        log = self.tmp_path / f"{name}.log"
-        f = log.open("w")
-        popen = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, text=True,
-                                 start_new_session=True)
-        f.close()
-        proc = Proc(name, popen, log)
-        self.procs.append(proc)
-        return proc
-
-    def emulator(self, *extra: str) -> Proc:
-        proc = self.start("sim-joints", sys.executable, "-m", "sim_joints", "--interface",
-                          "socketcan", "--channel", CHANNELS, *extra)
-        proc.wait_for(r"scenario \S+, socketcan on")
-        return proc
-
-    def daemon(self, *extra: str) -> Proc:
-        return self.start("tdarc-hil", sys.executable, "-m", "tdarc_hil", "run", "--interface",
-                          "socketcan", "--channel", CHANNELS, *extra)
-
-    def candump(self) -> Proc:
-        # a 16 MiB receive buffer: on a single-CPU guest candump is not scheduled while the
-        # daemon and the emulator run back to back, and must not lose frames meanwhile;
-        # -D: keep capturing through an interface that goes down and up
-        proc = self.start("candump", "candump", "-L", "-D", "-r", str(16 << 20), VCAN0, VCAN1)
-        time.sleep(0.3)  # candump binds its sockets at once; give it a moment
-        return proc
-
-    def close(self) -> None:
-        for proc in self.procs:
-            if proc.popen.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.popen.pid, signal.SIGKILL)
-            proc.popen.wait()
-
-
-@dataclass(frozen=True)
-class Captured:
-    t_s: float
-    channel: str
-    can_id: int
-    data: bytes
-
-
-def read_candump(path: Path) -> list[Captured]:
-    """``candump -L`` lines: ``(1700000000.123456) vcan0 123#DEADBEEF``."""
-    out = []
-    for line in path.read_text().splitlines():
-        m = re.match(r"\((\d+\.\d+)\) (\S+) ([0-9A-Fa-f]+)#([0-9A-Fa-f]*)$", line.strip())
-        if m:
-            out.append(Captured(float(m[1]), m[2], int(m[3], 16), bytes.fromhex(m[4])))
-    return out
-
-
-def stop_candump(proc: Proc) -> list[Captured]:
-    time.sleep(0.2)
-    proc.popen.send_signal(signal.SIGINT)
-    proc.wait(10)
-    return read_candump(proc.log)
-
-
-def wait_state(sock: Path, state: str, timeout_s: float = START_TIMEOUT_S) -> dict[str, object]:
-    deadline = time.monotonic() + timeout_s
-    last: dict[str, object] = {}
-    while time.monotonic() < deadline:
-        with contextlib.suppress(TdarcError):
-            last = request(sock, "status")
-            if last.get("state") == state:
-                return last
-        time.sleep(0.1)
-    pytest.fail(f"daemon not {state} within {timeout_s} s; last status {last}")
 
 
 def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
@@ -251,10 +114,7 @@ def test_lockstep_s1_slow_tracks_with_every_cycles_frames_on_the_wire(
 
 def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_path: Path) -> None:
     """At the robot's 1 kHz everywhere: the schedule is asserted, the timing reported."""
-    text = config_path("ccub.toml").read_text().replace("max_overruns = 20 ",
-                                                        "max_overruns = 499 ")
-    cfg = tmp_path / "ccub-1khz.toml"
-    cfg.write_text(text)
+    cfg = variant(tmp_path, ("max_overruns = 20 ", "max_overruns = 499 "), name="ccub-1khz.toml")
     procs.emulator("--config", str(cfg))
     summary_path = tmp_path / "summary.json"
     daemon = procs.daemon("--config", str(cfg), "--arm", "--seconds", "3", "--summary",

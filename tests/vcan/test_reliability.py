@@ -34,15 +34,8 @@ from drivers.bus import (
     CAN_ERR_RESTARTED,
 )
 from tdarc_hil.service.ctlsocket import request
-from tests.vcan.test_e2e import (
-    IN_UML,
-    VCAN0,
-    WATCHDOG_S,
-    Proc,
-    Procs,
-    relaxed_config,
-    wait_state,
-)
+from tests.helpers.configs import IN_UML, WATCHDOG_S, relaxed_config
+from tests.helpers.vcan import VCAN0, Proc, Procs, wait_state
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
 

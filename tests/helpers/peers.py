@@ -1,9 +1,9 @@
-"""Scripted peers for daemon tests: the boards' side of a virtual bus played by hand, and a
-control socket served the way the loop serves it."""
+"""Scripted peers for daemon tests: the boards' side of a virtual bus played by hand
+(:class:`ScriptedBoards`, with the daemon in a :class:`Rig`), and a control socket served the
+way the loop serves it (:class:`Served`)."""
 
 from __future__ import annotations
 
-import itertools
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -11,26 +11,14 @@ from pathlib import Path
 
 from drivers import protocol as p
 from drivers.bus import CanBus, board_filters, open_bus
-from tdarc_hil.base.resources import config_path
 from tdarc_hil.loop.daemon import Daemon
 from tdarc_hil.loop.timing import Clock, SimulatedClock
-from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
-from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.runner import open_buses
+from tests.helpers.robot import scenario, virtual_robot
 
-_unique = itertools.count()
-
-
-def virtual_robot(**_: object) -> RobotConfig:
-    """The shipped cCub config on fresh, private python-can virtual channels."""
-    n = next(_unique)
-    cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
-    return cfg.with_channels([f"test{n}-right", f"test{n}-left"])
-
-
-def scenario(name: str = "s1-slow") -> Scenario:
-    return Scenario.load(config_path(f"scenarios/{name}.toml"))
+__all__ = ["Rig", "ScriptedBoards", "Served", "rig"]
 
 
 @dataclass
