@@ -112,7 +112,7 @@ def simulate(case: Case) -> dict[str, Any]:  # noqa: PLR0912, PLR0915 - one loop
     legs = []
     c = cfg.controller
     for li, leg in enumerate(cfg.legs):
-        params = c.params(leg.controller, len(leg.joints))
+        params = cfg.leg_params[li]
         est = DelayEstimator(len(leg.joints), cfg.safety.velocity_cutoff_hz, c.accel_cutoff_hz)
         limits = JointLimits.of(leg.joints)
         legs.append((slice(3 * li, 3 * li + 3), JointController(params, est), limits))

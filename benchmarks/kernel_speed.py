@@ -34,7 +34,7 @@ def main() -> int:
     args = ap.parse_args()
     cfg = load_robot(config_path("ccub.toml"))
     leg, c = cfg.legs[0], cfg.controller
-    params = c.params(leg.controller, 3)
+    params = cfg.leg_params[0]
     limits = JointLimits.of(leg.joints)
     qs = [np.array([0.2 + 0.1 * math.sin(k * 0.003 + j) for j in range(3)]) for k in range(N)]
     q_d = [(q + 1e-4).tolist() + [0.0] * 3 for q in qs]

@@ -40,6 +40,7 @@ from typing import Final
 import numpy as np
 
 from drivers import protocol as p
+from tdarc_hil.base.errors import ConfigError
 
 __all__ = ["DEFAULT_DAMPING_NMS", "JointBoard"]
 
@@ -137,24 +138,27 @@ class JointBoard:
         rng: np.random.Generator | None = None,
     ) -> None:
         if not p.NODE_ID_MIN <= node_id <= p.NODE_ID_MAX:
-            raise ValueError(f"node_id = {node_id!r} out of range [1, 127]")
+            raise ConfigError(
+                f"node_id = {node_id!r} out of range [{p.NODE_ID_MIN}, {p.NODE_ID_MAX}]")
         if not 0 <= leg_slot < p.MAX_LEG_SLOTS:
-            raise ValueError(f"leg_slot = {leg_slot!r} out of range [0, {p.MAX_LEG_SLOTS - 1}]")
+            raise ConfigError(f"leg_slot = {leg_slot!r} out of range [0, {p.MAX_LEG_SLOTS - 1}]")
         if not 0 <= slot_index < p.JOINTS_PER_LEG:
-            raise ValueError(f"slot_index = {slot_index!r} out of range [0, 2]")
+            raise ConfigError(
+                f"slot_index = {slot_index!r} out of range [0, {p.JOINTS_PER_LEG - 1}]")
         for name, value in (
             ("tau_max_nm", tau_max_nm),
             ("watchdog_s", watchdog_s),
             ("heartbeat_period_s", heartbeat_period_s),
         ):
             if not value > 0.0:
-                raise ValueError(f"{name} = {value!r} must be > 0")
+                raise ConfigError(f"{name} = {value!r} must be > 0")
         if not damping_nms >= 0.0:
-            raise ValueError(f"damping_nms = {damping_nms!r} must be >= 0")
+            raise ConfigError(f"damping_nms = {damping_nms!r} must be >= 0")
         if not noise_rad >= 0.0:
-            raise ValueError(f"noise_rad = {noise_rad!r} must be >= 0")
+            raise ConfigError(f"noise_rad = {noise_rad!r} must be >= 0")
         if encoder_counts_per_rev < 1:
-            raise ValueError(f"encoder_counts_per_rev = {encoder_counts_per_rev!r} must be >= 1")
+            raise ConfigError(
+                f"encoder_counts_per_rev = {encoder_counts_per_rev!r} must be >= 1")
         self.node_id = node_id
         self.leg_slot = leg_slot
         self.slot_index = slot_index

@@ -81,15 +81,7 @@ class EmulatorSnapshot:
 
 def drives_of(robot: RobotConfig, seed: int) -> Drives | None:
     """The drive model of ``robot.plant``; None for an ideal drive."""
-    plant = robot.plant
-    drive = DriveParams(
-        torque_lag_s=plant.torque_lag_s,
-        transport_delay_periods=plant.transport_delay_periods,
-        ripple_nm=plant.ripple_nm,
-        ripple_cycles_per_rev=plant.ripple_cycles_per_rev,
-        stribeck_nm=plant.stribeck_nm,
-        stribeck_velocity_rad_s=plant.stribeck_velocity_rad_s,
-    )
+    drive = DriveParams.of(robot.plant)
     return None if drive.ideal else Drives(drive, len(robot.joints), seed=seed)
 
 

@@ -30,6 +30,7 @@ calls :meth:`Drives.substep` inside its stepping loop.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -37,6 +38,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from tdarc_hil.base.inputs import Table
+from tdarc_hil.model.config import PlantConfig, read_plant
 
 FloatArray = NDArray[np.float64]
 
@@ -55,20 +59,16 @@ class DriveParams:
     stribeck_velocity_rad_s: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("torque_lag_s", "ripple_nm", "stribeck_nm"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} = {value!r} must be finite and >= 0")
-        for name in ("ripple_cycles_per_rev", "stribeck_velocity_rad_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name} = {value!r} must be finite and > 0")
-        if not (isinstance(self.transport_delay_periods, int)
-                and 0 <= self.transport_delay_periods <= 100):
-            raise ValueError(
-                f"transport_delay_periods = {self.transport_delay_periods!r} must be an"
-                " integer in 0..100"
-            )
+        """The ranges of the robot config's ``[plant]`` keys
+        (:data:`tdarc_hil.model.config.PLANT_RANGES`), checked by the config's own reader:
+        a ConfigError ``DriveParams: plant.<key> = <value>: <limit>``."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        read_plant(Table(values, "DriveParams", "plant"))
+
+    @classmethod
+    def of(cls, plant: PlantConfig) -> DriveParams:
+        """The drive part of a robot config's ``[plant]``."""
+        return cls(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(cls)})
 
     @property
     def ideal(self) -> bool:

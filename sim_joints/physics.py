@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sim_joints.drive import Drives
-from tdarc_hil.base.errors import SimulationDivergedError
+from tdarc_hil.base.errors import ConfigError, SimulationDivergedError
 from tdarc_hil.base.extras import require
 from tdarc_hil.model.scenario import JOINT_NAMES, Mode
 
@@ -134,11 +134,11 @@ class CcubPhysics:
         hanger_speed_m_s: float = HANGER_SPEED_M_S,
     ) -> None:
         if not timestep_s > 0.0:
-            raise ValueError(f"timestep_s must be > 0 s, got {timestep_s!r}")
+            raise ConfigError(f"timestep_s must be > 0 s, got {timestep_s!r}")
         if substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps!r}")
+            raise ConfigError(f"substeps must be >= 1, got {substeps!r}")
         if not hanger_speed_m_s > 0.0:
-            raise ValueError(f"hanger_speed_m_s must be > 0 m/s, got {hanger_speed_m_s!r}")
+            raise ConfigError(f"hanger_speed_m_s must be > 0 m/s, got {hanger_speed_m_s!r}")
         path = DEFAULT_MODEL_PATH if model_path is None else Path(model_path)
         self._model = mujoco.MjModel.from_xml_path(str(path))
         m = self._model

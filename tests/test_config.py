@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -26,7 +27,7 @@ def test_shipped_ccub_config_has_the_papers_parameters() -> None:
     assert cfg.channels == ("can0", "can1")
     assert [j.name for j in cfg.legs[0].joints] == ["r_hip_pitch", "r_knee", "r_ankle_pitch"]
     c = cfg.controller
-    assert (c.mbar, c.kp, c.kd, c.q, c.eps, c.alpha) == (0.037, 144.0, 24.0, 1.0, 5e-5, 4.0)
+    assert (c.mbar, c.kp, c.kd, c.q_lyap, c.eps, c.alpha) == (0.037, 144.0, 24.0, 1.0, 5e-5, 4.0)
     assert c.gamma == (1.0, 1.0) and c.beta_lower == (0.0, 0.0) and c.beta_init == (0.0, 0.0)
     assert all(leg.controller is ControllerKind.TDARC for leg in cfg.legs)
     assert cfg.safety.fault_torque is FaultTorque.DAMPING
@@ -222,3 +223,29 @@ def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away
         load_robot(path)
     assert str(info.value) == (f"{path}: controller for leg 'right': beta_max [50.0, inf]"
                                " must be >= beta_init [60.0, 0.0]")
+
+
+def test_each_legs_control_parameters_are_built_once_with_the_config() -> None:
+    from tdarc_hil.loop.daemon import Daemon
+    from tdarc_hil.loop.timing import SimulatedClock
+    from tdarc_hil.model.scenario import Scenario
+    from tdarc_hil.service.runner import open_buses
+
+    cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
+    assert [p.kind for p in cfg.leg_params] == [leg.controller for leg in cfg.legs]
+    tdc = cfg.with_controller(ControllerKind.TDC)  # a changed config builds its own
+    assert [p.kind for p in tdc.leg_params] == [ControllerKind.TDC] * 2
+    cfg = cfg.with_channels(["once0", "once1"])
+    buses = open_buses(cfg)
+    try:
+        sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+        daemon = Daemon(cfg, sc, buses, SimulatedClock())
+        assert all(leg.kernel.params is p for leg, p in zip(daemon.legs, cfg.leg_params,
+                                                            strict=True))
+    finally:
+        for bus in buses:
+            bus.close()
+    # any way of making a config checks them, dataclasses.replace included
+    bad = dataclasses.replace(cfg.controller, beta_init=(60.0, 0.0), beta_max=(50.0, 60.0))
+    with pytest.raises(ConfigError, match=r"controller for leg 'right': beta_max \[50.0, 60.0\]"):
+        dataclasses.replace(cfg, controller=bad)

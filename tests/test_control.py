@@ -21,7 +21,7 @@ N = 3
 
 def ccub_params(kind: str = "tdarc", **overrides: object) -> ControlParams:
     kw: dict[str, object] = {
-        "mbar": 0.037, "kp": 144.0, "kd": 24.0, "q": 1.0, "eps": 5e-5, "alpha": 4.0,
+        "mbar": 0.037, "kp": 144.0, "kd": 24.0, "q_lyap": 1.0, "eps": 5e-5, "alpha": 4.0,
         "gamma": (1.0, 1.0), "beta_lower": (0.0, 0.0), "beta_init": (0.0, 0.0),
     }
     kw.update(overrides)
@@ -44,9 +44,9 @@ def branch(s: ControlState) -> Branch:
     ids=["ccub", "diagonal-gains", "paper-sim"],
 )
 def test_lyapunov_equation_holds_for_p(kp: object, kd: object, q: float) -> None:
-    p = ControlParams.build("tdarc", N, mbar=0.037, kp=kp, kd=kd, q=q)  # type: ignore[arg-type]
+    p = ControlParams.build("tdarc", N, mbar=0.037, kp=kp, kd=kd, q_lyap=q)  # type: ignore[arg-type]
     A = np.block([[np.zeros((N, N)), np.eye(N)], [-p.kp, -p.kd]])
-    residual = A.T @ p.p + p.p @ A + p.q
+    residual = A.T @ p.p + p.p @ A + p.q_lyap
     assert np.max(np.abs(residual)) < 1e-9 * np.max(np.abs(p.p))
     assert np.all(np.linalg.eigvalsh(p.p) > 0.0)
     np.testing.assert_allclose(p.btp, p.p[N:, :])
@@ -120,15 +120,15 @@ def test_tdarc_equals_tdc_when_the_adaptive_robust_term_is_zero() -> None:
     st_tdc, st_tdarc = ControlState.initial(tdc), ControlState.initial(tdarc)
     rng = np.random.default_rng(1)
     e, de = rng.normal(0, 0.01, N), rng.normal(0, 0.1, N)
-    qdd_d, qdd_l, tau_l = rng.normal(0, 1, N), rng.normal(0, 1, N), rng.normal(0, 3, N)
-    a = control_step(tdc, st_tdc, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
-    b = control_step(tdarc, st_tdarc, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    ddq_d, qdd_l, tau_l = rng.normal(0, 1, N), rng.normal(0, 1, N), rng.normal(0, 3, N)
+    a = control_step(tdc, st_tdc, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
+    b = control_step(tdarc, st_tdarc, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
     assert st_tdarc.c == 0.0  # beta_hat(0) = 0: no robust term in the first sample
     np.testing.assert_array_equal(a, b)
     # Later samples differ from TDC by exactly alpha Mbar c sig(s, eps).
     e2 = 2 * e
-    a = control_step(tdc, st_tdc, e2, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
-    b = control_step(tdarc, st_tdarc, e2, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    a = control_step(tdc, st_tdc, e2, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
+    b = control_step(tdarc, st_tdarc, e2, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
     s_vec = st_tdarc.s
     assert st_tdarc.c > 0.0
     expected = tdarc.alpha * tdarc.mbar * st_tdarc.c * s_vec / math.sqrt(
@@ -141,9 +141,9 @@ def test_tdc_torque_is_eq_5_to_7() -> None:
     p = ccub_params("tdc")
     s = ControlState.initial(p)
     e, de = np.array([0.01, 0.02, -0.03]), np.array([0.1, -0.2, 0.0])
-    qdd_d, qdd_l, tau_l = np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.5, -1.0]), np.ones(N)
-    tau = control_step(p, s, e, de, qdd_d, qdd_l, tau_l, 1e-3)
-    expected = tau_l - 0.037 * qdd_l + 0.037 * (qdd_d + 24.0 * de + 144.0 * e)
+    ddq_d, qdd_l, tau_l = np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.5, -1.0]), np.ones(N)
+    tau = control_step(p, s, e, de, ddq_d, qdd_l, tau_l, 1e-3)
+    expected = tau_l - 0.037 * qdd_l + 0.037 * (ddq_d + 24.0 * de + 144.0 * e)
     np.testing.assert_allclose(tau, expected, rtol=1e-12)
 
 
@@ -233,7 +233,7 @@ def test_first_samples_hold_the_applied_torque_without_a_kick() -> None:
     [
         ({"kp": -1.0}, "KP must be positive definite: smallest eigenvalue -1 <= 0"),
         ({"kd": [24.0, 0.0, 24.0]}, "KD must be positive definite: smallest eigenvalue 0 <= 0"),
-        ({"q": [[1.0, 2.0], [0.0, 1.0]]}, "Q has shape 2x2, expected 6x6"),
+        ({"q_lyap": [[1.0, 2.0], [0.0, 1.0]]}, "Q has shape 2x2, expected 6x6"),
         ({"eps": 0.0}, "eps = 0.0 must be a finite number > 0"),
         ({"alpha": -4.0}, "alpha = -4.0 must be a finite number > 0"),
         ({"gamma": (1.0, 0.0)}, "gamma must be > 0, got [1.0, 0.0]"),
@@ -300,9 +300,9 @@ def test_default_safeguards_are_the_literal_law_bit_for_bit(kind: str) -> None:
     assert bare.error_scale == 1.0
     a, b = ControlState.initial(bare), ControlState.initial(spelled)
     beta_seen = []
-    for e, de, qdd_d, qdd_l, tau_l in _random_samples(3, 300):
-        ta = control_step(bare, a, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
-        tb = control_step(spelled, b, e, de, qdd_d, qdd_l, tau_l, 1e-3)
+    for e, de, ddq_d, qdd_l, tau_l in _random_samples(3, 300):
+        ta = control_step(bare, a, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
+        tb = control_step(spelled, b, e, de, ddq_d, qdd_l, tau_l, 1e-3)
         np.testing.assert_array_equal(ta, tb)
         assert a.branch is not Branch.HOLD
         beta_seen.append(a.beta[0])
@@ -319,10 +319,10 @@ def test_degree_units_scale_xi_and_s_only(kind: str) -> None:
     assert deg.error_scale == pytest.approx(180.0 / math.pi)
     sr, sd, st_tdc = ControlState.initial(rad), ControlState.initial(deg), ControlState.initial(tdc)
     e, de = np.array([0.002, -0.001, 0.0005]), np.array([0.01, 0.0, -0.02])
-    qdd_d, qdd_l, tau_l = np.ones(N), 0.5 * np.ones(N), np.full(N, 2.0)
-    control_step(rad, sr, e, de, qdd_d, qdd_l, tau_l, 1e-3)
-    tau_deg = control_step(deg, sd, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
-    tau_tdc = control_step(tdc, st_tdc, e, de, qdd_d, qdd_l, tau_l, 1e-3).copy()
+    ddq_d, qdd_l, tau_l = np.ones(N), 0.5 * np.ones(N), np.full(N, 2.0)
+    control_step(rad, sr, e, de, ddq_d, qdd_l, tau_l, 1e-3)
+    tau_deg = control_step(deg, sd, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
+    tau_tdc = control_step(tdc, st_tdc, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
     np.testing.assert_allclose(sd.s, sr.s * 180.0 / math.pi, rtol=1e-12)
     assert sd.s_norm == pytest.approx(sr.s_norm * 180.0 / math.pi, rel=1e-12)
     # the robust term alpha Mbar c sig(s) is all that separates the law from TDC

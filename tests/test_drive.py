@@ -10,6 +10,7 @@ import pytest
 
 from sim_joints.drive import DriveParams, Drives
 from sim_joints.physics import CcubPhysics
+from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import PlantConfig, load_robot
 
@@ -103,13 +104,18 @@ def test_plant_defaults_and_the_ideal_plant() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value", "message"),
-    [("torque_lag_s", -1.0, "torque_lag_s = -1.0 must be finite and >= 0"),
-     ("ripple_cycles_per_rev", 0.0, "ripple_cycles_per_rev = 0.0 must be finite and > 0"),
-     ("transport_delay_periods", 101, "transport_delay_periods = 101 must be an integer")],
+    [("torque_lag_s", -1.0, "plant.torque_lag_s = -1.0: out of range [0, 0.1] s"),
+     ("ripple_cycles_per_rev", 0.0,
+      "plant.ripple_cycles_per_rev = 0.0: out of range (0, 100000]"),
+     ("transport_delay_periods", 101,
+      "plant.transport_delay_periods = 101: out of range [0, 100]"),
+     ("stribeck_nm", math.nan, "plant.stribeck_nm = nan: must be finite")],
 )
 def test_bad_drive_parameters_are_named(field: str, value: object, message: str) -> None:
-    with pytest.raises(ValueError, match=message):
+    # the ranges of the robot config's [plant], checked by its reader: one place for both
+    with pytest.raises(ConfigError) as info:
         DriveParams(**{field: value})  # type: ignore[arg-type]
+    assert str(info.value) == f"DriveParams: {message}"
 
 
 def test_the_payload_mass_is_a_parameter() -> None:

@@ -5,7 +5,7 @@ under State-dependent Stability Condition".
 
 Conventional TDC, eqs. (5)-(7)::
 
-    tau = tau_L - Mbar qdd_L + Mbar (qdd_d + KD de + KP e),     e = q_d - q
+    tau = tau_L - Mbar qdd_L + Mbar (ddq_d + KD de + KP e),     e = q_d - q
 
 TDARC, eqs. (13)-(17), (32), (33) adds an adaptive-robust term::
 
@@ -190,7 +190,7 @@ def control_step(
     st: ControlState,
     e: FloatArray,
     de: FloatArray,
-    qdd_d: FloatArray,
+    ddq_d: FloatArray,
     qdd_delayed: FloatArray,
     tau_delayed: FloatArray,
     dt_s: float,
@@ -202,7 +202,7 @@ def control_step(
     e, de : (n,) arrays
         Tracking error ``q_d - q`` (rad) and its rate (rad/s); inside ``xi`` and ``s`` they are
         scaled by ``params.error_scale``.
-    qdd_d : (n,) array
+    ddq_d : (n,) array
         Desired acceleration (rad/s^2).
     qdd_delayed : (n,) array
         ``qdd_L``, the estimated acceleration one period ago (rad/s^2).
@@ -225,7 +225,7 @@ def control_step(
     else:
         np.matmul(params.kd, de, out=tmp)
     u += tmp
-    u += qdd_d
+    u += ddq_d
     if params.kind is not ControllerKind.TDC:
         xi = st.xi
         np.multiply(e, params.error_scale, out=xi[:n])

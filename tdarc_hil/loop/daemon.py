@@ -60,12 +60,13 @@ from numpy.typing import NDArray
 
 from drivers import protocol as p
 from drivers.bus import BusState, CanBus, RxFrame, wait_any
-from tdarc_hil.base.errors import BusError, DecodeError, InterfaceDownError
+from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, InterfaceDownError
 from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.safety import JointLimits, first_non_finite
 from tdarc_hil.loop.latency import Attribution, GcPolicy
 from tdarc_hil.loop.timing import Clock, Window
 from tdarc_hil.model.config import FaultTorque, LegConfig, RobotConfig
+from tdarc_hil.model.params import ControlParams
 from tdarc_hil.model.scenario import JOINT_NAMES, Scenario, SmoothStart
 
 log = logging.getLogger(__name__)
@@ -275,7 +276,7 @@ class Daemon:
         counters_every_cycles: int = COUNTERS_EVERY_CYCLES,
     ):
         if len(buses) != len(cfg.legs):
-            raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
+            raise ConfigError(f"{len(buses)} buses for {len(cfg.legs)} legs")
         self.cfg = cfg
         self.scenario = scenario
         self.clock = clock
@@ -301,7 +302,9 @@ class Daemon:
         self.stale_ns = cfg.safety.stale_periods * self.period_ns
         self.arm_timeout_ns = round(cfg.safety.arm_timeout_s * 1e9)
         self._lockstep_timeout_s = lockstep_reply_timeout_s
-        self.legs = [self._make_leg(leg, bus) for leg, bus in zip(cfg.legs, buses, strict=True)]
+        # the control parameters were built (and checked) once, with the config
+        self.legs = [self._make_leg(leg, params, bus)
+                     for leg, params, bus in zip(cfg.legs, cfg.leg_params, buses, strict=True)]
         n = len(JOINT_NAMES)
         self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
         self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
@@ -354,14 +357,13 @@ class Daemon:
             gc_policy.prepare()
         return (None if self.lockstep else Attribution(self.period_ns)), gc_policy
 
-    def _make_leg(self, leg: LegConfig, bus: CanBus) -> Leg:
+    def _make_leg(self, leg: LegConfig, params: ControlParams, bus: CanBus) -> Leg:
         names = tuple(j.name for j in leg.joints)
         unknown = [name for name in names if name not in JOINT_NAMES]
         if unknown:
             raise ValueError(f"joint {unknown[0]!r} is not one of {', '.join(JOINT_NAMES)}")
         n = len(names)
         c = self.cfg.controller
-        params = c.params(leg.controller, n)
         limits = JointLimits.of(leg.joints)
         index = tuple(JOINT_NAMES.index(name) for name in names)
         kernel = LegKernel(params, limits, index,

@@ -18,7 +18,7 @@ import dataclasses
 import enum
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -87,7 +87,8 @@ class ControllerConfig:
     mbar: float
     kp: float
     kd: float
-    q: float
+    #: The Lyapunov equation's Q (times the identity): the config key ``controller.q``.
+    q_lyap: float
     eps: float
     alpha: float
     gamma: tuple[float, float]
@@ -103,7 +104,7 @@ class ControllerConfig:
     def params(self, kind: ControllerKind, n: int) -> ControlParams:
         """Build the validated :class:`ControlParams` for one leg of ``n`` joints."""
         return ControlParams.build(
-            kind, n, mbar=self.mbar, kp=self.kp, kd=self.kd, q=self.q, eps=self.eps,
+            kind, n, mbar=self.mbar, kp=self.kp, kd=self.kd, q_lyap=self.q_lyap, eps=self.eps,
             alpha=self.alpha, gamma=self.gamma, beta_lower=self.beta_lower,
             beta_init=self.beta_init, adaptive_units=self.adaptive_units,
             deadzone=self.deadzone, leakage=self.leakage, beta_max=self.beta_max,
@@ -171,6 +172,19 @@ class RobotConfig:
     boards: BoardsConfig
     legs: tuple[LegConfig, ...]
     plant: PlantConfig = PlantConfig()
+    #: Each leg's validated control-law parameters, built once from ``controller`` (with the
+    #: leg's law and joint count) whenever a config is made, ``dataclasses.replace`` included.
+    leg_params: tuple[ControlParams, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        params = []
+        for leg in self.legs:
+            try:
+                params.append(self.controller.params(leg.controller, len(leg.joints)))
+            except ParameterError as err:
+                raise ConfigError(f"{self.source}: controller for leg {leg.name!r}: {err}"
+                                  ) from err
+        object.__setattr__(self, "leg_params", tuple(params))
 
     @property
     def joints(self) -> tuple[JointConfig, ...]:
@@ -294,23 +308,41 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
     return tuple(legs)
 
 
+#: The range of every ``[plant]`` key: the one place both the config reader and the
+#: emulator's drive model (:class:`sim_joints.drive.DriveParams`) check them against.
+PLANT_RANGES: dict[str, dict[str, Any]] = {
+    "torque_lag_s": {"ge": 0.0, "le": 0.1, "unit": "s"},
+    "encoder_noise_rad": {"ge": 0.0, "le": 0.01, "unit": "rad"},
+    "stribeck_nm": {"ge": 0.0, "le": 50.0, "unit": "N m"},
+    "stribeck_velocity_rad_s": {"gt": 0.0, "le": 10.0, "unit": "rad/s"},
+    "ripple_nm": {"ge": 0.0, "le": 50.0, "unit": "N m"},
+    "ripple_cycles_per_rev": {"gt": 0.0, "le": 1e5},
+    "payload_mass_kg": {"gt": 0.0, "le": 50.0, "unit": "kg"},
+}
+#: ``transport_delay_periods``: whole periods, at most this many.
+MAX_TRANSPORT_DELAY_PERIODS = 100
+
+
+def read_plant(sec: Table, defaults: PlantConfig | None = None) -> dict[str, Any]:
+    """The ``[plant]`` values of ``sec`` checked against :data:`PLANT_RANGES`.
+
+    A key ``sec`` lacks takes its value from ``defaults`` (an ideal plant by default). Every
+    key of ``sec`` must be a plant key (call :meth:`Table.done` after, as this does not).
+    """
+    base = PlantConfig() if defaults is None else defaults
+    values: dict[str, Any] = {
+        name: sec.number(name, getattr(base, name), **limits)
+        for name, limits in PLANT_RANGES.items()
+    }
+    values["transport_delay_periods"] = sec.integer(
+        "transport_delay_periods", base.transport_delay_periods, ge=0,
+        le=MAX_TRANSPORT_DELAY_PERIODS)
+    return values
+
+
 def _load_plant(sec: Table) -> PlantConfig:
     """``[plant]``: every key optional, an absent one is ideal."""
-    ideal = PlantConfig()
-    plant = PlantConfig(
-        torque_lag_s=sec.number("torque_lag_s", 0.0, ge=0.0, le=0.1, unit="s"),
-        transport_delay_periods=sec.integer("transport_delay_periods", 0, ge=0, le=100),
-        encoder_noise_rad=sec.number("encoder_noise_rad", 0.0, ge=0.0, le=0.01, unit="rad"),
-        stribeck_nm=sec.number("stribeck_nm", 0.0, ge=0.0, le=50.0, unit="N m"),
-        stribeck_velocity_rad_s=sec.number("stribeck_velocity_rad_s",
-                                           ideal.stribeck_velocity_rad_s, gt=0.0, le=10.0,
-                                           unit="rad/s"),
-        ripple_nm=sec.number("ripple_nm", 0.0, ge=0.0, le=50.0, unit="N m"),
-        ripple_cycles_per_rev=sec.number("ripple_cycles_per_rev", ideal.ripple_cycles_per_rev,
-                                         gt=0.0, le=1e5),
-        payload_mass_kg=sec.number("payload_mass_kg", ideal.payload_mass_kg, gt=0.0, le=50.0,
-                                   unit="kg"),
-    )
+    plant = PlantConfig(**read_plant(sec))
     sec.done()
     return plant
 
@@ -353,7 +385,7 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         # a closed-loop bandwidth sqrt(kp) above the sampling rate cannot be realised
         kp=c.number("kp", gt=0.0, le=rate_hz**2, unit="1/s^2"),
         kd=c.number("kd", gt=0.0, le=2.0 * rate_hz, unit="1/s"),
-        q=c.number("q", 1.0, gt=0.0, le=1e3),
+        q_lyap=c.number("q", 1.0, gt=0.0, le=1e3),
         eps=c.number("eps", gt=0.0, le=1.0),
         alpha=c.number("alpha", gt=0.0, le=1e3),
         gamma=c.numbers("gamma", 2, gt=0.0, le=1e3),  # type: ignore[arg-type]
@@ -402,10 +434,4 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
     legs = _load_legs(top, controller.kind)
     top.done()
 
-    cfg = RobotConfig(file, name, period_s, bus, controller, safety, boards, legs, plant)
-    for leg in cfg.legs:
-        try:
-            controller.params(leg.controller, len(leg.joints))
-        except ParameterError as err:
-            raise ConfigError(f"{file}: controller for leg {leg.name!r}: {err}") from err
-    return cfg
+    return RobotConfig(file, name, period_s, bus, controller, safety, boards, legs, plant)

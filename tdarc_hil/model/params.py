@@ -127,8 +127,8 @@ def _diagonal_or_none(mat: FloatArray) -> FloatArray | None:
     return diag if np.array_equal(mat, np.diag(diag)) else None
 
 
-def solve_lyapunov(kp: FloatArray, kd: FloatArray, q: FloatArray) -> FloatArray:
-    """Return ``P`` solving ``A^T P + P A = -Q`` for the error dynamics of ``KP``, ``KD``."""
+def solve_lyapunov(kp: FloatArray, kd: FloatArray, q_lyap: FloatArray) -> FloatArray:
+    """Return ``P`` solving ``A^T P + P A = -Q`` (``Q`` = ``q_lyap``) for ``KP``, ``KD``."""
     n = kp.shape[0]
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-kp, -kd]])
     # A^T P + P A = -Q as one linear system in vec(P) (column-major): 4 n^2 unknowns, solved
@@ -137,7 +137,7 @@ def solve_lyapunov(kp: FloatArray, kd: FloatArray, q: FloatArray) -> FloatArray:
     eye = np.eye(m)
     lhs = np.kron(eye, A.T) + np.kron(A.T, eye)
     try:
-        vec = np.linalg.solve(lhs, -np.asarray(q, dtype=np.float64).reshape(-1, order="F"))
+        vec = np.linalg.solve(lhs, -np.asarray(q_lyap, dtype=np.float64).reshape(-1, order="F"))
     except np.linalg.LinAlgError as err:
         raise ParameterError(f"A^T P + P A = -Q has no unique solution for KP, KD ({err})"
                              ) from err
@@ -155,7 +155,7 @@ class ControlParams:
     mbar: FloatArray  # (n,) diagonal of Mbar, kg m^2
     kp: FloatArray  # (n, n)
     kd: FloatArray  # (n, n)
-    q: FloatArray  # (2n, 2n)
+    q_lyap: FloatArray  # (2n, 2n) the Lyapunov equation's Q (config key controller.q)
     eps: float
     alpha: float
     gamma: FloatArray  # (2,) gamma_0, gamma_1
@@ -181,7 +181,7 @@ class ControlParams:
         mbar: ArrayLike,
         kp: ArrayLike,
         kd: ArrayLike,
-        q: ArrayLike = 1.0,
+        q_lyap: ArrayLike = 1.0,
         eps: float = 5e-5,
         alpha: float = 4.0,
         gamma: ArrayLike = (1.0, 1.0),
@@ -224,7 +224,7 @@ class ControlParams:
             raise ParameterError(f"Mbar diagonal must be finite and > 0, got {mbar_arr.tolist()}")
         kp_m = _as_matrix("KP", kp, n)
         kd_m = _as_matrix("KD", kd, n)
-        q_m = _as_matrix("Q", q, 2 * n)
+        q_m = _as_matrix("Q", q_lyap, 2 * n)
         for name, mat in (("KP", kp_m), ("KD", kd_m), ("Q", q_m)):
             _require_positive_definite(name, mat)
         eps_f = _positive_scalar("eps", eps)
@@ -251,7 +251,7 @@ class ControlParams:
         P = solve_lyapunov(kp_m, kd_m, q_m)
         btp = np.ascontiguousarray(P[n:, :])
         return cls(
-            kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q=q_m, eps=eps_f, alpha=alpha_f,
+            kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q_lyap=q_m, eps=eps_f, alpha=alpha_f,
             gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, adaptive_units=units,
             error_scale=units.error_scale, deadzone=float(deadzone), leakage=leak_a,
             beta_max=max_a, c_max=float(c_max), p=P, btp=btp,

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.inputs import Table, value_error
 
 FloatArray = NDArray[np.float64]
@@ -316,7 +317,7 @@ class Scenario:
         (same name, mode and payload, as s1's single ``hung``) is merged with it.
         """
         if not (math.isfinite(seconds) and seconds > 0.0):
-            raise ValueError(f"seconds = {seconds!r} must be finite and > 0")
+            raise ConfigError(f"seconds = {seconds!r} must be finite and > 0")
         if seconds <= self.duration_s:
             return self
         reps = math.ceil(seconds / self.duration_s - 1e-9)
@@ -510,12 +511,12 @@ class SmoothStart:
     ) -> None:
         q0 = np.array(q_start_rad, dtype=np.float64)
         if q0.shape != (N_JOINTS,) or not np.all(np.isfinite(q0)):
-            raise ValueError(
+            raise ConfigError(
                 f"q_start_rad must be {N_JOINTS} finite angles, got {np.asarray(q_start_rad)!r}"
             )
         blend = scenario.start_blend_s if blend_s is None else float(blend_s)
         if not blend >= 0.0:
-            raise ValueError(f"blend_s must be >= 0 s, got {blend_s!r}")
+            raise ConfigError(f"blend_s must be >= 0 s, got {blend_s!r}")
         q0.flags.writeable = False
         self.scenario = scenario
         self.q_start_rad = q0

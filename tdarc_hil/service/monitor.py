@@ -27,7 +27,7 @@ from typing import Any
 
 from drivers import protocol as p
 from drivers.bus import BusState, CanBus, RxFrame, open_bus
-from tdarc_hil.base.errors import DecodeError, ListenOnlyError
+from tdarc_hil.base.errors import ConfigError, DecodeError, ListenOnlyError
 from tdarc_hil.model.config import JointConfig, RobotConfig
 
 
@@ -123,7 +123,7 @@ class BusMonitor:
 
     def __init__(self, cfg: RobotConfig, buses: Sequence[CanBus], *, sync: bool = False):
         if len(buses) != len(cfg.legs):
-            raise ValueError(f"{len(buses)} buses for {len(cfg.legs)} legs")
+            raise ConfigError(f"{len(buses)} buses for {len(cfg.legs)} legs")
         self.cfg = cfg
         self.sync = sync
         self.buses = [ListenOnlyBus(b, allow_sync=sync) for b in buses]

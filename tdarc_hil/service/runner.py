@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from drivers.bus import CanBus, daemon_filters, open_bus
-from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, SimulatedClock
@@ -254,5 +254,5 @@ def parse_channels(text: str | None) -> list[str] | None:
         return None
     channels = [c.strip() for c in text.split(",") if c.strip()]
     if not channels:
-        raise TdarcError(f"--channel {text!r} names no channel")
+        raise ConfigError(f"--channel {text!r} names no channel")
     return channels

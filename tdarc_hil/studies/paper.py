@@ -109,7 +109,7 @@ def make_controller(
         # Section V-A uses alpha = 1 "for parity"; the warning is for users' own configs.
         warnings.filterwarnings("ignore", message="alpha = ", category=UserWarning)
         params = ControlParams.build(
-            controller, 1, mbar=M_NOMINAL, kp=kp, kd=kd, q=1.0, eps=a.eps, alpha=a.alpha,
+            controller, 1, mbar=M_NOMINAL, kp=kp, kd=kd, q_lyap=1.0, eps=a.eps, alpha=a.alpha,
             gamma=a.gamma, beta_lower=a.beta_lower, beta_init=a.beta_init,
         )
     return JointController(params)

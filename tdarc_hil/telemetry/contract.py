@@ -330,7 +330,7 @@ def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[st
         "joint_names": list(JOINT_NAMES),
         "legs": [{"name": leg.name, "channel": leg.channel, "controller": leg.controller.value,
                   "joints": [j.name for j in leg.joints]} for leg in cfg.legs],
-        "controller": {"mbar": c.mbar, "kp": c.kp, "kd": c.kd, "q": c.q, "eps": c.eps,
+        "controller": {"mbar": c.mbar, "kp": c.kp, "kd": c.kd, "q": c.q_lyap, "eps": c.eps,
                        "alpha": c.alpha, "gamma": list(c.gamma),
                        "beta_lower": list(c.beta_lower), "beta_init": list(c.beta_init),
                        "accel_cutoff_hz": c.accel_cutoff_hz,

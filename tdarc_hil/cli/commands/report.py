@@ -18,7 +18,7 @@ from tdarc_hil.analysis.record import (
     phase_spread,
     table_ii,
 )
-from tdarc_hil.base.errors import MissingExtraError, TdarcError
+from tdarc_hil.base.errors import ConfigError, MissingExtraError, TdarcError
 from tdarc_hil.telemetry.recording import RecordedRun, read_run
 
 NAME = "report"
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise TdarcError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+            raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
         kinds = sorted({leg["controller"] for leg in rec.meta["legs"]})
         label = f"{rec.scenario.name} {'/'.join(k.upper() for k in kinds)}"
         try:

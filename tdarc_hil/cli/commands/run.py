@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import (
     add_robot_arguments,
@@ -62,9 +62,9 @@ def run(args: argparse.Namespace) -> int:
     if args.torque_scale is not None:
         cfg = cfg.with_torque_scale(args.torque_scale)
     if args.seconds is not None and not args.seconds > 0:
-        raise TdarcError(f"--seconds {args.seconds} must be > 0")
+        raise ConfigError(f"--seconds {args.seconds} must be > 0")
     if not 0 <= args.rt_priority <= 99:
-        raise TdarcError(f"--rt-priority {args.rt_priority} must be in 0..99")
+        raise ConfigError(f"--rt-priority {args.rt_priority} must be in 0..99")
     argtypes.check_spin(args.spin_us, cfg.period_s)
     sock = None if args.no_control_socket else (
         args.control_socket or default_socket_path(cfg.name))

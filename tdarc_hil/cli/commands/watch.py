@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tdarc_hil.base.errors import TdarcError, TelemetryError
+from tdarc_hil.base.errors import ConfigError, TelemetryError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.telemetry.contract import (
     DEFAULT_PORT,
@@ -246,7 +246,7 @@ def subscribe(view: View, connect: str, config_file: Path | None) -> tuple[Any, 
 
 def run(args: argparse.Namespace) -> int:
     if args.seconds is not None and not args.seconds > 0:
-        raise TdarcError(f"--seconds {args.seconds} must be > 0")
+        raise ConfigError(f"--seconds {args.seconds} must be > 0")
     view = View(args.robot)
     session, sub = subscribe(view, args.connect, args.zenoh_config)
     try:
