@@ -30,7 +30,7 @@ from tdarc_hil.model.config import BusInterface, load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service import ctlsocket
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import open_buses
 
 PENDING = (1, 10, 100, 1000)
 #: The next deadline as the loop passes it: a 1 ms period less the cycle's own work.

@@ -68,7 +68,7 @@ from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.bench import Responder
 from tdarc_hil.service.rt import setup_realtime
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import open_buses
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetrySink

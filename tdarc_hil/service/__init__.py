@@ -13,6 +13,8 @@ benchmarks.
   affinity, timer slack.
 * :mod:`tdarc_hil.service.runner`: The daemon's shell: open the buses, set up real time, serve
   control, run the loop, stop safely.
+* :mod:`tdarc_hil.service.session`: One run's resources (buses, control socket, telemetry,
+  daemon), opened in one order and closed in one order on every exit path.
 * :mod:`tdarc_hil.service.sdnotify`: systemd's notify protocol (``Type=notify``): READY, WATCHDOG,
   STATUS, STOPPING.
 """

@@ -42,14 +42,15 @@ from typing import Any
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.base.errors import TdarcError
-from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
+from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, Window
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import Session, open_buses
+from tdarc_hil.telemetry.sink import TelemetrySink
 
 #: Seconds a variant runs before its figures are taken (arming, settling).
 WARMUP_S = 0.3
@@ -280,30 +281,34 @@ class VariantResult:
                 "gc_while_running_by_generation": self.gc_while_running}
 
 
-SinkFactory = Callable[[RobotConfig, Scenario], tuple[DaemonSink, Callable[[], None]]]
+SinkFactory = Callable[[RobotConfig, Scenario], tuple[TelemetrySink, Callable[[], None]]]
+
+
+def _echo_buses(cfg: RobotConfig) -> list[CanBus]:
+    return [EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
 
 
 def run_variant(
     cfg: RobotConfig, scenario: Scenario, name: str, seconds: float, *,
-    bypass_law: bool = False, sink: DaemonSink | None = None, spin_ns: int = 0,
+    bypass_law: bool = False, telemetry: TelemetrySink | None = None, spin_ns: int = 0,
     echo: bool = False,
     control: ControlServer | None = None,
 ) -> VariantResult:
     """Run one variant for ``seconds`` after the warm-up; figures from the measured part.
 
-    With ``control``, its socket is served as ``tdarc-hil run`` serves it.
+    With ``control``, its socket is served as ``tdarc-hil run`` serves it; ``telemetry`` (a
+    started sink) records the variant and is closed with it.
     """
-    buses: list[CanBus] = ([EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs] if echo
-                           else open_buses(cfg))
-    try:
-        daemon = Daemon(cfg, scenario, buses, MonotonicClock(spin_ns), auto_arm=True,
-                        sinks=() if sink is None else (sink,), bypass_law=bypass_law,
-                        gc_policy=GcPolicy())
+    session = Session(cfg, scenario, MonotonicClock(spin_ns),
+                      open_buses=_echo_buses if echo else open_buses, telemetry=telemetry,
+                      control=control, auto_arm=True, bypass_law=bypass_law,
+                      gc_policy=GcPolicy())
+    with session:
+        daemon = session.daemon
         step = daemon.step
         ctl_cost = Window()
         past = [0]
         if control is not None:
-            control.handler = daemon.request
             now_ns = daemon.clock.now_ns
 
             def step() -> None:
@@ -334,7 +339,7 @@ def run_variant(
         end = cycle0 + round(seconds / cfg.period_s)
         while daemon.cycle < end:
             step()
-        daemon.shutdown()
+        session.shutdown()
         if daemon.fault is not None:
             raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault.message}")
         return VariantResult(
@@ -351,9 +356,6 @@ def run_variant(
             control_cost=None if control is None else ctl_cost.percentiles().as_dict(),
             control_past_deadline=past[0],
         )
-    finally:
-        for bus in buses:
-            bus.close()
 
 
 def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
@@ -413,7 +415,7 @@ def bench(
             sink, close = telemetry(cfg, scenario)
             try:
                 variants["tdarc+telemetry"] = run_variant(
-                    cfg, scenario, "tdarc+telemetry", seconds, sink=sink, **common)
+                    cfg, scenario, "tdarc+telemetry", seconds, telemetry=sink, **common)
             finally:
                 close()
         variants["bare"] = run_variant(cfg, scenario, "bare", seconds, bypass_law=True, **common)

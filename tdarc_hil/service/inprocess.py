@@ -25,7 +25,7 @@ from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import Session, open_buses
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
@@ -84,47 +84,51 @@ def run_in_process(
     every = max(1, cycles // 200)
 
 
-    from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
-
-    tele = None
-    if isinstance(telemetry, TelemetrySink):
-        tele = telemetry
-    elif isinstance(telemetry, TelemetryOptions) and telemetry.enabled:
-        tele = TelemetrySink.start(cfg, scenario, telemetry, lockstep=True)
-    stats: dict[str, Any] = {}
-    t0 = time.perf_counter()
+    sinks: list[DaemonSink] = [rec]
+    if progress is not None:
+        sinks.append(_progress_sink(progress, every, seconds))
+    net = InProcessNetwork() if bus == "inprocess" else None
+    session = Session(cfg, scenario, SimulatedClock(), open_buses=_opener(net),
+                      telemetry=telemetry, control=control, sinks=sinks, auto_arm=True)
     try:
-        net = InProcessNetwork() if bus == "inprocess" else None
-        with Emulator(cfg, scenario, None if net is None else net.factory, lockstep=True,
-                      seed=seed, noise_rad=noise_rad):
-            buses: list[CanBus] = (
-                open_buses(cfg) if net is None else
-                [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in cfg.legs])
-            try:
-                sinks: list[DaemonSink] = [rec]
-                if progress is not None:
-                    sinks.append(_progress_sink(progress, every, seconds))
-                if tele is not None:
-                    sinks.append(tele)
-                daemon = Daemon(cfg, scenario, buses, SimulatedClock(), auto_arm=True,
-                                sinks=sinks)
-                if control is not None:
-                    control.handler = daemon.request
-                while daemon.cycle < cycles:
-                    daemon.step()
-                    if control is not None:
-                        control.on_cycle(daemon.cycle, time.monotonic_ns())
-                daemon.shutdown()
-            finally:
-                for leg_bus in buses:
-                    leg_bus.close()
+        emulator = Emulator(cfg, scenario, None if net is None else net.factory, lockstep=True,
+                            seed=seed, noise_rad=noise_rad)
+    except BaseException:
+        session.close()  # a telemetry sink handed over is closed all the same
+        raise
+    t0 = time.perf_counter()
+    with emulator, session:
+        daemon = session.daemon
+        while daemon.cycle < cycles:
+            daemon.step()
+            if session.control is not None:
+                session.control.on_cycle(daemon.cycle, time.monotonic_ns())
+        session.shutdown()
         wall = time.perf_counter() - t0
-    finally:
-        if tele is not None:
-            stats = {**tele.close(), "sink": tele.status()}
+    tele = session.telemetry
+    stats = {} if tele is None else {**session.telemetry_stats, "sink": tele.status()}
     if progress is not None:
         progress(seconds, seconds)
     return InProcessRun(daemon, rec, wall, seconds, stats)
+
+
+def _opener(net: InProcessNetwork | None) -> Callable[[RobotConfig], list[CanBus]]:
+    """The daemon's buses: on the in-process network, or python-can's virtual interface."""
+    if net is None:
+        return open_buses
+
+    def open_inprocess(cfg: RobotConfig) -> list[CanBus]:
+        buses: list[CanBus] = []
+        try:
+            for leg in cfg.legs:
+                buses.append(net.open(leg.channel, filters=daemon_filters(leg.node_ids)))
+        except BaseException:
+            for b in buses:
+                b.close()
+            raise
+        return buses
+
+    return open_inprocess
 
 
 def _progress_sink(progress: Progress, every: int, seconds: float) -> DaemonSink:

@@ -1,8 +1,9 @@
 """The daemon's shell: open the buses, set up real time, serve control, run the loop, stop safely.
 
 Start-up checks everything that can be checked before anything is opened (config, scenario,
-bus load), then opens the buses (closing those already open if one fails: nothing is left
-half-started), the control socket, and enters the loop DISARMED. systemd is told READY=1 once
+bus load), then opens the run's :class:`~tdarc_hil.service.session.Session` (buses, control
+socket, telemetry, daemon: nothing is left half-started, and its shutdown order holds on every
+exit path), sets up real time and enters the loop DISARMED. systemd is told READY=1 once
 every board has been heard, WATCHDOG=1 from the loop while it keeps its schedule, STATUS= once
 a second and STOPPING=1 on the way out. SIGTERM and SIGINT disarm (zero, disabled torque
 frames last on every bus) and exit 0.
@@ -15,12 +16,12 @@ import json
 import logging
 import signal
 import types
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from drivers.bus import CanBus, daemon_filters, open_bus
+from drivers.bus import CanBus
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
@@ -28,12 +29,15 @@ from tdarc_hil.loop.timing import MonotonicClock, SimulatedClock
 from tdarc_hil.loop.tracking import TrackingStats
 from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
 from tdarc_hil.service.sdnotify import Notifier
+from tdarc_hil.service.session import Session, open_buses
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
+
+__all__ = ["EXIT_SAFETY_FAULT", "RunOptions", "check_startup", "open_buses", "parse_channels",
+           "run"]
 
 log = logging.getLogger(__name__)
 
@@ -66,20 +70,6 @@ def check_startup(cfg: RobotConfig) -> None:
     check_bus_load(cfg)
 
 
-def open_buses(cfg: RobotConfig) -> list[CanBus]:
-    """Open one bus per leg with the daemon's receive filters; all or nothing."""
-    buses: list[CanBus] = []
-    try:
-        for leg in cfg.legs:
-            buses.append(open_bus(cfg.bus.interface.value, leg.channel,
-                                  filters=daemon_filters(leg.node_ids)))
-    except BaseException:
-        for bus in buses:
-            bus.close()
-        raise
-    return buses
-
-
 class _Stop:
     """SIGTERM/SIGINT set a flag the loop checks once per cycle."""
 
@@ -110,50 +100,28 @@ def run(
 ) -> int:
     """Run the daemon until ``opts.seconds`` pass or a signal arrives; return the exit code."""
     check_startup(cfg)
-    own_buses = buses is None
-    bus_list = list(buses) if buses is not None else open_buses(cfg)
     notifier = Notifier()
-    server: ControlServer | None = None
-    tele: TelemetrySink | None = None
+    clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
+    tracking = TrackingStats() if opts.summary_path is not None else None
+    session = Session(
+        cfg, scenario, clock, buses=buses, telemetry=opts.telemetry, avoid_cpus=opts.cpus,
+        control=opts.control_socket, sinks=[*sinks, *([] if tracking is None else [tracking])],
+        auto_arm=opts.arm, gc_policy=None if opts.lockstep else GcPolicy())
     try:
-        clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
-        tracking = TrackingStats() if opts.summary_path is not None else None
-        if opts.control_socket is not None:
-            # bound before anything else starts: a socket in use stops start-up before any
-            # recording begins (it is served from the loop only, once the daemon exists)
-            server = ControlServer(opts.control_socket)
-        if opts.telemetry is not None and opts.telemetry.enabled:
-            from tdarc_hil.telemetry.sink import TelemetrySink
-
-            # before setup_realtime: the worker must not start out with SCHED_FIFO
-            tele = TelemetrySink.start(cfg, scenario, opts.telemetry, lockstep=opts.lockstep,
-                                       avoid_cpus=opts.cpus)
-        daemon = Daemon(cfg, scenario, bus_list, clock, auto_arm=opts.arm,
-                        gc_policy=None if opts.lockstep else GcPolicy(),
-                        sinks=[s for s in (*sinks, tracking, tele) if s is not None])
-        if server is not None:
-            server.handler = _with_telemetry(daemon.request, tele)
-        rt = (RealtimeReport() if opts.lockstep else
-              setup_realtime(priority=opts.rt_priority, lock_memory=opts.lock_memory,
-                             cpus=opts.cpus))
-        stop = _Stop()
-        with _signals(stop):
-            code = _loop(daemon, opts, notifier, server, stop, rt)
-        if tele is not None:
-            tele.close()
-        if opts.summary_path is not None:
-            _write_summary(opts.summary_path, daemon, rt, tracking, tele)
-        return code
+        with session:
+            # after the telemetry worker started: it must not start out with SCHED_FIFO
+            rt = (RealtimeReport() if opts.lockstep else
+                  setup_realtime(priority=opts.rt_priority, lock_memory=opts.lock_memory,
+                                 cpus=opts.cpus))
+            stop = _Stop()
+            with _signals(stop):
+                code = _loop(session, opts, notifier, stop, rt)
     finally:
         notifier.stopping()
         notifier.close()
-        if server is not None:
-            server.close()
-        if tele is not None:
-            tele.close()
-        if own_buses:
-            for bus in bus_list:
-                bus.close()
+    if opts.summary_path is not None:  # after the session: the telemetry has drained
+        _write_summary(opts.summary_path, session.daemon, rt, tracking, session.telemetry)
+    return code
 
 
 def _write_summary(path: Path, daemon: Daemon, rt: RealtimeReport,
@@ -172,29 +140,14 @@ def _write_summary(path: Path, daemon: Daemon, rt: RealtimeReport,
     path.write_text(json.dumps(summary, indent=1))
 
 
-def _with_telemetry(
-    request: Callable[[str], dict[str, Any]], tele: TelemetrySink | None
-) -> Callable[[str], dict[str, Any]]:
-    """The control socket's handler, its replies extended by the telemetry worker's status."""
-    if tele is None:
-        return request
-
-    def handle(command: str) -> dict[str, Any]:
-        reply = request(command)
-        reply["telemetry"] = tele.status()
-        return reply
-
-    return handle
-
-
 def _loop(
-    daemon: Daemon,
+    session: Session,
     opts: RunOptions,
     notifier: Notifier,
-    server: ControlServer | None,
     stop: _Stop,
     rt: RealtimeReport,
 ) -> int:
+    daemon, server = session.daemon, session.control
     period_ns = daemon.period_ns
     end_cycle = None if opts.seconds is None else round(opts.seconds * 1e9 / period_ns)
     cycles_per_s = max(1, round(1e9 / period_ns))
@@ -239,7 +192,8 @@ def _loop(
                 )
     finally:
         # whatever ends the loop, an exception included: zero, disabled torque, DISARM
-        daemon.shutdown()
+        # (the session would on its way out; here the log below follows it)
+        session.shutdown()
     if stop.signal is not None:
         log.info("signal %d: disarmed and stopping", stop.signal)
     log.info("stopped after %d cycles, %d overruns, state %s", daemon.cycle, daemon.overruns,

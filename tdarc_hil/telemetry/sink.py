@@ -609,7 +609,7 @@ def free_loopback_port() -> int:
 
 
 def bench_sink_factory(cfg: RobotConfig,
-                       scenario: Scenario) -> tuple[DaemonSink, Callable[[], None]]:
+                       scenario: Scenario) -> tuple[TelemetrySink, Callable[[], None]]:
     """For ``tdarc-hil bench``: publishing (free loopback port) and recording (temp file) on.
 
     The sink times its own calls; ``close()`` logs that cost and the worker's statistics.

@@ -15,7 +15,7 @@ from tdarc_hil.loop.daemon import Daemon
 from tdarc_hil.loop.timing import Clock, SimulatedClock
 from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import open_buses
 from tests.helpers.robot import scenario, virtual_robot
 
 __all__ = ["Rig", "ScriptedBoards", "Served", "rig"]

@@ -20,7 +20,7 @@ from tdarc_hil.loop.daemon import Daemon, DaemonState
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.model.scenario import InjectionKind, Scenario
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import open_buses
 
 if TYPE_CHECKING:  # at run time imported where used: the emulator needs MuJoCo
     from sim_joints.emulator import Emulator
