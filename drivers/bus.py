@@ -45,6 +45,9 @@ Behaviour common to both
   :class:`~tdarc_hil.base.errors.BusError` ``"no such CAN interface vcan9"``.
 * ``close()`` is idempotent; the buses are context managers. Using a closed bus is a
   :class:`~tdarc_hil.base.errors.BusError`.
+* **Open buses are known**: every bus, once constructed, is in a registry of the process
+  until it is closed (:func:`unclosed_buses`); the test suite fails a test that leaves one
+  open. It costs one dict entry per open bus, touched at open and close only.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ import select
 import socket
 import struct
 import time
-from abc import ABC, abstractmethod
+from abc import ABCMeta, abstractmethod
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -83,6 +86,7 @@ __all__ = [
     "check_interface",
     "daemon_filters",
     "open_bus",
+    "unclosed_buses",
     "wait_any",
 ]
 
@@ -310,7 +314,26 @@ def _check_frame(can_id: int, data: bytes) -> None:
 # --------------------------------------------------------------------------------------
 
 
-class CanBus(ABC):
+#: The buses constructed and not closed yet, oldest first (a dict as an ordered set).
+_UNCLOSED: dict[CanBus, None] = {}
+
+
+class _BusMeta(ABCMeta):
+    """Registers a bus once its constructor has returned (one that raised is not open)."""
+
+    def __call__(cls, *args: Any, **kwargs: Any) -> Any:
+        bus = super().__call__(*args, **kwargs)
+        if not bus.closed:
+            _UNCLOSED[bus] = None
+        return bus
+
+
+def unclosed_buses() -> list[CanBus]:
+    """The buses of this process constructed and not closed yet, oldest first."""
+    return list(_UNCLOSED)
+
+
+class CanBus(metaclass=_BusMeta):
     """A classic CAN bus carrying the joint-board protocol (see the module docstring)."""
 
     interface: str
@@ -385,6 +408,7 @@ class CanBus(ABC):
         """Release the bus; safe to call more than once."""
         if not self._closed:
             self._closed = True
+            _UNCLOSED.pop(self, None)
             self._close()
 
     @abstractmethod

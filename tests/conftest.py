@@ -9,12 +9,16 @@ vcan
 
 Leaks
     An autouse fixture fails a test that leaves behind a Python thread or a child process it
-    started, after a grace period of :data:`LEAK_GRACE_S` (2 s) for things that are shutting down.
+    started, or a CAN bus it opened (any :class:`drivers.bus.CanBus`: raw SocketCAN,
+    python-can, in-process, echo) and did not close, after a grace period of
+    :data:`LEAK_GRACE_S` (2 s) for things that are shutting down.  The buses are named
+    (type, interface, channel) and then closed, so that the next test starts clean.
     Threads that libraries start once and keep for good are allowed (:data:`THREAD_ALLOWLIST`),
     as are multiprocessing's own helper processes.  A test that means to leave something
     running marks itself ``@pytest.mark.allow_leaks("why")``.
 
-This file imports nothing from the project, so that it works while the project's modules are
+This file imports nothing from the project but :func:`drivers.bus.unclosed_buses`, and that
+only where ``drivers`` can be imported, so that it works while the project's modules are
 being written.
 """
 
@@ -26,9 +30,10 @@ import re
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from multiprocessing import forkserver, resource_tracker
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -40,6 +45,18 @@ if str(REPO_ROOT) not in sys.path:
 # How long a test's threads and children may take to finish after it; TDARC_LEAK_GRACE_S overrides.
 LEAK_GRACE_S = float(os.environ.get("TDARC_LEAK_GRACE_S") or 2.0)
 LEAK_POLL_S = 0.02
+
+
+def _bus_registry() -> Callable[[], Sequence[Any]]:
+    """drivers.bus.unclosed_buses, or a registry that is always empty without the project."""
+    try:
+        from drivers.bus import unclosed_buses
+    except ImportError:
+        return list
+    return unclosed_buses
+
+
+_unclosed_buses = _bus_registry()
 
 # Threads started by libraries for the life of the process, matched against Thread.name.
 # Threads that a foreign runtime (zenoh's Rust tokio workers, for one) creates are visible to
@@ -56,7 +73,7 @@ THREAD_ALLOWLIST = (
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers",
-        "allow_leaks(reason): the test may leave threads or child processes running",
+        "allow_leaks(reason): the test may leave threads, child processes or open buses behind",
     )
 
 
@@ -135,8 +152,8 @@ def _describe_pid(pid: int) -> str:
 
 
 def _leaks(
-    threads_before: set[threading.Thread], children_before: set[int]
-) -> tuple[list[threading.Thread], list[int]]:
+    threads_before: set[threading.Thread], children_before: set[int], buses_before: set[Any]
+) -> tuple[list[threading.Thread], list[int], list[Any]]:
     multiprocessing.active_children()  # joins (reaps) multiprocessing children that finished
     threads = [
         t
@@ -144,28 +161,38 @@ def _leaks(
         if t not in threads_before and t.is_alive() and not _allowed(t)
     ]
     children = sorted(_child_pids() - children_before - _helper_pids())
-    return threads, children
+    buses = [b for b in _unclosed_buses() if b not in buses_before]
+    return threads, children, buses
+
+
+def _describe_bus(bus: Any) -> str:
+    return f"bus {bus.channel!r} ({type(bus).__name__}, interface {bus.interface!r}) not closed"
 
 
 @pytest.fixture(autouse=True)
 def _no_leaked_threads_or_processes(request: pytest.FixtureRequest) -> Iterator[None]:
     threads_before = set(threading.enumerate())
     children_before = _child_pids()
+    buses_before = set(_unclosed_buses())
     yield
     if request.node.get_closest_marker("allow_leaks") is not None:
         return
     deadline = time.monotonic() + LEAK_GRACE_S
-    threads, children = _leaks(threads_before, children_before)
-    while (threads or children) and time.monotonic() < deadline:
+    threads, children, buses = _leaks(threads_before, children_before, buses_before)
+    while (threads or children or buses) and time.monotonic() < deadline:
         time.sleep(LEAK_POLL_S)
-        threads, children = _leaks(threads_before, children_before)
-    if not (threads or children):
+        threads, children, buses = _leaks(threads_before, children_before, buses_before)
+    if not (threads or children or buses):
         return
     lines = [f"thread {t.name!r} ({type(t).__name__}, daemon={t.daemon})" for t in threads]
     lines += [_describe_pid(pid) for pid in children]
+    lines += [_describe_bus(bus) for bus in buses]
+    for bus in buses:  # the next test starts without them
+        bus.close()
     pytest.fail(
-        f"test leaked {len(threads)} thread(s) and {len(children)} child process(es), "
-        f"still there {LEAK_GRACE_S:.0f} s after it ended (stop/join/close what you start, "
-        "or mark the test allow_leaks):\n  " + "\n  ".join(lines),
+        f"test leaked {len(threads)} thread(s), {len(children)} child process(es) and"
+        f" {len(buses)} bus(es), still there {LEAK_GRACE_S:.0f} s after it ended"
+        " (stop/join/close what you start, or mark the test allow_leaks):\n  "
+        + "\n  ".join(lines),
         pytrace=False,
     )

@@ -48,6 +48,23 @@ SUITE = textwrap.dedent(
     @pytest.mark.vcan
     def test_needs_vcan():
         pass
+
+    from drivers.bus import InProcessNetwork, open_bus
+
+    def test_bus_leak():
+        InProcessNetwork().open("leaky-leg")   # dropped, never closed
+        open_bus("virtual", "leaky-virtual")
+
+    def test_closed_buses():
+        with open_bus("virtual", "tidy-virtual"):
+            pass
+        net = InProcessNetwork()
+        net.open("tidy-leg").close()
+
+    def test_after_a_bus_leak():
+        # the leaked buses were closed by the check: nothing of them is left on the channel
+        from drivers.bus import unclosed_buses
+        assert unclosed_buses() == []
     """
 )
 
@@ -91,6 +108,8 @@ def outcomes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[str, s
         "test_joined_thread",
         "test_waited_child",
         "test_allowed_leak",
+        "test_closed_buses",
+        "test_after_a_bus_leak",
     ],
 )
 def test_well_behaved_tests_pass(outcomes: dict[str, tuple[str, str]], name: str) -> None:
@@ -100,7 +119,7 @@ def test_well_behaved_tests_pass(outcomes: dict[str, tuple[str, str]], name: str
 def test_a_leaked_thread_fails_the_test_and_is_named(outcomes: dict[str, tuple[str, str]]) -> None:
     outcome, message = outcomes["test_thread_leak"]
     assert outcome == "error"
-    assert "test leaked 1 thread(s) and 0 child process(es)" in message
+    assert "test leaked 1 thread(s), 0 child process(es) and 0 bus(es)" in message
     assert "thread 'leaky' (Thread, daemon=True)" in message
 
 
@@ -109,8 +128,18 @@ def test_a_leaked_child_process_fails_the_test_and_is_named(
 ) -> None:
     outcome, message = outcomes["test_child_process_leak"]
     assert outcome == "error"
-    assert "test leaked 0 thread(s) and 1 child process(es)" in message
+    assert "test leaked 0 thread(s), 1 child process(es) and 0 bus(es)" in message
     assert "import time; time.sleep(3)" in message
+
+
+def test_a_bus_left_open_fails_the_test_and_is_named(
+    outcomes: dict[str, tuple[str, str]],
+) -> None:
+    outcome, message = outcomes["test_bus_leak"]
+    assert outcome == "error"
+    assert "test leaked 0 thread(s), 0 child process(es) and 2 bus(es)" in message
+    assert "bus 'leaky-leg' (InProcessBus, interface 'inprocess') not closed" in message
+    assert "bus 'leaky-virtual' (PythonCanBus, interface 'virtual') not closed" in message
 
 
 def test_a_vcan_test_without_interfaces_is_skipped_with_directions(

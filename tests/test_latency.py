@@ -53,17 +53,31 @@ def restore_gc() -> Iterator[None]:
         gc.disable()
 
 
-def echo_daemon(clock: Clock, sink: Callable[[CycleSample], None] | None = None,
-                gc_policy: GcPolicy | None = None) -> Daemon:
-    """The shipped robot on echo buses; the staleness and overrun limits lifted, so that a
-    machine busy with other work delays these tests instead of faulting them."""
-    cfg = load_robot(config_path("ccub.toml"))
-    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
-        cfg.safety, max_overruns=1 << 30, stale_periods=1 << 20))
-    buses = [EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
-    scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
-    return Daemon(cfg, scenario, buses, clock, auto_arm=True,
-                  sinks=() if sink is None else (OnCycle(sink),), gc_policy=gc_policy)
+#: Makes a daemon of the shipped robot on echo buses: ``make(clock, sink=None, gc_policy=None)``.
+EchoDaemon = Callable[..., Daemon]
+
+
+@pytest.fixture
+def echo_daemon() -> Iterator[EchoDaemon]:
+    """The shipped robot on echo buses (closed after the test); the staleness and overrun
+    limits lifted, so that a machine busy with other work delays these tests instead of
+    faulting them."""
+    buses: list[EchoBus] = []
+
+    def make(clock: Clock, sink: Callable[[CycleSample], None] | None = None,
+             gc_policy: GcPolicy | None = None) -> Daemon:
+        cfg = load_robot(config_path("ccub.toml"))
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
+            cfg.safety, max_overruns=1 << 30, stale_periods=1 << 20))
+        made = [EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
+        buses.extend(made)
+        scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
+        return Daemon(cfg, scenario, made, clock, auto_arm=True,
+                      sinks=() if sink is None else (OnCycle(sink),), gc_policy=gc_policy)
+
+    yield make
+    for bus in buses:
+        bus.close()
 
 
 def run_until_running(d: Daemon, limit: int = 200) -> None:
@@ -79,7 +93,8 @@ def keep_nothing(sample: CycleSample) -> None:
     float(sample.tau.sum())
 
 
-def test_a_steady_state_cycle_retains_no_memory(restore_gc: None) -> None:
+def test_a_steady_state_cycle_retains_no_memory(restore_gc: None,
+                                                 echo_daemon: EchoDaemon) -> None:
     d = echo_daemon(NoSleepClock(), sink=keep_nothing, gc_policy=GcPolicy())
     run_until_running(d)
     for _ in range(3_000):  # past the start blend (2 s)
@@ -109,7 +124,8 @@ def test_a_steady_state_cycle_retains_no_memory(restore_gc: None) -> None:
     d.shutdown()
 
 
-def test_no_old_generation_collection_while_running(restore_gc: None) -> None:
+def test_no_old_generation_collection_while_running(restore_gc: None,
+                                                    echo_daemon: EchoDaemon) -> None:
     """Cyclic garbage made every cycle is collected young, at the safe point; the old
     generation is never collected while RUNNING, and automatic collection comes back after."""
 
@@ -136,7 +152,7 @@ def test_no_old_generation_collection_while_running(restore_gc: None) -> None:
 
 
 def test_a_collection_that_makes_a_cycle_late_is_counted_and_logged_once(
-        restore_gc: None, caplog: pytest.LogCaptureFixture) -> None:
+        restore_gc: None, caplog: pytest.LogCaptureFixture, echo_daemon: EchoDaemon) -> None:
     """Two cycles made late by a long collection within a second: both counted as gc, the
     first logged with its figures, the second only counted (rate limit)."""
     hoard = [[i] for i in range(200_000)]  # tracked objects for the collector to scan
