@@ -32,7 +32,7 @@ Usage (from the repository root)::
 Over vcan inside User-Mode Linux (one CPU; 1 kHz does not fit a cross-process round trip
 there, so use a longer period)::
 
-    python -m tests.vcan_harness --timeout 900 --module benchmarks.soak -- \\
+    python -m harness.vcan --timeout 900 --module benchmarks.soak -- \\
         --interface socketcan --channel vcan0,vcan1 --period-s 0.004 --minutes 2 --stress-cpus 1
 """
 

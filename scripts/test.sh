@@ -5,7 +5,7 @@
 #   2. ruff check .
 #   3. mypy                       (files and strictness from pyproject.toml)
 #   4. pytest -m "not vcan"       on this machine
-#   5. the vcan-marked tests      through tests/vcan_harness.py: natively where vcan interfaces
+#   5. the vcan-marked tests      through harness/vcan.py: natively where vcan interfaces
 #                                 exist or can be created, otherwise inside User-Mode Linux
 #
 # Every step runs even if an earlier one failed (except after a failed set-up); the exit status
@@ -108,10 +108,10 @@ run_step pytest "$PY" -m pytest -m "not vcan" ${pytest_extra[@]+"${pytest_extra[
 
 # 5. vcan tests through the harness
 if [[ "$run_vcan" == 1 ]]; then
-    banner "pytest-vcan: $PY -m tests.vcan_harness -m vcan"
+    banner "pytest-vcan: $PY -m harness.vcan -m vcan"
     start=$SECONDS
     rc=0
-    "$PY" -m tests.vcan_harness -- -m vcan ${pytest_extra[@]+"${pytest_extra[@]}"} || rc=$?
+    "$PY" -m harness.vcan -- -m vcan ${pytest_extra[@]+"${pytest_extra[@]}"} || rc=$?
     took=$((SECONDS - start))
     case "$rc" in
         0) record pytest-vcan PASS "${took}s" ;;

@@ -3,7 +3,7 @@
 vcan
     A test marked ``vcan`` needs the SocketCAN interfaces named by ``$TDARC_VCAN0`` and
     ``$TDARC_VCAN1`` (default ``vcan0``, ``vcan1``).  Where they are missing the test is skipped
-    with a reason that says how to run it (through ``python -m tests.vcan_harness``, which boots
+    with a reason that says how to run it (through ``python -m harness.vcan``, which boots
     User-Mode Linux when this kernel has no CAN).  Under the harness (``TDARC_VCAN_REQUIRED=1``)
     a missing interface is an error instead, so that a broken set-up cannot pass as skips.
 
@@ -39,7 +39,7 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
-    # "import tests.vcan_harness" and the project's packages work however pytest was started.
+    # "import harness.vcan" and the project's packages work however pytest was started.
     sys.path.insert(0, str(REPO_ROOT))
 
 # How long a test's threads and children may take to finish after it; TDARC_LEAK_GRACE_S overrides.
@@ -65,7 +65,7 @@ _unclosed_buses = _bus_registry()
 THREAD_ALLOWLIST = (
     re.compile(r"QueueFeederThread"),  # multiprocessing.Queue's feeder: lives as long as the queue
     re.compile(r"pytest_timeout.*"),  # pytest-timeout's watchdog with timeout_method=thread
-    re.compile(r"uml-console"),  # tests/vcan_harness.py's console reader, in the harness's tests
+    re.compile(r"uml-console"),  # harness/vcan.py's console reader, in the harness's tests
     re.compile(r"Dask-Offload_\d+"),  # Dask distributed's process-wide offload executor
 )
 
@@ -100,7 +100,7 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
     verb = "is" if len(missing) == 1 else "are"
     pytest.skip(
         f"{which} {verb} not present: run the vcan tests through "
-        "python -m tests.vcan_harness, which boots User-Mode Linux"
+        "python -m harness.vcan, which boots User-Mode Linux"
     )
 
 

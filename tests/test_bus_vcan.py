@@ -27,7 +27,7 @@ VCAN0 = os.environ.get("TDARC_VCAN0") or "vcan0"
 VCAN1 = os.environ.get("TDARC_VCAN1") or "vcan1"
 
 # tests/conftest.py skips these where the interfaces are missing (and fails them under the
-# harness, TDARC_VCAN_REQUIRED=1); `python -m tests.vcan_harness` boots User-Mode Linux.
+# harness, TDARC_VCAN_REQUIRED=1); `python -m harness.vcan` boots User-Mode Linux.
 pytestmark = pytest.mark.vcan
 BACKENDS = ["raw", "python-can"]
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="needs root for ip link")

@@ -1,4 +1,4 @@
-"""Tests of tests/vcan_harness.py that run on the host: decision logic, status file, init script.
+"""Tests of harness/vcan.py that run on the host: decision logic, status file, init script.
 
 The real proof, a UML boot running the vcan smoke tests, is the vcan run of scripts/test.sh.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests import vcan_harness as h
+from harness import vcan as h
 
 UP = h.InterfaceState("vcan0", present=True, is_can=True, up=True)
 UP1 = h.InterfaceState("vcan1", present=True, is_can=True, up=True)

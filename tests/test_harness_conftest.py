@@ -149,7 +149,7 @@ def test_a_vcan_test_without_interfaces_is_skipped_with_directions(
     assert outcome == "skipped"
     assert message == (
         "no-such-can0, no-such-can1 are not present: run the vcan tests through "
-        "python -m tests.vcan_harness, which boots User-Mode Linux"
+        "python -m harness.vcan, which boots User-Mode Linux"
     )
 
 

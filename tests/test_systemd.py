@@ -2,7 +2,7 @@
 
 ``systemd-analyze`` is installed wherever systemd is (Debian's ``systemd`` package); the tests
 that need it skip without it. The sandbox test runs the daemon under a real systemd
-(:mod:`tests.systemd_sandbox`) and checks that the hardening leaves it what it needs:
+(:mod:`harness.systemd_sandbox`) and checks that the hardening leaves it what it needs:
 SCHED_FIFO 80, mlockall, its telemetry worker on 127.0.0.1, and AF_CAN sockets (on a kernel
 with CAN: inside User-Mode Linux, the vcan-marked test) while other address families,
 non-loopback addresses and mounts are refused.
@@ -22,9 +22,9 @@ from typing import Any
 
 import pytest
 
+from harness import systemd_sandbox
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import load_robot
-from tests import systemd_sandbox
 
 SYSTEMD = config_path("ccub.toml").parent / "systemd"
 UNIT = SYSTEMD / "tdarc-hil.service"
@@ -92,7 +92,7 @@ def _daemon_under_systemd(tmp_path: Path, interface: str, channels: str,
     run = systemd_sandbox.run_unit(cmd, tmp_path / "daemon")
     assert run.result in results, (run.result, run.service_log, run.manager_log[-3000:])
     summary = json.loads((run.runtime_dir / "summary.json").read_text())
-    probe_cmd = f"{sys.executable} {Path(__file__).with_name('sandbox_probe.py')}"
+    probe_cmd = f"{sys.executable} {Path(systemd_sandbox.__file__).with_name('sandbox_probe.py')}"
     probed = systemd_sandbox.run_unit(probe_cmd, tmp_path / "probe")
     assert probed.result == "success exited 0", (probed.result, probed.service_log)
     return summary, json.loads(probed.service_log), run

@@ -1,7 +1,7 @@
 """End to end over real SocketCAN: ``tdarc-hil run`` and ``sim-joints`` as separate processes on
 two vcan buses, one per leg, with the traffic captured by ``candump`` and read through the DBC.
 
-Run with ``python -m tests.vcan_harness`` (User-Mode Linux where the kernel has no CAN). Timing
+Run with ``python -m harness.vcan`` (User-Mode Linux where the kernel has no CAN). Timing
 inside UML is coarse (one CPU, millisecond wake-ups), so the real-time tests use a config with
 relaxed overrun and staleness limits and report, rather than assert, the loop's timing.
 """

@@ -3,7 +3,7 @@ frames and bus-off, a flood of unrelated ids, SIGSTOP past the boards' watchdog,
 after a crash with the boards latched.
 
 ``tdarc-hil run`` and ``sim-joints`` run as separate processes on vcan0/vcan1, inside User-Mode
-Linux where the kernel has no CAN (``python -m tests.vcan_harness -- tests/vcan/test_reliability.py
+Linux where the kernel has no CAN (``python -m harness.vcan -- tests/vcan/test_reliability.py
 -s``).
 Nothing here asserts wall-clock timing: states, fault reasons and counters only, with generous
 timeouts; the figures are printed (``-s``) and collected in ``docs/reliability.md``.

@@ -1,7 +1,7 @@
 """Smoke tests of real SocketCAN: proof that the vcan tests really run on vcan interfaces.
 
 They need the interfaces named by ``$TDARC_VCAN0``/``$TDARC_VCAN1`` (default ``vcan0``/``vcan1``);
-run them with ``python -m tests.vcan_harness tests/vcan``, which creates the interfaces here or
+run them with ``python -m harness.vcan tests/vcan``, which creates the interfaces here or
 boots User-Mode Linux where this kernel has no CAN support.
 """
 

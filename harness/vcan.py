@@ -19,8 +19,8 @@ inside it unchanged.  This harness decides where the vcan tests run:
 
 Usage (from the repository root)::
 
-    python -m tests.vcan_harness [harness options] [--] [pytest args...]
-    python tests/vcan_harness.py --mode uml -- tests/vcan -q
+    python -m harness.vcan [harness options] [--] [pytest args...]
+    python harness/vcan.py --mode uml -- tests/vcan -q
 
 Without pytest arguments it runs ``-m vcan``.  Harness options (they must come first):
 
@@ -482,7 +482,7 @@ def render_init_script(
         else 'mount -t tmpfs -o mode=1777 tmpfs /tmp || fail "mount /tmp failed"'
     )
     return f"""#!/bin/sh
-# PID 1 of a User-Mode Linux guest, written by tests/vcan_harness.py. Never exits.
+# PID 1 of a User-Mode Linux guest, written by harness/vcan.py. Never exits.
 STATUS={q(str(status_file))}
 PATH={q(SYSTEM_PATH)}
 export PATH
@@ -803,7 +803,7 @@ def parse_args(argv: Sequence[str], env: Mapping[str, str]) -> Options:
     """Leading harness options, then pytest's arguments (after an optional ``--``)."""
     ours, theirs = split_args(argv)
     parser = argparse.ArgumentParser(
-        prog="python -m tests.vcan_harness",
+        prog="python -m harness.vcan",
         usage="%(prog)s [options] [--] [pytest args...]",
         description="Run the vcan-marked tests natively or inside User-Mode Linux.",
         exit_on_error=False,
