@@ -35,7 +35,7 @@ from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service import bench, ctlsocket
+from tdarc_hil.service import bench
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.rt import setup_realtime
 
@@ -107,7 +107,7 @@ def main() -> None:  # noqa: PLR0915 - one measurement, read top to bottom
         warm_end = time.monotonic() + bench.WARMUP_S
         while time.monotonic() < warm_end or daemon.state is not DaemonState.RUNNING:
             daemon.step()
-            server.on_cycle(daemon.cycle, daemon.clock.now_ns(), daemon.deadline_ns)
+            server.on_cycle(daemon.clock.now_ns(), daemon.deadline_ns)
         for c in calls.values():
             c.clear()
         n = round(args.seconds / cfg.period_s)
@@ -119,14 +119,14 @@ def main() -> None:  # noqa: PLR0915 - one measurement, read top to bottom
         for i in range(n):
             daemon.step()
             lateness[i] = daemon.lateness.values_ns(1)[0]
-            handler0 = len(calls["handler"])
+            handler0, polls0 = len(calls["handler"]), len(calls["_wait_events"])
             t0, c0 = time.monotonic_ns(), time.thread_time_ns()
-            server.on_cycle(daemon.cycle, t0, daemon.deadline_ns)
+            server.on_cycle(t0, daemon.deadline_ns)
             t1, c1 = time.monotonic_ns(), time.thread_time_ns()
             share[i] = t1 - t0
             if len(calls["handler"]) > handler0:
                 kind[i] = 2
-            elif daemon.cycle % ctlsocket.CYCLES_PER_POLL == 0:
+            elif len(calls["_wait_events"]) > polls0:
                 kind[i] = 1
             if t1 > daemon.deadline_ns:
                 past.append((int(kind[i]), t1 - t0, c1 - c0, daemon.deadline_ns - t0))

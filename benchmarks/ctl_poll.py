@@ -4,11 +4,13 @@ For each N, N clients connect and send ``status`` before the server is served; t
 call is then made once per cycle (``ControlServer.on_cycle`` with the next deadline
 :data:`SLACK_NS` ahead: a 1 ms period less the cycle's own work, as ``tdarc-hil run``
 makes it) until every client has its answer or its "busy" refusal. Reported per N: the first
-socket poll's duration, the slowest cycle (wall time, and CPU time of the calling thread,
-which leaves out the time the process was descheduled), the median of the cycles that did
-something, the number of cycles to drain, and how many clients were answered and refused.
-The handler is a real :class:`~tdarc_hil.loop.daemon.Daemon`'s ``request`` (two legs on virtual
-buses, no boards: DISARMED), so that ``status`` costs what it costs.
+socket poll's duration (the first cycle that did something), the slowest cycle (wall time,
+and CPU time of the calling thread, which leaves out the time the process was descheduled),
+the median of the cycles that did something, the number of cycles to drain (up to 9 of them
+before the first socket poll: the server's phase runs on from the N before), and how many
+clients were answered and refused. The handler is a real
+:class:`~tdarc_hil.loop.daemon.Daemon`'s ``request`` (two legs on virtual buses, no boards:
+DISARMED), so that ``status`` costs what it costs.
 
 Usage: ``python benchmarks/ctl_poll.py [--repeat 11] [--json]`` (medians over the repeats).
 """
@@ -28,13 +30,14 @@ from tdarc_hil.loop.daemon import Daemon
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service import ctlsocket
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.session import open_buses
 
 PENDING = (1, 10, 100, 1000)
 #: The next deadline as the loop passes it: a 1 ms period less the cycle's own work.
 SLACK_NS = 850_000
+#: A cycle that took longer did something (one that has nothing to do costs about 1 us).
+BUSY_US = 5.0
 
 
 def measure(server: ControlServer, n: int) -> dict[str, float]:
@@ -57,12 +60,11 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
     while waiting and cycle < 100_000:
         now = time.monotonic_ns()
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        server.on_cycle(cycle, now, now + SLACK_NS)
+        server.on_cycle(now, now + SLACK_NS)
         cpu_us = (time.thread_time_ns() - c0) / 1e3
         wall_us = (time.perf_counter_ns() - t0) / 1e3
-        if cycle % ctlsocket.CYCLES_PER_POLL in (0, ctlsocket.HANDLER_PHASE):
-            cpu.append(cpu_us)
-            polls.append(wall_us)
+        cpu.append(cpu_us)
+        polls.append(wall_us)
         cycle += 1
         for c in list(waiting):
             try:
@@ -78,10 +80,11 @@ def measure(server: ControlServer, n: int) -> dict[str, float]:
         c.close()
     for _ in range(50):  # let the server close what is left before the next N
         server.poll(time.monotonic_ns() + 10**10)
-    busy = [p for p in polls if p > 0] or [0.0]
-    return {"pending": n, "queued": len(clients), "first_poll_us": polls[0],
+    busy = [p for p in polls if p > BUSY_US] or [0.0]
+    first = next((i for i, p in enumerate(polls) if p > BUSY_US), 0)
+    return {"pending": n, "queued": len(clients), "first_poll_us": polls[first],
             "max_poll_us": max(polls), "median_poll_us": statistics.median(busy),
-            "max_poll_cpu_us": max(cpu), "first_poll_cpu_us": cpu[0],
+            "max_poll_cpu_us": max(cpu), "first_poll_cpu_us": cpu[first],
             "polls": cycle, "answered": answered, "refused": refused}
 
 

@@ -424,15 +424,15 @@ def test_the_loop_calls_the_handler_half_way_between_two_polls_of_the_sockets(
         clients.append(c)
     calls_at: list[int] = []
     answered_at: dict[int, int] = {}
-    for cycle in range(1, 4 * ctlsocket.CYCLES_PER_POLL + 1):
+    for call in range(4 * ctlsocket.CYCLES_PER_POLL):
         before = len(rec.calls)
-        server.on_cycle(cycle, time.monotonic_ns())
+        server.on_cycle(time.monotonic_ns())
         if len(rec.calls) > before:
-            calls_at.append(cycle)
+            calls_at.append(call)
         for i, c in enumerate(clients):
             with contextlib.suppress(BlockingIOError):
                 if i not in answered_at and json.loads(c.recv(65536))["ok"] is True:
-                    answered_at[i] = cycle
+                    answered_at[i] = call
     # one call per handler phase, never in the cycle that accepts and reads; each answer
     # encoded and sent in the cycle after its call, in order
     assert rec.calls == ["arm", "status", "disarm"]
@@ -443,21 +443,28 @@ def test_the_loop_calls_the_handler_half_way_between_two_polls_of_the_sockets(
         c.close()
 
 
-def test_an_answer_held_for_the_next_cycle_is_sent_when_cycles_were_skipped(
-    served: tuple[ControlServer, Recorder],
-) -> None:
-    server, rec = served
-    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    c.connect(str(server.path))
-    c.sendall(b"arm\nstatus\n")
-    c.settimeout(1.0)
-    server.on_cycle(0, time.monotonic_ns())  # accepted and read
-    server.on_cycle(ctlsocket.HANDLER_PHASE, time.monotonic_ns())  # arm handled
-    assert rec.calls == ["arm"]
-    # an overrun skips the cycles up to the next poll: the answer goes out there, in order
-    server.on_cycle(ctlsocket.CYCLES_PER_POLL, time.monotonic_ns())
-    assert json.loads(c.recv(65536).split(b"\n")[0])["did"] == "arm"
-    server.on_cycle(ctlsocket.CYCLES_PER_POLL + ctlsocket.HANDLER_PHASE, time.monotonic_ns())
-    server.on_cycle(ctlsocket.CYCLES_PER_POLL + ctlsocket.HANDLER_PHASE + 1, time.monotonic_ns())
-    assert json.loads(c.recv(65536))["did"] == "status" and rec.calls == ["arm", "status"]
-    c.close()
+def test_a_loop_that_overruns_every_cycle_still_gets_its_answers(tmp_path: Path) -> None:
+    """The cycle numbers jump by two (one period skipped each time): the socket's phases
+    follow its calls, so the even and the odd ones are reached alike."""
+    from tests.helpers.peers import rig
+
+    for r in rig():
+        server = ControlServer(tmp_path / f"ctl-{r.daemon.cfg.name}.sock", r.daemon.request)
+        try:
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.connect(str(server.path))
+            c.sendall(b"status\ndisarm\n")
+            c.setblocking(False)
+            data = b""
+            for _ in range(4 * ctlsocket.CYCLES_PER_POLL):
+                r.cycle()
+                r.daemon.cycle += 1  # as an overrun advances the counter past a period
+                server.on_cycle(time.monotonic_ns())
+                with contextlib.suppress(BlockingIOError):
+                    data += c.recv(65536)
+            replies = [json.loads(line) for line in data.splitlines()]
+            assert [x["ok"] for x in replies] == [True, True]
+            assert replies[0]["state"] == r.daemon.state.name
+            c.close()
+        finally:
+            server.close()

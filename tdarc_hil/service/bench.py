@@ -314,7 +314,7 @@ def run_variant(
             def step() -> None:
                 daemon.step()
                 t0 = now_ns()
-                control.on_cycle(daemon.cycle, t0, daemon.deadline_ns)
+                control.on_cycle(t0, daemon.deadline_ns)
                 t1 = now_ns()
                 ctl_cost.add(t1 - t0)
                 if t1 > daemon.deadline_ns:

@@ -82,8 +82,8 @@ LISTEN_BACKLOG = 128
 STATUS_MAX_AGE_S = 0.1
 #: Handler calls per poll (a command, or a status not cached: a full status answer each).
 HANDLER_CALLS_PER_POLL = 1
-#: ``on_cycle``: cycles between two polls of the sockets, and the phase (cycle number modulo
-#: CYCLES_PER_POLL) of the cycle that makes the handler calls they left waiting.
+#: ``on_cycle``: cycles between two polls of the sockets, and the phase (the calls' count
+#: modulo CYCLES_PER_POLL) of the cycle that makes the handler calls they left waiting.
 CYCLES_PER_POLL = 10
 HANDLER_PHASE = CYCLES_PER_POLL // 2
 #: With a deadline: what a poll leaves free before it (the loop's own way back to sleep).
@@ -159,6 +159,7 @@ class ControlServer:
         #: next cycle (``_staged``: the connection, its line, the command and the answer)
         self._split = False
         self._staged: tuple[_Conn, bytes, str, dict[str, Any]] | None = None
+        self._calls = 0  # of on_cycle: its phase
         sock_path = str(self.path)
         if len(os.fsencode(sock_path)) > 107:
             raise ConfigError(f"control socket {self.path}: path of {len(sock_path)} characters,"
@@ -198,17 +199,20 @@ class ControlServer:
         """Connections open now."""
         return len(self._conns)
 
-    def on_cycle(self, cycle: int, now_ns: int, deadline_ns: int | None = None) -> None:
+    def on_cycle(self, now_ns: int, deadline_ns: int | None = None) -> None:
         """The loop's call, once per cycle once its torque frames are sent.
 
-        The sockets are polled every :data:`CYCLES_PER_POLL` cycles without calling the
-        handler; what needs it waits for the cycle half-way between two polls, which makes
-        that call (at most :data:`HANDLER_CALLS_PER_POLL`) and nothing else; the cycle after
+        The sockets are polled every :data:`CYCLES_PER_POLL` calls without calling the
+        handler; what needs it waits for the call half-way between two polls, which makes
+        that call (at most :data:`HANDLER_CALLS_PER_POLL`) and nothing else; the call after
         it encodes and sends its answer: the costly status answer never shares a cycle with
         the accepts, and its two halves (building the dict, encoding it) not with each other.
-        Every other cycle costs one method call.
+        Every other call costs a method call. The calls are counted, not the cycles' numbers:
+        an overrun skips numbers, and a loop that overruns every cycle still reaches every
+        phase.
         """
-        phase = cycle % CYCLES_PER_POLL
+        phase = self._calls % CYCLES_PER_POLL
+        self._calls += 1
         if self._staged is not None and phase != HANDLER_PHASE:
             # the cycle after a handler call: its answer encoded and sent, then the others
             self._begin(now_ns, deadline_ns, 0)

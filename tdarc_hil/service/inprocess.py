@@ -102,7 +102,7 @@ def run_in_process(
         while daemon.cycle < cycles:
             daemon.step()
             if session.control is not None:
-                session.control.on_cycle(daemon.cycle, time.monotonic_ns())
+                session.control.on_cycle(time.monotonic_ns())
         session.shutdown()
         wall = time.perf_counter() - t0
     tele = session.telemetry

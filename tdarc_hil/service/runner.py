@@ -167,7 +167,7 @@ def _loop(
             daemon.step()
             cycle = daemon.cycle
             if server is not None:  # in the cycle's slack: never past the next deadline
-                server.on_cycle(cycle, daemon.clock.now_ns(),
+                server.on_cycle(daemon.clock.now_ns(),
                                 None if daemon.lockstep else daemon.deadline_ns)
             if not ready_sent and all(all(leg.heard) for leg in daemon.legs):
                 ready_sent = True
