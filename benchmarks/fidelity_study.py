@@ -45,7 +45,10 @@ from tdarc_hil.control.laws import Branch, JointController
 from tdarc_hil.control.safety import JointLimits, limit_torque
 from tdarc_hil.model.config import RobotConfig, load_robot
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.model.scenario import Scenario, default_joints
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 FloatArray = NDArray[np.float64]
 KINDS = ("tdc", "artdc", "tdarc")

@@ -65,7 +65,7 @@ class EmulatorStats:
 
 @dataclass(frozen=True, slots=True)
 class EmulatorSnapshot:
-    """The emulator's state at one instant (arrays are copies), joint order of JOINT_NAMES."""
+    """The emulator's state at one instant (arrays are copies), in the config's joint order."""
 
     time_s: float  #: simulated time
     q_rad: FloatArray  #: true joint angles
@@ -101,6 +101,18 @@ def physics_for(robot: RobotConfig, physics: CcubPhysics | None,
     return physics
 
 
+def check_joints(robot: RobotConfig, scenario: Scenario | None, physics: CcubPhysics) -> None:
+    """The config's joint table mapped onto the model's joints, and the scenario's onto it."""
+    names = robot.joint_names
+    if names != physics.joint_names:
+        raise ConfigError(
+            f"{robot.source}: the emulator's model drives the joints"
+            f" {', '.join(physics.joint_names)}, in that order; the config has {', '.join(names)}"
+        )
+    if scenario is not None:
+        scenario.check_joints(names, robot.source)
+
+
 class EmulatorCore:
     """The board side of the cCub for one emulator: see the module docstring.
 
@@ -132,13 +144,14 @@ class EmulatorCore:
 
         self.drives = drives_of(robot, seed)
         self.physics = physics_for(robot, physics, self.drives)
+        check_joints(robot, scenario, self.physics)
         self.period_ns = round(robot.period_s * 1e9)
         self.sub_ns = round(self.physics.timestep_s * 1e9)
 
         channels, slots = leg_slots(robot)
         self.ports = open_ports(robot, channels, slots, buses)
 
-        #: The boards, in joint order (:data:`JOINT_NAMES`).
+        #: The boards, in the config's joint order (:attr:`RobotConfig.joint_names`).
         self.boards = self._make_boards(slots, damping_nms, noise_rad, seeds)
         self.port_of_joint = {j: port for port in self.ports for j, _ in port.boards}
 

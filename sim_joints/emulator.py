@@ -83,7 +83,7 @@ from sim_joints.ports import BusFactory
 from sim_joints.realtime import MAX_CATCHUP_SUBSTEPS, RealtimeDriver
 from tdarc_hil.base.errors import ConfigError, EmulatorError
 from tdarc_hil.model.config import RobotConfig
-from tdarc_hil.model.scenario import JOINT_NAMES, InjectionKind, Scenario
+from tdarc_hil.model.scenario import InjectionKind, Scenario
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,8 @@ class Emulator:
     Parameters
     ----------
     robot:
-        The robot config; its six joints must be those of :data:`JOINT_NAMES`, in order.
+        The robot config; its joint table (:attr:`RobotConfig.joint_names`) must be that of
+        the emulator's model, the joints its actuators drive, in order.
     scenario:
         Phases, home pose and fault entries; None: hung at the zero pose, no faults.
     buses:
@@ -139,12 +140,6 @@ class Emulator:
         damping_nms: float = DEFAULT_DAMPING_NMS,
         physics: CcubPhysics | None = None,
     ) -> None:
-        names = tuple(j.name for j in robot.joints)
-        if names != JOINT_NAMES:
-            raise ConfigError(
-                f"{robot.source}: the emulator plays the joints {', '.join(JOINT_NAMES)};"
-                f" the config has {', '.join(names)}"
-            )
         if not reply_latency_s >= 0.0:
             raise ConfigError(f"reply_latency_s = {reply_latency_s!r} must be >= 0 s")
         plant = robot.plant
@@ -166,7 +161,7 @@ class Emulator:
         self.injector = core.injector
         self.drives = core.drives
         self.physics = core.physics
-        #: The boards, in joint order (:data:`JOINT_NAMES`).
+        #: The boards, in the config's joint order (:attr:`RobotConfig.joint_names`).
         self.boards = core.boards
         #: The clock: :class:`LockstepDriver` or :class:`RealtimeDriver`.
         self.driver: LockstepDriver | RealtimeDriver = (
@@ -402,7 +397,8 @@ class Emulator:
 
     def board(self, joint: str | int) -> JointBoard:
         """The board of a joint, by name or index."""
-        return self.boards[JOINT_NAMES.index(joint) if isinstance(joint, str) else joint]
+        return self.boards[self.robot.joint_names.index(joint) if isinstance(joint, str)
+                           else joint]
 
     def snapshot(self) -> EmulatorSnapshot:
         """A consistent copy of the state (between two frames or steps of the loop)."""

@@ -48,7 +48,8 @@ import numpy as np
 
 from drivers import protocol as p
 from tdarc_hil.base.errors import ConfigError
-from tdarc_hil.model.scenario import JOINT_NAMES, Injection, InjectionKind, parse_injection
+from tdarc_hil.model.config import JointTable
+from tdarc_hil.model.scenario import Injection, InjectionKind, parse_injection
 
 __all__ = ["FaultTrigger", "Injector", "Outgoing", "make_injection"]
 
@@ -80,10 +81,12 @@ def make_injection(
     fraction: float | None = None,
     delay_s: float | None = None,
     code: int | None = None,
+    joints: JointTable | None = None,
 ) -> Injection:
     """Build and check an :class:`~tdarc_hil.model.scenario.Injection` (the API tests use).
 
-    The arguments go through the scenario file's own ``[[faults]]`` reader
+    ``target`` is resolved against ``joints`` (the robot's joint table; None: the shipped
+    robot's). The arguments go through the scenario file's own ``[[faults]]`` reader
     (:func:`tdarc_hil.model.scenario.parse_injection`): the same rules (``target`` ``"all"``, a
     leg or a joint; ``fraction`` in (0, 1], ``delay_s`` in (0, 10], ``code`` in [1, 255]) and
     the same message format, e.g. ``inject: fault.fraction = 1.5: out of range (0, 1]``.
@@ -100,7 +103,8 @@ def make_injection(
     for key, value in (("fraction", fraction), ("delay_s", delay_s), ("code", code)):
         if value is not None:
             row[key] = value
-    inj = parse_injection(row, source="inject", where="fault", duration_s=_INJECT_HORIZON_S)
+    inj = parse_injection(row, source="inject", where="fault", duration_s=_INJECT_HORIZON_S,
+                          joints=joints)
     if t_end_s == math.inf:
         inj = dataclasses.replace(inj, t_end_s=math.inf)
     return inj
@@ -133,7 +137,7 @@ class Injector:
         injections: Iterable[Injection] = (),
         *,
         seed: int | np.random.SeedSequence = 0,
-        joint_names: Sequence[str] = JOINT_NAMES,
+        joint_names: Sequence[str],
     ) -> None:
         self._names = tuple(joint_names)
         self._rng = np.random.default_rng(seed)

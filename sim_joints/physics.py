@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from sim_joints.drive import Drives
 from tdarc_hil.base.errors import ConfigError, SimulationDivergedError
 from tdarc_hil.base.extras import require
-from tdarc_hil.model.scenario import JOINT_NAMES, Mode
+from tdarc_hil.model.scenario import Mode
 
 if TYPE_CHECKING:
     import mujoco
@@ -149,13 +149,16 @@ class CcubPhysics:
         self._substeps = substeps
         self._hanger_speed = hanger_speed_m_s
 
-        qadr = [int(m.joint(n).qposadr[0]) for n in JOINT_NAMES]
-        vadr = [int(m.joint(n).dofadr[0]) for n in JOINT_NAMES]
-        act = [int(m.actuator(n).id) for n in JOINT_NAMES]
+        # the model's own joint table: the joints its six actuators drive, in actuator order
+        if m.nu != 6:
+            raise ConfigError(f"{path}: {m.nu} actuators; the model must drive six leg joints")
+        names = tuple(str(m.joint(int(m.actuator_trnid[i, 0])).name) for i in range(m.nu))
+        qadr = [int(m.joint(n).qposadr[0]) for n in names]
+        vadr = [int(m.joint(n).dofadr[0]) for n in names]
         if qadr != list(range(qadr[0], qadr[0] + 6)) or vadr != list(range(vadr[0], vadr[0] + 6)):
-            raise ValueError(f"{path}: the six leg joints must be consecutive in {JOINT_NAMES}")
-        if act != list(range(6)) or m.nu != 6:
-            raise ValueError(f"{path}: actuators 0-5 must drive {JOINT_NAMES} in that order")
+            raise ConfigError(f"{path}: the joints of actuators 0-5 ({', '.join(names)}) must be"
+                              " consecutive in the model")
+        self._joint_names = names
         self._q = slice(qadr[0], qadr[0] + 6)
         self._v = slice(vadr[0], vadr[0] + 6)
         pelvis = m.joint(_PELVIS_JOINT)
@@ -323,7 +326,7 @@ class CcubPhysics:
             ctrl[:] = tau_nm
         except (ValueError, TypeError) as err:
             raise ValueError(
-                f"tau_nm must be 6 finite torques ({', '.join(JOINT_NAMES)}), "
+                f"tau_nm must be 6 finite torques ({', '.join(self._joint_names)}), "
                 f"got {np.asarray(tau_nm)!r}"
             ) from err
         cmd = ctrl.tolist()
@@ -373,7 +376,7 @@ class CcubPhysics:
     @property
     def joint_names(self) -> tuple[str, ...]:
         """The six joints, in the order of every (6,) array."""
-        return JOINT_NAMES
+        return self._joint_names
 
     @property
     def q_rad(self) -> FloatArray:
@@ -511,11 +514,10 @@ class CcubPhysics:
             low = min(low, float(z.min()))
         return low
 
-    @staticmethod
-    def _joint_vector(value: ArrayLike, name: str) -> FloatArray:
+    def _joint_vector(self, value: ArrayLike, name: str) -> FloatArray:
         q = np.asarray(value, dtype=np.float64)
         if q.shape != (6,) or not np.isfinite(q).all():
             raise ValueError(
-                f"{name} must be 6 finite values ({', '.join(JOINT_NAMES)}), got {q!r}"
+                f"{name} must be 6 finite values ({', '.join(self._joint_names)}), got {q!r}"
             )
         return q

@@ -78,8 +78,9 @@ def inject(
 ) -> Injection:
     """Inject a fault from now (simulated time) for ``duration_s`` (None: for good).
 
-    ``target`` is ``"all"``, a leg or a joint name; the parameters are those of the
-    scenario file (:func:`sim_joints.injection.make_injection`). Returns the entry added.
+    ``target`` is ``"all"``, a leg or a joint name of the emulated robot; the parameters are
+    those of the scenario file (:func:`sim_joints.injection.make_injection`). Returns the
+    entry added.
     """
     t0 = emu.time_s
     inj = make_injection(
@@ -90,6 +91,7 @@ def inject(
         fraction=fraction,
         delay_s=delay_s,
         code=code,
+        joints=emu.robot.joint_table,
     )
     emu.injector.add(inj)
     return inj

@@ -33,6 +33,15 @@ def modified(tmp_path: Path, old: str, new: str) -> str:
     return str(variant(tmp_path, (old, new)))
 
 
+def renamed_knee_and_a_fault_on_it(t: Path) -> list[str]:
+    """A robot whose right knee is ``r_knee_x`` run with a scenario that silences ``r_knee``."""
+    scn = t / "scn.toml"
+    scn.write_text(config_path("scenarios/s1-slow.toml").read_text()
+                   + '\n[[faults]]\nkind = "silence_board"\ntarget = "r_knee"\nt_start_s = 1.0\n')
+    return ["--config", modified(t, 'name = "r_knee"', 'name = "r_knee_x"'),
+            "--scenario", str(scn)]
+
+
 def fifo(t: Path) -> str:
     os.mkfifo(t / "robot.toml")
     return str(t / "robot.toml")
@@ -86,9 +95,10 @@ FILE_KINDS = [
 
 CASES = [
     *FILE_KINDS,
-    ("joint-not-the-robots", lambda t: ["--config", modified(t, 'name = "r_knee"',
-                                                           'name = "r_knee_x"')],
-     '{t}/robot.toml: legs[0].joints[1].name = "r_knee_x": not a joint of the robot'),
+    # the scenario's joint names resolve against the robot it is run on (the config's table)
+    ("scenario-joint-not-the-robots", renamed_knee_and_a_fault_on_it,
+     '{t}/scn.toml: faults[0].target = "r_knee": must be one of r_hip_pitch, r_knee_x,'
+     " r_ankle_pitch, l_hip_pitch, l_knee, l_ankle_pitch; did you mean r_knee_x?"),
     ("robot-name-a-path", lambda t: ["--config", modified(t, 'name = "ccub"', 'name = "../../x"')],
      '{t}/robot.toml: robot.name = "../../x": must be a name'),
     ("spin-beyond-the-period", lambda t: ["--spin-us", "1000"],

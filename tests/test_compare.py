@@ -10,7 +10,10 @@ import pytest
 
 from tdarc_hil.cli.commands.compare import improvement_pct, minimum_line, table, verdict
 from tdarc_hil.cli.main import main
-from tdarc_hil.model.scenario import JOINT_NAMES
+from tdarc_hil.model.scenario import default_joints
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 
 @pytest.mark.slow

@@ -92,19 +92,10 @@ BAD_INPUTS = [
      "safety.max_overruns = 1000000000: out of range [1, 499]"),
     ("velocity-cutoff-above-nyquist", "velocity_cutoff_hz = 200.0", "velocity_cutoff_hz = 600.0",
      "safety.velocity_cutoff_hz = 600.0: out of range [0, 500) Hz"),
-    ("joint-not-the-robots", 'name = "r_knee"', 'name = "r_knee_x"',
-     'legs[0].joints[1].name = "r_knee_x": not a joint of the robot (r_hip_pitch, r_knee,'
-     " r_ankle_pitch); did you mean r_knee?"),
-    ("joint-of-the-other-leg", 'name = "r_knee"', 'name = "l_knee"',
-     "legs[0].joints[1].name = \"l_knee\": not a joint of leg 'right' (r_hip_pitch, r_knee,"
-     " r_ankle_pitch); did you mean r_knee?"),
-    ("joint-slot-order", 'name = "r_hip_pitch"', 'name = "r_knee"',
-     'legs[0].joints[0].name = "r_knee": slot 0 of leg \'right\' is r_hip_pitch'
-     " (the torque frame's order is r_hip_pitch, r_knee, r_ankle_pitch)"),
+    ("joint-named-twice", 'name = "r_knee"', 'name = "l_knee"',
+     "legs[1].joints[1].name = \"l_knee\": is used twice (also in leg 'right')"),
     ("duplicate-leg", 'name = "left"', 'name = "right"',
      'legs[1].name = "right": names a leg twice'),
-    ("leg-not-the-robots", 'name = "left"', 'name = "middle"',
-     'legs[1].name = "middle": not a leg of the robot (right, left)'),
     ("leg-name-with-slash", 'name = "left"', 'name = "le/ft"', f'legs[1].name = "le/ft": {NAME}'),
     ("robot-name-a-path", 'name = "ccub"', 'name = "../../x"', f'robot.name = "../../x": {NAME}'),
     ("robot-name-newline", 'name = "ccub"', 'name = "cc ub\\n"',
@@ -140,7 +131,7 @@ def test_a_leg_of_one_joint_is_refused_at_load(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
         load_robot(path)
     assert str(info.value) == (f"{path}: legs[1].joints = [{{...}}]: has 1 joint(s); a leg's"
-                               " torque frame has 3 slots (l_hip_pitch, l_knee, l_ankle_pitch)")
+                               " torque frame has 3 slots")
 
 
 def test_missing_and_broken_files(tmp_path: Path) -> None:

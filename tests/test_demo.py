@@ -12,8 +12,11 @@ from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli.main import main
 from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.model.config import load_robot
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.model.scenario import Scenario, default_joints
 from tdarc_hil.service.inprocess import run_in_process
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 
 @pytest.mark.slow

@@ -24,8 +24,11 @@ from sim_joints import testing
 from sim_joints.emulator import Emulator
 from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, EmulatorError
 from tdarc_hil.model.config import RobotConfig
-from tdarc_hil.model.scenario import JOINT_NAMES, InjectionKind, Mode, Scenario
+from tdarc_hil.model.scenario import InjectionKind, Mode, Scenario, default_joints
 from tests.helpers.robot import scenario, virtual_robot
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 TIMEOUT_S = 5.0
 NODES = (1, 2, 3)

@@ -12,7 +12,10 @@ import pytest
 
 from sim_joints.physics import HANGER_HUNG_M, CcubPhysics, Mode
 from tdarc_hil.base.errors import SimulationDivergedError
-from tdarc_hil.model.scenario import JOINT_NAMES
+from tdarc_hil.model.scenario import default_joints
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 G = 9.81
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "ccub.toml"

@@ -15,7 +15,7 @@ from tdarc_hil.model.scenario import Scenario
 
 
 def _recorder(left_offset: float) -> RunRecorder:
-    rec = RunRecorder(100)
+    rec = RunRecorder(100, n_joints=6)
     for k in range(100):
         leg = np.array([0.1, -0.2, 0.1]) * np.sin(k / 10)
         q = np.concatenate([leg, leg + left_offset])

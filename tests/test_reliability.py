@@ -34,7 +34,7 @@ from tdarc_hil.control.safety import JointLimits, first_non_finite
 from tdarc_hil.loop.daemon import DaemonState, FaultReason
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import load_robot
-from tdarc_hil.model.scenario import JOINT_NAMES, SmoothStart
+from tdarc_hil.model.scenario import SmoothStart, default_joints
 from tdarc_hil.service import runner
 from tdarc_hil.service.bench import Responder
 from tdarc_hil.service.inprocess import run_in_process
@@ -42,6 +42,9 @@ from tdarc_hil.telemetry.recording import read_run
 from tdarc_hil.telemetry.sink import TelemetryOptions
 from tests.helpers.peers import Rig, rig
 from tests.helpers.robot import scenario, virtual_robot
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 FloatArray = NDArray[np.float64]
 

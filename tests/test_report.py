@@ -9,9 +9,12 @@ import pytest
 
 from tdarc_hil.analysis.record import phase_metrics
 from tdarc_hil.cli.main import main
-from tdarc_hil.model.scenario import JOINT_NAMES
+from tdarc_hil.model.scenario import default_joints
 from tdarc_hil.service.inprocess import InProcessRun
 from tests.helpers.robot import recorded_run
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,12 @@ from drivers import protocol as p
 from tdarc_hil.loop.daemon import CycleSample, DaemonState, FaultReason, OnCycle
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.model.scenario import Scenario, default_joints
 from tests.helpers.peers import rig
 from tests.helpers.robot import scenario, virtual_robot
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 
 def _torques(frames: list[list[p.DecodedFrame]]) -> list[p.TorqueFrame]:

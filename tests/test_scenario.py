@@ -13,13 +13,16 @@ import pytest
 
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.model.scenario import (
-    JOINT_NAMES,
     Injection,
     InjectionKind,
     Mode,
     Scenario,
     SmoothStart,
+    default_joints,
 )
+
+#: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
+JOINT_NAMES = default_joints().names
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "configs" / "scenarios"

@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.protocol import JOINTS_PER_LEG
 from tdarc_hil.analysis.record import RunRecorder
 from tdarc_hil.base.extras import require
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.model.scenario import Scenario
 
 #: Panel labels of the gains figure, in :data:`tdarc_hil.analysis.record.GAIN_NAMES` order.
 #: ``c`` (and so each beta) is an acceleration: ``alpha Mbar c sig(s)`` is the robust torque.
@@ -45,7 +46,7 @@ def _same(a: NDArray[Any], b: NDArray[Any]) -> bool:
 
 def legs_mirror(rec: RunRecorder) -> bool:
     """Whether both legs ran identically: positions, set-points, torques and gains."""
-    n = len(JOINT_NAMES) // 2
+    n = rec.view("q").shape[1] // 2
     gains = rec.view("gains")
     if gains.shape[1] != 2 or rec.n == 0:
         return False
@@ -71,7 +72,8 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
     mirror = len(leg_names) == 2 and legs_mirror(rec)
     n_legs = 1 if mirror else gains.shape[1]
     note = f" ({leg_names[1]} leg identical)" if mirror else ""
-    per_leg = len(JOINT_NAMES) // 2
+    per_leg = JOINTS_PER_LEG
+    names = scenario.joints.names  # the robot's joint table, as the run's scenario read it
     written = []
 
     for values, ylabel, color, what, fname in (
@@ -80,7 +82,7 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
     ):
         fig, axes = plt.subplots(per_leg, n_legs, figsize=(5.5 * n_legs + 0.5, 7),
                                  sharex=True, squeeze=False)
-        for j, name in enumerate(JOINT_NAMES[: per_leg * n_legs]):
+        for j, name in enumerate(names[: per_leg * n_legs]):
             ax = axes[j % per_leg, j // per_leg]
             ax.plot(t, values[:, j], lw=0.6, color=color)
             ax.set_title(name, fontsize=9)
@@ -141,7 +143,7 @@ def plot_compare(series: dict[str, dict[str, Any]], scenario: Scenario, out: Pat
                     s = series[law]
                     ax.plot(s["t_s"], s[key][:, j], lw=0.6, color=LAW_COLOURS[law],
                             label=law.upper(), alpha=0.85)
-            ax.set_title(JOINT_NAMES[j], fontsize=9)
+            ax.set_title(scenario.joints.names[j], fontsize=9)
             ax.set_ylabel(ylabel)
             ax.grid(True, alpha=0.3)
             _phase_lines(ax, scenario)

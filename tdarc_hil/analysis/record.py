@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from tdarc_hil.control.kernel import GAIN_NAMES
 from tdarc_hil.loop.daemon import CycleSample, DaemonSink, DaemonState
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.model.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
@@ -27,8 +27,7 @@ class RunRecorder(DaemonSink):
     """Keeps every cycle of a run; one of the daemon's ``sinks`` (the columns of
     :attr:`gains` per leg: :data:`GAIN_NAMES`)."""
 
-    def __init__(self, expected_cycles: int = 1024, n_joints: int = len(JOINT_NAMES),
-                 n_legs: int = 2):
+    def __init__(self, expected_cycles: int = 1024, *, n_joints: int, n_legs: int = 2):
         cap = max(16, expected_cycles)
         self.n = 0
         self.t_s = np.zeros(cap)
@@ -105,9 +104,14 @@ def joint_metrics(e_rad: FloatArray, tau_nm: FloatArray) -> JointMetrics:
 
 def phase_metrics(
     rec: RunRecorder, scenario: Scenario, *, skip_s: float = 0.0,
-    joint_names: tuple[str, ...] = JOINT_NAMES,
+    joint_names: tuple[str, ...] | None = None,
 ) -> list[PhaseMetrics]:
-    """Metrics per scenario phase (RUNNING cycles only, after ``skip_s`` of running)."""
+    """Metrics per scenario phase (RUNNING cycles only, after ``skip_s`` of running).
+
+    ``joint_names``: the recorded joints' names (None: the scenario's joint table).
+    """
+    if joint_names is None:
+        joint_names = scenario.joints.names
     t = rec.view("t_s").astype(np.float64)
     running = rec.view("state") == DaemonState.RUNNING
     if running.any():
@@ -130,8 +134,18 @@ def phase_metrics(
     return out
 
 
-def metrics_table(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOINT_NAMES) -> str:
-    """A Markdown table in the manner of Tables I and II."""
+def _names(phases: list[PhaseMetrics], joint_names: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The joints to tabulate: those given, else those of the (first) phase's metrics."""
+    if joint_names is not None:
+        return joint_names
+    return tuple(phases[0].joints) if phases else ()
+
+
+def metrics_table(phases: list[PhaseMetrics],
+                  joint_names: tuple[str, ...] | None = None) -> str:
+    """A Markdown table in the manner of Tables I and II (every joint of the metrics by
+    default)."""
+    joint_names = _names(phases, joint_names)
     lines = ["| phase | joint | RMS error (deg) | max abs error (deg) | RMS tau (N m) |",
              "|---|---|---|---|---|"]
     for ph in phases:
@@ -143,12 +157,13 @@ def metrics_table(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOI
     return "\n".join(lines) + "\n"
 
 
-def table_ii(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOINT_NAMES,
+def table_ii(phases: list[PhaseMetrics], joint_names: tuple[str, ...] | None = None,
              scenario: str = "") -> str:
     """Per-phase metrics laid out as the paper's Table II: a column per phase, a row per
     metric and joint; for ``s2``'s five phases the paper's value follows ours in brackets."""
     from tdarc_hil.analysis.paper_tables import METRICS, PAPER_JOINTS, TABLE_II
 
+    joint_names = _names(phases, joint_names)
     paper = scenario == "s2" and len(phases) == len(TABLE_II["rms_error_deg"])
     head = "| metric | joint | " + " | ".join(
         f"Phase {i + 1}: {ph.name} ({ph.t0:g}-{ph.t1:.0f} s)" for i, ph in enumerate(phases))
@@ -168,9 +183,10 @@ def table_ii(phases: list[PhaseMetrics], joint_names: tuple[str, ...] = JOINT_NA
 
 
 def phase_spread(phases: list[PhaseMetrics], a: int, b: int,
-                 joint_names: tuple[str, ...] = JOINT_NAMES) -> dict[str, float]:
+                 joint_names: tuple[str, ...] | None = None) -> dict[str, float]:
     """Per joint, how far apart phases ``a`` and ``b`` (0-based) are in RMS error:
     ``100 |e_a - e_b| / ((e_a + e_b) / 2)`` percent (the paper's "uniformity")."""
+    joint_names = _names(phases, joint_names)
     out = {}
     for name in joint_names:
         ea = phases[a].joints[name].rms_error_deg
@@ -189,7 +205,7 @@ def paper_phase_spread(a: int, b: int) -> dict[str, float]:
 
 
 def window_metrics(rec: RunRecorder, t0_s: float, t1_s: float,
-                   joint_names: tuple[str, ...] = JOINT_NAMES) -> dict[str, JointMetrics]:
+                   joint_names: tuple[str, ...]) -> dict[str, JointMetrics]:
     """Per joint metrics over the RUNNING cycles with ``t0_s <= t < t1_s``."""
     t = rec.view("t_s")
     sel = (rec.view("state") == DaemonState.RUNNING) & (t >= t0_s) & (t < t1_s)
@@ -198,8 +214,8 @@ def window_metrics(rec: RunRecorder, t0_s: float, t1_s: float,
     return {name: joint_metrics(e[:, j], tau[:, j]) for j, name in enumerate(joint_names)}
 
 
-def long_run_summary(rec: RunRecorder, minute_s: float = 60.0,
-                     joint_names: tuple[str, ...] = JOINT_NAMES) -> dict[str, Any]:
+def long_run_summary(rec: RunRecorder, joint_names: tuple[str, ...],
+                     minute_s: float = 60.0) -> dict[str, Any]:
     """First and last minute of a long run side by side, and how the gains behaved.
 
     ``ratio`` is the last minute's RMS error over the first's, per joint; ``gains`` gives per

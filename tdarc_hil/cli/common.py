@@ -12,7 +12,7 @@ from tdarc_hil.base.resources import config_path, resolve_named
 from tdarc_hil.cli import argtypes
 from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.runner import parse_channels
 from tdarc_hil.telemetry.contract import DEFAULT_PORT
 from tdarc_hil.telemetry.sink import TelemetryOptions
@@ -75,12 +75,12 @@ def load_robot_and_scenario(
         cfg = cfg.with_plant(cfg.plant.ideal())
     if args.adaptive_units is not None:
         cfg = cfg.with_adaptive_units(AdaptiveUnits(args.adaptive_units))
-    by_name = {j.name: j for j in cfg.joints}
-    q_min = [by_name[n].q_min_rad if n in by_name else -3.14 for n in JOINT_NAMES]
-    q_max = [by_name[n].q_max_rad if n in by_name else 3.14 for n in JOINT_NAMES]
-    dq_max = [by_name[n].dq_max_rad_s if n in by_name else 40.0 for n in JOINT_NAMES]
+    # the scenario's joints resolved against this robot's, within its limits
     scenario = Scenario.load(resolve_named(args.scenario, "scenarios"),
-                             q_min_rad=q_min, q_max_rad=q_max, dq_max_rad_s=dq_max)
+                             joints=cfg.joint_table,
+                             q_min_rad=[j.q_min_rad for j in cfg.joints],
+                             q_max_rad=[j.q_max_rad for j in cfg.joints],
+                             dq_max_rad_s=[j.dq_max_rad_s for j in cfg.joints])
     seconds = getattr(args, "seconds", None)
     if seconds is not None and math.isfinite(seconds) and seconds > scenario.duration_s:
         # a long run plays the scenario over and over (its phases and faults repeat)

@@ -67,7 +67,7 @@ from tdarc_hil.loop.latency import Attribution, GcPolicy
 from tdarc_hil.loop.timing import Clock, Window
 from tdarc_hil.model.config import FaultTorque, LegConfig, RobotConfig
 from tdarc_hil.model.params import ControlParams
-from tdarc_hil.model.scenario import JOINT_NAMES, Scenario, SmoothStart
+from tdarc_hil.model.scenario import Scenario, SmoothStart
 
 log = logging.getLogger(__name__)
 
@@ -257,6 +257,13 @@ class OnCycle(DaemonSink):
         self._fn(sample)
 
 
+def _check_inputs(cfg: RobotConfig, scenario: Scenario, buses: Sequence[CanBus]) -> None:
+    """One bus per leg, and a scenario read for this robot's joint table."""
+    if len(buses) != len(cfg.legs):
+        raise ConfigError(f"{len(buses)} buses for {len(cfg.legs)} legs")
+    scenario.check_joints(cfg.joint_names, cfg.source)
+
+
 class Daemon:
     """The control loop of one robot (see the module docstring)."""
 
@@ -275,8 +282,9 @@ class Daemon:
         gc_policy: GcPolicy | None = None,
         counters_every_cycles: int = COUNTERS_EVERY_CYCLES,
     ):
-        if len(buses) != len(cfg.legs):
-            raise ConfigError(f"{len(buses)} buses for {len(cfg.legs)} legs")
+        _check_inputs(cfg, scenario, buses)
+        #: The robot's joints, leg after leg: the order of every per-joint array.
+        self.joint_names = cfg.joint_names
         self.cfg = cfg
         self.scenario = scenario
         self.clock = clock
@@ -305,7 +313,7 @@ class Daemon:
         # the control parameters were built (and checked) once, with the config
         self.legs = [self._make_leg(leg, params, bus)
                      for leg, params, bus in zip(cfg.legs, cfg.leg_params, buses, strict=True)]
-        n = len(JOINT_NAMES)
+        n = len(self.joint_names)
         self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
         self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
         self._gains = np.zeros((len(self.legs), 6))
@@ -359,13 +367,10 @@ class Daemon:
 
     def _make_leg(self, leg: LegConfig, params: ControlParams, bus: CanBus) -> Leg:
         names = tuple(j.name for j in leg.joints)
-        unknown = [name for name in names if name not in JOINT_NAMES]
-        if unknown:
-            raise ValueError(f"joint {unknown[0]!r} is not one of {', '.join(JOINT_NAMES)}")
         n = len(names)
         c = self.cfg.controller
         limits = JointLimits.of(leg.joints)
-        index = tuple(JOINT_NAMES.index(name) for name in names)
+        index = tuple(self.joint_names.index(name) for name in names)
         kernel = LegKernel(params, limits, index,
                            velocity_cutoff_hz=self.cfg.safety.velocity_cutoff_hz,
                            accel_cutoff_hz=c.accel_cutoff_hz,
@@ -820,7 +825,7 @@ class Daemon:
         q_d, dq_d, ddq_d = self._trajectory.desired_floats(
             (sample_ns - self._t_run_ns) * 1e-9)
         if not math.isfinite(sum(q_d) + sum(dq_d) + sum(ddq_d)):
-            bad = first_non_finite(JOINT_NAMES, **{"desired position": np.array(q_d),
+            bad = first_non_finite(self.joint_names, **{"desired position": np.array(q_d),
                                                    "desired velocity": np.array(dq_d),
                                                    "desired acceleration": np.array(ddq_d)})
             self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")

@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 from tdarc_hil.loop.daemon import CycleSample, DaemonSink, DaemonState
-from tdarc_hil.model.scenario import JOINT_NAMES
 
 
 class TrackingStats(DaemonSink):
-    """RMS and maximum absolute tracking error and RMS torque over the RUNNING cycles."""
+    """RMS and maximum absolute tracking error and RMS torque over the RUNNING cycles.
 
-    def __init__(self, n_joints: int = len(JOINT_NAMES)):
+    ``joint_names``: the robot's joints, in the order of the samples' arrays.
+    """
+
+    def __init__(self, joint_names: Sequence[str]):
+        self.joint_names = tuple(joint_names)
+        n_joints = len(self.joint_names)
         self.samples = 0
         self._sq = np.zeros(n_joints)
         self._max = np.zeros(n_joints)
@@ -40,5 +45,5 @@ class TrackingStats(DaemonSink):
                 "max_abs_error_deg": math.degrees(float(self._max[j])) if n else math.nan,
                 "rms_tau_nm": math.sqrt(self._tau_sq[j] / n) if n else math.nan,
             }
-            for j, name in enumerate(JOINT_NAMES)
+            for j, name in enumerate(self.joint_names)
         }

@@ -8,8 +8,10 @@ Every key is checked: an unknown key, a wrong type or an out-of-range value is a
 The file is read through :mod:`tdarc_hil.base.inputs` (file checks, one message format, "did you
 mean"); :func:`load_robot` reads a robot description such as ``configs/ccub.toml`` into a
 :class:`RobotConfig`. Names become socket paths, Zenoh keys and MCAP topics, so they are
-checked against a safe character set; joints must be the robot's, each in its own leg and
-torque-frame slot.
+checked against a safe character set. The config's ``[[legs]]`` are the robot's joint table,
+the one source of it: :attr:`RobotConfig.joint_table` (joint names leg after leg, in
+torque-frame slot order, and each leg's joints), against which scenarios resolve their
+targets and the emulator maps its model's joints.
 """
 
 from __future__ import annotations
@@ -17,17 +19,16 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from drivers import protocol as p
 from tdarc_hil.base.errors import ConfigError, ParameterError
-from tdarc_hil.base.inputs import CHANNEL_RE, Table, did_you_mean
+from tdarc_hil.base.inputs import CHANNEL_RE, Table
 from tdarc_hil.base.inputs import read_toml as _read_toml
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind, ControlParams
-from tdarc_hil.model.scenario import JOINT_NAMES, LEG_JOINTS
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -69,6 +70,35 @@ class LegConfig:
     @property
     def node_ids(self) -> tuple[int, ...]:
         return tuple(j.node_id for j in self.joints)
+
+
+@dataclass(frozen=True, slots=True)
+class JointTable:
+    """A robot's joints: their names in the order of every per-joint array, and its legs.
+
+    Built from the config's ``[[legs]]`` (:attr:`RobotConfig.joint_table`); ``legs`` maps
+    each leg's name to the indices of its joints, in torque-frame slot order.
+    """
+
+    names: tuple[str, ...]
+    legs: Mapping[str, tuple[int, ...]]
+
+    @classmethod
+    def of_legs(cls, legs: Sequence[tuple[str, Sequence[str]]]) -> JointTable:
+        """The table of ``(leg name, its joint names)`` pairs, leg after leg."""
+        names: list[str] = []
+        table: dict[str, tuple[int, ...]] = {}
+        for leg, joints in legs:
+            table[leg] = tuple(range(len(names), len(names) + len(joints)))
+            names += joints
+        return cls(tuple(names), table)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        """The index of joint ``name`` in every per-joint array."""
+        return self.names.index(name)
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,6 +222,17 @@ class RobotConfig:
         return tuple(j for leg in self.legs for j in leg.joints)
 
     @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The joints' names, leg after leg (the order of every per-joint array)."""
+        return tuple(j.name for j in self.joints)
+
+    @property
+    def joint_table(self) -> JointTable:
+        """The robot's joint table: the one source of joint names and legs."""
+        return JointTable.of_legs([(leg.name, [j.name for j in leg.joints])
+                                   for leg in self.legs])
+
+    @property
     def channels(self) -> tuple[str, ...]:
         return tuple(leg.channel for leg in self.legs)
 
@@ -263,11 +304,8 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
     legs: list[LegConfig] = []
     joint_names: dict[str, str] = {}
     channels: dict[str, str] = {}
-    for leg_sec in top.tables("legs", max_count=len(LEG_JOINTS)):
+    for leg_sec in top.tables("legs", max_count=p.MAX_LEG_SLOTS):
         leg_name = leg_sec.name("name")
-        if leg_name not in LEG_JOINTS:
-            raise leg_sec.error("name", f"not a leg of the robot ({', '.join(LEG_JOINTS)})",
-                                did_you_mean(leg_name, list(LEG_JOINTS), list_known=False))
         if leg_name in channels.values():
             raise leg_sec.error("name", "names a leg twice")
         channel = leg_sec.string("channel")
@@ -278,22 +316,13 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
             raise leg_sec.error("channel", f"is already the channel of leg {channels[channel]!r}")
         channels[channel] = leg_name
         kind = leg_sec.choice("controller", ControllerKind, default_kind)
-        own = [JOINT_NAMES[i] for i in LEG_JOINTS[leg_name]]
         joints: list[JointConfig] = []
         node_ids: dict[int, str] = {}
         for j_sec in leg_sec.tables("joints", max_count=p.JOINTS_PER_LEG):
             joint = _load_joint(j_sec)
             if joint.name in joint_names:
-                raise j_sec.error("name", "is used twice")
-            if joint.name not in own:
-                where = ("a joint of the robot" if joint.name not in JOINT_NAMES
-                         else f"a joint of leg {leg_name!r}")
-                raise j_sec.error("name", f"not {where} ({', '.join(own)})",
-                                  did_you_mean(joint.name, own, list_known=False))
-            slot = len(joints)
-            if joint.name != own[slot]:
-                raise j_sec.error("name", f"slot {slot} of leg {leg_name!r} is {own[slot]}"
-                                          f" (the torque frame's order is {', '.join(own)})")
+                raise j_sec.error("name",
+                                  f"is used twice (also in leg {joint_names[joint.name]!r})")
             if joint.node_id in node_ids:
                 raise j_sec.error("node_id", f"duplicates joint {node_ids[joint.node_id]!r} on"
                                              f" channel {channel!r}")
@@ -302,7 +331,7 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
             joints.append(joint)
         if len(joints) != p.JOINTS_PER_LEG:
             raise leg_sec.error("joints", f"has {len(joints)} joint(s); a leg's torque frame"
-                                          f" has {p.JOINTS_PER_LEG} slots ({', '.join(own)})")
+                                          f" has {p.JOINTS_PER_LEG} slots")
         leg_sec.done()
         legs.append(LegConfig(leg_name, channel, kind, tuple(joints)))
     return tuple(legs)

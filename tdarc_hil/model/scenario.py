@@ -31,7 +31,10 @@ Loading is strict: an unknown key, a wrong type or an out-of-range value raises
 ``faults[0].fraction`` (indices count from 0).
 
 Joint order everywhere: right hip, knee, ankle, then left hip, knee, ankle (the order of the
-legs and joints in ``configs/ccub.toml``), see :data:`JOINT_NAMES`.
+legs and joints in ``configs/ccub.toml``). A scenario resolves its joint names (``target``,
+the per-joint arrays) against the joint table of the robot it is run on
+(:attr:`tdarc_hil.model.config.RobotConfig.joint_table`, given as ``joints``); read without
+one, against the shipped robot's (:func:`default_joints`).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import enum
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -48,26 +52,22 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from drivers.protocol import JOINTS_PER_LEG
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.inputs import Table, value_error
+from tdarc_hil.model.config import JointTable
 
 FloatArray = NDArray[np.float64]
 Desired = tuple[FloatArray, FloatArray, FloatArray]
 
-JOINT_NAMES: tuple[str, ...] = (
-    "r_hip_pitch",
-    "r_knee",
-    "r_ankle_pitch",
-    "l_hip_pitch",
-    "l_knee",
-    "l_ankle_pitch",
-)
-"""The six controlled joints in the order of every (6,) array of this project."""
+@functools.cache
+def default_joints() -> JointTable:
+    """The joint table of the shipped robot (``configs/ccub.toml``), for a scenario read
+    without naming the robot it is for."""
+    from tdarc_hil.base.resources import config_path
+    from tdarc_hil.model.config import load_robot
 
-LEG_JOINTS: Mapping[str, tuple[int, ...]] = {"right": (0, 1, 2), "left": (3, 4, 5)}
-"""Indices into :data:`JOINT_NAMES` of each leg's hip, knee and ankle."""
-
-N_JOINTS = len(JOINT_NAMES)
+    return load_robot(config_path("ccub.toml")).joint_table
 
 DEFAULT_START_BLEND_S = 2.0
 """Blend time from the measured pose to the trajectory at arming, when the file gives none."""
@@ -128,7 +128,8 @@ class Phase:
 class Injection:
     """A fault to inject on the boards (a ``[[faults]]`` entry), in [``t_start_s``, ``t_end_s``).
 
-    ``joints`` holds the indices (into :data:`JOINT_NAMES`) of the boards ``target`` names.
+    ``joints`` holds the indices (into the robot's joint table) of the boards ``target``
+    names.
     The parameters a kind does not take are ``None``.
     """
 
@@ -168,11 +169,13 @@ class Scenario:
     name, description, duration_s
         From ``[scenario]``.
     home_q_rad, amplitude_rad
-        (6,) arrays of the trajectory, in :data:`JOINT_NAMES` order.
+        Per-joint arrays of the trajectory, in the order of ``joints``.
     period_s, ramp_s, start_blend_s
         From ``[trajectory]``.
     phases, injections
         Validated phases (covering ``[0, duration_s)``) and injections (``[[faults]]``).
+    joints
+        The joint table the scenario was resolved against (None: :func:`default_joints`).
     """
 
     __slots__ = (
@@ -183,6 +186,7 @@ class Scenario:
         "description",
         "duration_s",
         "injections",
+        "joints",
         "name",
         "period_s",
         "phases",
@@ -203,7 +207,10 @@ class Scenario:
         start_blend_s: float,
         phases: tuple[Phase, ...],
         injections: tuple[Injection, ...],
+        joints: JointTable | None = None,
     ) -> None:
+        self.joints = default_joints() if joints is None else joints
+        n = len(self.joints)
         self.name = name
         self.description = description
         self.duration_s = duration_s
@@ -212,8 +219,8 @@ class Scenario:
         self.start_blend_s = start_blend_s
         self.phases = phases
         self.injections = injections
-        self._home = np.array(home_q_rad, dtype=np.float64).reshape(N_JOINTS)
-        self._amp = np.array(amplitude_rad, dtype=np.float64).reshape(N_JOINTS)
+        self._home = np.array(home_q_rad, dtype=np.float64).reshape(n)
+        self._amp = np.array(amplitude_rad, dtype=np.float64).reshape(n)
         self._home.flags.writeable = False
         self._amp.flags.writeable = False
         self._omega = 2.0 * math.pi / period_s
@@ -229,6 +236,7 @@ class Scenario:
         q_min_rad: ArrayLike | None = None,
         q_max_rad: ArrayLike | None = None,
         dq_max_rad_s: ArrayLike | None = None,
+        joints: JointTable | None = None,
     ) -> Scenario:
         """Read and validate a scenario file (through :mod:`tdarc_hil.base.inputs`).
 
@@ -236,11 +244,14 @@ class Scenario:
         ----------
         path
             The TOML file.
+        joints
+            The joint table of the robot it is for (:attr:`RobotConfig.joint_table`);
+            None: the shipped robot's.
         q_min_rad, q_max_rad
-            Optional (6,) joint limits (from the robot config); the trajectory must stay
+            Optional per-joint limits (from the robot config); the trajectory must stay
             inside them.
         dq_max_rad_s
-            Optional (6,) velocity limits; the trajectory's peak velocity must stay within.
+            Optional per-joint velocity limits; the trajectory's peak velocity must stay within.
 
         Raises
         ------
@@ -251,7 +262,7 @@ class Scenario:
 
         data = read_toml(path, what="scenario")
         return cls.from_dict(data, source=str(path), q_min_rad=q_min_rad, q_max_rad=q_max_rad,
-                             dq_max_rad_s=dq_max_rad_s)
+                             dq_max_rad_s=dq_max_rad_s, joints=joints)
 
     @classmethod
     def from_dict(
@@ -262,25 +273,30 @@ class Scenario:
         q_min_rad: ArrayLike | None = None,
         q_max_rad: ArrayLike | None = None,
         dq_max_rad_s: ArrayLike | None = None,
+        joints: JointTable | None = None,
     ) -> Scenario:
         """Validate an already parsed scenario (``source`` names it in error messages)."""
-        sc = _scenario(data, source, q_min_rad, q_max_rad)
+        table = default_joints() if joints is None else joints
+        sc = _scenario(data, source, q_min_rad, q_max_rad, table)
         if dq_max_rad_s is not None:
             _check_velocity(sc, source, data, np.broadcast_to(
-                np.asarray(dq_max_rad_s, dtype=np.float64), (N_JOINTS,)))
+                np.asarray(dq_max_rad_s, dtype=np.float64), (len(table),)))
         return sc
 
     @classmethod
-    def from_record(cls, data: Mapping[str, Any], *, source: str = "<recording>") -> Scenario:
+    def from_record(cls, data: Mapping[str, Any], *, source: str = "<recording>",
+                    joints: JointTable | None = None) -> Scenario:
         """Rebuild the scenario a recording ran (:meth:`to_document`), validated like a file.
 
         The document is checked by the scenario file's own reader; only a run's phases may
         repeat their names (a long run plays its scenario over and over, see
         :meth:`repeated`). The form recordings had before (``home_q_rad``, phases with
-        ``t1_s``, faults with their ``joints``) is read too.
+        ``t1_s``, faults with their ``joints``) is read too. ``joints``: the recorded robot's
+        joint table (None: the shipped robot's).
         """
         doc = data if "scenario" in data else _document_of_old_record(data, source)
-        return _scenario(doc, source, None, None, recorded=True)
+        return _scenario(doc, source, None, None, default_joints() if joints is None
+                         else joints, recorded=True)
 
     def to_document(self) -> dict[str, Any]:
         """This scenario as the document of a scenario file (JSON-able; what a run records).
@@ -308,6 +324,14 @@ class Scenario:
                         "payload": p.payload} for p in self.phases],
             "faults": faults,
         }
+
+    def check_joints(self, names: Sequence[str], robot: str) -> None:
+        """Fail unless this scenario was read for the joints ``names`` of ``robot``."""
+        if self.joints.names != tuple(names):
+            raise ConfigError(
+                f"scenario {self.name!r} was read for the joints {', '.join(self.joints.names)};"
+                f" {robot} has {', '.join(names)} (read it with the robot's joint table)"
+            )
 
     def repeated(self, seconds: float) -> Scenario:
         """This scenario played over and over for ``seconds`` (a long run); itself if shorter.
@@ -340,7 +364,7 @@ class Scenario:
             name=self.name, description=f"{self.description} (x{reps})",
             duration_s=total, home_q_rad=self._home, amplitude_rad=self._amp,
             period_s=self.period_s, ramp_s=self.ramp_s, start_blend_s=self.start_blend_s,
-            phases=tuple(phases), injections=injections,
+            phases=tuple(phases), injections=injections, joints=self.joints,
         )
 
     # -- queries ----------------------------------------------------------------------------
@@ -386,7 +410,8 @@ class Scenario:
         """
         g0, g1, g2 = self._shape(t_s)
         if out is None:
-            out = (np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS))
+            n = len(self.joints)
+            out = (np.empty(n), np.empty(n), np.empty(n))
         q, dq, ddq = out
         np.multiply(self._amp, g0, out=q)
         q += self._home
@@ -510,9 +535,10 @@ class SmoothStart:
         q_max_rad: ArrayLike | None = None,
     ) -> None:
         q0 = np.array(q_start_rad, dtype=np.float64)
-        if q0.shape != (N_JOINTS,) or not np.all(np.isfinite(q0)):
+        n = len(scenario.joints)
+        if q0.shape != (n,) or not np.all(np.isfinite(q0)):
             raise ConfigError(
-                f"q_start_rad must be {N_JOINTS} finite angles, got {np.asarray(q_start_rad)!r}"
+                f"q_start_rad must be {n} finite angles, got {np.asarray(q_start_rad)!r}"
             )
         blend = scenario.start_blend_s if blend_s is None else float(blend_s)
         if not blend >= 0.0:
@@ -522,11 +548,11 @@ class SmoothStart:
         self.q_start_rad = q0
         self.t_start_s = float(t_start_s)
         self.blend_s = blend
-        self._out: Desired = (np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS))
+        self._out: Desired = (np.empty(n), np.empty(n), np.empty(n))
         self._lo = np.broadcast_to(np.asarray(
-            -np.inf if q_min_rad is None else q_min_rad, dtype=np.float64), (N_JOINTS,))
+            -np.inf if q_min_rad is None else q_min_rad, dtype=np.float64), (n,))
         self._hi = np.broadcast_to(np.asarray(
-            np.inf if q_max_rad is None else q_max_rad, dtype=np.float64), (N_JOINTS,))
+            np.inf if q_max_rad is None else q_max_rad, dtype=np.float64), (n,))
         self.holds = 0
         # the same, as Python floats, for :meth:`desired_floats`
         self._amp_f: list[float] = scenario.amplitude_rad.tolist()
@@ -588,10 +614,12 @@ class SmoothStart:
 # -- strict parsing (through :class:`tdarc_hil.base.inputs.Table`) ---------------------------
 
 
-def parse_injection(row: Mapping[str, Any], *, source: str, where: str,
-                    duration_s: float) -> Injection:
-    """One ``[[faults]]`` entry, checked as in a scenario file (also the emulator's injection)."""
-    return _injection(Table(dict(row), source, where), duration_s, JOINT_NAMES, LEG_JOINTS)
+def parse_injection(row: Mapping[str, Any], *, source: str, where: str, duration_s: float,
+                    joints: JointTable | None = None) -> Injection:
+    """One ``[[faults]]`` entry, checked as in a scenario file (also the emulator's injection);
+    ``target`` resolved against ``joints`` (None: the shipped robot's)."""
+    return _injection(Table(dict(row), source, where), duration_s,
+                      default_joints() if joints is None else joints)
 
 
 def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
@@ -600,7 +628,7 @@ def _check_velocity(sc: Scenario, source: str, data: Mapping[str, Any],
     horizon = min(sc.duration_s, sc.ramp_s + 2.0 * sc.period_s)
     t = np.linspace(0.0, horizon, max(2, min(200_000, round(horizon * 1000.0) + 1)))
     peak = np.abs(sc.sample(t)[1]).max(axis=0)
-    for j, joint in enumerate(JOINT_NAMES):
+    for j, joint in enumerate(sc.joints.names):
         if peak[j] > dq_max[j]:
             raise value_error(
                 source, "trajectory.period_s", data["trajectory"]["period_s"],
@@ -630,7 +658,11 @@ def _document_of_old_record(d: Mapping[str, Any], source: str) -> dict[str, Any]
 
 
 def _joint_vector(traj: Table, key: str, n_joints: int, per_leg: int) -> FloatArray:
-    """``per_leg`` values (hip, knee, ankle of every leg alike) or one per joint."""
+    """``per_leg`` values (hip, knee, ankle of every leg alike) or one per joint.
+
+    ``per_leg`` is the torque frame's :data:`drivers.protocol.JOINTS_PER_LEG`: every leg of a
+    robot config has that many joints.
+    """
     xs = traj.numbers(key, (per_leg, n_joints), ge=-_MAX_ANGLE_RAD, le=_MAX_ANGLE_RAD,
                       unit="rad", hint=f"{per_leg} or {n_joints} angles",
                       what=f"{per_leg} (hip, knee, ankle) or {n_joints} (right, left) numbers")
@@ -644,6 +676,7 @@ def _scenario(
     source: str,
     q_min_rad: ArrayLike | None,
     q_max_rad: ArrayLike | None,
+    joints: JointTable,
     *,
     recorded: bool = False,
 ) -> Scenario:
@@ -664,13 +697,13 @@ def _scenario(
     ramp_s = traj.number("ramp_s", period_s, gt=0.0, le=600.0, unit="s")
     start_blend_s = traj.number("start_blend_s", DEFAULT_START_BLEND_S, ge=0.0, le=60.0,
                                 unit="s")
-    home = _joint_vector(traj, "home_rad", N_JOINTS, 3)
-    amp = _joint_vector(traj, "amplitude_rad", N_JOINTS, 3)
-    _check_limits(traj, home, amp, q_min_rad, q_max_rad)
+    home = _joint_vector(traj, "home_rad", len(joints), JOINTS_PER_LEG)
+    amp = _joint_vector(traj, "amplitude_rad", len(joints), JOINTS_PER_LEG)
+    _check_limits(traj, joints, home, amp, q_min_rad, q_max_rad)
     traj.done()
 
     phases = _phases(top, duration_s, recorded=recorded)
-    injections = tuple(_injection(row, duration_s, JOINT_NAMES, LEG_JOINTS)
+    injections = tuple(_injection(row, duration_s, joints)
                        for row in top.tables("faults", min_count=0, max_count=_MAX_ROWS))
     top.done()
     return Scenario(
@@ -684,11 +717,13 @@ def _scenario(
         start_blend_s=start_blend_s,
         phases=phases,
         injections=injections,
+        joints=joints,
     )
 
 
 def _check_limits(
     traj: Table,
+    joints: JointTable,
     home: FloatArray,
     amp: FloatArray,
     q_min_rad: ArrayLike | None,
@@ -699,7 +734,7 @@ def _check_limits(
         return
     lo = np.broadcast_to(np.asarray(-np.inf if q_min_rad is None else q_min_rad), home.shape)
     hi = np.broadcast_to(np.asarray(np.inf if q_max_rad is None else q_max_rad), home.shape)
-    for j, joint in enumerate(JOINT_NAMES):
+    for j, joint in enumerate(joints.names):
         for key, q in (("home_rad", home[j]), ("amplitude_rad", home[j] + amp[j])):
             if not lo[j] <= q <= hi[j]:
                 raise traj.error(key, f"joint {joint} reaches {q:.3f} rad, outside its limits "
@@ -732,13 +767,9 @@ def _phases(top: Table, duration_s: float, *, recorded: bool) -> tuple[Phase, ..
     )
 
 
-def _injection(
-    row: Table,
-    duration_s: float,
-    joint_names: Sequence[str],
-    legs: Mapping[str, tuple[int, ...]],
-) -> Injection:
+def _injection(row: Table, duration_s: float, joints: JointTable) -> Injection:
     """One ``[[faults]]`` entry; ``target`` resolved against the robot's joints and legs."""
+    joint_names, legs = joints.names, joints.legs
     kinds = [k.value for k in InjectionKind]
     kind = InjectionKind(row.one_of("kind", kinds, hint=f"one of {', '.join(kinds)}"))
     params = _INJECTION_PARAMS[kind]
@@ -755,11 +786,11 @@ def _injection(
     else:
         target = row.one_of("target", ["all", *legs, *joint_names], "all")
     if target == "all":
-        joints: tuple[int, ...] = tuple(range(len(joint_names)))
+        joints_hit: tuple[int, ...] = tuple(range(len(joint_names)))
     elif target in legs:
-        joints = tuple(legs[target])
+        joints_hit = tuple(legs[target])
     else:
-        joints = (list(joint_names).index(target),)
+        joints_hit = (joint_names.index(target),)
     hint = f"for {kind.value}"
     fraction = (row.number("fraction", gt=0.0, le=1.0, hint=hint)
                 if "fraction" in params else None)
@@ -767,5 +798,5 @@ def _injection(
                if "delay_s" in params else None)
     code = row.integer("code", ge=1, le=255, hint=hint) if "code" in params else None
     row.done()
-    return Injection(kind=kind, t_start_s=t_start, t_end_s=t_end, target=target, joints=joints,
-                     fraction=fraction, delay_s=delay_s, code=code)
+    return Injection(kind=kind, t_start_s=t_start, t_end_s=t_end, target=target,
+                     joints=joints_hit, fraction=fraction, delay_s=delay_s, code=code)

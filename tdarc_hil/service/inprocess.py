@@ -80,7 +80,7 @@ def run_in_process(
     cfg = cfg.with_interface(BusInterface.VIRTUAL).with_channels(
         [f"{tag}-{leg.name}" for leg in cfg.legs])
     cycles = round(seconds / cfg.period_s)
-    rec = RunRecorder(cycles + 8, n_legs=len(cfg.legs))
+    rec = RunRecorder(cycles + 8, n_joints=len(cfg.joints), n_legs=len(cfg.legs))
     every = max(1, cycles // 200)
 
 

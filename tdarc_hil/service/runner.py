@@ -102,7 +102,7 @@ def run(
     check_startup(cfg)
     notifier = Notifier()
     clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
-    tracking = TrackingStats() if opts.summary_path is not None else None
+    tracking = TrackingStats(cfg.joint_names) if opts.summary_path is not None else None
     session = Session(
         cfg, scenario, clock, buses=buses, telemetry=opts.telemetry, avoid_cpus=opts.cpus,
         control=opts.control_socket, sinks=[*sinks, *([] if tracking is None else [tracking])],

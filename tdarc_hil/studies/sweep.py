@@ -717,7 +717,7 @@ def _emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
 
     from tdarc_hil.model.config import robot_from_dict
     from tdarc_hil.model.params import ControllerKind
-    from tdarc_hil.model.scenario import JOINT_NAMES, Scenario
+    from tdarc_hil.model.scenario import Scenario
 
     files = context["files"]
     robot = copy.deepcopy(files[str(params["config"])]["data"])
@@ -733,11 +733,10 @@ def _emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
     cfg = robot_from_dict(robot, files[str(params["config"])]["path"])
     if params.get("controller") is not None:
         cfg = cfg.with_controller(ControllerKind(str(params["controller"])))
-    by_name = {j.name: j for j in cfg.joints}
-    q_min = [by_name[n].q_min_rad if n in by_name else -3.14 for n in JOINT_NAMES]
-    q_max = [by_name[n].q_max_rad if n in by_name else 3.14 for n in JOINT_NAMES]
     scenario = Scenario.from_dict(scen, source=files[str(params["scenario"])]["path"],
-                                  q_min_rad=q_min, q_max_rad=q_max)
+                                  joints=cfg.joint_table,
+                                  q_min_rad=[j.q_min_rad for j in cfg.joints],
+                                  q_max_rad=[j.q_max_rad for j in cfg.joints])
     seconds = float(params["seconds"]) if "seconds" in params else scenario.duration_s
     return cfg, scenario, seconds
 
@@ -824,11 +823,8 @@ class _EmulatorKind(_Kind):
         sel = rec.view("state") == DaemonState.RUNNING
         e = rec.view("q_d")[sel] - rec.view("q")[sel]
         tau = rec.view("tau")[sel]
-        from tdarc_hil.model.scenario import JOINT_NAMES
-
-        col = {name: i for i, name in enumerate(JOINT_NAMES)}
-        for j in cfg.joints:
-            m = joint_metrics(e[:, col[j.name]], tau[:, col[j.name]])
+        for col, j in enumerate(cfg.joints):
+            m = joint_metrics(e[:, col], tau[:, col])
             if "error" in groups:
                 out[f"{j.name}.rms_error_deg"] = _finite_or_none(m.rms_error_deg)
                 out[f"{j.name}.max_abs_error_deg"] = _finite_or_none(m.max_abs_error_deg)

@@ -51,7 +51,7 @@ from tdarc_hil.loop.daemon import COUNTER_FIELDS, DaemonState
 from tdarc_hil.loop.latency import CAUSES
 
 if TYPE_CHECKING:
-    from tdarc_hil.model.config import RobotConfig
+    from tdarc_hil.model.config import JointTable, RobotConfig
     from tdarc_hil.model.scenario import Scenario
 
 __all__ = [
@@ -320,14 +320,13 @@ def run_meta(cfg: RobotConfig, scenario: Scenario, *, lockstep: bool) -> dict[st
     """The run's description (:data:`META_RUN`), read by the worker, the live server and
     ``report``."""
     from tdarc_hil import __version__
-    from tdarc_hil.model.scenario import JOINT_NAMES
 
     c = cfg.controller
     return {
         "robot": cfg.name,
         "period_s": cfg.period_s,
         "lockstep": lockstep,
-        "joint_names": list(JOINT_NAMES),
+        "joint_names": list(cfg.joint_names),
         "legs": [{"name": leg.name, "channel": leg.channel, "controller": leg.controller.value,
                   "joints": [j.name for j in leg.joints]} for leg in cfg.legs],
         "controller": {"mbar": c.mbar, "kp": c.kp, "kd": c.kd, "q": c.q_lyap, "eps": c.eps,
@@ -354,9 +353,13 @@ def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
     return sc.to_document()
 
 
-def scenario_from_dict(d: dict[str, Any], *, source: str = "<recording>") -> Scenario:
+def scenario_from_dict(d: dict[str, Any], *, source: str = "<recording>",
+                       joints: JointTable | None = None) -> Scenario:
     """A recorded scenario, validated by the scenario file's reader
     (:meth:`~tdarc_hil.model.scenario.Scenario.from_record`; the form of older recordings too).
+
+    ``joints``: the recorded robot's joint table (the metadata's ``legs``), against which the
+    scenario's targets resolve; None: the shipped robot's.
 
     Raises
     ------
@@ -365,4 +368,4 @@ def scenario_from_dict(d: dict[str, Any], *, source: str = "<recording>") -> Sce
     """
     from tdarc_hil.model.scenario import Scenario
 
-    return Scenario.from_record(d, source=source)
+    return Scenario.from_record(d, source=source, joints=joints)

@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 from tdarc_hil.analysis.record import RunRecorder
 from tdarc_hil.base.errors import RecordingError
 from tdarc_hil.loop.daemon import DaemonState
+from tdarc_hil.model.config import JointTable
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.telemetry import schemas
 from tdarc_hil.telemetry.contract import (
@@ -631,7 +632,10 @@ def _assemble(
     scenario = None
     if "scenario" in meta:
         try:
-            scenario = scenario_from_dict(meta["scenario"], source=f"{path} (recorded scenario)")
+            joints = JointTable.of_legs([(str(leg["name"]), [str(j) for j in leg["joints"]])
+                                         for leg in legs])
+            scenario = scenario_from_dict(meta["scenario"], source=f"{path} (recorded scenario)",
+                                          joints=joints)
         except ValueError as err:  # ConfigError: named file, key, value and limit
             problems.append(f"the recorded scenario cannot be rebuilt: {err}")
     return RecordedRun(

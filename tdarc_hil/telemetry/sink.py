@@ -308,9 +308,7 @@ class TelemetrySink(DaemonSink):
         TelemetryError
             The worker could not open Zenoh or the MCAP file (the message says why).
         """
-        from tdarc_hil.model.scenario import JOINT_NAMES
-
-        n_joints, n_legs = len(JOINT_NAMES), len(cfg.legs)
+        n_joints, n_legs = len(cfg.joints), len(cfg.legs)
         cycles = ShmRing(cycle_dtype(n_joints, n_legs), options.ring_cycles)
         try:
             events = ShmRing(EVENT_DTYPE, max(16, 1 << (options.event_slots - 1).bit_length()))

@@ -76,7 +76,6 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
     try:
         from tdarc_hil.control.kernel import GAIN_NAMES
         from tdarc_hil.model.params import ControllerKind
-        from tdarc_hil.model.scenario import JOINT_NAMES
         from tdarc_hil.service.inprocess import run_in_process
 
         ns = argparse.Namespace(**args)  # the same options as the parent's
@@ -97,7 +96,7 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
         d = result.daemon
         step = max(1, rec.n // PLOT_POINTS)
         out.put(("result", kind, {
-            "joints": whole_run_metrics(rec, JOINT_NAMES),
+            "joints": whole_run_metrics(rec, cfg.joint_names),
             "wall_s": result.wall_s, "cycles": d.cycle,
             "fault": None if d.fault is None else d.fault.message,
             "gains_max": dict(zip(GAIN_NAMES, gains.max(axis=(0, 1)).tolist(), strict=True))

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
                    f" `tdarc-hil report {mcap}` reads it back\n")
     long_run = None
     if seconds >= 2 * LONG_RUN_MINUTE_S and d.fault is None:
-        long_run = long_run_summary(result.recorder, LONG_RUN_MINUTE_S)
+        long_run = long_run_summary(result.recorder, cfg.joint_names, LONG_RUN_MINUTE_S)
         header += "\nfirst vs last minute, RMS error (deg): " + ", ".join(
             f"{name} {long_run['first_minute'][name]['rms_error_deg']:.4f} ->"
             f" {long_run['last_minute'][name]['rms_error_deg']:.4f}"
