@@ -380,10 +380,20 @@ class LegKernel:
         if not math.isfinite(0.0 + u0 + u1 + u2):
             return None
         # saturation and envelopes, as :meth:`step`
-        tau_max, lo, hi, dq_max = self._tau_max, self._lo, self._hi, self._dq_max
-        out = [_limit(u0, tau_max[0], q0, dq[0], lo[0], hi[0], dq_max[0]),
-               _limit(u1, tau_max[1], q1, dq[1], lo[1], hi[1], dq_max[1]),
-               _limit(u2, tau_max[2], q2, dq[2], lo[2], hi[2], dq_max[2])]
+        (m0, m1, m2), (lo0, lo1, lo2) = self._tau_max, self._lo
+        (hi0, hi1, hi2), (dm0, dm1, dm2) = self._hi, self._dq_max
+        w0, w1, w2 = dq
+        u0 = m0 if u0 > m0 else -m0 if u0 < -m0 else u0
+        u1 = m1 if u1 > m1 else -m1 if u1 < -m1 else u1
+        u2 = m2 if u2 > m2 else -m2 if u2 < -m2 else u2
+        # inside every envelope (the common case) nothing more; else as _limit
+        if not (lo0 < q0 < hi0 and -dm0 < w0 < dm0):
+            u0 = _limit(u0, m0, q0, w0, lo0, hi0, dm0)
+        if not (lo1 < q1 < hi1 and -dm1 < w1 < dm1):
+            u1 = _limit(u1, m1, q1, w1, lo1, hi1, dm1)
+        if not (lo2 < q2 < hi2 and -dm2 < w2 < dm2):
+            u2 = _limit(u2, m2, q2, w2, lo2, hi2, dm2)
+        out = [u0, u1, u2]
         if self._torque_scale != 1.0:
             scale = self._torque_scale
             out = [t * scale for t in out]

@@ -766,7 +766,10 @@ class Daemon:
     def _check_fresh(self, now_ns: int) -> None:
         if self.state is DaemonState.FAULT:
             return
+        stale_ns = self.stale_ns
         for leg in self.legs:
+            if now_ns - min(leg.stamp_ns) <= stale_ns:
+                continue  # none is stale (a joint never heard has the oldest stamp of all)
             for i, (heard, stamp_ns) in enumerate(zip(leg.heard, leg.stamp_ns, strict=True)):
                 if not heard:
                     continue
@@ -864,7 +867,7 @@ class Daemon:
             self.raise_fault(FaultReason.NON_FINITE,
                              f"leg {leg.cfg.name!r}: control law gave {bad}")
             return False
-        leg.tau_cmd[:] = tau  # after the limits and the torque scale
+        leg.tau_cmd = tau  # after the limits and the torque scale (a new list each sample)
         return True
 
     def _safe_torque(self) -> None:
