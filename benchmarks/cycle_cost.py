@@ -1,0 +1,90 @@
+"""The daemon's cycle on the echo bus, back to back: its compute and CPU time without sleeps.
+
+``tdarc-hil bench --interface echo`` times the real-time loop, whose figures on a shared VM
+depend on what the host does while the loop sleeps (caches, frequency, other guests). This
+runs the same :class:`~tdarc_hil.loop.daemon.Daemon` on the same
+:class:`~tdarc_hil.service.bench.EchoBus` with a clock that does not sleep, so every cycle
+starts warm: ``compute`` (replies in -> torque frames out, the bench's figure), end-to-end
+and the CPU time of the thread per cycle (``time.thread_time``), for TDARC and for the bare
+exchange (``bypass_law``), ``--repeat`` times each, alternating. What it gives is the code's
+cost, the floor under the bench's figures.
+
+Usage: ``python benchmarks/cycle_cost.py [--cycles 10000] [--repeat 3]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import statistics
+import time
+
+from tdarc_hil.base.resources import config_path
+from tdarc_hil.loop.daemon import Daemon, DaemonState
+from tdarc_hil.loop.timing import MonotonicClock
+from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.bench import EchoBus
+
+
+class _NoSleep(MonotonicClock):
+    """CLOCK_MONOTONIC whose sleeps return at once: the next cycle starts now."""
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        return time.monotonic_ns()
+
+
+def _run(bypass: bool, cycles: int) -> tuple[float, float, float]:
+    """compute p50, end-to-end p50 (us) and thread CPU per cycle (us) of one run."""
+    cfg = load_robot(config_path("ccub.toml"))
+    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
+        cfg.safety, max_overruns=1 << 30, stale_periods=1000))
+    scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    buses = [EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
+    try:
+        daemon = Daemon(cfg, scenario, buses, _NoSleep(), auto_arm=True, bypass_law=bypass)
+        while daemon.state is not DaemonState.RUNNING:
+            daemon.step()
+        for _ in range(2000):  # the estimator and the adaptive gains settled
+            daemon.step()
+        daemon.compute.reset()
+        daemon.end_to_end.reset()
+        cpu0 = time.thread_time()
+        for _ in range(cycles):
+            daemon.step()
+        cpu_us = (time.thread_time() - cpu0) / cycles * 1e6
+        return (daemon.compute.percentiles().p50_us, daemon.end_to_end.percentiles().p50_us,
+                cpu_us)
+    finally:
+        for bus in buses:
+            bus.close()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=10_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    runs: dict[str, list[tuple[float, float, float]]] = {"tdarc": [], "bare": []}
+    load = [os.getloadavg()[0]]
+    for _ in range(args.repeat):
+        for name, rows in runs.items():
+            rows.append(_run(name == "bare", args.cycles))
+            load.append(os.getloadavg()[0])
+    for name, rows in runs.items():
+        cols = list(zip(*rows, strict=True))
+        print(f"{name:5s} " + ", ".join(
+            f"{what} median {statistics.median(c):.1f} ({min(c):.1f}-{max(c):.1f})"
+            for what, c in zip(("compute p50 us", "end-to-end p50 us", "CPU us/cycle"), cols,
+                               strict=True)))
+    t = statistics.median(r[1] for r in runs["tdarc"])
+    b = statistics.median(r[1] for r in runs["bare"])
+    print(f"end-to-end p50 TDARC / bare {t / b:.2f}; {args.repeat} runs of {args.cycles}"
+          f" cycles each; host load average {min(load):.1f}-{max(load):.1f} on"
+          f" {os.cpu_count()} CPUs")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
