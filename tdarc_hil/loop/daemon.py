@@ -683,7 +683,11 @@ class Daemon:
                     break
             elif self.clock.now_ns() >= deadline_ns:
                 break
-            if rx_ns is None and not self._wait_rx(deadline_ns) and self._synchronous:
+            # wait on the buses still owing replies only: a bus without a descriptor is waited
+            # on in slices, one bus after the other, and one already complete would hold up
+            # the rest (what else arrives on it is drained after any wake-up all the same)
+            owing = [leg.bus for leg in legs if leg.n_fresh < len(leg.names)]
+            if rx_ns is None and not self._wait_rx(deadline_ns, owing) and self._synchronous:
                 break  # the peers have had their turn: nothing more is coming this cycle
         if all(leg.n_fresh == len(leg.names) for leg in legs):
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
@@ -710,14 +714,15 @@ class Daemon:
                     self._handle(leg, fr, counter, rx_ns)
         return rx_ns
 
-    def _wait_rx(self, deadline_ns: int) -> bool:
-        """Block until a bus may have a frame or a short while passes; True if one may."""
+    def _wait_rx(self, deadline_ns: int, buses: Sequence[CanBus]) -> bool:
+        """Block until one of ``buses`` may have a frame or a short while passes; True if
+        one may."""
         if self.lockstep:
             timeout_s = 0.0005
         else:
             timeout_s = max(0.0, (deadline_ns - self.clock.now_ns()) * 1e-9)
         try:
-            return wait_any(self._buses, timeout_s)
+            return wait_any(buses, timeout_s)
         except BusError:
             return True  # the drain that follows meets the error on its leg and faults
 
