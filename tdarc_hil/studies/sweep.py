@@ -125,40 +125,27 @@ class ParamSpec:
     doc: str = ""
 
     def check(self, where: str, name: str, value: object) -> Scalar:
-        """The value converted to the parameter's type; SweepError naming it otherwise."""
-        v = self._convert(where, name, value)
-        if isinstance(v, float | int) and not isinstance(v, bool):
-            x = float(v)
-            for bound, op, ok in ((self.gt, ">", self.gt is None or x > self.gt),
-                                  (self.ge, ">=", self.ge is None or x >= self.ge),
-                                  (self.le, "<=", self.le is None or x <= self.le)):
-                if not ok:
-                    raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be {op}"
-                                     f" {bound:g}")
-        return v
+        """The value converted to the parameter's type; SweepError naming it otherwise.
 
-    def _convert(self, where: str, name: str, value: object) -> Scalar:
-        number = isinstance(value, int | float) and not isinstance(value, bool)
-        if self.type is float:
-            if not number or not math.isfinite(float(value)):  # type: ignore[arg-type]
-                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be a finite number")
-            return float(value)  # type: ignore[arg-type]
-        if self.type is int:
-            if not (number and isinstance(value, int)):
-                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be an integer")
-            return value
-        if self.type is str:
-            if not isinstance(value, str) or not value:
-                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be a non-empty"
-                                 " string")
-            if self.choices and value not in self.choices:
-                close = did_you_mean(value, self.choices, list_known=False)
-                raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be one of"
-                                 f" {', '.join(self.choices)}" + (f"; {close}" if close else ""))
-            return value
-        if not isinstance(value, bool):
-            raise SweepError(f"{where}: {name} = {fmt_value(value)}: must be true or false")
-        return value
+        Read by the strict reader of every input (:class:`~tdarc_hil.base.inputs.Table`),
+        so the message is theirs: ``<where>: <name> = <value>: <problem with the limit>``.
+        """
+        sec = Table({name: value}, where)
+        try:
+            if self.type is float:
+                return sec.number(name, gt=self.gt, ge=self.ge, le=self.le)
+            if self.type is int:
+                lo = (math.floor(self.gt) + 1 if self.gt is not None
+                      else None if self.ge is None else math.ceil(self.ge))
+                return sec.integer(name, ge=lo,
+                                   le=None if self.le is None else math.floor(self.le))
+            if self.type is str:
+                return sec.one_of(name, self.choices) if self.choices else sec.string(name)
+            return sec.boolean(name)
+        except SweepError:
+            raise
+        except ConfigError as err:
+            raise SweepError(str(err)) from err
 
 
 _CONTROLLERS = ("tdc", "artdc", "tdarc")
@@ -301,10 +288,7 @@ def _opt_string(sec: Table, key: str) -> str:
 
 def _keys(sec: Table, key: str) -> list[str]:
     """The keys of the sub-table ``key`` (empty if absent)."""
-    raw = sec.get(key, {})
-    if not isinstance(raw, dict):
-        raise sec.error(key, "must be a table")
-    return list(raw)
+    return sec.table(key, {}).keys()
 
 
 def _axis(sec: Table) -> Axis:  # noqa: PLR0912 - one form after another
