@@ -55,6 +55,7 @@ class EmulatorStats:
     physics_steps: int = 0  #: calls of the physics step (periods, or real-time sub-steps)
     lockstep_periods: int = 0  #: lock-step periods simulated and answered on every bus
     overruns: int = 0  #: real time: times the physics fell behind and dropped time
+    dropped_s: float = 0.0  #: real time: the time dropped at those overruns, s
     #: CPU time of the thread(s) that ran :meth:`Emulator.run`, s; served in-process, the
     #: time of its turns in the caller's thread (no system call per turn: a CPU-time clock
     #: costs a few microseconds a call there, a measurable share of a lock-step period)

@@ -351,7 +351,8 @@ class Emulator:
             s.cpu_s += time.thread_time() - cpu0
             log.info(
                 "emulator stopped at t = %.3f s: %d syncs, %d frames in (%d undecodable),"
-                " %d out (%d dropped by full queues), %d overruns, %d faults injected",
+                " %d out (%d dropped by full queues), %d overruns (%.3f s dropped),"
+                " %d faults injected",
                 self.time_s,
                 s.syncs,
                 s.rx_frames,
@@ -359,6 +360,7 @@ class Emulator:
                 s.tx_frames,
                 s.tx_dropped,
                 s.overruns,
+                s.dropped_s,
                 self.injector.total(),
             )
 

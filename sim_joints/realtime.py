@@ -52,6 +52,7 @@ class RealtimeDriver:
                 with lock:
                     if behind > MAX_CATCHUP_SUBSTEPS:
                         core.stats.overruns += 1
+                        core.stats.dropped_s += (behind - 1) * sub_ns * 1e-9
                         self._lag_ns += (behind - 1) * sub_ns
                         next_ns += (behind - 1) * sub_ns
                         behind = 1

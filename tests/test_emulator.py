@@ -496,9 +496,9 @@ def test_direct_stepping_without_the_loop(
     master = Master(robot, emu, net)
     try:
         master.command(p.Command.ARM)
-        assert testing.process_frames(emu, ) == 2
+        assert testing.process_frames(emu) == 2
         master.torque(0, (1.0,) * 6)
-        testing.process_frames(emu, )
+        testing.process_frames(emu)
         testing.step_lockstep(emu, 0)
         frames = master.drain()
         assert [len(states(f)) for f in frames] == [3, 3]
@@ -556,13 +556,14 @@ def test_real_time_answers_after_the_reply_latency(robot: RobotConfig, s1: Scena
                         got.append(rx)
             sim = emu.time_s
             steps = emu.stats.physics_steps
+            dropped = emu.stats.dropped_s
             elapsed = time.monotonic() - t0
         assert len(got) == 6
         assert {p.decode(rx.can_id, rx.data).counter for rx in got} == {12}  # type: ignore[union-attr]
         assert min(rx.stamp_ns for rx in got) - sent_ns >= 2_000_000
         # the physics follows the wall clock (within the sub-step and the test's slack)
         # (loose: a stalled host makes the emulator drop time, counted as overruns)
-        assert 0.05 < sim <= elapsed + 0.001
+        assert 0.05 < sim <= sim + dropped <= elapsed + 0.001
         assert abs(steps - round(sim / 0.0005)) <= 1  # 0.5 ms sub-steps (read a moment apart)
     finally:
         master.close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
@@ -172,6 +173,15 @@ def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(
     daemon.popen.wait()
     time.sleep(5 * WATCHDOG_S + 0.2)  # several watchdog times and heartbeat periods
     frames = stop_candump(dump)
+    # a host too busy to run the guest stalls the emulator, which then drops the lost time
+    # (counted, and logged when it stops): its boards' clock falls behind the wall clock by it
+    emulator = next(proc for proc in procs.procs if proc.name == "sim-joints")
+    emulator.popen.send_signal(signal.SIGTERM)
+    assert emulator.wait(30) == 0, emulator.text()
+    overruns = re.search(r"(\d+) overruns \(([0-9.]+) s dropped\)", emulator.text())
+    assert overruns, emulator.text()
+    dropped_s = float(overruns[2])
+    print(f"\nthe emulator dropped {dropped_s * 1e3:.1f} ms at {overruns[1]} overruns")
     watchdog_s = WATCHDOG_S
     for channel in (VCAN0, VCAN1):
         on_bus = [f for f in frames if f.channel == channel]
@@ -184,8 +194,9 @@ def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(
             latency = emcy[0].t_s - last_torque
             print(f"\n{channel} board {node}: watchdog EMCY {latency * 1e3:.1f} ms after the"
                   " last torque frame")
-            # the watchdog time plus the board's polling and the guest's scheduling
-            assert watchdog_s <= latency + 0.002 and latency < watchdog_s + 0.1
+            # the watchdog time plus the board's polling and the guest's scheduling, plus the
+            # time the emulator dropped (its clock is behind by that much; 0 on a quiet host)
+            assert watchdog_s <= latency + 0.002 and latency < watchdog_s + 0.1 + dropped_s
             beats = [p.parse_heartbeat(f.can_id, f.data) for f in on_bus
                      if f.can_id == p.HEARTBEAT_BASE + node and f.t_s > emcy[0].t_s]
             assert beats and all(b.state is p.BoardState.WATCHDOG_TIMEOUT for b in beats)
