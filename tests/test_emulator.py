@@ -561,9 +561,9 @@ def test_real_time_answers_after_the_reply_latency(robot: RobotConfig, s1: Scena
         assert len(got) == 6
         assert {p.decode(rx.can_id, rx.data).counter for rx in got} == {12}  # type: ignore[union-attr]
         assert min(rx.stamp_ns for rx in got) - sent_ns >= 2_000_000
-        # the physics follows the wall clock (within the sub-step and the test's slack)
-        # (loose: a stalled host makes the emulator drop time, counted as overruns)
-        assert 0.05 < sim <= sim + dropped <= elapsed + 0.001
+        # the physics follows the wall clock (within the sub-step and the test's slack), but for
+        # the time a stalled host made the emulator drop (counted as overruns, and dropped_s)
+        assert 0.05 < sim + dropped <= elapsed + 0.001
         assert abs(steps - round(sim / 0.0005)) <= 1  # 0.5 ms sub-steps (read a moment apart)
     finally:
         master.close()
