@@ -9,8 +9,9 @@ A scenario file (``configs/scenarios/*.toml``) describes one run of the paper's 
 
         q_d(t) = home + amplitude * r(t) * (1 - cos(2 pi t / period_s)) / 2
 
-    ``home_rad`` and ``amplitude_rad`` hold 3 values (hip, knee, ankle; both legs alike) or 6
-    (right hip, knee, ankle, then left). ``r(t)`` is the C2 "smootherstep" ramp
+    ``home_rad`` and ``amplitude_rad`` hold 3 values (hip, knee, ankle: every leg alike, a
+    leg's torque-frame slots) or one per joint of the robot (for the cCub 6: right hip, knee,
+    ankle, then left). ``r(t)`` is the C2 "smootherstep" ramp
     ``6u^5 - 15u^4 + 10u^3``, ``u = t / ramp_s``, so that q, dq, ddq (and the jerk) start at
     ``home`` and zero. The derivatives are analytic. ``start_blend_s`` is the default blend
     time of :class:`SmoothStart` (arming from the measured pose).
