@@ -316,7 +316,7 @@ def test_silence_board_takes_one_joint(tmp_path: Path) -> None:
             "home_rad = [0.2, -0.4, 0.2]",
             "home_rad = [0.2, -0.4]",
             "trajectory.home_rad = [0.2, -0.4]: must be a list of 3 (hip, knee, ankle) or 6"
-            " (right, left) numbers",
+            " (one per joint) numbers",
         ),
         (
             "home_rad = [0.2, -0.4, 0.2]",

@@ -666,7 +666,7 @@ def _joint_vector(traj: Table, key: str, n_joints: int, per_leg: int) -> FloatAr
     """
     xs = traj.numbers(key, (per_leg, n_joints), ge=-_MAX_ANGLE_RAD, le=_MAX_ANGLE_RAD,
                       unit="rad", hint=f"{per_leg} or {n_joints} angles",
-                      what=f"{per_leg} (hip, knee, ankle) or {n_joints} (right, left) numbers")
+                      what=f"{per_leg} (hip, knee, ankle) or {n_joints} (one per joint) numbers")
     if len(xs) == per_leg:
         xs = xs * (n_joints // per_leg)
     return np.array(xs, dtype=np.float64)
