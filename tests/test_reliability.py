@@ -374,7 +374,9 @@ def test_a_full_disk_stops_the_recording_with_a_clear_error_and_not_the_loop(
 ) -> None:
     cfg = load_robot(config_path("ccub.toml"))
     caplog.set_level(logging.ERROR)
-    with tiny_filesystem(tmp_path / "full", "48k") as fs:
+    # 160 KiB hold the file's start and a few chunks (a block of 250 cycles is 35-45 KiB on
+    # disk) but not the 3 s run (about 460 KiB): the disk fills part way, whatever the speed
+    with tiny_filesystem(tmp_path / "full", "160k") as fs:
         path = fs / "run.mcap"
         run = run_in_process(cfg, scenario(), 3.0, telemetry=TelemetryOptions(
             publish=False, record_path=path, flush_s=0.05))
@@ -394,7 +396,7 @@ def test_a_full_disk_stops_the_recording_with_a_clear_error_and_not_the_loop(
     assert "\n" not in str(sink["worker_error"]).strip()
     assert "telemetry worker pid" in caplog.text and "No space left on device" in caplog.text
     # what reached the disk is readable: a prefix of the run, the damage named
-    assert 0 < size <= 48 * 1024
+    assert 0 < size <= 160 * 1024
     assert not rec.complete and rec.lost
     assert 0 < rec.recorder.n < 3000
     assert rec.cycles.tolist() == list(range(rec.recorder.n))
