@@ -193,6 +193,14 @@ class CycleSample:
     end_to_end_ns: int  # SYNC sent -> torque frames sent
     overruns: int = 0  # overruns so far
     skipped_periods: int = 0  # periods skipped so far
+    #: The arrays above as views of this one, in :data:`SAMPLE_ARRAYS` order (q, q_d, dq,
+    #: dq_d, tau, then the gains row by row), for a sink that copies them in one go; None
+    #: when they are not (a sample built by hand)
+    block: FloatArray | None = None
+
+
+#: The arrays of a :class:`CycleSample`, in the order of its ``block``.
+SAMPLE_ARRAYS = ("q", "q_d", "dq", "dq_d", "tau", "gains")
 
 
 @dataclass(frozen=True, slots=True)
@@ -314,9 +322,11 @@ class Daemon:
         self.legs = [self._make_leg(leg, params, bus)
                      for leg, params, bus in zip(cfg.legs, cfg.leg_params, buses, strict=True)]
         n = len(self.joint_names)
-        self._q_all, self._dq_all, self._tau_all = np.zeros(n), np.zeros(n), np.zeros(n)
-        self._qd_all, self._dqd_all = np.zeros(n), np.zeros(n)
-        self._gains = np.zeros((len(self.legs), 6))
+        # the sample's arrays are views of one block, in SAMPLE_ARRAYS order (CycleSample.block)
+        self._block = np.zeros(len(SAMPLE_ARRAYS[:-1]) * n + len(self.legs) * 6)
+        self._q_all, self._qd_all, self._dq_all, self._dqd_all, self._tau_all = (
+            self._block[i * n:(i + 1) * n] for i in range(len(SAMPLE_ARRAYS[:-1])))
+        self._gains = self._block[len(SAMPLE_ARRAYS[:-1]) * n:].reshape(len(self.legs), 6)
         #: the legs' joints, one leg after the other, are the scenario's order
         self._legs_in_order = [i for leg in self.legs for i in leg.index] == list(range(n))
         self._q_lo, self._q_hi = np.full(n, -np.inf), np.full(n, np.inf)
@@ -927,7 +937,7 @@ class Daemon:
             q=self._q_all, q_d=self._qd_all, dq=self._dq_all, dq_d=self._dqd_all,
             tau=self._tau_all, gains=self._gains, lateness_ns=wake_ns - self.deadline_ns,
             compute_ns=compute_ns, end_to_end_ns=done_ns - wake_ns,
-            overruns=self.overruns, skipped_periods=self.skipped_periods,
+            overruns=self.overruns, skipped_periods=self.skipped_periods, block=self._block,
         )
         for on_cycle in self._on_cycle:
             on_cycle(sample)

@@ -47,7 +47,7 @@ from typing import IO, TYPE_CHECKING, Any, Final
 import numpy as np
 
 from tdarc_hil.control.kernel import GAIN_NAMES
-from tdarc_hil.loop.daemon import COUNTER_FIELDS, DaemonState
+from tdarc_hil.loop.daemon import COUNTER_FIELDS, SAMPLE_ARRAYS, DaemonState
 from tdarc_hil.loop.latency import CAUSES
 
 if TYPE_CHECKING:
@@ -189,8 +189,9 @@ STATE_NAMES: Final = tuple(s.name for s in sorted(DaemonState, key=int))
 
 #: The leading int64 fields of a cycle record (written in one assignment).
 CYCLE_INT_FIELDS: Final = ("seq", "cycle", "t_ns", *TIMING_FIELDS, "state")
-#: The float arrays of a cycle record after the integers: five per joint, the gains per leg.
-CYCLE_ARRAY_FIELDS: Final = ("q", "q_d", "dq", "dq_d", "tau", "gains")
+#: The float arrays of a cycle record after the integers: five per joint, the gains per leg,
+#: laid out as the daemon's sample block (one copy writes them all).
+CYCLE_ARRAY_FIELDS: Final = SAMPLE_ARRAYS
 
 
 def cycle_dtype(n_joints: int, n_legs: int) -> np.dtype[Any]:

@@ -288,6 +288,11 @@ class TelemetrySink(DaemonSink):
         self._ints = np.ndarray((self._cap, len(CYCLE_INT_FIELDS)), dtype="<i8", buffer=recs,
                                 strides=(recs.dtype.itemsize, 8))
         self._f = [recs[name] for name in CYCLE_ARRAY_FIELDS]
+        # the float arrays of a record as one row: the daemon's sample block in one copy
+        off = 8 * len(CYCLE_INT_FIELDS)  # the int64 fields come first, packed
+        width = (recs.dtype.itemsize - off) // 8
+        self._floats = np.ndarray((self._cap, width), dtype="<f8", buffer=recs, offset=off,
+                                  strides=(recs.dtype.itemsize, 8))
 
     # -- construction -------------------------------------------------------------------
 
@@ -386,13 +391,16 @@ class TelemetrySink(DaemonSink):
             # CYCLE_INT_FIELDS, in order
             self._ints[j] = (head, s.cycle, s.t_ns, s.lateness_ns, s.compute_ns,
                              s.end_to_end_ns, s.overruns, s.skipped_periods, s.state)
-            f = self._f
-            f[0][j] = s.q
-            f[1][j] = s.q_d
-            f[2][j] = s.dq
-            f[3][j] = s.dq_d
-            f[4][j] = s.tau
-            f[5][j] = s.gains
+            if s.block is not None:
+                self._floats[j] = s.block
+            else:
+                f = self._f
+                f[0][j] = s.q
+                f[1][j] = s.q_d
+                f[2][j] = s.dq
+                f[3][j] = s.dq_d
+                f[4][j] = s.tau
+                f[5][j] = s.gains
             if head == 0:  # before the first record is published: the worker's time base
                 self._hdr[USER] = self.epoch_ns(s.t_ns)
             self._head = head + 1
@@ -522,6 +530,7 @@ class TelemetrySink(DaemonSink):
             if stream is not None:
                 stream.close()
         self._f = []
+        self._floats = np.zeros((0, 0))
         self._ints = np.zeros((0, len(CYCLE_INT_FIELDS)), dtype="<i8")
         self._hdr = np.zeros(8, dtype="<u8")
         self._cycles.close()
