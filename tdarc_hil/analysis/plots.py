@@ -34,6 +34,15 @@ def pyplot() -> Any:
     return require("matplotlib.pyplot", "plotting")
 
 
+def _finish(plt: Any, fig: Any, title: str, path: Path) -> Path:
+    """Title, lay out, write ``path`` (100 dpi) and close one figure; the path written."""
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def _phase_lines(ax: Any, scenario: Scenario) -> None:
     for ph in scenario.phases[1:]:
         ax.axvline(ph.t0_s, color="0.6", lw=0.6, ls="--")
@@ -91,12 +100,7 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
             _phase_lines(ax, scenario)
         for ax in axes[-1]:
             ax.set_xlabel("t (s)")
-        fig.suptitle(f"{title}: {what}{note}")
-        fig.tight_layout()
-        path = out / fname
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
+        written.append(_finish(plt, fig, f"{title}: {what}{note}", out / fname))
 
     fig, axes = plt.subplots(3, n_legs, figsize=(5.5 * n_legs + 0.5, 7), sharex=True,
                              squeeze=False)
@@ -109,12 +113,8 @@ def plot_run(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
             ax.grid(True, alpha=0.3)
             _phase_lines(ax, scenario)
         axes[-1, li].set_xlabel("t (s)")
-    fig.suptitle(f"{title}: switching-gain evolution{note}")
-    fig.tight_layout()
-    path = out / "gains.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    written.append(path)
+    written.append(_finish(plt, fig, f"{title}: switching-gain evolution{note}",
+                           out / "gains.png"))
     return written
 
 
@@ -149,12 +149,7 @@ def plot_compare(series: dict[str, dict[str, Any]], scenario: Scenario, out: Pat
             _phase_lines(ax, scenario)
         axes[0, 0].legend(loc="upper right", fontsize=8, ncol=3)
         axes[-1, 0].set_xlabel("t (s)")
-        fig.suptitle(f"{title}: {what}")
-        fig.tight_layout()
-        path = out / fname
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
+        written.append(_finish(plt, fig, f"{title}: {what}", out / fname))
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     panels = ((2, "c", ("artdc", "tdarc")), (0, "beta0_hat (TDARC)", ("tdarc",)),
               (1, "beta1_hat (TDARC)", ("tdarc",)))
@@ -169,10 +164,6 @@ def plot_compare(series: dict[str, dict[str, Any]], scenario: Scenario, out: Pat
         _phase_lines(ax, scenario)
     axes[0].legend(loc="upper left", fontsize=8)
     axes[-1].set_xlabel("t (s)")
-    fig.suptitle(f"{title}: switching gains (Fig. 7)")
-    fig.tight_layout()
-    path = out / "compare_gains.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    written.append(path)
+    written.append(_finish(plt, fig, f"{title}: switching gains (Fig. 7)",
+                           out / "compare_gains.png"))
     return written
