@@ -220,7 +220,7 @@ def test_each_legs_control_parameters_are_built_once_with_the_config() -> None:
     from tdarc_hil.loop.daemon import Daemon
     from tdarc_hil.loop.timing import SimulatedClock
     from tdarc_hil.model.scenario import Scenario
-    from tdarc_hil.service.runner import open_buses
+    from tdarc_hil.service.session import open_buses
 
     cfg = load_robot(config_path("ccub.toml")).with_interface(BusInterface.VIRTUAL)
     assert [p.kind for p in cfg.leg_params] == [leg.controller for leg in cfg.legs]

@@ -13,7 +13,7 @@ from tdarc_hil.loop.daemon import Daemon
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service.runner import open_buses
+from tdarc_hil.service.session import open_buses
 
 CCUB = config_path("ccub.toml")
 S1 = config_path("scenarios/s1-slow.toml")

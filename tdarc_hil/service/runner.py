@@ -31,13 +31,12 @@ from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
 from tdarc_hil.service.sdnotify import Notifier
-from tdarc_hil.service.session import Session, open_buses
+from tdarc_hil.service.session import Session
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
-__all__ = ["EXIT_SAFETY_FAULT", "RunOptions", "check_startup", "open_buses", "parse_channels",
-           "run"]
+__all__ = ["EXIT_SAFETY_FAULT", "RunOptions", "check_startup", "parse_channels", "run"]
 
 log = logging.getLogger(__name__)
 
