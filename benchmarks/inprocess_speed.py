@@ -20,6 +20,7 @@ of the three laws over 30 s in <= 10 s.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -28,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +69,19 @@ def _loop(seconds: float) -> tuple[float, float]:
     return run.wall_s, cpu / run.daemon.cycle * 1e6
 
 
+def _repeat(measure: Callable[[], tuple[float, float]], times: int,
+            load: list[float]) -> tuple[list[float], list[float]]:
+    """``times`` runs of ``measure``: its two figures as two lists; the load after each
+    run appended to ``load``."""
+    firsts, seconds = [], []
+    for _ in range(times):
+        a, b = measure()
+        firsts.append(a)
+        seconds.append(b)
+        load.append(os.getloadavg()[0])
+    return firsts, seconds
+
+
 def _summary(values: list[float]) -> dict[str, float]:
     return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
@@ -89,21 +104,11 @@ def main() -> int:
                         "--json"],
         }
         for name, argv in commands.items():
-            walls, cpus = [], []
-            for _ in range(args.repeat):
-                wall, cpu = _run(argv)
-                walls.append(wall)
-                cpus.append(cpu)
-                load.append(os.getloadavg()[0])
+            walls, cpus = _repeat(functools.partial(_run, argv), args.repeat, load)
             out[name] = {"wall_s": walls, "wall": _summary(walls),
                          "realtime_factor": secs / statistics.median(walls),
                          "cpu_s": _summary(cpus)}
-    walls, per_cycle = [], []
-    for _ in range(args.repeat):
-        wall, us = _loop(secs)
-        walls.append(wall)
-        per_cycle.append(us)
-        load.append(os.getloadavg()[0])
+    walls, per_cycle = _repeat(lambda: _loop(secs), args.repeat, load)
     out["loop"] = {"wall": _summary(walls), "realtime_factor": secs / statistics.median(walls),
                    "cpu_us_per_cycle": _summary(per_cycle)}
     ticks = os.sysconf("SC_CLK_TCK")
