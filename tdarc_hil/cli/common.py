@@ -43,6 +43,15 @@ def add_robot_arguments(parser: argparse.ArgumentParser, *, scenario_default: st
                              " Stribeck friction or ripple (the config's [plant] ignored)")
 
 
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--interface`` and ``--channel``: the buses of the robot's config, overridden."""
+    parser.add_argument("--interface", choices=["socketcan", "virtual"], default=None,
+                        help="bus interface (default: the config's)")
+    parser.add_argument("--channel", default=None,
+                        help="CAN channels, one per leg, e.g. vcan0,vcan1 (default: the"
+                             " config's)")
+
 def load_robot_config(
     args: argparse.Namespace,
     *,

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.cli.common import add_bus_arguments, load_robot_config
 
 NAME = "monitor"
 HELP = "listen to the boards' frames and show them decoded; sends nothing (--sync: SYNC only)"
@@ -23,10 +24,7 @@ examples:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None,
                         help="robot config (default: the shipped configs/ccub.toml)")
-    parser.add_argument("--interface", choices=["socketcan", "virtual"], default=None,
-                        help="bus interface (default: the config's)")
-    parser.add_argument("--channel", default=None,
-                        help="CAN channels, one per leg, e.g. can0,can1 (default: the config's)")
+    add_bus_arguments(parser)
     parser.add_argument("--sync", action="store_true",
                         help="send SYNC frames at the config's period (nothing else), so that"
                              " the boards answer with STATE frames (default: send nothing)")
@@ -42,7 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tdarc_hil.cli.common import load_robot_config
     from tdarc_hil.service.monitor import BusMonitor, open_monitor_buses, render
 
     seconds = args.seconds if args.seconds is not None else (1.0 if args.once else None)

@@ -8,6 +8,7 @@ from pathlib import Path
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import (
+    add_bus_arguments,
     add_robot_arguments,
     add_telemetry_arguments,
     load_robot_and_scenario,
@@ -22,10 +23,7 @@ HELP = "run the 1 kHz control daemon"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_robot_arguments(parser, scenario_default="s1-slow")
-    parser.add_argument("--interface", choices=["socketcan", "virtual"], default=None,
-                        help="bus interface (default: from config)")
-    parser.add_argument("--channel", default=None,
-                        help="CAN channels, one per leg, e.g. vcan0,vcan1 (default: config)")
+    add_bus_arguments(parser)
     parser.add_argument("--torque-scale", type=float, default=None, metavar="X",
                         help="multiply every commanded torque by X, 0 < X <= 1 (0.1 for the"
                              " first armed run; default: the config's [safety] torque_scale,"
