@@ -380,3 +380,73 @@ def test_the_daemon_pushes_its_events_and_counters_to_every_sink_as_they_happen(
     assert legs[0]["decode_errors"] == 1 and legs[1]["decode_errors"] == 0
     assert legs[0]["state_frames"] == rg.daemon.legs[0].counters.state_frames > 0
     assert final.late_by_cause == ()  # lock-step: never late
+
+
+class LateClock(WorkClock):
+    """Real time whose wake-ups come ``late_ns`` after each deadline, a different lateness
+    every cycle (as a loaded host's)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.late_ns = 0
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        self._now_ns = max(self._now_ns, deadline_ns + self.late_ns)
+        return self._now_ns
+
+
+def test_the_trajectory_follows_the_nominal_schedule_and_dt_the_measured_wake_ups() -> None:
+    """The desired state of a sample is evaluated ahead, at its deadline: a late wake-up gets
+    the point of the path it was due for; the estimator's dt is the interval sampled."""
+    clock = LateClock()
+    got: list[tuple[int, list[float]]] = []
+
+    def sink(s: CycleSample) -> None:
+        if s.state is DaemonState.RUNNING:
+            got.append((s.cycle, s.q_d.tolist()))
+
+    for rg in rig(virtual_robot(), clock, sinks=[OnCycle(sink)]):
+        rg.run_to_running()
+        d = rg.daemon
+        start = d.cycle - 1  # the cycle that started RUNNING: the trajectory's time 0
+        traj = d._trajectory
+        assert traj is not None
+        wakes = []
+        for k in range(40):
+            clock.late_ns = (k * 37_000) % 300_000
+            rg.cycle(q_rad=0.001 * k)
+            wakes.append(d.legs[0].last_sample_ns)
+        assert state(rg) is DaemonState.RUNNING
+        period_s = d.period_ns * 1e-9
+        for cycle, q_d in got[1:]:
+            assert q_d == traj.desired_floats((cycle - start) * d.period_ns * 1e-9)[0]
+        # the wake-ups (the estimator's samples) are the deadlines plus each lateness
+        assert np.diff(wakes).tolist() != [d.period_ns] * (len(wakes) - 1)
+        dt = d.legs[0].kernel._gains_dt
+        assert dt == (wakes[-1] - wakes[-2]) * 1e-9 and dt != period_s
+
+
+def test_envelope_holds_count_the_samples_run_not_the_one_evaluated_ahead() -> None:
+    """The sample evaluated ahead of a disarm never runs: it is not counted as held."""
+    from tests.test_safe_states import _beyond_the_knee_limit  # the knee's limit, asked beyond
+
+    held = 0
+
+    def sink(s: CycleSample) -> None:
+        nonlocal held
+        if s.state is DaemonState.RUNNING and s.q_d.tolist() != s.q.tolist():
+            held += s.q_d.tolist()[1] == q_max
+
+    cfg = virtual_robot()
+    q_max = cfg.legs[0].joints[1].q_max_rad
+    for rg in rig(cfg, SimulatedClock(), sinks=[OnCycle(sink)]):
+        rg.daemon.scenario = _beyond_the_knee_limit()
+        rg.run_to_running()
+        for _ in range(120):
+            rg.cycle(q_rad=q_max * 0.5)
+            assert rg.daemon.envelope_holds == held
+        assert held > 20
+        rg.daemon.request("disarm")
+        assert rg.daemon.envelope_holds == held
+        rg.cycle()
+        assert rg.daemon.envelope_holds == held == rg.daemon.status()["envelope_holds"]

@@ -15,7 +15,7 @@ import math
 import os
 import re
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +92,18 @@ def running_with_history(rg: Rig) -> None:
     assert all(leg.kernel.ready for leg in rg.daemon.legs)
 
 
+Desired = Callable[[SmoothStart, float], tuple[list[float], list[float], list[float]]]
+
+
+def patch_trajectory(rg: Rig, monkeypatch: pytest.MonkeyPatch, desired: Desired) -> None:
+    """``desired`` as the trajectory from the next sample on. The daemon evaluates a sample's
+    desired state a cycle ahead, once the previous torque is out: the sample already
+    evaluated runs first, unpatched, and must change nothing."""
+    monkeypatch.setattr(SmoothStart, "desired_floats", desired)
+    assert_framed_within_limits(rg, rg.cycle(q_rad=0.005))
+    assert state(rg) is DaemonState.RUNNING
+
+
 @pytest.fixture
 def r() -> Iterator[Rig]:
     yield from rig()
@@ -123,7 +135,7 @@ def test_a_bad_desired_trajectory_faults_or_is_limited_and_nothing_non_finite_is
             out[which][knee] = BAD_VALUES[value]
         return out
 
-    monkeypatch.setattr(SmoothStart, "desired_floats", desired)
+    patch_trajectory(r, monkeypatch, desired)
     frames = r.cycle(q_rad=0.005)
     assert_framed_within_limits(r, frames)
     if value in NON_FINITE:
@@ -159,7 +171,7 @@ def test_a_non_finite_desired_value_is_named_as_such(
         out[0][knee] = math.nan
         return out
 
-    monkeypatch.setattr(SmoothStart, "desired_floats", desired)
+    patch_trajectory(r, monkeypatch, desired)
     r.cycle(q_rad=0.005)
     assert r.daemon.fault is not None
     assert "r_knee" in r.daemon.fault.message and "desired" in r.daemon.fault.message

@@ -11,13 +11,24 @@ lock-step. A cycle ``k`` at deadline ``t_k``:
 3. check freshness: a joint whose last valid state is older than ``stale_periods`` periods
    (stamped on the loop's clock at receipt) is a fault;
 4. per leg whose three joints answered this cycle: estimation, the control law with the
-   measured ``dt`` since that leg's previous sample, and the safety layer; a leg with a
-   missing reply holds its previous command for this cycle;
+   measured ``dt`` since that leg's previous sample (wake-up to wake-up), and the safety layer;
+   a leg with a missing reply holds its previous command for this cycle;
 5. one TORQUE frame per leg: the command, enabled, in RUNNING and (with ``fault_torque =
    "damping"``) in FAULT; in every other state, and in FAULT with ``"zero"``, the frame carries
    zero torque, disabled, whatever a command buffer holds (DISARMED means zero);
-6. the next deadline is ``t_k + period``; a cycle that ends past it is an overrun and the
-   schedule skips the missed periods instead of bursting.
+6. only then what this cycle's torque did not need: the timing statistics, the cycle's sample
+   to the sinks, the garbage collector's safe point, the late-cycle attribution; the next
+   deadline is ``t_k + period`` (a cycle that ends past it is an overrun and the schedule
+   skips the missed periods instead of bursting); and, while RUNNING, the desired trajectory
+   of the next sample, evaluated ahead at that next deadline.
+
+Steps 2-5 are the critical path, SYNC -> replies -> torque frames out; step 6 runs while the
+boards apply the torque. The trajectory therefore follows the nominal schedule: sample ``k``
+of a run armed at deadline ``t_a`` gets the desired state at ``t_k - t_a``, a multiple of the
+period, not at its wake-up time (a late wake-up still tracks the point of the path it was due
+for, and the estimator's ``dt``, which must be the interval actually sampled, stays the
+measured one). In lock-step the wake-up is the deadline, so the two are the same. A sample
+whose desired state is not finite faults in its own cycle, as if evaluated there.
 
 States (:class:`DaemonState`): DISARMED at start (zero torque, boards disabled); ARMED after an
 explicit arm once every board has been heard and is healthy (an ARM command is sent and the
@@ -199,6 +210,19 @@ class CycleSample:
     block: FloatArray | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class _Ahead:
+    """The desired state of the sample due at ``deadline_ns``, evaluated a cycle ahead."""
+
+    deadline_ns: int
+    trajectory: SmoothStart
+    q_d: list[float]
+    dq_d: list[float]
+    ddq_d: list[float]
+    held: int  # 1 if a position beyond a limit was held at it (SmoothStart.holds)
+    finite: bool
+
+
 #: The arrays of a :class:`CycleSample`, in the order of its ``block``.
 SAMPLE_ARRAYS = ("q", "q_d", "dq", "dq_d", "tau", "gains")
 
@@ -351,9 +375,11 @@ class Daemon:
         self.deadline_ns = 0
         self.overruns = self.skipped_periods = 0
         self._overruns_window: list[int] = []
-        self._armed_at_cycle = 0
+        self._armed_at_cycle = self._t_run_ns = 0
         self._trajectory: SmoothStart | None = None
-        self._t_run_ns = 0
+        #: the next sample's desired state, evaluated after the previous cycle's torque went
+        #: out (module docstring, step 6): for which deadline, of which trajectory
+        self._ahead: _Ahead | None = None
         #: Timing windows (ns): wake-up lateness; SYNC sent -> last reply received; replies
         #: collected -> torque frames sent (the cycle's compute); SYNC sent -> torque sent.
         self.lateness = Window()
@@ -484,7 +510,10 @@ class Daemon:
     @property
     def envelope_holds(self) -> int:
         """Cycles in which a desired position beyond a limit was held at the limit."""
-        now = 0 if self._trajectory is None else self._trajectory.holds
+        traj, ahead = self._trajectory, self._ahead
+        now = 0 if traj is None else traj.holds
+        if ahead is not None and ahead.trajectory is traj:
+            now -= ahead.held  # evaluated for the next cycle, which has not run yet
         return self._holds_before + now
 
     def _set_state(self, new: DaemonState, why: str) -> None:
@@ -525,13 +554,13 @@ class Daemon:
         self._armed_at_cycle = self.cycle
         self._set_state(DaemonState.ARMED, "arm: boards heard and healthy, ARM sent")
 
-    def _start_running(self, now_ns: int) -> None:
+    def _start_running(self, t_run_ns: int) -> None:
         for leg in self.legs:
             leg.kernel.reset()
             leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
             leg.last_sample_ns = -1
             self._q_all[leg.sel] = leg.q
-        self._t_run_ns = now_ns
+        self._t_run_ns = t_run_ns  # the trajectory's time 0: this cycle's deadline
         self._holds_before = self.envelope_holds
         self._trajectory = self.scenario.smooth_start(self._q_all.copy(), 0.0,
                                                       q_min_rad=self._q_lo, q_max_rad=self._q_hi)
@@ -777,6 +806,7 @@ class Daemon:
             self.latency.end_cycle(self.cycle, self.deadline_ns, wake, self.clock.now_ns(),
                                    self.t_start_ns)
         self._advance(self.clock.now_ns())
+        self._evaluate_ahead()
 
     def _check_fresh(self, now_ns: int) -> None:
         if self.state is DaemonState.FAULT:
@@ -805,7 +835,7 @@ class Daemon:
         if state is DaemonState.DISARMED:
             self._maybe_auto_arm()
         elif state is DaemonState.ARMED:
-            self._check_armed(sample_ns)
+            self._check_armed()
         elif state is DaemonState.FAULT:
             self._safe_torque()
         elif not self.bypass_law:
@@ -822,10 +852,10 @@ class Daemon:
             self.auto_arm = False
             log.warning("--arm cancelled: %s; arm explicitly once it is cleared", problem)
 
-    def _check_armed(self, sample_ns: int) -> None:
+    def _check_armed(self) -> None:
         if all(leg.n_fresh == len(leg.names) and all(s & _ENABLED for s in leg.status)
                for leg in self.legs):
-            self._start_running(sample_ns)
+            self._start_running(self.deadline_ns)
         elif (self.cycle - self._armed_at_cycle) * self.period_ns > self.arm_timeout_ns:
             waiting = [name for leg in self.legs
                        for name, bits in zip(leg.names, leg.status, strict=True)
@@ -838,11 +868,13 @@ class Daemon:
 
     def _run_laws(self, sample_ns: int) -> None:
         """RUNNING: trajectory, then per leg estimation, law and safety (or hold)."""
-        assert self._trajectory is not None
-        # Python floats, as the kernel takes them (bit for bit the arrays of ``desired``)
-        q_d, dq_d, ddq_d = self._trajectory.desired_floats(
-            (sample_ns - self._t_run_ns) * 1e-9)
-        if not math.isfinite(sum(q_d) + sum(dq_d) + sum(ddq_d)):
+        traj, ahead = self._trajectory, self._ahead
+        assert traj is not None
+        self._ahead = None
+        if ahead is None or ahead.trajectory is not traj or ahead.deadline_ns != self.deadline_ns:
+            ahead = self._evaluate(traj, self.deadline_ns)  # the cycle that starts RUNNING
+        q_d, dq_d, ddq_d = ahead.q_d, ahead.dq_d, ahead.ddq_d
+        if not ahead.finite:
             bad = first_non_finite(self.joint_names, **{"desired position": np.array(q_d),
                                                    "desired velocity": np.array(dq_d),
                                                    "desired acceleration": np.array(ddq_d)})
@@ -854,6 +886,20 @@ class Daemon:
             elif not self._run_leg(leg, sample_ns, q_d, dq_d, ddq_d):
                 return
         self._desired = (q_d, dq_d)
+
+    def _evaluate(self, traj: SmoothStart, deadline_ns: int) -> _Ahead:
+        """The desired state of the sample due at ``deadline_ns`` (module docstring)."""
+        holds = traj.holds
+        # Python floats, as the kernel takes them (bit for bit the arrays of ``desired``)
+        q_d, dq_d, ddq_d = traj.desired_floats((deadline_ns - self._t_run_ns) * 1e-9)
+        return _Ahead(deadline_ns, traj, q_d, dq_d, ddq_d, traj.holds - holds,
+                      math.isfinite(sum(q_d) + sum(dq_d) + sum(ddq_d)))
+
+    def _evaluate_ahead(self) -> None:
+        """After the torque: the next sample's desired state (module docstring, step 6)."""
+        traj = self._trajectory
+        if self.state is DaemonState.RUNNING and traj is not None and not self.bypass_law:
+            self._ahead = self._evaluate(traj, self.deadline_ns)
 
     def _run_leg(self, leg: Leg, sample_ns: int, q_d: list[float], dq_d: list[float],
                  ddq_d: list[float]) -> bool:
