@@ -25,7 +25,7 @@ from tdarc_hil.loop.daemon import (
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
 from tests.helpers.peers import Rig, rig
-from tests.helpers.robot import virtual_robot
+from tests.helpers.robot import beyond_the_knee_limit, virtual_robot
 
 
 @pytest.fixture
@@ -428,8 +428,6 @@ def test_the_trajectory_follows_the_nominal_schedule_and_dt_the_measured_wake_up
 
 def test_envelope_holds_count_the_samples_run_not_the_one_evaluated_ahead() -> None:
     """The sample evaluated ahead of a disarm never runs: it is not counted as held."""
-    from tests.test_safe_states import _beyond_the_knee_limit  # the knee's limit, asked beyond
-
     held = 0
 
     def sink(s: CycleSample) -> None:
@@ -440,7 +438,7 @@ def test_envelope_holds_count_the_samples_run_not_the_one_evaluated_ahead() -> N
     cfg = virtual_robot()
     q_max = cfg.legs[0].joints[1].q_max_rad
     for rg in rig(cfg, SimulatedClock(), sinks=[OnCycle(sink)]):
-        rg.daemon.scenario = _beyond_the_knee_limit()
+        rg.daemon.scenario = beyond_the_knee_limit()  # the knee asked beyond its limit
         rg.run_to_running()
         for _ in range(120):
             rg.cycle(q_rad=q_max * 0.5)

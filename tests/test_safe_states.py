@@ -12,9 +12,9 @@ from drivers import protocol as p
 from tdarc_hil.loop.daemon import CycleSample, DaemonState, FaultReason, OnCycle
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import FaultTorque
-from tdarc_hil.model.scenario import Scenario, default_joints
+from tdarc_hil.model.scenario import default_joints
 from tests.helpers.peers import rig
-from tests.helpers.robot import scenario, virtual_robot
+from tests.helpers.robot import beyond_the_knee_limit, virtual_robot
 
 #: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
 JOINT_NAMES = default_joints().names
@@ -57,18 +57,6 @@ def test_disarm_while_running_sends_zero_from_the_next_frame() -> None:
         assert all(not t.enable and t.tau_nm == (0.0, 0.0, 0.0) for t in after)
 
 
-def _beyond_the_knee_limit() -> Scenario:
-    """s1-slow, but the right knee asked to reach 1.5 rad above its q_max (0.05 rad)."""
-    sc = scenario()
-    home = sc.home_q_rad.copy()
-    amp = sc.amplitude_rad.copy()
-    knee = JOINT_NAMES.index("r_knee")
-    home[knee], amp[knee] = 0.0, 1.55
-    return Scenario(name="beyond", description="", duration_s=sc.duration_s, home_q_rad=home,
-                    amplitude_rad=amp, period_s=0.2, ramp_s=0.05, start_blend_s=0.0,
-                    phases=sc.phases, injections=())
-
-
 def test_a_desired_position_beyond_the_limit_is_held_at_the_limit() -> None:
     samples: list[tuple[float, float, float]] = []
     knee = JOINT_NAMES.index("r_knee")
@@ -80,7 +68,7 @@ def test_a_desired_position_beyond_the_limit_is_held_at_the_limit() -> None:
     cfg = virtual_robot()
     q_max = cfg.legs[0].joints[1].q_max_rad
     for r in rig(cfg, SimulatedClock(), sinks=[OnCycle(sink)]):
-        r.daemon.scenario = _beyond_the_knee_limit()
+        r.daemon.scenario = beyond_the_knee_limit()
         r.run_to_running()
         for _ in range(200):  # the knee sits exactly at its limit, as a held joint would
             r.cycle(q_rad=q_max * 0.5)

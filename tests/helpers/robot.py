@@ -55,6 +55,18 @@ def scenario(name: str = "s1-slow") -> Scenario:
     return Scenario.load(config_path(f"scenarios/{name}.toml"))
 
 
+def beyond_the_knee_limit() -> Scenario:
+    """s1-slow, but the right knee asked to reach 1.5 rad above its q_max (0.05 rad)."""
+    sc = scenario()
+    home = sc.home_q_rad.copy()
+    amp = sc.amplitude_rad.copy()
+    knee = sc.joints.names.index("r_knee")
+    home[knee], amp[knee] = 0.0, 1.55
+    return Scenario(name="beyond", description="", duration_s=sc.duration_s, home_q_rad=home,
+                    amplitude_rad=amp, period_s=0.2, ramp_s=0.05, start_blend_s=0.0,
+                    phases=sc.phases, injections=())
+
+
 def recorded_run(path: Path, seconds: float = 1.0) -> InProcessRun:
     """The shipped robot in s1-slow for ``seconds``, in process, recorded to ``path`` (MCAP)."""
     from tdarc_hil.service.inprocess import run_in_process
