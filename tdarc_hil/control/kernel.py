@@ -26,11 +26,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Final
 
 from tdarc_hil.base.errors import ParameterError
+from tdarc_hil.control import laws
 from tdarc_hil.control.estimation import lowpass_gain
-from tdarc_hil.control.laws import AT_LOWER, AT_UPPER, INSIDE, Branch
+from tdarc_hil.control.laws import Branch
 from tdarc_hil.control.safety import JointLimits
 from tdarc_hil.model.params import ControllerKind, ControlParams
 
@@ -43,7 +44,26 @@ GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 __all__ = ["LegKernel"]
 
 _TDC, _ARTDC, _TDARC = 0, 1, 2
+# the reference's constants, bound here once (a compiled build reads them as its own)
+AT_LOWER: Final = laws.AT_LOWER
+INSIDE: Final = laws.INSIDE
+AT_UPPER: Final = laws.AT_UPPER
+_NONE: Final = Branch.NONE
+_INCREASE: Final = Branch.INCREASE
+_DECREASE: Final = Branch.DECREASE
+_HOLD: Final = Branch.HOLD
 _KINDS = {ControllerKind.TDC: _TDC, ControllerKind.ARTDC: _ARTDC, ControllerKind.TDARC: _TDARC}
+
+
+def _finite(x: float) -> bool:
+    """``math.isfinite(x)``: ``x - x`` is 0 for a finite ``x``, NaN for NaN and +-inf (the
+    same test as one float operation, which a compiled build does without a call)."""
+    return x - x == 0.0
+
+
+def _floats(values: Any) -> list[float]:
+    """A numpy vector (or any sequence of numbers) as a list of Python floats."""
+    return [float(x) for x in values]
 
 
 def _product(rows: list[list[float]], x: list[float]) -> list[float]:
@@ -113,6 +133,7 @@ class LegKernel:
         "_a",
         "_accel_cutoff_hz",
         "_alpha",
+        "_beta_init",
         "_btp",
         "_btp_sparse",
         "_c_max",
@@ -125,12 +146,17 @@ class LegKernel:
         "_gamma1",
         "_gv",
         "_hi",
+        "_i0",
+        "_i1",
+        "_i2",
         "_index",
         "_kd",
         "_kd_full",
+        "_kd_rows",
         "_kind",
         "_kp",
         "_kp_full",
+        "_kp_rows",
         "_leak0",
         "_leak1",
         "_lo",
@@ -138,6 +164,9 @@ class LegKernel:
         "_lower1",
         "_mbar",
         "_n",
+        "_p0",
+        "_p1",
+        "_p2",
         "_q_prev",
         "_s",
         "_scale",
@@ -147,6 +176,9 @@ class LegKernel:
         "_upper1",
         "_v",
         "_velocity_cutoff_hz",
+        "_w0",
+        "_w1",
+        "_w2",
         "at_bound",
         "beta0",
         "beta1",
@@ -163,7 +195,7 @@ class LegKernel:
         "xi_norm",
     )
 
-    def __init__(self, params: ControlParams, limits: JointLimits,
+    def __init__(self, params: ControlParams, limits: JointLimits,  # noqa: PLR0915
                  index: Sequence[int] | None = None, *, velocity_cutoff_hz: float = 0.0,
                  accel_cutoff_hz: float = 0.0, torque_scale: float = 1.0) -> None:
         n = params.n
@@ -186,31 +218,42 @@ class LegKernel:
                                                            float(accel_cutoff_hz))
         self._gains_dt = math.nan
         self._gv = self._ga = 1.0
-        # KP, KD: their diagonals where diagonal (the cheap product), full rows otherwise
         self._kp_full, self._kd_full = params.kp_diag is None, params.kd_diag is None
-        self._kp: list[Any] = (params.kp if params.kp_diag is None else params.kp_diag).tolist()
-        self._kd: list[Any] = (params.kd if params.kd_diag is None else params.kd_diag).tolist()
-        self._mbar = params.mbar.tolist()
-        self._btp = params.btp.tolist()
+        # KP, KD: their diagonals where diagonal (the cheap product), full rows otherwise
+        self._kp: list[float] = [] if params.kp_diag is None else _floats(params.kp_diag)
+        self._kd: list[float] = [] if params.kd_diag is None else _floats(params.kd_diag)
+        self._kp_rows = [_floats(row) for row in params.kp] if self._kp_full else []
+        self._kd_rows = [_floats(row) for row in params.kd] if self._kd_full else []
+        self._mbar = _floats(params.mbar)
+        self._btp = [_floats(row) for row in params.btp]
         self._btp_sparse = _sparse(self._btp)  # B^T P of diagonal gains: 2 of 2n per row
         #: a leg of three joints (the TORQUE frame's) with diagonal KP, KD and B^T P row r
         #: nonzero at columns r and r + 3 only: :meth:`_step3`, the same operations unrolled
         self._fast3 = (n == 3 and not self._kp_full and not self._kd_full and all(
             [j for j, _ in row] == [r, r + 3] for r, row in enumerate(self._btp_sparse)))
-        self._scale = params.error_scale
-        self._alpha = params.alpha
-        self._eps = params.eps
-        self._gamma0, self._gamma1 = params.gamma.tolist()
-        self._lower0, self._lower1 = params.beta_lower.tolist()
-        self._upper0, self._upper1 = params.beta_max.tolist()
-        self._leak0, self._leak1 = params.leakage.tolist()
-        self.deadzone = params.deadzone
-        self._c_max = params.c_max
+        # :meth:`_step3`'s constants as scalars: the joints' places, B^T P's two nonzero
+        # entries of each row (column r of e, r + 3 of de)
+        self._i0, self._i1, self._i2 = self._index if n == 3 else (0, 0, 0)
+        p0 = w0 = p1 = w1 = p2 = w2 = 0.0
+        if self._fast3:
+            (_, p0), (_, w0) = self._btp_sparse[0]
+            (_, p1), (_, w1) = self._btp_sparse[1]
+            (_, p2), (_, w2) = self._btp_sparse[2]
+        self._p0, self._w0, self._p1, self._w1, self._p2, self._w2 = p0, w0, p1, w1, p2, w2
+        self._scale = float(params.error_scale)
+        self._alpha = float(params.alpha)
+        self._eps = float(params.eps)
+        self._gamma0, self._gamma1 = _floats(params.gamma)
+        self._lower0, self._lower1 = _floats(params.beta_lower)
+        self._upper0, self._upper1 = _floats(params.beta_max)
+        self._leak0, self._leak1 = _floats(params.leakage)
+        self.deadzone = float(params.deadzone)
+        self._c_max = float(params.c_max)
         self.c_at_max = False
-        self._tau_max = limits.tau_max_nm.tolist()
-        self._lo = limits.q_min_rad.tolist()
-        self._hi = limits.q_max_rad.tolist()
-        self._dq_max = limits.dq_max_rad_s.tolist()
+        self._tau_max = _floats(limits.tau_max_nm)
+        self._lo = _floats(limits.q_min_rad)
+        self._hi = _floats(limits.q_max_rad)
+        self._dq_max = _floats(limits.dq_max_rad_s)
         self._q_prev = [0.0] * n
         self._v = [0.0] * n
         self._a = [0.0] * n
@@ -218,10 +261,11 @@ class LegKernel:
         self.tau_applied = [0.0] * n
         self.raw_tau = [0.0] * n
         self.samples = 0
-        self.beta0, self.beta1 = params.beta_init.tolist()
+        self._beta_init = _floats(params.beta_init)
+        self.beta0, self.beta1 = self._beta_init
         self.c = self.s_norm = self.xi_norm = 0.0
         self.has_s_prev = False
-        self.branch = Branch.NONE
+        self.branch = _NONE
         self.at_bound = self._initial_bounds()
 
     def _initial_bounds(self) -> list[int]:
@@ -264,17 +308,17 @@ class LegKernel:
         self._a[:] = [0.0] * n
         self._s[:] = [0.0] * n
         self.tau_applied[:] = [0.0] * n
-        self.beta0, self.beta1 = self.params.beta_init.tolist()
+        self.beta0, self.beta1 = self._beta_init
         self.c = self.s_norm = self.xi_norm = 0.0
         self.has_s_prev = False
-        self.branch = Branch.NONE
+        self.branch = _NONE
         self.at_bound[:] = self._initial_bounds()
         self.c_at_max = False
 
     # -- one sample -------------------------------------------------------------------------
 
-    def step(self, q: Sequence[float], dq: Sequence[float], q_d: Sequence[float],
-             dq_d: Sequence[float], ddq_d: Sequence[float], dt_s: float) -> list[float] | None:
+    def step(self, q: list[float], dq: list[float], q_d: list[float], dq_d: list[float],
+             ddq_d: list[float], dt_s: float) -> list[float] | None:
         """The torque to command for this sample, saturated and enveloped; also kept as
         ``tau_L`` of the next sample.
 
@@ -295,7 +339,7 @@ class LegKernel:
         total = 0.0
         for x in raw:
             total += x
-        if not math.isfinite(total):
+        if not _finite(total):
             return None
         tau_max, lo, hi, dq_max = self._tau_max, self._lo, self._hi, self._dq_max
         out = [_limit(raw[i], tau_max[i], q[i], dq[i], lo[i], hi[i], dq_max[i])
@@ -306,8 +350,8 @@ class LegKernel:
         self.tau_applied[:] = out
         return out
 
-    def _step3(self, q: Sequence[float], dq: Sequence[float], q_d: Sequence[float],  # noqa: PLR0915
-               dq_d: Sequence[float], ddq_d: Sequence[float], dt_s: float) -> list[float] | None:
+    def _step3(self, q: list[float], dq: list[float], q_d: list[float],  # noqa: PLR0915
+               dq_d: list[float], ddq_d: list[float], dt_s: float) -> list[float] | None:
         """:meth:`step` once the estimator has two samples, for the leg :attr:`_fast3`
         describes: :meth:`_estimate`, :meth:`_law` and the limits written out for three
         joints on local variables, operation for operation (so bit for bit) the general
@@ -346,7 +390,7 @@ class LegKernel:
         qp[0], qp[1], qp[2] = q0, q1, q2
         self.samples = 3
         # the law: u = KP e + KD de + ddq_d, the robust term, then Mbar (u - qdd_L) + tau_L
-        i0, i1, i2 = self._index
+        i0, i1, i2 = self._i0, self._i1, self._i2
         e0, e1, e2 = q_d[i0] - q0, q_d[i1] - q1, q_d[i2] - q2
         d0, d1, d2 = dq_d[i0] - v0, dq_d[i1] - v1, dq_d[i2] - v2
         kp, kd = self._kp, self._kd
@@ -357,11 +401,9 @@ class LegKernel:
             sc = self._scale
             x0, x1, x2, x3, x4, x5 = e0 * sc, e1 * sc, e2 * sc, d0 * sc, d1 * sc, d2 * sc
             xx = 0.0 + x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3 + x4 * x4 + x5 * x5
-            if math.isfinite(xx):
-                (_, p0), (_, w0) = self._btp_sparse[0]
-                (_, p1), (_, w1) = self._btp_sparse[1]
-                (_, p2), (_, w2) = self._btp_sparse[2]
-                s = [0.0 + p0 * x0 + w0 * x3, 0.0 + p1 * x1 + w1 * x4, 0.0 + p2 * x2 + w2 * x5]
+            if _finite(xx):
+                s = [0.0 + self._p0 * x0 + self._w0 * x3, 0.0 + self._p1 * x1 + self._w1 * x4,
+                     0.0 + self._p2 * x2 + self._w2 * x5]
             else:
                 s = _product(self._btp, [x0, x1, x2, x3, x4, x5])
             s0, s1, s2 = s
@@ -377,7 +419,7 @@ class LegKernel:
         u2 = (u2 - a2) * mbar[2] + tau_l[2]
         raw = self.raw_tau
         raw[0], raw[1], raw[2] = u0, u1, u2
-        if not math.isfinite(0.0 + u0 + u1 + u2):
+        if not _finite(0.0 + u0 + u1 + u2):
             return None
         # saturation and envelopes, as :meth:`step`
         (m0, m1, m2), (lo0, lo1, lo2) = self._tau_max, self._lo
@@ -400,7 +442,7 @@ class LegKernel:
         self.tau_applied[:] = out
         return out
 
-    def _estimate(self, q: Sequence[float], dt_s: float) -> bool:
+    def _estimate(self, q: list[float], dt_s: float) -> bool:
         """:meth:`DelayEstimator.update`; True when the law may run (``qdd_L`` exists)."""
         samples = self.samples
         q_prev, v, a = self._q_prev, self._v, self._a
@@ -434,14 +476,13 @@ class LegKernel:
         self.samples = 3
         return True
 
-    def _pd(self, e: list[float], de: list[float], ddq_d: Sequence[float],
-            u: list[float]) -> None:
+    def _pd(self, e: list[float], de: list[float], ddq_d: list[float], u: list[float]) -> None:
         """``u = KP e + KD de + ddq_d`` (the diagonals' products where KP and KD are)."""
         n, index = self._n, self._index
         if self._kp_full or self._kd_full:
-            pe = _product(self._kp, e) if self._kp_full else [
+            pe = _product(self._kp_rows, e) if self._kp_full else [
                 k * x for k, x in zip(self._kp, e, strict=True)]
-            pd = _product(self._kd, de) if self._kd_full else [
+            pd = _product(self._kd_rows, de) if self._kd_full else [
                 k * x for k, x in zip(self._kd, de, strict=True)]
             for i in range(n):
                 u[i] = pe[i] + pd[i] + ddq_d[index[i]]
@@ -450,8 +491,8 @@ class LegKernel:
             for i in range(n):
                 u[i] = kp[i] * e[i] + kd[i] * de[i] + ddq_d[index[i]]
 
-    def _law(self, q: Sequence[float], q_d: Sequence[float], dq_d: Sequence[float],
-             ddq_d: Sequence[float], dt_s: float, u: list[float]) -> None:
+    def _law(self, q: list[float], q_d: list[float], dq_d: list[float], ddq_d: list[float],
+             dt_s: float, u: list[float]) -> None:
         """:func:`control_step` for this sample into ``u``."""
         n, index, v = self._n, self._index, self._v
         e = [q_d[j] - qi for j, qi in zip(index, q, strict=True)]
@@ -468,7 +509,7 @@ class LegKernel:
         xx = 0.0
         for x in xi:
             xx += x * x
-        s = (_sparse_product(self._btp_sparse, xi) if math.isfinite(xx)
+        s = (_sparse_product(self._btp_sparse, xi) if _finite(xx)
              else _product(self._btp, xi))
         ss = 0.0
         for x in s:
@@ -489,7 +530,7 @@ class LegKernel:
             else:
                 self._adapt_artdc(self._s, dt_s)
         else:
-            self.branch = Branch.NONE
+            self.branch = _NONE
             self.c = (self.beta0 + self.beta1 * xi_norm if self._kind == _TDARC
                       else self.beta0)
             self.has_s_prev = True
@@ -505,22 +546,22 @@ class LegKernel:
         lower0, lower1, upper0, upper1 = self._lower0, self._lower1, self._upper0, self._upper1
         b0, b1 = self.beta0, self.beta1
         if s_norm < self.deadzone:
-            self.branch = Branch.HOLD
+            self.branch = _HOLD
         else:
             dot = 0.0
-            for x, y in zip(s, s_prev, strict=True):
-                dot += x * y
+            for i in range(len(s)):
+                dot += s[i] * s_prev[i]
             ds_positive = s_norm * s_norm - dot > 0.0
             rate0 = self._gamma0 * s_norm
             rate1 = self._gamma1 * self.xi_norm * s_norm
             leak0 = self._leak0 * (b0 - lower0)
             leak1 = self._leak1 * (b1 - lower1)
             if b0 <= lower0 or b1 <= lower1 or ds_positive:
-                self.branch = Branch.INCREASE
+                self.branch = _INCREASE
                 n0 = b0 + dt_s * (rate0 - leak0)
                 n1 = b1 + dt_s * (rate1 - leak1)
             else:
-                self.branch = Branch.DECREASE
+                self.branch = _DECREASE
                 n0 = b0 - dt_s * (rate0 + leak0)
                 n1 = b1 - dt_s * (rate1 + leak1)
             b0 = min(upper0, max(lower0, n0))
@@ -535,7 +576,7 @@ class LegKernel:
         c, lower, upper = self.beta0, self._lower0, self._upper0
         s_norm = self.s_norm
         if s_norm < self.deadzone:
-            self.branch = Branch.HOLD
+            self.branch = _HOLD
         else:
             rate = self._gamma0 * s_norm
             leak = self._leak0 * (c - lower)
@@ -543,10 +584,10 @@ class LegKernel:
             for x in s_prev:
                 pp += x * x
             if c <= lower or s_norm - math.sqrt(pp) > 0.0:
-                self.branch = Branch.INCREASE
+                self.branch = _INCREASE
                 c_new = c + dt_s * (rate - leak)
             else:
-                self.branch = Branch.DECREASE
+                self.branch = _DECREASE
                 c_new = c - dt_s * (rate + leak)
             self.beta0 = min(upper, max(lower, c_new))
             self.at_bound[0] = _where(self.beta0, lower, upper)
