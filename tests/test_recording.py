@@ -138,6 +138,28 @@ def test_a_recording_made_before_the_cdr_channels_still_reads() -> None:
     assert rec.scenario is not None and rec.problems == []
 
 
+def test_a_float32_cdr_recording_still_reads() -> None:
+    # tests/data/recording-cdr-v1.mcap: 200 synthetic cycles written by the first CDR writer
+    # (every value float32, e = q_d - q in the file, q rebuilt as q_d - e)
+    rec = read_run(Path(__file__).parent / "data" / "recording-cdr-v1.mcap")
+    assert rec.complete and rec.lost == ""
+    assert rec.recorder.n == 200 and rec.cycles.tolist() == list(range(200))
+    k = np.arange(200)
+    q = 0.2 + 0.001 * k[:, None] + 0.01 * np.arange(6)
+    np.testing.assert_allclose(rec.recorder.view("q"), q, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(rec.recorder.view("q_d") - rec.recorder.view("q"),
+                               np.repeat(1e-4 * np.sin(k)[:, None], 6, axis=1), rtol=1e-6,
+                               atol=1e-15)
+    tau = rec.recorder.view("tau")
+    assert math.isnan(tau[7, 2]) and tau[8, 2] == pytest.approx(3 * math.cos(8) + 0.2)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 1, 4], 5e-3 * k, rtol=1e-7)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 0, 2], 1e-3 * k, rtol=1e-7)
+    assert rec.recorder.view("lateness_ns").tolist() == (1000 + k).tolist()
+    assert [c["state"] for c in rec.state_changes] == ["ARMED"]
+    assert rec.epoch_ns == 1_765_000_000_000_000_000
+    assert rec.scenario is not None and rec.problems == []
+
+
 def test_a_recorded_scenario_is_checked_like_a_file(
         robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
     cfg, sc = robot
