@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -12,6 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from drivers import protocol
 from tdarc_hil.base.errors import RecordingError
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.loop.daemon import DaemonState
@@ -51,19 +53,31 @@ def test_clean_stop_reads_back_every_message_per_channel(
     assert rec.counts == written == rec.summary_counts
     assert rec.end is not None and rec.end["messages"] == written
     assert [c["state"] for c in rec.state_changes] == ["ARMED", "RUNNING", "DISARMED"]
-    # the recording holds what the loop did, cycle for cycle, rounded to float32
-    for name in ("tau", "gains", "q_d"):
-        np.testing.assert_array_equal(rec.recorder.view(name),
-                                      run.recorder.view(name).astype(np.float32), name)
+    # the recording holds what the loop did, cycle for cycle: q exactly (as the STATE frames
+    # carried it), the torque as the TORQUE frames carried it, the gains rounded to float32
+    np.testing.assert_array_equal(rec.recorder.view("q"), run.recorder.view("q"))
+    tau = run.recorder.view("tau")
+    framed = [_framed(row) for row in tau.reshape(-1, 3).tolist()]
+    np.testing.assert_array_equal(rec.recorder.view("tau"), np.reshape(framed, tau.shape))
+    np.testing.assert_array_equal(rec.recorder.view("gains"),
+                                  run.recorder.view("gains").astype(np.float32))
     np.testing.assert_array_equal(rec.recorder.view("state"), run.recorder.view("state"))
-    # the error keeps its own 7 digits (not those of q), q those of q
+    # the error keeps its own 7 digits (not those of q), and so q_d = q + e does
     e_run = run.recorder.view("q_d") - run.recorder.view("q")
     e_rec = rec.recorder.view("q_d") - rec.recorder.view("q")
     assert float(np.abs(e_run).max()) > 1e-5
     np.testing.assert_allclose(e_rec, e_run, rtol=1e-7, atol=1e-30)
-    np.testing.assert_allclose(rec.recorder.view("q"), run.recorder.view("q"), rtol=0,
-                               atol=1e-7)
+    # (to float32's rounding of e: far nearer the loop's double than float32 of q_d itself)
+    np.testing.assert_allclose(rec.recorder.view("q_d"), run.recorder.view("q_d"), rtol=0,
+                               atol=float(np.abs(e_run).max()) * 2.0**-23)
     assert rec.scenario is not None and rec.scenario.phases == run.daemon.scenario.phases
+
+
+def _framed(tau_nm: list[float]) -> tuple[float, float, float]:
+    """The torques a TORQUE frame carries for ``tau_nm``, as the board decodes them."""
+    frame = protocol.decode(*protocol.make_torque_frame(0, tau_nm, 0, enable=True))
+    assert isinstance(frame, protocol.TorqueFrame)
+    return frame.tau_nm
 
 
 def _decoded(path: Path) -> list[tuple[str, str, int, Any]]:
@@ -108,15 +122,23 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
         assert log_time == epoch + t_ns
         seen.setdefault(topic, msg)
     joint = seen["/tdarc/ccub/right/state"].joints.r_knee
-    assert set(joint.__slots__) == {"q_rad", "dq_rad_s", "q_d_rad", "dq_d_rad_s", "e_rad",
-                                    "tau_nm"}
+    assert set(joint.__slots__) == {"q_urad", "dq_2mrad_s", "q_d_rad", "dq_d_rad_s", "e_rad",
+                                    "tau_5mnm"}
+    # the protocol's units, with their scale in the schema a viewer reads
+    state_schema = next(s for s in summary.schemas.values()
+                        if s.name == "tdarc/msg/RightLegState").data.decode()
+    for line in ("float64 RAD_PER_Q_URAD=0.000001", "float64 RAD_S_PER_DQ_2MRAD_S=0.002",
+                 "float64 NM_PER_TAU_5MNM=0.005", "int32 q_urad", "int16 dq_2mrad_s",
+                 "int16 tau_5mnm"):
+        assert f"\n{line}" in state_schema, line
     gains = seen["/tdarc/ccub/left/gains"]
     assert {"beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm"} <= set(gains.__slots__)
     assert seen["/tdarc/ccub/timing"].state == run.recorder.state[0] == DaemonState.ARMED
     # the first state message is the first cycle, the values as the loop had them
     first = seen["/tdarc/ccub/left/state"]
     assert first.cycle == 0
-    assert first.joints.l_knee.q_rad == np.float32(run.recorder.q[0, 4])
+    assert first.joints.l_knee.q_urad * 1e-6 == run.recorder.q[0, 4]
+    assert first.joints.l_knee.q_d_rad == np.float32(run.recorder.q_d[0, 4])
 
 
 def test_a_recording_made_before_the_cdr_channels_still_reads() -> None:
@@ -215,20 +237,29 @@ def test_a_file_never_finished_is_readable(robot: tuple[RobotConfig, Scenario],
     assert rec.recorder.n == 500 and not rec.complete and rec.lost
 
 
-def test_non_finite_values_are_recorded_as_they_are(
+def test_non_finite_values_are_recorded_as_they_are_or_counted(
         robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
     cfg, sc = robot
     path = tmp_path / "nan.mcap"
     w = McapRunWriter(path, run_meta(cfg, sc, lockstep=True))
     recs = np.zeros(3, dtype=cycle_dtype(6, 2))
     recs["cycle"] = [0, 1, 2]
-    recs["tau"][1, 0] = math.nan
+    recs["q_d"][0, 5] = math.nan
     recs["gains"][2, 1, 2] = math.inf
+    # what no STATE or TORQUE frame can carry (the daemon faults before it frames such a
+    # torque): written as the nearest limit, and the file says how many
+    recs["tau"][1, 0] = math.nan
+    recs["tau"][2, 1] = 1e6
+    recs["dq"][2, 3] = -math.inf
     w.write_cycles(recs)
     w.close()
     rec = read_run(path)
-    assert math.isnan(rec.recorder.tau[1, 0]) and rec.recorder.tau[0, 0] == 0.0
+    assert math.isnan(rec.recorder.q_d[0, 5]) and rec.recorder.q_d[1, 5] == 0.0
     assert rec.recorder.gains[2, 1, 2] == math.inf
+    assert rec.recorder.tau[1, 0] == 0.0 and rec.recorder.tau[2, 1] == 32767 * 0.005
+    assert rec.end is not None and rec.end["values_unrepresentable"] == 3
+    assert rec.problems == ["3 joint values were not finite or beyond the protocol's range"
+                            " and were recorded as the nearest limit"]
 
 
 def test_not_a_recording_is_an_error(tmp_path: Path) -> None:
@@ -256,7 +287,11 @@ def test_the_foxglove_layout_plots_recorded_fields(
         topic, _, field_path = p.partition(".")
         assert topic in first or topic in ("/tdarc/ccub/faults",), p  # no fault in this run
         node: Any = first.get(topic, {})
-        # Foxglove's functions (".@degrees") apply to the value the path reaches
+        # Foxglove's functions (FoxQL: ".@degrees", ".@div(200)") apply to the value the
+        # path reaches: a protocol unit becomes an SI one
+        functions = [x for x in field_path.split(".") if x.startswith("@")]
+        assert all(re.fullmatch(r"@degrees|@div\([1-9][0-9]*\)", f) for f in functions), p
+        assert ("tau_5mnm" in p) == ("@div(200)" in functions), p
         for part in (x for x in field_path.split(".") if x and not x.startswith("@")):
             if isinstance(node, dict):
                 assert part in node, p

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tdarc_hil.analysis.record import phase_metrics
@@ -34,11 +36,17 @@ def test_report_json_has_the_tables_columns_and_matches_the_loop(
     assert list(phase) == ["name", "t0", "t1", "joints"]
     assert phase["name"] == "hung" and phase["t0"] == 0.0
     assert list(phase["joints"]) == list(JOINT_NAMES)
-    (expected,) = phase_metrics(run.recorder, run.daemon.scenario)
+    # the file holds the error in float32 and the torque as the TORQUE frames carried it
+    # (5 mN m steps): the metrics of the loop with its torque so framed, to 7 digits
+    framed = copy.deepcopy(run.recorder)
+    framed.tau[:] = np.rint(framed.tau * 200) * 0.005
+    (expected,) = phase_metrics(framed, run.daemon.scenario)
     for name, m in phase["joints"].items():
         assert list(m) == ["rms_error_deg", "max_abs_error_deg", "rms_tau_nm"]
-        # float32 in the file: the metrics to 7 significant digits
         assert m == pytest.approx(expected.joints[name].as_dict(), rel=1e-7)
+        # and the torque's steps move its RMS by far less than the table's 4 digits
+        unframed = phase_metrics(run.recorder, run.daemon.scenario)[0].joints[name]
+        assert m["rms_tau_nm"] == pytest.approx(unframed.rms_tau_nm, rel=1e-4)
     for png in ("tracking_error.png", "torque.png", "gains.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 

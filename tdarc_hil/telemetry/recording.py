@@ -9,8 +9,9 @@ which is what ``report`` uses, so recordings made before (log times from 0) read
 Channels, for robot ``R`` and each leg ``L`` (names, fields and metadata records:
 :mod:`tdarc_hil.telemetry.contract`)::
 
-    /tdarc/R/L/state       every cycle   per joint: q_rad, dq_rad_s, q_d_rad, dq_d_rad_s,
-                                         e_rad (= q_d - q), tau_nm (the command)
+    /tdarc/R/L/state       every cycle   per joint: q_urad, dq_2mrad_s (as the STATE frame),
+                                         q_d_rad, dq_d_rad_s, e_rad (= q_d - q),
+                                         tau_5mnm (the command, as the TORQUE frame)
     /tdarc/R/L/gains       every cycle   beta0_hat, beta1_hat, c, s_norm, xi_norm, at_upper
     /tdarc/R/timing        every cycle   state, lateness_ns, compute_ns, end_to_end_ns,
                                          overruns, skipped_periods
@@ -19,15 +20,17 @@ Channels, for robot ``R`` and each leg ``L`` (names, fields and metadata records
     /tdarc/R/status        10 Hz         frame counters per leg, ring drops
 
 The per-cycle channels are ROS 2 messages in CDR (:mod:`tdarc_hil.telemetry.schemas`: ``ros2msg``
-schemas, fixed-size payloads, float32 values), written a block of cycles at a time by
+schemas, fixed-size payloads; measured and commanded joint values in the protocol's integer
+units, computed ones float32), written a block of cycles at a time by
 :class:`~tdarc_hil.telemetry.mcapwrite.McapWriter`; the rare ones are JSON with JSON-Schema schemas.
-Foxglove reads both natively. Recordings made before (JSON on every channel, with ``e_deg``)
-are read as well.
+Foxglove reads both natively. Recordings made before are read as well: the first CDR ones
+(every joint value float32) and the JSON ones (JSON on every channel, with ``e_deg``).
 
 Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
 with its phases; written first), ``tdarc.time`` (the time base, before the first cycle) and
 ``tdarc.end`` (key ``json``: messages written per channel,
-cycles dropped by the ring; written by a clean stop only).
+cycles dropped by the ring, joint values the protocol units could not hold; written by a
+clean stop only).
 
 The writer finishes a chunk at least every ``flush_s`` (<= 1 s) of wall-clock time and flushes
 the file, so a killed worker or daemon leaves everything up to the last flush readable.
@@ -49,6 +52,7 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.protocol import SCALES
 from tdarc_hil.analysis.record import RunRecorder
 from tdarc_hil.base.errors import RecordingError
 from tdarc_hil.loop.daemon import DaemonState
@@ -182,7 +186,7 @@ def encode_cycles(defs: list[ChannelDef], meta: dict[str, Any],
         state, gains = defs[2 * li], defs[2 * li + 1]
         assert state.mtype is not None
         idx = [joint_names.index(j) for j in leg["joints"]]
-        out += [(state, schemas.encode_leg_state(state.mtype, recs, idx)),
+        out += [(state, schemas.encode_leg_state(state.mtype, recs, idx)[0]),
                 (gains, schemas.encode_gains(recs, li))]
     return [*out, (defs[2 * len(meta["legs"])], schemas.encode_timing(recs))]
 
@@ -221,6 +225,9 @@ class McapRunWriter:
             raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
         self._w = McapWriter(self._file, library="tdarc-hil", message_index=False)
         self.counts: dict[str, int] = {}
+        #: joint values the protocol units could not hold (non-finite or out of range):
+        #: written as the nearest limit, counted here and in the end record
+        self.unrepresentable = 0
         self._channels: dict[str, int] = {}
 
         for d in self.defs:
@@ -297,7 +304,14 @@ class McapRunWriter:
         w = self._w
         w.add_block(self._timing, t, schemas.encode_timing(recs))
         for li, (cs, cg, idx, mtype, _, _) in enumerate(self._legs):
-            w.add_block(cs, t, schemas.encode_leg_state(mtype, recs, idx))
+            payloads, bad = schemas.encode_leg_state(mtype, recs, idx)
+            if bad:
+                if not self.unrepresentable:
+                    log.warning("%s: %d joint values are not finite or beyond the protocol's"
+                                " range; recorded as the nearest limit (counted in tdarc.end)",
+                                self.path, bad)
+                self.unrepresentable += bad
+            w.add_block(cs, t, payloads)
             w.add_block(cg, t, schemas.encode_gains(recs, li))
 
     def write_state_change(self, cycle: int, t_ns: int, state: str, why: str) -> None:
@@ -331,7 +345,8 @@ class McapRunWriter:
         self._closed = True
         try:
             self._encode_pending()
-            body = {"messages": dict(self.counts), **(end or {})}
+            body = {"messages": dict(self.counts),
+                    "values_unrepresentable": self.unrepresentable, **(end or {})}
             self._w.add_metadata(META_END, {"json": json.dumps(body)})
             self._w.finish()
         finally:
@@ -404,6 +419,10 @@ class _Scan:
     #: per topic: message encoding and schema name
     encodings: dict[str, tuple[str, str]] = field(default_factory=dict)
     schemas: dict[int, str] = field(default_factory=dict)
+    #: per schema id: its definition (which layout of a per-cycle message the file has)
+    schema_data: dict[int, bytes] = field(default_factory=dict)
+    #: per topic: the definition of its schema
+    definitions: dict[str, bytes] = field(default_factory=dict)
     raw: dict[str, list[bytes]] = field(default_factory=dict)
     meta: dict[str, Any] | None = None
     end: dict[str, Any] | None = None
@@ -439,9 +458,11 @@ def _scan(f: IO[bytes], size: int) -> _Scan:
                     out.channels[rec.id] = rec.topic
                     out.encodings[rec.topic] = (rec.message_encoding,
                                                 out.schemas.get(rec.schema_id, ""))
+                    out.definitions[rec.topic] = out.schema_data.get(rec.schema_id, b"")
                     out.raw.setdefault(rec.topic, [])
             elif isinstance(rec, Schema):
                 out.schemas[rec.id] = rec.name
+                out.schema_data[rec.id] = bytes(rec.data)
             elif isinstance(rec, Metadata):
                 _metadata(out, rec.name, rec.metadata)
             elif isinstance(rec, Statistics):
@@ -503,8 +524,11 @@ def read_run(path: str | Path) -> RecordedRun:
     if sc.end and sc.end.get("cycles_dropped"):
         problems.append(f"{sc.end['cycles_dropped']} cycles were dropped by the telemetry ring"
                         " (the worker fell behind); they are missing from every channel")
-    run = _assemble(path, sc.meta, sc.raw, sc.encodings, counts, summary_counts, sc.end,
-                    sc.complete, problems)
+    if sc.end and sc.end.get("values_unrepresentable"):
+        problems.append(f"{sc.end['values_unrepresentable']} joint values were not finite or"
+                        " beyond the protocol's range and were recorded as the nearest limit")
+    run = _assemble(path, sc.meta, sc.raw, sc.encodings, sc.definitions, counts,
+                    summary_counts, sc.end, sc.complete, problems)
     run.epoch_ns = sc.epoch_ns
     return run
 
@@ -522,32 +546,54 @@ class _Columns:
     state: NDArray[np.int64]
     lateness_ns: NDArray[np.int64]
     compute_ns: NDArray[np.int64]
-    #: per leg: (cycles, q_d (n, joints), e = q_d - q, tau)
+    #: per leg: (cycles, q (n, joints), q_d, tau)
     states: list[tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
                        NDArray[np.float64]]]
     #: per leg: (cycles, gains (n, 5))
     gains: list[tuple[NDArray[np.int64], NDArray[np.float64]]]
 
 
-def _columns_cdr(robot: str, legs: list[dict[str, Any]],
-                 raw: dict[str, list[bytes]]) -> _Columns:
+def _columns_cdr(robot: str, legs: list[dict[str, Any]], raw: dict[str, list[bytes]],
+                 definitions: dict[str, bytes]) -> _Columns:
     timing = schemas.decode(schemas.TIMING, raw.get(topic_timing(robot), []))
     col = _Columns(timing["cycle"].astype(np.int64), timing["t_ns"].astype(np.int64),
                    timing["state"].astype(np.int64),
                    timing["timing"][:, 0].astype(np.int64),
                    timing["timing"][:, 1].astype(np.int64), [], [])
-    e_col = JOINT_FIELDS.index("e_rad")
-    qd_col = JOINT_FIELDS.index("q_d_rad")
-    tau_col = JOINT_FIELDS.index("tau_nm")
     for leg in legs:
-        mtype = schemas.leg_state_type(str(leg["name"]), list(leg["joints"]))
-        st = schemas.decode(mtype, raw.get(topic_state(robot, leg["name"]), []))
-        j = st["joints"].astype(np.float64)
-        col.states.append((st["cycle"].astype(np.int64), j[:, :, qd_col], j[:, :, e_col],
-                           j[:, :, tau_col]))
-        g = schemas.decode(schemas.GAINS, raw.get(topic_gains(robot, leg["name"]), []))
+        name, joints = str(leg["name"]), list(leg["joints"])
+        topic = topic_state(robot, name)
+        current = schemas.leg_state_type(name, joints)
+        first = schemas.leg_state_type_v1(name, joints)
+        if definitions.get(topic, current.schema_data) == first.schema_data:
+            col.states.append(_states_v1(schemas.decode(first, raw.get(topic, []))))
+        else:
+            col.states.append(_states(schemas.decode(current, raw.get(topic, []))))
+        g = schemas.decode(schemas.GAINS, raw.get(topic_gains(robot, name), []))
         col.gains.append((g["cycle"].astype(np.int64), g["gains"].astype(np.float64)))
     return col
+
+
+def _states(st: NDArray[Any]) -> tuple[NDArray[np.int64], NDArray[np.float64],
+                                       NDArray[np.float64], NDArray[np.float64]]:
+    """q exactly as the loop had it (decoded from the STATE frame: raw * LSB), the tracking
+    error with its own 7 digits, so q_d = q + e (nearer the loop's double than the float32
+    q_d of the file, which is there for viewers), the torque as the TORQUE frame carried it."""
+    j = st["joints"]
+    q = j["q_urad"].astype(np.float64) * SCALES["Position"].lsb
+    q_d = q + j["e_rad"].astype(np.float64)
+    tau = j["tau_5mnm"].astype(np.float64) * SCALES["Torque"].lsb
+    return st["cycle"].astype(np.int64), q, q_d, tau
+
+
+def _states_v1(st: NDArray[Any]) -> tuple[NDArray[np.int64], NDArray[np.float64],
+                                          NDArray[np.float64], NDArray[np.float64]]:
+    """The first CDR recordings: every value float32; q rebuilt from q_d and the error,
+    which keeps the precision it was recorded with."""
+    j = st["joints"].astype(np.float64)
+    q_d = j[:, :, JOINT_FIELDS.index("q_d_rad")]
+    q = q_d - j[:, :, JOINT_FIELDS.index("e_rad")]
+    return st["cycle"].astype(np.int64), q, q_d, j[:, :, JOINT_FIELDS.index("tau_nm")]
 
 
 def _columns_json(robot: str, legs: list[dict[str, Any]],
@@ -567,8 +613,7 @@ def _columns_json(robot: str, legs: list[dict[str, Any]],
         vals = np.array([[[_num_or_nan(m["joints"][name][k])
                            for k in ("q_d_rad", "q_rad", "tau_nm")] for name in joints]
                          for m in msgs], dtype=np.float64).reshape(len(msgs), len(joints), 3)
-        col.states.append((cycles, vals[:, :, 0], vals[:, :, 0] - vals[:, :, 1],
-                           vals[:, :, 2]))
+        col.states.append((cycles, vals[:, :, 1], vals[:, :, 0], vals[:, :, 2]))
         gmsgs = _loads(raw.get(topic_gains(robot, leg["name"]), []))
         col.gains.append((
             np.array([m["cycle"] for m in gmsgs], dtype=np.int64),
@@ -582,6 +627,7 @@ def _assemble(
     meta: dict[str, Any],
     raw: dict[str, list[bytes]],
     encodings: dict[str, tuple[str, str]],
+    definitions: dict[str, bytes],
     counts: dict[str, int],
     summary_counts: dict[str, int] | None,
     end: dict[str, Any] | None,
@@ -593,7 +639,8 @@ def _assemble(
     legs = list(meta["legs"])
     cdr = encodings.get(topic_timing(robot), ("json", ""))[0] == schemas.MESSAGE_ENCODING
     try:
-        col = (_columns_cdr if cdr else _columns_json)(robot, legs, raw)
+        col = (_columns_cdr(robot, legs, raw, definitions) if cdr
+               else _columns_json(robot, legs, raw))
     except ValueError as err:
         raise RecordingError(f"{path}: a per-cycle message does not match its schema: {err}"
                              ) from err
@@ -616,11 +663,10 @@ def _assemble(
     rec.compute_ns[dst] = col.compute_ns[src]
     for li, leg in enumerate(legs):
         idx = np.array([joint_names.index(j) for j in leg["joints"]], dtype=np.intp)
-        cycles, q_d, e, tau = col.states[li]
+        cycles, q, q_d, tau = col.states[li]
         src, dst = rows(cycles)
-        # q from q_d and e: the error keeps the precision it was recorded with
         rec.q_d[np.ix_(dst, idx)] = q_d[src]
-        rec.q[np.ix_(dst, idx)] = q_d[src] - e[src]
+        rec.q[np.ix_(dst, idx)] = q[src]
         rec.tau[np.ix_(dst, idx)] = tau[src]
         gcycles, g = col.gains[li]
         src, dst = rows(gcycles)
