@@ -7,7 +7,8 @@ runs the same :class:`~tdarc_hil.loop.daemon.Daemon` on the same
 starts warm: ``compute`` (replies in -> torque frames out, the bench's figure), end-to-end
 and the CPU time of the thread per cycle (``time.thread_time``), for TDARC and for the bare
 exchange (``bypass_law``), ``--repeat`` times each, alternating. What it gives is the code's
-cost, the floor under the bench's figures.
+cost, the floor under the bench's figures. It says which build of the control kernel ran
+(``TDARC_KERNEL=interpreted`` in the environment measures the interpreted one).
 
 Usage: ``python benchmarks/cycle_cost.py [--cycles 10000] [--repeat 3]``.
 """
@@ -21,6 +22,7 @@ import statistics
 import time
 
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import Daemon, DaemonState
 from tdarc_hil.loop.timing import MonotonicClock
 from tdarc_hil.model.config import load_robot
@@ -82,7 +84,7 @@ def main() -> int:
     b = statistics.median(r[1] for r in runs["bare"])
     print(f"end-to-end p50 TDARC / bare {t / b:.2f}; {args.repeat} runs of {args.cycles}"
           f" cycles each; host load average {min(load):.1f}-{max(load):.1f} on"
-          f" {os.cpu_count()} CPUs")
+          f" {os.cpu_count()} CPUs; control kernel {kernel.describe()}")
     return 0
 
 

@@ -2,8 +2,10 @@
 
 The reference is what the daemon ran before :mod:`tdarc_hil.control.kernel`:
 ``JointController.update`` (estimation and ``control_step`` in numpy), the finiteness check,
-``limit_torque`` and ``applied``. Both run the cCub's right leg with the config's TDARC parameters
-on the same 20,000 samples of a slow sine; the figure is the CPU time of this thread per sample
+``limit_torque`` and ``applied``. All run the cCub's right leg with the config's TDARC
+parameters on the same 20,000 samples of a slow sine: the reference on numpy arrays, the kernel
+on lists of floats (as the daemon calls it), interpreted and, when built
+(``scripts/build_kernel.py``), compiled. The figure is the CPU time of this thread per sample
 (not wall time, which a shared machine inflates), over ``--repeat`` runs.
 
 Usage: ``python benchmarks/kernel_speed.py [--repeat 5]``.
@@ -19,8 +21,8 @@ import time
 import numpy as np
 
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.control import kernel as fused
 from tdarc_hil.control.estimation import DelayEstimator
-from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.laws import JointController
 from tdarc_hil.control.safety import JointLimits, limit_torque
 from tdarc_hil.model.config import load_robot
@@ -54,24 +56,33 @@ def main() -> int:
                 ctrl.applied(out)
         return (time.thread_time() - t0) / N * 1e6
 
-    def kernel() -> float:
-        ker = LegKernel(params, limits, (0, 1, 2),
-                        velocity_cutoff_hz=cfg.safety.velocity_cutoff_hz,
-                        accel_cutoff_hz=c.accel_cutoff_hz)
-        dq, out = np.zeros(3), np.zeros(3)
+    q_lists = [q.tolist() for q in qs]
+    dq_list = [0.0] * 3
+
+    def kernel(build: type[fused.LegKernel]) -> float:
+        ker = build(params, limits, (0, 1, 2),
+                    velocity_cutoff_hz=cfg.safety.velocity_cutoff_hz,
+                    accel_cutoff_hz=c.accel_cutoff_hz)
+        step = ker.step
         t0 = time.thread_time()
         for k in range(N):
-            tau = ker.step(qs[k].tolist(), dq.tolist(), q_d[k], zero6, zero6, 0.001)
-            if tau is not None:
-                out[:] = tau
+            step(q_lists[k], dq_list, q_d[k], zero6, zero6, 0.001)
         return (time.thread_time() - t0) / N * 1e6
 
+    def figure(xs: list[float]) -> str:
+        return f"{statistics.median(xs):.2f} us ({min(xs):.2f}-{max(xs):.2f})"
+
     ref = [reference() for _ in range(args.repeat)]
-    ker = [kernel() for _ in range(args.repeat)]
-    print(f"per leg and sample, thread CPU, {args.repeat} runs of {N}:"
-          f" reference {statistics.median(ref):.1f} us ({min(ref):.1f}-{max(ref):.1f}),"
-          f" kernel {statistics.median(ker):.1f} us ({min(ker):.1f}-{max(ker):.1f}),"
-          f" {statistics.median(ref) / statistics.median(ker):.1f}x")
+    line = [f"reference {figure(ref)}"]
+    builds = {"interpreted": fused.InterpretedLegKernel}
+    if fused.LegKernel is not fused.InterpretedLegKernel:
+        builds["compiled"] = fused.LegKernel
+    for name, build in builds.items():
+        ker = [kernel(build) for _ in range(args.repeat)]
+        line.append(f"kernel {name} {figure(ker)},"
+                    f" {statistics.median(ref) / statistics.median(ker):.1f}x")
+    print(f"per leg and sample, thread CPU, {args.repeat} runs of {N}: " + "; ".join(line)
+          + f" (the daemon runs: {fused.describe()})")
     return 0
 
 

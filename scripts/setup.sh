@@ -6,7 +6,8 @@
 #                              SocketCAN that runs as a process), kmod (insmod), can-utils
 #                              (candump), iproute2 (ip) and a C compiler (for the harness's
 #                              small preload shim, scripts/uml/xstate_shim.c)
-#   --force                    reinstall the project into the venv even if nothing changed
+#   --force                    reinstall the project into the venv even if nothing changed,
+#                              and recompile the control kernel
 #
 # System packages are installed only when missing and only as root (apt-get update runs at
 # most once per call); without root the missing ones are listed and the vcan tests will skip.
@@ -25,7 +26,7 @@ for arg in "$@"; do
         --vcan) want_vcan=1 ;;
         --force) force=1 ;;
         -h | --help)
-            sed -n '2,16p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+            sed -n '2,15p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
             exit 0
             ;;
         *)
@@ -106,4 +107,11 @@ if [[ "$force" == 1 || "$want_stamp" != "$have_stamp" ]] \
 else
     log "$VENV is up to date with pyproject.toml"
 fi
+
+# --- the compiled control kernel (tdarc_hil/control/kernel.py through mypyc) -------------------
+# Skipped when already built from this kernel.py; without a C compiler or the Python headers
+# it warns and the interpreted kernel runs; a failed build where both exist is an error.
+build_args=()
+[[ "$force" == 1 ]] && build_args+=(--force)
+"$VENV/bin/python" "$ROOT/scripts/build_kernel.py" ${build_args[@]+"${build_args[@]}"}
 log "done"

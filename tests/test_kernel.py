@@ -11,21 +11,29 @@ assert that they happened.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tdarc_hil.base.errors import ParameterError
+from tdarc_hil.control import kernel
 from tdarc_hil.control.estimation import DelayEstimator
-from tdarc_hil.control.kernel import LegKernel
+from tdarc_hil.control.kernel import InterpretedLegKernel, LegKernel
 from tdarc_hil.control.laws import AT_UPPER, Branch, JointController
 from tdarc_hil.control.safety import JointLimits, limit_torque
 from tdarc_hil.model.params import ControllerKind, ControlParams
 
 TOL = 1e-12
+#: The interpreted kernel, run beside the compiled one (when that is what LegKernel is) by
+#: every test below: the two must give the very same doubles, state included.
+TWIN = None if LegKernel is InterpretedLegKernel else InterpretedLegKernel
 
 
 @dataclass
@@ -97,22 +105,63 @@ def assert_same(ref: Reference, ker: LegKernel, k: int, raw: list[float],
                                            strict=True))
 
 
+def _bits(values: object) -> bytes:
+    return np.array(values, dtype=np.float64).tobytes()
+
+
+def _twin_bits(values: object) -> bytes:
+    """The bits of each double, every NaN as one: IEEE 754 leaves the sign and payload of a
+    NaN an operation returns open, and which of two NaN operands propagates depends on the
+    order in which the C compiler puts the operands of ``a + b`` (a NaN torque is refused all
+    the same, and ``repr`` prints any NaN as ``nan``)."""
+    a = np.array(values, dtype=np.float64)
+    a[np.isnan(a)] = np.nan
+    return a.tobytes()
+
+
+def state_of(k: LegKernel) -> tuple[object, ...]:
+    """Everything a kernel computes and keeps, floats as their bits (:func:`_twin_bits`)."""
+    return (_twin_bits(k.raw_tau), _twin_bits(k.gains), _twin_bits(k.velocity),
+            _twin_bits(k.accel_delayed), _twin_bits(k.tau_applied), k.branch, list(k.at_bound),
+            k.samples, k.c_at_max, k.has_s_prev)
+
+
+def assert_twins(ker: LegKernel, twin: LegKernel | None, got: list[float] | None,
+                 want: list[float] | None, where: str) -> None:
+    """The compiled kernel and its interpreted twin agree bit for bit (None: not compiled)."""
+    if twin is None:
+        return
+    assert type(ker) is not type(twin)
+    assert (got is None) == (want is None), where
+    if got is not None and want is not None:
+        assert _twin_bits(got) == _twin_bits(want), (where, got, want)
+    assert state_of(ker) == state_of(twin), where
+
+
 def run_both(params: ControlParams, limits: JointLimits, samples: list[Sample],
              vc: float = 0.0, ac: float = 0.0,
              scale: float = 1.0) -> tuple[Reference, LegKernel, set[Branch]]:
+    """The kernel against the reference, and (compiled) against its interpreted twin."""
     ref = Reference(params, limits, vc, ac, scale)
-    ker = LegKernel(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
-                    torque_scale=scale)
+    ker, twin = (None if cls is None else cls(params, limits, velocity_cutoff_hz=vc,
+                                              accel_cutoff_hz=ac, torque_scale=scale)
+                 for cls in (LegKernel, TWIN))
+    assert ker is not None
     branches: set[Branch] = set()
     for k, s in enumerate(samples):
         raw, out = ref.step(s)
         got = ker.step(s.q, s.dq, s.q_d, s.dq_d, s.ddq_d, s.dt_s)
         assert_same(ref, ker, k, raw, out, got)
+        want = None if twin is None else twin.step(s.q, s.dq, s.q_d, s.dq_d, s.ddq_d, s.dt_s)
+        assert_twins(ker, twin, got, want, f"sample {k}")
         branches.add(ker.branch)
         if out is None:  # the daemon faults and resets both
             ref.ctrl.reset()
             ker.reset()
             assert_same(ref, ker, k, ref.ctrl.state.tau.tolist(), [], [])
+            if twin is not None:
+                twin.reset()
+                assert_twins(ker, twin, None, None, f"reset after sample {k}")
     return ref, ker, branches
 
 
@@ -198,19 +247,20 @@ def test_the_kernel_equals_the_reference_chain(data: st.DataObject) -> None:
     run_both(params, limits, data.draw(samples(params.n)), vc, ac, scale)
 
 
-def _bits(values: object) -> bytes:
-    return np.array(values, dtype=np.float64).tobytes()
+BUILDS = [LegKernel] if TWIN is None else [LegKernel, TWIN]
 
 
+@pytest.mark.parametrize("build", BUILDS, ids=[kernel.IMPLEMENTATION, "interpreted"][
+    :len(BUILDS)])
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_unrolled_leg_of_three_joints_is_the_general_path_bit_for_bit(
-        data: st.DataObject) -> None:
+        build: type[LegKernel], data: st.DataObject) -> None:
     """A leg of three joints with diagonal gains (the robot's) runs an unrolled copy of the
     kernel's loops; it must give the very same doubles, state included, sample for sample."""
     params, limits, vc, ac, scale = data.draw(law(n=3, diagonal=True))
-    fast, general = (LegKernel(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
-                               torque_scale=scale) for _ in range(2))
+    fast, general = (build(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
+                           torque_scale=scale) for _ in range(2))
     general._fast3 = False
     assert fast._fast3
     for s in data.draw(samples(3)):
@@ -302,15 +352,11 @@ def test_tdc_saturation_and_every_envelope() -> None:
                0.001),
     ]
     outs = []
-    for k, case in enumerate(cases):
+    for case in cases:
         # held still at the case's pose first (no velocity estimate, no error), then the case
         still = Sample(case.q, [0.0] * 3, case.q, [0.0] * 3, [0.0] * 3, 0.001)
-        ref, ker, _ = run_both(params, LIMITS3, [still] * 3)
-        raw, out = ref.step(case)
-        got = ker.step(case.q, case.dq, case.q_d, case.dq_d, case.ddq_d, case.dt_s)
-        assert_same(ref, ker, k, raw, out, got)
-        assert got is not None
-        outs.append(got)
+        _, ker, _ = run_both(params, LIMITS3, [still] * 3 + [case])
+        outs.append(list(ker.tau_applied))  # what the case's step returned (scale 1)
     assert outs[0][0] == 40.0 and outs[0][1] == -40.0  # saturated both ways
     assert outs[1][0] == 0.0  # beyond q_max, pushing out: removed
     assert outs[2][1] == 0.0  # beyond q_min, pushing out
@@ -330,3 +376,76 @@ def test_a_non_finite_law_output_is_refused_and_nothing_is_applied() -> None:
         got = ker.step(s.q, s.dq, s.q_d, s.dq_d, s.ddq_d, s.dt_s)
         assert_same(ref, ker, k, raw, out, got)
     assert got is None and out is None and ker.tau_applied == [0.0] * 3
+
+
+# -- the compiled build and its interpreted source ----------------------------------------------
+
+anything = st.one_of(small, small, finite, st.floats(allow_nan=True, allow_infinity=True,
+                                                     allow_subnormal=True))
+
+
+@st.composite
+def wild_samples(draw: st.DrawFn, n: int) -> list[Sample]:
+    """Samples with any double anywhere (NaN, +-inf, huge, subnormal), and any dt."""
+    def vec() -> list[float]:
+        return [draw(anything) for _ in range(n)]
+    dt = st.one_of(st.sampled_from([0.001, 0.0005, 0.004]), st.floats(allow_nan=True))
+    return [Sample(vec(), vec(), vec(), vec(), vec(), draw(dt))
+            for _ in range(draw(st.integers(1, 10)))]
+
+
+@pytest.mark.skipif(TWIN is None and not os.environ.get("CI"), reason=kernel.describe())
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_the_compiled_kernel_is_its_interpreted_source_bit_for_bit(data: st.DataObject) -> None:
+    """Compiled by scripts/build_kernel.py (CI builds it: there a missing build fails), the
+    kernel must compute what its source interpreted computes: the same doubles, the same
+    state and branch, the same refusals, for any parameters, state and input."""
+    assert TWIN is not None, kernel.describe()
+    params, limits, vc, ac, scale = data.draw(law())
+    ker, twin = (cls(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
+                     torque_scale=scale) for cls in (LegKernel, TWIN))
+    for k, s in enumerate(data.draw(wild_samples(params.n))):
+        results: list[tuple[str, object]] = []
+        for x in (ker, twin):
+            try:
+                results.append(("ok", x.step(s.q, s.dq, s.q_d, s.dq_d, s.ddq_d, s.dt_s)))
+            except ParameterError as err:
+                results.append(("refused", str(err)))
+        (how, got), (how_twin, want) = results
+        assert (how, how == "refused" and got) == (how_twin, how_twin == "refused" and want)
+        if how == "ok":
+            assert isinstance(got, list | None) and isinstance(want, list | None)
+            assert_twins(ker, twin, got, want, f"sample {k}")
+        if how == "refused" or got is None:
+            ker.reset()
+            twin.reset()
+        assert state_of(ker) == state_of(twin), f"sample {k}"
+
+
+def test_a_compiled_build_of_another_source_is_not_used(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled module runs only if the stamp beside it is this source's SHA-256."""
+    monkeypatch.delenv("TDARC_KERNEL", raising=False)
+    source = tmp_path / "kernel.py"
+    source.write_text("# another version of the kernel\n")
+    stamp = tmp_path / kernel.STAMP_NAME
+    stamp.write_text("0" * 64 + "\n")
+    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control.laws")
+    assert build is None and "was built from another kernel.py" in why
+    stamp.write_text(hashlib.sha256(source.read_bytes()).hexdigest() + "\n")
+    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control.laws")
+    assert build is not None and why.startswith("compiled")
+    stamp.unlink()
+    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control.laws")
+    assert build is None and "without its stamp" in why
+    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control._no_such")
+    assert build is None and why.startswith("interpreted: no compiled build")
+
+
+def test_the_environment_can_ask_for_the_interpreted_kernel(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TDARC_KERNEL", "interpreted")
+    here = Path(kernel.__file__)
+    assert kernel.compiled_build(here, here.with_name(kernel.STAMP_NAME)) == (
+        None, "interpreted: TDARC_KERNEL=interpreted")

@@ -72,6 +72,7 @@ from numpy.typing import NDArray
 from drivers import protocol as p
 from drivers.bus import BusState, CanBus, RxFrame, wait_any
 from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, InterfaceDownError
+from tdarc_hil.control import kernel as _kernel
 from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.safety import JointLimits, first_non_finite
 from tdarc_hil.loop.latency import Attribution, GcPolicy
@@ -370,9 +371,7 @@ class Daemon:
         self.state = DaemonState.DISARMED
         self.fault: Fault | None = None
         self.faults: list[Fault] = []
-        self.cycle = 0
-        self.t_start_ns = 0
-        self.deadline_ns = 0
+        self.cycle = self.t_start_ns = self.deadline_ns = 0
         self.overruns = self.skipped_periods = 0
         self._overruns_window: list[int] = []
         self._armed_at_cycle = self._t_run_ns = 0
@@ -389,6 +388,7 @@ class Daemon:
         self.state_changes: list[tuple[int, DaemonState, str]] = []
         self._bus_error_reported: set[str] = set()
         self.latency, self.gc_policy = self._discipline(gc_policy)
+        log.info("control kernel: %s", _kernel.describe())
 
     # -- construction -------------------------------------------------------------------
 

@@ -42,6 +42,7 @@ from typing import Any
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
 from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, Window
@@ -448,5 +449,7 @@ def bench(
             "cpus_online": os.cpu_count(), "python": platform.python_version(),
             "kernel": platform.release(), "in_uml": bool(os.environ.get("TDARC_IN_UML")),
             "spin_us": spin_us, "telemetry": telemetry is not None, **rt.as_dict(),
+            # which build of the control kernel ran: "compiled" (mypyc) or "interpreted"
+            "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.describe(),
         },
     }
