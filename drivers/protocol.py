@@ -285,6 +285,8 @@ _TAU: Final = SCALES["Torque"]
 _POS_PER_RAD: Final = 1_000_000.0
 _VEL_PER_RAD_S: Final = 500.0
 _TAU_PER_NM: Final = 200.0
+_TAU_RAW_MIN: Final = _TAU.raw_min
+_TAU_RAW_MAX: Final = _TAU.raw_max
 
 
 def _range_error(what: str, value: float, scaling: Scaling) -> EncodeError:
@@ -472,9 +474,17 @@ def make_torque_frame(
     if len(tau_nm) != JOINTS_PER_LEG:
         raise EncodeError(f"torque frame needs {JOINTS_PER_LEG} setpoints, got {len(tau_nm)}")
     t0, t1, t2 = tau_nm
-    r0 = _to_raw(t0, _TAU_PER_NM, _TAU, "torque slot 0")
-    r1 = _to_raw(t1, _TAU_PER_NM, _TAU, "torque slot 1")
-    r2 = _to_raw(t2, _TAU_PER_NM, _TAU, "torque slot 2")
+    # the 1 kHz path: three roundings and one range test; anything else (NaN, inf, not a
+    # number, out of range) goes through _to_raw slot by slot, which raises naming the slot
+    try:
+        r0, r1, r2 = round(t0 * _TAU_PER_NM), round(t1 * _TAU_PER_NM), round(t2 * _TAU_PER_NM)
+    except (ValueError, OverflowError, TypeError):
+        r0 = r1 = r2 = _TAU_RAW_MAX + 1
+    if not (_TAU_RAW_MIN <= r0 <= _TAU_RAW_MAX and _TAU_RAW_MIN <= r1 <= _TAU_RAW_MAX
+            and _TAU_RAW_MIN <= r2 <= _TAU_RAW_MAX):
+        r0 = _to_raw(t0, _TAU_PER_NM, _TAU, "torque slot 0")
+        r1 = _to_raw(t1, _TAU_PER_NM, _TAU, "torque slot 1")
+        r2 = _to_raw(t2, _TAU_PER_NM, _TAU, "torque slot 2")
     if type(cycle_counter) is not int or not 0 <= cycle_counter <= COUNTER_MASK:
         _check_int("torque cycle counter", cycle_counter, 0, COUNTER_MASK)
     return TORQUE_BASE + leg_slot, _TORQUE.pack(
