@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-from tdarc_hil.analysis.plots import plot_run
+from tdarc_hil.analysis.plots import PlotJob, Plotter, run_figures
 from tdarc_hil.analysis.record import long_run_summary, metrics_table, phase_metrics
 from tdarc_hil.base.errors import ConfigError, MissingExtraError
 from tdarc_hil.cli import argtypes
@@ -20,8 +20,10 @@ from tdarc_hil.cli.common import (
     telemetry_options,
 )
 from tdarc_hil.control.kernel import GAIN_NAMES
+from tdarc_hil.model.config import RobotConfig
+from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.inprocess import progress_bar, run_in_process
+from tdarc_hil.service.inprocess import InProcessRun, progress_bar, run_in_process
 
 #: A run of at least two of these is a long run: its first and last are compared, s.
 LONG_RUN_MINUTE_S = 60.0
@@ -61,13 +63,22 @@ def run(args: argparse.Namespace) -> int:
     kinds = sorted({leg.controller.value for leg in cfg.legs})
     label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
     mcap = None if args.no_record else out / "run.mcap"
-    with contextlib.ExitStack() as stack:
-        control = (None if args.control_socket is None
-                   else stack.enter_context(ControlServer(args.control_socket)))
-        result = run_in_process(cfg, scenario, seconds, seed=args.seed,
-                                progress=progress_bar(label, quiet=args.quiet),
-                                telemetry=telemetry_options(args, record=mcap),
-                                control=control)
+    # the plots' processes import matplotlib while the run runs, then draw side by side
+    with Plotter() as plotter:
+        with contextlib.ExitStack() as stack:
+            control = (None if args.control_socket is None
+                       else stack.enter_context(ControlServer(args.control_socket)))
+            result = run_in_process(cfg, scenario, seconds, seed=args.seed,
+                                    progress=progress_bar(label, quiet=args.quiet),
+                                    telemetry=telemetry_options(args, record=mcap),
+                                    control=control)
+        plots = plotter.submit(run_figures(result.recorder, scenario, out, label))
+        return _report(result, cfg, scenario, seconds, label, kinds, out, mcap, plots)
+
+
+def _report(result: InProcessRun, cfg: RobotConfig, scenario: Scenario, seconds: float,
+            label: str, kinds: list[str], out: Path, mcap: Path | None, plots: PlotJob) -> int:
+    """The report of a run: printed, and written to ``out`` with the plots."""
     phases = phase_metrics(result.recorder, scenario)
     table = metrics_table(phases)
     d = result.daemon
@@ -102,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
             f" a gain on beta_max for"
             f" {g['at_upper_s']:.1f} s\n" for leg, g in zip(d.legs, long_run["gains"], strict=True))
     try:
-        pngs = plot_run(result.recorder, scenario, out, label)
+        pngs = plots.result()
     except MissingExtraError as err:
         print(f"tdarc-hil demo: no plots: {err}", file=sys.stderr)
         pngs = []
