@@ -207,9 +207,7 @@ class JointBoard:
         legs, and frames a board does not receive (STATE, HEARTBEAT, EMCY), are ignored.
         """
         if isinstance(frame, p.TorqueFrame):
-            if frame.leg_slot == self.leg_slot:
-                self._torque(frame, now_ns)
-            return self._take_emcy()
+            return self.torque(frame, now_ns)
         if isinstance(frame, p.SyncFrame):
             out, state = self.sync(frame.counter, now_ns)
             out.append(state)
@@ -219,6 +217,12 @@ class JointBoard:
                 self._command(frame.command, now_ns)
             return self._take_emcy()
         return []
+
+    def torque(self, frame: p.TorqueFrame, now_ns: int) -> list[p.Frame]:
+        """:meth:`receive` of a TORQUE frame (the emulator's hot path: no dispatch)."""
+        if frame.leg_slot == self.leg_slot:
+            self._torque(frame, now_ns)
+        return self._take_emcy()
 
     def sync(self, counter: int, now_ns: int) -> tuple[list[p.Frame], p.Frame]:
         """Handle SYNC ``counter`` at ``now_ns``: (frames due first, e.g. EMCY; STATE reply).

@@ -16,7 +16,7 @@ import logging
 import math
 import threading
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +36,15 @@ from tdarc_hil.model.scenario import Mode, Phase, Scenario
 log = logging.getLogger(__name__)
 
 __all__ = ["EmulatorCore", "EmulatorSnapshot", "EmulatorStats", "drives_of", "physics_for"]
+
+#: The frames the boards take every period, by id: (kind, the protocol's parser).
+_HOT_PARSERS: dict[int, tuple[str, Callable[[int, bytes], p.DecodedFrame]]] = {
+    p.SYNC_ID: ("SYNC", p.parse_sync),
+    **{p.TORQUE_BASE + slot: ("TORQUE", p.parse_torque) for slot in range(p.MAX_LEG_SLOTS)},
+}
+#: The decoded frames boards act on, by type: their kind (the others are ignored).
+_KIND_OF: dict[type, str] = {p.SyncFrame: "SYNC", p.TorqueFrame: "TORQUE",
+                             p.CommandFrame: "COMMAND"}
 
 FloatArray = NDArray[np.float64]
 
@@ -245,8 +254,7 @@ class EmulatorCore:
     def step(self, dt_ns: int) -> None:
         """One physics step of ``dt_ns`` with the torques the boards apply now."""
         tau = self.tau
-        for j, board in enumerate(self.boards):
-            tau[j] = board.applied_torque()
+        tau[:] = [board.applied_torque() for board in self.boards]
         whole = dt_ns == self.period_ns
         motor = tau if self.drives is None else self.drives.delayed(
             tau, 1 if whole else self.physics.substeps)
@@ -282,9 +290,15 @@ class EmulatorCore:
         batch = []
         for joint, board in port.boards:
             pre, state = board.sync(counter, now_ns)
-            for frame in pre:
-                self.send_other(port, joint, frame)
+            if pre:
+                for frame in pre:
+                    self.send_other(port, joint, frame)
             batch.append((joint, state))
+        if latency_ns <= 0 and not self.injector.touches_state:  # all of them, now
+            self.stats.sync_replies += 1
+            for _, state in batch:
+                self.send(port, state, "STATE")
+            return
         period = self.period_ns
         self.stats.sync_replies += 1
         for delay_s, frame in self.injector.state_frames(batch):
@@ -313,29 +327,35 @@ class EmulatorCore:
         """Decode and count a received frame; None when boards have nothing to do with it."""
         stats = self.stats
         stats.rx_frames += 1
+        hot = _HOT_PARSERS.get(can_id)
         try:
-            frame = p.decode(can_id, data)
+            # SYNC and TORQUE straight to their parsers (decode's own dispatch, without the
+            # checks of flags a bus here never sets; the parsers check the length)
+            frame = p.decode(can_id, data) if hot is None else hot[1](can_id, data)
         except DecodeError:
             stats.rx_decode_errors += 1
             return None
-        if isinstance(frame, p.SyncFrame):
+        kind = hot[0] if hot is not None else _KIND_OF.get(type(frame))
+        if kind is None:
+            stats.rx_ignored += 1
+            return None
+        if kind == "SYNC":
             stats.syncs += 1
-            stats.rx_by_kind["SYNC"] += 1
-            return frame
-        if isinstance(frame, p.TorqueFrame):
-            stats.rx_by_kind["TORQUE"] += 1
-            return frame
-        if isinstance(frame, p.CommandFrame):
-            stats.rx_by_kind["COMMAND"] += 1
-            return frame
-        stats.rx_ignored += 1
-        return None
+        stats.rx_by_kind[kind] += 1
+        return frame
 
     def deliver(self, port: Port, frame: p.DecodedFrame, now_ns: int) -> None:
         """A TORQUE or COMMAND frame to every board of the bus."""
+        if type(frame) is p.TorqueFrame:
+            for joint, board in port.boards:
+                out = board.torque(frame, now_ns)
+                if out:
+                    for f in out:
+                        self.send_other(port, joint, f)
+            return
         for joint, board in port.boards:
-            for out in board.receive(frame, now_ns):
-                self.send_other(port, joint, out)
+            for out_frame in board.receive(frame, now_ns):
+                self.send_other(port, joint, out_frame)
 
     # -- what the facade shows ------------------------------------------------------------
 

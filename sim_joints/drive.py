@@ -90,8 +90,8 @@ class Drives:
         Seeds the ripple phases.
     """
 
-    __slots__ = ("_delay", "_lagged", "_phase", "_phase_f", "_started", "_work", "n",
-                 "params")
+    __slots__ = ("_delay", "_lag_gain", "_lag_h_s", "_lagged", "_phase", "_phase_f",
+                 "_started", "_work", "n", "params")
 
     def __init__(self, params: DriveParams, n: int = 6, *, seed: int = 0) -> None:
         self.params = params
@@ -100,6 +100,8 @@ class Drives:
         self._phase = rng.uniform(0.0, 2.0 * math.pi, n)
         self._phase_f: list[float] = self._phase.tolist()
         self._lagged = [0.0] * n  # the lag's state, Python floats (see :meth:`motor`)
+        #: the lag's gain ``1 - exp(-h / T)`` for the sub-step ``_lag_h_s`` it was made for
+        self._lag_gain, self._lag_h_s = 0.0, math.nan
         self._work = np.zeros(n)
         self._delay: deque[FloatArray] = deque()
         self._started = False
@@ -142,33 +144,26 @@ class Drives:
             if not self._started:
                 lag[:] = [0.0] * self.n
                 self._started = True
-            k = 1.0 - math.exp(-h_s / prm.torque_lag_s)
+            if h_s != self._lag_h_s:
+                self._lag_gain, self._lag_h_s = 1.0 - math.exp(-h_s / prm.torque_lag_s), h_s
+            k = self._lag_gain
             for i, t in enumerate(tau_nm):
                 lag[i] += k * (t - lag[i])
-            out = list(lag)
+            out: Sequence[float] = lag
         else:
-            out = list(tau_nm)
+            out = tau_nm
         if prm.ripple_nm > 0.0:
             cycles, ripple = prm.ripple_cycles_per_rev, prm.ripple_nm
             sin = math.sin
-            out = [o + sin(q * cycles + phi) * ripple
-                   for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
-        return out
-
-    def friction(self, coulomb_nm: Sequence[float], dq_rad_s: Sequence[float]) -> list[float]:
-        """:meth:`frictionloss` on Python floats (the physics' stepping loop), the same
-        operations element by element; the exponential is numpy's, on the six at once (the
-        same values as the array form: ``math.exp`` may differ from it in the last bit)."""
-        prm = self.params
-        sv = prm.stribeck_velocity_rad_s
-        w = [x / sv for x in dq_rad_s]
-        e = np.exp([-(x * x) for x in w]).tolist()
-        sn = prm.stribeck_nm
-        return [c + x * sn for c, x in zip(coulomb_nm, e, strict=True)]
+            return [o + sin(q * cycles + phi) * ripple
+                    for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
+        return list(out)
 
     def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
                      out: FloatArray) -> None:
-        """The dry-friction limit of each joint at velocity ``dq_rad_s`` into ``out``."""
+        """The dry-friction limit of each joint at velocity ``dq_rad_s`` into ``out`` (the
+        physics' stepping loop: ``out`` is the model's friction limits, written in place; six
+        ufunc calls cost less than the same operations on Python floats and a copy)."""
         prm = self.params
         w = self._work
         np.divide(dq_rad_s, prm.stribeck_velocity_rad_s, out=w)

@@ -254,6 +254,12 @@ class Injector:
         self.injected[kind, self._names[joint]] += 1
         return False
 
+    @property
+    def touches_state(self) -> bool:
+        """Whether a fault now active drops, delays or alters STATE replies (else
+        :meth:`state_frames` passes them through)."""
+        return self._any_state
+
     def state_frames(self, batch: Sequence[tuple[int, p.Frame]]) -> list[Outgoing]:
         """Apply the active faults to the STATE replies of one bus to one SYNC.
 

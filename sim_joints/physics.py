@@ -342,17 +342,18 @@ class CcubPhysics:
             mujoco.mj_step(m, d, n)
         else:
             if drives is not None:
-                h, q = self._h_s, self._qpos_j
+                h, q, qvel, coulomb = self._h_s, self._qpos_j, self._qvel_j, self._coulomb
+                motor, stribeck = drives.motor, drives.frictionloss
                 friction = self._friction_j if drives.params.stribeck_nm else None
-                coulomb = self._coulomb.tolist()
+            step = mujoco.mj_step
             for _ in range(n):
                 if crane is not None:
                     self._set_stop(crane.position(d.time))
                 if drives is not None:
-                    ctrl[:] = drives.motor(cmd, q.tolist(), h)
+                    ctrl[:] = motor(cmd, q.tolist(), h)
                     if friction is not None:
-                        friction[:] = drives.friction(coulomb, self._qvel_j.tolist())
-                mujoco.mj_step(m, d)
+                        stribeck(coulomb, qvel, friction)
+                step(m, d)
             if crane is not None and d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
                 self._crane = None
