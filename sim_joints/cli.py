@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -134,6 +135,9 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``sim-joints`` and ``python -m sim_joints``; returns the exit code."""
+    # it renders nothing: without this MuJoCo's import loads GLFW for no use (about 0.1 s);
+    # a MUJOCO_GL given is kept
+    os.environ.setdefault("MUJOCO_GL", "disable")
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s"

@@ -40,6 +40,16 @@ def test_s1_slow_tracks_to_the_papers_order_with_every_frame_present() -> None:
         assert 0.5 < m.rms_tau_nm < 20.0, (name, m)  # it is really holding the legs up
 
 
+def test_on_end_gets_every_cycle_of_the_run_once() -> None:
+    cfg = load_robot(config_path("ccub.toml"))
+    sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    seen: list[tuple[int, float]] = []
+    run = run_in_process(cfg, sc, 0.3, on_end=lambda rec: seen.append(
+        (rec.n, float(rec.view("t_s")[-1]))))
+    assert seen == [(run.daemon.cycle, run.recorder.view("t_s")[-1])]
+    assert run.daemon.cycle == 300
+
+
 @pytest.mark.slow
 def test_demo_writes_report_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--seconds", "2", "--out", str(tmp_path)]) == 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -111,6 +112,9 @@ def setup_logging(level: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # no command renders MuJoCo: without this its import loads GLFW for a renderer nobody
+    # uses (about 0.1 s of every emulator command's start); a MUJOCO_GL given is kept
+    os.environ.setdefault("MUJOCO_GL", "disable")
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging("WARNING" if args.quiet and args.log_level in ("DEBUG", "INFO")

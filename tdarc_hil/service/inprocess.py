@@ -60,6 +60,7 @@ def run_in_process(
     telemetry: TelemetryOptions | TelemetrySink | None = None,
     bus: Literal["inprocess", "virtual"] = "inprocess",
     control: ControlServer | None = None,
+    on_end: Callable[[RunRecorder], None] | None = None,
 ) -> InProcessRun:
     """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
 
@@ -73,6 +74,10 @@ def run_in_process(
 
     With ``control`` (opened by the caller, who closes it), the daemon answers ``tdarc-hil ctl``
     on it as in ``tdarc-hil run`` (:meth:`ControlServer.on_cycle`).
+
+    ``on_end(recorder)`` is called once the last cycle is recorded and the robot left safe,
+    before the telemetry worker finishes its recording and the emulator stops (the demo
+    hands its plots over there, to draw while those finish).
     """
     from sim_joints.emulator import Emulator
 
@@ -105,6 +110,8 @@ def run_in_process(
                 session.control.on_cycle(time.monotonic_ns())
         session.shutdown()
         wall = time.perf_counter() - t0
+        if on_end is not None:
+            on_end(rec)
     tele = session.telemetry
     stats = {} if tele is None else {**session.telemetry_stats, "sink": tele.status()}
     if progress is not None:

@@ -10,7 +10,12 @@ import sys
 from pathlib import Path
 
 from tdarc_hil.analysis.plots import PlotJob, Plotter, run_figures
-from tdarc_hil.analysis.record import long_run_summary, metrics_table, phase_metrics
+from tdarc_hil.analysis.record import (
+    RunRecorder,
+    long_run_summary,
+    metrics_table,
+    phase_metrics,
+)
 from tdarc_hil.base.errors import ConfigError, MissingExtraError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import (
@@ -65,15 +70,19 @@ def run(args: argparse.Namespace) -> int:
     mcap = None if args.no_record else out / "run.mcap"
     # the plots' processes import matplotlib while the run runs, then draw side by side
     with Plotter() as plotter:
+        plots: list[PlotJob] = []  # handed over as soon as the last cycle is recorded
+
+        def draw(rec: RunRecorder) -> None:
+            plots.append(plotter.submit(run_figures(rec, scenario, out, label)))
+
         with contextlib.ExitStack() as stack:
             control = (None if args.control_socket is None
                        else stack.enter_context(ControlServer(args.control_socket)))
             result = run_in_process(cfg, scenario, seconds, seed=args.seed,
                                     progress=progress_bar(label, quiet=args.quiet),
                                     telemetry=telemetry_options(args, record=mcap),
-                                    control=control)
-        plots = plotter.submit(run_figures(result.recorder, scenario, out, label))
-        return _report(result, cfg, scenario, seconds, label, kinds, out, mcap, plots)
+                                    control=control, on_end=draw)
+        return _report(result, cfg, scenario, seconds, label, kinds, out, mcap, plots[0])
 
 
 def _report(result: InProcessRun, cfg: RobotConfig, scenario: Scenario, seconds: float,
