@@ -6,6 +6,7 @@ Real Zenoh sessions on 127.0.0.1 with scouting off and free ports; real worker p
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import threading
@@ -19,6 +20,7 @@ import pytest
 import zenoh
 
 from tdarc_hil.base.errors import RingError, TelemetryError
+from tdarc_hil.loop.daemon import CycleSample, DaemonState
 from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
@@ -48,21 +50,29 @@ class Collector:
         self.delay_s = delay_s
         self.closing = threading.Event()
         self.by_key: dict[str, list[dict[str, Any]]] = {}
+        self.raw_by_key: dict[str, list[bytes]] = {}
         self.lock = threading.Lock()
         self.session = zenoh.open(zenoh_config(mode="client",
                                                connect=[f"tcp/{host}:{port}"]))
         self.sub = self.session.declare_subscriber("tdarc/**", self._on)
 
     def _on(self, sample: Any) -> None:
-        msg = json.loads(sample.payload.to_bytes())
+        raw = sample.payload.to_bytes()
+        msg = json.loads(raw)
         with self.lock:
             self.by_key.setdefault(str(sample.key_expr), []).append(msg)
+            self.raw_by_key.setdefault(str(sample.key_expr), []).append(raw)
         if self.delay_s:
             self.closing.wait(self.delay_s)  # slow, until the test is done with it
 
     def get(self, key: str) -> list[dict[str, Any]]:
         with self.lock:
             return list(self.by_key.get(key, []))
+
+    def raw(self, key: str) -> list[bytes]:
+        """The payloads as they arrived."""
+        with self.lock:
+            return list(self.raw_by_key.get(key, []))
 
     def wait_for(self, key: str, timeout_s: float = 10.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -181,6 +191,30 @@ def test_every_control_sample_reaches_a_subscriber_in_order(
     assert status["schema"] == SCHEMA_STATUS and status["state"] == "DISARMED"
     assert [c["state"] for c in status["state_changes"]] == ["ARMED", "RUNNING", "DISARMED"]
     assert status["legs"]["right"]["counters"]["state_frames"] == 3 * n
+
+
+def test_values_that_are_not_finite_reach_a_subscriber_as_null(
+        started: tuple[TelemetrySink, Collector]) -> None:
+    sink, col = started
+    nan, inf = math.nan, math.inf
+    for k in range(3):
+        gains = np.zeros((2, 6))
+        gains[0, 2] = inf
+        sink.on_cycle(CycleSample(
+            cycle=k, t_ns=k * 1_000_000, state=DaemonState.RUNNING, q=np.full(6, 0.5),
+            q_d=np.full(6, 0.5), dq=np.zeros(6), dq_d=np.zeros(6),
+            tau=np.array([nan, -inf, 1.5, 0.0, 0.0, 0.0]), gains=gains,
+            lateness_ns=0, compute_ns=0, end_to_end_ns=0))
+    deadline = time.monotonic() + 10.0
+    while (len(_samples(col, "tdarc/ccub/right/gains")) < 3 and time.monotonic() < deadline):
+        time.sleep(0.05)
+    # a strict JSON parser reads them (no NaN or Infinity token in the payload)
+    raw = col.raw("tdarc/ccub/right/state")[-1]
+    assert b"NaN" not in raw and b"Infinity" not in raw
+    rows = _samples(col, "tdarc/ccub/right/state")
+    assert [row[0] for row in rows] == [0, 1, 2]
+    assert rows[0][7] == [None, None, 1.5]  # tau of the right leg's three joints
+    assert _samples(col, "tdarc/ccub/right/gains")[0][2:] == [0.0, 0.0, None, 0.0, 0.0, 0.0]
 
 
 def test_a_slow_subscriber_does_not_stall_the_loop_or_the_worker(
