@@ -176,7 +176,7 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
                 zipfile.ZipFile(wheel).read(meta).decode().splitlines()
                 if line.startswith("Requires-Dist:")]
     plain = {r.split("<")[0].split(">")[0] for r in requires if "extra ==" not in r}
-    assert plain == {"python-can", "numpy", "eclipse-zenoh", "mcap"}  # a control PC
+    assert plain == {"python-can", "numpy", "eclipse-zenoh", "mcap", "orjson"}  # a control PC
     for extra, dist in (("emulator", "mujoco"), ("plots", "matplotlib"), ("dbc", "cantools")):
         assert any(r.startswith(dist) and f"extra == '{extra}'" in r for r in requires)
     unpacked = tmp_path / "site"
