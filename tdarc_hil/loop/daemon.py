@@ -16,11 +16,12 @@ lock-step. A cycle ``k`` at deadline ``t_k``:
 5. one TORQUE frame per leg: the command, enabled, in RUNNING and (with ``fault_torque =
    "damping"``) in FAULT; in every other state, and in FAULT with ``"zero"``, the frame carries
    zero torque, disabled, whatever a command buffer holds (DISARMED means zero);
-6. only then what this cycle's torque did not need: the timing statistics, the cycle's sample
-   to the sinks, the garbage collector's safe point, the late-cycle attribution; the next
-   deadline is ``t_k + period`` (a cycle that ends past it is an overrun and the schedule
-   skips the missed periods instead of bursting); and, while RUNNING, the desired trajectory
-   of the next sample, evaluated ahead at that next deadline.
+6. only then what this cycle's torque did not need: the timing statistics (the replies'
+   latency and the missed replies among them), the cycle's sample to the sinks, the garbage
+   collector's safe point, the late-cycle attribution; the next deadline is ``t_k + period``
+   (a cycle that ends past it is an overrun and the schedule skips the missed periods instead
+   of bursting); and, while RUNNING, the desired trajectory of the next sample, evaluated
+   ahead at that next deadline.
 
 Steps 2-5 are the critical path, SYNC -> replies -> torque frames out; step 6 runs while the
 boards apply the torque. The trajectory therefore follows the nominal schedule: sample ``k``
@@ -361,6 +362,7 @@ class Daemon:
         self._holds_before = 0  # envelope holds of the trajectories before this one
         self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
                                                   for leg in self.legs}
+        self._no_replies = {len(leg.names): [False] * len(leg.names) for leg in self.legs}
         # what _emit records as q_d, dq_d while RUNNING: the trajectory's, from the first cycle
         # the law ran (the cycle that starts RUNNING keeps the previous cycle's record)
         self._desired: tuple[list[float] | FloatArray, list[float] | FloatArray] = (
@@ -702,19 +704,24 @@ class Daemon:
         return self.state in (DaemonState.ARMED, DaemonState.RUNNING)
 
     def _collect(self, counter: int, sync_ns: int) -> None:
-        """Gather this cycle's state frames (see the module docstring, step 2)."""
+        """Gather this cycle's state frames (see the module docstring, step 2); what they
+        tell of the replies' timing is accounted after the torque (:meth:`_account_replies`)."""
         legs = self.legs
         for leg in legs:
-            leg.fresh[:] = [False] * len(leg.fresh)
+            leg.fresh[:] = self._no_replies[len(leg.names)]
             leg.n_fresh = 0
-        total = sum(len(leg.names) for leg in legs)
-        wall_deadline = time.monotonic() + self._lockstep_timeout_s
+        total = len(self.joint_names)
+        lockstep = self.lockstep
+        wall_deadline = time.monotonic() + self._lockstep_timeout_s if lockstep else 0.0
         deadline_ns = sync_ns + self.reply_deadline_ns
         while True:
             rx_ns = self._drain_all(counter)
-            if sum(leg.n_fresh for leg in legs) >= total:
+            fresh = 0
+            for leg in legs:
+                fresh += leg.n_fresh
+            if fresh >= total:
                 break
-            if self.lockstep:
+            if lockstep:
                 if time.monotonic() > wall_deadline:
                     break
                 if self.lockstep_peer_done is not None and self.lockstep_peer_done(self.cycle):
@@ -728,6 +735,10 @@ class Daemon:
             owing = [leg.bus for leg in legs if leg.n_fresh < len(leg.names)]
             if rx_ns is None and not self._wait_rx(deadline_ns, owing) and self._synchronous:
                 break  # the peers have had their turn: nothing more is coming this cycle
+
+    def _account_replies(self, sync_ns: int) -> None:
+        """After the torque: this cycle's reply latency and missed replies (step 6)."""
+        legs = self.legs
         if all(leg.n_fresh == len(leg.names) for leg in legs):
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
             # in missed_replies instead)
@@ -797,6 +808,7 @@ class Daemon:
             tau = leg.tau_cmd if enable else self._zero_tau[len(leg.names)]
             self._send(leg, *p.make_torque_frame(0, tau, counter, enable=enable))
         done = self.clock.now_ns()
+        self._account_replies(wake)
         self.compute.add(done - now)
         self.end_to_end.add(done - wake)
         self._emit(wake, done, done - now)
