@@ -20,6 +20,7 @@ from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import InProcessRun, run_in_process
+from tdarc_hil.telemetry import schemas
 from tdarc_hil.telemetry.contract import cycle_dtype, run_meta
 from tdarc_hil.telemetry.recording import McapRunWriter, read_run
 from tdarc_hil.telemetry.sink import TelemetryOptions
@@ -327,3 +328,18 @@ def test_the_in_process_and_the_virtual_bus_record_the_same_run(
     # cycle as its two rings (cycles, events) happen to be read, which a loaded machine changes
     assert sorted(recorded["inprocess"]) == sorted(recorded["virtual"])
 
+
+
+def test_the_recorded_torque_is_the_torque_frames_own_rounding() -> None:
+    # ties included (x.5 LSB: half to even in both), and the ends of the frame's range
+    lsb = 0.005
+    taus = [k * lsb / 2 for k in range(-41, 42)] + [163.835, -163.84, 12.3456789, -0.0024999]
+    taus += np.random.default_rng(7).uniform(-160, 160, 300).tolist()
+    taus = taus[: len(taus) // 3 * 3]
+    recs = np.zeros(len(taus) // 3, dtype=cycle_dtype(3, 1))
+    recs["tau"] = np.reshape(taus, (-1, 3))
+    mtype = schemas.leg_state_type("right", ["a", "b", "c"])
+    payloads, bad = schemas.encode_leg_state(mtype, recs, [0, 1, 2])
+    assert bad == 0
+    framed = np.array([_framed(row) for row in recs["tau"].tolist()])
+    np.testing.assert_array_equal(payloads["joints"]["tau_5mnm"] * lsb, framed)
