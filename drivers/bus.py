@@ -12,14 +12,16 @@
   ``vcan0``). The default for ``interface="socketcan"``: it skips python-can's
   :class:`can.Message` objects, the cost that matters at 1 kHz (``drivers/README.md``).
 * :class:`PythonCanBus`: through python-can, for ``interface="virtual"`` (the channel is
-  any string; frames cross threads) and, on request, ``"socketcan"``.
+  any string; frames cross threads; python-can's bus with a descriptor to wait on and a
+  cheap copy per receiver, :mod:`drivers.virtual`) and, on request, ``"socketcan"``.
 * :class:`InProcessBus`: the buses of one :class:`InProcessNetwork`, for lock-step runs in one
   thread (the demo, ``compare``, the emulator tests): a frame is one tuple appended to each
   receiver's queue, with no copy, no lock and no thread. Nothing arrives while its owner does
   not wait: a wait gives the other side's *service* (the emulator's lock-step step) its turn.
 
 Waiting on several buses: :func:`wait_any` (``select`` where every bus has a file descriptor,
-:meth:`CanBus.fileno`; each bus's own :meth:`CanBus.wait` otherwise).
+:meth:`CanBus.fileno`: sockets, and the virtual bus's eventfd; each bus's own
+:meth:`CanBus.wait` otherwise).
 
 Behaviour common to both
 ------------------------
@@ -65,10 +67,13 @@ from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
 from types import TracebackType
-from typing import Any, ClassVar, Final, NamedTuple, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Final, NamedTuple, Self
 
 from drivers import protocol as p
 from tdarc_hil.base.errors import BusError, ConfigError, EncodeError, InterfaceDownError
+
+if TYPE_CHECKING:
+    from drivers.virtual import SignalledVirtualBus
 
 log = logging.getLogger(__name__)
 
@@ -133,8 +138,9 @@ _CAN_FILTER: Final = struct.Struct("=II")
 
 #: Frames :meth:`CanBus.drain` reads at most per call.
 DRAIN_MAX_FRAMES: Final = 256
-#: :func:`wait_any` over buses without a file descriptor (python-can ``virtual``): the
-#: longest blocking wait on one bus before the others are looked at again, s.
+#: :func:`wait_any` over buses without a file descriptor (python-can ``virtual`` where
+#: :mod:`drivers.virtual` cannot give it one): the longest blocking wait on one bus before
+#: the others are looked at again, s.
 WAIT_SLICE_S: Final = 0.0005
 #: Where Linux describes network interfaces; tests may point it elsewhere.
 SYSFS_NET: Final = Path("/sys/class/net")
@@ -389,10 +395,22 @@ class CanBus(metaclass=_BusMeta):
         True can be a frame the next :meth:`recv` drops (an error frame, or one the filters
         refuse); False means nothing arrived. This default selects on :meth:`fileno`.
         """
+        if self._closed:
+            raise self._closed_error()
         fd = self.fileno()
         if fd is None:
             raise NotImplementedError(f"{type(self).__name__} has no file descriptor to wait on")
-        return bool(select.select((fd,), (), (), max(timeout_s, 0.0))[0])
+        return self._select(fd, timeout_s)
+
+    def _select(self, fd: int, timeout_s: float) -> bool:
+        """Whether ``fd`` became readable within ``timeout_s``; a bus closed meanwhile (by
+        another thread: EBADF) is a BusError."""
+        try:
+            return bool(select.select((fd,), (), (), max(timeout_s, 0.0))[0])
+        except OSError as err:
+            if self._closed:
+                raise self._closed_error() from err
+            raise BusError(f"waiting on {self.channel} failed: {err.strerror}") from err
 
     def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
         """Return the data frames already received, without waiting (at most ``max_frames``)."""
@@ -616,27 +634,51 @@ class PythonCanBus(CanBus):
             raise ConfigError(
                 f"CAN interface {interface!r} not supported; use 'socketcan' or 'virtual'"
             )
+        #: on virtual: python-can's bus with a descriptor (None where it cannot be given one)
+        self._signalled: SignalledVirtualBus | None = None
         try:
-            self._bus = can.Bus(interface=interface, channel=channel, **kwargs)
+            if interface == "virtual":
+                self._signalled = self._open_signalled(channel, rx_queue_size)
+            self._bus = self._signalled or can.Bus(interface=interface, channel=channel,
+                                                   **kwargs)
         except (can.CanError, OSError) as err:
             raise self._can_error("open", err) from err
         self._message = can.Message
-        # a frame :meth:`wait` read while waiting, handed out first by :meth:`recv`
+        # a frame :meth:`wait` read while waiting, handed out first by :meth:`recv` (only on
+        # a virtual bus without a descriptor)
         self._waited: deque[RxFrame] = deque()
         self._fileno: int | None = None
-        if interface == "socketcan":
+        if interface == "socketcan" or self._signalled is not None:
             self._fileno = self._bus.fileno()
 
+    @staticmethod
+    def _open_signalled(channel: str, rx_queue_size: int) -> SignalledVirtualBus | None:
+        import can
+
+        from drivers.virtual import open_signalled
+
+        bus = open_signalled(channel, rx_queue_size)
+        if bus is None:
+            log.warning("python-can %s: no descriptor for virtual channel %s; waiting on it"
+                        " polls", can.__version__, channel)
+        return bus
+
     def fileno(self) -> int | None:
-        """The socket's descriptor on ``socketcan``; None on ``virtual``, which has none."""
+        """The socket's descriptor on ``socketcan``; on ``virtual``, an ``eventfd`` readable
+        while a frame is queued (:mod:`drivers.virtual`)."""
         return self._fileno
 
     def wait(self, timeout_s: float) -> bool:
+        if self._closed:
+            raise self._closed_error()
+        bus = self._signalled
+        if bus is not None:  # queued already, or the eventfd (cleared when found empty)
+            return bus.rx.settle() or self._select(bus.fileno(), timeout_s)
         if self._fileno is not None:
             return super().wait(timeout_s)
         if self._waited:
             return True
-        # python-can's virtual queue can only be waited on by reading it
+        # python-can's own virtual queue can only be waited on by reading it
         frame = self.recv(timeout_s)
         if frame is None:
             return False
@@ -678,9 +720,8 @@ class PythonCanBus(CanBus):
             return self._waited.popleft()
         deadline_ns = time.monotonic_ns() + int(max(timeout_s, 0.0) * 1e9)
         while True:
-            left_s = max(deadline_ns - time.monotonic_ns(), 0) * 1e-9
             try:
-                msg = self._bus.recv(left_s)
+                msg = self._next_message(deadline_ns)
             except self._can.CanError as err:
                 raise self._can_error("recv", err) from err
             if msg is None:
@@ -702,6 +743,21 @@ class PythonCanBus(CanBus):
                 self.stats.rx_frames += 1
                 return RxFrame(msg.arbitration_id, bytes(msg.data), stamp_ns)
             # Not for us: look at the next frame, which may already be queued.
+
+    def _next_message(self, deadline_ns: int) -> Any:
+        """python-can's next message, waiting until ``deadline_ns`` at most, or None: with a
+        descriptor, a ``select`` on it between reads that do not wait; python-can's blocking
+        ``recv`` otherwise."""
+        bus = self._signalled
+        if bus is None:
+            return self._bus.recv(max(deadline_ns - time.monotonic_ns(), 0) * 1e-9)
+        while True:
+            msg = bus.take()
+            if msg is not None:
+                return msg
+            left_s = (deadline_ns - time.monotonic_ns()) * 1e-9
+            if left_s <= 0.0 or not self._select(bus.fileno(), left_s):
+                return None
 
     def _close(self) -> None:
         self._bus.shutdown()
@@ -915,6 +971,17 @@ class InProcessBus(CanBus):
         self._network._detach(self)
 
 
+def _select_all(buses: Sequence[CanBus], fds: list[int], timeout_s: float) -> bool:
+    try:
+        return bool(select.select(fds, (), (), max(timeout_s, 0.0))[0])
+    except OSError as err:  # EBADF: closed by another thread since
+        for bus in buses:
+            if bus._closed:
+                raise bus._closed_error() from err
+        raise BusError(f"waiting on {', '.join(bus.channel for bus in buses)} failed:"
+                       f" {err.strerror}") from err
+
+
 def wait_any(buses: Sequence[CanBus], timeout_s: float) -> bool:
     """Wait at most ``timeout_s`` until one of ``buses`` may have a frame; True if one may.
 
@@ -922,10 +989,18 @@ def wait_any(buses: Sequence[CanBus], timeout_s: float) -> bool:
     each bus's own :meth:`CanBus.wait`, all of them first without waiting (an in-process bus
     gives its peers their turn there), then in turn for slices of :data:`WAIT_SLICE_S`.
     Over :attr:`~CanBus.synchronous` buses only, it returns at once: nothing can come later.
+    A closed bus is a :class:`~tdarc_hil.base.errors.BusError` (its descriptor may already
+    be another file's).
     """
-    fds = [fd for fd in (bus.fileno() for bus in buses) if fd is not None]
+    fds = []
+    for bus in buses:
+        if bus._closed:
+            raise bus._closed_error()
+        fd = bus.fileno()
+        if fd is not None:
+            fds.append(fd)
     if buses and len(fds) == len(buses):
-        return bool(select.select(fds, (), (), max(timeout_s, 0.0))[0])
+        return _select_all(buses, fds, timeout_s)
     for bus in buses:
         if bus.wait(0.0):
             return True

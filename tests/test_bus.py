@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import select
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -125,6 +127,104 @@ def test_close_is_idempotent_and_a_closed_bus_refuses_use(channel: str) -> None:
         bus.send(*p.make_sync_frame(0))
     with pytest.raises(BusError, match="is closed"):
         bus.recv(0.0)
+
+
+def test_a_virtual_bus_descriptor_is_readable_while_a_frame_is_queued(channel: str) -> None:
+    with b.open_bus("virtual", channel) as rx, b.open_bus("virtual", channel) as tx:
+        fd = rx.fileno()
+        assert isinstance(fd, int)
+        assert select.select([fd], [], [], 0.0)[0] == []
+        # a select blocked on the descriptor wakes on a frame another thread sends
+        sender = threading.Timer(0.1, lambda: tx.send(*p.make_sync_frame(5)))
+        sender.start()
+        assert select.select([fd], [], [], 30.0)[0] == [fd]
+        sender.join()
+        tx.send(*p.make_sync_frame(6))
+        assert rx.recv(0.0) is not None
+        assert select.select([fd], [], [], 0.0)[0] == [fd]  # one more is queued
+        assert [f.data for f in rx.drain()] == [b"\x06\x00"]
+        assert select.select([fd], [], [], 0.0)[0] == []
+        assert rx.wait(0.0) is False
+        tx.send(*p.make_sync_frame(7))
+        assert rx.wait(0.0) is True
+        frame = rx.recv(5.0)
+        assert frame is not None and frame.data == b"\x07\x00"
+
+
+def test_a_reader_woken_by_a_frame_finds_the_whole_reply_the_sender_sent_at_once(
+    channel: str,
+) -> None:
+    # a board answers a SYNC with three frames sent back to back, as python-can's own
+    # hand-off delivers them: the woken reader runs once the sender blocks, not in between
+    with (
+        b.open_bus("virtual", channel, filters=b.daemon_filters([1, 2, 3])) as daemon,
+        b.open_bus("virtual", channel, filters=b.board_filters()) as board,
+    ):
+        stop = threading.Event()
+
+        def answer() -> None:
+            while not stop.is_set():
+                sync = board.recv(0.05)
+                if sync is not None:
+                    counter = p.parse_sync(sync.can_id, sync.data).counter
+                    for node in (1, 2, 3):
+                        board.send(*p.make_state_frame(node, 0.0, 0.0, counter))
+
+        thread = threading.Thread(target=answer)
+        thread.start()
+        try:
+            sizes = []
+            for k in range(300):
+                daemon.send(*p.make_sync_frame(k))
+                assert daemon.wait(10.0)
+                sizes.append(len(daemon.drain()))
+        finally:
+            stop.set()
+            thread.join()
+        assert sizes == [3] * 300
+
+
+def test_plain_python_can_virtual_buses_see_the_same_frames_as_from_python_can(
+    channel: str,
+) -> None:
+    with (
+        b.open_bus("virtual", channel) as ours,
+        can.Bus(interface="virtual", channel=channel) as plain_tx,
+        can.Bus(interface="virtual", channel=channel) as rx1,
+        can.Bus(interface="virtual", channel=channel) as rx2,
+    ):
+        data = p.make_state_frame(2, 0.5, -1.0, 41, p.StatusBits.ENABLED)[1]
+        assert ours.send(0x182, data)
+        plain_tx.send(can.Message(arbitration_id=0x182, data=data, is_extended_id=False))
+        for rx in (rx1, rx2):
+            got_ours, got_plain = rx.recv(1.0), rx.recv(1.0)
+            assert got_ours is not None and got_plain is not None
+            assert got_ours.equals(got_plain, timestamp_delta=None)  # channel, is_rx, dlc...
+            assert got_ours.data == data and got_ours.is_rx and got_ours.channel == channel
+        # each receiver has its own payload, as python-can's deep copy gave it
+        assert ours.send(0x182, data)
+        m1, m2 = rx1.recv(1.0), rx2.recv(1.0)
+        assert m1 is not None and m2 is not None
+        m1.data[0] ^= 0xFF
+        assert bytes(m2.data) == data
+        # and frames from plain python-can reach ours, and wake it
+        assert [f.can_id for f in ours.drain()] == [0x182]
+        assert not ours.wait(0.0)
+        plain_tx.send(can.Message(arbitration_id=0x080, data=b"\x01\x00", is_extended_id=False))
+        assert ours.wait(1.0)
+        frame = ours.recv(0.0)
+        assert frame is not None and (frame.can_id, frame.data) == (0x080, b"\x01\x00")
+
+
+def test_a_frame_put_after_close_neither_raises_nor_signals(channel: str) -> None:
+    bus = b.open_bus("virtual", channel)
+    queue = bus._bus.rx  # type: ignore[attr-defined]
+    bus.close()
+    # a sender that took the channel's list before the bus left it still puts the frame
+    queue.put(can.Message(arbitration_id=0x080, data=b"\x00\x00", is_extended_id=False))
+    assert queue.efd == -1 and not queue.signalled
+    with b.open_bus("virtual", channel) as tx:
+        assert tx.send(*p.make_sync_frame(1))  # no receiver left: nothing refused
 
 
 @pytest.mark.parametrize(

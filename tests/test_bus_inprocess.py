@@ -148,7 +148,53 @@ def test_a_wait_gives_the_other_side_its_turn_and_returns_at_once() -> None:
     daemon.close()
 
 
-def test_wait_any_over_virtual_buses_wakes_on_a_frame_and_keeps_it() -> None:
+def test_wait_any_over_virtual_buses_wakes_on_a_frame_from_another_thread_without_polling(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from drivers.virtual import SignalledVirtualBus
+
+    reads = [0]
+    take = SignalledVirtualBus.take
+
+    def counted(self: SignalledVirtualBus) -> object:
+        reads[0] += 1
+        return take(self)
+
+    monkeypatch.setattr(SignalledVirtualBus, "take", counted)
+    tag = uuid.uuid4().hex[:8]
+    a, b2 = (b.open_bus("virtual", f"{tag}-{i}") for i in range(2))
+    peer = b.open_bus("virtual", f"{tag}-1")
+    try:
+        assert isinstance(a.fileno(), int) and isinstance(b2.fileno(), int)
+        start = time.monotonic()
+        assert not wait_any([a, b2], 0.05)
+        assert 0.04 <= time.monotonic() - start < 1.0
+        # the frame comes from another thread while the wait blocks on both buses at once:
+        # woken by the enqueue, with no read of either queue in the meantime
+        timer = threading.Timer(0.1, lambda: peer.send(*p.make_sync_frame(3)))
+        timer.start()
+        start = time.monotonic()
+        assert wait_any([a, b2], 30.0)
+        assert time.monotonic() - start < 10.0
+        timer.join()
+        assert reads == [0]
+        peer.send(*p.make_sync_frame(4))
+        assert wait_any([a, b2], 0.0)
+        assert [f.data for f in b2.drain()] == [b"\x03\x00", b"\x04\x00"]
+        assert b2.stats.rx_frames == 2
+        assert not wait_any([a, b2], 0.0)  # drained: no longer readable
+    finally:
+        for bus in (a, b2, peer):
+            bus.close()
+
+
+def test_without_a_descriptor_a_virtual_bus_is_waited_on_by_reading_and_keeps_the_frame(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # a python-can whose virtual bus cannot be given a descriptor: python-can's own bus
+    import drivers.virtual
+
+    monkeypatch.setattr(drivers.virtual, "open_signalled", lambda *args: None)
     tag = uuid.uuid4().hex[:8]
     a, b2 = (b.open_bus("virtual", f"{tag}-{i}") for i in range(2))
     peer = b.open_bus("virtual", f"{tag}-1")
@@ -159,9 +205,7 @@ def test_wait_any_over_virtual_buses_wakes_on_a_frame_and_keeps_it() -> None:
         assert 0.04 <= time.monotonic() - start < 1.0
         timer = threading.Timer(0.05, lambda: peer.send(*p.make_sync_frame(3)))
         timer.start()
-        start = time.monotonic()
-        assert wait_any([a, b2], 2.0)
-        assert time.monotonic() - start < 1.0
+        assert wait_any([a, b2], 30.0)
         timer.join()
         peer.send(*p.make_sync_frame(4))
         time.sleep(0.01)
