@@ -22,8 +22,9 @@ python-can's virtual bus costs more than the loop it would measure).
 
 The responder plays the boards as cheaply as possible (a state frame per joint per SYNC), so that
 the figures are the daemon's: one thread per bus on python-can's virtual bus (they share the
-daemon's process and GIL, which the figures then include; python-can's virtual bus also
-deep-copies every frame it delivers), one process per bus on SocketCAN.
+daemon's process and GIL, which the figures then include; they run under the loop's scheduling
+on the loop's CPU, one CPU unless ``cpus`` says otherwise: :class:`Responder`), one process per
+bus on SocketCAN (under normal scheduling, started before the loop's real-time set-up).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from tdarc_hil.loop.timing import MonotonicClock, Window
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.rt import RealtimeReport, setup_realtime
+from tdarc_hil.service.rt import RealtimeReport, join_realtime, setup_realtime
 from tdarc_hil.service.session import Session, open_buses
 from tdarc_hil.telemetry.sink import TelemetrySink
 
@@ -146,12 +147,20 @@ def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any) -> None:  # noqa: 
 
 
 def _respond(interface: str, channel: str, nodes: tuple[int, ...], stop: Any,
-             ready: Any) -> None:
+             ready: Any, rt: RealtimeReport | None = None,
+             notes: list[str] | None = None) -> None:
     """Answer SYNC on one bus with a STATE frame per node, ENABLED once armed.
 
-    It blocks in ``recv`` between frames: a polling responder would hold the GIL of the
-    daemon's process (on the virtual bus they share it) and distort what is measured.
+    It blocks in ``recv`` between frames (on the virtual bus a ``select`` on the bus's
+    descriptor): a polling responder would hold the GIL of the daemon's process (on the
+    virtual bus they share it) and distort what is measured. With ``rt`` (a thread of the
+    loop's process), it first takes the loop's scheduling (:func:`join_realtime`), and what
+    was refused goes to ``notes``.
     """
+    if rt is not None:
+        refused = join_realtime(rt)
+        if notes is not None:
+            notes.extend(refused)
     filters = [CanFilter(p.SYNC_ID), CanFilter(p.COMMAND_ID)]
     with open_bus(interface, channel, filters=filters) as bus:
         enabled = False
@@ -172,19 +181,33 @@ def _respond(interface: str, channel: str, nodes: tuple[int, ...], stop: Any,
 
 class Responder:
     """The board side for a benchmark, one worker per bus: threads on the virtual bus (they
-    share the daemon's process), processes on SocketCAN."""
+    share the daemon's process), processes on SocketCAN.
 
-    def __init__(self, cfg: RobotConfig):
+    With ``rt`` (the loop's :class:`RealtimeReport`), the threads take the loop's scheduling
+    and CPUs: they hold the loop's interpreter lock while they answer, so under normal
+    scheduling the host's load would stall the loop through them, and on another CPU every
+    reply would wake the loop there only for it to wait for the lock. On one CPU at the
+    loop's priority, a SYNC is answered by a switch on that CPU: the loop sends it and blocks,
+    the responder answers and blocks, the loop reads the replies. Processes ignore ``rt``:
+    they share no lock with the loop.
+    """
+
+    def __init__(self, cfg: RobotConfig, rt: RealtimeReport | None = None):
         interface = cfg.bus.interface.value
         self._workers: list[threading.Thread | multiprocessing.process.BaseProcess] = []
         ready: list[Any] = []
-        if cfg.bus.interface is BusInterface.VIRTUAL:
+        #: what the threads could not take of ``rt``
+        self.notes: list[str] = []
+        self.threads = cfg.bus.interface is BusInterface.VIRTUAL
+        self.rt = rt if self.threads else None
+        if self.threads:
             self._stop: Any = threading.Event()
             for leg in cfg.legs:
                 ready.append(threading.Event())
                 self._workers.append(threading.Thread(
                     target=_respond, name=f"bench-responder-{leg.channel}",
-                    args=(interface, leg.channel, leg.node_ids, self._stop, ready[-1])))
+                    args=(interface, leg.channel, leg.node_ids, self._stop, ready[-1], rt,
+                          self.notes)))
         else:
             ctx = multiprocessing.get_context("spawn")
             self._stop = ctx.Event()
@@ -198,6 +221,17 @@ class Responder:
         if not all(r.wait(30.0) for r in ready):
             self.close()
             raise TdarcError("the benchmark's board responders did not start within 30 s")
+
+    def describe(self) -> str:
+        """How the responders run, for the benchmark's report."""
+        kind = "threads" if self.threads else "processes"
+        if self.rt is None:
+            return f"{len(self._workers)} {kind}, normal scheduling"
+        cpus = ",".join(map(str, self.rt.affinity))
+        sched = (f"{self.rt.scheduler} {self.rt.priority}" if self.rt.priority
+                 else self.rt.scheduler)
+        refused = "".join(f"; {n}" for n in dict.fromkeys(self.notes))
+        return f"{len(self._workers)} {kind}, the loop's scheduling ({sched}, CPUs {cpus}){refused}"
 
     def close(self) -> None:
         self._stop.set()
@@ -406,11 +440,18 @@ def bench(
     """
     cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
         cfg.safety, max_overruns=1 << 30, stale_periods=1000))
-    responder = None if echo else Responder(cfg)  # started first: normal scheduling
+    threads = not echo and cfg.bus.interface is BusInterface.VIRTUAL
+    # processes (SocketCAN) start first, under normal scheduling: the boards are not the loop;
+    # threads (virtual) after the loop's real-time set-up, to take it (Responder)
+    responder = Responder(cfg) if not echo and not threads else None
     common: dict[str, Any] = {"spin_ns": spin_us * 1000, "echo": echo}
     try:
+        if threads and not cpus:
+            cpus = (max(os.sched_getaffinity(0)),)  # the loop and its responders: one CPU
         rt: RealtimeReport = setup_realtime(priority=rt_priority, lock_memory=lock_memory,
                                             cpus=cpus)
+        if threads:
+            responder = Responder(cfg, rt)
         variants = {"tdarc": run_variant(cfg, scenario, "tdarc", seconds, **common)}
         if telemetry is not None:
             sink, close = telemetry(cfg, scenario)
@@ -451,5 +492,6 @@ def bench(
             "spin_us": spin_us, "telemetry": telemetry is not None, **rt.as_dict(),
             # which build of the control kernel ran: "compiled" (mypyc) or "interpreted"
             "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.describe(),
+            "responders": "none (echo)" if responder is None else responder.describe(),
         },
     }

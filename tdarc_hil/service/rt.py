@@ -9,6 +9,12 @@ blocks), :data:`HEAP_PREFAULT_MIB` of heap are allocated, touched and freed (the
 and about :data:`STACK_PREFAULT_KIB` of the calling thread's C stack are touched (C-level
 recursion through ``repr`` of nested lists); then ``mlockall(MCL_CURRENT | MCL_FUTURE)`` locks
 all of it and every later mapping. Call it from the thread that runs the loop.
+
+A thread that shares the loop's interpreter lock (the benchmark's board responders on
+python-can's virtual bus) takes the loop's scheduling with :func:`join_realtime`: left under
+normal scheduling, it would make the loop wait whenever the host preempts it while it holds
+the lock; on another CPU, each frame it hands over would wake the loop there only for the loop
+to wait for the lock.
 """
 
 from __future__ import annotations
@@ -137,3 +143,26 @@ def setup_realtime(
         "".join(f"; {n}" for n in rep.notes),
     )
     return rep
+
+
+def join_realtime(rep: RealtimeReport) -> list[str]:
+    """Put the calling thread under the loop's scheduling as ``rep`` reports it: the same
+    policy and priority, the same CPUs, minimal timer slack. Returns what was refused.
+
+    For threads of the loop's process that it waits for (see the module docstring); call it
+    from the thread itself, before it starts serving.
+    """
+    notes: list[str] = []
+    if rep.affinity:
+        try:
+            os.sched_setaffinity(0, rep.affinity)
+        except OSError as err:
+            notes.append(f"CPU affinity {list(rep.affinity)} not set: {err.strerror}")
+    if rep.scheduler == "SCHED_FIFO":
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rep.priority))
+        except OSError as err:
+            notes.append(f"SCHED_FIFO {rep.priority} refused: {err.strerror}")
+    if rep.timer_slack_ns is not None and _libc().prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) != 0:
+        notes.append(f"PR_SET_TIMERSLACK failed: {os.strerror(ctypes.get_errno())}")
+    return notes
