@@ -16,6 +16,7 @@ way the PNGs are the same, byte for byte.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import logging
 import os
 import socket
@@ -275,6 +276,16 @@ def plot_compare(series: dict[str, dict[str, Any]], scenario: Scenario, out: Pat
     return draw_all(compare_figures(series, scenario, out, title, joints), plotter)
 
 
+def _installed(module: str) -> bool:
+    """Whether ``module`` can be imported here, without importing it."""
+    if module in sys.modules:
+        return sys.modules[module] is not None
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def serve(conn: Connection) -> None:
     """A :class:`Plotter` process's loop (:mod:`tdarc_hil.analysis.plot_worker`): matplotlib
     imported at once, then one figure per message until None or the end of the connection;
@@ -322,6 +333,9 @@ class Plotter:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
         self._workers: list[tuple[subprocess.Popen[bytes], Connection]] = []
+        self._given: set[int] = set()  # the processes handed a figure
+        if not _installed("matplotlib"):
+            workers = 0  # drawn here: the error names the extra as it always did
         try:
             for _ in range(workers):
                 mine, theirs = socket.socketpair()
@@ -350,7 +364,9 @@ class Plotter:
         for i, figure in enumerate(figures):
             conn = None
             if self._workers:
-                conn = self._workers[i % len(self._workers)][1]
+                k = i % len(self._workers)
+                conn = self._workers[k][1]
+                self._given.add(k)
                 try:
                     conn.send(figure)
                 except OSError as err:
@@ -361,11 +377,15 @@ class Plotter:
         return PlotJob(sent)
 
     def close(self) -> None:
-        """End the processes (each finishes the figure it draws first)."""
+        """End the processes: one handed a figure finishes drawing it first; the others
+        (never handed one: importing or idle) are killed at once."""
         workers, self._workers = self._workers, []
-        for _, conn in workers:
-            with contextlib.suppress(OSError):
-                conn.send(None)
+        for k, (proc, conn) in enumerate(workers):
+            if k in self._given:
+                with contextlib.suppress(OSError):
+                    conn.send(None)
+            else:
+                proc.kill()
         for proc, conn in workers:
             try:
                 proc.wait(CLOSE_TIMEOUT_S)

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tdarc_hil.analysis.plots import plot_run
+from tdarc_hil.analysis.plots import Plotter, plot_run
 from tdarc_hil.analysis.record import (
     PhaseMetrics,
     metrics_table,
@@ -66,6 +66,13 @@ def print_table_ii(phases: list[PhaseMetrics], names: tuple[str, ...], scen: str
 
 
 def run(args: argparse.Namespace) -> int:
+    # the plots' processes import matplotlib while the recording is read, then draw side by
+    # side (killed at once if there is nothing to plot)
+    with Plotter(0 if args.no_plots else 3) as plotter:
+        return _report(args, plotter)
+
+
+def _report(args: argparse.Namespace, plotter: Plotter) -> int:
     rec = read_run(args.mcap)
     if rec.lost:
         print(f"tdarc-hil report: warning: {args.mcap}: {rec.lost}", file=sys.stderr)
@@ -80,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         kinds = sorted({leg["controller"] for leg in rec.meta["legs"]})
         label = f"{rec.scenario.name} {'/'.join(k.upper() for k in kinds)}"
         try:
-            pngs = plot_run(rec.recorder, rec.scenario, out, label, leg_names=rec.leg_names)
+            pngs = plot_run(rec.recorder, rec.scenario, out, label, leg_names=rec.leg_names,
+                            plotter=plotter)
         except MissingExtraError as err:
             print(f"tdarc-hil report: no plots: {err}", file=sys.stderr)
     if args.json:
