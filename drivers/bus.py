@@ -697,6 +697,13 @@ class PythonCanBus(CanBus):
         if self._closed:
             raise self._closed_error()
         _check_frame(can_id, data)
+        signalled = self._signalled
+        if signalled is not None:
+            if signalled.send_frame(can_id, bytes(data)):
+                self.stats.tx_frames += 1
+                return True
+            self.stats.tx_dropped += 1  # a receiver's queue is full
+            return False
         msg = self._message(arbitration_id=can_id, data=data, is_extended_id=False, check=False)
         try:
             self._bus.send(msg, timeout=0.0)
@@ -726,23 +733,50 @@ class PythonCanBus(CanBus):
                 raise self._can_error("recv", err) from err
             if msg is None:
                 return None
-            stamp_ns = time.monotonic_ns()
-            if msg.is_error_frame:
-                old = self._state
-                self._state = interpret_error_frame(
-                    msg.arbitration_id & CAN_ERR_MASK, bytes(msg.data), old, self.stats
-                )
-                if self._state is not old:
-                    log.warning("%s: bus state %s -> %s", self.channel, old.name,
-                                self._state.name)
-            elif msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
-                self.stats.rx_ignored += 1
-            elif self._soft_filters is None or any(
-                msg.arbitration_id & mask == can_id for can_id, mask in self._soft_filters
-            ):
-                self.stats.rx_frames += 1
-                return RxFrame(msg.arbitration_id, bytes(msg.data), stamp_ns)
+            frame = self._accept(msg, time.monotonic_ns())
+            if frame is not None:
+                return frame
             # Not for us: look at the next frame, which may already be queued.
+
+    def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
+        signalled = self._signalled
+        if signalled is None:
+            return super().drain(max_frames)
+        if self._closed:
+            raise self._closed_error()
+        try:
+            msgs = signalled.take_all(max_frames)  # one pass under the queue's lock
+        except self._can.CanError as err:
+            raise self._can_error("recv", err) from err
+        if not msgs:
+            return []
+        stamp_ns = time.monotonic_ns()
+        frames = []
+        for msg in msgs:
+            frame = self._accept(msg, stamp_ns)
+            if frame is not None:
+                frames.append(frame)
+        return frames
+
+    def _accept(self, msg: Any, stamp_ns: int) -> RxFrame | None:
+        """``msg`` as the caller's data frame, or None: an error frame (the state and counters
+        follow it), an RTR, extended or FD frame (ignored), one the filters refuse."""
+        if msg.is_error_frame:
+            old = self._state
+            self._state = interpret_error_frame(
+                msg.arbitration_id & CAN_ERR_MASK, bytes(msg.data), old, self.stats
+            )
+            if self._state is not old:
+                log.warning("%s: bus state %s -> %s", self.channel, old.name,
+                            self._state.name)
+        elif msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
+            self.stats.rx_ignored += 1
+        elif self._soft_filters is None or any(
+            msg.arbitration_id & mask == can_id for can_id, mask in self._soft_filters
+        ):
+            self.stats.rx_frames += 1
+            return RxFrame(msg.arbitration_id, bytes(msg.data), stamp_ns)
+        return None
 
     def _next_message(self, deadline_ns: int) -> Any:
         """python-can's next message, waiting until ``deadline_ns`` at most, or None: with a
@@ -752,9 +786,9 @@ class PythonCanBus(CanBus):
         if bus is None:
             return self._bus.recv(max(deadline_ns - time.monotonic_ns(), 0) * 1e-9)
         while True:
-            msg = bus.take()
-            if msg is not None:
-                return msg
+            got = bus.take_all(1)
+            if got:
+                return got[0]
             left_s = (deadline_ns - time.monotonic_ns()) * 1e-9
             if left_s <= 0.0 or not self._select(bus.fileno(), left_s):
                 return None

@@ -25,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import os
 import queue
+import select
 import time
 from typing import Any
 
@@ -96,6 +97,33 @@ class SignalledQueue(queue.Queue[can.Message]):
             _signal(self.efd)
             self.signalled = True
 
+    def offer(self, item: can.Message) -> bool:
+        """``put_nowait`` without the condition variables: False if the queue is full.
+
+        Nobody waits in ``get`` on this queue (its bus reads through the eventfd,
+        :meth:`SignalledVirtualBus.take_all`), so there is no reader to notify.
+        """
+        with self.mutex:
+            if 0 < self.maxsize <= len(self.queue):
+                return False
+            self._put(item)
+            self.unfinished_tasks += 1
+            return True
+
+    def take_all(self, max_items: int) -> list[can.Message]:
+        """Up to ``max_items`` queued frames, oldest first; the eventfd cleared once the queue
+        is empty (so that it is readable again on the next frame)."""
+        with self.mutex:
+            q = self.queue
+            n = min(len(q), max_items)
+            items = [q.popleft() for _ in range(n)]
+            if n and self.maxsize > 0:
+                self.not_full.notify(n)  # a python-can sender may be waiting for room
+            if not q and self.signalled:
+                _clear(self.efd)
+                self.signalled = False
+            return items
+
     def settle(self) -> bool:
         """True if a frame is queued; otherwise clear the eventfd until the next one."""
         with self.mutex:
@@ -116,8 +144,8 @@ class SignalledQueue(queue.Queue[can.Message]):
 
 
 class SignalledVirtualBus(VirtualBus):
-    """python-can's virtual bus with :meth:`fileno`, :meth:`take` and a cheaper :meth:`send`
-    (the module docstring); :func:`open_signalled` opens one."""
+    """python-can's virtual bus with :meth:`fileno`, :meth:`take_all`, :meth:`send_frame` and
+    a cheaper :meth:`send` (the module docstring); :func:`open_signalled` opens one."""
 
     rx: SignalledQueue  #: this bus's receive queue
 
@@ -133,41 +161,68 @@ class SignalledVirtualBus(VirtualBus):
         """The eventfd, readable while a frame is queued (:class:`SignalledQueue`)."""
         return self.rx.efd
 
-    def take(self) -> can.Message | None:
-        """The next queued message without waiting; None, with the eventfd cleared, if none."""
+    def take_all(self, max_items: int) -> list[can.Message]:
+        """Up to ``max_items`` queued messages without waiting, oldest first; the eventfd
+        cleared once none is left."""
         self._check_if_open()
-        rx = self.rx
-        while rx.queue or rx.settle():
-            try:
-                return rx.get_nowait()
-            except queue.Empty:  # another reader of this bus took it
-                continue
-        return None
+        return self.rx.take_all(max_items)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        # python-can's recv() on this bus: a select on the eventfd, not a wait in the queue
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            got = self.take_all(1)
+            if got:
+                return got[0], False
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0.0:
+                return None, False
+            select.select((self.rx.efd,), (), (), left)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """python-can's ``VirtualBus.send``, each receiver's copy built directly."""
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        if not self._deliver(timestamp, msg.arbitration_id, bytes(msg.data), msg.dlc,
+                             timeout, msg.is_extended_id, msg.is_remote_frame,
+                             msg.is_error_frame, msg.is_fd, msg.bitrate_switch,
+                             msg.error_state_indicator):
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+    def send_frame(self, can_id: int, data: bytes) -> bool:
+        """A classic 11-bit data frame, as :meth:`send` of its ``can.Message`` with timeout 0
+        would deliver it, without that message; False if a receiver's queue was full."""
+        self._check_if_open()
+        return self._deliver(time.time(), can_id, data, len(data), 0.0)
+
+    def _deliver(self, timestamp: float, arbitration_id: int, data: bytes, dlc: int,
+                 timeout: float | None, is_extended_id: bool = False,
+                 is_remote_frame: bool = False, is_error_frame: bool = False,
+                 is_fd: bool = False, bitrate_switch: bool = False,
+                 error_state_indicator: bool = False) -> bool:
         own = self.queue
+        channel = self.channel_id
         all_sent = True
         # a snapshot: a bus opened or closed meanwhile must not make the loop skip a receiver
         for bus_queue in tuple(self.channel):
             if bus_queue is own and not self.receive_own_messages:
                 continue
+            # each message makes its own bytearray of the (immutable) payload
             copy = can.Message(
-                timestamp=timestamp, arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame, channel=self.channel_id, dlc=msg.dlc,
-                data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not own,
-                bitrate_switch=msg.bitrate_switch,
-                error_state_indicator=msg.error_state_indicator,
+                timestamp=timestamp, arbitration_id=arbitration_id,
+                is_extended_id=is_extended_id, is_remote_frame=is_remote_frame,
+                is_error_frame=is_error_frame, channel=channel, dlc=dlc,
+                data=data, is_fd=is_fd, is_rx=bus_queue is not own,
+                bitrate_switch=bitrate_switch, error_state_indicator=error_state_indicator,
             )
+            if type(bus_queue) is SignalledQueue and (timeout == 0.0 or not bus_queue.maxsize):
+                all_sent = bus_queue.offer(copy) and all_sent
+                continue
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:
                 all_sent = False
-        if not all_sent:
-            raise can.CanOperationError("Could not send message to one or more recipients")
+        return all_sent
 
     def shutdown(self) -> None:
         super().shutdown()  # off the channel's list first: no new sender finds the queue

@@ -154,13 +154,13 @@ def test_wait_any_over_virtual_buses_wakes_on_a_frame_from_another_thread_withou
     from drivers.virtual import SignalledVirtualBus
 
     reads = [0]
-    take = SignalledVirtualBus.take
+    take_all = SignalledVirtualBus.take_all
 
-    def counted(self: SignalledVirtualBus) -> object:
+    def counted(self: SignalledVirtualBus, max_items: int) -> object:
         reads[0] += 1
-        return take(self)
+        return take_all(self, max_items)
 
-    monkeypatch.setattr(SignalledVirtualBus, "take", counted)
+    monkeypatch.setattr(SignalledVirtualBus, "take_all", counted)
     tag = uuid.uuid4().hex[:8]
     a, b2 = (b.open_bus("virtual", f"{tag}-{i}") for i in range(2))
     peer = b.open_bus("virtual", f"{tag}-1")
