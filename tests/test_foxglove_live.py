@@ -13,6 +13,7 @@ import struct
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +95,23 @@ def _recording(path: Path) -> tuple[dict[str, dict[str, Any]], dict[str, list[tu
     return channels, messages
 
 
+def _real_time_pace() -> Callable[[float, float], None]:
+    """A progress callback that holds the lock-step run to real time (a live run's rate).
+
+    Unpaced, the run goes several times faster than real time and this client's thread
+    competes with it for the GIL: what it receives then depends on the host's speed, not on
+    the server.
+    """
+    t0 = time.monotonic()
+
+    def pace(t_s: float, _total_s: float) -> None:
+        ahead = t0 + t_s - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+
+    return pace
+
+
 @pytest.mark.timeout(180)
 def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: Path) -> None:
     cfg = load_robot(config_path("ccub.toml"))
@@ -109,7 +127,7 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: 
     try:
         assert client.subscribed.wait(10.0), "no advertise from the server"
         time.sleep(0.5)  # the subscriptions reach the server before the first cycle
-        run_in_process(cfg, sc, SECONDS, telemetry=sink)
+        run_in_process(cfg, sc, SECONDS, telemetry=sink, progress=_real_time_pace())
     finally:
         client.close()
     rec_channels, rec_messages = _recording(mcap)
@@ -122,10 +140,10 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: 
     for topic in ("/tdarc/ccub/right/state", "/tdarc/ccub/left/gains", "/tdarc/ccub/timing"):
         got, recorded = client.got[topic], rec_messages[topic]
         assert len(recorded) == cycles
-        # the run goes at lock-step speed, several times real time, and the server drops the
-        # oldest messages of a client that falls behind (foxglove-sdk's per-client backlog):
-        # on a loaded host this client lost up to 17 %; most must still arrive
-        assert len(got) >= 0.5 * cycles, (topic, len(got))
+        # paced to real time, as a live run goes, this client keeps up; the server would drop
+        # the oldest messages of one that fell behind (foxglove-sdk's per-client backlog), so
+        # a loaded host may still cost a few
+        assert len(got) >= 0.9 * cycles, (topic, len(got))
         assert set(got) <= set(recorded), topic  # same log time, same bytes
     changes = client.got["/tdarc/ccub/state_changes"]
     assert changes and set(changes) <= set(rec_messages["/tdarc/ccub/state_changes"])
