@@ -238,6 +238,51 @@ def test_shutdown_leaves_zero_disabled_torque_then_disarm_last(r: Rig) -> None:
         assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
 
 
+def _refusing(bus: object, refusals: int | None) -> list[int]:
+    """Make ``bus.send`` refuse (a full transmit queue: False) ``refusals`` times (None:
+    always); returns the ids it refused."""
+    send = bus.send  # type: ignore[attr-defined]
+    refused: list[int] = []
+
+    def full_then_send(can_id: int, data: bytes) -> bool:
+        if refusals is None or len(refused) < refusals:
+            refused.append(can_id)
+            return False
+        return bool(send(can_id, data))
+
+    bus.send = full_then_send  # type: ignore[attr-defined]
+    return refused
+
+
+def test_shutdown_offers_its_frames_again_to_a_full_transmit_queue(r: Rig) -> None:
+    r.run_to_running()
+    r.cycle(q_rad=0.05)
+    refused = _refusing(r.daemon.legs[0].bus, 5)
+    r.daemon.shutdown()
+    assert len(refused) == 5
+    for leg in r.boards.drain():  # nothing lost, in order: zero disabled torque, then DISARM
+        assert isinstance(leg[-2], p.TorqueFrame)
+        assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
+        assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
+
+
+def test_shutdown_says_which_final_frame_a_full_queue_kept_and_goes_on(
+    r: Rig, caplog: pytest.LogCaptureFixture
+) -> None:
+    r.run_to_running()
+    r.cycle(q_rad=0.05)
+    stuck = r.daemon.legs[0]
+    _refusing(stuck.bus, None)
+    r.daemon.shutdown()  # returns: the queue stays full
+    errors = [rec.getMessage() for rec in caplog.records if rec.levelname == "ERROR"]
+    assert any("zero torque frame" in m and stuck.cfg.channel in m for m in errors), errors
+    assert any("DISARM" in m and stuck.cfg.channel in m for m in errors), errors
+    assert state(r) is DaemonState.DISARMED
+    other = r.boards.drain()[1]  # the other leg's bus still got both, in order
+    assert isinstance(other[-2], p.TorqueFrame) and not other[-2].enable
+    assert isinstance(other[-1], p.CommandFrame) and other[-1].command is p.Command.DISARM
+
+
 class WorkClock(SimulatedClock):
     """A real-time (not lock-step) clock under test control: sleeping jumps to the deadline,
     and each cycle's work takes ``work_ns``, added when the cycle reports its sample."""

@@ -101,6 +101,8 @@ _STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
 _STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
+#: How long the shutdown offers each of its final frames to a full transmit queue again
+_FINAL_FRAME_RETRY_S = 0.1
 #: Cycles between two :class:`CounterSnapshot` events (10 Hz at 1 kHz).
 COUNTERS_EVERY_CYCLES = 100
 
@@ -1031,8 +1033,8 @@ class Daemon:
         for leg in self.legs:
             leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
             frame = p.make_torque_frame(0, leg.tau_cmd, counter, enable=False)
-            self._send_quiet(leg, *frame)
-            self._send_quiet(leg, *p.make_command_frame(p.Command.DISARM, 0))
+            self._send_final(leg, "zero torque frame", *frame)
+            self._send_final(leg, "DISARM", *p.make_command_frame(p.Command.DISARM, 0))
         if self.state is not DaemonState.FAULT:
             self._set_state(DaemonState.DISARMED, "shutdown")
         if self.sinks:
@@ -1042,11 +1044,25 @@ class Daemon:
         if self.latency is not None:
             self.latency.close()
 
-    def _send_quiet(self, leg: Leg, can_id: int, data: bytes) -> None:
-        try:
-            leg.bus.send(can_id, data)
-        except BusError as err:
-            log.warning("could not send the shutdown frames on %s: %s", leg.cfg.channel, err)
+    def _send_final(self, leg: Leg, what: str, can_id: int, data: bytes) -> None:
+        """Send one of the shutdown's frames, offered to a full transmit queue again for
+        :data:`_FINAL_FRAME_RETRY_S`: a cycle's frame may be dropped (the next cycle sends fresh
+        values), these are the last the boards get."""
+        give_up = time.monotonic() + _FINAL_FRAME_RETRY_S
+        while True:
+            try:
+                if leg.bus.send(can_id, data):
+                    return
+            except BusError as err:
+                log.warning("could not send the shutdown's %s on %s: %s", what, leg.cfg.channel,
+                            err)
+                return
+            if time.monotonic() >= give_up:
+                log.error("could not send the shutdown's %s on %s: its transmit queue stayed"
+                          " full for %.0f ms; the boards' watchdog is what disables them now",
+                          what, leg.cfg.channel, _FINAL_FRAME_RETRY_S * 1e3)
+                return
+            time.sleep(0.001)
 
 
 def _counters_dict(c: FrameCounters) -> dict[str, int]:
