@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+import os
 import subprocess
 import sys
+import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -13,6 +16,7 @@ import pytest
 
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path, resolve_named
+from tdarc_hil.control import kernel
 from tdarc_hil.model.config import BusInterface, FaultTorque, load_robot
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
 from tests.helpers.configs import variant
@@ -187,6 +191,26 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
         capture_output=True, text=True, check=True, cwd=tmp_path,
     ).stdout.strip()
     assert out == str(unpacked / "tdarc_hil" / "_configs")
+    # the control kernel: compiled in the wheel when this checkout runs a compiled build of
+    # exactly its kernel.py (scripts/setup.sh made one), interpreted otherwise
+    shipped = subprocess.run(
+        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]);"
+         " import tdarc_hil.control.kernel as k; print(k.IMPLEMENTATION, k.__file__)",
+         str(unpacked)],
+        capture_output=True, text=True, check=True, cwd=tmp_path,
+        env={k: v for k, v in os.environ.items() if k != "TDARC_KERNEL"},
+    ).stdout.split()
+    assert shipped[1] == str(unpacked / "tdarc_hil" / "control" / "kernel.py")
+    control = Path(kernel.__file__).parent
+    stamp = control / kernel.STAMP_NAME
+    built = (control / f"_kernel_compiled{sysconfig.get_config_var('EXT_SUFFIX')}").is_file()
+    if built and stamp.is_file() and stamp.read_text().strip() == hashlib.sha256(
+            (control / "kernel.py").read_bytes()).hexdigest():
+        assert shipped[0] == "compiled", wheel.name
+        assert not wheel.name.endswith("-none-any.whl"), wheel.name  # a platform wheel
+    else:
+        assert shipped[0] == "interpreted"
+        assert wheel.name.endswith("-py3-none-any.whl"), wheel.name
 
 
 def test_adaptive_units_and_safeguards_load_and_the_literal_law_is_one_call_away(
