@@ -12,7 +12,7 @@ pure Python and the kernel runs interpreted where it is installed: ``kernel.desc
 
 from __future__ import annotations
 
-import hashlib
+import importlib.util
 import subprocess
 import sys
 import sysconfig
@@ -21,8 +21,6 @@ from typing import Any
 
 from hatchling.builders.hooks.plugin.interface import BuildHookInterface
 
-NAME = "_kernel_compiled"
-
 
 class KernelBuildHook(BuildHookInterface):  # type: ignore[type-arg]
     PLUGIN_NAME = "custom"
@@ -30,22 +28,21 @@ class KernelBuildHook(BuildHookInterface):  # type: ignore[type-arg]
     def initialize(self, version: str, build_data: dict[str, Any]) -> None:
         if self.target_name != "wheel" or version == "editable":
             return  # an editable install imports the build beside the source as it is
-        root = Path(self.root)
-        package = root / "tdarc_hil" / "control"
-        script = root / "scripts" / "build_kernel.py"
-        if script.is_file():
-            subprocess.run([sys.executable, str(script)], cwd=root, check=True)
-        stamp = package / f"{NAME}.sha256"
-        suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-        modules = sorted(package.glob(f"{NAME}*{suffix}"))
-        digest = hashlib.sha256((package / "kernel.py").read_bytes()).hexdigest()
-        if (not stamp.is_file() or stamp.read_text().strip() != digest
-                or not (package / f"{NAME}{suffix}").is_file()):
+        script = Path(self.root) / "scripts" / "build_kernel.py"
+        if not script.is_file():
+            return  # an sdist without the script: a pure-Python wheel
+        subprocess.run([sys.executable, str(script)], cwd=self.root, check=True)
+        spec = importlib.util.spec_from_file_location("build_kernel", script)
+        assert spec is not None and spec.loader is not None
+        build = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(build)
+        if not build.up_to_date():
             self.app.display_warning(
                 "no compiled control kernel built from this kernel.py: a pure-Python wheel,"
                 " whose kernel runs interpreted (about 4x slower per sample)")
             return
-        for path in [*modules, stamp]:
+        suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"  # this interpreter's only
+        for path in [*(p for p in build.built() if p.name.endswith(suffix)), build.STAMP]:
             build_data["force_include"][str(path)] = f"tdarc_hil/control/{path.name}"
         build_data["pure_python"] = False
         build_data["infer_tag"] = True

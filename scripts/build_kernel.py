@@ -42,13 +42,22 @@ def _say(message: str) -> None:
     sys.stdout.flush()
 
 
-def _built() -> list[Path]:
+def built() -> list[Path]:
     """The compiled module's files beside the source (any Python version's)."""
     return sorted(PACKAGE.glob(f"{NAME}*.so")) + sorted(PACKAGE.glob(f"{NAME}*.pyd"))
 
 
+def up_to_date() -> bool:
+    """Whether this interpreter's compiled module is beside the source, stamped with its hash
+    (what ``kernel.py`` checks before it uses the build)."""
+    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
+    stamp = STAMP.read_text().strip() if STAMP.is_file() else ""
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    return stamp == digest and (PACKAGE / f"{NAME}{suffix}").is_file()
+
+
 def _clean() -> None:
-    for path in [*_built(), STAMP]:
+    for path in [*built(), STAMP]:
         path.unlink(missing_ok=True)
 
 
@@ -69,7 +78,8 @@ def _toolchain() -> str:
     return ""
 
 
-def _build(digest: str) -> int:
+def _build() -> int:
+    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     with tempfile.TemporaryDirectory(prefix="tdarc-kernel-") as tmp:
         work = Path(tmp)
@@ -116,10 +126,7 @@ def main() -> int:
         _clean()
         _say("removed the compiled kernel: the interpreted one runs")
         return 0
-    digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()
-    stamp = STAMP.read_text().strip() if STAMP.is_file() else ""
-    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-    if not args.force and stamp == digest and (PACKAGE / f"{NAME}{suffix}").is_file():
+    if not args.force and up_to_date():
         _say("compiled kernel up to date with kernel.py")
         return 0
     missing = _toolchain()
@@ -127,7 +134,7 @@ def main() -> int:
         _clean()  # a build of another source must not stay beside this one
         _say(f"WARNING: {missing}: the control kernel runs interpreted (about 4x slower)")
         return 0
-    return _build(digest)
+    return _build()
 
 
 if __name__ == "__main__":

@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
-import os
 import subprocess
 import sys
-import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -160,7 +157,9 @@ def test_named_scenarios_resolve_in_the_shipped_folder(tmp_path: Path) -> None:
         resolve_named("fig9", "paper")
 
 
-def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> None:
+def test_the_wheel_ships_the_configs_the_dbc_and_the_model(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Built as a user installs it: the defaults are found outside a checkout."""
     done = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
@@ -193,19 +192,16 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(tmp_path: Path) -> No
     assert out == str(unpacked / "tdarc_hil" / "_configs")
     # the control kernel: compiled in the wheel when this checkout runs a compiled build of
     # exactly its kernel.py (scripts/setup.sh made one), interpreted otherwise
+    monkeypatch.delenv("TDARC_KERNEL", raising=False)
     shipped = subprocess.run(
         [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]);"
          " import tdarc_hil.control.kernel as k; print(k.IMPLEMENTATION, k.__file__)",
          str(unpacked)],
         capture_output=True, text=True, check=True, cwd=tmp_path,
-        env={k: v for k, v in os.environ.items() if k != "TDARC_KERNEL"},
     ).stdout.split()
     assert shipped[1] == str(unpacked / "tdarc_hil" / "control" / "kernel.py")
-    control = Path(kernel.__file__).parent
-    stamp = control / kernel.STAMP_NAME
-    built = (control / f"_kernel_compiled{sysconfig.get_config_var('EXT_SUFFIX')}").is_file()
-    if built and stamp.is_file() and stamp.read_text().strip() == hashlib.sha256(
-            (control / "kernel.py").read_bytes()).hexdigest():
+    source = Path(kernel.__file__)
+    if kernel.compiled_build(source, source.with_name(kernel.STAMP_NAME))[0] is not None:
         assert shipped[0] == "compiled", wheel.name
         assert not wheel.name.endswith("-none-any.whl"), wheel.name  # a platform wheel
     else:
