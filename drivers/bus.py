@@ -405,12 +405,7 @@ class CanBus(metaclass=_BusMeta):
     def _select(self, fd: int, timeout_s: float) -> bool:
         """Whether ``fd`` became readable within ``timeout_s``; a bus closed meanwhile (by
         another thread: EBADF) is a BusError."""
-        try:
-            return bool(select.select((fd,), (), (), max(timeout_s, 0.0))[0])
-        except OSError as err:
-            if self._closed:
-                raise self._closed_error() from err
-            raise BusError(f"waiting on {self.channel} failed: {err.strerror}") from err
+        return _select_all((self,), [fd], timeout_s)
 
     def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
         """Return the data frames already received, without waiting (at most ``max_frames``)."""
@@ -1006,6 +1001,9 @@ class InProcessBus(CanBus):
 
 
 def _select_all(buses: Sequence[CanBus], fds: list[int], timeout_s: float) -> bool:
+    """Whether one of ``fds`` (the descriptors of ``buses``) became readable within
+    ``timeout_s``; a bus closed meanwhile is its closed-bus error, another failure a BusError
+    naming the buses."""
     try:
         return bool(select.select(fds, (), (), max(timeout_s, 0.0))[0])
     except OSError as err:  # EBADF: closed by another thread since
