@@ -13,11 +13,12 @@ from pathlib import Path
 
 import pytest
 
+from drivers.bus import InProcessNetwork, daemon_filters
 from sim_joints.emulator import Emulator
 from tdarc_hil.base.errors import ConfigError, TdarcError
 from tdarc_hil.cli.main import main
 from tdarc_hil.service import runner
-from tdarc_hil.service.ctlsocket import ControlServer, request
+from tdarc_hil.service.ctlsocket import CONNECTION_LIFETIME_S, ControlServer, request
 from tdarc_hil.service.sdnotify import Notifier
 from tests.helpers.peers import Served
 from tests.helpers.robot import scenario, virtual_robot
@@ -145,3 +146,43 @@ def test_the_daemon_tells_systemd_ready_watchdog_status_and_stopping(
     statuses = [m for m in got if m.startswith("STATUS=")]
     assert any(m.startswith("STATUS=RUNNING cycle ") and "lateness max" in m
                and "late cycles" in m for m in statuses)
+
+
+def test_a_lock_step_run_keeps_a_slow_ctl_client_for_its_lifetime_in_wall_time(
+    tmp_path: Path,
+) -> None:
+    # A lock-step run's clock is simulated: on the in-process bus it runs several times faster
+    # than the wall clock. The control socket's clients live on the wall clock: a connection
+    # that waits 60 % of its lifetime before it sends its request is still answered.
+    cfg, sc = virtual_robot(), scenario()
+    path = tmp_path / "c.sock"
+    answers: list[bytes] = []
+    net = InProcessNetwork()
+    buses = [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in cfg.legs]
+
+    def client() -> None:
+        deadline = time.monotonic() + 10.0
+        while not path.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+            sock.connect(str(path))
+            time.sleep(CONNECTION_LIFETIME_S * 0.6)
+            sock.sendall(b"status\n")
+            sock.settimeout(5.0)
+            with contextlib.suppress(OSError):
+                answers.append(sock.recv(65536))
+
+    thread = threading.Thread(target=client)
+    thread.start()
+    t0 = time.monotonic()
+    try:
+        with Emulator(cfg, sc, net.factory, lockstep=True):
+            rc = runner.run(cfg, sc, runner.RunOptions(seconds=30.0, arm=True, lockstep=True,
+                                                       control_socket=path), buses=buses)
+    finally:
+        thread.join()
+        for bus in buses:
+            bus.close()
+    wall_s = time.monotonic() - t0
+    assert rc == 0
+    assert answers and answers[0].startswith(b"{"), (answers, f"30 s run in {wall_s:.1f} s")

@@ -345,11 +345,12 @@ def run_variant(
         past = [0]
         if control is not None:
             now_ns = daemon.clock.now_ns
+            serve_control = session.serve_control
 
             def step() -> None:
                 daemon.step()
                 t0 = now_ns()
-                control.on_cycle(t0, daemon.deadline_ns)
+                serve_control()
                 t1 = now_ns()
                 ctl_cost.add(t1 - t0)
                 if t1 > daemon.deadline_ns:

@@ -104,10 +104,9 @@ def run_in_process(
     t0 = time.perf_counter()
     with emulator, session:
         daemon = session.daemon
+        step = session.step if session.control is not None else daemon.step
         while daemon.cycle < cycles:
-            daemon.step()
-            if session.control is not None:
-                session.control.on_cycle(time.monotonic_ns())
+            step()
         session.shutdown()
         wall = time.perf_counter() - t0
         if on_end is not None:

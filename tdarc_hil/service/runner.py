@@ -146,7 +146,7 @@ def _loop(
     stop: _Stop,
     rt: RealtimeReport,
 ) -> int:
-    daemon, server = session.daemon, session.control
+    daemon = session.daemon
     period_ns = daemon.period_ns
     end_cycle = None if opts.seconds is None else round(opts.seconds * 1e9 / period_ns)
     cycles_per_s = max(1, round(1e9 / period_ns))
@@ -163,11 +163,8 @@ def _loop(
     overruns_seen = 0
     try:
         while stop.signal is None and (end_cycle is None or daemon.cycle < end_cycle):
-            daemon.step()
+            session.step()  # the control socket in the cycle's slack: never past its deadline
             cycle = daemon.cycle
-            if server is not None:  # in the cycle's slack: never past the next deadline
-                server.on_cycle(daemon.clock.now_ns(),
-                                None if daemon.lockstep else daemon.deadline_ns)
             if not ready_sent and all(all(leg.heard) for leg in daemon.legs):
                 ready_sent = True
                 log.info("every board heard after %d cycles", cycle)

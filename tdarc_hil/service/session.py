@@ -6,7 +6,7 @@ and every variant of ``tdarc-hil bench`` (:mod:`tdarc_hil.service.bench`) run in
 
     with Session(cfg, scenario, clock, telemetry=opts, control=path, auto_arm=True) as s:
         while ...:
-            s.daemon.step()
+            s.step()  # the daemon's cycle, then the control socket in its slack
     # the robot is safe, every resource closed, the telemetry drained
 
 Entering opens, in this order (nothing is left half-started: a failure closes what was
@@ -39,6 +39,7 @@ body raised, if any, takes precedence).
 from __future__ import annotations
 
 import logging
+import time
 import types
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -182,6 +183,29 @@ class Session:
                               **self._daemon_options)
         if self.control is not None:
             self.control.handler = with_telemetry(self._daemon.request, self.telemetry)
+
+    # -- the cycle ----------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One cycle: the daemon's :meth:`~tdarc_hil.loop.daemon.Daemon.step`, then
+        :meth:`serve_control`."""
+        self.daemon.step()
+        if self.control is not None:
+            self.serve_control()
+
+    def serve_control(self) -> None:
+        """Answer the control socket in what is left of the cycle (once its torque frames
+        are out: :meth:`ControlServer.on_cycle`), if the session has one.
+
+        The server's time is the wall clock's (``time.monotonic_ns``) whatever the daemon's
+        clock: its clients and its connections' lifetimes are, and a lock-step run's
+        simulated time goes at the run's pace. In real time its work is bounded by the
+        loop's next deadline; in lock-step by its counts alone.
+        """
+        if self.control is not None:
+            daemon = self.daemon
+            self.control.on_cycle(time.monotonic_ns(),
+                                  None if daemon.lockstep else daemon.deadline_ns)
 
     # -- closing ------------------------------------------------------------------------
 
