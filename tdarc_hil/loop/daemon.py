@@ -65,7 +65,7 @@ import operator
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -214,9 +214,9 @@ class CycleSample:
     block: FloatArray | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class _Ahead:
-    """The desired state of the sample due at ``deadline_ns``, evaluated a cycle ahead."""
+class _Ahead(NamedTuple):
+    """The desired state of the sample due at ``deadline_ns``, evaluated a cycle ahead (a
+    named tuple: built every cycle, a tenth of a frozen dataclass's cost)."""
 
     deadline_ns: int
     trajectory: SmoothStart
@@ -350,13 +350,7 @@ class Daemon:
         self.legs = [self._make_leg(leg, params, bus)
                      for leg, params, bus in zip(cfg.legs, cfg.leg_params, buses, strict=True)]
         n = len(self.joint_names)
-        # the sample's arrays are views of one block, in SAMPLE_ARRAYS order (CycleSample.block)
-        self._block = np.zeros(len(SAMPLE_ARRAYS[:-1]) * n + len(self.legs) * 6)
-        self._q_all, self._qd_all, self._dq_all, self._dqd_all, self._tau_all = (
-            self._block[i * n:(i + 1) * n] for i in range(len(SAMPLE_ARRAYS[:-1])))
-        self._gains = self._block[len(SAMPLE_ARRAYS[:-1]) * n:].reshape(len(self.legs), 6)
-        #: the legs' joints, one leg after the other, are the scenario's order
-        self._legs_in_order = [i for leg in self.legs for i in leg.index] == list(range(n))
+        self._make_sample_arrays(n)
         self._q_lo, self._q_hi = np.full(n, -np.inf), np.full(n, np.inf)
         for leg in self.legs:
             self._q_lo[leg.sel] = leg.limits.q_min_rad
@@ -404,6 +398,17 @@ class Daemon:
         if gc_policy is not None:  # outside the loop: the one at arm has little left to scan
             gc_policy.prepare()
         return (None if self.lockstep else Attribution(self.period_ns)), gc_policy
+
+    def _make_sample_arrays(self, n: int) -> None:
+        """The arrays of every cycle's sample: views of one block, in :data:`SAMPLE_ARRAYS`
+        order (:attr:`CycleSample.block`)."""
+        self._block = np.zeros(len(SAMPLE_ARRAYS[:-1]) * n + len(self.legs) * 6)
+        self._q_all, self._qd_all, self._dq_all, self._dqd_all, self._tau_all = (
+            self._block[i * n:(i + 1) * n] for i in range(len(SAMPLE_ARRAYS[:-1])))
+        self._gains = self._block[len(SAMPLE_ARRAYS[:-1]) * n:].reshape(len(self.legs), 6)
+        #: the legs' joints, one leg after the other, are the scenario's order
+        self._legs_in_order = [i for leg in self.legs for i in leg.index] == list(range(n))
+        self._zeros = [0.0] * n  # the desired velocities recorded outside RUNNING
 
     def _make_leg(self, leg: LegConfig, params: ControlParams, bus: CanBus) -> Leg:
         names = tuple(j.name for j in leg.joints)
@@ -740,17 +745,28 @@ class Daemon:
 
     def _account_replies(self, sync_ns: int) -> None:
         """After the torque: this cycle's reply latency and missed replies (step 6)."""
-        legs = self.legs
-        if all(leg.n_fresh == len(leg.names) for leg in legs):
+        last_ns: int | None = -(1 << 62)
+        for leg in self.legs:
+            missed = len(leg.q) - leg.n_fresh
+            if missed:
+                leg.counters.missed_replies += missed
+                last_ns = None
+            elif last_ns is not None:
+                last_ns = max(last_ns, *leg.stamp_ns)
+        if last_ns is not None:
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
             # in missed_replies instead)
-            self.reply_latency.add(max(max(leg.stamp_ns) for leg in legs) - sync_ns)
-        for leg in legs:
-            leg.counters.missed_replies += len(leg.names) - leg.n_fresh
+            self.reply_latency.add(last_ns - sync_ns)
 
     def _drain_all(self, counter: int) -> int | None:
-        """Handle every frame already queued on every bus; return the receipt time if any."""
+        """Handle every frame already queued on every bus; return the receipt time if any.
+
+        A STATE frame of a joint already heard, healthy, answering this SYNC for the first
+        time (every joint's every cycle) is taken here, in line: what :meth:`_handle` and
+        :meth:`_on_state` do with it, without their two calls per frame; any other frame goes
+        through :meth:`_handle`."""
         rx_ns = None
+        parse = p.parse_state_fields
         for leg in self.legs:
             try:
                 frames = leg.bus.drain()
@@ -760,9 +776,33 @@ class Daemon:
             except BusError as err:
                 self._bus_fault(leg, FaultReason.BUS_ERROR, err)
                 continue
-            if frames:
-                rx_ns = self.clock.now_ns()
-                for fr in frames:
+            if not frames:
+                continue
+            rx_ns = self.clock.now_ns()
+            counters, node_slot, fresh, heard = leg.counters, leg.node_slot, leg.fresh, leg.heard
+            for fr in frames:
+                can_id = fr[0]
+                if _STATE_FIRST <= can_id <= _STATE_LAST:
+                    try:
+                        node, q, dq, echoed, bits = parse(can_id, fr[1])
+                    except DecodeError:
+                        counters.decode_errors += 1
+                        continue
+                    slot = node_slot.get(node)
+                    if slot is None:
+                        counters.unexpected_frames += 1
+                    elif (echoed == counter and not bits & _BAD_STATUS and heard[slot]
+                          and not fresh[slot]):
+                        counters.state_frames += 1  # _on_state's common case
+                        leg.status[slot] = bits
+                        fresh[slot] = True
+                        leg.n_fresh += 1
+                        leg.q[slot] = q
+                        leg.dq[slot] = dq
+                        leg.stamp_ns[slot] = rx_ns
+                    else:
+                        self._on_state(leg, slot, q, dq, echoed, bits, counter, rx_ns)
+                else:
                     self._handle(leg, fr, counter, rx_ns)
         return rx_ns
 
@@ -791,9 +831,10 @@ class Daemon:
             self._event(LoopStarted(self.t_start_ns, self.lockstep))
         wake = self.clock.sleep_until(self.deadline_ns)
         self.lateness.add(wake - self.deadline_ns)
-        counter = self._counter16
+        counter = self.cycle & p.COUNTER_MASK
+        sync_id, sync_data = p.make_sync_frame(counter)  # the same frame on every bus
         for leg in self.legs:
-            self._send(leg, *p.make_sync_frame(counter))
+            self._send(leg, sync_id, sync_data)
             if leg.bus.state is BusState.BUS_OFF:
                 self._bus_fault(leg, FaultReason.BUS_ERROR,
                                 BusError(f"{leg.cfg.channel} is bus-off"))
@@ -894,11 +935,32 @@ class Daemon:
                                                    "desired acceleration": np.array(ddq_d)})
             self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")
             return
+        period_ns = self.period_ns
         for leg in self.legs:
-            if leg.n_fresh < len(leg.names):
+            # one leg's command into leg.tau_cmd, or a fault
+            q, dq = leg.q, leg.dq
+            if leg.n_fresh < len(q):
                 leg.counters.held_cycles += 1
-            elif not self._run_leg(leg, sample_ns, q_d, dq_d, ddq_d):
+                continue
+            # a sum is finite only if every term is (decoded feedback is far from overflow)
+            if not math.isfinite(sum(q) + sum(dq)):
+                bad = first_non_finite(leg.names, position=np.array(q), velocity=np.array(dq))
+                self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
                 return
+            last_ns = leg.last_sample_ns
+            dt_s = (period_ns if last_ns < 0 else sample_ns - last_ns) * 1e-9
+            if not dt_s > 0.0:
+                self.raise_fault(FaultReason.CLOCK,
+                                 f"leg {leg.cfg.name!r}: sample interval {dt_s!r} s: the clock"
+                                 " did not advance between two samples")
+                return
+            leg.last_sample_ns = sample_ns
+            # estimation, law, saturation and envelopes (:mod:`tdarc_hil.control.kernel`)
+            tau = leg.kernel.step(q, dq, q_d, dq_d, ddq_d, dt_s)
+            if tau is None:
+                self._law_fault(leg)
+                return
+            leg.tau_cmd = tau  # after the limits and the torque scale (a new list each sample)
         self._desired = (q_d, dq_d)
 
     def _evaluate(self, traj: SmoothStart, deadline_ns: int) -> _Ahead:
@@ -906,8 +968,9 @@ class Daemon:
         holds = traj.holds
         # Python floats, as the kernel takes them (bit for bit the arrays of ``desired``)
         q_d, dq_d, ddq_d = traj.desired_floats((deadline_ns - self._t_run_ns) * 1e-9)
+        total = sum(q_d) + sum(dq_d) + sum(ddq_d)
         return _Ahead(deadline_ns, traj, q_d, dq_d, ddq_d, traj.holds - holds,
-                      math.isfinite(sum(q_d) + sum(dq_d) + sum(ddq_d)))
+                      math.isfinite(total))
 
     def _evaluate_ahead(self) -> None:
         """After the torque: the next sample's desired state (module docstring, step 6)."""
@@ -915,35 +978,13 @@ class Daemon:
         if self.state is DaemonState.RUNNING and traj is not None and not self.bypass_law:
             self._ahead = self._evaluate(traj, self.deadline_ns)
 
-    def _run_leg(self, leg: Leg, sample_ns: int, q_d: list[float], dq_d: list[float],
-                 ddq_d: list[float]) -> bool:
-        """One leg's command into ``leg.tau_cmd``; False once it had to fault."""
-        # a sum is finite only if every term is (decoded feedback is far from overflow)
-        if not math.isfinite(sum(leg.q) + sum(leg.dq)):
-            bad = first_non_finite(leg.names, position=np.array(leg.q),
-                                   velocity=np.array(leg.dq))
-            self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
-            return False
-        dt_s = (self.period_ns if leg.last_sample_ns < 0
-                else sample_ns - leg.last_sample_ns) * 1e-9
-        if not dt_s > 0.0:
-            self.raise_fault(FaultReason.CLOCK,
-                             f"leg {leg.cfg.name!r}: sample interval {dt_s!r} s: the clock"
-                             " did not advance between two samples")
-            return False
-        leg.last_sample_ns = sample_ns
-        # estimation, law, saturation and envelopes (:mod:`tdarc_hil.control.kernel`)
-        tau = leg.kernel.step(leg.q, leg.dq, q_d, dq_d, ddq_d, dt_s)
-        if tau is None:
-            # a non-finite entry, or finite ones so huge that they overflow: no command
-            raw = leg.kernel.raw_tau
-            bad = (first_non_finite(leg.names, torque=np.array(raw))
-                   or f"torques {raw} beyond any sane range")
-            self.raise_fault(FaultReason.NON_FINITE,
-                             f"leg {leg.cfg.name!r}: control law gave {bad}")
-            return False
-        leg.tau_cmd = tau  # after the limits and the torque scale (a new list each sample)
-        return True
+    def _law_fault(self, leg: Leg) -> None:
+        """The kernel gave no command: a non-finite entry, or finite ones so huge that they
+        overflow."""
+        raw = leg.kernel.raw_tau
+        bad = (first_non_finite(leg.names, torque=np.array(raw))
+               or f"torques {raw} beyond any sane range")
+        self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: control law gave {bad}")
 
     def _safe_torque(self) -> None:
         damping = self.cfg.safety.fault_torque is FaultTorque.DAMPING
@@ -976,21 +1017,20 @@ class Daemon:
         if not self._on_cycle:
             return
         legs = self.legs
-        if self._legs_in_order:  # one conversion per array, not one per leg
-            self._q_all[:] = [x for leg in legs for x in leg.q]
-            self._dq_all[:] = [x for leg in legs for x in leg.dq]
-            self._tau_all[:] = [x for leg in legs for x in leg.tau_cmd]
-        else:
+        running = self.state is DaemonState.RUNNING
+        q_d, dq_d = self._desired
+        if self._legs_in_order and type(q_d) is list and type(dq_d) is list:
+            # the whole block in one conversion (SAMPLE_ARRAYS order), not one per array
+            q = [x for leg in legs for x in leg.q]
+            block = q + q_d if running else q + q
+            block += [x for leg in legs for x in leg.dq]
+            block += dq_d if running else self._zeros
+            block += [x for leg in legs for x in leg.tau_cmd]
             for leg in legs:
-                self._q_all[leg.sel] = leg.q
-                self._dq_all[leg.sel] = leg.dq
-                self._tau_all[leg.sel] = leg.tau_cmd
-        self._gains[:] = [leg.kernel.gains for leg in legs]
-        if self.state is DaemonState.RUNNING:
-            self._qd_all[:], self._dqd_all[:] = self._desired
+                block += leg.kernel.gains
+            self._block[:] = block
         else:
-            self._qd_all[:] = self._q_all
-            self._dqd_all.fill(0.0)
+            self._emit_arrays(running)
         t_ns = wake_ns - self.t_start_ns
         sample = CycleSample(
             cycle=self.cycle, t_ns=t_ns, state=self.state,
@@ -1004,6 +1044,25 @@ class Daemon:
         self._emitted += 1
         if self._emitted % self._counters_every == 0:
             self._event(self.counter_snapshot(t_ns))  # stamped as the sample just emitted
+
+    def _emit_arrays(self, running: bool) -> None:
+        """:meth:`_emit`'s arrays one by one: legs not in the scenario's order, or the cycle
+        that starts RUNNING (which keeps the previous cycle's desired state)."""
+        if self._legs_in_order:
+            self._q_all[:] = [x for leg in self.legs for x in leg.q]
+            self._dq_all[:] = [x for leg in self.legs for x in leg.dq]
+            self._tau_all[:] = [x for leg in self.legs for x in leg.tau_cmd]
+        else:
+            for leg in self.legs:
+                self._q_all[leg.sel] = leg.q
+                self._dq_all[leg.sel] = leg.dq
+                self._tau_all[leg.sel] = leg.tau_cmd
+        self._gains[:] = [leg.kernel.gains for leg in self.legs]
+        if running:
+            self._qd_all[:], self._dqd_all[:] = self._desired
+        else:
+            self._qd_all[:] = self._q_all
+            self._dqd_all.fill(0.0)
 
     def _advance(self, done_ns: int) -> None:
         self.cycle += 1

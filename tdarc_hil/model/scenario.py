@@ -522,8 +522,8 @@ class SmoothStart:
     smoothly inwards; :attr:`holds` counts the calls that had to.
     """
 
-    __slots__ = ("_amp_f", "_hi", "_hi_f", "_home_f", "_lo", "_lo_f", "_out", "_q0_f",
-                 "blend_s", "holds", "q_start_rad", "scenario", "t_start_s")
+    __slots__ = ("_amp_f", "_amp_home", "_hi", "_hi_f", "_home_f", "_lo", "_lo_f", "_out",
+                 "_q0_f", "blend_s", "holds", "q_start_rad", "scenario", "t_start_s")
 
     def __init__(
         self,
@@ -561,6 +561,7 @@ class SmoothStart:
         self._lo_f: list[float] = self._lo.tolist()
         self._hi_f: list[float] = self._hi.tolist()
         self._q0_f: list[float] = q0.tolist()
+        self._amp_home = list(zip(self._amp_f, self._home_f, strict=True))
 
     def desired(self, t_s: float) -> Desired:
         """Blended ``(q, dq, ddq)`` at ``t_s``; the arrays are reused by the next call."""
@@ -576,6 +577,16 @@ class SmoothStart:
         return self.scenario.blend_into(out, t_s, self.q_start_rad, self.t_start_s,
                                         self.blend_s)
 
+    def _hold(self, q: list[float], dq: list[float], ddq: list[float]) -> None:
+        """:meth:`desired_floats`' positions beyond a limit held at it (np.clip), with zero
+        velocity and acceleration there; counted in :attr:`holds`."""
+        lo, hi = self._lo_f, self._hi_f
+        for i, x in enumerate(q):
+            if x < lo[i] or x > hi[i]:
+                q[i] = min(max(x, lo[i]), hi[i])  # np.clip
+                dq[i] = ddq[i] = 0.0
+        self.holds += 1
+
     def desired_floats(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
         """:meth:`desired` as three new lists of Python floats (the daemon's 1 kHz path).
 
@@ -584,18 +595,14 @@ class SmoothStart:
         without numpy's per-call cost on 6-element arrays; it counts :attr:`holds` alike.
         """
         g0, g1, g2 = self.scenario._shape(t_s)
-        amp, home, lo, hi = self._amp_f, self._home_f, self._lo_f, self._hi_f
-        q = [a * g0 + h for a, h in zip(amp, home, strict=True)]
+        amp = self._amp_f
+        q = [a * g0 + h for a, h in self._amp_home]
         dq = [a * g1 for a in amp]
         ddq = [a * g2 for a in amp]
-        held = False
-        for i, x in enumerate(q):
-            if x < lo[i] or x > hi[i]:
-                q[i] = min(max(x, lo[i]), hi[i])  # np.clip
-                dq[i] = ddq[i] = 0.0
-                held = True
-        if held:
-            self.holds += 1
+        for x, low, high in zip(q, self._lo_f, self._hi_f, strict=False):  # lengths equal
+            if x < low or x > high:
+                self._hold(q, dq, ddq)
+                break
         blend = self.blend_s
         u = (t_s - self.t_start_s) / blend if blend > 0.0 else 1.0
         if u >= 1.0:
