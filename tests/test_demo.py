@@ -62,6 +62,17 @@ def test_demo_writes_report_and_plots(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "| hung (0-2.0 s) | r_knee |" in capsys.readouterr().out
 
 
+def test_a_demo_whose_telemetry_fails_to_start_says_so_and_writes_no_report(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: 'nonsense' }")
+    out = tmp_path / "out"
+    assert main(["demo", "--seconds", "2", "--out", str(out), "--zenoh-config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "tdarc-hil: error: telemetry worker failed to start" in err
+    assert not (out / "report.json").exists() and not (out / "report.md").exists()
+
+
 def test_the_demo_answers_ctl_on_its_control_socket(tmp_path: Path) -> None:
     import threading
     import time

@@ -302,6 +302,37 @@ def test_a_bad_zenoh_config_fails_at_start(robot: tuple[RobotConfig, Scenario],
         TelemetrySink.start(cfg, sc, TelemetryOptions(zenoh_config=bad), lockstep=True)
 
 
+
+def test_a_lockstep_run_starts_before_its_worker_and_records_every_cycle(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    """run_in_process does not wait for the worker: the first cycles wait in the ring, and a
+    ring that fills before the worker is ready waits for it instead of dropping cycles."""
+    cfg, sc = robot
+    path = tmp_path / "run.mcap"
+    run = run_in_process(cfg, sc, 3.0, telemetry=TelemetryOptions(
+        publish=False, record_path=path, ring_cycles=1024))
+    assert run.telemetry["sink"]["cycles_dropped"] == 0
+    rec = read_run(path)
+    assert rec.complete and rec.lost == ""
+    assert rec.cycles.tolist() == list(range(run.daemon.cycle))
+    assert np.array_equal(rec.recorder.view("t_s"), run.recorder.view("t_s"))
+
+
+@pytest.mark.parametrize("seconds", [0.01, 120.0])
+def test_a_lockstep_run_whose_worker_fails_to_start_stops_with_its_error(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path, seconds: float) -> None:
+    """A run shorter than the worker's start-up raises its error at the end; a long one
+    as soon as the worker has failed, before the run's end."""
+    cfg, sc = robot
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: 'nonsense' }")
+    ended: list[int] = []
+    with pytest.raises(TelemetryError, match="telemetry worker failed to start"):
+        run_in_process(cfg, sc, seconds, telemetry=TelemetryOptions(zenoh_config=bad),
+                       on_end=lambda rec: ended.append(rec.n))
+    assert ended == ([] if seconds > 100 else [10])
+
+
 # -- safe defaults ------------------------------------------------------------------------------
 
 def _sockets(pid: int) -> dict[str, list[tuple[str, str]]]:

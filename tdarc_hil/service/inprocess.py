@@ -11,12 +11,13 @@ emulator in a thread; both send the same frames in the same order, so both give 
 from __future__ import annotations
 
 import itertools
+import logging
 import os
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from drivers.bus import CanBus, InProcessNetwork, daemon_filters
 from tdarc_hil.analysis.record import RunRecorder
@@ -26,9 +27,9 @@ from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.session import Session, open_buses
+from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
-if TYPE_CHECKING:
-    from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
+log = logging.getLogger(__name__)
 
 _runs = itertools.count()
 
@@ -92,14 +93,22 @@ def run_in_process(
     sinks: list[DaemonSink] = [rec]
     if progress is not None:
         sinks.append(_progress_sink(progress, every, seconds))
+    if isinstance(telemetry, TelemetryOptions) and telemetry.enabled:
+        # first, and not waited for: the worker starts while the emulator is built and the
+        # first cycles run (they wait in the ring); a worker that fails to start stops the
+        # run with its error (TelemetrySink.start)
+        telemetry = TelemetrySink.start(cfg, scenario, telemetry, lockstep=True, wait=False)
     net = InProcessNetwork() if bus == "inprocess" else None
     session = Session(cfg, scenario, SimulatedClock(), open_buses=_opener(net),
                       telemetry=telemetry, control=control, sinks=sinks, auto_arm=True)
     try:
         emulator = Emulator(cfg, scenario, None if net is None else net.factory, lockstep=True,
                             seed=seed, noise_rad=noise_rad)
-    except BaseException:
-        session.close()  # a telemetry sink handed over is closed all the same
+    except BaseException as err:
+        try:
+            session.close()  # a telemetry sink handed over is closed all the same
+        except BaseException as close_err:
+            log.error("while closing the session after %r: %r", err, close_err)
         raise
     t0 = time.perf_counter()
     with emulator, session:

@@ -267,6 +267,8 @@ class TelemetrySink(DaemonSink):
         self._proc = proc
         self._pipe = _LineReader(proc.stdout.fileno() if proc.stdout else -1)
         self._worker = _WorkerState()
+        #: Spawned, READY not read yet (``start(wait=False)``).
+        self._starting = True
         #: the loop's clock at loop time 0 (LoopStarted; None before the loop starts)
         self._t_start_ns: int | None = None
         self._calls = 0
@@ -305,8 +307,15 @@ class TelemetrySink(DaemonSink):
         *,
         lockstep: bool,
         avoid_cpus: tuple[int, ...] = (),
+        wait: bool = True,
     ) -> TelemetrySink:
         """Create the rings, spawn the worker and wait until it reports ready.
+
+        With ``wait=False`` (lock-step runs: their loop may run while the worker starts) it
+        returns at once: the loop writes into the rings while the worker imports and opens
+        its outputs, :meth:`check` (every :attr:`CHECK_EVERY` cycles), a ring about to fill
+        and :meth:`close` wait for it or raise its start-up error, the same
+        :class:`TelemetryError` as here; :meth:`wait_ready` waits for it at once.
 
         Raises
         ------
@@ -329,28 +338,54 @@ class TelemetrySink(DaemonSink):
             events.close()
             raise
         sink = cls(spec, cycles, events, proc)
-        try:
-            sink._wait_ready()
-        except BaseException:
-            sink.close()
-            raise
+        if wait:
+            try:
+                sink.wait_ready()
+            except BaseException:
+                sink.close()
+                raise
         return sink
 
-    def _wait_ready(self) -> None:
+    def wait_ready(self) -> None:
+        """Wait until the worker reports ready (at once if it has).
+
+        Raises
+        ------
+        TelemetryError
+            The worker failed to start, or did not report ready within
+            :data:`START_TIMEOUT_S`.
+        """
         deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            for kind, body in self._pipe.read(0.05):
-                self._note(kind, body)
-                if kind is PipeKind.READY:
-                    self.ready = dict(body)
-                    log.info("telemetry worker pid %s ready: %s", self._proc.pid, body)
-                    return
-                if kind is PipeKind.ERROR:
-                    raise TelemetryError(f"telemetry worker failed to start: {body}")
-            if self._proc.poll() is not None:
-                raise TelemetryError(f"telemetry worker exited with code {self._proc.returncode}"
-                                     " before it was ready (see its log above)")
-        raise TelemetryError(f"telemetry worker not ready within {START_TIMEOUT_S:.0f} s")
+        while not self._poll_ready(0.05):
+            if time.monotonic() >= deadline:
+                raise TelemetryError(f"telemetry worker not ready within"
+                                     f" {START_TIMEOUT_S:.0f} s")
+
+    def _poll_ready(self, timeout_s: float) -> bool:
+        """Whether the worker has reported ready, reading its pipe for up to ``timeout_s``;
+        raises its start-up error."""
+        if not self._starting:
+            return True
+        for kind, body in self._pipe.read(timeout_s):
+            self._note(kind, body)
+            if kind is PipeKind.READY:
+                self._starting = False
+                self.ready = dict(body)
+                log.info("telemetry worker pid %s ready: %s", self._proc.pid, body)
+                return True
+            if kind is PipeKind.ERROR:
+                self._start_failed()
+                raise TelemetryError(f"telemetry worker failed to start: {body}")
+        if self._proc.poll() is not None:
+            self._start_failed()
+            raise TelemetryError(f"telemetry worker exited with code {self._proc.returncode}"
+                                 " before it was ready (see its log above)")
+        return False
+
+    def _start_failed(self) -> None:
+        """The worker will not run: the loop stops writing, :meth:`close` logs nothing more."""
+        self._starting = False
+        self._worker.alive = False
 
     def _note(self, kind: PipeKind, body: Any) -> None:
         if kind is PipeKind.ERROR:
@@ -383,6 +418,8 @@ class TelemetrySink(DaemonSink):
         head = self._head
         if head - self._tail >= self._cap:
             self._tail = int(self._hdr[TAIL])
+            if head - self._tail >= self._cap and self._starting:
+                self._await_room(head)  # lock-step, the worker still starting: no drop
         if head - self._tail >= self._cap:
             self.dropped += 1
             self._hdr[DROPPED] = self.dropped
@@ -459,8 +496,26 @@ class TelemetrySink(DaemonSink):
 
     # -- supervision ------------------------------------------------------------------------
 
+    def _await_room(self, head: int) -> None:
+        """A full ring before the worker is ready (``start(wait=False)``): wait for it to
+        start and make room, rather than drop the cycles a recording is for."""
+        self.wait_ready()
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while (head - int(self._hdr[TAIL]) >= self._cap and self._proc.poll() is None
+               and time.monotonic() < deadline):
+            time.sleep(0.001)
+        self._tail = int(self._hdr[TAIL])
+
     def check(self) -> bool:
-        """Whether the worker is alive; on its death log once and stop writing."""
+        """Whether the worker is alive; on its death log once and stop writing.
+
+        Raises
+        ------
+        TelemetryError
+            A worker started with ``wait=False`` failed to start (see :meth:`start`).
+        """
+        if self._starting and not self._poll_ready(0.0):
+            return self._worker.alive
         if not self._worker.alive:
             return False
         if self._proc.poll() is None:
@@ -502,10 +557,22 @@ class TelemetrySink(DaemonSink):
         """Hand over the last events, let the worker drain and finish, then release the rings.
 
         Returns the worker's final statistics (empty if it had died). Safe to call twice.
+
+        Raises
+        ------
+        TelemetryError
+            A worker started with ``wait=False`` failed to start (the rings are released
+            all the same).
         """
         if self._closed:
             return self._worker.stats
         self._closed = True
+        failed: TelemetryError | None = None
+        if self._starting:  # started with wait=False: it has the rings' whole content to read
+            try:
+                self.wait_ready()
+            except TelemetryError as err:
+                failed = err
         self._events.finish()
         self._cycles.finish()
         deadline = time.monotonic() + timeout_s
@@ -535,6 +602,8 @@ class TelemetrySink(DaemonSink):
         self._hdr = np.zeros(8, dtype="<u8")
         self._cycles.close()
         self._events.close()
+        if failed is not None:
+            raise failed
         return self._worker.stats
 
     def __enter__(self) -> TelemetrySink:
