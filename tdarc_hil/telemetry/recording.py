@@ -273,10 +273,14 @@ class McapRunWriter:
 
     def write_cycles(self, recs: NDArray[Any]) -> None:
         """Take a block of ring records (``cycle_dtype``) for the state, gains and timing
-        channels; encoded at the latest by the next flush."""
+        channels; encoded at the latest by the next flush. A backlog (the worker behind, or
+        started after the loop) is taken :data:`BLOCK_CYCLES` at a time, so that its chunks
+        stay near :data:`CHUNK_BYTES` as when the worker keeps up."""
+        for start in range(0, int(recs.shape[0]), BLOCK_CYCLES):
+            self._write_block(recs[start:start + BLOCK_CYCLES])
+
+    def _write_block(self, recs: NDArray[Any]) -> None:
         n = int(recs.shape[0])
-        if n == 0:
-            return
         k = self._pending_n
         if self._pending is None or k + n > self._pending.shape[0]:
             grown = np.empty(max(2 * BLOCK_CYCLES, k + n), dtype=recs.dtype)

@@ -367,15 +367,18 @@ class TelemetrySink(DaemonSink):
         if not self._starting:
             return True
         for kind, body in self._pipe.read(timeout_s):
-            self._note(kind, body)
+            self._note(kind, body)  # every line: what follows READY is the run's
+            if not self._starting:
+                continue
             if kind is PipeKind.READY:
                 self._starting = False
                 self.ready = dict(body)
                 log.info("telemetry worker pid %s ready: %s", self._proc.pid, body)
-                return True
-            if kind is PipeKind.ERROR:
+            elif kind is PipeKind.ERROR:
                 self._start_failed()
                 raise TelemetryError(f"telemetry worker failed to start: {body}")
+        if not self._starting:
+            return True
         if self._proc.poll() is not None:
             self._start_failed()
             raise TelemetryError(f"telemetry worker exited with code {self._proc.returncode}"
