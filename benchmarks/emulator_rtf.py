@@ -9,6 +9,14 @@ Three figures, each the simulated time divided by the wall time it took:
 ``step``
     :func:`sim_joints.testing.step_lockstep` on python-can virtual buses: the same plus the
     sends of the six STATE frames (nobody reads them but a discarding peer).
+``inprocess``
+    The emulator as the service of :class:`~drivers.bus.InProcessBus` es, as ``tdarc-hil demo``
+    runs it (S1-slow, the config's plant: drives and encoder noise on), driven by a minimal
+    master in the same thread that plays the daemon's frames per period from prebuilt bytes:
+    SYNC on both buses, the six STATE frames read, one TORQUE frame per leg. Printed with it:
+    the thread CPU time per period of the whole loop (master included, a few us) and the
+    emulator's own turns (its ``cpu_s``: wall time inside the thread), each as the median and
+    range of ``--repeat`` runs, with the load average.
 ``bus``
     The emulator's own loop in a background thread, driven through python-can virtual
     buses by a minimal master in this thread that plays the daemon's frames per period:
@@ -16,17 +24,19 @@ Three figures, each the simulated time divided by the wall time it took:
     includes the master's own Python cost and the thread hand-offs, so it is a lower bound
     of the emulator's own speed.
 
-Usage: ``python benchmarks/emulator_rtf.py [--seconds 5]``.
+Usage: ``python benchmarks/emulator_rtf.py [--seconds 5] [--repeat 3] [--only inprocess]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import time
 import uuid
 
 from drivers import protocol as p
-from drivers.bus import daemon_filters, open_bus
+from drivers.bus import InProcessNetwork, daemon_filters, open_bus
 from sim_joints import testing
 from sim_joints.boards import JointBoard
 from sim_joints.emulator import Emulator
@@ -86,6 +96,54 @@ def _step(seconds: float) -> float:
     return rtf
 
 
+def _inprocess_once(seconds: float) -> tuple[float, float, float]:
+    """(wall s, thread CPU us per period, emulator turns us per period) of one run."""
+    robot = load_robot(config_path("ccub.toml"))
+    scen = Scenario.load(resolve_named("s1-slow", "scenarios"))
+    net = InProcessNetwork()
+    masters = [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in robot.legs]
+    n = round(seconds / robot.period_s)
+    syncs = [p.make_sync_frame(k & 0xFFFF)[1] for k in range(min(n, 0x10000))]
+    torques = [p.make_torque_frame(0, (0.5, -0.5, 0.2), k & 0xFFFF, enable=True)
+               for k in range(min(n, 0x10000))]
+    sync_id = p.SYNC_ID
+    with Emulator(robot, scen, net.factory, lockstep=True) as emu:
+        for m in masters:
+            m.send(*p.make_command_frame(p.Command.ARM))
+        cpu0, t0 = time.thread_time(), time.perf_counter()
+        for k in range(n):
+            i = k & 0xFFFF
+            for m in masters:
+                m.send(sync_id, syncs[i])
+            for m in masters:
+                got = 0
+                while got < 3:
+                    rx = m.recv(1.0)
+                    if rx is None:
+                        raise TimeoutError(f"no STATE reply to SYNC {i}")
+                    if p.STATE_BASE < rx.can_id < p.STATE_BASE + 0x80:
+                        got += 1
+            tid, tdata = torques[i]
+            for m in masters:
+                m.send(tid, tdata)
+        wall, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
+        emu_s = emu.stats.cpu_s
+    for m in masters:
+        m.close()
+    return wall, cpu / n * 1e6, emu_s / n * 1e6
+
+
+def _inprocess(seconds: float, repeat: int) -> float:
+    runs = [_inprocess_once(seconds) for _ in range(repeat)]
+    cpu = [r[1] for r in runs]
+    emu = [r[2] for r in runs]
+    print(f"      in-process, load {os.getloadavg()[0]:.2f}: thread CPU per period"
+          f" {statistics.median(cpu):.1f} us ({min(cpu):.1f}-{max(cpu):.1f}), the emulator's"
+          f" turns {statistics.median(emu):.1f} us ({min(emu):.1f}-{max(emu):.1f}),"
+          f" {repeat} runs of {seconds:g} s")
+    return seconds / statistics.median(r[0] for r in runs)
+
+
 def _bus(seconds: float) -> float:
     robot = _robot_on_fresh_channels()
     scen = Scenario.load(resolve_named("s1-slow", "scenarios"))
@@ -124,10 +182,17 @@ def _bus(seconds: float) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per run")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of the in-process figure")
+    parser.add_argument("--only", choices=("core", "step", "inprocess", "bus"), action="append",
+                        help="run only this figure (repeatable)")
     args = parser.parse_args()
-    for name, fn in (("core", _core), ("step", _step), ("bus", _bus)):
+    figures = {"core": _core, "step": _step,
+               "inprocess": lambda s: _inprocess(s, max(1, args.repeat)), "bus": _bus}
+    for name, fn in figures.items():
+        if args.only and name not in args.only:
+            continue
         rtf = fn(args.seconds)
-        print(f"{name:5s} {rtf:6.1f}x real time  ({1e6 / (rtf * 1000):6.1f} us per 1 ms period)")
+        print(f"{name:9s} {rtf:6.1f}x real time  ({1e6 / (rtf * 1000):6.1f} us per 1 ms period)")
 
 
 if __name__ == "__main__":
