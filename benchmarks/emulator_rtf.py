@@ -12,11 +12,11 @@ Three figures, each the simulated time divided by the wall time it took:
 ``inprocess``
     The emulator as the service of :class:`~drivers.bus.InProcessBus` es, as ``tdarc-hil demo``
     runs it (S1-slow, the config's plant: drives and encoder noise on), driven by a minimal
-    master in the same thread that plays the daemon's frames per period from prebuilt bytes:
-    SYNC on both buses, the six STATE frames read, one TORQUE frame per leg. Printed with it:
-    the thread CPU time per period of the whole loop (master included, a few us) and the
-    emulator's own turns (its ``cpu_s``: wall time inside the thread), each as the median and
-    range of ``--repeat`` runs, with the load average.
+    master in the same thread that plays the daemon's frames per period: SYNC on both buses,
+    the six STATE frames read, one TORQUE frame per leg from a PD law holding the home pose.
+    Printed with it: the thread CPU time per period of the whole loop (master included) and
+    of the emulator's own turns (its service, timed by ``time.thread_time`` around each
+    turn), each as the median and range of ``--repeat`` runs, with the load average.
 ``bus``
     The emulator's own loop in a background thread, driven through python-can virtual
     buses by a minimal master in this thread that plays the daemon's frames per period:
@@ -101,13 +101,24 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
     robot = load_robot(config_path("ccub.toml"))
     scen = Scenario.load(resolve_named("s1-slow", "scenarios"))
     net = InProcessNetwork()
-    masters = [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in robot.legs]
+    legs = robot.legs
+    masters = [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in legs]
+    home = scen.home_q_rad.tolist()
     n = round(seconds / robot.period_s)
-    syncs = [p.make_sync_frame(k & 0xFFFF)[1] for k in range(min(n, 0x10000))]
-    torques = [p.make_torque_frame(0, (0.5, -0.5, 0.2), k & 0xFFFF, enable=True)
-               for k in range(min(n, 0x10000))]
+    syncs = [p.make_sync_frame(k)[1] for k in range(min(n, 0x10000))]
     sync_id = p.SYNC_ID
+    state_lo, state_hi = p.STATE_BASE, p.STATE_BASE + 0x80
+    served = [0.0]
     with Emulator(robot, scen, net.factory, lockstep=True) as emu:
+        serve = emu._serve  # the service start() registered, timed here in thread CPU
+
+        def timed_serve() -> None:
+            c0 = time.thread_time()
+            serve()
+            served[0] += time.thread_time() - c0
+
+        for port in emu.core.ports:
+            port.bus.set_service(timed_serve)  # type: ignore[attr-defined]
         for m in masters:
             m.send(*p.make_command_frame(p.Command.ARM))
         cpu0, t0 = time.thread_time(), time.perf_counter()
@@ -115,22 +126,24 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
             i = k & 0xFFFF
             for m in masters:
                 m.send(sync_id, syncs[i])
-            for m in masters:
+            for leg, m in zip(legs, masters, strict=True):
+                # a PD law holding the home pose keeps the joints off their stops, as in a run
+                tau = [0.0, 0.0, 0.0]
                 got = 0
                 while got < 3:
                     rx = m.recv(1.0)
                     if rx is None:
                         raise TimeoutError(f"no STATE reply to SYNC {i}")
-                    if p.STATE_BASE < rx.can_id < p.STATE_BASE + 0x80:
+                    if state_lo < rx.can_id < state_hi:
+                        node, q, dq, _, _ = p.parse_state_fields(rx.can_id, rx.data)
+                        j = node - leg.joints[0].node_id
+                        tau[j] = 40.0 * (home[3 * legs.index(leg) + j] - q) - 2.0 * dq
                         got += 1
-            tid, tdata = torques[i]
-            for m in masters:
-                m.send(tid, tdata)
+                m.send(*p.make_torque_frame(0, tau, i, enable=True))
         wall, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
-        emu_s = emu.stats.cpu_s
     for m in masters:
         m.close()
-    return wall, cpu / n * 1e6, emu_s / n * 1e6
+    return wall, cpu / n * 1e6, served[0] / n * 1e6
 
 
 def _inprocess(seconds: float, repeat: int) -> float:

@@ -132,7 +132,9 @@ __all__ = [
     "parse_heartbeat",
     "parse_state",
     "parse_sync",
+    "parse_sync_counter",
     "parse_torque",
+    "parse_torque_fields",
 ]
 
 # --------------------------------------------------------------------------------------
@@ -287,6 +289,10 @@ _VEL_PER_RAD_S: Final = 500.0
 _TAU_PER_NM: Final = 200.0
 _TAU_RAW_MIN: Final = _TAU.raw_min
 _TAU_RAW_MAX: Final = _TAU.raw_max
+_POS_RAW_MIN: Final = _POS.raw_min
+_POS_RAW_MAX: Final = _POS.raw_max
+_VEL_RAW_MIN: Final = _VEL.raw_min
+_VEL_RAW_MAX: Final = _VEL.raw_max
 
 
 def _range_error(what: str, value: float, scaling: Scaling) -> EncodeError:
@@ -326,6 +332,7 @@ _EMCY: Final = struct.Struct("<HBB")
 # STATE: | 0-1 position bits 0-15 u16 | 2 position bits 16-23 i8 | 3-4 velocity i16 |
 #        | 5-6 echoed counter u16 | 7 status u8 |    (position int24 = lo + (hi << 16))
 _STATE: Final = struct.Struct("<HbhHB")
+_STATE_PACK: Final = _STATE.pack
 # TORQUE: | 0-1 tau0 i16 | 2-3 tau1 i16 | 4-5 tau2 i16 | 6 counter low byte u8 | 7 flags u8 |
 _TORQUE: Final = struct.Struct("<hhhBB")
 # HEARTBEAT: | 0 board state u8 | 1 sequence u8 | 2-3 fault code u16 |
@@ -442,15 +449,25 @@ def make_state_frame(
     node_id: int, q_rad: float, dq_rad_s: float, counter: int, status: StatusBits | int = 0
 ) -> Frame:
     """Build the STATE frame of board ``node_id`` answering SYNC ``counter``."""
+    # every board sends one each period: the checks of _to_raw and _check_int are written
+    # out for the valid case, and those functions run only to raise their errors
     if type(node_id) is not int or not NODE_ID_MIN <= node_id <= NODE_ID_MAX:
         _check_node(node_id)
-    q = _to_raw(q_rad, _POS_PER_RAD, _POS, "position")
-    dq = _to_raw(dq_rad_s, _VEL_PER_RAD_S, _VEL, "velocity")
+    try:
+        q = round(q_rad * _POS_PER_RAD)
+        dq = round(dq_rad_s * _VEL_PER_RAD_S)
+    except (ValueError, OverflowError, TypeError):  # nan, inf, not a number
+        q = _to_raw(q_rad, _POS_PER_RAD, _POS, "position")
+        dq = _to_raw(dq_rad_s, _VEL_PER_RAD_S, _VEL, "velocity")
+    if not _POS_RAW_MIN <= q <= _POS_RAW_MAX:
+        raise _range_error("position", q_rad, _POS)
+    if not _VEL_RAW_MIN <= dq <= _VEL_RAW_MAX:
+        raise _range_error("velocity", dq_rad_s, _VEL)
     if type(counter) is not int or not 0 <= counter <= COUNTER_MASK:
         _check_int("state counter", counter, 0, COUNTER_MASK)
     if not isinstance(status, int) or status & ~0x1F or status < 0:
         raise EncodeError(f"status = {status!r} has reserved bits set (allowed mask 0x1f)")
-    return STATE_BASE + node_id, _STATE.pack(q & 0xFFFF, q >> 16, dq, counter, status)
+    return STATE_BASE + node_id, _STATE_PACK(q & 0xFFFF, q >> 16, dq, counter, status)
 
 
 def make_torque_frame(
@@ -545,9 +562,15 @@ def parse_command(can_id: int, data: bytes) -> CommandFrame:
 
 def parse_sync(can_id: int, data: bytes) -> SyncFrame:
     """Decode a SYNC frame."""
+    return SyncFrame(parse_sync_counter(can_id, data))
+
+
+def parse_sync_counter(can_id: int, data: bytes) -> int:
+    """:func:`parse_sync` without the frame object (the boards' hot path): the counter."""
     if len(data) != _SYNC.size:
         raise _length_error("SYNC", can_id, data, _SYNC.size)
-    return SyncFrame(_SYNC.unpack(data)[0])
+    counter: int = _SYNC.unpack(data)[0]
+    return counter
 
 
 def parse_emcy(can_id: int, data: bytes) -> EmcyFrame:
@@ -583,15 +606,21 @@ def parse_state_fields(can_id: int, data: bytes) -> tuple[int, float, float, int
 
 
 def parse_torque(can_id: int, data: bytes) -> TorqueFrame:
-    """Decode the TORQUE frame of leg slot ``can_id - TORQUE_BASE`` (the boards' hot path)."""
+    """Decode the TORQUE frame of leg slot ``can_id - TORQUE_BASE``."""
+    return TorqueFrame(*parse_torque_fields(can_id, data))
+
+
+def parse_torque_fields(
+    can_id: int, data: bytes
+) -> tuple[int, tuple[float, float, float], int, bool]:
+    """:func:`parse_torque` without the frame object (the boards' hot path): its fields
+    ``(leg_slot, tau_nm, counter8, enable)``, the same checks."""
     if len(data) != 8:
         raise _length_error("TORQUE", can_id, data, 8)
     t0, t1, t2, counter8, flags = _TORQUE.unpack(data)
     if flags & _FLAGS_RESERVED:
         raise DecodeError(f"TORQUE frame 0x{can_id:03x}: reserved flag bits set (0x{flags:02x})")
-    return TorqueFrame(
-        can_id - TORQUE_BASE, (t0 * 0.005, t1 * 0.005, t2 * 0.005), counter8, bool(flags)
-    )
+    return can_id - TORQUE_BASE, (t0 * 0.005, t1 * 0.005, t2 * 0.005), counter8, bool(flags)
 
 
 def parse_heartbeat(can_id: int, data: bytes) -> HeartbeatFrame:

@@ -64,6 +64,10 @@ _STATE_BITS: Final = {
 }
 _SATURATED: Final = int(p.StatusBits.SATURATED)
 _STALE: Final = int(p.StatusBits.STALE_SETPOINT)
+_ENABLED: Final = p.BoardState.ENABLED
+_WATCHDOG: Final = p.BoardState.WATCHDOG_TIMEOUT
+_COUNTER8: Final = p.COUNTER8_MASK
+_make_state_frame: Final = p.make_state_frame
 
 
 class JointBoard:
@@ -219,23 +223,42 @@ class JointBoard:
         return []
 
     def torque(self, frame: p.TorqueFrame, now_ns: int) -> list[p.Frame]:
-        """:meth:`receive` of a TORQUE frame (the emulator's hot path: no dispatch)."""
-        if frame.leg_slot == self.leg_slot:
-            self._torque(frame, now_ns)
-        return self._take_emcy()
+        """:meth:`receive` of a TORQUE frame (no dispatch)."""
+        return self.torque_fields(frame.leg_slot, frame.tau_nm, frame.counter8, frame.enable,
+                                  now_ns)
+
+    def torque_fields(self, leg_slot: int, tau_nm: tuple[float, float, float], counter8: int,
+                      enable: bool, now_ns: int) -> list[p.Frame]:
+        """:meth:`torque` of the fields of a TORQUE frame (the emulator's hot path, where no
+        frame object is built: :func:`drivers.protocol.parse_torque_fields`)."""
+        if leg_slot == self.leg_slot:
+            self._last_torque_ns = now_ns
+            tau = tau_nm[self.slot_index]
+            self._setpoint_nm = tau
+            self._setpoint_enable = enable
+            last = self._last_sync8
+            self.stale_setpoint = last is not None and counter8 != last
+            if self.state is _ENABLED:
+                self.saturated = enable and abs(tau) > self.tau_max_nm
+        return self._take_emcy() if self._emcy_pending else []
 
     def sync(self, counter: int, now_ns: int) -> tuple[list[p.Frame], p.Frame]:
         """Handle SYNC ``counter`` at ``now_ns``: (frames due first, e.g. EMCY; STATE reply).
 
         The STATE frame samples the encoder now, so call :meth:`set_joint_state` first.
         """
-        self._last_sync8 = counter & p.COUNTER8_MASK
-        self._check_watchdog(now_ns)
-        return self._take_emcy(), self.state_frame(counter)
+        self._last_sync8 = counter & _COUNTER8
+        if self.state is _ENABLED and now_ns - self._last_torque_ns >= self._watchdog_ns:
+            self._enter(_WATCHDOG, p.FaultCode.WATCHDOG_TIMEOUT, 0)
+        return self._take_emcy() if self._emcy_pending else [], self.state_frame(counter)
 
     def tick(self, now_ns: int) -> list[p.Frame]:
         """Advance the board's timers to ``now_ns``: watchdog, heartbeat; frames to send."""
-        self._check_watchdog(now_ns)
+        if self.state is _ENABLED and now_ns - self._last_torque_ns >= self._watchdog_ns:
+            self._enter(_WATCHDOG, p.FaultCode.WATCHDOG_TIMEOUT, 0)
+        hb_next = self._hb_next_ns
+        if hb_next is not None and now_ns < hb_next and not self._emcy_pending:
+            return []  # the common case: nothing due
         out = self._take_emcy()
         if self._hb_next_ns is None:
             self._hb_next_ns = now_ns
@@ -291,8 +314,13 @@ class JointBoard:
             bits |= _STALE
         return bits
 
-    def measured_q_rad(self) -> float:
-        """The encoder reading now: angle plus noise, quantised to whole counts, rad."""
+    def state_frame(self, counter: int) -> p.Frame:
+        """The STATE frame answering SYNC ``counter``: the encoder sampled now (the angle plus
+        noise, quantised to whole counts, held inside the wire's range) and the velocity, the
+        status bits of :meth:`status` (written out here: this runs for every board every
+        period)."""
+        dq = self._dq_rad_s
+        dq = _DQ_MIN if dq < _DQ_MIN else _DQ_MAX if dq > _DQ_MAX else dq
         q = self._q_rad
         if self._noise:
             normals = self._normals
@@ -301,15 +329,14 @@ class JointBoard:
                 normals[:] = self._rng.standard_normal(_NOISE_BLOCK)[::-1].tolist()
             q += self._noise * normals.pop()
         q = round(q * self._counts_per_rad) * self._rad_per_count
-        return q if -_Q_LIMIT_RAD <= q <= _Q_LIMIT_RAD else math.copysign(_Q_LIMIT_RAD, q)
-
-    def state_frame(self, counter: int) -> p.Frame:
-        """The STATE frame answering SYNC ``counter`` (samples the encoder now)."""
-        dq = self._dq_rad_s
-        dq = _DQ_MIN if dq < _DQ_MIN else _DQ_MAX if dq > _DQ_MAX else dq
-        return p.make_state_frame(
-            self.node_id, self.measured_q_rad(), dq, counter, self._status_raw()
-        )
+        if not -_Q_LIMIT_RAD <= q <= _Q_LIMIT_RAD:
+            q = math.copysign(_Q_LIMIT_RAD, q)
+        bits = _STATE_BITS[self.state]
+        if self.saturated:
+            bits |= _SATURATED
+        if self.stale_setpoint:
+            bits |= _STALE
+        return _make_state_frame(self.node_id, q, dq, counter, bits)
 
     @property
     def setpoint_nm(self) -> float:
@@ -329,15 +356,6 @@ class JointBoard:
 
     # -- internals ------------------------------------------------------------------------
 
-    def _torque(self, frame: p.TorqueFrame, now_ns: int) -> None:
-        self._last_torque_ns = now_ns
-        tau = frame.tau_nm[self.slot_index]
-        self._setpoint_nm = tau
-        self._setpoint_enable = frame.enable
-        self.stale_setpoint = self._last_sync8 is not None and frame.counter8 != self._last_sync8
-        if self.state is p.BoardState.ENABLED:
-            self.saturated = frame.enable and abs(tau) > self.tau_max_nm
-
     def _command(self, command: p.Command, now_ns: int) -> None:
         state = self.state
         if command is p.Command.ARM:
@@ -355,13 +373,6 @@ class JointBoard:
             self.state = p.BoardState.DISABLED
             self.fault = p.FaultCode.NONE
             self.saturated = False
-
-    def _check_watchdog(self, now_ns: int) -> None:
-        if (
-            self.state is p.BoardState.ENABLED
-            and now_ns - self._last_torque_ns >= self._watchdog_ns
-        ):
-            self._enter(p.BoardState.WATCHDOG_TIMEOUT, p.FaultCode.WATCHDOG_TIMEOUT, 0)
 
     def _enter(self, state: p.BoardState, fault: p.FaultCode, detail: int) -> None:
         self.state = state

@@ -294,13 +294,12 @@ class EmulatorCore:
                 for frame in pre:
                     self.send_other(port, joint, frame)
             batch.append((joint, state))
+        stats = self.stats
+        stats.sync_replies += 1
         if latency_ns <= 0 and not self.injector.touches_state:  # all of them, now
-            self.stats.sync_replies += 1
-            for _, state in batch:
-                self.send(port, state, "STATE")
+            self._send_states(port, batch)
             return
         period = self.period_ns
-        self.stats.sync_replies += 1
         for delay_s, frame in self.injector.state_frames(batch):
             wait_ns = latency_ns
             if delay_s:
@@ -315,6 +314,22 @@ class EmulatorCore:
                 heapq.heappush(
                     self.pending, (base_ns + wait_ns, self._pending_seq, port.index, frame)
                 )
+
+    def _send_states(self, port: Port, batch: Sequence[tuple[int, p.Frame]]) -> None:
+        """Send the STATE frames of ``batch`` on ``port`` now, counted as :meth:`send` does."""
+        stats = self.stats
+        send = port.bus.send
+        sent = 0
+        try:
+            for _, (can_id, data) in batch:
+                if send(can_id, data):
+                    sent += 1
+                else:
+                    stats.tx_dropped += 1
+        finally:
+            if sent:
+                stats.tx_frames += sent
+                stats.tx_by_kind["STATE"] += sent
 
     def flush_due(self, now_ns: float) -> None:
         """Send the delayed replies due at ``now_ns``."""
@@ -344,11 +359,43 @@ class EmulatorCore:
         stats.rx_by_kind[kind] += 1
         return frame
 
+    def receive_torque(self, port: Port, can_id: int, data: bytes, now_ns: int) -> None:
+        """:meth:`receive` and :meth:`deliver` of a frame with a TORQUE id, without a frame
+        object (lock-step's hot path; the same counts)."""
+        stats = self.stats
+        stats.rx_frames += 1
+        try:
+            slot, tau, counter8, enable = p.parse_torque_fields(can_id, data)
+        except DecodeError:
+            stats.rx_decode_errors += 1
+            return
+        stats.rx_by_kind["TORQUE"] += 1
+        for joint, board in port.boards:
+            out = board.torque_fields(slot, tau, counter8, enable, now_ns)
+            if out:
+                for f in out:
+                    self.send_other(port, joint, f)
+
+    def receive_sync(self, can_id: int, data: bytes) -> int | None:
+        """:meth:`receive` of a frame with the SYNC id, without a frame object (lock-step's
+        hot path; the same counts): its counter, None when it fails to decode."""
+        stats = self.stats
+        stats.rx_frames += 1
+        try:
+            counter = p.parse_sync_counter(can_id, data)
+        except DecodeError:
+            stats.rx_decode_errors += 1
+            return None
+        stats.syncs += 1
+        stats.rx_by_kind["SYNC"] += 1
+        return counter
+
     def deliver(self, port: Port, frame: p.DecodedFrame, now_ns: int) -> None:
         """A TORQUE or COMMAND frame to every board of the bus."""
         if type(frame) is p.TorqueFrame:
             for joint, board in port.boards:
-                out = board.torque(frame, now_ns)
+                out = board.torque_fields(frame.leg_slot, frame.tau_nm, frame.counter8,
+                                          frame.enable, now_ns)
                 if out:
                     for f in out:
                         self.send_other(port, joint, f)

@@ -44,6 +44,8 @@ from tdarc_hil.model.config import PlantConfig, read_plant
 
 FloatArray = NDArray[np.float64]
 
+_exp = np.exp
+
 __all__ = ["DriveParams", "Drives"]
 
 
@@ -109,7 +111,7 @@ class Drives:
     def reset(self) -> None:
         """Forget the delay line and the lag's state (the next setpoint starts them)."""
         self._delay.clear()
-        self._lagged[:] = [0.0] * self.n
+        self._lagged = [0.0] * self.n
         self._started = False
 
     def delayed(self, tau_nm: FloatArray, steps_per_period: int = 1) -> FloatArray:
@@ -140,35 +142,39 @@ class Drives:
         """
         prm = self.params
         if prm.torque_lag_s > 0.0:
-            lag = self._lagged
             if not self._started:
-                lag[:] = [0.0] * self.n
+                self._lagged = [0.0] * self.n
                 self._started = True
             if h_s != self._lag_h_s:
                 self._lag_gain, self._lag_h_s = 1.0 - math.exp(-h_s / prm.torque_lag_s), h_s
             k = self._lag_gain
-            for i, t in enumerate(tau_nm):
-                lag[i] += k * (t - lag[i])
-            out: Sequence[float] = lag
+            out = self._lagged = [y + k * (t - y) for y, t in zip(self._lagged, tau_nm,
+                                                                  strict=True)]
         else:
-            out = tau_nm
+            out = list(tau_nm)
         if prm.ripple_nm > 0.0:
             cycles, ripple = prm.ripple_cycles_per_rev, prm.ripple_nm
             sin = math.sin
             return [o + sin(q * cycles + phi) * ripple
                     for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
-        return list(out)
+        return out
 
     def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
                      out: FloatArray) -> None:
         """The dry-friction limit of each joint at velocity ``dq_rad_s`` into ``out`` (the
-        physics' stepping loop: ``out`` is the model's friction limits, written in place; six
-        ufunc calls cost less than the same operations on Python floats and a copy)."""
+        physics' stepping loop: ``out`` is the model's friction limits, written in place)."""
+        out[:] = self.friction_limits(coulomb_nm.tolist(), dq_rad_s.tolist())
+
+    def friction_limits(self, coulomb_nm: Sequence[float],
+                        dq_rad_s: Sequence[float]) -> list[float]:
+        """:meth:`frictionloss` on Python floats: ``coulomb + stribeck exp(-(dq / v)^2)``.
+
+        The exponential is numpy's (one call on the six values): it is not the C library's
+        to the last bit, and the rest is the same IEEE operations as on arrays.
+        """
         prm = self.params
+        vs, peak = prm.stribeck_velocity_rad_s, prm.stribeck_nm
         w = self._work
-        np.divide(dq_rad_s, prm.stribeck_velocity_rad_s, out=w)
-        np.square(w, out=w)
-        np.negative(w, out=w)
-        np.exp(w, out=w)
-        w *= prm.stribeck_nm
-        np.add(coulomb_nm, w, out=out)
+        w[:] = [-(x * x) for x in [v / vs for v in dq_rad_s]]
+        _exp(w, w)
+        return [c + e * peak for c, e in zip(coulomb_nm, w.tolist(), strict=True)]

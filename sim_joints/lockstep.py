@@ -23,6 +23,10 @@ __all__ = ["IDLE_WAIT_S", "LockstepDriver"]
 #: Longest single wait for a frame, s: how quickly the loop notices its stop event.
 IDLE_WAIT_S: Final = 0.05
 
+_SYNC_ID: Final = p.SYNC_ID
+_TORQUE_LO: Final = p.TORQUE_BASE
+_TORQUE_HI: Final = p.TORQUE_BASE + p.MAX_LEG_SLOTS
+
 
 class LockstepDriver:
     """Lock-step on one core: a SYNC holds its bus until every bus has sent one."""
@@ -50,6 +54,7 @@ class LockstepDriver:
         within a bus is what matters (a frame acts on that bus's boards only), and
         :meth:`~drivers.bus.InProcessBus.take` hands a frame over without a receipt stamp or
         a frame object."""
+        core = self.core
         took = True
         while took:
             took = False
@@ -57,9 +62,16 @@ class LockstepDriver:
                 pop = port.bus.take  # type: ignore[attr-defined]
                 while (frame := pop()) is not None:
                     took = True
-                    self.take(port, frame[1], frame[0], 0)
-                    if frame[0] == p.SYNC_ID:
+                    can_id, data = frame
+                    if can_id == _SYNC_ID:
+                        counter = core.receive_sync(can_id, data)
+                        if counter is not None:
+                            self._synced(port, counter)
                         break
+                    if _TORQUE_LO <= can_id < _TORQUE_HI:
+                        core.receive_torque(port, can_id, data, core.t_ns)
+                    else:
+                        self.take(port, data, can_id, 0)
 
     def take(self, port: Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
         """One frame in lock-step: a SYNC holds its bus until every bus has sent one."""
@@ -68,13 +80,19 @@ class LockstepDriver:
         if frame is None:
             return
         if isinstance(frame, p.SyncFrame):
-            port.sync = frame.counter
-            self.waiting.remove(port)
-            if not self.waiting:
-                self.period()
-                self.waiting = list(core.ports)
+            self._synced(port, frame.counter)
         else:
             core.deliver(port, frame, core.t_ns)
+
+    def _synced(self, port: Port, counter: int) -> None:
+        """``port`` sent SYNC ``counter``: it waits for the others; the last one runs the
+        period."""
+        port.sync = counter
+        waiting = self.waiting
+        waiting.remove(port)
+        if not waiting:
+            self.period()
+            self.waiting = list(self.core.ports)
 
     def period(self) -> None:
         """Every bus has sent its SYNC: simulate one period, then answer them all."""

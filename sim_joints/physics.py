@@ -176,6 +176,7 @@ class CcubPhysics:
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         self._drives: Drives | None = None
         self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
+        self._coulomb_f: list[float] = self._coulomb.tolist()
         # views into the model and data, taken once: MuJoCo's accessors cost 0.1-0.8 us each
         d = self._data
         self._h_s = float(m.opt.timestep)
@@ -232,6 +233,7 @@ class CcubPhysics:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
             field[self._v] = value
         self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
+        self._coulomb_f = self._coulomb.tolist()
         self._set_const()
 
     def set_drives(self, drives: Drives | None) -> None:
@@ -342,17 +344,17 @@ class CcubPhysics:
             mujoco.mj_step(m, d, n)
         else:
             if drives is not None:
-                h, q, qvel, coulomb = self._h_s, self._qpos_j, self._qvel_j, self._coulomb
-                motor, stribeck = drives.motor, drives.frictionloss
-                friction = self._friction_j if drives.params.stribeck_nm else None
+                h, q, qvel, coulomb = self._h_s, self._qpos_j, self._qvel_j, self._coulomb_f
+                friction, motor = self._friction_j, drives.motor
+                limits = drives.friction_limits if drives.params.stribeck_nm else None
             step = mujoco.mj_step
             for _ in range(n):
                 if crane is not None:
                     self._set_stop(crane.position(d.time))
                 if drives is not None:
                     ctrl[:] = motor(cmd, q.tolist(), h)
-                    if friction is not None:
-                        stribeck(coulomb, qvel, friction)
+                    if limits is not None:
+                        friction[:] = limits(coulomb, qvel.tolist())
                 step(m, d)
             if crane is not None and d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
