@@ -103,7 +103,6 @@ class JointBoard:
     __slots__ = (
         "_counts_per_rad",
         "_damping",
-        "_dq_rad_s",
         "_emcy_pending",
         "_hb_next_ns",
         "_hb_seq",
@@ -112,15 +111,16 @@ class JointBoard:
         "_last_torque_ns",
         "_noise",
         "_normals",
-        "_q_rad",
         "_rad_per_count",
         "_rng",
         "_setpoint_enable",
         "_setpoint_nm",
         "_watchdog_ns",
+        "dq_rad_s",
         "fault",
         "leg_slot",
         "node_id",
+        "q_rad",
         "saturated",
         "slot_index",
         "stale_setpoint",
@@ -193,15 +193,16 @@ class JointBoard:
         self._hb_next_ns: int | None = None
         self._hb_seq = 0
         self._emcy_pending: list[p.Frame] = []
-        self._q_rad = 0.0
-        self._dq_rad_s = 0.0
+        #: The joint's true angle and velocity, as last given (:meth:`set_joint_state`).
+        self.q_rad = 0.0
+        self.dq_rad_s = 0.0
 
     # -- inputs ---------------------------------------------------------------------------
 
     def set_joint_state(self, q_rad: float, dq_rad_s: float) -> None:
         """Give the board the joint's true angle and velocity (after each physics step)."""
-        self._q_rad = q_rad
-        self._dq_rad_s = dq_rad_s
+        self.q_rad = q_rad
+        self.dq_rad_s = dq_rad_s
 
     def receive(self, frame: p.DecodedFrame, now_ns: int) -> list[p.Frame]:
         """Handle one decoded frame received at board time ``now_ns``; return frames to send.
@@ -296,7 +297,7 @@ class JointBoard:
             lim = self.tau_max_nm
             return lim if tau > lim else -lim if tau < -lim else tau
         if state is p.BoardState.WATCHDOG_TIMEOUT:
-            dq = self._dq_rad_s if dq_rad_s is None else dq_rad_s
+            dq = self.dq_rad_s if dq_rad_s is None else dq_rad_s
             tau = -self._damping * dq
             lim = self.tau_max_nm
             return lim if tau > lim else -lim if tau < -lim else tau
@@ -319,9 +320,9 @@ class JointBoard:
         noise, quantised to whole counts, held inside the wire's range) and the velocity, the
         status bits of :meth:`status` (written out here: this runs for every board every
         period)."""
-        dq = self._dq_rad_s
+        dq = self.dq_rad_s
         dq = _DQ_MIN if dq < _DQ_MIN else _DQ_MAX if dq > _DQ_MAX else dq
-        q = self._q_rad
+        q = self.q_rad
         if self._noise:
             normals = self._normals
             if not normals:

@@ -221,7 +221,8 @@ class EmulatorCore:
         """The boards sample the physics' joint state."""
         qs, dqs = self.physics.joint_state()
         for q, dq, board in zip(qs, dqs, self.boards, strict=True):
-            board.set_joint_state(q, dq)
+            board.q_rad = q  # set_joint_state, written out: every board every period
+            board.dq_rad_s = dq
 
     def begin_step(self, t_ns: int) -> None:
         """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""

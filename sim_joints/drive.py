@@ -92,8 +92,8 @@ class Drives:
         Seeds the ripple phases.
     """
 
-    __slots__ = ("_delay", "_lag_gain", "_lag_h_s", "_lagged", "_phase", "_phase_f",
-                 "_started", "_work", "n", "params")
+    __slots__ = ("_delay", "_lag_gain", "_lag_h_s", "_lag_s", "_lagged", "_phase", "_phase_f",
+                 "_ripple", "_started", "_stribeck", "_work", "n", "params")
 
     def __init__(self, params: DriveParams, n: int = 6, *, seed: int = 0) -> None:
         self.params = params
@@ -107,6 +107,11 @@ class Drives:
         self._work = np.zeros(n)
         self._delay: deque[FloatArray] = deque()
         self._started = False
+        # the parameters the stepping loop reads, bound once (the params are frozen)
+        self._lag_s = params.torque_lag_s
+        self._ripple = (params.ripple_nm, params.ripple_cycles_per_rev)
+        self._stribeck = (-params.stribeck_velocity_rad_s, params.stribeck_velocity_rad_s,
+                          params.stribeck_nm)
 
     def reset(self) -> None:
         """Forget the delay line and the lag's state (the next setpoint starts them)."""
@@ -140,20 +145,20 @@ class Drives:
         Element by element the operations of the array form (``lag += k (tau - lag)``,
         ``+ ripple_nm sin(cycles q + phi)``), without numpy's cost per call on six values.
         """
-        prm = self.params
-        if prm.torque_lag_s > 0.0:
+        lag_s = self._lag_s
+        if lag_s > 0.0:
             if not self._started:
                 self._lagged = [0.0] * self.n
                 self._started = True
             if h_s != self._lag_h_s:
-                self._lag_gain, self._lag_h_s = 1.0 - math.exp(-h_s / prm.torque_lag_s), h_s
+                self._lag_gain, self._lag_h_s = 1.0 - math.exp(-h_s / lag_s), h_s
             k = self._lag_gain
             out = self._lagged = [y + k * (t - y) for y, t in zip(self._lagged, tau_nm,
                                                                   strict=True)]
         else:
             out = list(tau_nm)
-        if prm.ripple_nm > 0.0:
-            cycles, ripple = prm.ripple_cycles_per_rev, prm.ripple_nm
+        ripple, cycles = self._ripple
+        if ripple > 0.0:
             sin = math.sin
             return [o + sin(q * cycles + phi) * ripple
                     for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
@@ -170,11 +175,11 @@ class Drives:
         """:meth:`frictionloss` on Python floats: ``coulomb + stribeck exp(-(dq / v)^2)``.
 
         The exponential is numpy's (one call on the six values): it is not the C library's
-        to the last bit, and the rest is the same IEEE operations as on arrays.
+        to the last bit. The rest are the array form's IEEE operations: ``(dq / -v) (dq / v)``
+        is ``-(dq / v)^2`` exactly, as a sign changes no rounding.
         """
-        prm = self.params
-        vs, peak = prm.stribeck_velocity_rad_s, prm.stribeck_nm
+        neg_v, v, peak = self._stribeck
         w = self._work
-        w[:] = [-(x * x) for x in [v / vs for v in dq_rad_s]]
+        w[:] = [(x / neg_v) * (x / v) for x in dq_rad_s]
         _exp(w, w)
         return [c + e * peak for c, e in zip(coulomb_nm, w.tolist(), strict=True)]
