@@ -35,6 +35,7 @@ inside the protocol's ranges, as a board's fixed-point fields would saturate.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Final
 
 import numpy as np
@@ -42,7 +43,7 @@ import numpy as np
 from drivers import protocol as p
 from tdarc_hil.base.errors import ConfigError
 
-__all__ = ["DEFAULT_DAMPING_NMS", "JointBoard"]
+__all__ = ["DEFAULT_DAMPING_NMS", "JointBoard", "answer_sync", "deliver_torque", "tick_boards"]
 
 #: Fall-back damping of a board whose watchdog expired, N m s/rad (the value of
 #: ``safety.fault_damping_nms`` in ``configs/ccub.toml``, the daemon's own fault damping).
@@ -232,26 +233,16 @@ class JointBoard:
                       enable: bool, now_ns: int) -> list[p.Frame]:
         """:meth:`torque` of the fields of a TORQUE frame (the emulator's hot path, where no
         frame object is built: :func:`drivers.protocol.parse_torque_fields`)."""
-        if leg_slot == self.leg_slot:
-            self._last_torque_ns = now_ns
-            tau = tau_nm[self.slot_index]
-            self._setpoint_nm = tau
-            self._setpoint_enable = enable
-            last = self._last_sync8
-            self.stale_setpoint = last is not None and counter8 != last
-            if self.state is _ENABLED:
-                self.saturated = enable and abs(tau) > self.tau_max_nm
-        return self._take_emcy() if self._emcy_pending else []
+        return [frame for _, frame in
+                deliver_torque(((0, self),), leg_slot, tau_nm, counter8, enable, now_ns)]
 
     def sync(self, counter: int, now_ns: int) -> tuple[list[p.Frame], p.Frame]:
         """Handle SYNC ``counter`` at ``now_ns``: (frames due first, e.g. EMCY; STATE reply).
 
         The STATE frame samples the encoder now, so call :meth:`set_joint_state` first.
         """
-        self._last_sync8 = counter & _COUNTER8
-        if self.state is _ENABLED and now_ns - self._last_torque_ns >= self._watchdog_ns:
-            self._enter(_WATCHDOG, p.FaultCode.WATCHDOG_TIMEOUT, 0)
-        return self._take_emcy() if self._emcy_pending else [], self.state_frame(counter)
+        pre, states = answer_sync(((0, self),), counter, now_ns)
+        return [frame for _, frame in pre], states[0][1]
 
     def tick(self, now_ns: int) -> list[p.Frame]:
         """Advance the board's timers to ``now_ns``: watchdog, heartbeat; frames to send."""
@@ -315,30 +306,6 @@ class JointBoard:
             bits |= _STALE
         return bits
 
-    def state_frame(self, counter: int) -> p.Frame:
-        """The STATE frame answering SYNC ``counter``: the encoder sampled now (the angle plus
-        noise, quantised to whole counts, held inside the wire's range) and the velocity, the
-        status bits of :meth:`status` (written out here: this runs for every board every
-        period)."""
-        dq = self.dq_rad_s
-        dq = _DQ_MIN if dq < _DQ_MIN else _DQ_MAX if dq > _DQ_MAX else dq
-        q = self.q_rad
-        if self._noise:
-            normals = self._normals
-            if not normals:
-                assert self._rng is not None
-                normals[:] = self._rng.standard_normal(_NOISE_BLOCK)[::-1].tolist()
-            q += self._noise * normals.pop()
-        q = round(q * self._counts_per_rad) * self._rad_per_count
-        if not -_Q_LIMIT_RAD <= q <= _Q_LIMIT_RAD:
-            q = math.copysign(_Q_LIMIT_RAD, q)
-        bits = _STATE_BITS[self.state]
-        if self.saturated:
-            bits |= _SATURATED
-        if self.stale_setpoint:
-            bits |= _STALE
-        return _make_state_frame(self.node_id, q, dq, counter, bits)
-
     @property
     def setpoint_nm(self) -> float:
         """The latest received setpoint of this joint, before saturation, N m."""
@@ -387,3 +354,89 @@ class JointBoard:
         out = self._emcy_pending
         self._emcy_pending = []
         return out
+
+
+# -- one pass over the boards of a bus (the emulator's per-period path) ----------------------
+#
+# A port's boards, ``(joint index, board)`` pairs, in one loop each: the per-board methods
+# above written out over the pairs, without a call per board. The boards stay separate
+# state machines; these only iterate them. Every frame they return is (joint index, frame).
+
+BoardPairs = Sequence[tuple[int, JointBoard]]
+
+
+def answer_sync(
+    boards: BoardPairs, counter: int, now_ns: int
+) -> tuple[list[tuple[int, p.Frame]], list[tuple[int, p.Frame]]]:
+    """Every board handles SYNC ``counter`` at ``now_ns`` (:meth:`JointBoard.sync`): the
+    frames due first (EMCY of a watchdog that expired now), and the STATE replies in board
+    order.
+
+    A STATE frame samples the encoder now: the angle plus noise, quantised to whole counts
+    and held inside the wire's range, the velocity held inside it, and the status bits of
+    :meth:`JointBoard.status`.
+    """
+    c8 = counter & _COUNTER8
+    pre: list[tuple[int, p.Frame]] = []
+    states: list[tuple[int, p.Frame]] = []
+    for joint, b in boards:
+        b._last_sync8 = c8
+        state = b.state
+        if state is _ENABLED and now_ns - b._last_torque_ns >= b._watchdog_ns:
+            b._enter(_WATCHDOG, p.FaultCode.WATCHDOG_TIMEOUT, 0)
+            state = b.state
+        if b._emcy_pending:
+            pre += [(joint, frame) for frame in b._take_emcy()]
+        dq = b.dq_rad_s
+        dq = _DQ_MIN if dq < _DQ_MIN else _DQ_MAX if dq > _DQ_MAX else dq
+        q = b.q_rad
+        if b._noise:
+            normals = b._normals
+            if not normals:
+                assert b._rng is not None
+                normals[:] = b._rng.standard_normal(_NOISE_BLOCK)[::-1].tolist()
+            q += b._noise * normals.pop()
+        q = round(q * b._counts_per_rad) * b._rad_per_count
+        if not -_Q_LIMIT_RAD <= q <= _Q_LIMIT_RAD:
+            q = math.copysign(_Q_LIMIT_RAD, q)
+        bits = _STATE_BITS[state]
+        if b.saturated:
+            bits |= _SATURATED
+        if b.stale_setpoint:
+            bits |= _STALE
+        states.append((joint, _make_state_frame(b.node_id, q, dq, counter, bits)))
+    return pre, states
+
+
+def deliver_torque(
+    boards: BoardPairs, leg_slot: int, tau_nm: tuple[float, float, float], counter8: int,
+    enable: bool, now_ns: int,
+) -> list[tuple[int, p.Frame]]:
+    """Every board takes the fields of one TORQUE frame (:meth:`JointBoard.torque_fields`)."""
+    out: list[tuple[int, p.Frame]] = []
+    for joint, b in boards:
+        if leg_slot == b.leg_slot:
+            b._last_torque_ns = now_ns
+            tau = tau_nm[b.slot_index]
+            b._setpoint_nm = tau
+            b._setpoint_enable = enable
+            last = b._last_sync8
+            b.stale_setpoint = last is not None and counter8 != last
+            if b.state is _ENABLED:
+                b.saturated = enable and abs(tau) > b.tau_max_nm
+        if b._emcy_pending:
+            out += [(joint, frame) for frame in b._take_emcy()]
+    return out
+
+
+def tick_boards(boards: BoardPairs, now_ns: int) -> list[tuple[int, p.Frame]]:
+    """Every board's :meth:`JointBoard.tick`, the common case (no watchdog expiry, no
+    heartbeat due) checked here without a call."""
+    out: list[tuple[int, p.Frame]] = []
+    for joint, b in boards:
+        if b.state is _ENABLED and now_ns - b._last_torque_ns >= b._watchdog_ns:
+            pass  # expired now: tick() enters the timeout and returns its EMCY
+        elif b._hb_next_ns is not None and now_ns < b._hb_next_ns and not b._emcy_pending:
+            continue
+        out += [(joint, frame) for frame in b.tick(now_ns)]
+    return out

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from drivers import protocol as p
 from drivers.bus import CanBus
-from sim_joints.boards import JointBoard
+from sim_joints.boards import JointBoard, answer_sync, deliver_torque, tick_boards
 from sim_joints.drive import DriveParams, Drives
 from sim_joints.injection import Injector
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
@@ -232,9 +232,8 @@ class EmulatorCore:
             for frame in self.boards[trig.joint].inject_fault(trig.fault, trig.detail):
                 self.send_other(port, trig.joint, frame)
         for port in self.ports:
-            for joint, board in port.boards:
-                for frame in board.tick(t_ns):
-                    self.send_other(port, joint, frame)
+            for joint, frame in tick_boards(port.boards, t_ns):
+                self.send_other(port, joint, frame)
         phases = self.phases
         i = self.phase_index
         if i + 1 < len(phases) and t_s >= phases[i + 1].t0_s:
@@ -288,13 +287,9 @@ class EmulatorCore:
         The replies go out now, or ``latency_ns`` plus any injected delay after ``base_ns``
         (simulated ns in lock-step, the SYNC's monotonic receipt stamp in real time).
         """
-        batch = []
-        for joint, board in port.boards:
-            pre, state = board.sync(counter, now_ns)
-            if pre:
-                for frame in pre:
-                    self.send_other(port, joint, frame)
-            batch.append((joint, state))
+        pre, batch = answer_sync(port.boards, counter, now_ns)
+        for joint, frame in pre:
+            self.send_other(port, joint, frame)
         stats = self.stats
         stats.sync_replies += 1
         if latency_ns <= 0 and not self.injector.touches_state:  # all of them, now
@@ -371,11 +366,8 @@ class EmulatorCore:
             stats.rx_decode_errors += 1
             return
         stats.rx_by_kind["TORQUE"] += 1
-        for joint, board in port.boards:
-            out = board.torque_fields(slot, tau, counter8, enable, now_ns)
-            if out:
-                for f in out:
-                    self.send_other(port, joint, f)
+        for joint, frame in deliver_torque(port.boards, slot, tau, counter8, enable, now_ns):
+            self.send_other(port, joint, frame)
 
     def receive_sync(self, can_id: int, data: bytes) -> int | None:
         """:meth:`receive` of a frame with the SYNC id, without a frame object (lock-step's
@@ -394,12 +386,9 @@ class EmulatorCore:
     def deliver(self, port: Port, frame: p.DecodedFrame, now_ns: int) -> None:
         """A TORQUE or COMMAND frame to every board of the bus."""
         if type(frame) is p.TorqueFrame:
-            for joint, board in port.boards:
-                out = board.torque_fields(frame.leg_slot, frame.tau_nm, frame.counter8,
-                                          frame.enable, now_ns)
-                if out:
-                    for f in out:
-                        self.send_other(port, joint, f)
+            for joint, out in deliver_torque(port.boards, frame.leg_slot, frame.tau_nm,
+                                             frame.counter8, frame.enable, now_ns):
+                self.send_other(port, joint, out)
             return
         for joint, board in port.boards:
             for out_frame in board.receive(frame, now_ns):
