@@ -146,6 +146,9 @@ WAIT_SLICE_S: Final = 0.0005
 SYSFS_NET: Final = Path("/sys/class/net")
 
 
+_new_tuple = tuple.__new__
+
+
 class RxFrame(NamedTuple):
     """A received data frame: 11-bit id, payload, ``time.monotonic_ns()`` at receipt."""
 
@@ -963,10 +966,14 @@ class InProcessBus(CanBus):
         if not queue:
             return []
         stamp_ns = time.monotonic_ns()
-        n = min(len(queue), max_frames)
-        pop = queue.popleft
-        frames = [RxFrame(*pop(), stamp_ns) for _ in range(n)]
-        self.stats.rx_frames += n
+        # tuple.__new__: RxFrame's own __new__ is Python code, a third of a drain's cost
+        if len(queue) <= max_frames:
+            frames = [_new_tuple(RxFrame, (can_id, data, stamp_ns)) for can_id, data in queue]
+            queue.clear()
+        else:
+            pop = queue.popleft
+            frames = [_new_tuple(RxFrame, (*pop(), stamp_ns)) for _ in range(max_frames)]
+        self.stats.rx_frames += len(frames)
         return frames
 
     def wait(self, timeout_s: float) -> bool:

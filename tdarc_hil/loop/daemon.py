@@ -715,7 +715,7 @@ class Daemon:
         tell of the replies' timing is accounted after the torque (:meth:`_account_replies`)."""
         legs = self.legs
         for leg in legs:
-            leg.fresh[:] = self._no_replies[len(leg.names)]
+            leg.fresh[:] = self._no_replies[len(leg.q)]
             leg.n_fresh = 0
         total = len(self.joint_names)
         lockstep = self.lockstep
@@ -739,7 +739,7 @@ class Daemon:
             # wait on the buses still owing replies only: a bus without a descriptor is waited
             # on in slices, one bus after the other, and one already complete would hold up
             # the rest (what else arrives on it is drained after any wake-up all the same)
-            owing = [leg.bus for leg in legs if leg.n_fresh < len(leg.names)]
+            owing = [leg.bus for leg in legs if leg.n_fresh < len(leg.q)]
             if rx_ns is None and not self._wait_rx(deadline_ns, owing) and self._synchronous:
                 break  # the peers have had their turn: nothing more is coming this cycle
 

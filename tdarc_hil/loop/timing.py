@@ -80,10 +80,11 @@ class Percentiles:
 class Window:
     """The last ``size`` samples of one timing quantity (ns), kept without allocation."""
 
-    __slots__ = ("_buf", "_i", "count", "peak_ns")
+    __slots__ = ("_buf", "_i", "_size", "count", "peak_ns")
 
     def __init__(self, size: int = 10_000):
         self._buf: NDArray[np.int64] = np.zeros(size, dtype=np.int64)
+        self._size = size
         self._i = 0
         self.count = 0
         #: the largest value added since :meth:`take_peak` (O(1): for once-a-second reports,
@@ -91,8 +92,10 @@ class Window:
         self.peak_ns = 0
 
     def add(self, value_ns: int) -> None:
-        self._buf[self._i] = value_ns
-        self._i = (self._i + 1) % self._buf.size
+        i = self._i
+        self._buf[i] = value_ns
+        i += 1
+        self._i = 0 if i == self._size else i
         self.count += 1
         if value_ns > self.peak_ns:  # noqa: PLR1730 - a compare costs less than max() here
             self.peak_ns = value_ns
