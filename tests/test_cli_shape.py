@@ -48,6 +48,22 @@ def test_every_command_shows_examples(name: str, parser: argparse.ArgumentParser
     assert f"tdarc-hil {name.split(maxsplit=1)[0]}" in parser.epilog
 
 
+@pytest.mark.parametrize("argv", [[name] for name in cli.COMMANDS]
+                         + [["--log-level", "DEBUG", "-q", "demo"], ["-q", "paper", "fig1"]])
+def test_a_command_named_gets_the_same_parser_as_with_every_command(argv: list[str]) -> None:
+    """``tdarc-hil demo ...`` builds only demo's parser (the others' imports cost every
+    start): its options, defaults and help are those of the full command line."""
+    full = dict(_commands(cli.build_parser()))
+    alone = dict(_commands(cli.build_parser(argv)))
+    name = next(w for w in argv if w in cli.COMMANDS)
+    assert {n.split()[0] for n in alone} == {name}
+    for n, parser in alone.items():
+        assert parser.format_help() == full[n].format_help(), n
+    # no command named (a typo, --help alone): every command, as before
+    assert set(dict(_commands(cli.build_parser(["--log-level", "INFO", "demoo"])))) \
+        == set(full)
+
+
 def test_log_level_and_quiet_work_before_and_after_the_command(
         capsys: pytest.CaptureFixture[str]) -> None:
     parser = cli.build_parser()

@@ -27,9 +27,9 @@ COMMANDS = ("demo", "run", "monitor", "ctl", "compare", "report", "watch", "pape
 EXIT_USAGE = 2
 
 
-def _load_commands() -> list[ModuleType]:
+def _load_commands(names: Sequence[str] = COMMANDS) -> list[ModuleType]:
     modules = []
-    for name in COMMANDS:
+    for name in names:
         try:
             modules.append(importlib.import_module(f"tdarc_hil.cli.commands.{name}"))
         except ModuleNotFoundError as err:
@@ -73,7 +73,21 @@ def _common(parser: argparse.ArgumentParser, *, top: bool) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_named(argv: Sequence[str]) -> str | None:
+    """The sub-command ``argv`` names, if its first word after the top-level options is
+    one; None otherwise (no command, ``--help``, a typo: the parser then has them all)."""
+    words = iter(argv)
+    for word in words:
+        if word == "--log-level":
+            next(words, None)
+        elif not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The command line's parser: every sub-command, or with ``argv`` naming one only that
+    one (its module alone imported: the others' imports cost every command's start)."""
     parser = _Parser(
         prog="tdarc-hil",
         description="1 kHz TDARC torque-control daemon over SocketCAN, and its tools.",
@@ -83,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from tdarc_hil.cli.examples import EXAMPLES
 
-    for module in _load_commands():
+    named = None if argv is None else _command_named(argv)
+    for module in _load_commands(COMMANDS if named is None else (named,)):
         cmd = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP,
                              epilog=getattr(module, "EPILOG", None) or EXAMPLES.get(module.NAME),
                              formatter_class=_Help)
@@ -115,7 +130,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # no command renders MuJoCo: without this its import loads GLFW for a renderer nobody
     # uses (about 0.1 s of every emulator command's start); a MUJOCO_GL given is kept
     os.environ.setdefault("MUJOCO_GL", "disable")
-    parser = build_parser()
+    if argv is None:
+        argv = sys.argv[1:]
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     setup_logging("WARNING" if args.quiet and args.log_level in ("DEBUG", "INFO")
                   else args.log_level)
