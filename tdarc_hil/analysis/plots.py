@@ -9,8 +9,12 @@ A figure is first a :class:`Figure`: the arrays it shows and where it goes, take
 (:func:`run_figures`, :func:`compare_figures`); :func:`draw` turns one into its PNG. The
 figures of a run draw in this process by default, or in a :class:`Plotter`'s processes, one
 figure each, started before the run: they import matplotlib (about half a second) while the
-run runs and draw the figures side by side on the machine's cores once it has ended. Either
-way the PNGs are the same, byte for byte.
+run runs and draw the figures side by side on the machine's cores once it has ended. Told the
+figures' layout ahead (:meth:`Plotter.prepare`: a figure without its arrays, e.g.
+:func:`run_layouts`), they also build each figure's axes, labels, phase lines and ticks while
+the run runs; only the data, the limits, the layout and the PNG are left for its end. Either
+way the PNGs are the same, byte for byte: a figure is always built in those two steps, its
+lines created empty and given their data afterwards.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import os
 import socket
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -72,9 +76,15 @@ class Figure:
 
 
 def _finish(plt: Any, fig: Any, title: str, path: Path) -> Path:
-    """Title, lay out, write ``path`` (100 dpi) and close one figure; the path written."""
+    """Title, lay out, write ``path`` (100 dpi) and close one figure; the path written.
+
+    The layout is ``fig.tight_layout()``'s, run by its engine directly: ``tight_layout``
+    leaves a placeholder engine behind, for which ``savefig`` draws the whole figure once
+    more before drawing it (the same pixels either way)."""
+    from matplotlib.layout_engine import TightLayoutEngine
+
     fig.suptitle(title)
-    fig.tight_layout()
+    TightLayoutEngine().execute(fig)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
@@ -103,67 +113,114 @@ def legs_mirror(rec: RunRecorder) -> bool:
 def run_figures(rec: RunRecorder, scenario: Scenario, out: Path, title: str,
                 leg_names: tuple[str, ...] = ("right", "left")) -> list[Figure]:
     """Tracking error and torque per joint, and the switching gains per leg, of one run."""
-    from drivers.protocol import JOINTS_PER_LEG
-
     step = max(1, rec.n // MAX_POINTS)  # a long run is drawn from every step-th cycle
-    t = rec.view("t_s")[::step]
     gains = rec.view("gains")[::step]
     mirror = len(leg_names) == 2 and legs_mirror(rec)
     n_legs = 1 if mirror else gains.shape[1]
+    arrays = {"t": rec.view("t_s")[::step], "gains": gains,
+              "e_deg": np.degrees(rec.view("q_d") - rec.view("q"))[::step],
+              "tau": rec.view("tau")[::step]}
+    return _run_figures(scenario, out, title, leg_names, n_legs, mirror, arrays)
+
+
+def run_layouts(scenario: Scenario, out: Path, title: str,
+                leg_names: tuple[str, ...] = ("right", "left")) -> list[Figure]:
+    """:func:`run_figures`' figures before the run, without their arrays, for
+    :meth:`Plotter.prepare`: laid out for two legs that mirror each other (the emulated
+    cCub's usually do); a run whose legs differ gets its figures built afresh."""
+    mirror = len(leg_names) == 2
+    return _run_figures(scenario, out, title, leg_names, 1 if mirror else len(leg_names),
+                        mirror, None)
+
+
+def _run_figures(scenario: Scenario, out: Path, title: str, leg_names: tuple[str, ...],
+                 n_legs: int, mirror: bool,
+                 arrays: dict[str, NDArray[Any]] | None) -> list[Figure]:
+    from drivers.protocol import JOINTS_PER_LEG
+
     note = f" ({leg_names[1]} leg identical)" if mirror else ""
     names = scenario.joints.names[: JOINTS_PER_LEG * n_legs]  # the robot's joint table
     phases = tuple(ph.t0_s for ph in scenario.phases[1:])
     cols = slice(0, len(names))
+    t = None if arrays is None else arrays["t"]
     figures = [
         Figure("joints", out / fname, f"{title}: {what}{note}", phases,
-               {"t": t, "values": values[:, cols], "names": names, "rows": JOINTS_PER_LEG,
-                "n_legs": n_legs, "ylabel": ylabel, "color": color})
-        for values, ylabel, color, what, fname in (
-            (np.degrees(rec.view("q_d") - rec.view("q"))[::step], "e = q_d - q (deg)",
-             "tab:blue", "tracking error", "tracking_error.png"),
-            (rec.view("tau")[::step], "tau (N m)", "tab:orange", "commanded torque",
-             "torque.png"),
+               {"t": t, "values": None if arrays is None else arrays[key][:, cols],
+                "names": names, "rows": JOINTS_PER_LEG, "n_legs": n_legs, "ylabel": ylabel,
+                "color": color})
+        for key, ylabel, color, what, fname in (
+            ("e_deg", "e = q_d - q (deg)", "tab:blue", "tracking error",
+             "tracking_error.png"),
+            ("tau", "tau (N m)", "tab:orange", "commanded torque", "torque.png"),
         )
     ]
     figures.append(Figure("gains", out / "gains.png",
                           f"{title}: switching-gain evolution{note}", phases,
-                          {"t": t, "gains": gains[:, :n_legs],
+                          {"t": t, "gains": None if arrays is None
+                           else arrays["gains"][:, :n_legs],
                            "leg_names": leg_names[:n_legs]}))
     return figures
 
 
-def _draw_joints(plt: Any, f: Figure) -> None:
+#: Where a figure's data are in :attr:`Figure.data` (the rest is its layout).
+_ARRAYS = ("t", "values", "gains")
+#: Ticks made per axis when a figure is prepared ahead (more than a panel here shows).
+_TICKS_AHEAD = 16
+
+#: Fills a built figure's empty lines with a figure's data.
+_Fill = Callable[[Figure], None]
+
+
+def layout_key(figure: Figure) -> str:
+    """What a figure's drawing depends on besides its arrays and title: two figures with
+    the same key are built the same way (:meth:`Plotter.prepare`)."""
+    static = {k: v for k, v in figure.data.items() if k not in _ARRAYS}
+    return repr((figure.kind, figure.phase_t0_s, sorted(static.items())))
+
+
+def _build_joints(plt: Any, f: Figure) -> tuple[Any, _Fill]:
     d = f.data
-    rows, n_legs, values = d["rows"], d["n_legs"], d["values"]
+    rows, n_legs = d["rows"], d["n_legs"]
     fig, axes = plt.subplots(rows, n_legs, figsize=(5.5 * n_legs + 0.5, 7), sharex=True,
                              squeeze=False)
+    lines = []
     for j, name in enumerate(d["names"]):
         ax = axes[j % rows, j // rows]
-        ax.plot(d["t"], values[:, j], lw=0.6, color=d["color"])
+        lines.append(ax.plot([], [], lw=0.6, color=d["color"])[0])
         ax.set_title(name, fontsize=9)
         ax.set_ylabel(d["ylabel"])
         ax.grid(True, alpha=0.3)
         _phase_lines(ax, f.phase_t0_s)
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
-    _finish(plt, fig, f.title, f.path)
+
+    def fill(g: Figure) -> None:
+        for j, line in enumerate(lines):
+            line.set_data(g.data["t"], g.data["values"][:, j])
+
+    return fig, fill
 
 
-def _draw_gains(plt: Any, f: Figure) -> None:
-    d = f.data
-    gains, leg_names = d["gains"], d["leg_names"]
+def _build_gains(plt: Any, f: Figure) -> tuple[Any, _Fill]:
+    leg_names = f.data["leg_names"]
     fig, axes = plt.subplots(3, len(leg_names), figsize=(5.5 * len(leg_names) + 0.5, 7),
                              sharex=True, squeeze=False)
+    lines = []
     for li, leg in enumerate(leg_names):
         for row, label in enumerate(GAIN_LABELS):
             ax = axes[row, li]
-            ax.plot(d["t"], gains[:, li, row], lw=0.8, color="tab:green")
+            lines.append((li, row, ax.plot([], [], lw=0.8, color="tab:green")[0]))
             ax.set_title(f"{leg} leg: {label.split()[0]}", fontsize=9)
             ax.set_ylabel(label)
             ax.grid(True, alpha=0.3)
             _phase_lines(ax, f.phase_t0_s)
         axes[-1, li].set_xlabel("t (s)")
-    _finish(plt, fig, f.title, f.path)
+
+    def fill(g: Figure) -> None:
+        for li, row, line in lines:
+            line.set_data(g.data["t"], g.data["gains"][:, li, row])
+
+    return fig, fill
 
 
 #: Line colours of the three laws in the overlay plots.
@@ -178,12 +235,27 @@ def compare_figures(series: dict[str, dict[str, Any]], scenario: Scenario, out: 
 
     ``series`` is ``{law: {"t_s", "e_deg", "tau_nm", "gains"}}`` as ``compare`` collects it.
     """
+    return _compare_figures(series, [law for law in _LAWS if law in series], scenario, out,
+                            title, joints)
+
+
+def compare_layouts(scenario: Scenario, out: Path, title: str,
+                    joints: tuple[int, ...] = (0, 1, 2)) -> list[Figure]:
+    """:func:`compare_figures`' figures of the three laws before their runs, without their
+    arrays, for :meth:`Plotter.prepare`."""
+    return _compare_figures(None, list(_LAWS), scenario, out, title, joints)
+
+
+def _compare_figures(series: dict[str, dict[str, Any]] | None, laws: list[str],
+                     scenario: Scenario, out: Path, title: str,
+                     joints: tuple[int, ...]) -> list[Figure]:
     phases = tuple(ph.t0_s for ph in scenario.phases[1:])
-    laws = [law for law in _LAWS if law in series]
+    t = None if series is None else {law: series[law]["t_s"] for law in laws}
     figures = [
         Figure("compare", out / fname, f"{title}: {what}", phases,
-               {"t": {law: series[law]["t_s"] for law in laws},
-                "values": {law: series[law][key][:, list(joints)] for law in laws},
+               {"laws": tuple(laws), "t": t,
+                "values": None if series is None
+                else {law: series[law][key][:, list(joints)] for law in laws},
                 "names": [scenario.joints.names[j] for j in joints], "ylabel": ylabel})
         for key, ylabel, what, fname in (
             ("e_deg", "e (deg)", "tracking error (Fig. 5)", "compare_tracking_error.png"),
@@ -192,61 +264,110 @@ def compare_figures(series: dict[str, dict[str, Any]], scenario: Scenario, out: 
     ]
     figures.append(Figure("compare_gains", out / "compare_gains.png",
                           f"{title}: switching gains (Fig. 7)", phases,
-                          {"t": {law: series[law]["t_s"] for law in laws},
-                           "gains": {law: series[law]["gains"][:, 0] for law in laws}}))
+                          {"laws": tuple(laws), "t": t,
+                           "gains": None if series is None
+                           else {law: series[law]["gains"][:, 0] for law in laws}}))
     return figures
 
 
-def _draw_compare(plt: Any, f: Figure) -> None:
+def _build_compare(plt: Any, f: Figure) -> tuple[Any, _Fill]:
     d = f.data
     names = d["names"]
     fig, axes = plt.subplots(len(names), 1, figsize=(11, 8), sharex=True, squeeze=False)
+    lines = []
     for row, name in enumerate(names):
         ax = axes[row, 0]
-        for law, values in d["values"].items():
-            ax.plot(d["t"][law], values[:, row], lw=0.6, color=LAW_COLOURS[law],
-                    label=law.upper(), alpha=0.85)
+        for law in d["laws"]:
+            lines.append((law, row, ax.plot([], [], lw=0.6, color=LAW_COLOURS[law],
+                                            label=law.upper(), alpha=0.85)[0]))
         ax.set_title(name, fontsize=9)
         ax.set_ylabel(d["ylabel"])
         ax.grid(True, alpha=0.3)
         _phase_lines(ax, f.phase_t0_s)
     axes[0, 0].legend(loc="upper right", fontsize=8, ncol=3)
     axes[-1, 0].set_xlabel("t (s)")
-    _finish(plt, fig, f.title, f.path)
+
+    def fill(g: Figure) -> None:
+        for law, row, line in lines:
+            line.set_data(g.data["t"][law], g.data["values"][law][:, row])
+
+    return fig, fill
 
 
-def _draw_compare_gains(plt: Any, f: Figure) -> None:
-    d = f.data
+def _build_compare_gains(plt: Any, f: Figure) -> tuple[Any, _Fill]:
+    laws_run = f.data["laws"]
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     panels = ((2, "c", ("artdc", "tdarc")), (0, "beta0_hat (TDARC)", ("tdarc",)),
               (1, "beta1_hat (TDARC)", ("tdarc",)))
+    lines = []
     for ax, (k, label, laws) in zip(axes, panels, strict=True):
         for law in laws:
-            if law in d["gains"]:
-                ax.plot(d["t"][law], d["gains"][law][:, k], lw=0.8, color=LAW_COLOURS[law],
-                        label=law.upper())
+            if law in laws_run:
+                lines.append((law, k, ax.plot([], [], lw=0.8, color=LAW_COLOURS[law],
+                                              label=law.upper())[0]))
         ax.set_title(f"right leg: {label}", fontsize=9)
         ax.grid(True, alpha=0.3)
         _phase_lines(ax, f.phase_t0_s)
     axes[0].legend(loc="upper left", fontsize=8)
     axes[-1].set_xlabel("t (s)")
-    _finish(plt, fig, f.title, f.path)
+
+    def fill(g: Figure) -> None:
+        for law, k, line in lines:
+            line.set_data(g.data["t"][law], g.data["gains"][law][:, k])
+
+    return fig, fill
 
 
-_DRAW = {"joints": _draw_joints, "gains": _draw_gains, "compare": _draw_compare,
-         "compare_gains": _draw_compare_gains}
+_BUILD = {"joints": _build_joints, "gains": _build_gains, "compare": _build_compare,
+          "compare_gains": _build_compare_gains}
 
 
-def draw(figure: Figure) -> Path:
+class Prepared:
+    """A figure built ahead of its data (:func:`prepare`): axes, labels, phase lines, empty
+    lines and ticks; :func:`draw` completes it."""
+
+    def __init__(self, plt: Any, layout: Figure) -> None:
+        self.key = layout_key(layout)
+        self.fig, self.fill = _BUILD[layout.kind](plt, layout)
+
+    def discard(self, plt: Any) -> None:
+        plt.close(self.fig)
+
+
+def prepare(layout: Figure) -> Prepared:
+    """Build ``layout``'s figure (a figure whose arrays may be None) ahead of its data, and
+    the ticks its panels will need, so that :func:`draw` has the rest only to do."""
+    prepared = Prepared(pyplot(), layout)
+    for ax in prepared.fig.axes:
+        ax.xaxis.get_major_ticks(_TICKS_AHEAD)
+        ax.yaxis.get_major_ticks(_TICKS_AHEAD)
+    return prepared
+
+
+def draw(figure: Figure, prepared: Prepared | None = None) -> Path:
     """Draw one figure to its PNG in this process; the path written.
+
+    ``prepared`` (:func:`prepare`) is used when it was built for this figure's layout
+    (:func:`layout_key`), discarded otherwise. Either way the PNG is the same.
 
     Raises
     ------
     MissingExtraError
         matplotlib is not installed (``pip install 'tdarc-hil[plots]'``).
     """
-    _DRAW[figure.kind](pyplot(), figure)
-    return figure.path
+    plt = pyplot()
+    if prepared is not None and prepared.key != layout_key(figure):
+        prepared.discard(plt)
+        prepared = None
+    if prepared is None:
+        prepared = Prepared(plt, figure)
+    prepared.fill(figure)
+    axes = prepared.fig.axes
+    for ax in axes:  # the limits of the data now in the lines, as plot() would have set them
+        ax.relim()
+    for ax in axes:
+        ax.autoscale_view()
+    return _finish(plt, prepared.fig, figure.title, figure.path)
 
 
 def draw_all(figures: Sequence[Figure], plotter: Plotter | None = None) -> list[Path]:
@@ -288,25 +409,38 @@ def _installed(module: str) -> bool:
 
 def serve(conn: Connection) -> None:
     """A :class:`Plotter` process's loop (:mod:`tdarc_hil.analysis.plot_worker`): matplotlib
-    imported at once, then one figure per message until None or the end of the connection;
-    answers ("ok", path), ("missing", message) or ("error", message) to each."""
+    imported at once, then one message at a time until None or the end of the connection:
+    ``("prepare", layout)`` builds that figure ahead (:func:`prepare`; no answer), a
+    :class:`Figure` is drawn, with what was prepared for its path, and answered ("ok", path),
+    ("missing", message) or ("error", message)."""
     try:
         pyplot()
         missing = None
     except MissingExtraError as err:
         missing = str(err)
+    ahead: dict[str, Prepared] = {}
     while True:
         try:
-            figure = conn.recv()
+            message = conn.recv()
         except (EOFError, OSError):
             return
-        if figure is None:
+        if message is None:
             return
+        if isinstance(message, tuple):  # ("prepare", layout)
+            layout: Figure = message[1]
+            if missing is None:
+                try:
+                    ahead[str(layout.path)] = prepare(layout)
+                except Exception as err:  # the figure is then built when it comes
+                    log.warning("could not prepare %s: %s: %s", layout.path.name,
+                                type(err).__name__, err)
+            continue
+        figure: Figure = message
         if missing is not None:
             conn.send(("missing", missing))
             continue
         try:
-            conn.send(("ok", draw(figure)))
+            conn.send(("ok", draw(figure, ahead.pop(str(figure.path), None))))
         except Exception as err:  # reported to the parent, which draws the figure itself
             conn.send(("error", f"{type(err).__name__}: {err}"))
 
@@ -357,6 +491,21 @@ class Plotter:
     def draw(self, figures: Sequence[Figure]) -> list[Path]:
         """Draw ``figures`` in the processes, side by side; their PNGs, in order."""
         return self.submit(figures).result()
+
+    def prepare(self, layouts: Sequence[Figure]) -> None:
+        """Have the processes build these figures ahead of their data (:func:`prepare`),
+        each in the process that :meth:`submit` will hand the figure of its place in the
+        list to (their arrays may be None: e.g. :func:`run_layouts`). A figure submitted
+        later with the same path and layout is then only filled in, laid out and written;
+        one with another layout is built afresh. Without processes: nothing."""
+        for i, layout in enumerate(layouts):
+            if not self._workers:
+                return
+            conn = self._workers[i % len(self._workers)][1]
+            try:
+                conn.send(("prepare", layout))
+            except OSError as err:  # submit() finds it gone and draws the figure here
+                log.warning("plot process gone (%s)", err)
 
     def submit(self, figures: Sequence[Figure]) -> PlotJob:
         """Hand ``figures`` to the processes (in turn) and return at once."""

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from tdarc_hil.analysis.paper_tables import METRICS, PAPER_JOINTS, TABLE_I
-from tdarc_hil.analysis.plots import Plotter, plot_compare
+from tdarc_hil.analysis.plots import Plotter, compare_layouts, plot_compare
 from tdarc_hil.base.errors import ConfigError, TdarcError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import add_robot_arguments, load_robot_and_scenario
@@ -307,19 +307,23 @@ def run(args: argparse.Namespace) -> int:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
-    # the plots' processes import matplotlib while the laws run, then draw side by side
+    units = cfg.controller.adaptive_units.value
+    c = cfg.controller
+    law = ("the paper's literal law" if c == c.literal() else
+           f"adaptive units {units}, dead zone {c.deadzone:g}, leakage"
+           f" {list(c.leakage)}, beta_max {list(c.beta_max)}, c_max {c.c_max:g}")
+    plant = "ideal plant" if cfg.plant == cfg.plant.ideal() else "the config's plant"
+    title = f"{scenario.name}, {seconds:g} s, {law}"
+    # the plots' processes import matplotlib and build the figures while the laws run,
+    # then fill them in and draw them side by side
     with Plotter(0 if out is None else 3) as plotter:
+        if out is not None:
+            plotter.prepare(compare_layouts(scenario, out, title))
         results = run_all(args, seconds)
         pngs: list[Path] = []
-        units = cfg.controller.adaptive_units.value
-        c = cfg.controller
-        law = ("the paper's literal law" if c == c.literal() else
-               f"adaptive units {units}, dead zone {c.deadzone:g}, leakage"
-               f" {list(c.leakage)}, beta_max {list(c.beta_max)}, c_max {c.c_max:g}")
-        plant = "ideal plant" if cfg.plant == cfg.plant.ideal() else "the config's plant"
         if out is not None:
             pngs = plot_compare({k: results[k]["series"] for k in KINDS}, scenario, out,
-                                f"{scenario.name}, {seconds:g} s, {law}", plotter=plotter)
+                                title, plotter=plotter)
     if args.json:
         values = {k: results[k]["joints"] for k in KINDS}
         paper = paper_values(scenario.name)

@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-from tdarc_hil.analysis.plots import PlotJob, Plotter, run_figures
+from tdarc_hil.analysis.plots import PlotJob, Plotter, run_figures, run_layouts
 from tdarc_hil.analysis.record import (
     RunRecorder,
     long_run_summary,
@@ -68,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
     kinds = sorted({leg.controller.value for leg in cfg.legs})
     label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
     mcap = None if args.no_record else out / "run.mcap"
-    # the plots' processes import matplotlib while the run runs, then draw side by side
+    # the plots' processes import matplotlib and build the figures while the run runs,
+    # then fill them in and draw them side by side
     with Plotter() as plotter:
+        plotter.prepare(run_layouts(scenario, out, label))
         plots: list[PlotJob] = []  # handed over as soon as the last cycle is recorded
 
         def draw(rec: RunRecorder) -> None:
