@@ -125,6 +125,7 @@ __all__ = [
     "make_emcy_frame",
     "make_heartbeat_frame",
     "make_state_frame",
+    "make_state_frame_in_range",
     "make_sync_frame",
     "make_torque_frame",
     "parse_command",
@@ -468,6 +469,19 @@ def make_state_frame(
     if not isinstance(status, int) or status & ~0x1F or status < 0:
         raise EncodeError(f"status = {status!r} has reserved bits set (allowed mask 0x1f)")
     return STATE_BASE + node_id, _STATE_PACK(q & 0xFFFF, q >> 16, dq, counter, status)
+
+
+def make_state_frame_in_range(
+    node_id: int, q_rad: float, dq_rad_s: float, counter: int, status: int
+) -> Frame:
+    """:func:`make_state_frame` for a caller that holds every field inside its range (the
+    emulator's boards: a node id checked when the board was made, an angle and a velocity
+    already held inside the wire's ranges, a counter of a decoded SYNC, status bits of its
+    own). A value that is not raises all the same (``round`` or ``struct``), only not
+    :class:`EncodeError` with a message naming it."""
+    q = round(q_rad * _POS_PER_RAD)
+    return STATE_BASE + node_id, _STATE_PACK(q & 0xFFFF, q >> 16, round(dq_rad_s * _VEL_PER_RAD_S),
+                                             counter, status)
 
 
 def make_torque_frame(

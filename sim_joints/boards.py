@@ -43,7 +43,8 @@ import numpy as np
 from drivers import protocol as p
 from tdarc_hil.base.errors import ConfigError
 
-__all__ = ["DEFAULT_DAMPING_NMS", "JointBoard", "answer_sync", "deliver_torque", "tick_boards"]
+__all__ = ["DEFAULT_DAMPING_NMS", "JointBoard", "answer_sync", "applied_torques",
+           "deliver_torque", "tick_boards"]
 
 #: Fall-back damping of a board whose watchdog expired, N m s/rad (the value of
 #: ``safety.fault_damping_nms`` in ``configs/ccub.toml``, the daemon's own fault damping).
@@ -68,7 +69,7 @@ _STALE: Final = int(p.StatusBits.STALE_SETPOINT)
 _ENABLED: Final = p.BoardState.ENABLED
 _WATCHDOG: Final = p.BoardState.WATCHDOG_TIMEOUT
 _COUNTER8: Final = p.COUNTER8_MASK
-_make_state_frame: Final = p.make_state_frame
+_make_state_frame: Final = p.make_state_frame_in_range
 
 
 class JointBoard:
@@ -426,6 +427,21 @@ def deliver_torque(
                 b.saturated = enable and abs(tau) > b.tau_max_nm
         if b._emcy_pending:
             out += [(joint, frame) for frame in b._take_emcy()]
+    return out
+
+
+def applied_torques(boards: Sequence[JointBoard]) -> list[float]:
+    """Every board's :meth:`JointBoard.applied_torque`, an enabled board's written out."""
+    out: list[float] = []
+    for b in boards:
+        if b.state is _ENABLED:
+            if b._setpoint_enable:
+                tau, lim = b._setpoint_nm, b.tau_max_nm
+                out.append(lim if tau > lim else -lim if tau < -lim else tau)
+            else:
+                out.append(0.0)
+        else:
+            out.append(b.applied_torque())
     return out
 
 

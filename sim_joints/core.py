@@ -24,7 +24,13 @@ from numpy.typing import NDArray
 
 from drivers import protocol as p
 from drivers.bus import CanBus
-from sim_joints.boards import JointBoard, answer_sync, deliver_torque, tick_boards
+from sim_joints.boards import (
+    JointBoard,
+    answer_sync,
+    applied_torques,
+    deliver_torque,
+    tick_boards,
+)
 from sim_joints.drive import DriveParams, Drives
 from sim_joints.injection import Injector
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
@@ -254,10 +260,11 @@ class EmulatorCore:
     def step(self, dt_ns: int) -> None:
         """One physics step of ``dt_ns`` with the torques the boards apply now."""
         tau = self.tau
-        tau[:] = [board.applied_torque() for board in self.boards]
+        tau[:] = applied_torques(self.boards)
         whole = dt_ns == self.period_ns
-        motor = tau if self.drives is None else self.drives.delayed(
-            tau, 1 if whole else self.physics.substeps)
+        drives = self.drives
+        motor = (tau if drives is None or not drives.params.transport_delay_periods
+                 else drives.delayed(tau, 1 if whole else self.physics.substeps))
         if whole:
             self.physics.step(motor)
         else:

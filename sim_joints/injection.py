@@ -150,7 +150,9 @@ class Injector:
         self._quiet: dict[int, InjectionKind] = {}
         self._fractions: tuple[tuple[InjectionKind, dict[int, float]], ...] = ()
         self._delay: dict[int, float] = {}
-        self._any_state = False
+        #: Whether a fault now active drops, delays or alters STATE replies (else
+        #: :meth:`state_frames` passes them through); an attribute, read every period.
+        self.touches_state = False
         self._t_s = -math.inf
         for inj in injections:
             self.add(inj)
@@ -225,7 +227,7 @@ class Injector:
                  InjectionKind.REORDER)
         self._fractions = tuple((k, fractions[k]) for k in order if k in fractions)
         self._delay = delay
-        self._any_state = bool(quiet or fractions or delay)
+        self.touches_state = bool(quiet or fractions or delay)
         return triggers
 
     @staticmethod
@@ -254,19 +256,13 @@ class Injector:
         self.injected[kind, self._names[joint]] += 1
         return False
 
-    @property
-    def touches_state(self) -> bool:
-        """Whether a fault now active drops, delays or alters STATE replies (else
-        :meth:`state_frames` passes them through)."""
-        return self._any_state
-
     def state_frames(self, batch: Sequence[tuple[int, p.Frame]]) -> list[Outgoing]:
         """Apply the active faults to the STATE replies of one bus to one SYNC.
 
         ``batch`` holds ``(joint index, frame)`` in sending order; the result holds
         ``(delay_s, frame)`` in the order to send them.
         """
-        if not self._any_state:
+        if not self.touches_state:
             return [(0.0, frame) for _, frame in batch]
         names = self._names
         count = self.injected

@@ -101,10 +101,11 @@ class LockstepDriver:
         core.step(core.period_ns)
         now = core.t_ns
         core.flush_due(now)
-        counters = {port.sync for port in core.ports}
-        if len(counters) > 1:
+        ports = core.ports
+        first = ports[0].sync
+        if any(port.sync != first for port in ports):
             core.stats.sync_mismatches += 1
-        for port in core.ports:
+        for port in ports:
             assert port.sync is not None
             core.reply(port, port.sync, now, now, 0.0)
             port.sync = None

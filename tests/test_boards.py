@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers import protocol as p
-from sim_joints.boards import JointBoard
+from sim_joints.boards import JointBoard, applied_torques
 from tdarc_hil.base.errors import DecodeError
 
 MS = 1_000_000  # ns
@@ -316,6 +316,24 @@ def test_frames_boards_do_not_take_are_ignored() -> None:
 def test_bad_parameters(kw: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         make_board(**kw)
+
+
+def test_a_bus_pass_applies_what_each_board_applies() -> None:
+    """boards.applied_torques, the emulator's pass over its boards, in every state."""
+    boards = [make_board() for _ in range(6)]  # the knee of leg slot 0, as torque() sets
+    for b in boards[1:]:
+        armed(b)
+    boards[2].receive(torque(2 * TAU_MAX), MS)  # saturated
+    boards[3].receive(torque(-5.0, enable=False), MS)  # enabled, not applied
+    boards[4].receive(torque(-3.0), MS)
+    boards[4].set_joint_state(0.1, -300.0)
+    boards[4].tick(100 * MS)  # watchdog: damping, clipped
+    boards[5].inject_fault(p.FaultCode.INTERNAL)
+    for b in boards:
+        b.set_joint_state(0.1, 1.5)
+    want = [b.applied_torque() for b in boards]
+    assert applied_torques(boards) == want
+    assert want[2] == TAU_MAX and want[4] == -DAMPING * 1.5 and want[5] == 0.0
 
 
 def test_a_board_frame_is_what_the_protocol_decodes() -> None:

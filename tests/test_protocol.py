@@ -284,6 +284,17 @@ def test_state_round_trip(node: int, q: float, dq: float, counter: int, status: 
     assert abs(frame.dq_rad_s - dq) <= 0.001 + 1e-12
 
 
+@given(nodes, st.floats(-p.SCALES["Position"].maximum, p.SCALES["Position"].maximum),
+       st.floats(p.SCALES["Velocity"].minimum, p.SCALES["Velocity"].maximum), counters,
+       st.integers(0, 0x1F))
+def test_the_boards_state_encoder_builds_the_checked_encoders_frame(
+    node: int, q: float, dq: float, counter: int, status: int
+) -> None:
+    """Over the whole range a board holds its fields in, its end points included."""
+    assert p.make_state_frame_in_range(node, q, dq, counter, status) == p.make_state_frame(
+        node, q, dq, counter, status)
+
+
 @given(
     st.integers(0, p.MAX_LEG_SLOTS - 1),
     st.tuples(_phys("Torque"), _phys("Torque"), _phys("Torque")),
