@@ -13,7 +13,7 @@ Three figures, each the simulated time divided by the wall time it took:
     The emulator as the service of :class:`~drivers.bus.InProcessBus` es, as ``tdarc-hil demo``
     runs it (S1-slow, the config's plant: drives and encoder noise on), driven by a minimal
     master in the same thread that plays the daemon's frames per period: SYNC on both buses,
-    the six STATE frames read, one TORQUE frame per leg from a PD law holding the home pose.
+    the six STATE frames read, one TORQUE frame per leg from a PD law along the scenario's squat.
     Printed with it: the thread CPU time per period of the whole loop (master included) and
     of the emulator's own turns (its service, timed by ``time.thread_time`` around each
     turn), each as the median and range of ``--repeat`` runs, with the load average.
@@ -103,8 +103,8 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
     net = InProcessNetwork()
     legs = robot.legs
     masters = [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in legs]
-    home = scen.home_q_rad.tolist()
     n = round(seconds / robot.period_s)
+    q_d = [scen.desired(k * robot.period_s)[0].tolist() for k in range(n)]
     syncs = [p.make_sync_frame(k)[1] for k in range(min(n, 0x10000))]
     sync_id = p.SYNC_ID
     state_lo, state_hi = p.STATE_BASE, p.STATE_BASE + 0x80
@@ -127,7 +127,7 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
             for m in masters:
                 m.send(sync_id, syncs[i])
             for leg, m in zip(legs, masters, strict=True):
-                # a PD law holding the home pose keeps the joints off their stops, as in a run
+                # a PD law along the scenario's squat: the joints move as in a run
                 tau = [0.0, 0.0, 0.0]
                 got = 0
                 while got < 3:
@@ -137,7 +137,7 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
                     if state_lo < rx.can_id < state_hi:
                         node, q, dq, _, _ = p.parse_state_fields(rx.can_id, rx.data)
                         j = node - leg.joints[0].node_id
-                        tau[j] = 40.0 * (home[3 * legs.index(leg) + j] - q) - 2.0 * dq
+                        tau[j] = 80.0 * (q_d[k][3 * legs.index(leg) + j] - q) - 4.0 * dq
                         got += 1
                 m.send(*p.make_torque_frame(0, tau, i, enable=True))
         wall, cpu = time.perf_counter() - t0, time.thread_time() - cpu0

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -146,6 +147,7 @@ class Drives:
         ``+ ripple_nm sin(cycles q + phi)``), without numpy's cost per call on six values.
         """
         lag_s = self._lag_s
+        ripple, cycles = self._ripple
         if lag_s > 0.0:
             if not self._started:
                 self._lagged = [0.0] * self.n
@@ -153,33 +155,70 @@ class Drives:
             if h_s != self._lag_h_s:
                 self._lag_gain, self._lag_h_s = 1.0 - math.exp(-h_s / lag_s), h_s
             k = self._lag_gain
-            out = self._lagged = [y + k * (t - y) for y, t in zip(self._lagged, tau_nm,
-                                                                  strict=True)]
-        else:
-            out = list(tau_nm)
-        ripple, cycles = self._ripple
+            lag = self._lagged
+            if ripple > 0.0:  # the plant's case: one loop (faster than two comprehensions)
+                sin, phase = math.sin, self._phase_f
+                out = []
+                for i in range(self.n):
+                    y = lag[i]
+                    y += k * (tau_nm[i] - y)
+                    lag[i] = y
+                    out.append(y + sin(q_rad[i] * cycles + phase[i]) * ripple)
+                return out
+            for i in range(self.n):
+                y = lag[i]
+                lag[i] = y + k * (tau_nm[i] - y)
+            return list(lag)
         if ripple > 0.0:
-            sin = math.sin
-            return [o + sin(q * cycles + phi) * ripple
-                    for o, q, phi in zip(out, q_rad, self._phase_f, strict=True)]
-        return out
+            sin, phase = math.sin, self._phase_f
+            return [tau_nm[i] + sin(q_rad[i] * cycles + phase[i]) * ripple
+                    for i in range(self.n)]
+        return list(tau_nm)
 
     def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
                      out: FloatArray) -> None:
         """The dry-friction limit of each joint at velocity ``dq_rad_s`` into ``out`` (the
         physics' stepping loop: ``out`` is the model's friction limits, written in place)."""
-        out[:] = self.friction_limits(coulomb_nm.tolist(), dq_rad_s.tolist())
+        coulomb = coulomb_nm.tolist()
+        limits = self.friction_limits(coulomb, dq_rad_s.tolist(), self.coulomb_beyond(coulomb))
+        out[:] = coulomb if limits is None else limits
 
-    def friction_limits(self, coulomb_nm: Sequence[float],
-                        dq_rad_s: Sequence[float]) -> list[float]:
-        """:meth:`frictionloss` on Python floats: ``coulomb + stribeck exp(-(dq / v)^2)``.
+    def coulomb_beyond(self, coulomb_nm: Sequence[float]) -> float:
+        """The ``(dq / v)^2`` beyond which the Stribeck term is below an eighth of the last
+        bit of every joint's Coulomb level, so that ``coulomb + stribeck exp(-(dq / v)^2)`` is
+        that level exactly (IEEE addition rounds to nearest: ``c + t == c`` for
+        ``0 <= t < ulp(c) / 2``; the factor four to that leaves room for the last bits of
+        ``exp`` and of the product). Infinite (never) when a level is not a positive normal
+        double. About 0.12 rad/s for the cCub's 2 N m, 1 N m and 0.02 rad/s."""
+        peak = self._stribeck[2]
+        low = min(coulomb_nm, default=0.0)
+        if not (low >= sys.float_info.min and peak > 0.0):
+            return math.inf
+        return math.log(8.0 * peak / math.ulp(low))
+
+    def friction_limits(self, coulomb_nm: Sequence[float], dq_rad_s: Sequence[float],
+                        beyond: float = math.inf) -> list[float] | None:
+        """:meth:`frictionloss` on Python floats: ``coulomb + stribeck exp(-(dq / v)^2)``;
+        None when that is ``coulomb_nm`` exactly, every joint's ``(dq / v)^2`` being beyond
+        ``beyond`` (:meth:`coulomb_beyond`): moving joints cost no exponential.
 
         The exponential is numpy's (one call on the six values): it is not the C library's
         to the last bit. The rest are the array form's IEEE operations: ``(dq / -v) (dq / v)``
         is ``-(dq / v)^2`` exactly, as a sign changes no rounding.
         """
         neg_v, v, peak = self._stribeck
+        lim = -beyond
+        coulomb_only = True
+        args = []
+        for x in dq_rad_s:
+            a = (x / neg_v) * (x / v)
+            if not a < lim:  # (a NaN is never beyond)
+                coulomb_only = False
+            args.append(a)
+        if coulomb_only:
+            return None
         w = self._work
-        w[:] = [(x / neg_v) * (x / v) for x in dq_rad_s]
+        w[:] = args
         _exp(w, w)
-        return [c + e * peak for c, e in zip(coulomb_nm, w.tolist(), strict=True)]
+        e = w.tolist()
+        return [coulomb_nm[i] + e[i] * peak for i in range(len(e))]

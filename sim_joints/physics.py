@@ -176,7 +176,10 @@ class CcubPhysics:
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         self._drives: Drives | None = None
         self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
-        self._coulomb_f: list[float] = self._coulomb.tolist()
+        # the Coulomb levels as floats; whether the model's friction limits are those now (a
+        # write skipped); the (dq / v)^2 beyond which the drives' Stribeck friction is them
+        self._coulomb_f, self._at_coulomb, self._coulomb_beyond = (
+            self._coulomb_floats(), False, math.inf)
         # views into the model and data, taken once: MuJoCo's accessors cost 0.1-0.8 us each
         d = self._data
         self._h_s = float(m.opt.timestep)
@@ -233,7 +236,10 @@ class CcubPhysics:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
             field[self._v] = value
         self._coulomb = np.array(m.dof_frictionloss[self._v], dtype=np.float64)
-        self._coulomb_f = self._coulomb.tolist()
+        self._coulomb_f = self._coulomb_floats()
+        self._at_coulomb = False
+        if self._drives is not None:
+            self._coulomb_beyond = self._drives.coulomb_beyond(self._coulomb_f)
         self._set_const()
 
     def set_drives(self, drives: Drives | None) -> None:
@@ -244,6 +250,9 @@ class CcubPhysics:
         if drives is None or drives.params.stribeck_nm == 0.0:
             self._model.dof_frictionloss[self._v] = self._coulomb
         self._drives = drives
+        self._at_coulomb = False
+        self._coulomb_beyond = (math.inf if drives is None
+                                else drives.coulomb_beyond(self._coulomb_f))
 
     @property
     def drives(self) -> Drives | None:
@@ -343,18 +352,13 @@ class CcubPhysics:
         if crane is None and drives is None:
             mujoco.mj_step(m, d, n)
         else:
-            if drives is not None:
-                h, q, qvel, coulomb = self._h_s, self._qpos_j, self._qvel_j, self._coulomb_f
-                friction, motor = self._friction_j, drives.motor
-                limits = drives.friction_limits if drives.params.stribeck_nm else None
+            drive = None if drives is None else self._drive
             step = mujoco.mj_step
             for _ in range(n):
                 if crane is not None:
                     self._set_stop(crane.position(d.time))
-                if drives is not None:
-                    ctrl[:] = motor(cmd, q.tolist(), h)
-                    if limits is not None:
-                        friction[:] = limits(coulomb, qvel.tolist())
+                if drive is not None:
+                    drive(cmd)
                 step(m, d)
             if crane is not None and d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
@@ -364,6 +368,26 @@ class CcubPhysics:
                 f"MuJoCo reported unstable accelerations at t = {d.time:.4f} s "
                 f"(tau_nm = {np.asarray(tau_nm)!r}); the state was reset by MuJoCo"
             )
+
+    def _coulomb_floats(self) -> list[float]:
+        levels: list[float] = self._coulomb.tolist()
+        return levels
+
+    def _drive(self, cmd: list[float]) -> None:
+        """The drives' motor torques for the setpoints ``cmd`` and their friction limits, for
+        the next sub-step (the friction limits written only when they change)."""
+        drives = self._drives
+        assert drives is not None
+        self._ctrl[:] = drives.motor(cmd, self._qpos_j.tolist(), self._h_s)
+        if drives.params.stribeck_nm:
+            coulomb = self._coulomb_f
+            limits = drives.friction_limits(coulomb, self._qvel_j.tolist(), self._coulomb_beyond)
+            if limits is not None:
+                self._friction_j[:] = limits
+                self._at_coulomb = False
+            elif not self._at_coulomb:
+                self._friction_j[:] = coulomb
+                self._at_coulomb = True
 
     def _steps_for(self, dt_s: float) -> int:
         h = float(self._model.opt.timestep)

@@ -94,6 +94,31 @@ def test_stribeck_friction_holds_a_joint_that_coulomb_friction_lets_go() -> None
     assert moved[1.0] < 0.2 * moved[0.0]  # it creeps (MuJoCo's dry friction is soft)
 
 
+@pytest.mark.parametrize("coulomb", [2.0, 0.3, 7.5, 1e-3])
+def test_moving_joints_skip_the_exponential_and_get_the_same_friction(coulomb: float) -> None:
+    """Where every joint moves fast enough that the Stribeck term is lost in the Coulomb
+    level's last bit, friction_limits says so (None) instead of computing it: that must be
+    the array formula's result to the bit, on both sides of the threshold."""
+    d = Drives(DriveParams(stribeck_nm=1.0, stribeck_velocity_rad_s=0.02), n=1)
+    levels = [coulomb]
+    beyond = d.coulomb_beyond(levels)
+    edge = math.sqrt(beyond) * 0.02  # the speed at the threshold
+    rng = np.random.default_rng(7)
+    speeds = np.concatenate([edge * (1.0 + rng.uniform(-0.2, 0.2, 4000)),
+                             rng.uniform(-2.0, 2.0, 4000), [0.0, -0.0, 1e300, -1e300]])
+    skipped = 0
+    for speed in speeds.tolist():
+        v = math.copysign(speed, rng.uniform(-1, 1))
+        with np.errstate(over="ignore"):  # (1e300 / 0.02)^2
+            want = coulomb + np.exp(-np.square(np.array([v]) / 0.02)) * 1.0
+        got = d.friction_limits(levels, [v], beyond)
+        skipped += got is None
+        assert (levels if got is None else got) == want.tolist(), v
+    assert 3000 < skipped < len(speeds)  # both paths taken
+    assert d.friction_limits(levels, [math.nan], beyond) != levels  # NaN: computed (NaN)
+    assert d.coulomb_beyond([0.0]) == d.coulomb_beyond([2.0, -1.0]) == math.inf
+
+
 def test_plant_defaults_and_the_ideal_plant() -> None:
     plant = load_robot(config_path("ccub.toml")).plant
     assert plant.encoder_noise_rad > 0.0 and plant.torque_lag_s > 0.0
