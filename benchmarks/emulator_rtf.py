@@ -105,6 +105,9 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
     masters = [net.open(leg.channel, filters=daemon_filters(leg.node_ids)) for leg in legs]
     n = round(seconds / robot.period_s)
     q_d = [scen.desired(k * robot.period_s)[0].tolist() for k in range(n)]
+    # per bus: node id -> (index in its leg's TORQUE frame, column of q_d)
+    slots = [{j.node_id: (i, 3 * li + i) for i, j in enumerate(leg.joints)}
+             for li, leg in enumerate(legs)]
     syncs = [p.make_sync_frame(k)[1] for k in range(min(n, 0x10000))]
     sync_id = p.SYNC_ID
     state_lo, state_hi = p.STATE_BASE, p.STATE_BASE + 0x80
@@ -126,7 +129,7 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
             i = k & 0xFFFF
             for m in masters:
                 m.send(sync_id, syncs[i])
-            for leg, m in zip(legs, masters, strict=True):
+            for slot_of, m in zip(slots, masters, strict=True):
                 # a PD law along the scenario's squat: the joints move as in a run
                 tau = [0.0, 0.0, 0.0]
                 got = 0
@@ -136,8 +139,8 @@ def _inprocess_once(seconds: float) -> tuple[float, float, float]:
                         raise TimeoutError(f"no STATE reply to SYNC {i}")
                     if state_lo < rx.can_id < state_hi:
                         node, q, dq, _, _ = p.parse_state_fields(rx.can_id, rx.data)
-                        j = node - leg.joints[0].node_id
-                        tau[j] = 80.0 * (q_d[k][3 * legs.index(leg) + j] - q) - 4.0 * dq
+                        j, col = slot_of[node]
+                        tau[j] = 80.0 * (q_d[k][col] - q) - 4.0 * dq
                         got += 1
                 m.send(*p.make_torque_frame(0, tau, i, enable=True))
         wall, cpu = time.perf_counter() - t0, time.thread_time() - cpu0

@@ -226,9 +226,9 @@ class EmulatorCore:
     def measure(self) -> None:
         """The boards sample the physics' joint state."""
         qs, dqs = self.physics.joint_state()
-        for q, dq, board in zip(qs, dqs, self.boards, strict=True):
-            board.q_rad = q  # set_joint_state, written out: every board every period
-            board.dq_rad_s = dq
+        for i, board in enumerate(self.boards):
+            board.q_rad = qs[i]  # set_joint_state, written out: every board every period
+            board.dq_rad_s = dqs[i]
 
     def begin_step(self, t_ns: int) -> None:
         """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""

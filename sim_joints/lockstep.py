@@ -103,8 +103,10 @@ class LockstepDriver:
         core.flush_due(now)
         ports = core.ports
         first = ports[0].sync
-        if any(port.sync != first for port in ports):
-            core.stats.sync_mismatches += 1
+        for port in ports:
+            if port.sync != first:
+                core.stats.sync_mismatches += 1
+                break
         for port in ports:
             assert port.sync is not None
             core.reply(port, port.sync, now, now, 0.0)
