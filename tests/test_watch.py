@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import pytest
@@ -23,9 +24,18 @@ def test_watch_once_shows_a_running_daemon(capsys: pytest.CaptureFixture[str]) -
     sink = TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port), lockstep=True)
     errors: list[BaseException] = []
 
+    t0 = time.monotonic()
+
+    def real_time(t_s: float, _total_s: float) -> None:
+        """Holds the lock-step run to real time, as the live daemon that watch is for runs:
+        unpaced, a fast host ends the 4 s run before watch has its first sample."""
+        ahead = t0 + t_s - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+
     def daemon() -> None:
         try:
-            run_in_process(cfg, sc, 4.0, telemetry=sink)
+            run_in_process(cfg, sc, 4.0, telemetry=sink, progress=real_time)
         except BaseException as err:  # reported by the test
             errors.append(err)
 
