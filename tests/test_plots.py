@@ -74,10 +74,11 @@ def test_a_plotter_draws_the_same_pngs_as_this_process(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("left_offset", [0.0, 1e-3])
-def test_figures_prepared_ahead_are_the_pngs_drawn_here(tmp_path: Path,
-                                                        left_offset: float) -> None:
+def test_figures_prepared_ahead_are_the_pngs_drawn_here(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture, left_offset: float) -> None:
     """The demo's plots, prepared during the run for mirrored legs: filled in when the legs
-    mirror, built afresh when they do not; the same bytes as drawn here either way."""
+    mirror, built afresh when they do not; the same bytes as drawn here either way, each
+    drawn by one of the three processes."""
     sc = Scenario.load(config_path("scenarios/s2.toml"))
     rec = _recorder(left_offset)
     here, there = tmp_path / "here", tmp_path / "there"
@@ -87,6 +88,7 @@ def test_figures_prepared_ahead_are_the_pngs_drawn_here(tmp_path: Path,
     with Plotter(3) as plotter:
         plotter.prepare(run_layouts(sc, there, "t"))
         theirs = plotter.draw(run_figures(rec, sc, there, "t"))
+    assert "here" not in caplog.text  # no figure fell back to this process
     for a, b in zip(ours, theirs, strict=True):
         assert a.name == b.name and a.read_bytes() == b.read_bytes(), a.name
 
@@ -143,7 +145,8 @@ def test_a_figure_whose_process_ended_is_drawn_here(
     sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
     figures = run_figures(_recorder(1e-3), sc, tmp_path, "t")
     with Plotter(1) as plotter:
-        proc = plotter._workers[0][0]
+        proc = plotter._proc
+        assert proc is not None
         proc.kill()
         proc.wait()
         paths = plotter.draw(figures)

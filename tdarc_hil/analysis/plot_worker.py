@@ -1,9 +1,11 @@
-"""``python -m tdarc_hil.analysis.plot_worker FD NICE``: one process of a
+"""``python -m tdarc_hil.analysis.plot_worker NICE FD [FD ...]``: the processes of a
 :class:`~tdarc_hil.analysis.plots.Plotter`.
 
-It lowers its priority by ``NICE`` before anything else (its imports included), then serves
-figures on the socket ``FD`` (:func:`tdarc_hil.analysis.plots.serve`) until the parent sends
-None or goes away; then it ends at once, without the interpreter's teardown.
+It lowers its priority by ``NICE`` before anything else (its imports included), imports
+matplotlib, then forks one process for each ``FD`` after the first (each keeps its own
+socket), and every process serves figures on its socket
+(:func:`tdarc_hil.analysis.plots.serve`) until the parent sends None or goes away; then it
+ends at once, without the interpreter's teardown, the first once the others have ended.
 """
 
 from __future__ import annotations
@@ -14,14 +16,36 @@ import sys
 
 
 def main(argv: list[str]) -> int:
-    fd, nice = int(argv[0]), int(argv[1])
+    nice, fds = int(argv[0]), [int(a) for a in argv[1:]]
     with contextlib.suppress(OSError):
         os.nice(nice)
     from multiprocessing.connection import Connection
 
-    from tdarc_hil.analysis.plots import serve
+    from tdarc_hil.analysis.plots import pyplot, serve
+    from tdarc_hil.base.errors import MissingExtraError
 
-    serve(Connection(fd))
+    with contextlib.suppress(MissingExtraError):  # each process says so on its socket
+        pyplot()  # imported once, before the fork: the others share it
+    children = []
+    for i, fd in enumerate(fds[1:], start=1):
+        pid = os.fork()
+        if pid == 0:  # one socket's process: never returns into this loop
+            code = 1
+            try:
+                for other in (fds[0], *fds[i + 1:]):  # those before it are closed here
+                    os.close(other)
+                serve(Connection(fd))
+                code = 0
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        children.append(pid)
+        os.close(fd)
+    serve(Connection(fds[0]))
+    for pid in children:
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, 0)
     return 0
 
 

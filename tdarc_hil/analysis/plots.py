@@ -449,8 +449,10 @@ class Plotter:
     """Processes that draw figures, started ahead of the figures' data: see the module
     docstring. A context manager; :meth:`close` is safe to call twice.
 
-    Each is ``python -m tdarc_hil.analysis.plot_worker`` on one end of a socket pair (not
-    :mod:`multiprocessing`, which would import the caller's main module in it again).
+    They are one ``python -m tdarc_hil.analysis.plot_worker`` (not :mod:`multiprocessing`,
+    which would import the caller's main module in it again), which imports matplotlib once
+    and then forks the others, each on one end of its own socket pair: one import's CPU
+    (about 0.4 s) instead of one per process, taken from what the run leaves idle.
 
     Parameters
     ----------
@@ -466,27 +468,29 @@ class Plotter:
         root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
-        self._workers: list[tuple[subprocess.Popen[bytes], Connection]] = []
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._conns: list[Connection] = []
         self._given: set[int] = set()  # the processes handed a figure
         if not _installed("matplotlib"):
             workers = 0  # drawn here: the error names the extra as it always did
+        theirs: list[socket.socket] = []
         try:
             for _ in range(workers):
-                mine, theirs = socket.socketpair()
-                try:
-                    proc = subprocess.Popen(
-                        [sys.executable, "-m", "tdarc_hil.analysis.plot_worker",
-                         str(theirs.fileno()), str(nice)],
-                        pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
-                except BaseException:
-                    mine.close()
-                    raise
-                finally:
-                    theirs.close()
-                self._workers.append((proc, Connection(mine.detach())))
+                mine, other = socket.socketpair()
+                theirs.append(other)
+                self._conns.append(Connection(mine.detach()))
+            if workers:
+                fds = [str(t.fileno()) for t in theirs]
+                self._proc = subprocess.Popen(
+                    [sys.executable, "-m", "tdarc_hil.analysis.plot_worker", str(nice), *fds],
+                    pass_fds=tuple(t.fileno() for t in theirs), stdin=subprocess.DEVNULL,
+                    env=env)
         except BaseException:
             self.close()
             raise
+        finally:
+            for t in theirs:
+                t.close()
 
     def draw(self, figures: Sequence[Figure]) -> list[Path]:
         """Draw ``figures`` in the processes, side by side; their PNGs, in order."""
@@ -499,11 +503,10 @@ class Plotter:
         later with the same path and layout is then only filled in, laid out and written;
         one with another layout is built afresh. Without processes: nothing."""
         for i, layout in enumerate(layouts):
-            if not self._workers:
+            if not self._conns:
                 return
-            conn = self._workers[i % len(self._workers)][1]
             try:
-                conn.send(("prepare", layout))
+                self._conns[i % len(self._conns)].send(("prepare", layout))
             except OSError as err:  # submit() finds it gone and draws the figure here
                 log.warning("plot process gone (%s)", err)
 
@@ -512,9 +515,9 @@ class Plotter:
         sent: list[tuple[Figure, Connection | None]] = []
         for i, figure in enumerate(figures):
             conn = None
-            if self._workers:
-                k = i % len(self._workers)
-                conn = self._workers[k][1]
+            if self._conns:
+                k = i % len(self._conns)
+                conn = self._conns[k]
                 self._given.add(k)
                 try:
                     conn.send(figure)
@@ -527,20 +530,24 @@ class Plotter:
 
     def close(self) -> None:
         """End the processes: one handed a figure finishes drawing it first; the others
-        (never handed one: importing or idle) are killed at once."""
-        workers, self._workers = self._workers, []
-        for k, (proc, conn) in enumerate(workers):
+        (never handed one: importing or idle) end at once (none handed one: killed)."""
+        conns, self._conns = self._conns, []
+        proc, self._proc = self._proc, None
+        if proc is not None and not self._given:
+            proc.kill()
+        for k, conn in enumerate(conns):
             if k in self._given:
                 with contextlib.suppress(OSError):
                     conn.send(None)
             else:
-                proc.kill()
-        for proc, conn in workers:
+                conn.close()  # end of file: an idle process ends
+        if proc is not None:
             try:
-                proc.wait(CLOSE_TIMEOUT_S)
+                proc.wait(CLOSE_TIMEOUT_S)  # it waits for the processes it forked
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+        for conn in conns:
             conn.close()
 
     def __enter__(self) -> Plotter:
