@@ -10,7 +10,15 @@ exchange (``bypass_law``), ``--repeat`` times each, alternating. What it gives i
 cost, the floor under the bench's figures. It says which build of the control kernel ran
 (``TDARC_KERNEL=interpreted`` in the environment measures the interpreted one).
 
-Usage: ``python benchmarks/cycle_cost.py [--cycles 10000] [--repeat 3]``.
+A second figure, ``lockstep``, is the daemon's share of the in-process lock-step loop (the
+demo's loop: :func:`~tdarc_hil.service.inprocess.run_in_process` on S1-slow, the emulator
+served in the same thread): the thread CPU per cycle from the first cycle to the last (the
+set-up left out) and, of it, what the emulator's service took
+(:meth:`~sim_joints.lockstep.LockstepDriver.serve_queued`, timed around each call); the
+rest is the daemon's side: its cycle, its buses, the recorder. ``--lockstep-seconds 0``
+leaves it out.
+
+Usage: ``python benchmarks/cycle_cost.py [--cycles 10000] [--repeat 3] [--lockstep-seconds 10]``.
 """
 
 from __future__ import annotations
@@ -63,10 +71,42 @@ def _run(bypass: bool, cycles: int) -> tuple[float, float, float]:
             bus.close()
 
 
+def _lockstep(seconds: float) -> tuple[float, float]:
+    """Thread CPU per cycle (us) of the in-process lock-step loop, and the emulator's part."""
+    from sim_joints.lockstep import LockstepDriver
+    from tdarc_hil.service.inprocess import run_in_process
+
+    cfg = load_robot(config_path("ccub.toml"))
+    scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
+    serve = LockstepDriver.serve_queued
+    emulator_ns = [0]
+    marks: list[float] = []  # thread CPU at the first cycle and after the last
+
+    def timed(driver: LockstepDriver) -> None:
+        t0 = time.thread_time_ns()
+        serve(driver)
+        emulator_ns[0] += time.thread_time_ns() - t0
+
+    def first_cycle(done_s: float, total_s: float) -> None:
+        if not marks:  # called at cycle 0, then every 1/200 of the run
+            marks.append(time.thread_time())
+            emulator_ns[0] = 0
+
+    LockstepDriver.serve_queued = timed  # type: ignore[method-assign]
+    try:
+        run = run_in_process(cfg, scenario, seconds, progress=first_cycle,
+                             on_end=lambda _rec: marks.append(time.thread_time()))
+    finally:
+        LockstepDriver.serve_queued = serve  # type: ignore[method-assign]
+    cycles = run.daemon.cycle
+    return (marks[1] - marks[0]) / cycles * 1e6, emulator_ns[0] / cycles / 1e3
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--lockstep-seconds", type=float, default=10.0)
     args = ap.parse_args()
     runs: dict[str, list[tuple[float, float, float]]] = {"tdarc": [], "bare": []}
     load = [os.getloadavg()[0]]
@@ -80,6 +120,16 @@ def main() -> int:
             f"{what} median {statistics.median(c):.1f} ({min(c):.1f}-{max(c):.1f})"
             for what, c in zip(("compute p50 us", "end-to-end p50 us", "CPU us/cycle"), cols,
                                strict=True)))
+    if args.lockstep_seconds > 0:
+        steps = [_lockstep(args.lockstep_seconds) for _ in range(args.repeat)]
+        load.append(os.getloadavg()[0])
+        total, emulator = ([row[i] for row in steps] for i in (0, 1))
+        daemon = [a - b for a, b in zip(total, emulator, strict=True)]
+        print(f"lockstep ({args.lockstep_seconds:g} s of S1-slow in process) thread CPU per"
+              f" cycle median {statistics.median(total):.1f} us"
+              f" ({min(total):.1f}-{max(total):.1f}): emulator {statistics.median(emulator):.1f},"
+              f" daemon side"
+              f" {statistics.median(daemon):.1f} ({min(daemon):.1f}-{max(daemon):.1f})")
     t = statistics.median(r[1] for r in runs["tdarc"])
     b = statistics.median(r[1] for r in runs["bare"])
     print(f"end-to-end p50 TDARC / bare {t / b:.2f}; {args.repeat} runs of {args.cycles}"
