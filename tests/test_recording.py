@@ -183,6 +183,31 @@ def test_a_float32_cdr_recording_still_reads() -> None:
     assert rec.scenario is not None and rec.problems == []
 
 
+def test_an_int_unit_cdr_recording_still_reads() -> None:
+    # tests/data/recording-cdr-v2.mcap: 200 synthetic cycles written by the CDR writer with
+    # q, dq and tau in the protocol's integer units and state, gains and timing on three
+    # channels per cycle (e = q_d - q float32, q_d rebuilt as q + e)
+    rec = read_run(Path(__file__).parent / "data" / "recording-cdr-v2.mcap")
+    assert rec.complete and rec.lost == ""
+    assert rec.recorder.n == 200 and rec.cycles.tolist() == list(range(200))
+    assert "/tdarc/ccub/right/gains" in rec.counts
+    k = np.arange(200)
+    q = 0.2 + 0.001 * k[:, None] + 0.01 * np.arange(6)
+    np.testing.assert_allclose(rec.recorder.view("q"), q, rtol=0, atol=0.5e-6)
+    np.testing.assert_allclose(rec.recorder.view("q_d") - rec.recorder.view("q"),
+                               np.repeat(1e-4 * np.sin(k)[:, None], 6, axis=1), rtol=1e-6,
+                               atol=1e-15)
+    np.testing.assert_allclose(rec.recorder.view("tau"),
+                               np.repeat(3 * np.cos(k)[:, None] + 0.2, 6, axis=1), atol=0.0025)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 1, 4], 5e-3 * k, rtol=1e-7)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 0, 2], 1e-3 * k, rtol=1e-7)
+    assert rec.recorder.view("lateness_ns").tolist() == (1000 + k).tolist()
+    assert rec.recorder.view("compute_ns").tolist() == (20_000 + k).tolist()
+    assert [c["state"] for c in rec.state_changes] == ["ARMED"]
+    assert rec.epoch_ns == 1_765_000_000_000_000_000
+    assert rec.scenario is not None and rec.problems == []
+
+
 def test_a_recorded_scenario_is_checked_like_a_file(
         robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
     cfg, sc = robot
