@@ -9,12 +9,12 @@ the Zenoh batches (JSON) on 127.0.0.1, whose cost is then included.
 ``--fields`` then says which fields carry the bytes: it takes the per-cycle messages of the
 last file, and for each field of each message type writes them again with that field set to
 0 (same grouping: blocks of 250 cycles per channel, 64 KiB chunks, zstd level 3); the bytes
-the file loses are the field's compressed cost, per cycle, for all legs (the record headers:
-all fields at 0).
+the file loses are the field's compressed cost, per cycle, for all legs and joints (the
+record headers: all fields at 0).
 
 Usage: ``python benchmarks/recorder_cost.py [--seconds 20] [--repeat 3] [--scenario s2]
-[--publish] [--fields]``; ``--fields-of RUN.mcap`` does the latter for a file (either CDR
-layout).
+[--publish] [--fields]``; ``--fields-of RUN.mcap`` does the latter for a file (any CDR
+layout: one message a cycle, or state, gains and timing per channel).
 
 Targets of issue #14: <= 15 us of worker time per cycle, <= 6 MB per minute.
 """
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import re
 import statistics
 import tempfile
@@ -37,7 +38,7 @@ from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry import schemas
-from tdarc_hil.telemetry.contract import GAIN_FIELDS, JOINT_FIELDS, TIMING_FIELDS
+from tdarc_hil.telemetry.contract import GAIN_FIELDS, JOINT_FIELDS, META_RUN, TIMING_FIELDS
 from tdarc_hil.telemetry.mcapwrite import McapWriter
 from tdarc_hil.telemetry.sink import TelemetryOptions
 
@@ -52,7 +53,14 @@ def _per_cycle(path: Path) -> dict[str, tuple[str, np.ndarray[Any, Any]]]:
     names: dict[str, str] = {}
     definitions: dict[str, bytes] = {}
     with path.open("rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        reader = make_reader(f)
+        for record in reader.iter_metadata():
+            if record.name == META_RUN:
+                meta = json.loads(record.metadata["json"])
+                cycle = schemas.cycle_type([(str(leg["name"]), list(leg["joints"]))
+                                            for leg in meta["legs"]])
+                types[cycle.name] = cycle
+        for schema, channel, message in reader.iter_messages():
             if channel.message_encoding == "cdr" and schema is not None:
                 raw.setdefault(channel.topic, []).append(message.data)
                 names[channel.topic] = schema.name
@@ -60,15 +68,21 @@ def _per_cycle(path: Path) -> dict[str, tuple[str, np.ndarray[Any, Any]]]:
     out: dict[str, tuple[str, np.ndarray[Any, Any]]] = {}
     for topic, payloads in raw.items():
         mtype = types.get(names[topic]) or _state_type(topic, definitions[topic])
-        out[topic] = (names[topic], schemas.decode(mtype, payloads).copy())
+        out[topic] = (names[topic], _copy(schemas.decode(mtype, payloads)))
     return out
+
+
+def _copy(arr: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
+    """A writable copy, byte for byte (numpy's own copy of a structured array leaves the
+    padding between fields, CDR's, undefined)."""
+    return np.frombuffer(bytearray(arr.tobytes()), dtype=arr.dtype)
 
 
 def _state_type(topic: str, definition: bytes) -> schemas.MessageType:
     """A leg's state message as the file defines it: the current layout or the first one."""
     leg = topic.rstrip("/").split("/")[-2]
     joints = re.findall(r"^tdarc/JointSample (\w+)$", definition.decode(), re.MULTILINE)
-    for make in (schemas.leg_state_type, schemas.leg_state_type_v1):
+    for make in (schemas.leg_state_type_v2, schemas.leg_state_type_v1):
         mtype = make(leg, joints)
         if mtype.schema_data == definition:
             return mtype
@@ -95,6 +109,8 @@ def _size(msgs: dict[str, tuple[str, np.ndarray[Any, Any]]],
 
 
 def _leaves(dtype: np.dtype[Any], prefix: str = "") -> list[str]:
+    """Every field of ``dtype`` (dotted paths; ``name[k]`` for the k-th value of an array
+    of gains or timing, or of the first CDR layout's joints), the CDR header left out."""
     out = []
     for name in dtype.names or ():
         sub = dtype[name]
@@ -102,12 +118,25 @@ def _leaves(dtype: np.dtype[Any], prefix: str = "") -> list[str]:
         if base.names:
             out += _leaves(base, f"{prefix}{name}.")
         elif name != "header":
-            out.append(prefix + name)
-            if len(sub.shape) == 1 and not prefix:  # gains and timing: each on its own
-                out += [f"{name}[{k}]" for k in range(sub.shape[0])]
+            if len(sub.shape) == 1 and name in _ARRAYS:  # gains and timing: each on its own
+                out += [f"{prefix}{name}[{k}]" for k in range(sub.shape[0])]
             elif len(sub.shape) == 2:  # the first CDR layout's joints: float32 (joint, field)
-                out += [f"{name}[{k}]" for k in range(sub.shape[1])]
+                out += [f"{prefix}{name}[{k}]" for k in range(sub.shape[1])]
+            else:
+                out.append(prefix + name)
     return out
+
+
+def _label(leaf: str, legs: set[str]) -> str:
+    """The field a leaf is, whatever its leg (and joint: joints are arrays in every layout)."""
+    parts = leaf.split(".")
+    if parts[0] in legs:
+        parts = parts[1:]
+    last = parts[-1]
+    if last.endswith("]"):
+        array, _, k = last[:-1].partition("[")
+        parts[-1] = _ARRAYS[array][int(k)]
+    return ".".join(parts)
 
 
 def _zero(arr: np.ndarray[Any, Any], leaf: str) -> None:
@@ -133,17 +162,24 @@ def field_costs(path: Path) -> None:
         by_type.setdefault(name.split("/")[-1].replace("RightLeg", "Leg").replace(
             "LeftLeg", "Leg"), []).append(topic)
     for kind, topics in by_type.items():
-        for leaf in _leaves(msgs[topics[0]][1].dtype):
-            trial = {t: (nm, a.copy()) for t, (nm, a) in msgs.items()}
+        dtype = msgs[topics[0]][1].dtype
+        legs = {n for n in dtype.names or () if dtype[n].names}
+        groups: dict[str, list[str]] = {}
+        for leaf in _leaves(dtype):
+            groups.setdefault(_label(leaf, legs), []).append(leaf)
+        gains = [leaf for leaf in _leaves(dtype) if "gains" in leaf]
+        if gains:
+            groups["gains, all"] = gains
+        for label, leaves in groups.items():
+            trial = {t: (nm, _copy(a)) for t, (nm, a) in msgs.items()}
             for t in topics:
-                _zero(trial[t][1], leaf)
-            label = leaf
-            if leaf.endswith("]"):
-                array, _, k = leaf[:-1].partition("[")
-                label = f"  {_ARRAYS[array][int(k)]}"
+                for leaf in leaves:
+                    _zero(trial[t][1], leaf)
             cost = (base - _size(trial, times)) / n
-            print(f"  {kind:10s} {label:22s} {cost:5.1f} bytes per cycle"
-                  f" ({len(topics)} channel{'s' if len(topics) > 1 else ''})")
+            where = f"{len(topics)} channel{'s' if len(topics) > 1 else ''}"
+            if len(leaves) > 1 and legs:
+                where += f", {len(leaves)} fields"
+            print(f"  {kind:10s} {label:22s} {cost:5.1f} bytes per cycle ({where})")
     empty = {t: (nm, np.zeros_like(a)) for t, (nm, a) in msgs.items()}
     print(f"  every field 0 (record headers, log times): {_size(empty, times) / n:.1f} bytes"
           " per cycle")

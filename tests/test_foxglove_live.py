@@ -137,17 +137,16 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: 
     assert live == rec_channels  # every topic, encoding and schema text: the recording's
     assert client.server_info["name"] == "tdarc-hil ccub"
     cycles = round(SECONDS / cfg.period_s)
-    for topic in ("/tdarc/ccub/right/state", "/tdarc/ccub/left/gains", "/tdarc/ccub/timing"):
-        got, recorded = client.got[topic], rec_messages[topic]
-        assert len(recorded) == cycles
-        # paced to real time, as a live run goes, this client keeps up; the server would drop
-        # the oldest messages of one that fell behind (foxglove-sdk's per-client backlog), so
-        # a loaded host may still cost a few
-        assert len(got) >= 0.9 * cycles, (topic, len(got))
-        assert set(got) <= set(recorded), topic  # same log time, same bytes
+    got, recorded = client.got["/tdarc/ccub/cycle"], rec_messages["/tdarc/ccub/cycle"]
+    assert len(recorded) == cycles
+    # paced to real time, as a live run goes, this client keeps up; the server would drop
+    # the oldest messages of one that fell behind (foxglove-sdk's per-client backlog), so
+    # a loaded host may still cost a few
+    assert len(got) >= 0.9 * cycles, len(got)
+    assert set(got) <= set(recorded)  # same log time, same bytes
     changes = client.got["/tdarc/ccub/state_changes"]
     assert changes and set(changes) <= set(rec_messages["/tdarc/ccub/state_changes"])
     assert json.loads(changes[-1][1])["state"] in ("RUNNING", "DISARMED")
     # lock-step: the start's Unix time plus simulated time
-    t0 = min(t for t, _ in rec_messages["/tdarc/ccub/timing"])
+    t0 = min(t for t, _ in rec_messages["/tdarc/ccub/cycle"])
     assert t_before <= t0 <= time.time_ns()

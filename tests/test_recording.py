@@ -26,8 +26,7 @@ from tdarc_hil.telemetry.recording import McapRunWriter, read_run
 from tdarc_hil.telemetry.sink import TelemetryOptions
 from tests.helpers.robot import recorded_run, scenario, shipped_robot
 
-TOPICS = {"/tdarc/ccub/right/state", "/tdarc/ccub/right/gains", "/tdarc/ccub/left/state",
-          "/tdarc/ccub/left/gains", "/tdarc/ccub/timing", "/tdarc/ccub/state_changes",
+TOPICS = {"/tdarc/ccub/cycle", "/tdarc/ccub/state_changes",
           "/tdarc/ccub/faults", "/tdarc/ccub/status"}
 
 
@@ -48,29 +47,33 @@ def test_clean_stop_reads_back_every_message_per_channel(
     run, path = recorded
     written = run.telemetry["mcap_counts"]
     assert set(written) == TOPICS
-    assert written["/tdarc/ccub/timing"] == 1000 and written["/tdarc/ccub/state_changes"] == 3
+    assert written["/tdarc/ccub/cycle"] == 1000 and written["/tdarc/ccub/state_changes"] == 3
     rec = read_run(path)
     assert rec.complete and rec.lost == ""
     assert rec.counts == written == rec.summary_counts
     assert rec.end is not None and rec.end["messages"] == written
     assert [c["state"] for c in rec.state_changes] == ["ARMED", "RUNNING", "DISARMED"]
     # the recording holds what the loop did, cycle for cycle: q exactly (as the STATE frames
-    # carried it), the torque as the TORQUE frames carried it, the gains rounded to float32
+    # carried it), the torque as the TORQUE frames carried it, q_d in float32, the gains
+    # rounded to 11 significant bits
     np.testing.assert_array_equal(rec.recorder.view("q"), run.recorder.view("q"))
     tau = run.recorder.view("tau")
     framed = [_framed(row) for row in tau.reshape(-1, 3).tolist()]
     np.testing.assert_array_equal(rec.recorder.view("tau"), np.reshape(framed, tau.shape))
+    gains = run.recorder.view("gains")
     np.testing.assert_array_equal(rec.recorder.view("gains"),
-                                  run.recorder.view("gains").astype(np.float32))
+                                  schemas.round_significand(gains, 11))
+    assert float(np.abs(gains[..., :5]).max()) > 0.1  # the run adapted
+    np.testing.assert_allclose(rec.recorder.view("gains"), gains, rtol=2.0**-11, atol=0)
     np.testing.assert_array_equal(rec.recorder.view("state"), run.recorder.view("state"))
-    # the error keeps its own 7 digits (not those of q), and so q_d = q + e does
+    np.testing.assert_array_equal(rec.recorder.view("q_d"),
+                                  run.recorder.view("q_d").astype(np.float32))
+    # so the error q_d - q is the loop's to float32's rounding of q_d (0.06 urad below 2 rad:
+    # far finer than the file's e_urad at the encoder's 1 urad, there for viewers)
     e_run = run.recorder.view("q_d") - run.recorder.view("q")
     e_rec = rec.recorder.view("q_d") - rec.recorder.view("q")
     assert float(np.abs(e_run).max()) > 1e-5
-    np.testing.assert_allclose(e_rec, e_run, rtol=1e-7, atol=1e-30)
-    # (to float32's rounding of e: far nearer the loop's double than float32 of q_d itself)
-    np.testing.assert_allclose(rec.recorder.view("q_d"), run.recorder.view("q_d"), rtol=0,
-                               atol=float(np.abs(e_run).max()) * 2.0**-23)
+    np.testing.assert_allclose(e_rec, e_run, rtol=0, atol=2.0**-24 * 2)
     assert rec.scenario is not None and rec.scenario.phases == run.daemon.scenario.phases
 
 
@@ -110,7 +113,7 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
     for ch in summary.channels.values():
         schema = summary.schemas[ch.schema_id]
         encodings[ch.topic] = (ch.message_encoding, schema.encoding)
-    per_cycle = {t for t in TOPICS if t.endswith(("/state", "/gains", "/timing"))}
+    per_cycle = {"/tdarc/ccub/cycle"}
     assert {t: encodings[t] for t in per_cycle} == dict.fromkeys(per_cycle,
                                                                  ("cdr", "ros2msg"))
     assert {t: encodings[t] for t in TOPICS - per_cycle} == dict.fromkeys(
@@ -122,24 +125,61 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
         t_ns = msg["t_ns"] if isinstance(msg, dict) else msg.t_ns
         assert log_time == epoch + t_ns
         seen.setdefault(topic, msg)
-    joint = seen["/tdarc/ccub/right/state"].joints.r_knee
-    assert set(joint.__slots__) == {"q_urad", "dq_2mrad_s", "q_d_rad", "dq_d_rad_s", "e_rad",
-                                    "tau_5mnm"}
+    first = seen["/tdarc/ccub/cycle"]
+    joint = first.right.joints.r_knee
+    assert set(joint.__slots__) == {"q_urad", "dq_2mrad_s", "q_d_rad", "dq_d_2mrad_s",
+                                    "e_urad", "tau_5mnm"}
     # the protocol's units, with their scale in the schema a viewer reads
-    state_schema = next(s for s in summary.schemas.values()
-                        if s.name == "tdarc/msg/RightLegState").data.decode()
-    for line in ("float64 RAD_PER_Q_URAD=0.000001", "float64 RAD_S_PER_DQ_2MRAD_S=0.002",
-                 "float64 NM_PER_TAU_5MNM=0.005", "int32 q_urad", "int16 dq_2mrad_s",
-                 "int16 tau_5mnm"):
-        assert f"\n{line}" in state_schema, line
-    gains = seen["/tdarc/ccub/left/gains"]
-    assert {"beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm"} <= set(gains.__slots__)
-    assert seen["/tdarc/ccub/timing"].state == run.recorder.state[0] == DaemonState.ARMED
-    # the first state message is the first cycle, the values as the loop had them
-    first = seen["/tdarc/ccub/left/state"]
+    cycle_schema = next(s for s in summary.schemas.values()
+                        if s.name == "tdarc/msg/Cycle").data.decode()
+    for line in ("float64 RAD_PER_URAD=0.000001", "float64 RAD_S_PER_2MRAD_S=0.002",
+                 "float64 NM_PER_5MNM=0.005", "int32 q_urad", "int32 e_urad",
+                 "int16 dq_2mrad_s", "int16 dq_d_2mrad_s", "int16 tau_5mnm"):
+        assert f"\n{line}" in cycle_schema, line
+    assert {"beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper"} == set(
+        first.left.gains.__slots__)
+    assert first.state == run.recorder.state[0] == DaemonState.ARMED
+    assert {"lateness_ns", "compute_ns", "end_to_end_ns", "overruns",
+            "skipped_periods"} <= set(first.__slots__)
+    # the first message is the first cycle, the values as the loop had them
     assert first.cycle == 0
-    assert first.joints.l_knee.q_urad * 1e-6 == run.recorder.q[0, 4]
-    assert first.joints.l_knee.q_d_rad == np.float32(run.recorder.q_d[0, 4])
+    assert first.left.joints.l_knee.q_urad * 1e-6 == run.recorder.q[0, 4]
+    assert first.left.joints.l_knee.q_d_rad == np.float32(run.recorder.q_d[0, 4])
+
+
+def test_a_viewer_decodes_every_field_as_the_reader_does(
+        recorded: tuple[InProcessRun, Path]) -> None:
+    # mcap-ros2-support decodes the CDR from the schema text alone (its own alignment rules,
+    # padding included); numpy's layout must give the same value for every field of every
+    # message, and the error and the desired velocity are the loop's at 1 urad and 2 mrad/s
+    run, path = recorded
+    rec = read_run(path)
+    meta = rec.meta
+    mtype = schemas.cycle_type([(leg["name"], leg["joints"]) for leg in meta["legs"]])
+    with path.open("rb") as f:
+        raw = [m.data for _, ch, m in make_reader(f).iter_messages()
+               if ch.topic == "/tdarc/ccub/cycle"]
+    ours = schemas.decode(mtype, raw)
+    viewed = [msg for topic, _, _, msg in _decoded(path) if topic == "/tdarc/ccub/cycle"]
+    assert len(viewed) == len(ours) == 1000
+    names = list(meta["joint_names"])
+    q, q_d = run.recorder.view("q"), run.recorder.view("q_d")
+    for k in (0, 1, 500, 999):
+        msg, row = viewed[k], ours[k]
+        for field in ("cycle", "t_ns", "lateness_ns", "compute_ns", "end_to_end_ns",
+                      "overruns", "skipped_periods", "state"):
+            assert getattr(msg, field) == row[field], field
+        for leg in meta["legs"]:
+            mine, theirs = row[leg["name"]], getattr(msg, leg["name"])
+            for g, value in zip(("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm",
+                                 "at_upper"), mine["gains"], strict=True):
+                assert getattr(theirs.gains, g) == value, g
+            for j, joint in enumerate(leg["joints"]):
+                sample = getattr(theirs.joints, joint)
+                for field in mine["joints"].dtype.names or ():
+                    assert getattr(sample, field) == mine["joints"][field][j], field
+                i = names.index(joint)
+                assert sample.e_urad == round((q_d[k, i] - q[k, i]) * 1e6)
 
 
 def test_a_recording_made_before_the_cdr_channels_still_reads() -> None:
@@ -273,7 +313,8 @@ def test_non_finite_values_are_recorded_as_they_are_or_counted(
     recs["q_d"][0, 5] = math.nan
     recs["gains"][2, 1, 2] = math.inf
     # what no STATE or TORQUE frame can carry (the daemon faults before it frames such a
-    # torque): written as the nearest limit, and the file says how many
+    # torque), nor the error in urad of a NaN q_d: written as the nearest limit, and the
+    # file says how many
     recs["tau"][1, 0] = math.nan
     recs["tau"][2, 1] = 1e6
     recs["dq"][2, 3] = -math.inf
@@ -283,8 +324,8 @@ def test_non_finite_values_are_recorded_as_they_are_or_counted(
     assert math.isnan(rec.recorder.q_d[0, 5]) and rec.recorder.q_d[1, 5] == 0.0
     assert rec.recorder.gains[2, 1, 2] == math.inf
     assert rec.recorder.tau[1, 0] == 0.0 and rec.recorder.tau[2, 1] == 32767 * 0.005
-    assert rec.end is not None and rec.end["values_unrepresentable"] == 3
-    assert rec.problems == ["3 joint values were not finite or beyond the protocol's range"
+    assert rec.end is not None and rec.end["values_unrepresentable"] == 4
+    assert rec.problems == ["4 joint values were not finite or beyond the protocol's range"
                             " and were recorded as the nearest limit"]
 
 
@@ -347,7 +388,7 @@ def test_the_in_process_and_the_virtual_bus_record_the_same_run(
         run_in_process(cfg, sc, 1.0, bus=bus,
                        telemetry=TelemetryOptions(publish=False, record_path=path))
         recorded[bus] = _messages(path)
-    assert len(recorded["inprocess"]) > 5000
+    assert len(recorded["inprocess"]) > 1000
     # message for message, byte for byte (only the run's metadata, its start time and
     # channel names, differ); per channel, since the worker interleaves the channels of one
     # cycle as its two rings (cycles, events) happen to be read, which a loaded machine changes
@@ -363,8 +404,8 @@ def test_the_recorded_torque_is_the_torque_frames_own_rounding() -> None:
     taus = taus[: len(taus) // 3 * 3]
     recs = np.zeros(len(taus) // 3, dtype=cycle_dtype(3, 1))
     recs["tau"] = np.reshape(taus, (-1, 3))
-    mtype = schemas.leg_state_type("right", ["a", "b", "c"])
-    payloads, bad = schemas.encode_leg_state(mtype, recs, [0, 1, 2])
+    mtype = schemas.cycle_type([("right", ["a", "b", "c"])])
+    payloads, bad = schemas.encode_cycle(mtype, recs, [[0, 1, 2]])
     assert bad == 0
     framed = np.array([_framed(row) for row in recs["tau"].tolist()])
-    np.testing.assert_array_equal(payloads["joints"]["tau_5mnm"] * lsb, framed)
+    np.testing.assert_array_equal(payloads["right"]["joints"]["tau_5mnm"] * lsb, framed)

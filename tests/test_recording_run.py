@@ -33,14 +33,14 @@ def test_run_records_every_cycle_in_real_time(tmp_path: Path) -> None:
     # every cycle the loop ran (an overrun skips periods: they are not cycles that ran; a
     # machine shared with other test runs skips many, so only a tenth of them is asked for)
     assert rec.recorder.n == done["cycle"] - done["skipped_periods"] >= 100
-    assert rec.counts["/tdarc/ccub/timing"] == rec.recorder.n
+    assert rec.counts["/tdarc/ccub/cycle"] == rec.recorder.n
     assert rec.meta["lockstep"] is False
     assert done["telemetry"]["cycles_dropped"] == 0  # the sink's status, in the summary
     # log times on the Unix clock: the first cycle's wake-up plus the loop's time since
     assert rec.epoch_ns is not None and t_before < rec.epoch_ns < time.time_ns()
     with path.open("rb") as f:
         times = [(m.log_time, m.publish_time) for _, ch, m in make_reader(f).iter_messages(
-            topics=["/tdarc/ccub/timing"])]
+            topics=["/tdarc/ccub/cycle"])]
     t_ns = (rec.recorder.view("t_s") * 1e9).round().astype(int)
     assert [lt for lt, _ in times] == [rec.epoch_ns + t for t in t_ns.tolist()]
     assert all(lt == pt for lt, pt in times)

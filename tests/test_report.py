@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tdarc_hil.analysis.record import phase_metrics
+from tdarc_hil.analysis.record import metrics_table, phase_metrics, table_ii
 from tdarc_hil.cli.main import main
 from tdarc_hil.model.scenario import default_joints
 from tdarc_hil.service.inprocess import InProcessRun
+from tdarc_hil.telemetry.recording import read_run
 from tests.helpers.robot import recorded_run
 
 #: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
@@ -36,19 +37,35 @@ def test_report_json_has_the_tables_columns_and_matches_the_loop(
     assert list(phase) == ["name", "t0", "t1", "joints"]
     assert phase["name"] == "hung" and phase["t0"] == 0.0
     assert list(phase["joints"]) == list(JOINT_NAMES)
-    # the file holds the error in float32 and the torque as the TORQUE frames carried it
-    # (5 mN m steps): the metrics of the loop with its torque so framed, to 7 digits
+    # the file holds q as the STATE frames, q_d in float32 and the torque as the TORQUE
+    # frames carried it (5 mN m steps): the metrics of the loop with those so rounded
     framed = copy.deepcopy(run.recorder)
     framed.tau[:] = np.rint(framed.tau * 200) * 0.005
+    framed.q_d[:] = framed.q_d.astype(np.float32)
     (expected,) = phase_metrics(framed, run.daemon.scenario)
     for name, m in phase["joints"].items():
         assert list(m) == ["rms_error_deg", "max_abs_error_deg", "rms_tau_nm"]
-        assert m == pytest.approx(expected.joints[name].as_dict(), rel=1e-7)
+        assert m == pytest.approx(expected.joints[name].as_dict(), rel=1e-12)
         # and the torque's steps move its RMS by far less than the table's 4 digits
         unframed = phase_metrics(run.recorder, run.daemon.scenario)[0].joints[name]
         assert m["rms_tau_nm"] == pytest.approx(unframed.rms_tau_nm, rel=1e-4)
     for png in ("tracking_error.png", "torque.png", "gains.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_report_tables_are_the_loops_digit_for_digit(
+        recorded: tuple[InProcessRun, Path]) -> None:
+    # every digit the tables print, as the in-memory run prints them: the error from the
+    # file's float32 q_d (from its e_urad, at the encoder's 1 urad, one cell of this run's
+    # maximum error would differ in its last digit), the torque at the TORQUE frame's 5 mN m
+    run, path = recorded
+    rec = read_run(path)
+    assert rec.scenario is not None
+    names = tuple(rec.meta["joint_names"])
+    ours = phase_metrics(rec.recorder, rec.scenario, joint_names=names)
+    loops = phase_metrics(run.recorder, run.daemon.scenario, joint_names=names)
+    assert metrics_table(ours, names) == metrics_table(loops, names)
+    assert table_ii(ours, names, "s1-slow") == table_ii(loops, names, "s1-slow")
 
 
 def test_report_text_names_the_run_and_prints_the_table(

@@ -5,9 +5,10 @@ worker, the recorder, the readers (``report``, ``watch``) and the live server, d
 Zenoh keys                 :func:`state_key`, :func:`gains_key`, :func:`loop_key`,
                            :func:`status_key`, :func:`robot_keys`; :data:`DEFAULT_PORT`
 Payload schema ids         :data:`SCHEMA_STATE`, ... (``tdarc.<kind>/<version>``)
-MCAP / Foxglove topics     :func:`topic_state`, :func:`topic_gains`, :func:`topic_timing`,
-                           :func:`topic_state_changes`, :func:`topic_faults`,
-                           :func:`topic_status`
+MCAP / Foxglove topics     :func:`topic_cycle`, :func:`topic_state_changes`,
+                           :func:`topic_faults`, :func:`topic_status`; those of older
+                           recordings: :func:`topic_state`, :func:`topic_gains`,
+                           :func:`topic_timing`
 MCAP metadata records      :data:`META_RUN`, :data:`META_TIME`, :data:`META_END`
 Field lists                :data:`JOINT_FIELDS`, :data:`GAIN_FIELDS`, :data:`TIMING_FIELDS`,
                            :data:`COUNTER_FIELDS`, :data:`STATE_NAMES`
@@ -29,8 +30,8 @@ Zenoh key expressions and payloads (``docs/telemetry.md``)::
     tdarc/<robot>/loop           tdarc.loop/1    lateness/compute p50/p99/max, overruns, drops
     tdarc/<robot>/status         tdarc.status/1  state machine, faults, frame counters
 
-The CDR messages of the per-cycle MCAP channels are built from these field lists by
-:mod:`tdarc_hil.telemetry.schemas`.
+The CDR message of the per-cycle MCAP channel (one per cycle: the timing and every leg's
+state and gains) is built from these field lists by :mod:`tdarc_hil.telemetry.schemas`.
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ __all__ = [
     "schema_family",
     "state_key",
     "status_key",
+    "topic_cycle",
     "topic_faults",
     "topic_gains",
     "topic_state",
@@ -140,6 +142,13 @@ def robot_keys(robot: str) -> str:
 
 
 # -- MCAP and Foxglove ----------------------------------------------------------------------
+# The recording's channels are the recorder's choice, not the Zenoh keys': one per-cycle
+# channel (the timing and every leg), where Zenoh publishes per leg. The per-leg state, gains
+# and timing topics are those of the recordings made before (read by ``report``).
+
+def topic_cycle(robot: str) -> str:
+    return f"/tdarc/{robot}/cycle"
+
 
 def topic_state(robot: str, leg: str) -> str:
     return f"/tdarc/{robot}/{leg}/state"

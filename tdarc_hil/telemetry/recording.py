@@ -6,25 +6,29 @@ up with ``candump -L`` logs and Foxglove shows the date of the run; in lock-step
 at the start plus simulated time. The base is the ``tdarc.time`` metadata record
 (``{"epoch_ns"}``); every message also carries ``t_ns``, the loop time since its first cycle,
 which is what ``report`` uses, so recordings made before (log times from 0) read the same.
-Channels, for robot ``R`` and each leg ``L`` (names, fields and metadata records:
+Channels, for robot ``R`` (names, fields and metadata records:
 :mod:`tdarc_hil.telemetry.contract`)::
 
-    /tdarc/R/L/state       every cycle   per joint: q_urad, dq_2mrad_s (as the STATE frame),
-                                         q_d_rad, dq_d_rad_s, e_rad (= q_d - q),
-                                         tau_5mnm (the command, as the TORQUE frame)
-    /tdarc/R/L/gains       every cycle   beta0_hat, beta1_hat, c, s_norm, xi_norm, at_upper
-    /tdarc/R/timing        every cycle   state, lateness_ns, compute_ns, end_to_end_ns,
-                                         overruns, skipped_periods
+    /tdarc/R/cycle         every cycle   the loop: lateness_ns, compute_ns, end_to_end_ns,
+                                         overruns, skipped_periods, state; per leg L:
+                                         L.joints.<joint>: q_urad, dq_2mrad_s (as the
+                                         STATE frame), q_d_rad, dq_d_2mrad_s, e_urad
+                                         (= q_d - q), tau_5mnm (the command, as the
+                                         TORQUE frame); L.gains: beta0_hat, beta1_hat, c,
+                                         s_norm, xi_norm, at_upper
     /tdarc/R/state_changes on change     state, why
     /tdarc/R/faults        on fault      reason, message
     /tdarc/R/status        10 Hz         frame counters per leg, ring drops
 
-The per-cycle channels are ROS 2 messages in CDR (:mod:`tdarc_hil.telemetry.schemas`: ``ros2msg``
-schemas, fixed-size payloads; measured and commanded joint values in the protocol's integer
-units, computed ones float32), written a block of cycles at a time by
-:class:`~tdarc_hil.telemetry.mcapwrite.McapWriter`; the rare ones are JSON with JSON-Schema schemas.
-Foxglove reads both natively. Recordings made before are read as well: the first CDR ones
-(every joint value float32) and the JSON ones (JSON on every channel, with ``e_deg``).
+The per-cycle channel is one ROS 2 message a cycle in CDR (:mod:`tdarc_hil.telemetry.schemas`:
+``ros2msg`` schema, fixed-size payloads, each field at a resolution given there), written a
+block of cycles at a time by :class:`~tdarc_hil.telemetry.mcapwrite.McapWriter`; the rare ones
+are JSON with JSON-Schema schemas. Foxglove reads both natively. The recording's channels are
+the recorder's choice: Zenoh publishes per leg (``tdarc/R/L/state``, ``.../gains``), the file
+holds a cycle in one message (a third of the record headers of a channel per leg and kind).
+Recordings made before are read as well: those with state, gains and timing on channels of
+their own (``/tdarc/R/L/state`` with the joints in protocol units, or, the first CDR ones,
+every joint value float32) and the JSON ones (JSON on every channel, with ``e_deg``).
 
 Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
 with its phases; written first), ``tdarc.time`` (the time base, before the first cycle) and
@@ -67,6 +71,7 @@ from tdarc_hil.telemetry.contract import (
     META_TIME,
     STATE_NAMES,
     scenario_from_dict,
+    topic_cycle,
     topic_faults,
     topic_gains,
     topic_state,
@@ -81,7 +86,7 @@ log = logging.getLogger(__name__)
 #: Cycles the writer gathers before it encodes them (a flush encodes what there is).
 BLOCK_CYCLES = 250
 #: Uncompressed bytes after which a chunk is finished and the file flushed, whatever the
-#: time (a block of 250 cycles of two legs is about 120 KiB): a lock-step run faster than
+#: time (a block of 250 cycles of two legs is about 63 KiB): a lock-step run faster than
 #: real time still leaves a file readable up to a few hundred cycles from where it stops.
 CHUNK_BYTES = 64 * 1024
 
@@ -135,9 +140,13 @@ class ChannelDef:
     mtype: schemas.MessageType | None = None  #: the CDR layout, per-cycle channels only
 
 
+def _legs(meta: dict[str, Any]) -> list[tuple[str, list[str]]]:
+    return [(str(leg["name"]), [str(j) for j in leg["joints"]]) for leg in meta["legs"]]
+
+
 def channel_definitions(meta: dict[str, Any]) -> list[ChannelDef]:
     """The channels of a run described by ``meta`` (:func:`tdarc_hil.telemetry.contract.run_meta`):
-    per leg state and gains, then timing, state changes, faults and status.
+    the per-cycle channel, then state changes, faults and status.
 
     Raises
     ------
@@ -145,21 +154,14 @@ def channel_definitions(meta: dict[str, Any]) -> list[ChannelDef]:
         A leg or joint name cannot name a ROS 2 message field.
     """
     robot = str(meta["robot"])
-
-    def cdr(topic: str, mtype: schemas.MessageType) -> ChannelDef:
-        return ChannelDef(topic, mtype.name, schemas.SCHEMA_ENCODING, mtype.schema_data,
-                          schemas.MESSAGE_ENCODING, mtype)
+    cycle = schemas.cycle_type(_legs(meta))
 
     def js(topic: str, schema: dict[str, Any]) -> ChannelDef:
         return ChannelDef(topic, str(schema["title"]), "jsonschema",
                           json.dumps(schema).encode(), "json")
 
-    out = []
-    for leg in meta["legs"]:
-        name = str(leg["name"])
-        out += [cdr(topic_state(robot, name), schemas.leg_state_type(name, list(leg["joints"]))),
-                cdr(topic_gains(robot, name), schemas.GAINS)]
-    return [*out, cdr(topic_timing(robot), schemas.TIMING),
+    return [ChannelDef(topic_cycle(robot), cycle.name, schemas.SCHEMA_ENCODING,
+                       cycle.schema_data, schemas.MESSAGE_ENCODING, cycle),
             js(topic_state_changes(robot), state_change_schema()),
             js(topic_faults(robot), fault_schema()), js(topic_status(robot), status_schema())]
 
@@ -177,18 +179,18 @@ def status_payload(cycle: int, t_ns: int, body: dict[str, Any]) -> bytes:
     return json.dumps({"cycle": cycle, "t_ns": t_ns, **body}).encode()
 
 
+def leg_joint_indexes(meta: dict[str, Any]) -> list[list[int]]:
+    """Per leg of ``meta``, its joints' indexes in the ring records' joint order."""
+    joint_names: list[str] = list(meta["joint_names"])
+    return [[joint_names.index(j) for j in joints] for _, joints in _legs(meta)]
+
+
 def encode_cycles(defs: list[ChannelDef], meta: dict[str, Any],
                   recs: NDArray[Any]) -> list[tuple[ChannelDef, NDArray[Any]]]:
     """The CDR payloads of a block of ring records, per per-cycle channel of ``defs``."""
-    joint_names: list[str] = list(meta["joint_names"])
-    out: list[tuple[ChannelDef, NDArray[Any]]] = []
-    for li, leg in enumerate(meta["legs"]):
-        state, gains = defs[2 * li], defs[2 * li + 1]
-        assert state.mtype is not None
-        idx = [joint_names.index(j) for j in leg["joints"]]
-        out += [(state, schemas.encode_leg_state(state.mtype, recs, idx)[0]),
-                (gains, schemas.encode_gains(recs, li))]
-    return [*out, (defs[2 * len(meta["legs"])], schemas.encode_timing(recs))]
+    cycle = defs[0]
+    assert cycle.mtype is not None
+    return [(cycle, schemas.encode_cycle(cycle.mtype, recs, leg_joint_indexes(meta))[0])]
 
 
 # -- writer -------------------------------------------------------------------------------
@@ -214,7 +216,6 @@ class McapRunWriter:
         self.flush_s = flush_s
         self.robot = str(meta["robot"])
         self.legs: list[dict[str, Any]] = list(meta["legs"])
-        joint_names: list[str] = list(meta["joint_names"])
         # checked before the file is created: a name ROS 2 cannot carry is a config error
         self.defs = channel_definitions(meta)
         #: Unix time (ns) of loop time 0: log_time = epoch_ns + t_ns (see set_epoch)
@@ -235,15 +236,12 @@ class McapRunWriter:
             self._channels[d.topic] = self._w.register_channel(d.topic, d.message_encoding, sid)
             self.counts[d.topic] = 0
 
-        self._legs: list[tuple[int, int, list[int], schemas.MessageType, str, str]] = []
-        for li, leg in enumerate(self.legs):
-            state, gains = self.defs[2 * li], self.defs[2 * li + 1]
-            assert state.mtype is not None
-            idx = [joint_names.index(j) for j in leg["joints"]]
-            self._legs.append((self._channels[state.topic], self._channels[gains.topic], idx,
-                               state.mtype, state.topic, gains.topic))
-        self._timing_topic = topic_timing(self.robot)
-        self._timing = self._channels[self._timing_topic]
+        cycle = self.defs[0]
+        assert cycle.mtype is not None
+        self._cycle_type: schemas.MessageType = cycle.mtype
+        self._cycle_topic = cycle.topic
+        self._cycle = self._channels[cycle.topic]
+        self._leg_idx = leg_joint_indexes(meta)
         self._changes = self._channels[topic_state_changes(self.robot)]
         self._faults = self._channels[topic_faults(self.robot)]
         self._status = self._channels[topic_status(self.robot)]
@@ -272,10 +270,10 @@ class McapRunWriter:
         self._unflushed += 1
 
     def write_cycles(self, recs: NDArray[Any]) -> None:
-        """Take a block of ring records (``cycle_dtype``) for the state, gains and timing
-        channels; encoded at the latest by the next flush. A backlog (the worker behind, or
-        started after the loop) is taken :data:`BLOCK_CYCLES` at a time, so that its chunks
-        stay near :data:`CHUNK_BYTES` as when the worker keeps up."""
+        """Take a block of ring records (``cycle_dtype``) for the per-cycle channel; encoded
+        at the latest by the next flush. A backlog (the worker behind, or started after the
+        loop) is taken :data:`BLOCK_CYCLES` at a time, so that its chunks stay near
+        :data:`CHUNK_BYTES` as when the worker keeps up."""
         for start in range(0, int(recs.shape[0]), BLOCK_CYCLES):
             self._write_block(recs[start:start + BLOCK_CYCLES])
 
@@ -289,10 +287,7 @@ class McapRunWriter:
             self._pending = grown
         self._pending[k:k + n] = recs
         self._pending_n = k + n
-        for *_, ts, tg in self._legs:
-            self.counts[ts] += n
-            self.counts[tg] += n
-        self.counts[self._timing_topic] += n
+        self.counts[self._cycle_topic] += n
         self._unflushed += n
         if self._pending_n >= BLOCK_CYCLES:
             self._encode_pending()
@@ -305,18 +300,14 @@ class McapRunWriter:
         recs = self._pending[:self._pending_n]
         self._pending_n = 0
         t = np.maximum(recs["t_ns"], 0) + self.epoch_ns
-        w = self._w
-        w.add_block(self._timing, t, schemas.encode_timing(recs))
-        for li, (cs, cg, idx, mtype, _, _) in enumerate(self._legs):
-            payloads, bad = schemas.encode_leg_state(mtype, recs, idx)
-            if bad:
-                if not self.unrepresentable:
-                    log.warning("%s: %d joint values are not finite or beyond the protocol's"
-                                " range; recorded as the nearest limit (counted in tdarc.end)",
-                                self.path, bad)
-                self.unrepresentable += bad
-            w.add_block(cs, t, payloads)
-            w.add_block(cg, t, schemas.encode_gains(recs, li))
+        payloads, bad = schemas.encode_cycle(self._cycle_type, recs, self._leg_idx)
+        if bad:
+            if not self.unrepresentable:
+                log.warning("%s: %d joint values are not finite or beyond the protocol's"
+                            " range; recorded as the nearest limit (counted in tdarc.end)",
+                            self.path, bad)
+            self.unrepresentable += bad
+        self._w.add_block(self._cycle, t, payloads)
 
     def write_state_change(self, cycle: int, t_ns: int, state: str, why: str) -> None:
         self._add(self._changes, t_ns, state_change_payload(cycle, t_ns, state, why))
@@ -557,8 +548,31 @@ class _Columns:
     gains: list[tuple[NDArray[np.int64], NDArray[np.float64]]]
 
 
+def _columns_cycle(meta: dict[str, Any], raw: dict[str, list[bytes]]) -> _Columns:
+    """One message a cycle (:func:`~tdarc_hil.telemetry.schemas.cycle_type`)."""
+    legs = _legs(meta)
+    mtype = schemas.cycle_type(legs)
+    msgs = schemas.decode(mtype, raw.get(topic_cycle(str(meta["robot"])), []))
+    cycles = msgs["cycle"].astype(np.int64)
+    col = _Columns(cycles, msgs["t_ns"].astype(np.int64), msgs["state"].astype(np.int64),
+                   msgs["lateness_ns"].astype(np.int64), msgs["compute_ns"].astype(np.int64),
+                   [], [])
+    for leg, _ in legs:
+        j = msgs[leg]["joints"]
+        # q exactly as the loop had it (decoded from the STATE frame: raw * LSB), q_d as the
+        # daemon computed it to float32's 7 digits (the tracking error q_d - q finer than the
+        # file's e_urad at 1 urad, which is there for viewers), the torque as the TORQUE
+        # frame carried it
+        q = j["q_urad"].astype(np.float64) * SCALES["Position"].lsb
+        tau = j["tau_5mnm"].astype(np.float64) * SCALES["Torque"].lsb
+        col.states.append((cycles, q, j["q_d_rad"].astype(np.float64), tau))
+        col.gains.append((cycles, msgs[leg]["gains"].astype(np.float64)))
+    return col
+
+
 def _columns_cdr(robot: str, legs: list[dict[str, Any]], raw: dict[str, list[bytes]],
                  definitions: dict[str, bytes]) -> _Columns:
+    """State, gains and timing on channels of their own (recordings made before)."""
     timing = schemas.decode(schemas.TIMING, raw.get(topic_timing(robot), []))
     col = _Columns(timing["cycle"].astype(np.int64), timing["t_ns"].astype(np.int64),
                    timing["state"].astype(np.int64),
@@ -567,7 +581,7 @@ def _columns_cdr(robot: str, legs: list[dict[str, Any]], raw: dict[str, list[byt
     for leg in legs:
         name, joints = str(leg["name"]), list(leg["joints"])
         topic = topic_state(robot, name)
-        current = schemas.leg_state_type(name, joints)
+        current = schemas.leg_state_type_v2(name, joints)
         first = schemas.leg_state_type_v1(name, joints)
         if definitions.get(topic, current.schema_data) == first.schema_data:
             col.states.append(_states_v1(schemas.decode(first, raw.get(topic, []))))
@@ -643,9 +657,13 @@ def _assemble(
     legs = list(meta["legs"])
     cdr = encodings.get(topic_timing(robot), ("json", ""))[0] == schemas.MESSAGE_ENCODING
     try:
-        col = (_columns_cdr(robot, legs, raw, definitions) if cdr
-               else _columns_json(robot, legs, raw))
-    except ValueError as err:
+        if topic_cycle(robot) in encodings:
+            col = _columns_cycle(meta, raw)
+        elif cdr:
+            col = _columns_cdr(robot, legs, raw, definitions)
+        else:
+            col = _columns_json(robot, legs, raw)
+    except ValueError as err:  # ConfigError too: names the recorded meta cannot type
         raise RecordingError(f"{path}: a per-cycle message does not match its schema: {err}"
                              ) from err
     common = col.timing_cycle

@@ -1,29 +1,51 @@
-"""The per-cycle messages of the loop: one definition for the recording and for live viewers.
+"""The per-cycle message of the loop: one definition for the recording and for live viewers.
 
-Every cycle the loop produces, per leg, a *state* message (per joint: measured and desired
-position and velocity, tracking error, commanded torque) and a *gains* message (the adaptive
-gains and the norms of s and xi), and once a *timing* message (state machine, lateness,
-compute, end-to-end, overruns). They are ROS 2 messages: the schema is a ``.msg`` definition
-(MCAP schema encoding ``ros2msg``), the payload plain little-endian CDR (message encoding
-``cdr``), which Foxglove and the ROS 2 tooling decode natively. Every message is fixed-size, so
-a block of cycles is encoded by numpy in one pass: :func:`leg_state_type` and friends give a
-packed :class:`numpy.dtype` whose bytes *are* the CDR payload (the 4-byte encapsulation header
-``00 01 00 00``, then the fields; CDR aligns each field to its size counted from after the
-header, which the field order here satisfies without padding).
+Every cycle the loop produces one *cycle* message (:func:`cycle_type`): the loop's timing and
+state (lateness, compute, end-to-end, overruns, skipped periods), and per leg its joints (per
+joint: measured and desired position and velocity, tracking error, commanded torque) and its
+adaptation (the adaptive gains and the norms of s and xi). One message, at one log time, holds
+what one cycle did: a cycle is one sample of the whole loop (the legs are read, controlled and
+commanded in the same period), and every field is still a plottable value per cycle. It is a
+ROS 2 message: the schema is a ``.msg`` definition (MCAP schema encoding ``ros2msg``), the
+payload plain little-endian CDR (message encoding ``cdr``), which Foxglove and the ROS 2 tooling
+decode natively. The message is fixed-size, so a block of cycles is encoded by numpy in one
+pass: :func:`cycle_type` gives a :class:`numpy.dtype` whose bytes *are* the CDR payload (the
+4-byte encapsulation header ``00 01 00 00``, then the fields; CDR aligns each field to its
+size counted from after the header, which the field order satisfies but for the 2 bytes of
+padding CDR puts inside each joint, written out in :data:`JOINT_DTYPE`).
 
-What the bus carries is recorded as the bus carries it: the measured position ``q_urad``
-(int32, the protocol's 1 urad LSB: the int24 of the STATE frame), the measured velocity
-``dq_2mrad_s`` (int16, 2 mrad/s) and the commanded torque ``tau_5mnm`` (int16, 5 mN m: the
-TORQUE frame's value), with the scales as constants in the schema (``RAD_PER_Q_URAD``, ...):
-exact, and a third of the bytes of float32 (whose low mantissa bits zstd cannot compress).
-What the daemon computes is ``float32`` (7 significant digits): the desired position and
-velocity and the tracking error ``e_rad``, computed in double precision before it is rounded,
-so it keeps 7 significant digits of itself, not of q. Integers (cycle, loop time, timing) are
-``int64``. In Foxglove a protocol unit is turned into SI by the path
-(``tau_5mnm.@div(200)`` is N m, ``q_urad.@div(1000000)`` rad, ``e_rad.@degrees`` degrees).
+Resolutions, each for a physical reason (none below what the daemon measures or commands):
 
-Recordings of the first CDR writer (every joint value float32: ``q_rad``, ``dq_rad_s``, ...,
-``tau_nm``) are read through :func:`leg_state_type_v1`.
+- what the bus carries, as the bus carries it: the measured position ``q_urad`` (int32, the
+  protocol's 1 urad LSB: the int24 of the STATE frame), the measured velocity ``dq_2mrad_s``
+  (int16, 2 mrad/s) and the commanded torque ``tau_5mnm`` (int16, 5 mN m: the TORQUE frame's
+  value), with the scales as constants in the schema (``RAD_PER_Q_URAD``, ...): exact;
+- the desired velocity ``dq_d_2mrad_s`` at the velocity frame's 2 mrad/s, and the tracking
+  error ``e_urad`` (= q_d - q, computed in double precision and rounded) at the encoder's
+  1 urad: the resolution of the quantities they are compared with;
+- the desired position ``q_d_rad`` float32 (7 significant digits: within 0.06 urad below
+  2 rad):
+  the one value computed from a smooth reference that the analysis needs finer than the
+  encoder, for ``report``'s tracking errors (``q_d - q``; their tables print 1e-4 degree, 1.7
+  urad, and a maximum taken over errors rounded to 1 urad moves that digit in about one cell
+  of eight, where float32 q_d gives the loop's tables digit for digit: ``tests/test_report.py``);
+- the adaptation (``beta0_hat``, ``beta1_hat``, ``c``, ``s_norm``, ``xi_norm``) float32 rounded
+  to 11 significant bits (:func:`round_significand`; IEEE half's precision, 3.3 digits, a
+  relative error of at most 2**-11 = 0.05 %, in float32 because ROS 2 messages have no
+  float16): they are estimates of a bound on the time-delay-estimation error and the norms
+  that drive it, relative quantities over several decades; 0.05 % of the robust term
+  ``Mbar alpha c`` is 0.15 mN m at the shipped gains (0.037 * 4 * c_max 2.1 = 0.31 N m),
+  a thirtieth of the torque frame's 5 mN m step, and of ``c = beta0 + beta1 ||xi||`` below
+  anything a plot shows. ``at_upper`` (bits, 0-7) is exact.
+
+Integers (cycle, loop time, timing) are ``int64``. In Foxglove a protocol unit is turned into
+SI by the path (``tau_5mnm.@div(200)`` is N m, ``q_urad.@div(1000000)`` rad,
+``e_urad.@div(1000)`` mrad).
+
+Recordings of the earlier layouts are read through :func:`leg_state_type_v2` (state, gains
+and timing on three channels; joints in protocol units, the computed values float32) and
+:func:`leg_state_type_v1` (the first CDR writer: every joint value float32), with
+:data:`GAINS` and :data:`TIMING`.
 
 The field lists are :mod:`tdarc_hil.telemetry.contract`'s. Used by
 :mod:`tdarc_hil.telemetry.recording` (MCAP) and :mod:`tdarc_hil.telemetry.foxglove_live`.
@@ -47,19 +69,21 @@ __all__ = [
     "CDR_HEADER",
     "DQ_UNITS_PER_RAD_S",
     "GAINS",
+    "GAIN_SIGNIFICANT_BITS",
     "JOINT_DTYPE",
+    "JOINT_DTYPE_V2",
     "MESSAGE_ENCODING",
     "Q_URAD_PER_RAD",
     "SCHEMA_ENCODING",
     "TAU_UNITS_PER_NM",
     "TIMING",
     "MessageType",
+    "cycle_type",
     "decode",
-    "encode_gains",
-    "encode_leg_state",
-    "encode_timing",
-    "leg_state_type",
+    "encode_cycle",
     "leg_state_type_v1",
+    "leg_state_type_v2",
+    "round_significand",
     "to_units",
 ]
 
@@ -89,7 +113,8 @@ Q_URAD_PER_RAD: Final = float(round(1 / SCALES["Position"].lsb))
 DQ_UNITS_PER_RAD_S: Final = float(round(1 / SCALES["Velocity"].lsb))
 TAU_UNITS_PER_NM: Final = float(round(1 / SCALES["Torque"].lsb))
 
-_JOINT_DEFINITION = f"""# tdarc-hil: one joint at one control cycle. q, dq and tau are in the CAN
+#: The joint sample of the int-unit CDR recordings (state, gains, timing on three channels).
+_JOINT_DEFINITION_V2 = f"""# tdarc-hil: one joint at one control cycle. q, dq and tau are in the CAN
 # protocol's units, as the STATE and TORQUE frames carry them: SI = field * the constant.
 float64 RAD_PER_Q_URAD={1 / Q_URAD_PER_RAD:.6f}
 float64 RAD_S_PER_DQ_2MRAD_S={1 / DQ_UNITS_PER_RAD_S:.3f}
@@ -101,9 +126,50 @@ float32 e_rad        # tracking error q_d - q (computed in double precision)
 int16 dq_2mrad_s     # measured velocity, 2 mrad/s (the STATE frame's int16)
 int16 tau_5mnm       # commanded torque after the safety limits, 5 mN m (the TORQUE frame's)"""
 
-#: The joint sample's layout: no padding (CDR aligns each field to its size).
-JOINT_DTYPE: Final = np.dtype([("q_urad", "<i4"), ("q_d_rad", "<f4"), ("dq_d_rad_s", "<f4"),
-                               ("e_rad", "<f4"), ("dq_2mrad_s", "<i2"), ("tau_5mnm", "<i2")])
+#: The joint sample of :data:`_JOINT_DEFINITION_V2`: no padding.
+JOINT_DTYPE_V2: Final = np.dtype([("q_urad", "<i4"), ("q_d_rad", "<f4"), ("dq_d_rad_s", "<f4"),
+                                  ("e_rad", "<f4"), ("dq_2mrad_s", "<i2"), ("tau_5mnm", "<i2")])
+
+_JOINT_DEFINITION = f"""# tdarc-hil: one joint at one control cycle. Positions and the error in
+# urad, velocities in 2 mrad/s, the torque in 5 mN m: the CAN protocol's units (q, dq and
+# tau as the STATE and TORQUE frames carry them). SI = field * the constant.
+float64 RAD_PER_URAD={1 / Q_URAD_PER_RAD:.6f}
+float64 RAD_S_PER_2MRAD_S={1 / DQ_UNITS_PER_RAD_S:.3f}
+float64 NM_PER_5MNM={1 / TAU_UNITS_PER_NM:.3f}
+int32 q_urad         # measured position, urad (the STATE frame's int24)
+float32 q_d_rad      # desired position, rad (float32: report's tracking errors are q_d - q)
+int16 dq_d_2mrad_s   # desired velocity, 2 mrad/s
+int32 e_urad         # tracking error q_d - q, urad (computed in double precision, rounded)
+int16 dq_2mrad_s     # measured velocity, 2 mrad/s (the STATE frame's int16)
+int16 tau_5mnm       # commanded torque after the safety limits, 5 mN m (the TORQUE frame's)"""
+
+#: The joint sample's layout, 20 bytes: CDR puts 2 bytes of padding before ``e_urad`` (its
+#: 4-byte alignment). The field order is the one zstd compresses best of the 720 (a fixed
+#: record lets it match the bytes that did not change since the last cycle: 9 bytes a cycle
+#: fewer than q, q_d, e, dq, dq_d, tau, 20 fewer than the worst; S1-slow and S2 alike).
+JOINT_DTYPE: Final = np.dtype({
+    "names": ["q_urad", "q_d_rad", "dq_d_2mrad_s", "e_urad", "dq_2mrad_s", "tau_5mnm"],
+    "formats": ["<i4", "<f4", "<i2", "<i4", "<i2", "<i2"],
+    "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 20})
+
+_GAIN_LINES = (
+    "float32 beta0_hat    # adaptive gain beta0_hat",
+    "float32 beta1_hat    # adaptive gain beta1_hat",
+    "float32 c            # switching gain c",
+    "float32 s_norm       # ||s||, the sliding variable",
+    "float32 xi_norm      # ||xi||",
+    "float32 at_upper     # gains on an upper bound: bit 0 beta0_hat (ARTDC: c) on beta_max,"
+    " bit 1 beta1_hat on beta_max, bit 2 c on c_max; 0 none",
+)
+
+_GAINS_DEFINITION = "\n".join([
+    "# tdarc-hil: one leg's adaptation at one control cycle. beta0_hat ... xi_norm are float32",
+    "# rounded to 11 significant bits (IEEE half's precision, 0.05 %; tdarc_hil.telemetry.schemas)",
+    *_GAIN_LINES,
+])
+
+#: Significant bits the adaptation keeps (the float32 significand has 24).
+GAIN_SIGNIFICANT_BITS: Final = 11
 
 
 @dataclass(frozen=True)
@@ -130,10 +196,77 @@ def _check_field(name: str, what: str) -> None:
                           " letters, digits and single underscores, starting with a letter")
 
 
-def leg_state_type(leg: str, joints: Sequence[str]) -> MessageType:
-    """The state message of a leg with ``joints`` (one nested JointSample per joint)."""
-    return _leg_state_type(leg, joints, "tdarc/JointSample", _JOINT_DEFINITION,
-                           JOINT_DTYPE, ())
+def _camel(name: str) -> str:
+    return "".join(part.capitalize() for part in name.split("_"))
+
+
+_TIMING_LINES = (
+    "int64 lateness_ns    # wake-up minus deadline",
+    "int64 compute_ns     # replies in to torque frames out",
+    "int64 end_to_end_ns  # SYNC sent to torque frames sent",
+    "int64 overruns       # overruns so far",
+    "int64 skipped_periods  # periods skipped so far",
+)
+_STATE_LINE = "uint8 state          # the daemon's state (the constants above)"
+#: The cycle message's own fields, which no leg may be named as.
+_CYCLE_FIELDS: Final = ("cycle", "t_ns", *TIMING_FIELDS, "state")
+
+
+def cycle_type(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
+    """The cycle message of a robot with ``legs`` (``(leg, joints)`` in order): the loop's
+    timing, then per leg its joints (one nested JointSample each) and its gains, then the
+    daemon's state.
+
+    Raises
+    ------
+    ConfigError
+        A leg or joint name cannot name a ROS 2 message field, or a leg is named as one of
+        the cycle's own fields.
+    """
+    for leg, joints in legs:
+        _check_field(leg, "leg name")
+        if leg in _CYCLE_FIELDS:
+            raise ConfigError(f"leg name {leg!r} is a field of the cycle message: name the leg"
+                              f" otherwise than {', '.join(_CYCLE_FIELDS)}")
+        for joint in joints:
+            _check_field(joint, "joint name")
+    sections = []
+    for leg, joints in legs:
+        camel = _camel(leg)
+        sections += [
+            _SEPARATOR, f"MSG: tdarc/{camel}Leg",
+            f"tdarc/{camel}LegJoints joints", "tdarc/Gains gains",
+            _SEPARATOR, f"MSG: tdarc/{camel}LegJoints",
+            *(f"tdarc/JointSample {j}" for j in joints),
+        ]
+    definition = "\n".join([
+        "# tdarc-hil: the robot at one control cycle: the loop's timing and state, and per leg",
+        "# its joints and its adaptation",
+        *(f"uint8 {name}={value}" for value, name in enumerate(STATE_NAMES)),
+        _HEAD,
+        *_TIMING_LINES,
+        *(f"tdarc/{_camel(leg)}Leg {leg}" for leg, _ in legs),
+        _STATE_LINE,
+        *sections,
+        _SEPARATOR, "MSG: tdarc/Gains", _GAINS_DEFINITION,
+        _SEPARATOR, "MSG: tdarc/JointSample", _JOINT_DEFINITION,
+        "",
+    ])
+    dtype = np.dtype([
+        ("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
+        *((name, "<i8") for name in TIMING_FIELDS),
+        *((leg, [("joints", JOINT_DTYPE, (len(joints),)),
+                 ("gains", "<f4", (len(GAIN_FIELDS),))]) for leg, joints in legs),
+        ("state", "u1"),
+    ])
+    return MessageType("tdarc/msg/Cycle", definition, dtype)
+
+
+def leg_state_type_v2(leg: str, joints: Sequence[str]) -> MessageType:
+    """The state message of the int-unit CDR recordings (a channel per leg beside
+    :data:`GAINS` and :data:`TIMING`), for the reader."""
+    return _leg_state_type(leg, joints, "tdarc/JointSample", _JOINT_DEFINITION_V2,
+                           JOINT_DTYPE_V2, ())
 
 
 def leg_state_type_v1(leg: str, joints: Sequence[str]) -> MessageType:
@@ -148,7 +281,7 @@ def _leg_state_type(leg: str, joints: Sequence[str], joint_type: str, joint_defi
     _check_field(leg, "leg name")
     for joint in joints:
         _check_field(joint, "joint name")
-    camel = "".join(part.capitalize() for part in leg.split("_"))
+    camel = _camel(leg)
     joints_type = f"tdarc/{camel}LegJoints"
     definition = "\n".join([
         f"# tdarc-hil: the {leg} leg's joints at one control cycle",
@@ -172,13 +305,7 @@ GAINS: Final = MessageType(
     "\n".join([
         "# tdarc-hil: one leg's adaptive gains at one control cycle",
         _HEAD,
-        "float32 beta0_hat    # adaptive gain beta0_hat",
-        "float32 beta1_hat    # adaptive gain beta1_hat",
-        "float32 c            # switching gain c",
-        "float32 s_norm       # ||s||, the sliding variable",
-        "float32 xi_norm      # ||xi||",
-        "float32 at_upper     # gains on an upper bound: bit 0 beta0_hat (ARTDC: c) on beta_max,"
-        " bit 1 beta1_hat on beta_max, bit 2 c on c_max; 0 none",
+        *_GAIN_LINES,
         "",
     ]),
     np.dtype([("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
@@ -191,25 +318,13 @@ TIMING: Final = MessageType(
         "# tdarc-hil: the loop's timing and state at one control cycle",
         *(f"uint8 {name}={value}" for value, name in enumerate(STATE_NAMES)),
         _HEAD,
-        "int64 lateness_ns    # wake-up minus deadline",
-        "int64 compute_ns     # replies in to torque frames out",
-        "int64 end_to_end_ns  # SYNC sent to torque frames sent",
-        "int64 overruns       # overruns so far",
-        "int64 skipped_periods  # periods skipped so far",
-        "uint8 state          # the daemon's state (the constants above)",
+        *_TIMING_LINES,
+        _STATE_LINE,
         "",
     ]),
     np.dtype([("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
               ("timing", "<i8", (len(TIMING_FIELDS),)), ("state", "u1")]),
 )
-
-
-def _blank(mtype: MessageType, recs: NDArray[Any]) -> NDArray[Any]:
-    out = np.empty(recs.shape[0], dtype=mtype.dtype)
-    out["header"] = _HEADER_U32
-    out["cycle"] = recs["cycle"]
-    out["t_ns"] = recs["t_ns"]
-    return out
 
 
 def to_units(values: NDArray[np.float64], per_unit: float, dtype: str
@@ -229,40 +344,53 @@ def to_units(values: NDArray[np.float64], per_unit: float, dtype: str
     return raw.astype(dtype), bad
 
 
-def encode_leg_state(mtype: MessageType, recs: NDArray[Any],
-                     idx: Sequence[int] | slice) -> tuple[NDArray[Any], int]:
-    """State payloads of one leg for a block of ring records (``cycle_dtype``), one per row,
-    and the number of values that the protocol units could not hold (:func:`to_units`).
+def round_significand(values: NDArray[Any], bits: int) -> NDArray[np.float32]:
+    """``values`` as float32 rounded to ``bits`` significant bits (of float32's 24), to nearest,
+    ties to even; zeros, infinities and NaN stay as they are, a value that rounds beyond
+    float32's range becomes infinite (as float32 rounding does)."""
+    out = np.asarray(values, dtype=np.float32).copy()
+    drop = 24 - bits
+    if drop <= 0:
+        return out
+    u = out.view(np.uint32)
+    finite = np.isfinite(out)
+    lsb = (u >> np.uint32(drop)) & np.uint32(1)
+    rounded = ((u + np.uint32((1 << (drop - 1)) - 1) + lsb) >> np.uint32(drop)) << np.uint32(drop)
+    u[finite] = rounded[finite]
+    return out
 
-    ``idx`` selects the leg's joints in the records' joint order.
+
+def encode_cycle(mtype: MessageType, recs: NDArray[Any],
+                 legs: Sequence[Sequence[int]]) -> tuple[NDArray[Any], int]:
+    """Cycle payloads (:func:`cycle_type`) for a block of ring records (``cycle_dtype``), one
+    per row, and the number of joint values that the protocol units could not hold
+    (:func:`to_units`).
+
+    ``legs`` gives, per leg of ``mtype`` in order, its joints' indexes in the records' joint
+    order.
     """
-    out = _blank(mtype, recs)
-    j = out["joints"]
-    q, q_d = recs["q"][:, idx], recs["q_d"][:, idx]
-    j["q_urad"], bad_q = to_units(q, Q_URAD_PER_RAD, "<i4")
-    j["dq_2mrad_s"], bad_dq = to_units(recs["dq"][:, idx], DQ_UNITS_PER_RAD_S, "<i2")
-    j["tau_5mnm"], bad_tau = to_units(recs["tau"][:, idx], TAU_UNITS_PER_NM, "<i2")
-    j["q_d_rad"] = q_d
-    j["dq_d_rad_s"] = recs["dq_d"][:, idx]
-    j["e_rad"] = q_d - q
-    return out, bad_q + bad_dq + bad_tau
-
-
-def encode_gains(recs: NDArray[Any], leg: int) -> NDArray[Any]:
-    """Gains payloads of leg number ``leg`` for a block of ring records."""
-    out = _blank(GAINS, recs)
-    out["gains"] = recs["gains"][:, leg, :]
-    return out
-
-
-def encode_timing(recs: NDArray[Any]) -> NDArray[Any]:
-    """Timing payloads for a block of ring records."""
-    out = _blank(TIMING, recs)
-    t = out["timing"]
-    for k, name in enumerate(TIMING_FIELDS):
-        t[:, k] = recs[name]
-    out["state"] = recs["state"]
-    return out
+    out = np.zeros(recs.shape[0], dtype=mtype.dtype)  # CDR's padding bytes: zero
+    out["header"] = _HEADER_U32
+    for name in _CYCLE_FIELDS:
+        out[name] = recs[name]
+    names = mtype.dtype.names or ()
+    q_all, q_d_all, tau_all = recs["q"], recs["q_d"], recs["tau"]
+    dq_all, dq_d_all = recs["dq"], recs["dq_d"]
+    gains = round_significand(recs["gains"], GAIN_SIGNIFICANT_BITS)  # at_upper (0-7): exact
+    bad = 0
+    for li, idx in enumerate(legs):
+        leg = out[names[3 + len(TIMING_FIELDS) + li]]
+        j = leg["joints"]
+        q, q_d = q_all[:, idx], q_d_all[:, idx]
+        j["q_urad"], n_q = to_units(q, Q_URAD_PER_RAD, "<i4")
+        j["q_d_rad"] = q_d
+        j["e_urad"], n_e = to_units(q_d - q, Q_URAD_PER_RAD, "<i4")
+        j["dq_2mrad_s"], n_dq = to_units(dq_all[:, idx], DQ_UNITS_PER_RAD_S, "<i2")
+        j["dq_d_2mrad_s"], n_dq_d = to_units(dq_d_all[:, idx], DQ_UNITS_PER_RAD_S, "<i2")
+        j["tau_5mnm"], n_tau = to_units(tau_all[:, idx], TAU_UNITS_PER_NM, "<i2")
+        leg["gains"] = gains[:, li, :]
+        bad += n_q + n_e + n_dq + n_dq_d + n_tau
+    return out, bad
 
 
 def decode(mtype: MessageType, payloads: Sequence[bytes]) -> NDArray[Any]:
