@@ -177,8 +177,10 @@ def field_costs(path: Path) -> None:
                     _zero(trial[t][1], leaf)
             cost = (base - _size(trial, times)) / n
             where = f"{len(topics)} channel{'s' if len(topics) > 1 else ''}"
-            if len(leaves) > 1 and legs:
-                where += f", {len(leaves)} fields"
+            if label == "gains, all":
+                where += f", {len(leaves)} values"
+            elif len(leaves) > 1:
+                where += f", {len(leaves)} legs"
             print(f"  {kind:10s} {label:22s} {cost:5.1f} bytes per cycle ({where})")
     empty = {t: (nm, np.zeros_like(a)) for t, (nm, a) in msgs.items()}
     print(f"  every field 0 (record headers, log times): {_size(empty, times) / n:.1f} bytes"

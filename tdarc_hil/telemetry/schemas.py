@@ -19,16 +19,16 @@ Resolutions, each for a physical reason (none below what the daemon measures or 
 - what the bus carries, as the bus carries it: the measured position ``q_urad`` (int32, the
   protocol's 1 urad LSB: the int24 of the STATE frame), the measured velocity ``dq_2mrad_s``
   (int16, 2 mrad/s) and the commanded torque ``tau_5mnm`` (int16, 5 mN m: the TORQUE frame's
-  value), with the scales as constants in the schema (``RAD_PER_Q_URAD``, ...): exact;
+  value), with the scales as constants in the schema (``RAD_PER_URAD``, ...): exact;
 - the desired velocity ``dq_d_2mrad_s`` at the velocity frame's 2 mrad/s, and the tracking
   error ``e_urad`` (= q_d - q, computed in double precision and rounded) at the encoder's
   1 urad: the resolution of the quantities they are compared with;
 - the desired position ``q_d_rad`` float32 (7 significant digits: within 0.06 urad below
-  2 rad):
-  the one value computed from a smooth reference that the analysis needs finer than the
-  encoder, for ``report``'s tracking errors (``q_d - q``; their tables print 1e-4 degree, 1.7
-  urad, and a maximum taken over errors rounded to 1 urad moves that digit in about one cell
-  of eight, where float32 q_d gives the loop's tables digit for digit: ``tests/test_report.py``);
+  2 rad): the one computed value the analysis needs finer than the encoder, for
+  ``report``'s tracking errors (``q_d - q``; their tables print 1e-4 degree, 1.7
+  urad, and a maximum taken over errors rounded to 1 urad moved that digit in 5 cells of a
+  50 s S2 run's tables, where float32 q_d gives the loop's digit for digit:
+  ``tests/test_report.py``);
 - the adaptation (``beta0_hat``, ``beta1_hat``, ``c``, ``s_norm``, ``xi_norm``) float32 rounded
   to 11 significant bits (:func:`round_significand`; IEEE half's precision, 3.3 digits, a
   relative error of at most 2**-11 = 0.05 %, in float32 because ROS 2 messages have no
