@@ -7,7 +7,8 @@ the telemetry worker and compare's per-law processes included) and the host's lo
 and steal time over the runs, because the machine these figures come from is shared.
 A second figure per command, ``loop``, is the in-process lock-step loop alone
 (:func:`tdarc_hil.service.inprocess.run_in_process`, no plots, no recording): its wall time and the
-CPU time of its one thread per simulated cycle.
+CPU time of its one thread per simulated cycle. Where the demo's wall time goes, phase by
+phase: ``benchmarks/demo_phases.py``.
 
 Usage::
 
