@@ -305,16 +305,38 @@ def test_a_bad_zenoh_config_fails_at_start(robot: tuple[RobotConfig, Scenario],
 
 def test_a_lockstep_run_starts_before_its_worker_and_records_every_cycle(
         robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
-    """run_in_process does not wait for the worker: the first cycles wait in the ring, and a
-    ring that fills before the worker is ready waits for it instead of dropping cycles."""
+    """A lock-step run does not wait for its worker (``start(wait=False)``, as
+    ``run_in_process`` starts it): the first cycles wait in the ring, and a ring that fills
+    before the worker is ready makes the loop wait for it instead of dropping cycles."""
     cfg, sc = robot
     path = tmp_path / "run.mcap"
-    run = run_in_process(cfg, sc, 3.0, telemetry=TelemetryOptions(
-        publish=False, record_path=path, ring_cycles=1024))
-    assert run.telemetry["sink"]["cycles_dropped"] == 0
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions(publish=False, record_path=path,
+                                                         ring_cycles=1024),
+                               lockstep=True, wait=False)
+    pid = sink.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)  # still starting: it cannot read the 1024-cycle ring
+
+    def resume_once_the_loop_waits() -> None:
+        seen, since, give_up = -1, time.monotonic(), time.monotonic() + 60.0
+        # the ring full and nothing written for a while: the loop waits (or drops)
+        while (seen < 1024 or time.monotonic() - since < 0.3) and time.monotonic() < give_up:
+            if sink.written != seen:
+                seen, since = sink.written, time.monotonic()
+            time.sleep(0.01)
+        os.kill(pid, signal.SIGCONT)
+
+    resumer = threading.Thread(target=resume_once_the_loop_waits)
+    resumer.start()
+    try:
+        run = run_in_process(cfg, sc, 2.0, telemetry=sink)
+    finally:
+        resumer.join()
+    assert run.daemon.cycle == 2000
+    assert sink.dropped == 0 and sink.written == 2000
     rec = read_run(path)
     assert rec.complete and rec.lost == ""
-    assert rec.cycles.tolist() == list(range(run.daemon.cycle))
+    assert rec.cycles.tolist() == list(range(2000))
     assert np.array_equal(rec.recorder.view("t_s"), run.recorder.view("t_s"))
 
 
