@@ -25,6 +25,8 @@ import pytest
 from harness import systemd_sandbox
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import load_robot
+from tdarc_hil.telemetry.sink import free_loopback_port
+from tests.helpers.configs import variant
 
 SYSTEMD = config_path("ccub.toml").parent / "systemd"
 UNIT = SYSTEMD / "tdarc-hil.service"
@@ -84,14 +86,25 @@ def test_the_security_exposure_stays_low(tmp_path: Path) -> None:
 def _daemon_under_systemd(tmp_path: Path, interface: str, channels: str,
                           results: tuple[str, ...] = ("success exited 0",)) -> tuple[
         dict[str, Any], dict[str, str], systemd_sandbox.UnitRun]:
-    port = 17000 + (hash(str(tmp_path)) % 1000)
-    cmd = (f"{TDARC_HIL} run --interface {interface} --channel {channels} --seconds 2"
-           " --rt-priority 80 --mlockall --control-socket /run/tdarc-hil/ccub.sock"
-           f" --summary /run/tdarc-hil/summary.json --telemetry --telemetry-port {port}"
+    # the unit's RuntimeDirectory is the work folder's tdarc-hil/ (PrivateTmp= hides tmp_path):
+    # the config goes there. Its overrun limit is the most the config allows: the sandbox is
+    # what is checked, and a shared host that holds up the 1 kHz loop (FIFO 80 or not: a
+    # busy VM's vCPU is not there to run it) faulted the run with OVERRUNS (exit 3) now and
+    # then; the summary still reports every overrun, and the test prints them
+    (tmp_path / "daemon" / "tdarc-hil").mkdir(parents=True)
+    variant(tmp_path / "daemon" / "tdarc-hil", ("max_overruns = 20 ", "max_overruns = 499 "),
+            name="ccub.toml")
+    cmd = (f"{TDARC_HIL} run --config /run/tdarc-hil/ccub.toml --interface {interface}"
+           f" --channel {channels} --seconds 2 --rt-priority 80 --mlockall"
+           " --control-socket /run/tdarc-hil/ccub.sock --summary /run/tdarc-hil/summary.json"
+           f" --telemetry --telemetry-port {free_loopback_port()}"
            " --record /run/tdarc-hil/run.mcap")
     run = systemd_sandbox.run_unit(cmd, tmp_path / "daemon")
-    assert run.result in results, (run.result, run.service_log, run.manager_log[-3000:])
+    assert run.result in results, (f"{run.result}\n--- service log:\n{run.service_log}"
+                                   f"\n--- manager log:\n{run.manager_log[-3000:]}")
     summary = json.loads((run.runtime_dir / "summary.json").read_text())
+    print(f"\nsandboxed run: {summary['cycle']} cycles, {summary['overruns']} overruns,"  # noqa: T201 - the host's timing, reported
+          f" {summary['skipped_periods']} skipped, fault {summary['fault']}")
     probe_cmd = f"{sys.executable} {Path(systemd_sandbox.__file__).with_name('sandbox_probe.py')}"
     probed = systemd_sandbox.run_unit(probe_cmd, tmp_path / "probe")
     assert probed.result == "success exited 0", (probed.result, probed.service_log)
