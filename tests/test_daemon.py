@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -261,6 +262,27 @@ def test_shutdown_offers_its_frames_again_to_a_full_transmit_queue(r: Rig) -> No
     r.daemon.shutdown()
     assert len(refused) == 5
     for leg in r.boards.drain():  # nothing lost, in order: zero disabled torque, then DISARM
+        assert isinstance(leg[-2], p.TorqueFrame)
+        assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
+        assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
+
+
+def test_a_host_that_stalls_the_shutdown_does_not_cost_it_its_final_frames(
+    r: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a loaded host (a guest in User-Mode Linux, say) that holds the daemon up for 0.2 s
+    # between two looks at the queue: the kernel drains it meanwhile, so the next try sends;
+    # a deadline of 100 ms gave up on the zero torque frame after one stall and sent DISARM
+    # after a still enabled torque
+    r.run_to_running()
+    r.cycle(q_rad=0.05)
+    refused = _refusing(r.daemon.legs[0].bus, 3)
+    clock = iter(range(10**6))
+    with monkeypatch.context() as m:
+        m.setattr(time, "monotonic", lambda: 0.2 * next(clock))
+        r.daemon.shutdown()
+    assert len(refused) == 3
+    for leg in r.boards.drain():
         assert isinstance(leg[-2], p.TorqueFrame)
         assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
         assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM

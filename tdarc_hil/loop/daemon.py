@@ -101,8 +101,11 @@ _STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
 _STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
-#: How long the shutdown offers each of its final frames to a full transmit queue again
-_FINAL_FRAME_RETRY_S = 0.1
+#: How often, and how far apart, the shutdown offers each of its final frames to a full
+#: transmit queue again (about 100 ms on a running host; tries, not a deadline: a host that
+#: stalls the daemon meanwhile does not use them up before the kernel has drained the queue)
+_FINAL_FRAME_TRIES = 100
+_FINAL_FRAME_GAP_S = 0.001
 #: Cycles between two :class:`CounterSnapshot` events (10 Hz at 1 kHz).
 COUNTERS_EVERY_CYCLES = 100
 
@@ -1104,11 +1107,11 @@ class Daemon:
             self.latency.close()
 
     def _send_final(self, leg: Leg, what: str, can_id: int, data: bytes) -> None:
-        """Send one of the shutdown's frames, offered to a full transmit queue again for
-        :data:`_FINAL_FRAME_RETRY_S`: a cycle's frame may be dropped (the next cycle sends fresh
-        values), these are the last the boards get."""
-        give_up = time.monotonic() + _FINAL_FRAME_RETRY_S
-        while True:
+        """Send one of the shutdown's frames, offered to a full transmit queue again
+        :data:`_FINAL_FRAME_TRIES` times, :data:`_FINAL_FRAME_GAP_S` apart: a cycle's frame may
+        be dropped (the next cycle sends fresh values), these are the last the boards get."""
+        started = time.monotonic()
+        for _ in range(_FINAL_FRAME_TRIES + 1):
             try:
                 if leg.bus.send(can_id, data):
                     return
@@ -1116,12 +1119,11 @@ class Daemon:
                 log.warning("could not send the shutdown's %s on %s: %s", what, leg.cfg.channel,
                             err)
                 return
-            if time.monotonic() >= give_up:
-                log.error("could not send the shutdown's %s on %s: its transmit queue stayed"
-                          " full for %.0f ms; the boards' watchdog is what disables them now",
-                          what, leg.cfg.channel, _FINAL_FRAME_RETRY_S * 1e3)
-                return
-            time.sleep(0.001)
+            time.sleep(_FINAL_FRAME_GAP_S)
+        log.error("could not send the shutdown's %s on %s: its transmit queue stayed full"
+                  " through %d tries over %.0f ms; the boards' watchdog is what disables them"
+                  " now", what, leg.cfg.channel, _FINAL_FRAME_TRIES + 1,
+                  (time.monotonic() - started) * 1e3)
 
 
 def _counters_dict(c: FrameCounters) -> dict[str, int]:
