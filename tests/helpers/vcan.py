@@ -31,6 +31,7 @@ __all__ = [
     "Procs",
     "read_candump",
     "stop_candump",
+    "wait_running",
     "wait_state",
 ]
 
@@ -135,6 +136,16 @@ def stop_candump(proc: Proc) -> list[Captured]:
     proc.popen.send_signal(signal.SIGINT)
     proc.wait(10)
     return read_candump(proc.log)
+
+
+def wait_running(daemon: Proc, timeout_s: float = START_TIMEOUT_S) -> None:
+    """Until the daemon has logged its change to RUNNING (every board enabled).
+
+    Its log, not a status polled every 0.1 s: a guest that a loaded host stalls for a second
+    can let the run reach RUNNING and fault (stale feedback) between two polls, and the test
+    then waited for a state that had come and gone.
+    """
+    daemon.wait_for(r"state \w+ -> RUNNING", timeout_s)
 
 
 def wait_state(sock: Path, state: str, timeout_s: float = START_TIMEOUT_S) -> dict[str, object]:

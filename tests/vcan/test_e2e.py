@@ -31,6 +31,7 @@ from tests.helpers.vcan import (
     Proc,
     Procs,
     stop_candump,
+    wait_running,
     wait_state,
 )
 
@@ -141,7 +142,7 @@ def start_running(procs: Procs, tmp_path: Path) -> tuple[Proc, Proc, Path]:
     procs.emulator("--config", str(cfg))
     sock = tmp_path / "ctl.sock"
     daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock))
-    wait_state(sock, "RUNNING")
+    wait_running(daemon)
     return dump, daemon, sock
 
 
@@ -156,10 +157,13 @@ def test_sigterm_leaves_zero_disabled_torque_and_disarm_last(procs: Procs,
         sent = [p.decode(f.can_id, f.data) for f in frames
                 if f.channel == channel and f.can_id in (p.TORQUE_BASE, p.COMMAND_ID)]
         torques = [f for f in sent if isinstance(f, p.TorqueFrame)]
-        assert any(t.enable and any(t.tau_nm) for t in torques)  # it was really running
-        assert isinstance(sent[-2], p.TorqueFrame)
-        assert sent[-2].tau_nm == (0.0, 0.0, 0.0) and not sent[-2].enable
-        assert isinstance(sent[-1], p.CommandFrame) and sent[-1].command is p.Command.DISARM
+        # the daemon's log says why where these fail (a final frame refused, a fault)
+        why = f"{channel}: last frames {sent[-3:]}; daemon log:\n{daemon.text()}"
+        assert any(t.enable and any(t.tau_nm) for t in torques), why  # it was really running
+        assert isinstance(sent[-2], p.TorqueFrame), why
+        assert sent[-2].tau_nm == (0.0, 0.0, 0.0) and not sent[-2].enable, why
+        assert isinstance(sent[-1], p.CommandFrame), why
+        assert sent[-1].command is p.Command.DISARM, why
 
 
 def test_sigkill_boards_latch_their_watchdog_and_stop_applying_torque(

@@ -35,7 +35,7 @@ from drivers.bus import (
 )
 from tdarc_hil.service.ctlsocket import request
 from tests.helpers.configs import IN_UML, WATCHDOG_S, relaxed_config
-from tests.helpers.vcan import VCAN0, Proc, Procs, wait_state
+from tests.helpers.vcan import VCAN0, Proc, Procs, wait_running, wait_state
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -112,8 +112,19 @@ def start(procs: Procs, cfg: Path, tmp_path: Path, *extra: str) -> tuple[Proc, P
     sock, summary = tmp_path / "ctl.sock", tmp_path / "summary.json"
     daemon = procs.daemon("--config", str(cfg), "--arm", "--control-socket", str(sock),
                           "--summary", str(summary), *extra)
-    wait_state(sock, "RUNNING")
+    wait_running(daemon)
     return daemon, sock, summary
+
+
+def stalled_past_the_watchdog(s: dict[str, Any], period_s: float) -> bool:
+    """Whether the daemon's own loop, by its summary, stood still long enough before its
+    first fault that the boards' watchdog (:data:`WATCHDOG_S`) was right to latch: its worst
+    late cycle, at or before the fault, left a gap between two torque frames (its delay plus
+    a period) of at least the watchdog time."""
+    worst = s["late_cycles"]["worst"]
+    first_fault = s["faults"][0]["cycle"] if s["faults"] else None
+    return (worst is not None and first_fault is not None and worst["cycle"] <= first_fault
+            and worst["delay_ms"] * 1e-3 + period_s >= WATCHDOG_S)
 
 
 # -- (a) ENOBUFS bursts ------------------------------------------------------------------------
@@ -152,7 +163,8 @@ def test_enobufs_bursts_are_counted_short_ones_ride_through_long_ones_fault_for_
     print(f"\nshort ENOBUFS burst on {VCAN0}: {refused} sends refused,"
           f" {right['missed_replies'] - counters(before, 'right')['missed_replies']}"
           " replies missed, state", after["state"])
-    assert after["state"] == "RUNNING" and after["fault"] is None, after
+    assert after["state"] == "RUNNING" and after["fault"] is None, (
+        after["fault"], after["late_cycles"]["worst"], after["legs"]["right"])
     assert refused > 0
     assert after["legs"]["right"]["bus"]["tx_dropped"] >= refused  # the bus counts them too
     assert left["tx_failed"] == counters(before, "left")["tx_failed"]  # the other bus is fine
@@ -263,9 +275,14 @@ def test_a_flood_of_unrelated_ids_is_filtered_by_the_kernel_and_changes_nothing(
     assert_schedule_followed_the_clock(s)
     if IN_UML:
         # the single-CPU guest stalls the emulator for a second at times, flood or not
-        # (seen in the quiet window too): that is stale feedback, safely latched, and the
-        # only fault allowed there
-        assert {f["reason"] for f in s["faults"]} <= {"STALE_FEEDBACK"}, s["faults"]
+        # (seen in the quiet window too): that is stale feedback, safely latched. A loaded
+        # host stalls the daemon's loop as well: a board's watchdog is then allowed only where
+        # the daemon's own figures show its loop stood still for the watchdog time (a
+        # BOARD_WATCHDOG fault at load 7 had its right leg at 247 overruns in the quiet 3 s)
+        allowed = {"STALE_FEEDBACK"}
+        if stalled_past_the_watchdog(s, period_of(cfg)):
+            allowed.add("BOARD_WATCHDOG")
+        assert {f["reason"] for f in s["faults"]} <= allowed, (s["faults"], s["late_cycles"])
     else:
         assert after["state"] == "RUNNING" and after["fault"] is None, after
         assert s["faults"] == []
