@@ -73,7 +73,7 @@ noting(sink.TelemetrySink, "close", after="recording closed")
 noting(plots.PlotJob, "result", after="plots written")
 from tdarc_hil.cli.main import main
 try:
-    code = main(sys.argv[1:])
+    code = main()  # as the program: its arguments from sys.argv
 finally:
     with open(os.environ["DEMO_PHASES_OUT"], "w") as f:
         json.dump(marks, f)

@@ -8,6 +8,7 @@ Each command module exposes ``NAME``, ``HELP``, ``add_arguments(parser)`` and
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import logging
 import os
@@ -130,6 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # no command renders MuJoCo: without this its import loads GLFW for a renderer nobody
     # uses (about 0.1 s of every emulator command's start); a MUJOCO_GL given is kept
     os.environ.setdefault("MUJOCO_GL", "disable")
+    program = argv is None  # the program itself (not a caller's main([...])): it exits next
     if argv is None:
         argv = sys.argv[1:]
     parser = build_parser(argv)
@@ -143,6 +145,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
+    finally:
+        if program:
+            # the command has closed what it opened; the interpreter's exit would otherwise
+            # run a last garbage collection over every object the command made (numpy,
+            # MuJoCo, the run's data: about 0.1 s of a demo's end) for nothing
+            gc.freeze()
 
 
 if __name__ == "__main__":
