@@ -163,8 +163,16 @@ def test_enobufs_bursts_are_counted_short_ones_ride_through_long_ones_fault_for_
     print(f"\nshort ENOBUFS burst on {VCAN0}: {refused} sends refused,"
           f" {right['missed_replies'] - counters(before, 'right')['missed_replies']}"
           " replies missed, state", after["state"])
-    assert after["state"] == "RUNNING" and after["fault"] is None, (
-        after["fault"], after["late_cycles"]["worst"], after["legs"]["right"])
+    if after["state"] != "RUNNING" or after["fault"] is not None:
+        # what the emulator says of its own stalls (its dropped time) goes with the failure:
+        # a guest that a loaded host stalls for a second faults the run, burst or not
+        emulator = next(proc for proc in procs.procs if proc.name == "sim-joints")
+        emulator.popen.send_signal(signal.SIGTERM)
+        emulator.wait(30)
+        stopped = re.findall(r".*emulator stopped.*", emulator.text())
+        pytest.fail(f"the short burst ({refused} sends refused) left the run {after['state']}:"
+                    f" {after['fault']}; the daemon's worst late cycle"
+                    f" {after['late_cycles']['worst']}; {stopped}")
     assert refused > 0
     assert after["legs"]["right"]["bus"]["tx_dropped"] >= refused  # the bus counts them too
     assert left["tx_failed"] == counters(before, "left")["tx_failed"]  # the other bus is fine
