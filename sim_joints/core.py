@@ -260,11 +260,13 @@ class EmulatorCore:
     def step(self, dt_ns: int) -> None:
         """One physics step of ``dt_ns`` with the torques the boards apply now."""
         tau = self.tau
-        tau[:] = applied_torques(self.boards)
+        applied = applied_torques(self.boards)
+        tau[:] = applied
         whole = dt_ns == self.period_ns
         drives = self.drives
-        motor = (tau if drives is None or not drives.params.transport_delay_periods
-                 else drives.delayed(tau, 1 if whole else self.physics.substeps))
+        motor: FloatArray | list[float] = (
+            applied if drives is None or not drives.params.transport_delay_periods
+            else drives.delayed(tau, 1 if whole else self.physics.substeps))
         if whole:
             self.physics.step(motor)
         else:
