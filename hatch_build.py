@@ -1,13 +1,14 @@
-"""The wheel's build hook: ship the compiled control kernel when it is built from this source.
+"""The wheel's build hook: ship the compiled modules when they are built from this source.
 
-``scripts/build_kernel.py`` compiles ``tdarc_hil/control/kernel.py`` with mypyc beside it and
-stamps the SHA-256 of the source it compiled (``scripts/setup.sh`` runs it). This hook runs
-the same script (it does nothing when the build is up to date, and warns and builds nothing
-without a C compiler, the Python headers or mypyc), then puts the compiled modules and their
-stamp into the wheel, which is then a platform wheel for this interpreter
-(``cp311-cp311-linux_x86_64``, say). Without a build from exactly this source the wheel stays
-pure Python and the kernel runs interpreted where it is installed: ``kernel.describe()`` and
-``tdarc-hil bench --json`` say which one runs.
+``scripts/build_compiled.py`` compiles each module of :data:`tdarc_hil.base.compiled.MODULES`
+(the control kernel, ``tdarc_hil/control/kernel.py``, among them) with mypyc beside its source
+and stamps the SHA-256 of the source it compiled (``scripts/setup.sh`` runs it). This hook
+runs the same script (it does nothing when the builds are up to date, and warns and builds
+nothing without a C compiler, the Python headers or mypyc), then puts the compiled modules and
+their stamps into the wheel, which is then a platform wheel for this interpreter
+(``cp311-cp311-linux_x86_64``, say). Unless every module has a build from exactly its source
+the wheel stays pure Python and they run interpreted where it is installed:
+``tdarc_hil.base.compiled.status`` and ``tdarc-hil bench --json`` say which one runs.
 """
 
 from __future__ import annotations
@@ -28,21 +29,23 @@ class KernelBuildHook(BuildHookInterface):  # type: ignore[type-arg]
     def initialize(self, version: str, build_data: dict[str, Any]) -> None:
         if self.target_name != "wheel" or version == "editable":
             return  # an editable install imports the build beside the source as it is
-        script = Path(self.root) / "scripts" / "build_kernel.py"
+        script = Path(self.root) / "scripts" / "build_compiled.py"
         if not script.is_file():
             return  # an sdist without the script: a pure-Python wheel
         subprocess.run([sys.executable, str(script)], cwd=self.root, check=True)
-        spec = importlib.util.spec_from_file_location("build_kernel", script)
+        spec = importlib.util.spec_from_file_location("build_compiled", script)
         assert spec is not None and spec.loader is not None
         build = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(build)
         if not build.up_to_date():
             self.app.display_warning(
-                "no compiled control kernel built from this kernel.py: a pure-Python wheel,"
-                " whose kernel runs interpreted (about 4x slower per sample)")
+                "not every compiled module built from its source: a pure-Python wheel, whose"
+                " control kernel runs interpreted (about 4x slower per sample)")
             return
         suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"  # this interpreter's only
-        for path in [*(p for p in build.built() if p.name.endswith(suffix)), build.STAMP]:
-            build_data["force_include"][str(path)] = f"tdarc_hil/control/{path.name}"
+        root = Path(self.root)
+        for path in build.built():
+            if path.name.endswith((suffix, ".sha256")):  # this interpreter's builds only
+                build_data["force_include"][str(path)] = path.relative_to(root).as_posix()
         build_data["pure_python"] = False
         build_data["infer_tag"] = True

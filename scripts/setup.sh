@@ -7,7 +7,7 @@
 #                              (candump), iproute2 (ip) and a C compiler (for the harness's
 #                              small preload shim, scripts/uml/xstate_shim.c)
 #   --force                    reinstall the project into the venv even if nothing changed,
-#                              and recompile the control kernel
+#                              and recompile the compiled modules (the control kernel, ...)
 #
 # System packages are installed only when missing and only as root (apt-get update runs at
 # most once per call); without root the missing ones are listed and the vcan tests will skip.
@@ -108,10 +108,10 @@ else
     log "$VENV is up to date with pyproject.toml"
 fi
 
-# --- the compiled control kernel (tdarc_hil/control/kernel.py through mypyc) -------------------
-# Skipped when already built from this kernel.py; without a C compiler or the Python headers
-# it warns and the interpreted kernel runs; a failed build where both exist is an error.
+# --- the compiled modules (tdarc_hil.base.compiled.MODULES, the control kernel first, mypyc) ----
+# Each skipped when already built from its source; without a C compiler or the Python headers
+# it warns and the interpreted modules run; a failed build where both exist is an error.
 build_args=()
 [[ "$force" == 1 ]] && build_args+=(--force)
-"$VENV/bin/python" "$ROOT/scripts/build_kernel.py" ${build_args[@]+"${build_args[@]}"}
+"$VENV/bin/python" "$ROOT/scripts/build_compiled.py" ${build_args[@]+"${build_args[@]}"}
 log "done"

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import json
 import math
 import subprocess
 import sys
@@ -11,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path, resolve_named
-from tdarc_hil.control import kernel
 from tdarc_hil.model.config import BusInterface, FaultTorque, load_robot
 from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
 from tests.helpers.configs import variant
@@ -190,22 +192,24 @@ def test_the_wheel_ships_the_configs_the_dbc_and_the_model(
         capture_output=True, text=True, check=True, cwd=tmp_path,
     ).stdout.strip()
     assert out == str(unpacked / "tdarc_hil" / "_configs")
-    # the control kernel: compiled in the wheel when this checkout runs a compiled build of
-    # exactly its kernel.py (scripts/setup.sh made one), interpreted otherwise
+    # the compiled modules (the control kernel, ...): compiled in the wheel when this checkout
+    # runs a compiled build of exactly each source (scripts/setup.sh made them), else none
     monkeypatch.delenv("TDARC_KERNEL", raising=False)
-    shipped = subprocess.run(
-        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]);"
-         " import tdarc_hil.control.kernel as k; print(k.IMPLEMENTATION, k.__file__)",
-         str(unpacked)],
+    shipped = json.loads(subprocess.run(
+        [sys.executable, "-c", "import importlib, json, sys; sys.path.insert(0, sys.argv[1]);"
+         " from tdarc_hil.base import compiled;"
+         " print(json.dumps({m: [importlib.import_module(m).__file__, compiled.status[m]]"
+         " for m in compiled.MODULES}))", str(unpacked)],
         capture_output=True, text=True, check=True, cwd=tmp_path,
-    ).stdout.split()
-    assert shipped[1] == str(unpacked / "tdarc_hil" / "control" / "kernel.py")
-    source = Path(kernel.__file__)
-    if kernel.compiled_build(source, source.with_name(kernel.STAMP_NAME))[0] is not None:
-        assert shipped[0] == "compiled", wheel.name
+    ).stdout)
+    here = {m: compiled.load(m, str(importlib.import_module(m).__file__))[0] is not None
+            for m in compiled.MODULES}
+    for module, (path, why) in shipped.items():
+        assert path == str(unpacked.joinpath(*module.split(".")).with_suffix(".py"))
+        assert why.startswith("compiled" if all(here.values()) else "interpreted"), why
+    if all(here.values()):
         assert not wheel.name.endswith("-none-any.whl"), wheel.name  # a platform wheel
     else:
-        assert shipped[0] == "interpreted"
         assert wheel.name.endswith("-py3-none-any.whl"), wheel.name
 
 

@@ -12,8 +12,11 @@ assert that they happened.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import math
 import os
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +25,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import ParameterError
 from tdarc_hil.control import kernel
 from tdarc_hil.control.estimation import DelayEstimator
@@ -398,7 +402,7 @@ def wild_samples(draw: st.DrawFn, n: int) -> list[Sample]:
 @settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_compiled_kernel_is_its_interpreted_source_bit_for_bit(data: st.DataObject) -> None:
-    """Compiled by scripts/build_kernel.py (CI builds it: there a missing build fails), the
+    """Compiled by scripts/build_compiled.py (CI builds it: there a missing build fails), the
     kernel must compute what its source interpreted computes: the same doubles, the same
     state and branch, the same refusals, for any parameters, state and input."""
     assert TWIN is not None, kernel.describe()
@@ -425,27 +429,47 @@ def test_the_compiled_kernel_is_its_interpreted_source_bit_for_bit(data: st.Data
 
 def test_a_compiled_build_of_another_source_is_not_used(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The compiled module runs only if the stamp beside it is this source's SHA-256."""
+    """A compiled module runs only if the stamp beside it is its source's SHA-256."""
     monkeypatch.delenv("TDARC_KERNEL", raising=False)
     source = tmp_path / "kernel.py"
     source.write_text("# another version of the kernel\n")
-    stamp = tmp_path / kernel.STAMP_NAME
+    stamp = compiled.stamp_path(source)
+    assert stamp.name == "_kernel_compiled.sha256"
     stamp.write_text("0" * 64 + "\n")
-    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control.laws")
+    build, why = compiled.compiled_build(source, stamp, "tdarc_hil.control.laws")
     assert build is None and "was built from another kernel.py" in why
     stamp.write_text(hashlib.sha256(source.read_bytes()).hexdigest() + "\n")
-    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control.laws")
+    build, why = compiled.compiled_build(source, stamp, "tdarc_hil.control.laws")
     assert build is not None and why.startswith("compiled")
     stamp.unlink()
-    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control.laws")
+    build, why = compiled.compiled_build(source, stamp, "tdarc_hil.control.laws")
     assert build is None and "without its stamp" in why
-    build, why = kernel.compiled_build(source, stamp, module="tdarc_hil.control._no_such")
+    build, why = compiled.compiled_build(source, stamp, "tdarc_hil.control._no_such")
     assert build is None and why.startswith("interpreted: no compiled build")
 
 
-def test_the_environment_can_ask_for_the_interpreted_kernel(
+def test_every_compiled_module_is_named_and_reported_alike() -> None:
+    assert compiled.compiled_name("tdarc_hil.control.kernel") == kernel.COMPILED_MODULE == (
+        "tdarc_hil.control._kernel_compiled")
+    assert "tdarc_hil.control.kernel" in compiled.MODULES
+    for module in compiled.MODULES:
+        importlib.import_module(module)
+        assert compiled.status[module].startswith(("compiled (mypyc): ", "interpreted: "))
+    assert compiled.status["tdarc_hil.control.kernel"] == kernel.describe()
+    assert kernel.describe().startswith(kernel.IMPLEMENTATION)
+
+
+def test_the_environment_can_ask_for_every_interpreted_module(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("TDARC_KERNEL", "interpreted")
-    here = Path(kernel.__file__)
-    assert kernel.compiled_build(here, here.with_name(kernel.STAMP_NAME)) == (
-        None, "interpreted: TDARC_KERNEL=interpreted")
+    for module in compiled.MODULES:
+        source = Path(importlib.import_module(module).__file__ or "")
+        assert compiled.load(module, str(source)) == (
+            None, "interpreted: TDARC_KERNEL=interpreted")
+    # and in a fresh interpreter, every module is its source
+    out = subprocess.run(
+        [sys.executable, "-c", "import importlib, sys; from tdarc_hil.base import compiled;"
+         " [importlib.import_module(m) for m in compiled.MODULES];"
+         " print(sorted(set(compiled.status.values())))"],
+        capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "['interpreted: TDARC_KERNEL=interpreted']"

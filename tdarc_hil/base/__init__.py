@@ -1,6 +1,8 @@
 """The shared base of every package of the project: errors, the strict input reader, optional
 parts, shipped files.
 
+* :mod:`tdarc_hil.base.compiled`: The compiled builds of the hot modules and the one rule for
+  using one.
 * :mod:`tdarc_hil.base.errors`: The project's exception tree.
 * :mod:`tdarc_hil.base.extras`: The optional parts of the install and the one-line error when one
   is missing.

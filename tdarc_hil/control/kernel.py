@@ -21,13 +21,14 @@ KD, the robot's case, runs :meth:`LegKernel._step3`, the same operations in the 
 unrolled on local variables: bit for bit the general path (a test holds them equal), at about
 60 % of its cost.
 
-Compiled build. The same source, compiled by mypyc (``scripts/build_kernel.py``, which
+Compiled build. The same source, compiled by mypyc (``scripts/build_compiled.py``, which
 ``scripts/setup.sh`` runs where a C compiler and the Python headers exist), runs a sample in
 about a quarter of the interpreted time: every float of the hot path is typed, so the
 compiled code keeps it unboxed. The module is one source either way: on import it looks for
 the compiled copy of itself, :data:`COMPILED_MODULE`, and uses its :class:`LegKernel` only if
-the SHA-256 recorded beside it at the build is this file's (a build of another version of the
-source is never run); otherwise, or with ``TDARC_KERNEL=interpreted`` in the environment, the
+the SHA-256 recorded beside it at the build is this file's (:func:`tdarc_hil.base.compiled.load`,
+the rule of every compiled module; a build of another version of the source is never run);
+otherwise, or with ``TDARC_KERNEL=interpreted`` in the environment, the
 interpreted class below runs. :data:`IMPLEMENTATION` says which; :func:`describe` says why (the
 daemon logs it, ``bench --json`` reports it). Both do the same IEEE double operations in the
 same order (the build adds ``-ffp-contract=off``, so that no multiply-add is fused);
@@ -36,15 +37,11 @@ same order (the build adds ``-ffp-contract=off``, so that no multiply-add is fus
 
 from __future__ import annotations
 
-import hashlib
-import importlib
-import importlib.util
 import math
-import os
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, Final
 
+from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import ParameterError
 from tdarc_hil.control import laws
 from tdarc_hil.control.estimation import lowpass_gain
@@ -613,40 +610,13 @@ class LegKernel:
 
 # -- the compiled build (module docstring) ---------------------------------------------------
 
-#: The compiled copy of this source (``scripts/build_kernel.py``), beside it in the package.
-COMPILED_MODULE: Final = "tdarc_hil.control._kernel_compiled"
-#: Beside the compiled module: the SHA-256 (hex) of the ``kernel.py`` it was compiled from.
-STAMP_NAME: Final = "_kernel_compiled.sha256"
+#: The compiled copy of this source (``scripts/build_compiled.py``), beside it in the package.
+COMPILED_MODULE: Final = compiled.compiled_name("tdarc_hil.control.kernel")
 #: The interpreted class, whichever build :data:`LegKernel` names after the import.
 InterpretedLegKernel = LegKernel
 #: ``"compiled"`` or ``"interpreted"``: which build :class:`LegKernel` is.
 IMPLEMENTATION = "interpreted"
 _why = "this is the compiled build"
-
-
-def compiled_build(source: Path, stamp: Path, module: str = COMPILED_MODULE) -> tuple[Any, str]:
-    """The compiled module built from exactly ``source`` (per ``stamp``), or None, and why."""
-    if os.environ.get("TDARC_KERNEL", "") == "interpreted":
-        return None, "interpreted: TDARC_KERNEL=interpreted"
-    try:
-        spec = importlib.util.find_spec(module)
-    except (ImportError, ValueError):
-        spec = None
-    if spec is None or spec.origin is None:
-        return None, "interpreted: no compiled build (bash scripts/setup.sh builds one)"
-    try:
-        built_from = stamp.read_text().strip()
-        digest = hashlib.sha256(source.read_bytes()).hexdigest()
-    except OSError as err:
-        return None, f"interpreted: compiled build {spec.origin} without its stamp ({err})"
-    if built_from != digest:
-        return None, (f"interpreted: the compiled build {spec.origin} was built from another"
-                      f" {source.name} (bash scripts/setup.sh rebuilds it)")
-    try:
-        compiled = importlib.import_module(module)
-    except ImportError as err:
-        return None, f"interpreted: compiled build {spec.origin} does not load ({err})"
-    return compiled, f"compiled (mypyc): {spec.origin}"
 
 
 def describe() -> str:
@@ -655,7 +625,6 @@ def describe() -> str:
 
 
 if __name__ == "tdarc_hil.control.kernel":  # this source, interpreted (not its compiled copy)
-    _here = Path(__file__)
-    _compiled, _why = compiled_build(_here, _here.with_name(STAMP_NAME))
+    _compiled, _why = compiled.load(__name__, __file__)
     if _compiled is not None:
         globals().update(LegKernel=_compiled.LegKernel, IMPLEMENTATION="compiled")

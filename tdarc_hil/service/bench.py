@@ -42,6 +42,7 @@ from typing import Any
 
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
+from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import TdarcError
 from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import DaemonState
@@ -491,8 +492,10 @@ def bench(
             "cpus_online": os.cpu_count(), "python": platform.python_version(),
             "kernel": platform.release(), "in_uml": bool(os.environ.get("TDARC_IN_UML")),
             "spin_us": spin_us, "telemetry": telemetry is not None, **rt.as_dict(),
-            # which build of the control kernel ran: "compiled" (mypyc) or "interpreted"
+            # which build of the control kernel ran: "compiled" (mypyc) or "interpreted"; and
+            # of every compiled module (tdarc_hil.base.compiled.MODULES), why
             "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.describe(),
+            "compiled_modules": dict(compiled.status),
             "responders": "none (echo)" if responder is None else responder.describe(),
         },
     }

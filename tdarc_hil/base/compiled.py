@@ -1,0 +1,85 @@
+"""The compiled builds of the project's hot modules: which exist, and the one rule for using one.
+
+A few modules of plain float code (:data:`MODULES`) are compiled by mypyc
+(``scripts/build_compiled.py``, which ``scripts/setup.sh`` runs where a C compiler and the Python
+headers exist). Each build is a byte-for-byte copy of its source compiled beside it as
+``_<name>_compiled`` (:func:`compiled_name`), with the SHA-256 of the source it was built from
+in ``_<name>_compiled.sha256`` (:func:`stamp_path`). The source stays the one definition: on
+import it asks :func:`load` for its compiled copy, which is used only when that stamp is the
+source's own hash (a build of another version of the source never runs); otherwise, or with
+``TDARC_KERNEL=interpreted`` in the environment (for every module alike), the interpreted
+source runs, and :func:`load` says why in one line. The builds use ``-ffp-contract=off`` (no
+fused multiply-add), so a compiled module does its source's IEEE double operations in the same
+order: the tests hold each pair bit for bit equal.
+
+This module imports nothing of the project (the build script reads :data:`MODULES` from it
+without importing the package).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import os
+from pathlib import Path
+from types import ModuleType
+from typing import Final
+
+#: The modules with a compiled build, bottom layer first. A source's module body ends with
+#: ``load(__name__, __file__)`` (guarded so that the compiled copy does not run it).
+MODULES: Final = ("tdarc_hil.control.kernel",)
+
+#: ``TDARC_KERNEL=interpreted`` in the environment: every module runs its interpreted source.
+ENV: Final = "TDARC_KERNEL"
+
+#: What each module loaded by :func:`load` runs, ``"compiled (mypyc): <path>"`` or
+#: ``"interpreted: <why>"`` (``bench --json`` reports it, the daemon logs it).
+status: dict[str, str] = {}
+
+
+def compiled_name(module: str) -> str:
+    """The compiled copy of ``module``: ``a.b.c`` -> ``a.b._c_compiled``."""
+    package, _, name = module.rpartition(".")
+    return f"{package}._{name}_compiled" if package else f"_{name}_compiled"
+
+
+def stamp_path(source: Path) -> Path:
+    """Beside the compiled copy of ``source``: the SHA-256 (hex) of the source it was built
+    from."""
+    return source.with_name(f"_{source.stem}_compiled.sha256")
+
+
+def compiled_build(source: Path, stamp: Path, module: str) -> tuple[ModuleType | None, str]:
+    """The compiled module ``module`` if it was built from exactly ``source`` (per ``stamp``),
+    else None; and why, in one line."""
+    if os.environ.get(ENV, "") == "interpreted":
+        return None, f"interpreted: {ENV}=interpreted"
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or spec.origin is None:
+        return None, "interpreted: no compiled build (bash scripts/setup.sh builds one)"
+    try:
+        built_from = stamp.read_text().strip()
+        digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    except OSError as err:
+        return None, f"interpreted: compiled build {spec.origin} without its stamp ({err})"
+    if built_from != digest:
+        return None, (f"interpreted: the compiled build {spec.origin} was built from another"
+                      f" {source.name} (bash scripts/setup.sh rebuilds it)")
+    try:
+        compiled = importlib.import_module(module)
+    except ImportError as err:
+        return None, f"interpreted: compiled build {spec.origin} does not load ({err})"
+    return compiled, f"compiled (mypyc): {spec.origin}"
+
+
+def load(module: str, source_file: str) -> tuple[ModuleType | None, str]:
+    """The compiled copy of ``module`` (whose source is ``source_file``) if it may run, else
+    None; and why (also kept in :data:`status`)."""
+    source = Path(source_file)
+    build, why = compiled_build(source, stamp_path(source), compiled_name(module))
+    status[module] = why
+    return build, why
