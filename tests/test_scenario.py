@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
+import struct
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.model import trajectory
 from tdarc_hil.model.scenario import (
     Injection,
     InjectionKind,
@@ -555,3 +561,75 @@ def test_a_recorded_scenario_of_the_older_form_is_checked() -> None:
     assert str(info.value) == (
         'old.mcap: faults[0].target = "l_kne": must be one of r_hip_pitch, r_knee,'
         " r_ankle_pitch, l_hip_pitch, l_knee, l_ankle_pitch; did you mean l_knee?")
+
+
+# -- the compiled trajectory and its interpreted source ----------------------------------------
+
+#: The interpreted functions, run beside the compiled ones (when those are what the module's
+#: names are): the two must give the very same doubles.
+TWIN = trajectory.IMPLEMENTATION == "compiled"
+
+
+def _bits(values: list[float]) -> bytes:
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+@pytest.mark.skipif(not TWIN and not os.environ.get("CI"), reason=trajectory.WHY)
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_the_compiled_trajectory_is_its_interpreted_source_bit_for_bit(
+        data: st.DataObject) -> None:
+    """Compiled by scripts/build_compiled.py (CI builds it: there a missing build fails), the
+    trajectory's arithmetic must give its source's doubles, for any times and parameters:
+    before the start, in the ramp, held at either limit, in the blend and after it."""
+    assert TWIN, trajectory.WHY
+    angle = st.floats(-3.0, 3.0)
+    n = data.draw(st.sampled_from([3, 6]))
+    amp = [data.draw(angle) for _ in range(n)]
+    home = [data.draw(angle) for _ in range(n)]
+    # limits around the trajectory (crossed often), or none (+-inf)
+    lo = [data.draw(st.one_of(st.just(-math.inf), st.floats(-3.5, 1.0))) for _ in range(n)]
+    hi = [data.draw(st.one_of(st.just(math.inf), st.floats(-1.0, 3.5))) for _ in range(n)]
+    q0 = [data.draw(angle) for _ in range(n)]
+    omega = 2.0 * math.pi / data.draw(st.floats(0.1, 600.0))
+    ramp = data.draw(st.floats(1e-3, 600.0))
+    t_start = data.draw(st.floats(-5.0, 50.0))
+    blend = data.draw(st.one_of(st.just(0.0), st.floats(1e-3, 60.0)))
+    times = [data.draw(st.floats(-10.0, 200.0)) for _ in range(20)]
+    times += [t_start, t_start + blend, t_start + 0.5 * blend, 0.0, ramp, -0.0]
+    for t in times:
+        args = (t, omega, ramp, amp, home, lo, hi, q0, t_start, blend)
+        got, want = trajectory.desired(*args), trajectory.interpreted_desired(*args)
+        assert [_bits(x) for x in got[:3]] == [_bits(x) for x in want[:3]], args
+        assert got[3] is want[3], args
+        assert _bits(list(trajectory.shape(t, omega, ramp))) == _bits(
+            list(trajectory.interpreted_shape(t, omega, ramp)))
+
+
+def test_the_trajectory_cases_reach_every_branch() -> None:
+    """The hold at each limit, the blend and after it, through SmoothStart (the daemon's entry
+    point) and its arithmetic: the branches the compiled build is held to above."""
+    s = _load("s1-slow")
+    home, amp = s.home_q_rad, s.amplitude_rad
+    lo, hi = home + np.minimum(amp, 0.0) * 0.5, home + np.maximum(amp, 0.0) * 0.5
+    start = s.smooth_start(home + 0.1, 1.0, 2.0, q_min_rad=lo, q_max_rad=hi)
+    args = (s._omega, s.ramp_s, amp.tolist(), home.tolist(), lo.tolist(), hi.tolist(),
+            (home + 0.1).tolist(), 1.0, 2.0)
+    q_in, _, _, held_in = trajectory.desired(1.5, *args)  # in the blend
+    assert not held_in and q_in != trajectory.desired(1.5, *args[:-1], 0.0)[0]
+    times = np.linspace(3.0, 9.0, 61).tolist()
+    after = [trajectory.desired(t, *args) for t in times]
+    held = [r for r in after if r[3]]
+    assert held and len(held) < len(after)
+    for q, dq, ddq, _ in held:  # a held joint sits on its limit, still
+        at = [i for i, x in enumerate(q) if x in (lo[i], hi[i])]
+        assert at and all(dq[i] == ddq[i] == 0.0 for i in at)
+    assert {x for r in held for i, x in enumerate(r[0]) if x == lo[i]}  # the lower limit
+    assert {x for r in held for i, x in enumerate(r[0]) if x == hi[i]}  # and the upper
+    t_held = times[after.index(held[0])]
+    assert start.desired_floats(t_held) == held[0][:3] and start.holds == 1
+    if TWIN:  # the compiled build on these very cases
+        for t in [1.5, *times]:
+            got, want = trajectory.desired(t, *args), trajectory.interpreted_desired(t, *args)
+            assert [_bits(x) for x in got[:3]] == [_bits(x) for x in want[:3]]
+            assert got[3] is want[3]

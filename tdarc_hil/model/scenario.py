@@ -56,6 +56,7 @@ from numpy.typing import ArrayLike, NDArray
 from drivers.protocol import JOINTS_PER_LEG
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.inputs import Table, value_error
+from tdarc_hil.model import trajectory
 from tdarc_hil.model.config import JointTable
 
 FloatArray = NDArray[np.float64]
@@ -148,18 +149,7 @@ class Injection:
         return self.t_start_s <= t_s < self.t_end_s
 
 
-def _smootherstep(u: float) -> tuple[float, float, float]:
-    """The C2 ramp ``6u^5 - 15u^4 + 10u^3`` on [0, 1] and its first two derivatives in u."""
-    if u <= 0.0:
-        return 0.0, 0.0, 0.0
-    if u >= 1.0:
-        return 1.0, 0.0, 0.0
-    v = 1.0 - u
-    return (
-        u * u * u * (10.0 + u * (6.0 * u - 15.0)),
-        30.0 * u * u * v * v,
-        60.0 * u * v * (v - u),
-    )
+_smootherstep = trajectory.smootherstep  # the C2 ramp and its first two derivatives in u
 
 
 class Scenario:
@@ -390,18 +380,9 @@ class Scenario:
         return tuple(f for f in self.injections if f.active(t_s))
 
     def _shape(self, t_s: float) -> tuple[float, float, float]:
-        """The scalar ``g = r(t) (1 - cos wt) / 2`` and its first two time derivatives."""
-        if t_s <= 0.0:
-            return 0.0, 0.0, 0.0
-        w = self._omega
-        c = math.cos(w * t_s)
-        s = 0.5 * (1.0 - c)
-        s1 = 0.5 * w * math.sin(w * t_s)
-        s2 = 0.5 * w * w * c
-        r, r1, r2 = _smootherstep(t_s / self.ramp_s)
-        r1 /= self.ramp_s
-        r2 /= self.ramp_s * self.ramp_s
-        return r * s, r1 * s + r * s1, r2 * s + 2.0 * r1 * s1 + r * s2
+        """The scalar ``g = r(t) (1 - cos wt) / 2`` and its first two time derivatives
+        (:func:`tdarc_hil.model.trajectory.shape`)."""
+        return trajectory.shape(t_s, self._omega, self.ramp_s)
 
     def desired(self, t_s: float, out: Desired | None = None) -> Desired:
         """Desired ``(q, dq, ddq)`` at scenario time ``t_s``, each (6,), rad, rad/s, rad/s^2.
@@ -522,8 +503,8 @@ class SmoothStart:
     smoothly inwards; :attr:`holds` counts the calls that had to.
     """
 
-    __slots__ = ("_amp_f", "_amp_home", "_hi", "_hi_f", "_home_f", "_lo", "_lo_f", "_out",
-                 "_q0_f", "blend_s", "holds", "q_start_rad", "scenario", "t_start_s")
+    __slots__ = ("_amp_f", "_hi", "_hi_f", "_home_f", "_lo", "_lo_f", "_out", "_q0_f",
+                 "blend_s", "holds", "q_start_rad", "scenario", "t_start_s")
 
     def __init__(
         self,
@@ -561,7 +542,6 @@ class SmoothStart:
         self._lo_f: list[float] = self._lo.tolist()
         self._hi_f: list[float] = self._hi.tolist()
         self._q0_f: list[float] = q0.tolist()
-        self._amp_home = list(zip(self._amp_f, self._home_f, strict=True))
 
     def desired(self, t_s: float) -> Desired:
         """Blended ``(q, dq, ddq)`` at ``t_s``; the arrays are reused by the next call."""
@@ -577,45 +557,20 @@ class SmoothStart:
         return self.scenario.blend_into(out, t_s, self.q_start_rad, self.t_start_s,
                                         self.blend_s)
 
-    def _hold(self, q: list[float], dq: list[float], ddq: list[float]) -> None:
-        """:meth:`desired_floats`' positions beyond a limit held at it (np.clip), with zero
-        velocity and acceleration there; counted in :attr:`holds`."""
-        lo, hi = self._lo_f, self._hi_f
-        for i, x in enumerate(q):
-            if x < lo[i] or x > hi[i]:
-                q[i] = min(max(x, lo[i]), hi[i])  # np.clip
-                dq[i] = ddq[i] = 0.0
-        self.holds += 1
-
     def desired_floats(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
         """:meth:`desired` as three new lists of Python floats (the daemon's 1 kHz path).
 
         The same operations in the same order on the same IEEE doubles, so the values are
         bit for bit those of :meth:`desired` (``tests/test_scenario.py`` holds them to it),
-        without numpy's per-call cost on 6-element arrays; it counts :attr:`holds` alike.
+        without numpy's per-call cost on 6-element arrays; it counts :attr:`holds` alike. The
+        arithmetic is :func:`tdarc_hil.model.trajectory.desired` (compiled where built).
         """
-        g0, g1, g2 = self.scenario._shape(t_s)
-        amp = self._amp_f
-        q = [a * g0 + h for a, h in self._amp_home]
-        dq = [a * g1 for a in amp]
-        ddq = [a * g2 for a in amp]
-        for x, low, high in zip(q, self._lo_f, self._hi_f, strict=False):  # lengths equal
-            if x < low or x > high:
-                self._hold(q, dq, ddq)
-                break
-        blend = self.blend_s
-        u = (t_s - self.t_start_s) / blend if blend > 0.0 else 1.0
-        if u >= 1.0:
-            return q, dq, ddq
-        b, b1, b2 = _smootherstep(u)
-        b1 /= blend
-        b2 /= blend * blend
-        k1 = 2.0 * b1  # :meth:`Scenario.blend_into`, element by element
-        for i, q0 in enumerate(self._q0_f):
-            e = q[i] - q0
-            ddq[i] = ddq[i] * b + k1 * dq[i] + b2 * e
-            dq[i] = dq[i] * b + b1 * e
-            q[i] = e * b + q0
+        sc = self.scenario
+        q, dq, ddq, held = trajectory.desired(
+            t_s, sc._omega, sc.ramp_s, self._amp_f, self._home_f, self._lo_f, self._hi_f,
+            self._q0_f, self.t_start_s, self.blend_s)
+        if held:
+            self.holds += 1
         return q, dq, ddq
 
 
