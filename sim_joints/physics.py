@@ -149,10 +149,7 @@ class CcubPhysics:
         self._model = mujoco.MjModel.from_xml_path(str(path))
         m = self._model
         m.opt.timestep = timestep_s
-        # the energies are computed by energy_j alone: with the flag on, every step computed
-        # them (1.5 us a sub-step, a fifth of one) and nothing read them
-        self._energy_flag = int(mujoco.mjtEnableBit.mjENBL_ENERGY)
-        m.opt.enableflags &= ~self._energy_flag
+        m.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_ENERGY
         self._data = mujoco.MjData(m)
         self._scratch = mujoco.MjData(m)  # for mj_setConst and static torques
         self._substeps = substeps
@@ -556,12 +553,7 @@ class CcubPhysics:
 
     def energy_j(self) -> float:
         """Kinetic plus gravitational potential energy now, J (zero potential at z = 0)."""
-        opt = self._model.opt
-        opt.enableflags |= self._energy_flag
-        try:
-            mujoco.mj_forward(self._model, self._data)
-        finally:
-            opt.enableflags &= ~self._energy_flag
+        mujoco.mj_forward(self._model, self._data)
         return float(self._data.energy[0] + self._data.energy[1])
 
     # -- internals ------------------------------------------------------------------------
