@@ -384,16 +384,6 @@ class CanBus(metaclass=_BusMeta):
             The id does not fit 11 bits or the payload is longer than 8 bytes.
         """
 
-    def send_all(self, frames: Sequence[tuple[int, bytes]]) -> int:
-        """:meth:`send` each of ``frames`` in turn; the number accepted (the others counted
-        as dropped). Every frame is checked (EncodeError) before the first is sent; another
-        error raised by a send ends the batch there."""
-        for can_id, data in frames:
-            if not 0 <= can_id <= CAN_SFF_MASK or len(data) > 8:
-                _check_frame(can_id, data)
-        send = self.send
-        return sum(1 for can_id, data in frames if send(can_id, data))
-
     @abstractmethod
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         """Return the next data frame, waiting at most ``timeout_s`` (0: poll), or None."""
@@ -943,37 +933,6 @@ class InProcessBus(CanBus):
             return False
         self.stats.tx_frames += 1
         return True
-
-    def send_all(self, frames: Sequence[tuple[int, bytes]]) -> int:
-        """:meth:`send` of each frame in one call (a board emulator's replies to a SYNC);
-        every frame is checked before the first is delivered."""
-        if self._closed:
-            raise self._closed_error()
-        for can_id, data in frames:
-            if not 0 <= can_id <= CAN_SFF_MASK or len(data) > 8:
-                _check_frame(can_id, data)
-        stats = self.stats
-        peers = self._peers
-        sent = 0
-        for given in frames:
-            frame = (given if type(given) is tuple and type(given[1]) is bytes
-                     else (given[0], bytes(given[1])))  # the receiver's must not change
-            can_id = frame[0]
-            delivered = True
-            for peer in peers:
-                accept = peer._accept
-                if accept is None or can_id in accept:
-                    queue = peer._queue
-                    if peer._limit and len(queue) >= peer._limit:
-                        delivered = False
-                    else:
-                        queue.append(frame)
-            if delivered:
-                sent += 1
-            else:
-                stats.tx_dropped += 1
-        stats.tx_frames += sent
-        return sent
 
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         if self._closed:

@@ -243,7 +243,7 @@ class JointBoard:
         The STATE frame samples the encoder now, so call :meth:`set_joint_state` first.
         """
         pre, states = answer_sync(((0, self),), counter, now_ns)
-        return [frame for _, frame in pre], states[0]
+        return [frame for _, frame in pre], states[0][1]
 
     def tick(self, now_ns: int) -> list[p.Frame]:
         """Advance the board's timers to ``now_ns``: watchdog, heartbeat; frames to send."""
@@ -368,10 +368,10 @@ BoardPairs = Sequence[tuple[int, JointBoard]]
 
 def answer_sync(
     boards: BoardPairs, counter: int, now_ns: int
-) -> tuple[list[tuple[int, p.Frame]], list[p.Frame]]:
+) -> tuple[list[tuple[int, p.Frame]], list[tuple[int, p.Frame]]]:
     """Every board handles SYNC ``counter`` at ``now_ns`` (:meth:`JointBoard.sync`): the
     frames due first (EMCY of a watchdog that expired now), and the STATE replies in board
-    order (one per board of ``boards``).
+    order.
 
     A STATE frame samples the encoder now: the angle plus noise, quantised to whole counts
     and held inside the wire's range, the velocity held inside it, and the status bits of
@@ -379,8 +379,7 @@ def answer_sync(
     """
     c8 = counter & _COUNTER8
     pre: list[tuple[int, p.Frame]] = []
-    states: list[p.Frame] = []
-    append, make = states.append, _make_state_frame
+    states: list[tuple[int, p.Frame]] = []
     for joint, b in boards:
         b._last_sync8 = c8
         state = b.state
@@ -406,7 +405,7 @@ def answer_sync(
             bits |= _SATURATED
         if b.stale_setpoint:
             bits |= _STALE
-        append(make(b.node_id, q, dq, counter, bits))
+        states.append((joint, _make_state_frame(b.node_id, q, dq, counter, bits)))
     return pre, states
 
 

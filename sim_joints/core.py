@@ -260,13 +260,11 @@ class EmulatorCore:
     def step(self, dt_ns: int) -> None:
         """One physics step of ``dt_ns`` with the torques the boards apply now."""
         tau = self.tau
-        applied = applied_torques(self.boards)
-        tau[:] = applied
+        tau[:] = applied_torques(self.boards)
         whole = dt_ns == self.period_ns
         drives = self.drives
-        motor: FloatArray | list[float] = (
-            applied if drives is None or not drives.params.transport_delay_periods
-            else drives.delayed(tau, 1 if whole else self.physics.substeps))
+        motor = (tau if drives is None or not drives.params.transport_delay_periods
+                 else drives.delayed(tau, 1 if whole else self.physics.substeps))
         if whole:
             self.physics.step(motor)
         else:
@@ -296,15 +294,14 @@ class EmulatorCore:
         The replies go out now, or ``latency_ns`` plus any injected delay after ``base_ns``
         (simulated ns in lock-step, the SYNC's monotonic receipt stamp in real time).
         """
-        pre, states = answer_sync(port.boards, counter, now_ns)
+        pre, batch = answer_sync(port.boards, counter, now_ns)
         for joint, frame in pre:
             self.send_other(port, joint, frame)
         stats = self.stats
         stats.sync_replies += 1
         if latency_ns <= 0 and not self.injector.touches_state:  # all of them, now
-            self._send_states(port, states)
+            self._send_states(port, batch)
             return
-        batch = [(joint, frame) for (joint, _), frame in zip(port.boards, states, strict=True)]
         period = self.period_ns
         for delay_s, frame in self.injector.state_frames(batch):
             wait_ns = latency_ns
@@ -321,14 +318,21 @@ class EmulatorCore:
                     self.pending, (base_ns + wait_ns, self._pending_seq, port.index, frame)
                 )
 
-    def _send_states(self, port: Port, frames: Sequence[p.Frame]) -> None:
-        """Send the STATE frames ``frames`` on ``port`` now, counted as :meth:`send` does."""
-        sent = port.bus.send_all(frames)
+    def _send_states(self, port: Port, batch: Sequence[tuple[int, p.Frame]]) -> None:
+        """Send the STATE frames of ``batch`` on ``port`` now, counted as :meth:`send` does."""
         stats = self.stats
-        stats.tx_dropped += len(frames) - sent
-        if sent:
-            stats.tx_frames += sent
-            stats.tx_by_kind["STATE"] += sent
+        send = port.bus.send
+        sent = 0
+        try:
+            for _, (can_id, data) in batch:
+                if send(can_id, data):
+                    sent += 1
+                else:
+                    stats.tx_dropped += 1
+        finally:
+            if sent:
+                stats.tx_frames += sent
+                stats.tx_by_kind["STATE"] += sent
 
     def flush_due(self, now_ns: float) -> None:
         """Send the delayed replies due at ``now_ns``."""

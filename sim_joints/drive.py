@@ -93,9 +93,8 @@ class Drives:
         Seeds the ripple phases.
     """
 
-    __slots__ = ("_delay", "_fast_beyond", "_fast_speed", "_lag_gain", "_lag_h_s", "_lag_s",
-                 "_lagged", "_phase", "_phase_f", "_ripple", "_started", "_stribeck", "_work",
-                 "n", "params")
+    __slots__ = ("_delay", "_lag_gain", "_lag_h_s", "_lag_s", "_lagged", "_phase", "_phase_f",
+                 "_ripple", "_started", "_stribeck", "_work", "n", "params")
 
     def __init__(self, params: DriveParams, n: int = 6, *, seed: int = 0) -> None:
         self.params = params
@@ -114,8 +113,6 @@ class Drives:
         self._ripple = (params.ripple_nm, params.ripple_cycles_per_rev)
         self._stribeck = (-params.stribeck_velocity_rad_s, params.stribeck_velocity_rad_s,
                           params.stribeck_nm)
-        #: the ``beyond`` of the last :meth:`friction_limits` and its :meth:`_speed_beyond`
-        self._fast_beyond, self._fast_speed = math.inf, math.inf
 
     def reset(self) -> None:
         """Forget the delay line and the lag's state (the next setpoint starts them)."""
@@ -199,16 +196,6 @@ class Drives:
             return math.inf
         return math.log(8.0 * peak / math.ulp(low))
 
-    def _speed_beyond(self, beyond: float) -> float:
-        """A speed above which ``(dq / -v) (dq / v) < -beyond`` surely holds: the square
-        root's speed with a margin of 1e-9, a million times the few last bits by which the
-        rounded quotients and product can differ from the exact ones (so :meth:`friction_limits`
-        skips its test there without changing an answer; between the two speeds the test
-        decides)."""
-        if not math.isfinite(beyond):
-            return math.inf
-        return self._stribeck[1] * math.sqrt(max(beyond, 0.0)) * (1.0 + 1e-9)
-
     def friction_limits(self, coulomb_nm: Sequence[float], dq_rad_s: Sequence[float],
                         beyond: float = math.inf) -> list[float] | None:
         """:meth:`frictionloss` on Python floats: ``coulomb + stribeck exp(-(dq / v)^2)``;
@@ -220,14 +207,6 @@ class Drives:
         is ``-(dq / v)^2`` exactly, as a sign changes no rounding.
         """
         neg_v, v, peak = self._stribeck
-        if beyond != self._fast_beyond:
-            self._fast_beyond, self._fast_speed = beyond, self._speed_beyond(beyond)
-        fast = self._fast_speed
-        for x in dq_rad_s:
-            if not (x > fast or x < -fast):  # slower, or NaN: the exact test below decides
-                break
-        else:
-            return None
         lim = -beyond
         coulomb_only = True
         args = []

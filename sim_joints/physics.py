@@ -21,7 +21,6 @@ Joint order of every (6,) array: right hip, knee, ankle, left hip, knee, ankle.
 from __future__ import annotations
 
 import math
-import struct
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -48,11 +47,6 @@ __all__ = [
 ]
 
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "model" / "ccub_lower_body.xml"
-
-#: Six doubles in native order: the joints' values in MuJoCo's arrays, read and written
-#: through byte views of them (a struct call costs a third to a half of numpy's conversion
-#: of a list of six floats, and the doubles are the same bits either way)
-_SIX: struct.Struct = struct.Struct("=6d")
 
 DEFAULT_TIMESTEP_S = 0.0005
 """MuJoCo step; 2 sub-steps per 1 ms control period (README: energy and cost)."""
@@ -186,26 +180,17 @@ class CcubPhysics:
         # write skipped); the (dq / v)^2 beyond which the drives' Stribeck friction is them
         self._coulomb_f, self._at_coulomb, self._coulomb_beyond = (
             self._coulomb_floats(), False, math.inf)
-        self._bind_views()
+        # views into the model and data, taken once: MuJoCo's accessors cost 0.1-0.8 us each
+        d = self._data
+        self._h_s = float(m.opt.timestep)
+        self._ctrl, self._qpos_j = d.ctrl, d.qpos[self._q]
+        self._qvel_j, self._friction_j = d.qvel[self._v], m.dof_frictionloss[self._v]
+        self._badqacc_stat = d.warning[self._badqacc]
 
         self._mode = Mode.HUNG
         self._payload = False
         self._crane: _CraneMove | None = None
         self.reset(np.zeros(6))
-
-    def _bind_views(self) -> None:
-        """Views into the model and data, taken once: MuJoCo's accessors cost 0.1-0.8 us
-        each. Their memory is the model's and the data's for their lifetime."""
-        m, d = self._model, self._data
-        self._h_s = float(m.opt.timestep)
-        self._ctrl, self._qpos_j = d.ctrl, d.qpos[self._q]
-        self._qvel_j, self._friction_j = d.qvel[self._v], m.dof_frictionloss[self._v]
-        self._badqacc_stat = d.warning[self._badqacc]
-        # the same six values as bytes, for _SIX: (ctrl, qpos, qvel, friction limits)
-        self._ctrl_b = memoryview(self._ctrl).cast("B")
-        self._qpos_b = memoryview(self._qpos_j).cast("B")
-        self._qvel_b = memoryview(self._qvel_j).cast("B")
-        self._friction_b = memoryview(self._friction_j).cast("B")
 
     # -- set-up ---------------------------------------------------------------------------
 
@@ -347,25 +332,23 @@ class CcubPhysics:
         """
         m, d = self._model, self._data
         n = self._substeps if dt_s is None else self._steps_for(dt_s)
-        drives = self._drives
-        cmd: list[float] | None = None
-        if isinstance(tau_nm, list) and len(tau_nm) == 6:
-            # the emulator's torques, six Python numbers: checked as they are, and written to
-            # the model's inputs only when the drives do not write them every sub-step (the
-            # drives' arithmetic on an int is that on the double it converts to)
-            try:
-                finite = all(map(math.isfinite, tau_nm))
-            except (TypeError, OverflowError):
-                finite = False
-            if finite:
-                cmd = tau_nm
-                if drives is None:
-                    _SIX.pack_into(self._ctrl_b, 0, *cmd)
-        if cmd is None:
-            cmd = self._checked_torques(tau_nm)
+        ctrl = self._ctrl
+        try:
+            ctrl[:] = tau_nm
+        except (ValueError, TypeError) as err:
+            raise ValueError(
+                f"tau_nm must be 6 finite torques ({', '.join(self._joint_names)}), "
+                f"got {np.asarray(tau_nm)!r}"
+            ) from err
+        cmd = ctrl.tolist()
+        if not all(map(math.isfinite, cmd)):
+            bad = np.asarray(tau_nm)
+            ctrl[:] = 0.0
+            raise ValueError(f"tau_nm must be 6 finite torques, got {bad!r}")
         warning = self._badqacc_stat
         bad_before = warning.number
         crane = self._crane
+        drives = self._drives
         if crane is None and drives is None:
             mujoco.mj_step(m, d, n)
         else:
@@ -386,24 +369,6 @@ class CcubPhysics:
                 f"(tau_nm = {np.asarray(tau_nm)!r}); the state was reset by MuJoCo"
             )
 
-    def _checked_torques(self, tau_nm: ArrayLike) -> list[float]:
-        """``tau_nm`` written to the model's inputs, as Python floats; ValueError (the inputs
-        zeroed) unless it is six finite torques."""
-        ctrl = self._ctrl
-        try:
-            ctrl[:] = tau_nm
-        except (ValueError, TypeError) as err:
-            raise ValueError(
-                f"tau_nm must be 6 finite torques ({', '.join(self._joint_names)}), "
-                f"got {np.asarray(tau_nm)!r}"
-            ) from err
-        cmd: list[float] = ctrl.tolist()
-        if not all(map(math.isfinite, cmd)):
-            bad = np.asarray(tau_nm)
-            ctrl[:] = 0.0
-            raise ValueError(f"tau_nm must be 6 finite torques, got {bad!r}")
-        return cmd
-
     def _coulomb_floats(self) -> list[float]:
         levels: list[float] = self._coulomb.tolist()
         return levels
@@ -413,17 +378,15 @@ class CcubPhysics:
         the next sub-step (the friction limits written only when they change)."""
         drives = self._drives
         assert drives is not None
-        _SIX.pack_into(self._ctrl_b, 0, *drives.motor(cmd, _SIX.unpack_from(self._qpos_b),
-                                                      self._h_s))
+        self._ctrl[:] = drives.motor(cmd, self._qpos_j.tolist(), self._h_s)
         if drives.params.stribeck_nm:
             coulomb = self._coulomb_f
-            limits = drives.friction_limits(coulomb, _SIX.unpack_from(self._qvel_b),
-                                            self._coulomb_beyond)
+            limits = drives.friction_limits(coulomb, self._qvel_j.tolist(), self._coulomb_beyond)
             if limits is not None:
-                _SIX.pack_into(self._friction_b, 0, *limits)
+                self._friction_j[:] = limits
                 self._at_coulomb = False
             elif not self._at_coulomb:
-                _SIX.pack_into(self._friction_b, 0, *coulomb)
+                self._friction_j[:] = coulomb
                 self._at_coulomb = True
 
     def _steps_for(self, dt_s: float) -> int:
@@ -449,7 +412,7 @@ class CcubPhysics:
 
     def joint_state(self) -> tuple[list[float], list[float]]:
         """``q_rad`` and ``dq_rad_s`` as lists of Python floats (the boards' sampling)."""
-        return list(_SIX.unpack_from(self._qpos_b)), list(_SIX.unpack_from(self._qvel_b))
+        return self._qpos_j.tolist(), self._qvel_j.tolist()
 
     @property
     def dq_rad_s(self) -> FloatArray:

@@ -113,37 +113,6 @@ def test_a_full_in_process_queue_loses_the_frame_for_that_bus_only() -> None:
         bus.close()
 
 
-def test_send_all_is_send_of_each_frame(opener: Opener) -> None:
-    """A batch (the emulator's STATE replies) reaches the same buses, filters and counts as
-    one send per frame; a bad frame anywhere in it raises before any frame is delivered."""
-    channel = f"all-{uuid.uuid4().hex[:8]}"
-    daemon = opener(channel, b.daemon_filters([1, 2]))
-    sniffer, boards = opener(channel, None), opener(channel, b.board_filters())
-    frames = [p.make_state_frame(node, 0.1 * node, 0.0, 7) for node in (1, 2, 9)]
-    assert boards.send_all(frames) == 3
-    assert boards.send_all([(0x080, bytearray(b"\x01\x00"))]) == 1  # type: ignore[list-item]
-    for bad, match in (((0x800, b""), "does not fit 11 bits"),
-                       ((0x080, bytes(9)), "9 data bytes, at most 8")):
-        with pytest.raises(EncodeError, match=match):
-            boards.send_all([frames[0], bad])
-    time.sleep(0.01)  # (python-can's queues: see _conversation)
-    assert [(f.can_id, f.data) for f in daemon.drain()] == frames[:2]
-    assert [(f.can_id, f.data) for f in sniffer.drain()] == [*frames, (0x080, b"\x01\x00")]
-    assert boards.stats.tx_frames == 4
-
-
-def test_send_all_into_a_full_in_process_queue_counts_the_drops() -> None:
-    net = InProcessNetwork()
-    small, sender = net.open("q", rx_queue_size=2), net.open("q")
-    assert sender.send_all([p.make_sync_frame(i) for i in range(3)]) == 2
-    assert (sender.stats.tx_frames, sender.stats.tx_dropped) == (2, 1)
-    assert [f.data for f in small.drain()] == [b"\x00\x00", b"\x01\x00"]
-    sender.close()
-    with pytest.raises(BusError, match="is closed"):
-        sender.send_all([p.make_sync_frame(0)])
-    small.close()
-
-
 def test_a_wait_gives_the_other_side_its_turn_and_returns_at_once() -> None:
     net = InProcessNetwork()
     daemon = net.open("leg", filters=b.daemon_filters([1]))
