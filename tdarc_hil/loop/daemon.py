@@ -633,32 +633,16 @@ class Daemon:
             log.error("bus %s: %s", leg.cfg.channel, err)
         self.raise_fault(reason, f"leg {leg.cfg.name!r}: {err}")
 
-    def _handle(self, leg: Leg, frame: RxFrame, counter: int, now_ns: int) -> None:
-        can_id = frame.can_id
-        if _STATE_FIRST <= can_id <= _STATE_LAST:
-            # the frame of every joint every cycle: decoded to fields, no frame object
-            try:
-                node, q, dq, echoed, bits = p.parse_state_fields(can_id, frame.data)
-            except DecodeError:
-                leg.counters.decode_errors += 1
-                return
-            slot = leg.node_slot.get(node)
-            if slot is None:
-                leg.counters.unexpected_frames += 1
-            else:
-                self._on_state(leg, slot, q, dq, echoed, bits, counter, now_ns)
-            return
+    def _handle(self, leg: Leg, frame: RxFrame) -> None:
+        """A frame that is not a STATE frame (:meth:`_drain_all` takes those, to the field)."""
         try:
-            msg = p.decode(can_id, frame.data)
+            msg = p.decode(frame.can_id, frame.data)
         except DecodeError:
             leg.counters.decode_errors += 1
             return
         slot = leg.node_slot.get(getattr(msg, "node_id", -1))
-        if slot is None or not isinstance(msg, p.StateFrame | p.HeartbeatFrame | p.EmcyFrame):
+        if slot is None or not isinstance(msg, p.HeartbeatFrame | p.EmcyFrame):
             leg.counters.unexpected_frames += 1
-        elif isinstance(msg, p.StateFrame):
-            self._on_state(leg, slot, msg.q_rad, msg.dq_rad_s, msg.counter, int(msg.status),
-                           counter, now_ns)
         elif isinstance(msg, p.HeartbeatFrame):
             self._on_heartbeat(leg, slot, msg)
         else:
@@ -765,9 +749,9 @@ class Daemon:
         """Handle every frame already queued on every bus; return the receipt time if any.
 
         A STATE frame of a joint already heard, healthy, answering this SYNC for the first
-        time (every joint's every cycle) is taken here, in line: what :meth:`_handle` and
-        :meth:`_on_state` do with it, without their two calls per frame; any other frame goes
-        through :meth:`_handle`."""
+        time (every joint's every cycle) is taken here, in line: what :meth:`_on_state` does
+        with it, without a call per frame; any other STATE frame goes through
+        :meth:`_on_state`, every other frame through :meth:`_handle`."""
         rx_ns = None
         parse = p.parse_state_fields
         for leg in self.legs:
@@ -806,7 +790,7 @@ class Daemon:
                     else:
                         self._on_state(leg, slot, q, dq, echoed, bits, counter, rx_ns)
                 else:
-                    self._handle(leg, fr, counter, rx_ns)
+                    self._handle(leg, fr)
         return rx_ns
 
     def _wait_rx(self, deadline_ns: int, buses: Sequence[CanBus]) -> bool:
