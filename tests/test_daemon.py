@@ -255,16 +255,22 @@ def _refusing(bus: object, refusals: int | None) -> list[int]:
     return refused
 
 
+def _assert_ends_zero_then_disarm(r: Rig) -> None:
+    """Every bus's last two frames: zero, disabled torque, then DISARM (nothing lost, in
+    order)."""
+    for leg in r.boards.drain():
+        assert isinstance(leg[-2], p.TorqueFrame)
+        assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
+        assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
+
+
 def test_shutdown_offers_its_frames_again_to_a_full_transmit_queue(r: Rig) -> None:
     r.run_to_running()
     r.cycle(q_rad=0.05)
     refused = _refusing(r.daemon.legs[0].bus, 5)
     r.daemon.shutdown()
     assert len(refused) == 5
-    for leg in r.boards.drain():  # nothing lost, in order: zero disabled torque, then DISARM
-        assert isinstance(leg[-2], p.TorqueFrame)
-        assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
-        assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
+    _assert_ends_zero_then_disarm(r)
 
 
 def test_a_host_that_stalls_the_shutdown_does_not_cost_it_its_final_frames(
@@ -282,10 +288,7 @@ def test_a_host_that_stalls_the_shutdown_does_not_cost_it_its_final_frames(
         m.setattr(time, "monotonic", lambda: 0.2 * next(clock))
         r.daemon.shutdown()
     assert len(refused) == 3
-    for leg in r.boards.drain():
-        assert isinstance(leg[-2], p.TorqueFrame)
-        assert leg[-2].tau_nm == (0.0, 0.0, 0.0) and not leg[-2].enable
-        assert isinstance(leg[-1], p.CommandFrame) and leg[-1].command is p.Command.DISARM
+    _assert_ends_zero_then_disarm(r)
 
 
 def test_shutdown_says_which_final_frame_a_full_queue_kept_and_goes_on(
