@@ -31,20 +31,25 @@ import sys
 import sysconfig
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 #: The packages a module may import (mypyc type-checks them, compiles only the module).
 PACKAGES = ("tdarc_hil", "drivers")
 
 
-def _registry() -> tuple[str, ...]:
-    """:data:`tdarc_hil.base.compiled.MODULES`, read without importing the package."""
+def _registry() -> Any:
+    """:mod:`tdarc_hil.base.compiled` (its :data:`MODULES` and naming rules), loaded from its
+    file without importing the package."""
     path = ROOT / "tdarc_hil" / "base" / "compiled.py"
     spec = importlib.util.spec_from_file_location("_tdarc_compiled_registry", path)
     assert spec is not None and spec.loader is not None
     registry = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(registry)
-    return tuple(registry.MODULES)
+    return registry
+
+
+_REGISTRY = _registry()
 
 
 class Target:
@@ -61,11 +66,11 @@ class Target:
     @property
     def name(self) -> str:
         """The compiled module's own name, ``_kernel_compiled``."""
-        return f"_{self.source.stem}_compiled"
+        return str(_REGISTRY.compiled_name(self.module)).rpartition(".")[2]
 
     @property
     def stamp(self) -> Path:
-        return self.source.with_name(f"{self.name}.sha256")
+        return Path(_REGISTRY.stamp_path(self.source))
 
     def built(self) -> list[Path]:
         """The compiled module's files beside the source (any Python version's)."""
@@ -85,7 +90,7 @@ class Target:
             path.unlink(missing_ok=True)
 
 
-TARGETS = tuple(Target(m) for m in _registry())
+TARGETS = tuple(Target(m) for m in _REGISTRY.MODULES)
 
 
 def _say(message: str) -> None:
