@@ -11,7 +11,7 @@ from tdarc_hil.service.bench import bench
 def test_bench_reports_the_ctl_flood_ratio_and_extra_overruns() -> None:
     cfg = load_robot(config_path("ccub.toml"))
     sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
-    result = bench(cfg, sc, 0.5, echo=True)
+    result = bench(cfg, sc, 0.5, echo=True, slices=1)
     ratios = result["ratios"]
     assert ratios["lateness_p99_ctl_flood_over_quiet"] is not None
     assert isinstance(ratios["overruns_ctl_flood_extra"], int)

@@ -2,7 +2,7 @@
 
 Every variant runs the daemon's own loop (:class:`tdarc_hil.loop.daemon.Daemon` on
 :class:`~tdarc_hil.loop.timing.MonotonicClock`, real time, armed and RUNNING) for the same time
-against the same responder, one after the other in one process:
+against the same responder, in one process:
 
 ``tdarc``
     the configured control law (estimation + TDARC + safety + codec);
@@ -15,6 +15,27 @@ against the same responder, one after the other in one process:
     every cycle) while another process holds :data:`FLOOD_IDLE` idle connections open and
     asks ``status`` :data:`FLOOD_STATUS_HZ` times a second
     (``ratios.lateness_p99_ctl_flood_over_quiet``, ``ratios.overruns_ctl_flood_extra``).
+
+The ratios ``tdarc`` / ``bare`` are measured as A/B comparisons on a shared host are: the two
+variants run first, in ``slices`` alternating slices of ``seconds / slices`` each (tdarc bare,
+bare tdarc, tdarc bare, ...: :func:`slice_order`), each slice a session of its own with its
+own warm-up (:data:`WARMUP_S`); the samples of a variant's slices are pooled (its percentiles
+over all of them, its counts summed: :func:`pool`), so that a slow phase of the host, which on
+this VM lasts seconds and slows every line of Python alike, falls on both variants instead of
+deciding the ratio; ``slices.end_to_end_p50_tdarc_over_bare`` gives each pair's own ratio and
+their spread (median, least, greatest). ``slices=1`` is the order of old: tdarc, then
+tdarc+telemetry, then bare, each for ``seconds``. The other variants run after, for
+``seconds`` each.
+
+Beside each variant's figures (and each slice's), ``host`` says what the host did meanwhile
+(:func:`host_figures`): steal time, the CPUs' busy time and how much of it was other
+processes', the load average, other processes' real-time tasks at the loop's priority or above
+and their CPU time (under ``SCHED_FIFO`` such a task keeps the CPU until it blocks), the loop
+thread's CPU time per cycle, switches, migrations and run-queue wait, and a speed probe (the
+thread CPU time of a fixed pure-Python loop, before and after: a slow phase shows there).
+``overrun_cycles`` takes every overran cycle apart (:class:`Overrun`): which phase of the
+cycle ran long (the wake-up, the replies, the compute, or what follows the torque), the
+thread's time on the CPU and on the run queue in it, and the steal time around it.
 
 ``--interface echo`` replaces the bus by :class:`EchoBus`, which answers inside ``send``: the
 daemon's own cost without any transport (this machine kind has no CAN in its kernel, and
@@ -34,11 +55,15 @@ import dataclasses
 import multiprocessing
 import os
 import platform
+import statistics
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from drivers import protocol as p
 from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
@@ -46,7 +71,7 @@ from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import TdarcError
 from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import DaemonState
-from tdarc_hil.loop.latency import GcPolicy
+from tdarc_hil.loop.latency import Cause, GcPolicy, LateCycle, classify
 from tdarc_hil.loop.timing import MonotonicClock, Window
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
@@ -55,8 +80,22 @@ from tdarc_hil.service.rt import RealtimeReport, join_realtime, setup_realtime
 from tdarc_hil.service.session import Session, open_buses
 from tdarc_hil.telemetry.sink import TelemetrySink
 
-#: Seconds a variant runs before its figures are taken (arming, settling).
+#: Seconds a variant, or each slice of one, runs before its figures are taken (arming,
+#: settling).
 WARMUP_S = 0.3
+#: Slices of the ratio variants (``tdarc`` and ``bare``) by default (``--slices``).
+SLICES = 10
+#: The shortest slice: a p50 of fewer cycles says little.
+MIN_SLICE_S = 0.1
+#: Cycles stepped after the host snapshot that precedes a measured part, before it starts
+#: (the snapshot takes a few ms: the schedule skips them here, not in the measured part).
+RESYNC_CYCLES = 50
+#: Overran cycles kept one by one per variant (all are counted).
+MAX_OVERRUN_RECORDS = 200
+#: Cycles per bucket of the steal-time series against which overruns are placed.
+STEAL_BUCKET_CYCLES = 100
+#: Iterations of the speed probe's pure-Python loop (about 0.5 ms on this VM).
+PROBE_LOOPS = 10_000
 #: The control-socket flood: idle connections held open, and status requests per second.
 FLOOD_IDLE = 1000
 FLOOD_STATUS_HZ = 100.0
@@ -284,6 +323,317 @@ class EchoBus(CanBus):
         self._queue.clear()
 
 
+# -- what the host did meanwhile -------------------------------------------------------------
+
+_USER_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+_NS_PER_TICK = 1_000_000_000 // _USER_HZ
+
+
+def _read(path: str) -> str:
+    try:
+        with open(path, encoding="ascii") as f:
+            return f.read()
+    except OSError:
+        return ""
+
+
+def _proc_stat_cpus() -> list[list[int]]:
+    """``/proc/stat``'s ``cpu`` lines (all CPUs first, then each), their fields in ticks."""
+    return [[int(x) for x in line.split()[1:]] for line in _read("/proc/stat").splitlines()
+            if line.startswith("cpu")]
+
+
+def _thread_sched() -> dict[str, int]:
+    """The calling thread's scheduler counters (``/proc/thread-self/sched``, ``schedstat``,
+    and the CPU it last ran on from ``stat``); the keys the kernel does not give are left out."""
+    out: dict[str, int] = {}
+    for line in _read("/proc/thread-self/sched").splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("se.nr_migrations", "nr_voluntary_switches", "nr_involuntary_switches"):
+            out[key.removeprefix("se.")] = int(value)
+    stat = _read("/proc/thread-self/schedstat").split()
+    if len(stat) >= 2:
+        out["run_ns"], out["wait_ns"] = int(stat[0]), int(stat[1])
+    fields = _read("/proc/thread-self/stat").rpartition(")")[2].split()
+    if len(fields) > 36:
+        out["cpu"] = int(fields[36])  # field 39, "processor"
+    return out
+
+
+_SCHED_FIFO, _SCHED_RR = 1, 2
+
+
+def rt_tasks(min_priority: int) -> dict[int, tuple[int, str, int, int, int]]:
+    """Other processes' real-time tasks at ``min_priority`` or above: tid -> (pid, name,
+    priority, CPU ticks so far, CPU it last ran on), from ``/proc/<pid>/task/<tid>/stat``.
+
+    Under ``SCHED_FIFO`` such a task keeps a CPU until it blocks: on the loop's CPU, the
+    loop waits on the run queue meanwhile (other benchmarks on a shared host do this).
+    """
+    out: dict[int, tuple[int, str, int, int, int]] = {}
+    me = os.getpid()
+    try:
+        pids = [int(n) for n in os.listdir("/proc") if n.isdigit()]
+    except OSError:
+        return out
+    for pid in pids:
+        if pid == me:
+            continue
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tids:
+            try:
+                with open(f"/proc/{pid}/task/{tid}/stat", "rb") as f:
+                    raw = f.read()
+            except OSError:
+                continue
+            close = raw.rfind(b")")
+            fields = raw[close + 2:].split()  # fields[0] is field 3 (state)
+            if len(fields) < 39:
+                continue
+            prio, policy = int(fields[37]), int(fields[38])  # fields 40 and 41
+            if policy in (_SCHED_FIFO, _SCHED_RR) and prio >= min_priority:
+                name = raw[raw.find(b"(") + 1:close].decode(errors="replace")
+                out[int(tid)] = (pid, name, prio, int(fields[11]) + int(fields[12]),
+                                 int(fields[36]))
+    return out
+
+
+def _loop_priority() -> int:
+    """The calling thread's real-time priority (0 under normal scheduling)."""
+    if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        return os.sched_getparam(0).sched_priority
+    return 0
+
+
+def speed_probe_us(loops: int = PROBE_LOOPS, repeat: int = 3) -> float:
+    """The thread CPU time (us) of a fixed pure-Python loop, the least of ``repeat`` runs.
+
+    Thread CPU time leaves out preemption: what it shows is how fast this host runs the
+    interpreter just now (a slow phase of the VM makes every line of Python slower, the
+    daemon's and the echo's alike, and shows here first).
+    """
+    best = 1 << 62
+    for _ in range(repeat):
+        t0 = time.thread_time_ns()
+        x = 0
+        for i in range(loops):
+            x = (x + i * i) % 1_000_003
+        best = min(best, time.thread_time_ns() - t0)
+    return best / 1e3
+
+
+@dataclass(frozen=True, slots=True)
+class HostSnapshot:
+    """What the host and the calling (loop) thread had done until one moment."""
+
+    wall_ns: int
+    thread_cpu_ns: int
+    process_cpu_ns: int
+    cpus: list[list[int]]  # /proc/stat's cpu lines, ticks
+    sched: dict[str, int]
+    loadavg_1min: float | None
+    rt: dict[int, tuple[int, str, int, int, int]]  # rt_tasks(), empty without a priority
+
+    @classmethod
+    def take(cls, rt_priority: int = 0) -> HostSnapshot:
+        """Now; with ``rt_priority`` (the loop's), other processes' real-time tasks at or
+        above it too (:func:`rt_tasks`, a scan of /proc: a few ms)."""
+        load = _read("/proc/loadavg").split()
+        rt = rt_tasks(rt_priority) if rt_priority > 0 else {}
+        return cls(wall_ns=time.monotonic_ns(), thread_cpu_ns=time.thread_time_ns(),
+                   process_cpu_ns=time.process_time_ns(), cpus=_proc_stat_cpus(),
+                   sched=_thread_sched(), loadavg_1min=float(load[0]) if load else None,
+                   rt=rt)
+
+
+def _busy(fields: list[int]) -> int:
+    """Busy ticks of a ``cpu`` line: user, nice, system, irq, softirq (not idle, iowait,
+    steal; guest time is inside user already)."""
+    return fields[0] + fields[1] + fields[2] + fields[5] + fields[6]
+
+
+def host_figures(a: HostSnapshot, b: HostSnapshot, cycles: int,
+                 probe_us: Sequence[float] = ()) -> dict[str, Any]:
+    """What happened between ``a`` and ``b`` (``cycles`` of the loop ran), for a reader to
+    judge a variant's or a slice's figures by.
+
+    ``steal_ms``: time the hypervisor ran something else while one of our CPUs wanted to run
+    (all CPUs; 10 ms ticks); ``busy_cpus``: CPUs' worth of busy time over the interval, all
+    processes, and ``others_busy_cpus`` the same without this process (others' load);
+    ``busy_by_cpu`` each CPU's busy fraction; the loop thread's CPU time per cycle, its
+    context switches, migrations between CPUs and run-queue wait, and the CPU it ended on;
+    ``probe_us`` the speed probe (:func:`speed_probe_us`) around the interval; with the loop
+    under a real-time policy, ``rt_others`` the other processes' real-time tasks at its
+    priority or above that used CPU meanwhile (:func:`rt_tasks`) and ``rt_others_cpu_ms``
+    their CPU time in all.
+    """
+    wall = max(b.wall_ns - a.wall_ns, 1)
+    ticks = wall / _NS_PER_TICK
+    out: dict[str, Any] = {"wall_s": round(wall / 1e9, 3)}
+    if a.cpus and b.cpus and len(a.cpus) == len(b.cpus):
+        total_a, total_b = a.cpus[0], b.cpus[0]
+        steal = total_b[7] - total_a[7] if len(total_a) > 7 else 0
+        busy = (_busy(total_b) - _busy(total_a)) / ticks
+        mine = (b.process_cpu_ns - a.process_cpu_ns) / wall
+        out |= {"steal_ms": steal * _NS_PER_TICK / 1e6, "busy_cpus": round(busy, 3),
+                "others_busy_cpus": round(max(busy - mine, 0.0), 3),
+                "busy_by_cpu": [round((_busy(y) - _busy(x)) / ticks, 3)
+                                for x, y in zip(a.cpus[1:], b.cpus[1:], strict=True)]}
+    out["loadavg_1min"] = b.loadavg_1min
+    out["process_cpu_s"] = round((b.process_cpu_ns - a.process_cpu_ns) / 1e9, 4)
+    out["thread_cpu_per_cycle_us"] = (round((b.thread_cpu_ns - a.thread_cpu_ns) / cycles / 1e3,
+                                            2) if cycles else None)
+    for key in ("voluntary_switches", "involuntary_switches", "nr_migrations"):
+        if key in a.sched and key in b.sched:
+            out[key.removeprefix("nr_")] = b.sched[key] - a.sched[key]
+    if "wait_ns" in a.sched and "wait_ns" in b.sched:
+        out["run_queue_ms"] = round((b.sched["wait_ns"] - a.sched["wait_ns"]) / 1e6, 3)
+    if "cpu" in b.sched:
+        out["cpu"] = b.sched["cpu"]
+    if probe_us:
+        out["probe_us"] = [round(v, 1) for v in probe_us]
+    rt = _rt_competitors(a.rt, b.rt)
+    if rt or a.rt or b.rt:
+        out["rt_others_cpu_ms"] = round(sum(t["cpu_ms"] for t in rt), 1)
+        out["rt_others"] = rt
+    return out
+
+
+def _rt_competitors(a: dict[int, tuple[int, str, int, int, int]],
+                    b: dict[int, tuple[int, str, int, int, int]]) -> list[dict[str, Any]]:
+    """Other processes' real-time tasks that used CPU between two :func:`rt_tasks` readings
+    (10 ms ticks; a task that started in between counts from zero), most CPU first."""
+    out = []
+    for tid, (pid, name, prio, ticks, cpu) in b.items():
+        grown = ticks - a[tid][3] if tid in a else ticks
+        if grown > 0:
+            out.append({"pid": pid, "tid": tid, "name": name, "priority": prio,
+                        "cpu_ms": grown * _NS_PER_TICK / 1e6, "cpu": cpu})
+    return sorted(out, key=lambda t: -t["cpu_ms"])
+
+
+def pool_host(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Slices' :func:`host_figures` of one variant taken together: sums of the counts and
+    times, wall-weighted means of the loads and of the CPU per cycle, the range of the load
+    average and every probe, the CPUs the thread ended its slices on."""
+    if len(parts) == 1:
+        return dict(parts[0])
+    wall = sum(part["wall_s"] for part in parts)
+    out: dict[str, Any] = {"wall_s": round(wall, 3), "slices": len(parts)}
+    for key in ("steal_ms", "process_cpu_s", "voluntary_switches", "involuntary_switches",
+                "migrations", "run_queue_ms"):
+        if all(key in part for part in parts):
+            out[key] = round(sum(part[key] for part in parts), 4)
+    for key in ("busy_cpus", "others_busy_cpus", "thread_cpu_per_cycle_us"):
+        if all(part.get(key) is not None for part in parts):
+            out[key] = round(sum(part[key] * part["wall_s"] for part in parts) / wall, 3)
+    if all("busy_by_cpu" in part for part in parts):
+        out["busy_by_cpu"] = [round(sum(part["busy_by_cpu"][k] * part["wall_s"] for part in parts)
+                                    / wall, 3) for k in range(len(parts[0]["busy_by_cpu"]))]
+    loads = [part["loadavg_1min"] for part in parts if part.get("loadavg_1min") is not None]
+    if loads:
+        out["loadavg_1min"] = [min(loads), max(loads)]
+    if all("cpu" in part for part in parts):
+        out["cpus"] = sorted({part["cpu"] for part in parts})
+    if any("rt_others" in part for part in parts):
+        merged: dict[int, dict[str, Any]] = {}
+        for part in parts:
+            for t in part.get("rt_others", ()):
+                m = merged.setdefault(t["tid"], {**t, "cpu_ms": 0.0})
+                m["cpu_ms"] += t["cpu_ms"]
+                m["cpu"] = t["cpu"]
+        out["rt_others_cpu_ms"] = round(sum(part.get("rt_others_cpu_ms", 0.0)
+                                            for part in parts), 1)
+        out["rt_others"] = sorted(merged.values(), key=lambda t: -t["cpu_ms"])
+    probes = [v for part in parts for v in part.get("probe_us", ())]
+    if probes:
+        out["probe_us"] = [min(probes), statistics.median(probes), max(probes)]
+    return out
+
+
+# -- the loop's figures ------------------------------------------------------------------------
+
+def percentiles_us(values_ns: NDArray[np.int64]) -> dict[str, float]:
+    """p50/p99/p99.9/max (us) and count of samples, as :meth:`Window.percentiles` computes
+    them (linear interpolation on one sort): a pool of slices' samples is summed up exactly as
+    one window would be."""
+    if values_ns.size == 0:
+        return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "p999_us": 0.0, "max_us": 0.0}
+    s = np.sort(values_ns)
+    last = s.size - 1
+    p = []
+    for q in (0.5, 0.99, 0.999):
+        x = q * last
+        lo = int(x)
+        hi = min(lo + 1, last)
+        p.append((float(s[lo]) + (x - lo) * (float(s[hi]) - float(s[lo]))) / 1e3)
+    return {"count": int(s.size), "p50_us": p[0], "p99_us": p[1], "p999_us": p[2],
+            "max_us": float(s[last]) / 1e3}
+
+
+#: The phases of a cycle an overrun is put down to (its longest).
+PHASES = ("wake", "replies", "compute", "after")
+
+
+@dataclass(frozen=True, slots=True)
+class Overrun:
+    """One overran cycle: the phases of its time from the deadline to the end of its step.
+
+    ``wake`` the wake-up's lateness; ``replies`` SYNC sent to every reply (or the reply
+    deadline); ``compute`` replies to torque frames sent; ``after`` what the step does after
+    the torque (statistics, sinks, the collector's safe point, the late-cycle attribution,
+    the next sample's trajectory; with a control socket, its share). ``run_us`` / ``wait_us``
+    the thread's time on the CPU and on the run queue from the previous cycle's end to this
+    one's, ``involuntary_switches`` over that time; ``steal_ms`` the host's steal time in the
+    :data:`STEAL_BUCKET_CYCLES` cycles around it (10 ms ticks); ``cause`` as
+    :func:`tdarc_hil.loop.latency.classify` puts it.
+    """
+
+    cycle: int
+    t_s: float  # since the bench started
+    past_deadline_us: float  # how far past the next deadline the step ended
+    wake_us: float
+    replies_us: float
+    compute_us: float
+    after_us: float
+    run_us: float | None
+    wait_us: float | None
+    involuntary_switches: int
+    gc_ms: float
+    steal_ms: float | None
+    cause: str
+
+    @property
+    def phase(self) -> str:
+        times = (self.wake_us, self.replies_us, self.compute_us, self.after_us)
+        return PHASES[times.index(max(times))]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
+                "phase": self.phase}
+
+
+def overrun_summary(overruns: Sequence[Overrun], steal_buckets: Sequence[float],
+                    dropped: int = 0) -> dict[str, Any]:
+    """Overran cycles by phase and by likely cause, and against the steal time: how many of
+    the :data:`STEAL_BUCKET_CYCLES`-cycle buckets saw steal, and how many overruns fell in
+    those; the first :data:`MAX_OVERRUN_RECORDS` one by one."""
+    by_phase = dict.fromkeys(PHASES, 0)
+    by_cause = dict.fromkeys((c.name.lower() for c in Cause), 0)
+    for o in overruns:
+        by_phase[o.phase] += 1
+        by_cause[o.cause] += 1
+    return {"count": len(overruns) + dropped, "by_phase": by_phase, "by_cause": by_cause,
+            "steal_buckets": {"cycles_each": STEAL_BUCKET_CYCLES, "buckets": len(steal_buckets),
+                              "with_steal": sum(1 for s in steal_buckets if s > 0),
+                              "overruns_in_them": sum(1 for o in overruns if o.steal_ms)},
+            "kept": [o.as_dict() for o in overruns[:MAX_OVERRUN_RECORDS]]}
+
+
 @dataclass
 class VariantResult:
     name: str
@@ -303,6 +653,15 @@ class VariantResult:
     #: the cycles in which it ended past the next deadline
     control_cost: dict[str, float] | None = None
     control_past_deadline: int = 0
+    #: the host and the loop thread meanwhile (:func:`host_figures`)
+    host: dict[str, Any] = field(default_factory=dict)
+    #: every overran cycle (:class:`Overrun`) and the steal time per bucket of cycles (ms)
+    overrun_cycles: list[Overrun] = field(default_factory=list)
+    steal_buckets_ms: list[float] = field(default_factory=list)
+    #: the measured samples (ns) of each timing window, for pooling slices
+    samples: dict[str, NDArray[np.int64]] = field(default_factory=dict, repr=False)
+    #: when the measured part started, seconds since the bench started
+    t_start_s: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
         extra: dict[str, object] = {} if self.control_cost is None else {
@@ -314,7 +673,80 @@ class VariantResult:
                 "end_to_end": self.end_to_end, "missed_replies": self.missed_replies,
                 "late_cycles": {"count": sum(self.late_cycles.values()),
                                 "by_cause": self.late_cycles},
-                "gc_while_running_by_generation": self.gc_while_running}
+                "gc_while_running_by_generation": self.gc_while_running,
+                "host": self.host,
+                "overrun_cycles": overrun_summary(self.overrun_cycles, self.steal_buckets_ms)}
+
+
+#: The timing windows a variant's samples are kept of, by their name in the report.
+WINDOWS = ("lateness", "compute", "reply_latency", "end_to_end")
+
+
+def pool(name: str, parts: Sequence[VariantResult]) -> VariantResult:
+    """Slices of one variant as one: their samples pooled (percentiles over all of them),
+    their counts summed, their host figures taken together (:func:`pool_host`)."""
+    if len(parts) == 1:
+        return dataclasses.replace(parts[0], name=name)
+    samples = {w: np.concatenate([part.samples[w] for part in parts]) for w in WINDOWS}
+    figures = {w: percentiles_us(samples[w]) for w in WINDOWS}
+    late: dict[str, int] = {}
+    for part in parts:
+        for cause, n in part.late_cycles.items():
+            late[cause] = late.get(cause, 0) + n
+    return VariantResult(
+        name=name, cycles=sum(part.cycles for part in parts),
+        overruns=sum(part.overruns for part in parts),
+        skipped_periods=sum(part.skipped_periods for part in parts),
+        lateness=figures["lateness"], compute=figures["compute"],
+        reply_latency=figures["reply_latency"], end_to_end=figures["end_to_end"],
+        missed_replies=sum(part.missed_replies for part in parts), late_cycles=late,
+        gc_while_running=[sum(g) for g in zip(*(part.gc_while_running for part in parts),
+                                              strict=True)],
+        host=pool_host([part.host for part in parts]),
+        overrun_cycles=[o for part in parts for o in part.overrun_cycles],
+        steal_buckets_ms=[s for part in parts for s in part.steal_buckets_ms],
+        samples=samples, t_start_s=parts[0].t_start_s)
+
+
+def slice_order(slices: int) -> list[tuple[str, int]]:
+    """The ratio variants' slices in the order they run: pairs of ``tdarc`` and ``bare``, the
+    pair's order swapped every other pair (tdarc bare, bare tdarc, tdarc bare, ...), so that
+    neither variant is always the first after a pause or the one before a drift."""
+    order: list[tuple[str, int]] = []
+    for k in range(slices):
+        pair = ("tdarc", "bare") if k % 2 == 0 else ("bare", "tdarc")
+        order += [(v, k) for v in pair]
+    return order
+
+
+def spread(values: Sequence[float | None]) -> dict[str, Any]:
+    """Median, least and greatest of ``values`` (None where a slice had no figure), with them
+    all in order."""
+    known = [v for v in values if v is not None]
+    return {"median": statistics.median(known) if known else None,
+            "min": min(known) if known else None, "max": max(known) if known else None,
+            "per_slice": [None if v is None else round(v, 4) for v in values]}
+
+
+def slice_report(tdarc: Sequence[VariantResult], bare: Sequence[VariantResult],
+                 seconds_each: float) -> dict[str, Any]:
+    """The slices of the ratio variants: each pair's ratios (their spread) and each slice's
+    own figures and host figures, in the order they ran."""
+    pairs = list(zip(tdarc, bare, strict=True))
+    order = sorted([*tdarc, *bare], key=lambda r: r.t_start_s)
+    return {
+        "count": len(pairs), "seconds_each": seconds_each, "warmup_s": WARMUP_S,
+        "end_to_end_p50_tdarc_over_bare": spread(
+            [_ratio(t.end_to_end["p50_us"], b.end_to_end["p50_us"]) for t, b in pairs]),
+        "compute_p50_tdarc_over_bare": spread(
+            [_ratio(t.compute["p50_us"], b.compute["p50_us"]) for t, b in pairs]),
+        "per_slice": [{"variant": r.name, "t_s": round(r.t_start_s, 3), "cycles": r.cycles,
+                       "end_to_end_p50_us": round(r.end_to_end["p50_us"], 2),
+                       "compute_p50_us": round(r.compute["p50_us"], 2),
+                       "reply_latency_p50_us": round(r.reply_latency["p50_us"], 2),
+                       "lateness_p50_us": round(r.lateness["p50_us"], 2),
+                       "overruns": r.overruns, "host": r.host} for r in order],
+    }
 
 
 SinkFactory = Callable[[RobotConfig, Scenario], tuple[TelemetrySink, Callable[[], None]]]
@@ -328,13 +760,15 @@ def run_variant(
     cfg: RobotConfig, scenario: Scenario, name: str, seconds: float, *,
     bypass_law: bool = False, telemetry: TelemetrySink | None = None, spin_ns: int = 0,
     echo: bool = False,
-    control: ControlServer | None = None,
+    control: ControlServer | None = None, t0_ns: int | None = None,
 ) -> VariantResult:
     """Run one variant for ``seconds`` after the warm-up; figures from the measured part.
 
     With ``control``, its socket is served as ``tdarc-hil run`` serves it; ``telemetry`` (a
-    started sink) records the variant and is closed with it.
+    started sink) records the variant and is closed with it. ``t0_ns`` (monotonic): the
+    bench's start, which the times in the result count from (default: this call's).
     """
+    t0_ns = time.monotonic_ns() if t0_ns is None else t0_ns
     session = Session(cfg, scenario, MonotonicClock(spin_ns),
                       open_buses=_echo_buses if echo else open_buses, telemetry=telemetry,
                       control=control, auto_arm=True, bypass_law=bypass_law,
@@ -364,8 +798,14 @@ def run_variant(
                 raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault}")
             if time.monotonic() > warm_end + 5.0:
                 raise TdarcError(f"benchmark {name}: not RUNNING after {WARMUP_S + 5} s")
-        for w in (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end,
-                  ctl_cost):
+        # the host's state and the probe before the measured part, then cycles enough for the
+        # schedule to skip the periods they took (an overrun of the warm-up, not measured)
+        probe0 = speed_probe_us()
+        host0 = HostSnapshot.take(_loop_priority())
+        for _ in range(RESYNC_CYCLES):
+            step()
+        windows = (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end)
+        for w in (*windows, ctl_cost):
             w.reset()
         past[0] = 0
         overruns0, skipped0, cycle0 = daemon.overruns, daemon.skipped_periods, daemon.cycle
@@ -373,9 +813,12 @@ def run_variant(
         assert daemon.latency is not None  # real time
         late0 = daemon.latency.counts()
         gc0 = list(daemon.latency.gc.runs_running)
+        t_start_s = (time.monotonic_ns() - t0_ns) / 1e9
         end = cycle0 + round(seconds / cfg.period_s)
-        while daemon.cycle < end:
-            step()
+        overruns, steal = _measure(daemon, step, end, cfg.period_s, t0_ns)
+        host1 = HostSnapshot.take(_loop_priority())
+        host = host_figures(host0, host1, RESYNC_CYCLES + daemon.lateness.count,
+                            (probe0, speed_probe_us()))
         session.shutdown()
         if daemon.fault is not None:
             raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault.message}")
@@ -391,8 +834,81 @@ def run_variant(
             gc_while_running=[n - n0 for n, n0 in zip(daemon.latency.gc.runs_running, gc0,
                                                       strict=True)],
             control_cost=None if control is None else ctl_cost.percentiles().as_dict(),
-            control_past_deadline=past[0],
+            control_past_deadline=past[0], host=host, overrun_cycles=overruns,
+            steal_buckets_ms=steal,
+            samples={w: window.values_ns().copy()
+                     for w, window in zip(WINDOWS, windows, strict=True)},
+            t_start_s=t_start_s,
         )
+
+
+def _measure(daemon: Any, step: Callable[[], None], end: int, period_s: float,
+             t0_ns: int) -> tuple[list[Overrun], list[float]]:
+    """Step ``daemon`` until its cycle reaches ``end``; return its overran cycles
+    (:class:`Overrun`) and the steal time (ms) of every :data:`STEAL_BUCKET_CYCLES` cycles.
+
+    Per cycle this reads a few attributes: the attribution's readings at the previous
+    cycle's end (the thread's CPU and run-queue times, switches, the steal time it reads
+    every few cycles: no system call of its own) and the collector's total time; only an
+    overran cycle costs more, after its step.
+    """
+    lat = daemon.latency
+    gc_total = lat.gc.total_ns
+    period_ns = round(period_s * 1e9)
+    overruns: list[Overrun] = []
+    pending: list[tuple[int, Overrun]] = []  # overruns waiting for their bucket's steal
+    buckets: list[float] = []
+    n_over = daemon.overruns
+    next_bucket = daemon.cycle + STEAL_BUCKET_CYCLES
+    steal_at = lat._steal  # the attribution's last reading (ns; -1: unknown)
+    now_ns = time.monotonic_ns
+    while daemon.cycle < end:
+        deadline = daemon.deadline_ns
+        run0, wait0, sw0 = lat._run, lat._wait, lat._nivcsw
+        gc0 = gc_total[0] + gc_total[1] + gc_total[2]
+        step()
+        if daemon.overruns != n_over:
+            t1 = now_ns()
+            n_over = daemon.overruns
+            overruns.append(_overrun(daemon, lat, deadline, period_ns, t1, t0_ns,
+                                     run0, wait0, sw0,
+                                     gc_total[0] + gc_total[1] + gc_total[2] - gc0))
+            pending.append((len(overruns) - 1, overruns[-1]))
+        if daemon.cycle >= next_bucket:
+            next_bucket += STEAL_BUCKET_CYCLES
+            s = lat._steal
+            ms = (s - steal_at) / 1e6 if s >= 0 and steal_at >= 0 else -1.0
+            buckets.append(ms)
+            steal_at = s
+            for k, o in pending:
+                overruns[k] = dataclasses.replace(o, steal_ms=None if ms < 0 else ms)
+            pending.clear()
+    return overruns, buckets
+
+
+def _overrun(daemon: Any, lat: Any, deadline: int, period_ns: int, t1: int, t0_ns: int,
+             run0: int, wait0: int, sw0: int, gc_ns: int) -> Overrun:
+    """The figures of the cycle just stepped, which overran (:func:`_measure`)."""
+    wake = int(daemon.lateness.values_ns(1)[0])
+    e2e = int(daemon.end_to_end.values_ns(1)[0])
+    compute = int(daemon.compute.values_ns(1)[0])
+    run, wait, sw = lat._run, lat._wait, lat._nivcsw
+    after = t1 - deadline - wake - e2e
+    known = run >= 0 and run0 >= 0
+    rec = LateCycle(cycle=daemon.cycle, t_ns=deadline + wake - t0_ns,
+                    delay_ns=t1 - deadline - period_ns, lateness_ns=wake, cause=Cause.UNKNOWN,
+                    gc_ns=gc_ns, gc_generation=0 if gc_ns else -1, minor_faults=0,
+                    major_faults=0, involuntary_switches=sw - sw0,
+                    run_ns=run - run0 if known else -1, wait_ns=wait - wait0 if known else -1,
+                    steal_ns=-1, window_ns=0, end_ns=t1 - t0_ns)
+    return Overrun(cycle=daemon.cycle, t_s=round((deadline - t0_ns) / 1e9, 4),
+                   past_deadline_us=round(rec.delay_ns / 1e3, 1), wake_us=round(wake / 1e3, 1),
+                   replies_us=round((e2e - compute) / 1e3, 1),
+                   compute_us=round(compute / 1e3, 1), after_us=round(after / 1e3, 1),
+                   run_us=round(rec.run_ns / 1e3, 1) if known else None,
+                   wait_us=round(rec.wait_ns / 1e3, 1) if known else None,
+                   involuntary_switches=sw - sw0, gc_ms=round(gc_ns / 1e6, 3), steal_ms=None,
+                   cause=classify(rec).name.lower())
 
 
 def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
@@ -431,42 +947,8 @@ def _ratio(a: float, b: float) -> float | None:
     return a / b if b > 0 else None
 
 
-def bench(
-    cfg: RobotConfig, scenario: Scenario, seconds: float, *,
-    rt_priority: int = 0, lock_memory: bool = False, cpus: tuple[int, ...] = (),
-    spin_us: int = 0, telemetry: SinkFactory | None = None, echo: bool = False,
-) -> dict[str, Any]:
-    """All variants, their ratios and the machine's configuration, as one JSON-able dict.
-
-    Overruns and late replies are measured, not faults here: those safety limits are lifted.
-    """
-    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
-        cfg.safety, max_overruns=1 << 30, stale_periods=1000))
-    threads = not echo and cfg.bus.interface is BusInterface.VIRTUAL
-    # processes (SocketCAN) start first, under normal scheduling: the boards are not the loop;
-    # threads (virtual) after the loop's real-time set-up, to take it (Responder)
-    responder = Responder(cfg) if not echo and not threads else None
-    common: dict[str, Any] = {"spin_ns": spin_us * 1000, "echo": echo}
-    try:
-        if threads and not cpus:
-            cpus = (max(os.sched_getaffinity(0)),)  # the loop and its responders: one CPU
-        rt: RealtimeReport = setup_realtime(priority=rt_priority, lock_memory=lock_memory,
-                                            cpus=cpus)
-        if threads:
-            responder = Responder(cfg, rt)
-        variants = {"tdarc": run_variant(cfg, scenario, "tdarc", seconds, **common)}
-        if telemetry is not None:
-            sink, close = telemetry(cfg, scenario)
-            try:
-                variants["tdarc+telemetry"] = run_variant(
-                    cfg, scenario, "tdarc+telemetry", seconds, telemetry=sink, **common)
-            finally:
-                close()
-        variants["bare"] = run_variant(cfg, scenario, "bare", seconds, bypass_law=True, **common)
-        variants["tdarc+ctl-flood"], flood = _flood_variant(cfg, scenario, seconds, common)
-    finally:
-        if responder is not None:
-            responder.close()
+def _ratios(variants: dict[str, VariantResult]) -> dict[str, float | None]:
+    """The report's ratios between variants (``ratios`` in :func:`bench`)."""
     t, b = variants["tdarc"], variants["bare"]
     ratios: dict[str, float | None] = {
         "compute_p50_tdarc_over_bare": _ratio(t.compute["p50_us"], b.compute["p50_us"]),
@@ -481,10 +963,80 @@ def bench(
         on = variants["tdarc+telemetry"]
         ratios["lateness_p999_telemetry_on_over_off"] = _ratio(on.lateness["p999_us"],
                                                                t.lateness["p999_us"])
+    return ratios
+
+
+def bench(
+    cfg: RobotConfig, scenario: Scenario, seconds: float, *,
+    rt_priority: int = 0, lock_memory: bool = False, cpus: tuple[int, ...] = (),
+    spin_us: int = 0, telemetry: SinkFactory | None = None, echo: bool = False,
+    slices: int = SLICES,
+) -> dict[str, Any]:
+    """All variants, their ratios and the machine's configuration, as one JSON-able dict.
+
+    ``tdarc`` and ``bare`` run in ``slices`` alternating slices of ``seconds / slices`` each
+    (:func:`slice_order`; 1: one after the other, today's order, the telemetry variant
+    between them), the other variants after them for ``seconds`` each. Overruns and late
+    replies are measured, not faults here: those safety limits are lifted.
+    """
+    if not (isinstance(slices, int) and slices >= 1):
+        raise TdarcError(f"bench: slices {slices!r} must be an integer >= 1")
+    if seconds / slices < MIN_SLICE_S:
+        raise TdarcError(f"bench: {seconds:g} s in {slices} slices is {seconds / slices:g} s a"
+                         f" slice, below the least of {MIN_SLICE_S:g} s (fewer slices or"
+                         " more seconds)")
+    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
+        cfg.safety, max_overruns=1 << 30, stale_periods=1000))
+    threads = not echo and cfg.bus.interface is BusInterface.VIRTUAL
+    # processes (SocketCAN) start first, under normal scheduling: the boards are not the loop;
+    # threads (virtual) after the loop's real-time set-up, to take it (Responder)
+    responder = Responder(cfg) if not echo and not threads else None
+    t0_ns = time.monotonic_ns()
+    common: dict[str, Any] = {"spin_ns": spin_us * 1000, "echo": echo, "t0_ns": t0_ns}
+    ratio_kw: dict[str, dict[str, Any]] = {"tdarc": {}, "bare": {"bypass_law": True}}
+    parts: dict[str, list[VariantResult]] = {"tdarc": [], "bare": []}
+    each = seconds / slices
+    variants: dict[str, VariantResult] = {}
+
+    def run_telemetry() -> None:
+        assert telemetry is not None
+        sink, close = telemetry(cfg, scenario)
+        try:
+            variants["tdarc+telemetry"] = run_variant(
+                cfg, scenario, "tdarc+telemetry", seconds, telemetry=sink, **common)
+        finally:
+            close()
+
+    try:
+        if threads and not cpus:
+            cpus = (max(os.sched_getaffinity(0)),)  # the loop and its responders: one CPU
+        rt: RealtimeReport = setup_realtime(priority=rt_priority, lock_memory=lock_memory,
+                                            cpus=cpus)
+        if threads:
+            responder = Responder(cfg, rt)
+        host0 = HostSnapshot.take(_loop_priority())
+        for name, _ in slice_order(slices):
+            parts[name].append(run_variant(cfg, scenario, name, each, **ratio_kw[name],
+                                           **common))
+            if slices == 1 and name == "tdarc" and telemetry is not None:
+                run_telemetry()  # today's order: tdarc, tdarc+telemetry, bare
+        ratio_host = host_figures(host0, HostSnapshot.take(_loop_priority()), 0)
+        variants = {"tdarc": pool("tdarc", parts["tdarc"]), **variants,
+                    "bare": pool("bare", parts["bare"])}
+        if slices > 1 and telemetry is not None:
+            run_telemetry()
+        variants["tdarc+ctl-flood"], flood = _flood_variant(cfg, scenario, seconds, common)
+    finally:
+        if responder is not None:
+            responder.close()
+    ratios = _ratios(variants)
+    slice_info = slice_report(parts["tdarc"], parts["bare"], each)
+    slice_info["host"] = ratio_host  # the whole of the ratio variants' time, set-ups included
     return {
         "seconds": seconds,
         "variants": {k: v.as_dict() for k, v in variants.items()},
         "ratios": ratios,
+        "slices": slice_info,
         "ctl_flood": flood,
         "machine": {
             "interface": "echo" if echo else cfg.bus.interface.value,
@@ -497,5 +1049,18 @@ def bench(
             "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.describe(),
             "compiled_modules": dict(compiled.status),
             "responders": "none (echo)" if responder is None else responder.describe(),
+            "cpufreq_khz": _cpufreq_khz(),
         },
     }
+
+
+def _cpufreq_khz() -> list[int] | None:
+    """Each CPU's current frequency where the kernel exposes it (cpufreq), else None (a VM
+    mostly does not)."""
+    out = []
+    for k in range(os.cpu_count() or 0):
+        text = _read(f"/sys/devices/system/cpu/cpu{k}/cpufreq/scaling_cur_freq").strip()
+        if not text:
+            return None
+        out.append(int(text))
+    return out

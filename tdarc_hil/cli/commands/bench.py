@@ -11,7 +11,7 @@ import os
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import add_robot_arguments, load_robot_and_scenario
-from tdarc_hil.service.bench import SinkFactory, bench
+from tdarc_hil.service.bench import MIN_SLICE_S, SLICES, SinkFactory, bench
 
 NAME = "bench"
 HELP = "measure the loop: lateness, compute, latencies, and the ratio to the bare exchange"
@@ -39,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              " 0: sleep only)")
     parser.add_argument("--no-telemetry", action="store_true",
                         help="skip the variant with telemetry and recording on")
+    parser.add_argument("--slices", type=argtypes.integer(1, 1000), default=SLICES,
+                        help="run tdarc and bare, whose ratios are reported, in this many"
+                             " alternating slices of --seconds/N each (tdarc bare, bare tdarc,"
+                             " ...; each with its own warm-up), their samples pooled per"
+                             " variant and the ratio's spread over the slices reported, so that"
+                             " a slow phase of a shared host falls on both alike; 1: one after"
+                             f" the other (default {SLICES}; a slice at least {MIN_SLICE_S:g} s)")
 
 
 def _telemetry_factory() -> SinkFactory | None:
@@ -54,6 +61,10 @@ def _telemetry_factory() -> SinkFactory | None:
 def run(args: argparse.Namespace) -> int:
     if not args.seconds > 0:
         raise ConfigError(f"--seconds {args.seconds} must be > 0")
+    if args.seconds / args.slices < MIN_SLICE_S:
+        raise ConfigError(f"--seconds {args.seconds:g} in --slices {args.slices} is"
+                          f" {args.seconds / args.slices:g} s a slice, below the least of"
+                          f" {MIN_SLICE_S:g} s")
     channels = args.channel
     if channels is None and args.interface in ("virtual", "echo"):
         channels = f"bench{os.getpid()}-right,bench{os.getpid()}-left"
@@ -63,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     factory = None if args.no_telemetry else _telemetry_factory()
     result = bench(cfg, scenario, args.seconds, rt_priority=args.rt_priority,
                    lock_memory=args.mlockall, cpus=args.cpus, spin_us=args.spin_us,
-                   telemetry=factory, echo=args.interface == "echo")
+                   telemetry=factory, echo=args.interface == "echo", slices=args.slices)
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
@@ -84,6 +95,32 @@ def run(args: argparse.Namespace) -> int:
         causes = ", ".join(f"{c} {n}" for c, n in late["by_cause"].items() if n)
         print(f"{name}: {late['count']} cycles late by >= 1 ms{f' ({causes})' if causes else ''};"
               f" gc runs while RUNNING by generation {v['gc_while_running_by_generation']}")
+    for name, v in result["variants"].items():
+        print(f"{name}: {_host_line(v['host'])}")
+        over = v["overrun_cycles"]
+        if over["count"]:
+            phases = ", ".join(f"{k} {n}" for k, n in over["by_phase"].items() if n)
+            causes = ", ".join(f"{k} {n}" for k, n in over["by_cause"].items() if n)
+            st = over["steal_buckets"]
+            print(f"  overruns by phase: {phases}; by cause: {causes}; {st['overruns_in_them']}"
+                  f" in the {st['with_steal']} of {st['buckets']} {st['cycles_each']}-cycle"
+                  " buckets with steal time")
     for k, val in result["ratios"].items():
         print(f"{k}: {'n/a' if val is None else f'{val:.2f}'}")
+    sl = result["slices"]
+    if sl["count"] > 1:
+        for key in ("end_to_end_p50_tdarc_over_bare", "compute_p50_tdarc_over_bare"):
+            s = sl[key]
+            if s["median"] is not None:
+                print(f"{key} over {sl['count']} slice pairs of {sl['seconds_each']:g} s:"
+                      f" median {s['median']:.2f}, {s['min']:.2f}-{s['max']:.2f}")
     return 0
+
+
+def _host_line(h: dict[str, object]) -> str:
+    """A variant's host figures in one line (the keys the kernel gave)."""
+    names = (("steal_ms", "steal {} ms"), ("others_busy_cpus", "others' load {} CPUs"),
+             ("loadavg_1min", "load {}"), ("thread_cpu_per_cycle_us", "thread CPU {} us/cycle"),
+             ("involuntary_switches", "{} involuntary switches"),
+             ("migrations", "{} migrations"), ("probe_us", "probe {} us"))
+    return "; ".join(fmt.format(h[k]) for k, fmt in names if k in h)
