@@ -35,7 +35,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 #: The packages a module may import (mypyc type-checks them, compiles only the module).
-PACKAGES = ("tdarc_hil", "drivers")
+PACKAGES = ("tdarc_hil", "drivers", "sim_joints")
 
 
 def _registry() -> Any:

@@ -29,6 +29,7 @@ from sim_joints.boards import (
     answer_sync,
     applied_torques,
     deliver_torque,
+    measure,
     tick_boards,
 )
 from sim_joints.drive import DriveParams, Drives
@@ -169,7 +170,9 @@ class EmulatorCore:
 
         #: The boards, in the config's joint order (:attr:`RobotConfig.joint_names`).
         self.boards = self._make_boards(slots, damping_nms, noise_rad, seeds)
-        self.port_of_joint = {j: port for port in self.ports for j, _ in port.boards}
+        #: Their states (:attr:`JointBoard.core`), in the same order.
+        self.cores = [board.core for board in self.boards]
+        self.port_of_joint = {b.core.joint: port for port in self.ports for b in port.boards}
 
         self.phases: tuple[Phase, ...] = scenario.phases if scenario is not None else ()
         self.phase_index = 0
@@ -205,9 +208,10 @@ class EmulatorCore:
                     robot.boards.encoder_counts_per_rev,
                     noise_rad=noise_rad,
                     rng=np.random.default_rng(seeds[j]),
+                    joint=j,
                 )
                 boards.append(board)
-                self.ports[port_index].boards.append((j, board))
+                self.ports[port_index].add(board)
         return tuple(boards)
 
     def reset_physics(self) -> None:
@@ -226,9 +230,7 @@ class EmulatorCore:
     def measure(self) -> None:
         """The boards sample the physics' joint state."""
         qs, dqs = self.physics.joint_state()
-        for i, board in enumerate(self.boards):
-            board.q_rad = qs[i]  # set_joint_state, written out: every board every period
-            board.dq_rad_s = dqs[i]
+        measure(self.cores, qs, dqs)
 
     def begin_step(self, t_ns: int) -> None:
         """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""
@@ -238,7 +240,7 @@ class EmulatorCore:
             for frame in self.boards[trig.joint].inject_fault(trig.fault, trig.detail):
                 self.send_other(port, trig.joint, frame)
         for port in self.ports:
-            for joint, frame in tick_boards(port.boards, t_ns):
+            for joint, frame in tick_boards(port.cores, t_ns):
                 self.send_other(port, joint, frame)
         phases = self.phases
         i = self.phase_index
@@ -260,7 +262,7 @@ class EmulatorCore:
     def step(self, dt_ns: int) -> None:
         """One physics step of ``dt_ns`` with the torques the boards apply now."""
         tau = self.tau
-        tau[:] = applied_torques(self.boards)
+        tau[:] = applied_torques(self.cores)
         whole = dt_ns == self.period_ns
         drives = self.drives
         motor = (tau if drives is None or not drives.params.transport_delay_periods
@@ -294,7 +296,7 @@ class EmulatorCore:
         The replies go out now, or ``latency_ns`` plus any injected delay after ``base_ns``
         (simulated ns in lock-step, the SYNC's monotonic receipt stamp in real time).
         """
-        pre, batch = answer_sync(port.boards, counter, now_ns)
+        pre, batch = answer_sync(port.cores, counter, now_ns)
         for joint, frame in pre:
             self.send_other(port, joint, frame)
         stats = self.stats
@@ -373,7 +375,7 @@ class EmulatorCore:
             stats.rx_decode_errors += 1
             return
         stats.rx_by_kind["TORQUE"] += 1
-        for joint, frame in deliver_torque(port.boards, slot, tau, counter8, enable, now_ns):
+        for joint, frame in deliver_torque(port.cores, slot, tau, counter8, enable, now_ns):
             self.send_other(port, joint, frame)
 
     def receive_sync(self, can_id: int, data: bytes) -> int | None:
@@ -393,13 +395,13 @@ class EmulatorCore:
     def deliver(self, port: Port, frame: p.DecodedFrame, now_ns: int) -> None:
         """A TORQUE or COMMAND frame to every board of the bus."""
         if type(frame) is p.TorqueFrame:
-            for joint, out in deliver_torque(port.boards, frame.leg_slot, frame.tau_nm,
+            for joint, out in deliver_torque(port.cores, frame.leg_slot, frame.tau_nm,
                                              frame.counter8, frame.enable, now_ns):
                 self.send_other(port, joint, out)
             return
-        for joint, board in port.boards:
+        for board in port.boards:
             for out_frame in board.receive(frame, now_ns):
-                self.send_other(port, joint, out_frame)
+                self.send_other(port, board.core.joint, out_frame)
 
     # -- what the facade shows ------------------------------------------------------------
 

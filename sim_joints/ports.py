@@ -12,7 +12,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 
 from drivers.bus import CanBus, CanFilter, board_filters, open_bus, wait_any
-from sim_joints.boards import JointBoard
+from sim_joints.boards import BoardCore, JointBoard
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.model.config import RobotConfig
 
@@ -23,17 +23,24 @@ BusFactory = Callable[[str, str, Sequence[CanFilter]], CanBus]
 
 
 class Port:
-    """One bus and the boards on it."""
+    """One bus and the boards on it (:meth:`add`)."""
 
-    __slots__ = ("boards", "bus", "channel", "index", "owned", "sync")
+    __slots__ = ("boards", "bus", "channel", "cores", "index", "owned", "sync")
 
     def __init__(self, index: int, channel: str, bus: CanBus, owned: bool) -> None:
         self.index = index
         self.channel = channel
         self.bus = bus
         self.owned = owned
-        self.boards: list[tuple[int, JointBoard]] = []  # (joint index, board)
+        self.boards: list[JointBoard] = []
+        self.cores: list[BoardCore] = []  # their states, which the per-period passes run
         self.sync: int | None = None  # lock-step: counter of the SYNC this bus waits at
+
+
+    def add(self, board: JointBoard) -> None:
+        """Put ``board`` on this bus."""
+        self.boards.append(board)
+        self.cores.append(board.core)
 
 
 #: A frame taken from a port: (port, data, id, stamp).

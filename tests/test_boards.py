@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import math
+import os
+import struct
+from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as hs
 
 from drivers import protocol as p
+from sim_joints import boardcore
 from sim_joints.boards import JointBoard, applied_torques
 from tdarc_hil.base.errors import DecodeError
 
@@ -332,7 +338,7 @@ def test_a_bus_pass_applies_what_each_board_applies() -> None:
     for b in boards:
         b.set_joint_state(0.1, 1.5)
     want = [b.applied_torque() for b in boards]
-    assert applied_torques(boards) == want
+    assert applied_torques([b.core for b in boards]) == want
     assert want[2] == TAU_MAX and want[4] == -DAMPING * 1.5 and want[5] == 0.0
 
 
@@ -346,3 +352,91 @@ def test_a_board_frame_is_what_the_protocol_decodes() -> None:
             p.decode(*f)
         except DecodeError as err:  # pragma: no cover - the assertion's message
             pytest.fail(f"board sent an undecodable frame {f!r}: {err}")
+
+
+# -- the compiled state machine and its interpreted source -----------------------------------
+
+#: The interpreted definitions, run beside the compiled ones (when those are what the module's
+#: names are): the two must send the very same frames and hold the very same state.
+TWIN = boardcore.IMPLEMENTATION == "compiled"
+
+
+def _fields(b: Any) -> tuple[object, ...]:
+    """Everything a board holds, the floats as their bits."""
+    return (b.state, b.fault, b.saturated, b.stale_setpoint, b.setpoint_enable,
+            b.last_torque_ns, b.last_sync8, b.hb_started, b.hb_next_ns, b.hb_seq,
+            tuple(b.emcy), len(b.normals),
+            struct.pack("<3d", b.setpoint_nm, b.q_rad, b.dq_rad_s))
+
+
+def _bus(api: dict[str, Any], noise: float) -> list[Any]:
+    """Six boards on one bus (two legs, slots 0 and 1), each with its own seeded noise."""
+    return [api["BoardCore"](node, slot, k, 20.0 + 10.0 * k, 20 * MS, 100 * MS, DAMPING,
+                             1 << 19, noise, np.random.default_rng(j) if noise else None, j)
+            for j, (node, slot, k) in enumerate(
+                (n, s, k) for s in (0, 1) for k, n in enumerate((3 * s + 1, 3 * s + 2,
+                                                                 3 * s + 3)))]
+
+
+_OPS = hs.one_of(
+    hs.tuples(hs.just("command"), hs.sampled_from([0, *map(int, p.Command), 9]),
+              hs.integers(-1, 5)),
+    hs.tuples(hs.just("torque"), hs.integers(0, 2),
+              hs.tuples(*[hs.floats(-80.0, 80.0)] * 3), hs.integers(0, 255), hs.booleans()),
+    hs.tuples(hs.just("sync"), hs.integers(0, p.COUNTER_MASK)),
+    hs.tuples(hs.just("tick")),
+    hs.tuples(hs.just("inject"), hs.integers(0, 5),
+              hs.sampled_from([int(f) for f in p.FaultCode if f]), hs.integers(0, 255)),
+    hs.tuples(hs.just("measure"), hs.lists(hs.floats(-8.0, 8.0), min_size=6, max_size=6),
+              hs.lists(hs.floats(-400.0, 400.0), min_size=6, max_size=6)),
+)
+
+
+def _run(api: dict[str, Any], ops: list[tuple[Any, ...]], steps: list[int],
+         noise: float) -> list[object]:
+    """What a bus of boards of one build sends and holds along ``ops``."""
+    boards = _bus(api, noise)
+    now = 0
+    seen: list[object] = []
+    for op, dt in zip(ops, steps, strict=True):
+        now += dt
+        kind = op[0]
+        if kind == "command":
+            for b in boards if op[2] < 0 else boards[op[2]:op[2] + 1]:
+                b.command(op[1], now)
+                seen.append(b.take_emcy())
+        elif kind == "torque":
+            seen.append(api["deliver_torque"](boards, op[1], op[2], op[3], op[4], now))
+        elif kind == "sync":
+            seen.append(api["answer_sync"](boards, op[1], now))
+        elif kind == "tick":
+            seen.append(api["tick_boards"](boards, now))
+        elif kind == "inject":
+            seen.append(boards[op[1]].inject(op[2], op[3]))
+        else:
+            api["measure"](boards, op[1], op[2])
+        torques = api["applied_torques"](boards)
+        seen.append(struct.pack("<6d", *torques))
+        seen.append([b.status() for b in boards])
+        seen.append([_fields(b) for b in boards])
+    return seen
+
+
+@pytest.mark.skipif(not TWIN and not os.environ.get("CI"), reason=boardcore.WHY)
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops=hs.lists(_OPS, min_size=1, max_size=60), data=hs.data(),
+       noise=hs.sampled_from([0.0, 2e-5]))
+def test_the_compiled_board_core_is_its_interpreted_source_bit_for_bit(
+        ops: list[tuple[Any, ...]], data: hs.DataObject, noise: float) -> None:
+    """Compiled by scripts/build_compiled.py (CI builds it: there a missing build fails), a
+    bus of boards must send the frames of its source and hold its state, along any
+    conversation: commands to each board or all, TORQUE frames of every slot (saturating
+    ones), SYNCs, ticks across watchdog and heartbeat times, injected faults and joint states
+    beyond the wire's ranges."""
+    assert TWIN, boardcore.WHY
+    steps = data.draw(hs.lists(hs.sampled_from([0, 1, MS, 7 * MS, 21 * MS, 150 * MS]),
+                               min_size=len(ops), max_size=len(ops)))
+    compiled_api = {name: getattr(boardcore, name) for name in boardcore.API}
+    assert compiled_api["BoardCore"] is not boardcore.interpreted["BoardCore"]
+    assert _run(compiled_api, ops, steps, noise) == _run(boardcore.interpreted, ops, steps,
+                                                         noise)
