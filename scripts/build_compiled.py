@@ -1,8 +1,9 @@
 """Compile the project's hot modules with mypyc, each beside its source.
 
 The modules are :data:`tdarc_hil.base.compiled.MODULES`: the control kernel
-(``tdarc_hil/control/kernel.py``) and the trajectory's per-sample arithmetic
-(``tdarc_hil/model/trajectory.py``). Each one's build is mypyc's compilation of a
+(``tdarc_hil/control/kernel.py``), the trajectory's per-sample arithmetic
+(``tdarc_hil/model/trajectory.py``) and the emulator's board state machine
+(``sim_joints/boardcore.py``), among others. Each one's build is mypyc's compilation of a
 byte-for-byte copy of the source, ``_<name>_compiled`` beside it, with the SHA-256 of that
 source written beside it (``_<name>_compiled.sha256``). A source uses its compiled copy only
 when that stamp is its own hash (:func:`tdarc_hil.base.compiled.load`), so an edit of the
