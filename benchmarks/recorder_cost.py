@@ -12,9 +12,19 @@ last file, and for each field of each message type writes them again with that f
 the file loses are the field's compressed cost, per cycle, for all legs and joints (the
 record headers: all fields at 0).
 
+``--realtime`` runs the daemon's loop in real time instead (on the host's clock, armed, with
+the emulator in real time in a thread of the same process under the loop's scheduling, over
+python-can's virtual bus, ``--rt-priority`` for SCHED_FIFO), so that the timing fields
+(lateness, compute, end-to-end: 0 in lock-step) and the joints carry what a real-time run
+records; its overrun, stale-feedback and board-watchdog limits are lifted, as in the soak,
+so that a stall of this shared host does not fault the run and leave a disarmed robot in the
+rest of the file. Its figures depend on the host's load: say it with them. The size is per
+recorded cycle (a real-time run also records its arming).
+
 Usage: ``python benchmarks/recorder_cost.py [--seconds 20] [--repeat 3] [--scenario s2]
-[--publish] [--fields]``; ``--fields-of RUN.mcap`` does the latter for a file (any CDR
-layout: one message a cycle, or state, gains and timing per channel).
+[--publish] [--fields] [--realtime [--rt-priority 80]] [--keep RUN.mcap]``; ``--fields-of
+RUN.mcap`` does the field costs for a file (any CDR layout: one message a cycle, or state,
+gains and timing per channel).
 
 Targets of issue #14: <= 15 us of worker time per cycle, <= 6 MB per minute.
 """
@@ -22,9 +32,11 @@ Targets of issue #14: <= 15 us of worker time per cycle, <= 6 MB per minute.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import re
+import shutil
 import statistics
 import tempfile
 from pathlib import Path
@@ -34,7 +46,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from tdarc_hil.base.resources import config_path
-from tdarc_hil.model.config import load_robot
+from tdarc_hil.model.config import RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry import schemas
@@ -187,6 +199,65 @@ def field_costs(path: Path) -> None:
           " per cycle")
 
 
+def realtime_run(cfg: RobotConfig, sc: Scenario, seconds: float, path: Path,
+                 rt_priority: int) -> dict[str, Any]:
+    """The daemon in real time (its loop on the host's clock) with the emulator in real time
+    in a thread of the same process under the loop's scheduling (as the bench's responders),
+    on python-can's virtual bus, recording to ``path``: the timing fields are what a
+    real-time loop measures on this host. Returns the worker's statistics, with the loop's
+    ``overruns``."""
+    import os
+    import threading
+
+    from sim_joints.emulator import Emulator
+    from tdarc_hil.loop.timing import MonotonicClock
+    from tdarc_hil.model.config import BusInterface
+    from tdarc_hil.service.rt import join_realtime, setup_realtime
+    from tdarc_hil.service.session import Session
+    from tdarc_hil.telemetry.sink import TelemetrySink
+
+    tag = f"reccost{os.getpid()}"
+    # as the soak: a host that stalls the loop (or the emulator's thread) past the overrun
+    # or the stale-feedback limit, or a board's watchdog (20 ms: this shared VM stalls that
+    # long at times), would fault the run and record a disarmed robot from there on
+    cfg = dataclasses.replace(
+        cfg, safety=dataclasses.replace(cfg.safety, max_overruns=1 << 30, stale_periods=1 << 20),
+        boards=dataclasses.replace(cfg.boards, watchdog_s=1.0))
+    cfg = cfg.with_interface(BusInterface.VIRTUAL).with_channels(
+        [f"{tag}-{leg.name}" for leg in cfg.legs])
+    # the worker first: it must not inherit the loop's scheduling
+    sink = TelemetrySink.start(cfg, sc, TelemetryOptions(publish=False, record_path=path),
+                               lockstep=False)
+    rt = setup_realtime(priority=rt_priority, lock_memory=False)
+    emu = Emulator(cfg, sc, lockstep=False)
+    stop = threading.Event()
+    failed: list[BaseException] = []
+
+    def serve() -> None:
+        join_realtime(rt)
+        try:
+            emu.run(stop)
+        except BaseException as err:  # re-raised by the loop's thread
+            failed.append(err)
+
+    thread = threading.Thread(target=serve, name="emulator", daemon=True)
+    thread.start()
+    try:
+        with Session(cfg, sc, MonotonicClock(), telemetry=sink, auto_arm=True) as session:
+            daemon = session.daemon
+            cycles = round(seconds / cfg.period_s)
+            while daemon.cycle < cycles and not failed:
+                daemon.step()
+            session.shutdown()
+    finally:
+        stop.set()
+        thread.join(5.0)
+        emu.close()
+    if failed:
+        raise failed[0]
+    return {**session.telemetry_stats, "overruns": daemon.overruns}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -197,6 +268,13 @@ def main() -> int:
                     help="then the compressed bytes per cycle of each field")
     ap.add_argument("--fields-of", type=Path, metavar="MCAP",
                     help="only the bytes per cycle of each field, of this recording")
+    ap.add_argument("--realtime", action="store_true",
+                    help="the daemon and the emulator in real time (virtual bus, one process)"
+                         " instead of lock-step: the timing fields as a real-time loop has them")
+    ap.add_argument("--keep", type=Path, metavar="MCAP",
+                    help="copy the last run's recording here")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="with --realtime: SCHED_FIFO priority of the loop (0: none)")
     args = ap.parse_args()
     if args.fields_of is not None:
         field_costs(args.fields_of)
@@ -207,16 +285,26 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "run.mcap"
         for _ in range(args.repeat):
-            opts = TelemetryOptions(publish=args.publish, record_path=path,
-                                    listen=("tcp/127.0.0.1:17463",))
-            stats = run_in_process(cfg, sc, args.seconds, telemetry=opts).telemetry
+            if args.realtime:
+                stats = realtime_run(cfg, sc, args.seconds, path, args.rt_priority)
+                print(f"  real-time run: {stats['overruns']} overruns,"
+                      f" {stats['cycles_read']} cycles recorded")
+            else:
+                opts = TelemetryOptions(publish=args.publish, record_path=path,
+                                        listen=("tcp/127.0.0.1:17463",))
+                stats = run_in_process(cfg, sc, args.seconds, telemetry=opts).telemetry
             cpu.append(stats["cpu_s"] / stats["cycles_read"] * 1e6)
-            size.append(path.stat().st_size / 1e6 / (args.seconds / 60.0))
+            # per recorded cycle: a real-time run records its arming too, and a few cycles
+            # more or fewer than --seconds
+            size.append(path.stat().st_size / stats["cycles_read"] * (60.0 / cfg.period_s)
+                        / 1e6)
         print(f"{args.scenario}, {args.seconds:g} s,"
               f" {'Zenoh and MCAP' if args.publish else 'MCAP'}:"
               f" worker CPU {statistics.median(cpu):.1f} us per cycle"
               f" ({min(cpu):.1f}-{max(cpu):.1f}), {statistics.median(size):.2f} MB per minute"
               f" ({min(size):.2f}-{max(size):.2f}) over {args.repeat} runs")
+        if args.keep is not None:
+            shutil.copyfile(path, args.keep)
         if args.fields:
             field_costs(path)
     return 0

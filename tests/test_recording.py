@@ -248,6 +248,31 @@ def test_an_int_unit_cdr_recording_still_reads() -> None:
     assert rec.scenario is not None and rec.problems == []
 
 
+def test_a_one_message_a_cycle_recording_with_timing_in_ns_still_reads() -> None:
+    # tests/data/recording-cdr-v3.mcap: 200 synthetic cycles written by the writer of one CDR
+    # message a cycle with the timing in int64 ns (the joints in the protocol's units, the
+    # error at 1 urad, q_d float32, the gains to 11 significant bits)
+    rec = read_run(Path(__file__).parent / "data" / "recording-cdr-v3.mcap")
+    assert rec.complete and rec.lost == ""
+    assert rec.recorder.n == 200 and rec.cycles.tolist() == list(range(200))
+    assert set(rec.counts) == TOPICS
+    k = np.arange(200)
+    q = np.round((0.2 + 0.001 * k[:, None] + 0.01 * np.arange(6)) * 1e6) * 1e-6
+    np.testing.assert_array_equal(rec.recorder.view("q"), q)
+    np.testing.assert_allclose(rec.recorder.view("q_d"),
+                               q + np.repeat(1e-4 * np.sin(k)[:, None], 6, axis=1), rtol=1e-7)
+    np.testing.assert_allclose(rec.recorder.view("tau"),
+                               np.repeat(3 * np.cos(k)[:, None] + 0.2, 6, axis=1), atol=0.0025)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 1, 4], 5e-3 * k, rtol=2**-11)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 0, 2], 1e-3 * k, rtol=2**-11)
+    assert rec.recorder.view("lateness_ns").tolist() == (1000 + k).tolist()
+    assert rec.recorder.view("compute_ns").tolist() == (20_000 + k).tolist()
+    assert rec.recorder.view("t_s").tolist() == (k * 1_000_000 * 1e-9).tolist()
+    assert [c["state"] for c in rec.state_changes] == ["ARMED"]
+    assert rec.epoch_ns == 1_765_000_000_000_000_000
+    assert rec.scenario is not None and rec.problems == []
+
+
 def test_a_recorded_scenario_is_checked_like_a_file(
         robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
     cfg, sc = robot
