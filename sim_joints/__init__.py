@@ -5,7 +5,7 @@ module                        concept
 ============================  ================================================================
 :mod:`sim_joints.physics`     MuJoCo model of the cCub lower body (:class:`CcubPhysics`)
 :mod:`sim_joints.boards`      one joint board as a pure state machine (:class:`JointBoard`)
-:mod:`sim_joints.boardcore`   that state machine, once, for one board or a bus (compiled)
+:mod:`sim_joints.boardcore`   that state machine, once, and the drives' sub-step (compiled)
 :mod:`sim_joints.injection`   fault injection on the frames the boards send
 :mod:`sim_joints.emulator`    boards + physics on the legs' buses, lock-step or real time
 :mod:`sim_joints.ports`       the legs' buses, the boards on each, the wait on several buses

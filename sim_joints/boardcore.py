@@ -1,16 +1,20 @@
-"""The joint board's state machine, once: plain typed code the boards and the emulator share.
+"""The board side's per-period work as plain typed code: the boards' state machine, the drives.
 
 :class:`BoardCore` is the state of one joint board and its methods are the one definition of
 what the board does: ARM, DISARM and CLEAR_FAULT (:meth:`BoardCore.command`), the watchdog's
 expiry (:meth:`BoardCore.expire`), a latched fault (:meth:`BoardCore.enter`,
-:meth:`BoardCore.inject`), the status bits
-(:meth:`BoardCore.status`), the torque the motor applies (:meth:`BoardCore.applied`), a
+:meth:`BoardCore.inject`), the status bits (:meth:`BoardCore.status`), the torque the motor applies (:meth:`BoardCore.applied`), a
 TORQUE frame's setpoint (:meth:`BoardCore.torque`), a SYNC's STATE reply
 (:meth:`BoardCore.sync`) and the timers of a period (:meth:`BoardCore.tick`). The functions
 below run them over the boards of one bus in one pass each (the emulator's per-period path:
 :func:`answer_sync`, :func:`deliver_torque`, :func:`tick_boards`, :func:`applied_torques`,
 :func:`measure`); :class:`sim_joints.boards.JointBoard` is one board's interface (checked
 parameters, the protocol's enums, decoded frames) over one :class:`BoardCore`.
+
+:class:`DriveCore` is the state and the per-sub-step arithmetic of the drives between the
+boards' setpoints and the joints (:class:`sim_joints.drive.Drives`, which holds one): the
+torque lag, the ripple and the Stribeck friction limits, written into MuJoCo's arrays
+(:meth:`DriveCore.substep`, which the physics calls before each MuJoCo step).
 
 States, fault codes and commands are the protocol's codes as plain ints here (the enums stay in
 :mod:`drivers.protocol`, so that they are the same objects whichever build of this module
@@ -21,7 +25,7 @@ Compiled build. The same source, compiled by mypyc (``scripts/build_compiled.py`
 names only if it was built from exactly this file (:func:`tdarc_hil.base.compiled.load`;
 ``TDARC_KERNEL=interpreted`` keeps the source). The arithmetic is the same IEEE double
 operations in the same order (built without fused multiply-add, ``round`` the built-in):
-``tests/test_boards.py`` holds the two builds bit for bit equal.
+``tests/test_boards.py`` and ``tests/test_drive.py`` hold the two builds bit for bit equal.
 """
 
 from __future__ import annotations
@@ -33,8 +37,8 @@ from typing import Any, Final
 from drivers import protocol as p
 from tdarc_hil.base import compiled
 
-__all__ = ["BoardCore", "answer_sync", "applied_torques", "deliver_torque", "measure",
-           "tick_boards"]
+__all__ = ["BoardCore", "DriveCore", "answer_sync", "applied_torques", "deliver_torque",
+           "measure", "tick_boards"]
 
 Frame = tuple[int, bytes]
 #: A frame of the board of joint ``joint`` (its index in the emulator's joint order).
@@ -334,9 +338,133 @@ def measure(boards: Sequence[BoardCore], q_rad: Sequence[float],
         b.dq_rad_s = dq_rad_s[i]
 
 
+# -- the drives between the boards' setpoints and the joints, per sub-step -------------------
+
+
+class DriveCore:
+    """The state and the per-sub-step arithmetic of :class:`sim_joints.drive.Drives` (its
+    parameters, checked there): the torque lag, the ripple and the Stribeck friction limits,
+    on Python floats, element by element the operations of the array form. The exponential
+    is numpy's (``exp``, one call on the six values through ``work``): it is not the C
+    library's to the last bit."""
+
+    n: int
+    lag_s: float
+    #: the lag's state; whether the first setpoint since :meth:`reset` has started it
+    lag: list[float]
+    started: bool
+    #: the lag's gain ``1 - exp(-h / T)`` for the sub-step ``gain_h_s`` it was made for
+    gain: float
+    gain_h_s: float
+    ripple_nm: float
+    cycles: float
+    phase: list[float]
+    neg_v: float
+    v: float
+    peak_nm: float
+    work: Any  #: a numpy array of ``n`` doubles
+    exp: Any  #: ``numpy.exp``
+
+    def __init__(self, n: int, lag_s: float, ripple_nm: float, cycles: float,
+                 phase: list[float], stribeck_velocity_rad_s: float, stribeck_nm: float,
+                 work: Any, exp: Any) -> None:
+        self.n = n
+        self.lag_s = lag_s
+        self.lag = [0.0] * n
+        self.started = False
+        self.gain = 0.0
+        self.gain_h_s = math.nan
+        self.ripple_nm = ripple_nm
+        self.cycles = cycles
+        self.phase = phase
+        self.neg_v = -stribeck_velocity_rad_s
+        self.v = stribeck_velocity_rad_s
+        self.peak_nm = stribeck_nm
+        self.work = work
+        self.exp = exp
+
+    def reset(self) -> None:
+        """Forget the lag's state (the next setpoint starts it)."""
+        self.lag = [0.0] * self.n
+        self.started = False
+
+    def motor(self, tau_nm: list[float], q_rad: list[float], h_s: float) -> list[float]:
+        """The motor torques over one sub-step of ``h_s``: each setpoint through the torque
+        lag (``lag += gain (tau - lag)``), plus the ripple ``ripple_nm sin(cycles q + phi)``."""
+        lagging = self.lag_s > 0.0
+        ripple = self.ripple_nm
+        if lagging:
+            if not self.started:
+                self.lag = [0.0] * self.n
+                self.started = True
+            if h_s != self.gain_h_s:
+                self.gain = 1.0 - math.exp(-h_s / self.lag_s)
+                self.gain_h_s = h_s
+        elif not ripple > 0.0:
+            return list(tau_nm)
+        k = self.gain
+        lag = self.lag
+        cycles = self.cycles
+        phase = self.phase
+        out: list[float] = []
+        for i in range(self.n):
+            y = tau_nm[i]
+            if lagging:
+                y = lag[i]
+                y += k * (tau_nm[i] - y)
+                lag[i] = y
+            if ripple > 0.0:
+                y = y + math.sin(q_rad[i] * cycles + phase[i]) * ripple
+            out.append(y)
+        return out
+
+    def friction_limits(self, coulomb_nm: list[float], dq_rad_s: list[float],
+                        beyond: float) -> list[float] | None:
+        """The dry-friction limits ``coulomb + stribeck exp((dq / -v) (dq / v))`` (that is
+        ``-(dq / v)^2`` exactly: a sign changes no rounding); None when that is
+        ``coulomb_nm`` exactly, every joint's ``(dq / v)^2`` being beyond ``beyond``
+        (:meth:`sim_joints.drive.Drives.coulomb_beyond`): moving joints cost no exponential."""
+        neg_v = self.neg_v
+        v = self.v
+        lim = -beyond
+        coulomb_only = True
+        args: list[float] = []
+        for x in dq_rad_s:
+            a = (x / neg_v) * (x / v)
+            if not a < lim:  # (a NaN is never beyond)
+                coulomb_only = False
+            args.append(a)
+        if coulomb_only:
+            return None
+        w = self.work
+        w[:] = args
+        self.exp(w, w)
+        e: list[float] = w.tolist()
+        peak = self.peak_nm
+        return [coulomb_nm[i] + e[i] * peak for i in range(len(e))]
+
+    def substep(self, cmd: list[float], h_s: float, qpos: Any, qvel: Any, ctrl: Any,
+                friction: Any, coulomb_nm: list[float], beyond: float,
+                at_coulomb: bool) -> bool:
+        """One sub-step of the physics: the motor torques of the setpoints ``cmd`` into
+        ``ctrl``, the friction limits into ``friction`` (MuJoCo's arrays; ``qpos`` and
+        ``qvel`` the joints' state), written only when they change: whether they are the
+        Coulomb levels now (``at_coulomb``, whether they were)."""
+        ctrl[:] = self.motor(cmd, qpos.tolist(), h_s)
+        if not self.peak_nm:
+            return at_coulomb
+        limits = self.friction_limits(coulomb_nm, qvel.tolist(), beyond)
+        if limits is not None:
+            friction[:] = limits
+            return False
+        if not at_coulomb:
+            friction[:] = coulomb_nm
+        return True
+
+
 #: The names a compiled build replaces, and what they are in this source.
-API: Final = ("BoardCore", "answer_sync", "applied_torques", "deliver_torque", "measure",
-              "tick_boards")
+API: Final = ("BoardCore", "DriveCore", "answer_sync", "applied_torques", "deliver_torque",
+              "measure", "tick_boards")
 #: ``"compiled"`` or ``"interpreted"``: which build the module's names are.
 IMPLEMENTATION = "interpreted"
 #: Why, in one line (as :func:`tdarc_hil.base.compiled.load` said).

@@ -25,7 +25,8 @@ Stribeck friction
     implicit and stable.
 
 Everything is deterministic given the seed. Pure state and arithmetic, no I/O: the physics
-calls :meth:`Drives.substep` inside its stepping loop.
+calls the sub-step of :attr:`Drives.core` (:class:`sim_joints.boardcore.DriveCore`, the one
+definition of the arithmetic, compiled where a build exists) inside its stepping loop.
 """
 
 from __future__ import annotations
@@ -40,12 +41,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from sim_joints.boardcore import DriveCore
 from tdarc_hil.base.inputs import Table
 from tdarc_hil.model.config import PlantConfig, read_plant
 
 FloatArray = NDArray[np.float64]
-
-_exp = np.exp
 
 __all__ = ["DriveParams", "Drives"]
 
@@ -93,32 +93,24 @@ class Drives:
         Seeds the ripple phases.
     """
 
-    __slots__ = ("_delay", "_lag_gain", "_lag_h_s", "_lag_s", "_lagged", "_phase", "_phase_f",
-                 "_ripple", "_started", "_stribeck", "_work", "n", "params")
+    __slots__ = ("_delay", "_phase", "core", "n", "params")
 
     def __init__(self, params: DriveParams, n: int = 6, *, seed: int = 0) -> None:
         self.params = params
         self.n = n
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x44525645]))
         self._phase = rng.uniform(0.0, 2.0 * math.pi, n)
-        self._phase_f: list[float] = self._phase.tolist()
-        self._lagged = [0.0] * n  # the lag's state, Python floats (see :meth:`motor`)
-        #: the lag's gain ``1 - exp(-h / T)`` for the sub-step ``_lag_h_s`` it was made for
-        self._lag_gain, self._lag_h_s = 0.0, math.nan
-        self._work = np.zeros(n)
         self._delay: deque[FloatArray] = deque()
-        self._started = False
-        # the parameters the stepping loop reads, bound once (the params are frozen)
-        self._lag_s = params.torque_lag_s
-        self._ripple = (params.ripple_nm, params.ripple_cycles_per_rev)
-        self._stribeck = (-params.stribeck_velocity_rad_s, params.stribeck_velocity_rad_s,
-                          params.stribeck_nm)
+        #: The lag's state and the per-sub-step arithmetic, on Python floats.
+        self.core = DriveCore(n, params.torque_lag_s, params.ripple_nm,
+                              params.ripple_cycles_per_rev, self._phase.tolist(),
+                              params.stribeck_velocity_rad_s, params.stribeck_nm, np.zeros(n),
+                              np.exp)
 
     def reset(self) -> None:
         """Forget the delay line and the lag's state (the next setpoint starts them)."""
         self._delay.clear()
-        self._lagged = [0.0] * self.n
-        self._started = False
+        self.core.reset()
 
     def delayed(self, tau_nm: FloatArray, steps_per_period: int = 1) -> FloatArray:
         """The setpoints the motors see now, given those the boards apply now.
@@ -140,40 +132,14 @@ class Drives:
         """The motor torque over one MuJoCo sub-step of ``h_s`` into ``out`` (n,)."""
         out[:] = self.motor(tau_nm.tolist(), q_rad.tolist(), h_s)
 
-    def motor(self, tau_nm: Sequence[float], q_rad: Sequence[float], h_s: float) -> list[float]:
+    def motor(self, tau_nm: list[float], q_rad: list[float], h_s: float) -> list[float]:
         """:meth:`substep` on Python floats (the physics' stepping loop): the motor torques.
 
         Element by element the operations of the array form (``lag += k (tau - lag)``,
-        ``+ ripple_nm sin(cycles q + phi)``), without numpy's cost per call on six values.
+        ``+ ripple_nm sin(cycles q + phi)``), without numpy's cost per call on six values
+        (:meth:`sim_joints.boardcore.DriveCore.motor`).
         """
-        lag_s = self._lag_s
-        ripple, cycles = self._ripple
-        if lag_s > 0.0:
-            if not self._started:
-                self._lagged = [0.0] * self.n
-                self._started = True
-            if h_s != self._lag_h_s:
-                self._lag_gain, self._lag_h_s = 1.0 - math.exp(-h_s / lag_s), h_s
-            k = self._lag_gain
-            lag = self._lagged
-            if ripple > 0.0:  # the plant's case: one loop (faster than two comprehensions)
-                sin, phase = math.sin, self._phase_f
-                out = []
-                for i in range(self.n):
-                    y = lag[i]
-                    y += k * (tau_nm[i] - y)
-                    lag[i] = y
-                    out.append(y + sin(q_rad[i] * cycles + phase[i]) * ripple)
-                return out
-            for i in range(self.n):
-                y = lag[i]
-                lag[i] = y + k * (tau_nm[i] - y)
-            return list(lag)
-        if ripple > 0.0:
-            sin, phase = math.sin, self._phase_f
-            return [tau_nm[i] + sin(q_rad[i] * cycles + phase[i]) * ripple
-                    for i in range(self.n)]
-        return list(tau_nm)
+        return self.core.motor(tau_nm, q_rad, h_s)
 
     def frictionloss(self, coulomb_nm: FloatArray, dq_rad_s: FloatArray,
                      out: FloatArray) -> None:
@@ -190,13 +156,13 @@ class Drives:
         ``0 <= t < ulp(c) / 2``; the factor four to that leaves room for the last bits of
         ``exp`` and of the product). Infinite (never) when a level is not a positive normal
         double. About 0.12 rad/s for the cCub's 2 N m, 1 N m and 0.02 rad/s."""
-        peak = self._stribeck[2]
+        peak = self.params.stribeck_nm
         low = min(coulomb_nm, default=0.0)
         if not (low >= sys.float_info.min and peak > 0.0):
             return math.inf
         return math.log(8.0 * peak / math.ulp(low))
 
-    def friction_limits(self, coulomb_nm: Sequence[float], dq_rad_s: Sequence[float],
+    def friction_limits(self, coulomb_nm: list[float], dq_rad_s: list[float],
                         beyond: float = math.inf) -> list[float] | None:
         """:meth:`frictionloss` on Python floats: ``coulomb + stribeck exp(-(dq / v)^2)``;
         None when that is ``coulomb_nm`` exactly, every joint's ``(dq / v)^2`` being beyond
@@ -206,19 +172,4 @@ class Drives:
         to the last bit. The rest are the array form's IEEE operations: ``(dq / -v) (dq / v)``
         is ``-(dq / v)^2`` exactly, as a sign changes no rounding.
         """
-        neg_v, v, peak = self._stribeck
-        lim = -beyond
-        coulomb_only = True
-        args = []
-        for x in dq_rad_s:
-            a = (x / neg_v) * (x / v)
-            if not a < lim:  # (a NaN is never beyond)
-                coulomb_only = False
-            args.append(a)
-        if coulomb_only:
-            return None
-        w = self._work
-        w[:] = args
-        _exp(w, w)
-        e = w.tolist()
-        return [coulomb_nm[i] + e[i] * peak for i in range(len(e))]
+        return self.core.friction_limits(coulomb_nm, dq_rad_s, beyond)

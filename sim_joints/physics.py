@@ -378,16 +378,9 @@ class CcubPhysics:
         the next sub-step (the friction limits written only when they change)."""
         drives = self._drives
         assert drives is not None
-        self._ctrl[:] = drives.motor(cmd, self._qpos_j.tolist(), self._h_s)
-        if drives.params.stribeck_nm:
-            coulomb = self._coulomb_f
-            limits = drives.friction_limits(coulomb, self._qvel_j.tolist(), self._coulomb_beyond)
-            if limits is not None:
-                self._friction_j[:] = limits
-                self._at_coulomb = False
-            elif not self._at_coulomb:
-                self._friction_j[:] = coulomb
-                self._at_coulomb = True
+        self._at_coulomb = drives.core.substep(
+            cmd, self._h_s, self._qpos_j, self._qvel_j, self._ctrl, self._friction_j,
+            self._coulomb_f, self._coulomb_beyond, self._at_coulomb)
 
     def _steps_for(self, dt_s: float) -> int:
         h = float(self._model.opt.timestep)

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from sim_joints import boardcore
 from sim_joints.drive import DriveParams, Drives
 from sim_joints.physics import CcubPhysics
 from tdarc_hil.base.errors import ConfigError
@@ -152,3 +157,55 @@ def test_the_payload_mass_is_a_parameter() -> None:
     for _ in range(300):
         phys.step(phys.static_torques())
     assert phys.ground_force_n() == pytest.approx((phys.robot_mass_kg + 5.0) * 9.81, rel=0.02)
+
+
+# -- the compiled drive arithmetic and its interpreted source --------------------------------
+
+TWIN = boardcore.IMPLEMENTATION == "compiled"
+
+
+def _substeps(drive_core: type, params: tuple[float, float, float, float, float, float],
+              steps: list[tuple[list[float], list[float], list[float], float]],
+              coulomb: list[float], beyond: float) -> list[bytes]:
+    """The motor torques and friction limits a build writes into MuJoCo-like arrays."""
+    lag_s, ripple, cycles, v, peak, phase0 = params
+    core = drive_core(6, lag_s, ripple, cycles, [phase0 + i for i in range(6)], v, peak,
+                      np.zeros(6), np.exp)
+    ctrl, friction = np.zeros(6), np.full(6, -1.0)
+    at_coulomb = False
+    out: list[bytes] = []
+    for cmd, q, dq, h_s in steps:
+        with np.errstate(over="ignore"):
+            at_coulomb = core.substep(cmd, h_s, np.array(q), np.array(dq), ctrl, friction,
+                                      coulomb, beyond, at_coulomb)
+        out += [ctrl.tobytes(), friction.tobytes(), bytes([at_coulomb]),
+                np.array(core.lag).tobytes()]
+    return out
+
+
+@pytest.mark.skipif(not TWIN and not os.environ.get("CI"), reason=boardcore.WHY)
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_the_compiled_drive_is_its_interpreted_source_bit_for_bit(data: st.DataObject) -> None:
+    """Compiled by scripts/build_compiled.py, the drive's sub-steps must write its source's
+    doubles: with and without lag, ripple and Stribeck friction, for joints at rest, slow
+    (the exponential) and fast (the Coulomb level alone), and a changing sub-step."""
+    assert TWIN, boardcore.WHY
+    params = (data.draw(st.sampled_from([0.0, 1e-3, 0.02])),
+              data.draw(st.sampled_from([0.0, 0.05, 0.3])),
+              data.draw(st.floats(1.0, 400.0)), data.draw(st.floats(1e-3, 0.5)),
+              data.draw(st.sampled_from([0.0, 0.5, 1.0])), data.draw(st.floats(-7.0, 7.0)))
+    six = st.lists(st.floats(-60.0, 60.0), min_size=6, max_size=6)
+    speeds = st.lists(st.one_of(st.floats(-0.05, 0.05), st.floats(-30.0, 30.0)),
+                      min_size=6, max_size=6)
+    steps = data.draw(st.lists(
+        st.tuples(six, six, speeds, st.sampled_from([5e-4, 5e-4, 1e-4])), min_size=1,
+        max_size=12))
+    coulomb = data.draw(st.lists(st.floats(0.1, 3.0), min_size=6, max_size=6))
+    beyond = data.draw(st.sampled_from([math.inf, 37.0,
+                                        Drives(DriveParams(stribeck_nm=1.0)).coulomb_beyond(
+                                            coulomb)]))
+    interpreted: Any = boardcore.interpreted["DriveCore"]
+    assert interpreted is not boardcore.DriveCore
+    assert _substeps(boardcore.DriveCore, params, steps, coulomb, beyond) == _substeps(
+        interpreted, params, steps, coulomb, beyond)
