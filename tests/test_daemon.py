@@ -207,6 +207,25 @@ def test_non_finite_torque_is_a_fault_and_is_never_framed(r: Rig) -> None:
         assert all(np.isfinite(t.tau_nm))
 
 
+def test_a_sample_interval_that_is_not_positive_is_a_clock_fault_naming_the_leg(r: Rig) -> None:
+    r.run_to_running()
+    for _ in range(3):
+        r.cycle()  # the law runs
+    right, left = r.daemon.legs
+    assert right.kernel.ready and left.kernel.ready
+    # the left leg's previous sample as if taken a millisecond after this cycle's deadline
+    left.last_sample_ns = r.daemon.deadline_ns + 1_000_000
+    frames = r.cycle()
+    assert state(r) is DaemonState.FAULT
+    f = r.daemon.fault
+    assert f is not None and f.reason is FaultReason.CLOCK
+    assert f.message == ("leg 'left': sample interval -0.001 s: the clock did not advance"
+                         " between two samples")
+    # the fault's safe torque: the config's damping, of joints at rest
+    assert r.cfg.safety.fault_torque is FaultTorque.DAMPING
+    assert [t.tau_nm for t in torque_frames(frames)] == [(0.0, 0.0, 0.0)] * 2
+
+
 def test_interface_errors_fault_with_the_bus_named(r: Rig) -> None:
     r.run_to_running()
     r.daemon.legs[1].bus.close()  # any use is now a BusError

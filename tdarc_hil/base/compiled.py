@@ -29,7 +29,7 @@ from typing import Final
 #: The modules with a compiled build, bottom layer first. A source's module body ends with
 #: ``load(__name__, __file__)`` (guarded so that the compiled copy does not run it).
 MODULES: Final = ("tdarc_hil.control.kernel", "tdarc_hil.model.trajectory",
-                  "sim_joints.boardcore")
+                  "sim_joints.boardcore", "tdarc_hil.loop.hotpath")
 
 #: ``TDARC_KERNEL=interpreted`` in the environment: every module runs its interpreted source.
 ENV: Final = "TDARC_KERNEL"

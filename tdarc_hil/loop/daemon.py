@@ -76,6 +76,7 @@ from tdarc_hil.base.errors import BusError, ConfigError, DecodeError, InterfaceD
 from tdarc_hil.control import kernel as _kernel
 from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.safety import JointLimits, first_non_finite
+from tdarc_hil.loop import hotpath as _hot
 from tdarc_hil.loop.latency import Attribution, GcPolicy
 from tdarc_hil.loop.timing import Clock, Window
 from tdarc_hil.model.config import FaultTorque, LegConfig, RobotConfig
@@ -99,6 +100,8 @@ STATUS_TIMING_CYCLES = 1000
 #: The ids of STATE frames (any node): the daemon's hot path.
 _STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
 _STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
+#: Every leg has its own bus: its TORQUE frame is slot 0's.
+_TORQUE_ID = p.TORQUE_BASE
 #: Overruns tolerated within one second of cycles before the loop faults.
 _OVERRUN_WINDOW_CYCLES = 1000
 #: How often, and how far apart, the shutdown offers each of its final frames to a full
@@ -749,11 +752,11 @@ class Daemon:
         """Handle every frame already queued on every bus; return the receipt time if any.
 
         A STATE frame of a joint already heard, healthy, answering this SYNC for the first
-        time (every joint's every cycle) is taken here, in line: what :meth:`_on_state` does
-        with it, without a call per frame; any other STATE frame goes through
-        :meth:`_on_state`, every other frame through :meth:`_handle`."""
+        time (every joint's every cycle) is taken by :func:`~tdarc_hil.loop.hotpath.take_states`,
+        a run of them in one call: what :meth:`_on_state` does with it; any other frame, in its
+        place in the order, goes through :meth:`_frame`."""
         rx_ns = None
-        parse = p.parse_state_fields
+        take = _hot.take_states
         for leg in self.legs:
             try:
                 frames = leg.bus.drain()
@@ -766,32 +769,40 @@ class Daemon:
             if not frames:
                 continue
             rx_ns = self.clock.now_ns()
-            counters, node_slot, fresh, heard = leg.counters, leg.node_slot, leg.fresh, leg.heard
-            for fr in frames:
-                can_id = fr[0]
-                if _STATE_FIRST <= can_id <= _STATE_LAST:
-                    try:
-                        node, q, dq, echoed, bits = parse(can_id, fr[1])
-                    except DecodeError:
-                        counters.decode_errors += 1
-                        continue
-                    slot = node_slot.get(node)
-                    if slot is None:
-                        counters.unexpected_frames += 1
-                    elif (echoed == counter and not bits & _BAD_STATUS and heard[slot]
-                          and not fresh[slot]):
-                        counters.state_frames += 1  # _on_state's common case
-                        leg.status[slot] = bits
-                        fresh[slot] = True
-                        leg.n_fresh += 1
-                        leg.q[slot] = q
-                        leg.dq[slot] = dq
-                        leg.stamp_ns[slot] = rx_ns
-                    else:
-                        self._on_state(leg, slot, q, dq, echoed, bits, counter, rx_ns)
-                else:
-                    self._handle(leg, fr)
+            node_slot, q, dq, stamp_ns = leg.node_slot, leg.q, leg.dq, leg.stamp_ns
+            status, fresh, heard = leg.status, leg.fresh, leg.heard
+            i, n = 0, len(frames)
+            while True:
+                # the common case of a run of frames in one call; then the one that is not
+                j = take(frames, i, counter, node_slot, rx_ns, q, dq, stamp_ns, status, fresh,
+                         heard)
+                if j != i:
+                    leg.counters.state_frames += j - i  # _on_state's common case
+                    leg.n_fresh += j - i
+                if j >= n:
+                    break
+                self._frame(leg, frames[j], counter, rx_ns)
+                i = j + 1
         return rx_ns
+
+    def _frame(self, leg: Leg, frame: RxFrame, counter: int, rx_ns: int) -> None:
+        """One frame :func:`~tdarc_hil.loop.hotpath.take_states` did not take: a STATE frame
+        to decode (an error counted), of an unknown node, or for :meth:`_on_state`; any other
+        frame for :meth:`_handle`."""
+        can_id = frame[0]
+        if not _STATE_FIRST <= can_id <= _STATE_LAST:
+            self._handle(leg, frame)
+            return
+        try:
+            node, q, dq, echoed, bits = p.parse_state_fields(can_id, frame[1])
+        except DecodeError:
+            leg.counters.decode_errors += 1
+            return
+        slot = leg.node_slot.get(node)
+        if slot is None:
+            leg.counters.unexpected_frames += 1
+        else:
+            self._on_state(leg, slot, q, dq, echoed, bits, counter, rx_ns)
 
     def _wait_rx(self, deadline_ns: int, buses: Sequence[CanBus]) -> bool:
         """Block until one of ``buses`` may have a frame or a short while passes; True if
@@ -833,10 +844,15 @@ class Daemon:
             self.state is DaemonState.FAULT
             and self.cfg.safety.fault_torque is FaultTorque.DAMPING
         )
+        payload = _hot.torque_payload
         for leg in self.legs:
             # outside the enabled states the frame is zero whatever tau_cmd holds
             tau = leg.tau_cmd if enable else self._zero_tau[len(leg.names)]
-            self._send(leg, *p.make_torque_frame(0, tau, counter, enable=enable))
+            data = payload(tau, counter, enable)
+            if data is None:  # what make_torque_frame refuses, naming it
+                self._send(leg, *p.make_torque_frame(0, tau, counter, enable=enable))
+            else:
+                self._send(leg, _TORQUE_ID, data)
         done = self.clock.now_ns()
         self._account_replies(wake)
         self.compute.add(done - now)
@@ -922,33 +938,28 @@ class Daemon:
                                                    "desired acceleration": np.array(ddq_d)})
             self.raise_fault(FaultReason.NON_FINITE, f"trajectory: {bad or 'overflow'}")
             return
-        period_ns = self.period_ns
-        for leg in self.legs:
-            # one leg's command into leg.tau_cmd, or a fault
-            q, dq = leg.q, leg.dq
-            if leg.n_fresh < len(q):
-                leg.counters.held_cycles += 1
-                continue
-            # a sum is finite only if every term is (decoded feedback is far from overflow)
-            if not math.isfinite(sum(q) + sum(dq)):
-                bad = first_non_finite(leg.names, position=np.array(q), velocity=np.array(dq))
-                self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
-                return
-            last_ns = leg.last_sample_ns
-            dt_s = (period_ns if last_ns < 0 else sample_ns - last_ns) * 1e-9
-            if not dt_s > 0.0:
-                self.raise_fault(FaultReason.CLOCK,
-                                 f"leg {leg.cfg.name!r}: sample interval {dt_s!r} s: the clock"
-                                 " did not advance between two samples")
-                return
-            leg.last_sample_ns = sample_ns
-            # estimation, law, saturation and envelopes (:mod:`tdarc_hil.control.kernel`)
-            tau = leg.kernel.step(q, dq, q_d, dq_d, ddq_d, dt_s)
-            if tau is None:
-                self._law_fault(leg)
-                return
-            leg.tau_cmd = tau  # after the limits and the torque scale (a new list each sample)
+        # per leg, in order: hold (a reply missing), or estimation, law, saturation and
+        # envelopes (:mod:`tdarc_hil.control.kernel`) into leg.tau_cmd (a new list each
+        # sample), or the first failed check's fault
+        failed = _hot.command_legs(self.legs, sample_ns, self.period_ns, q_d, dq_d, ddq_d)
+        if failed != _hot.ALL_DONE:
+            self._leg_fault(self.legs[failed >> 2], failed & 3, sample_ns)
+            return
         self._desired = (q_d, dq_d)
+
+    def _leg_fault(self, leg: Leg, check: int, sample_ns: int) -> None:
+        """The fault of the check :func:`~tdarc_hil.loop.hotpath.command_legs` stopped at."""
+        if check == _hot.NON_FINITE_FEEDBACK:
+            bad = first_non_finite(leg.names, position=np.array(leg.q), velocity=np.array(leg.dq))
+            self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {bad}")
+        elif check == _hot.CLOCK_STALLED:
+            last_ns = leg.last_sample_ns
+            dt_s = (self.period_ns if last_ns < 0 else sample_ns - last_ns) * 1e-9
+            self.raise_fault(FaultReason.CLOCK,
+                             f"leg {leg.cfg.name!r}: sample interval {dt_s!r} s: the clock"
+                             " did not advance between two samples")
+        else:
+            self._law_fault(leg)
 
     def _evaluate(self, traj: SmoothStart, deadline_ns: int) -> _Ahead:
         """The desired state of the sample due at ``deadline_ns`` (module docstring)."""
