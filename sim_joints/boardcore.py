@@ -3,9 +3,10 @@
 :class:`BoardCore` is the state of one joint board and its methods are the one definition of
 what the board does: ARM, DISARM and CLEAR_FAULT (:meth:`BoardCore.command`), the watchdog's
 expiry (:meth:`BoardCore.expire`), a latched fault (:meth:`BoardCore.enter`,
-:meth:`BoardCore.inject`), the status bits (:meth:`BoardCore.status`), the torque the motor applies (:meth:`BoardCore.applied`), a
-TORQUE frame's setpoint (:meth:`BoardCore.torque`), a SYNC's STATE reply
-(:meth:`BoardCore.sync`) and the timers of a period (:meth:`BoardCore.tick`). The functions
+:meth:`BoardCore.inject`), the status bits (:meth:`BoardCore.status`), the torque the
+motor applies (:meth:`BoardCore.applied`), a TORQUE frame's setpoint
+(:meth:`BoardCore.torque`), a SYNC's STATE reply (:meth:`BoardCore.sync`) and the timers
+of a period (:meth:`BoardCore.tick`). The functions
 below run them over the boards of one bus in one pass each (the emulator's per-period path:
 :func:`answer_sync`, :func:`deliver_torque`, :func:`tick_boards`, :func:`applied_torques`,
 :func:`measure`); :class:`sim_joints.boards.JointBoard` is one board's interface (checked
