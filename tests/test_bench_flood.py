@@ -27,3 +27,32 @@ def test_bench_reports_the_ctl_flood_ratio_and_extra_overruns() -> None:
     assert cost["count"] == result["variants"]["tdarc+ctl-flood"]["cycles"]
     assert cost["max_us"] > 0
     assert "control_cost" not in result["variants"]["tdarc"]
+
+
+def test_the_flood_is_a_client_under_normal_scheduling() -> None:
+    """Started by the loop's process it would inherit SCHED_FIFO and the loop's CPU; it drops
+    both (here in a thread that first takes SCHED_FIFO where this process may)."""
+    import multiprocessing
+    import os
+    import threading
+
+    from tdarc_hil.service.bench import _ctl_flood
+
+    seen: list[int] = []
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+
+    def client() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            os.sched_setaffinity(0, cpus[:1])
+        except OSError:
+            pass
+        stop, ready = threading.Event(), threading.Event()
+        stop.set()  # no flood: only its set-up
+        _ctl_flood("/nonexistent/ctl.sock", stop, ready, multiprocessing.Array("q", 3), cpus)
+        seen.extend([os.sched_getscheduler(0), *sorted(os.sched_getaffinity(0))])
+
+    t = threading.Thread(target=client)
+    t.start()
+    t.join()
+    assert seen == [os.SCHED_OTHER, *cpus]

@@ -69,3 +69,15 @@ def test_join_realtime_reports_what_it_could_not_take() -> None:
     t.join()
     assert len(notes[0]) == 1
     assert notes[0][0].startswith("CPU affinity [4096] not set: ")
+
+
+def test_the_bench_reports_the_responders_cpu_and_run_queue_time() -> None:
+    from tdarc_hil.service.bench import bench
+    from tests.helpers.robot import scenario
+
+    result = bench(virtual_robot("resphost"), scenario(), 0.3, slices=1)
+    for name in ("tdarc", "bare"):
+        host = result["variants"][name]["host"]
+        assert host["responders_cpu_ms"] > 0  # they answered every SYNC
+        assert host["responders_run_queue_ms"] >= 0
+    assert result["machine"]["responders"].startswith("2 threads")

@@ -51,6 +51,7 @@ bus on SocketCAN (under normal scheduling, started before the loop's real-time s
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import multiprocessing
 import os
@@ -101,15 +102,26 @@ FLOOD_IDLE = 1000
 FLOOD_STATUS_HZ = 100.0
 
 
-def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any) -> None:  # noqa: PLR0912, PLR0915
+def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any,  # noqa: PLR0912, PLR0915
+               cpus: tuple[int, ...] = ()) -> None:
     """Hold FLOOD_IDLE idle connections to ``path`` and ask ``status`` FLOOD_STATUS_HZ a second.
 
     Connections the server closes (busy, expired) are opened again; ``counts`` gets the number
     of status replies that were answers (``ok``) and refusals (``busy``), and of status
     connections the kernel refused because the listen queue was full.
+
+    The flood is a client, under normal scheduling: started by the loop's process, it would
+    inherit the loop's real-time policy and CPUs, and at the loop's priority on the loop's CPU
+    it would hold the CPU until it blocks, which no ``tdarc-hil ctl`` does. It takes
+    ``cpus`` (default: every CPU online).
     """
     import resource
     import socket
+
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.sched_setaffinity(0, cpus or range(os.cpu_count() or 1))
 
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     want = FLOOD_IDLE + 64
@@ -261,6 +273,16 @@ class Responder:
         if not all(r.wait(30.0) for r in ready):
             self.close()
             raise TdarcError("the benchmark's board responders did not start within 30 s")
+
+    def schedstat_paths(self) -> tuple[str, ...]:
+        """Each worker's ``schedstat`` (its time on the CPU and on the run queue)."""
+        paths = []
+        for w in self._workers:
+            if isinstance(w, threading.Thread):
+                paths.append(f"/proc/self/task/{w.native_id}/schedstat")
+            else:
+                paths.append(f"/proc/{w.pid}/schedstat")
+        return tuple(paths)
 
     def describe(self) -> str:
         """How the responders run, for the benchmark's report."""
@@ -437,17 +459,24 @@ class HostSnapshot:
     sched: dict[str, int]
     loadavg_1min: float | None
     rt: dict[int, tuple[int, str, int, int, int]]  # rt_tasks(), empty without a priority
+    peers: tuple[int, int] | None = None  # the responders' run and run-queue ns, summed
 
     @classmethod
-    def take(cls, rt_priority: int = 0) -> HostSnapshot:
+    def take(cls, rt_priority: int = 0, peers: Sequence[str] = ()) -> HostSnapshot:
         """Now; with ``rt_priority`` (the loop's), other processes' real-time tasks at or
-        above it too (:func:`rt_tasks`, a scan of /proc: a few ms)."""
+        above it too (:func:`rt_tasks`, a scan of /proc: a few ms); with ``peers`` (the
+        responders' ``schedstat`` files), their time on the CPU and on the run queue."""
         load = _read("/proc/loadavg").split()
         rt = rt_tasks(rt_priority) if rt_priority > 0 else {}
+        peer: tuple[int, int] | None = None
+        if peers:
+            stats = [_read(path).split() for path in peers]
+            if all(len(s) >= 2 for s in stats):
+                peer = (sum(int(s[0]) for s in stats), sum(int(s[1]) for s in stats))
         return cls(wall_ns=time.monotonic_ns(), thread_cpu_ns=time.thread_time_ns(),
                    process_cpu_ns=time.process_time_ns(), cpus=_proc_stat_cpus(),
                    sched=_thread_sched(), loadavg_1min=float(load[0]) if load else None,
-                   rt=rt)
+                   rt=rt, peers=peer)
 
 
 def _busy(fields: list[int]) -> int:
@@ -469,7 +498,8 @@ def host_figures(a: HostSnapshot, b: HostSnapshot, cycles: int,
     ``probe_us`` the speed probe (:func:`speed_probe_us`) around the interval; with the loop
     under a real-time policy, ``rt_others`` the other processes' real-time tasks at its
     priority or above that used CPU meanwhile (:func:`rt_tasks`) and ``rt_others_cpu_ms``
-    their CPU time in all.
+    their CPU time in all; with responders (threads or processes), ``responders_cpu_ms`` and
+    ``responders_run_queue_ms`` their time on the CPU and waiting on the run queue.
     """
     wall = max(b.wall_ns - a.wall_ns, 1)
     ticks = wall / _NS_PER_TICK
@@ -496,6 +526,9 @@ def host_figures(a: HostSnapshot, b: HostSnapshot, cycles: int,
         out["cpu"] = b.sched["cpu"]
     if probe_us:
         out["probe_us"] = [round(v, 1) for v in probe_us]
+    if a.peers is not None and b.peers is not None:
+        out["responders_cpu_ms"] = round((b.peers[0] - a.peers[0]) / 1e6, 2)
+        out["responders_run_queue_ms"] = round((b.peers[1] - a.peers[1]) / 1e6, 2)
     rt = _rt_competitors(a.rt, b.rt)
     if rt or a.rt or b.rt:
         out["rt_others_cpu_ms"] = round(sum(t["cpu_ms"] for t in rt), 1)
@@ -525,7 +558,7 @@ def pool_host(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
     wall = sum(part["wall_s"] for part in parts)
     out: dict[str, Any] = {"wall_s": round(wall, 3), "slices": len(parts)}
     for key in ("steal_ms", "process_cpu_s", "voluntary_switches", "involuntary_switches",
-                "migrations", "run_queue_ms"):
+                "migrations", "run_queue_ms", "responders_cpu_ms", "responders_run_queue_ms"):
         if all(key in part for part in parts):
             out[key] = round(sum(part[key] for part in parts), 4)
     for key in ("busy_cpus", "others_busy_cpus", "thread_cpu_per_cycle_us"):
@@ -761,12 +794,14 @@ def run_variant(
     bypass_law: bool = False, telemetry: TelemetrySink | None = None, spin_ns: int = 0,
     echo: bool = False,
     control: ControlServer | None = None, t0_ns: int | None = None,
+    peers: Sequence[str] = (),
 ) -> VariantResult:
     """Run one variant for ``seconds`` after the warm-up; figures from the measured part.
 
     With ``control``, its socket is served as ``tdarc-hil run`` serves it; ``telemetry`` (a
     started sink) records the variant and is closed with it. ``t0_ns`` (monotonic): the
-    bench's start, which the times in the result count from (default: this call's).
+    bench's start, which the times in the result count from (default: this call's);
+    ``peers``: the responders' ``schedstat`` files (:meth:`Responder.schedstat_paths`).
     """
     t0_ns = time.monotonic_ns() if t0_ns is None else t0_ns
     session = Session(cfg, scenario, MonotonicClock(spin_ns),
@@ -801,7 +836,7 @@ def run_variant(
         # the host's state and the probe before the measured part, then cycles enough for the
         # schedule to skip the periods they took (an overrun of the warm-up, not measured)
         probe0 = speed_probe_us()
-        host0 = HostSnapshot.take(_loop_priority())
+        host0 = HostSnapshot.take(_loop_priority(), peers)
         for _ in range(RESYNC_CYCLES):
             step()
         windows = (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end)
@@ -816,7 +851,7 @@ def run_variant(
         t_start_s = (time.monotonic_ns() - t0_ns) / 1e9
         end = cycle0 + round(seconds / cfg.period_s)
         overruns, steal = _measure(daemon, step, end, cfg.period_s, t0_ns)
-        host1 = HostSnapshot.take(_loop_priority())
+        host1 = HostSnapshot.take(_loop_priority(), peers)
         host = host_figures(host0, host1, RESYNC_CYCLES + daemon.lateness.count,
                             (probe0, speed_probe_us()))
         session.shutdown()
@@ -912,8 +947,10 @@ def _overrun(daemon: Any, lat: Any, deadline: int, period_ns: int, t1: int, t0_n
 
 
 def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
-                   common: dict[str, Any]) -> tuple[VariantResult, dict[str, Any]]:
-    """``tdarc`` with its control socket flooded from another process (module docstring)."""
+                   common: dict[str, Any], client_cpus: tuple[int, ...] = (),
+                   ) -> tuple[VariantResult, dict[str, Any]]:
+    """``tdarc`` with its control socket flooded from another process (module docstring),
+    under normal scheduling on ``client_cpus`` (default: all)."""
     import tempfile
 
     ctx = multiprocessing.get_context("spawn")
@@ -923,7 +960,7 @@ def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
             stop, ready = ctx.Event(), ctx.Event()
             counts = ctx.Array("q", 3)
             proc = ctx.Process(target=_ctl_flood, name="bench-ctl-flood",
-                               args=(path, stop, ready, counts))
+                               args=(path, stop, ready, counts, client_cpus))
             proc.start()
             try:
                 if not ready.wait(30.0):
@@ -938,6 +975,7 @@ def _flood_variant(cfg: RobotConfig, scenario: Scenario, seconds: float,
                     proc.join()
             stats = dict(server.stats)
     return result, {"idle_connections": FLOOD_IDLE, "status_per_s": FLOOD_STATUS_HZ,
+                    "client_scheduling": "SCHED_OTHER",
                     "status_answered": int(counts[0]), "status_refused": int(counts[1]),
                     "status_queue_full": int(counts[2]),
                     "server": stats}
@@ -992,6 +1030,7 @@ def bench(
     # threads (virtual) after the loop's real-time set-up, to take it (Responder)
     responder = Responder(cfg) if not echo and not threads else None
     t0_ns = time.monotonic_ns()
+    client_cpus = tuple(sorted(os.sched_getaffinity(0)))  # before the loop's are set
     common: dict[str, Any] = {"spin_ns": spin_us * 1000, "echo": echo, "t0_ns": t0_ns}
     ratio_kw: dict[str, dict[str, Any]] = {"tdarc": {}, "bare": {"bypass_law": True}}
     parts: dict[str, list[VariantResult]] = {"tdarc": [], "bare": []}
@@ -1014,6 +1053,8 @@ def bench(
                                             cpus=cpus)
         if threads:
             responder = Responder(cfg, rt)
+        if responder is not None:
+            common["peers"] = responder.schedstat_paths()
         host0 = HostSnapshot.take(_loop_priority())
         for name, _ in slice_order(slices):
             parts[name].append(run_variant(cfg, scenario, name, each, **ratio_kw[name],
@@ -1025,7 +1066,8 @@ def bench(
                     "bare": pool("bare", parts["bare"])}
         if slices > 1 and telemetry is not None:
             run_telemetry()
-        variants["tdarc+ctl-flood"], flood = _flood_variant(cfg, scenario, seconds, common)
+        variants["tdarc+ctl-flood"], flood = _flood_variant(cfg, scenario, seconds, common,
+                                                           client_cpus)
     finally:
         if responder is not None:
             responder.close()
