@@ -141,9 +141,31 @@ EXISTING_VARIANT_KEYS = {"cycles", "overruns", "skipped_periods", "lateness", "c
                          "gc_while_running_by_generation"}
 
 
+def test_the_sleep_reference_counts_the_wake_ups_that_would_overrun_a_usual_cycle() -> None:
+    tdarc = _variant("tdarc", [1] * 3, [200_000] * 3, t_s=0.0)
+    tdarc.overrun_cycles = [
+        b.Overrun(cycle=1, t_s=0.1, past_deadline_us=10.0, wake_us=wake, replies_us=100.0,
+                  compute_us=20.0, after_us=30.0, run_us=None, wait_us=None,
+                  involuntary_switches=0, gc_ms=0.0, steal_ms=None, cause="unknown")
+        for wake in (900.0, 50.0)]
+    late = np.array([10_000, 250_000, 790_000, 800_000, 1_200_000], dtype=np.int64)
+    s = b.sleep_report(late, [{"wall_s": 1.0}], tdarc, 0.001)
+    assert s["threshold_us"] == 800.0  # 1 ms less tdarc's 200 us end-to-end
+    assert s["wakes_that_would_overrun_tdarc"] == 2
+    assert s["wakes_later_than_us"] == {"200": 4, "500": 3, "800": 2, "1000": 1}
+    assert s["tdarc_overruns_in_the_wake"] == 1
+    assert s["cycles"] == 5 and s["lateness"]["max_us"] == 1200.0
+
+
 @pytest.mark.parametrize("slices", [1, 2])
 def test_the_report_keeps_its_shape_and_pools_the_slices(slices: int) -> None:
-    result = b.bench(shipped_robot(), scenario(), 0.4, echo=True, slices=slices)
+    result = b.bench(shipped_robot(), scenario(), 0.4, echo=True, slices=slices,
+                     sleep_reference=slices == 2)
+    assert ("sleep_reference" in result) == (slices == 2)
+    if slices == 2:
+        ref = result["sleep_reference"]
+        assert ref["cycles"] == 400  # one slice of the clock alone after each pair
+        assert ref["host"]["slices"] == 2
     assert list(result["variants"]) == ["tdarc", "bare", "tdarc+ctl-flood"]
     for v in result["variants"].values():
         assert set(v) >= EXISTING_VARIANT_KEYS
@@ -169,7 +191,7 @@ def test_slices_too_short_are_refused_before_anything_runs(
         capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(TdarcError, match=r"0\.05 s a slice, below the least of 0\.1 s"):
         b.bench(shipped_robot(), scenario(), 0.5, echo=True, slices=10)
-    assert main(["bench", "--interface", "echo", "--seconds", "0.5"]) == 2
+    assert main(["bench", "--interface", "echo", "--seconds", "0.5", "--slices", "10"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1
     assert "--seconds 0.5 in --slices 10 is 0.05 s a slice, below the least of 0.1 s" in err

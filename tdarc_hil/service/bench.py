@@ -84,8 +84,13 @@ from tdarc_hil.telemetry.sink import TelemetrySink
 #: Seconds a variant, or each slice of one, runs before its figures are taken (arming,
 #: settling).
 WARMUP_S = 0.3
-#: Slices of the ratio variants (``tdarc`` and ``bare``) by default (``--slices``).
-SLICES = 10
+#: Slices of the ratio variants (``tdarc`` and ``bare``) by default (``--slices``): with
+#: 10 s, half a second each (500 cycles). On this VM, nine alternating runs of each at load
+#: 2-6 (docs/performance.md): the pooled ratio's spread over runs was alike for 1, 10 and 20
+#: slices (sd 0.08-0.10), but the order of 1 gave a lower ratio (median 1.14 against 1.22 and
+#: 1.24: the second variant ran in the slower phases more often) and the median of the pairs'
+#: ratios varied half as much with 20 as with 10 (sd 0.04 against 0.08).
+SLICES = 20
 #: The shortest slice: a p50 of fewer cycles says little.
 MIN_SLICE_S = 0.1
 #: Cycles stepped after the host snapshot that precedes a measured part, before it starts
@@ -741,6 +746,57 @@ def pool(name: str, parts: Sequence[VariantResult]) -> VariantResult:
         samples=samples, t_start_s=parts[0].t_start_s)
 
 
+#: Wake-up lateness thresholds (us) the sleep reference counts.
+SLEEP_LATE_US = (200, 500, 800, 1000)
+
+
+def run_sleep_reference(seconds: float, period_s: float, *, spin_ns: int = 0,
+                        t0_ns: int | None = None) -> tuple[NDArray[np.int64], dict[str, Any]]:
+    """The loop's clock alone for ``seconds``: sleeping to the same absolute deadlines as the
+    daemon (:class:`MonotonicClock`, the same spin), in the same thread under the same
+    scheduling, and nothing else; a deadline missed is skipped as the daemon skips it.
+
+    Returns the wake-ups' lateness (ns) and the host figures meanwhile. What this loop sees is
+    the host's alone: no bus, no daemon, no other thread's work on its behalf.
+    """
+    t0_ns = time.monotonic_ns() if t0_ns is None else t0_ns
+    clock = MonotonicClock(spin_ns)
+    period_ns = round(period_s * 1e9)
+    n = round(seconds / period_s)
+    late = np.zeros(n, dtype=np.int64)
+    host0 = HostSnapshot.take(_loop_priority())
+    deadline = clock.now_ns() + 10 * period_ns  # the snapshot's few ms behind it
+    for i in range(n):
+        wake = clock.sleep_until(deadline)
+        late[i] = wake - deadline
+        deadline += period_ns
+        now = clock.now_ns()
+        if now > deadline:
+            deadline += (now - deadline) // period_ns * period_ns + period_ns
+    host = host_figures(host0, HostSnapshot.take(_loop_priority()), n)
+    host["t_s"] = round((host0.wall_ns - t0_ns) / 1e9, 3)
+    return late, host
+
+
+def sleep_report(lateness_ns: NDArray[np.int64], hosts: Sequence[dict[str, Any]],
+                 tdarc: VariantResult, period_s: float) -> dict[str, Any]:
+    """The sleep reference beside ``tdarc``: its lateness, its wake-ups later than each of
+    :data:`SLEEP_LATE_US`, and how many were later than the period less ``tdarc``'s p50
+    end-to-end time (a wake-up that late makes a cycle of the usual length overrun), against
+    ``tdarc``'s overruns whose longest phase was the wake-up."""
+    threshold_us = period_s * 1e6 - tdarc.end_to_end["p50_us"]
+    return {
+        "cycles": int(lateness_ns.size), "lateness": percentiles_us(lateness_ns),
+        "wakes_later_than_us": {str(us): int(np.count_nonzero(lateness_ns >= us * 1000))
+                                for us in SLEEP_LATE_US},
+        "wakes_that_would_overrun_tdarc": int(np.count_nonzero(
+            lateness_ns >= threshold_us * 1000)),
+        "threshold_us": round(threshold_us, 1),
+        "tdarc_overruns_in_the_wake": sum(1 for o in tdarc.overrun_cycles if o.phase == "wake"),
+        "host": pool_host(hosts) if hosts else {},
+    }
+
+
 def slice_order(slices: int) -> list[tuple[str, int]]:
     """The ratio variants' slices in the order they run: pairs of ``tdarc`` and ``bare``, the
     pair's order swapped every other pair (tdarc bare, bare tdarc, tdarc bare, ...), so that
@@ -1004,25 +1060,32 @@ def _ratios(variants: dict[str, VariantResult]) -> dict[str, float | None]:
     return ratios
 
 
-def bench(
-    cfg: RobotConfig, scenario: Scenario, seconds: float, *,
-    rt_priority: int = 0, lock_memory: bool = False, cpus: tuple[int, ...] = (),
-    spin_us: int = 0, telemetry: SinkFactory | None = None, echo: bool = False,
-    slices: int = SLICES,
-) -> dict[str, Any]:
-    """All variants, their ratios and the machine's configuration, as one JSON-able dict.
-
-    ``tdarc`` and ``bare`` run in ``slices`` alternating slices of ``seconds / slices`` each
-    (:func:`slice_order`; 1: one after the other, today's order, the telemetry variant
-    between them), the other variants after them for ``seconds`` each. Overruns and late
-    replies are measured, not faults here: those safety limits are lifted.
-    """
+def check_slices(seconds: float, slices: int) -> None:
+    """Refuse ``slices`` that are not a count, or slices shorter than :data:`MIN_SLICE_S`."""
     if not (isinstance(slices, int) and slices >= 1):
         raise TdarcError(f"bench: slices {slices!r} must be an integer >= 1")
     if seconds / slices < MIN_SLICE_S:
         raise TdarcError(f"bench: {seconds:g} s in {slices} slices is {seconds / slices:g} s a"
                          f" slice, below the least of {MIN_SLICE_S:g} s (fewer slices or"
                          " more seconds)")
+
+
+def bench(
+    cfg: RobotConfig, scenario: Scenario, seconds: float, *,
+    rt_priority: int = 0, lock_memory: bool = False, cpus: tuple[int, ...] = (),
+    spin_us: int = 0, telemetry: SinkFactory | None = None, echo: bool = False,
+    slices: int = SLICES, sleep_reference: bool = False,
+) -> dict[str, Any]:
+    """All variants, their ratios and the machine's configuration, as one JSON-able dict.
+
+    ``tdarc`` and ``bare`` run in ``slices`` alternating slices of ``seconds / slices`` each
+    (:func:`slice_order`; 1: one after the other, today's order, the telemetry variant
+    between them), the other variants after them for ``seconds`` each. With
+    ``sleep_reference``, a slice of the loop's clock alone (:func:`run_sleep_reference`)
+    follows each pair of slices (``sleep_reference`` in the report). Overruns and late
+    replies are measured, not faults here: those safety limits are lifted.
+    """
+    check_slices(seconds, slices)
     cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
         cfg.safety, max_overruns=1 << 30, stale_periods=1000))
     threads = not echo and cfg.bus.interface is BusInterface.VIRTUAL
@@ -1056,11 +1119,15 @@ def bench(
         if responder is not None:
             common["peers"] = responder.schedstat_paths()
         host0 = HostSnapshot.take(_loop_priority())
-        for name, _ in slice_order(slices):
+        sleep_parts: list[tuple[NDArray[np.int64], dict[str, Any]]] = []
+        for name, k in slice_order(slices):
             parts[name].append(run_variant(cfg, scenario, name, each, **ratio_kw[name],
                                            **common))
             if slices == 1 and name == "tdarc" and telemetry is not None:
                 run_telemetry()  # today's order: tdarc, tdarc+telemetry, bare
+            if sleep_reference and len(parts["tdarc"]) == len(parts["bare"]) == k + 1:
+                sleep_parts.append(run_sleep_reference(each, cfg.period_s,
+                                                       spin_ns=spin_us * 1000, t0_ns=t0_ns))
         ratio_host = host_figures(host0, HostSnapshot.take(_loop_priority()), 0)
         variants = {"tdarc": pool("tdarc", parts["tdarc"]), **variants,
                     "bare": pool("bare", parts["bare"])}
@@ -1074,12 +1141,16 @@ def bench(
     ratios = _ratios(variants)
     slice_info = slice_report(parts["tdarc"], parts["bare"], each)
     slice_info["host"] = ratio_host  # the whole of the ratio variants' time, set-ups included
+    extra = {} if not sleep_reference else {"sleep_reference": sleep_report(
+        np.concatenate([s for s, _ in sleep_parts]), [h for _, h in sleep_parts],
+        variants["tdarc"], cfg.period_s)}
     return {
         "seconds": seconds,
         "variants": {k: v.as_dict() for k, v in variants.items()},
         "ratios": ratios,
         "slices": slice_info,
         "ctl_flood": flood,
+        **extra,
         "machine": {
             "interface": "echo" if echo else cfg.bus.interface.value,
             "channels": list(cfg.channels),

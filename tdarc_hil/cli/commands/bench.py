@@ -7,6 +7,7 @@ import argparse
 import importlib
 import json
 import os
+from typing import Any
 
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.cli import argtypes
@@ -46,6 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              " variant and the ratio's spread over the slices reported, so that"
                              " a slow phase of a shared host falls on both alike; 1: one after"
                              f" the other (default {SLICES}; a slice at least {MIN_SLICE_S:g} s)")
+    parser.add_argument("--sleep-reference", action="store_true",
+                        help="after each pair of slices, a slice of the loop's clock alone"
+                             " (the same sleeps to the same deadlines, nothing else): the"
+                             " late wake-ups the host gives any loop, against the overruns"
+                             " of tdarc whose longest phase was its wake-up")
 
 
 def _telemetry_factory() -> SinkFactory | None:
@@ -74,12 +80,20 @@ def run(args: argparse.Namespace) -> int:
     factory = None if args.no_telemetry else _telemetry_factory()
     result = bench(cfg, scenario, args.seconds, rt_priority=args.rt_priority,
                    lock_memory=args.mlockall, cpus=args.cpus, spin_us=args.spin_us,
-                   telemetry=factory, echo=args.interface == "echo", slices=args.slices)
+                   telemetry=factory, echo=args.interface == "echo", slices=args.slices,
+                   sleep_reference=args.sleep_reference)
     if args.json:
         print(json.dumps(result, indent=1))
-        return 0
+    else:
+        _print_text(result, args.seconds)
+    return 0
+
+
+def _print_text(result: dict[str, Any], seconds: float) -> None:
+    """The report in lines: the variants' table, their late cycles, host figures and
+    overruns, the ratios with their spread over the slices."""
     m = result["machine"]
-    print(f"tdarc-hil bench: {args.seconds:g} s per variant over {m['interface']}"
+    print(f"tdarc-hil bench: {seconds:g} s per variant over {m['interface']}"
           f" ({','.join(m['channels'])}), {m['scheduler']} {m['priority']},"
           f" timer slack {m['timer_slack_ns']} ns")
     print(f"{'variant':18} {'lateness p50/p99/p99.9/max (us)':34} {'compute p50/p99':16}"
@@ -107,6 +121,13 @@ def run(args: argparse.Namespace) -> int:
                   " buckets with steal time")
     for k, val in result["ratios"].items():
         print(f"{k}: {'n/a' if val is None else f'{val:.2f}'}")
+    if "sleep_reference" in result:
+        s = result["sleep_reference"]
+        la = s["lateness"]
+        print(f"sleep reference: lateness p50/p99/p99.9/max {la['p50_us']:.1f} {la['p99_us']:.1f}"
+              f" {la['p999_us']:.1f} {la['max_us']:.1f} us; {s['wakes_that_would_overrun_tdarc']}"
+              f" wake-ups >= {s['threshold_us']:.0f} us late against tdarc's"
+              f" {s['tdarc_overruns_in_the_wake']} overruns in the wake-up")
     sl = result["slices"]
     if sl["count"] > 1:
         for key in ("end_to_end_p50_tdarc_over_bare", "compute_p50_tdarc_over_bare"):
@@ -114,7 +135,6 @@ def run(args: argparse.Namespace) -> int:
             if s["median"] is not None:
                 print(f"{key} over {sl['count']} slice pairs of {sl['seconds_each']:g} s:"
                       f" median {s['median']:.2f}, {s['min']:.2f}-{s['max']:.2f}")
-    return 0
 
 
 def _host_line(h: dict[str, object]) -> str:
