@@ -75,6 +75,7 @@ from types import TracebackType
 from typing import Self
 
 from drivers.bus import CanBus, InProcessBus
+from sim_joints import boardcore
 from sim_joints.boards import DEFAULT_DAMPING_NMS, JointBoard
 from sim_joints.core import EmulatorCore, EmulatorSnapshot, EmulatorStats, FloatArray
 from sim_joints.lockstep import LockstepDriver
@@ -196,8 +197,8 @@ class Emulator:
             self.driver.waiting = list(ports)
             for port in ports:
                 port.bus.set_service(self._serve)  # type: ignore[attr-defined]
-            log.info("emulating %d boards on %s (lock-step, in-process)", len(self.boards),
-                     ", ".join(self.channels))
+            log.info("emulating %d boards on %s (lock-step, in-process; board core %s)",
+                     len(self.boards), ", ".join(self.channels), boardcore.IMPLEMENTATION)
             return
         self._thread = threading.Thread(
             target=self._thread_main, name="sim-joints-emulator", daemon=True
@@ -338,10 +339,11 @@ class Emulator:
         self._running = True
         cpu0 = time.thread_time()
         log.info(
-            "emulating %d boards on %s (%s)",
+            "emulating %d boards on %s (%s; board core %s)",
             len(self.boards),
             ", ".join(self.channels),
             "lock-step" if self.lockstep else "real time",
+            boardcore.IMPLEMENTATION,
         )
         try:
             self.driver.run(stop, until_ns)
