@@ -378,11 +378,15 @@ def _bus(api: dict[str, Any], noise: float) -> list[Any]:
                                                                  3 * s + 3)))]
 
 
+_ARM = int(p.Command.ARM)
+_COMMAND = hs.tuples(hs.just("command"),
+                     hs.sampled_from([_ARM, _ARM, _ARM, *map(int, p.Command), 0, 9]),
+                     hs.sampled_from([-1, -1, -1, 0, 1, 2, 3, 4, 5]))
+_TORQUE = hs.tuples(hs.just("torque"), hs.sampled_from([0, 1, 0, 1, 2]),
+                    hs.tuples(*[hs.floats(-80.0, 80.0)] * 3), hs.integers(0, 255),
+                    hs.sampled_from([True, True, False]))
 _OPS = hs.one_of(
-    hs.tuples(hs.just("command"), hs.sampled_from([0, *map(int, p.Command), 9]),
-              hs.integers(-1, 5)),
-    hs.tuples(hs.just("torque"), hs.integers(0, 2),
-              hs.tuples(*[hs.floats(-80.0, 80.0)] * 3), hs.integers(0, 255), hs.booleans()),
+    _COMMAND, _TORQUE, _TORQUE,
     hs.tuples(hs.just("sync"), hs.integers(0, p.COUNTER_MASK)),
     hs.tuples(hs.just("tick")),
     hs.tuples(hs.just("inject"), hs.integers(0, 5),
@@ -434,7 +438,7 @@ def test_the_compiled_board_core_is_its_interpreted_source_bit_for_bit(
     ones), SYNCs, ticks across watchdog and heartbeat times, injected faults and joint states
     beyond the wire's ranges."""
     assert TWIN, boardcore.WHY
-    steps = data.draw(hs.lists(hs.sampled_from([0, 1, MS, 7 * MS, 21 * MS, 150 * MS]),
+    steps = data.draw(hs.lists(hs.sampled_from([0, 1, MS, MS, 7 * MS, 21 * MS, 150 * MS]),
                                min_size=len(ops), max_size=len(ops)))
     compiled_api = {name: getattr(boardcore, name) for name in boardcore.API}
     assert compiled_api["BoardCore"] is not boardcore.interpreted["BoardCore"]
