@@ -363,3 +363,86 @@ def test_the_compiled_command_legs_is_its_interpreted_source_bit_for_bit(
                     leg.last_sample_ns = -1
         assert answers[0] == answers[1]
         assert [leg.state() for leg in compiled_legs] == [leg.state() for leg in source_legs]
+
+
+# -- first_stale, newest_reply, sample_block ------------------------------------------------
+
+@dataclass
+class StampedLeg:
+    """The attributes of :class:`~tdarc_hil.loop.daemon.Leg` the bookkeeping reads."""
+
+    stamp_ns: list[int]
+    n_fresh: int
+    q: list[float] = field(default_factory=list)
+    dq: list[float] = field(default_factory=list)
+    tau_cmd: list[float] = field(default_factory=list)
+    kernel: Any = None
+    counters: FrameCounters = field(default_factory=FrameCounters)
+
+
+@dataclass
+class Gains:
+    gains: tuple[float, ...]
+
+
+NEVER = -(1 << 62)  # the stamp of a joint never heard (the daemon's)
+stamps = st.lists(st.one_of(st.just(NEVER), st.integers(0, 10**12)), min_size=1, max_size=4)
+
+
+def _stamped(data: st.DataObject) -> list[StampedLeg]:
+    legs = []
+    for s in data.draw(st.lists(stamps, min_size=0, max_size=3)):
+        legs.append(StampedLeg(s, data.draw(st.sampled_from([len(s), len(s), 0, len(s) - 1]))))
+    return legs
+
+
+@HYPOTHESIS
+@given(data=st.data())
+def test_first_stale_is_the_first_leg_whose_oldest_stamp_is_too_old(data: st.DataObject) -> None:
+    legs = _stamped(data)
+    now_ns = data.draw(st.integers(0, 10**12 + 10**7))
+    stale_ns = data.draw(st.sampled_from([0, 3_000_000, 10**12]))
+    want = next((i for i, leg in enumerate(legs) if now_ns - min(leg.stamp_ns) > stale_ns), -1)
+    for first_stale in [hotpath.first_stale] + (
+            [hotpath.interpreted_first_stale] if TWIN else []):
+        assert first_stale(legs, now_ns, stale_ns) == want
+
+
+@HYPOTHESIS
+@given(data=st.data())
+def test_newest_reply_counts_the_missed_and_finds_the_last_reply(data: st.DataObject) -> None:
+    legs = _stamped(data)
+    # the daemon's rule: every joint's reply counted as missed where it is; the latency
+    # only of a cycle in which every joint replied, to the newest stamp
+    missed = [len(leg.stamp_ns) - leg.n_fresh for leg in legs]
+    complete = not any(missed)
+    want = max([NEVER, *[s for leg in legs for s in leg.stamp_ns]]) if complete else None
+    for newest_reply in [hotpath.newest_reply] + (
+            [hotpath.interpreted_newest_reply] if TWIN else []):
+        before = [leg.counters.missed_replies for leg in legs]
+        got = newest_reply(legs)
+        assert (None if got == hotpath.MISSING else got) == want
+        assert [leg.counters.missed_replies - b for leg, b in zip(legs, before, strict=True)
+                ] == missed
+
+
+@HYPOTHESIS
+@given(data=st.data(), running=st.booleans())
+def test_sample_block_is_the_samples_arrays_in_order(data: st.DataObject, running: bool) -> None:
+    floats = st.floats(allow_nan=True, allow_infinity=True)
+    legs = []
+    for _ in range(data.draw(st.integers(1, 3))):
+        def three() -> list[float]:
+            return data.draw(st.lists(floats, min_size=3, max_size=3))
+        legs.append(StampedLeg([0, 0, 0], 3, three(), three(), three(),
+                               Gains(tuple(data.draw(st.lists(floats, min_size=6,
+                                                              max_size=6))))))
+    n = 3 * len(legs)
+    q_d, dq_d = (data.draw(st.lists(floats, min_size=n, max_size=n)) for _ in range(2))
+    q = [x for leg in legs for x in leg.q]
+    want = (q + (q_d if running else q) + [x for leg in legs for x in leg.dq]
+            + (dq_d if running else [0.0] * n) + [x for leg in legs for x in leg.tau_cmd]
+            + [x for leg in legs for x in leg.kernel.gains])
+    for sample_block in [hotpath.sample_block] + (
+            [hotpath.interpreted_sample_block] if TWIN else []):
+        assert _bits(sample_block(legs, q_d, dq_d, [0.0] * n, running)) == _bits(want)

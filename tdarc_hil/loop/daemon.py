@@ -62,6 +62,7 @@ import enum
 import logging
 import math
 import operator
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -415,6 +416,9 @@ class Daemon:
         #: the legs' joints, one leg after the other, are the scenario's order
         self._legs_in_order = [i for leg in self.legs for i in leg.index] == list(range(n))
         self._zeros = [0.0] * n  # the desired velocities recorded outside RUNNING
+        #: the block's doubles from a list in one copy (the list's floats, bit for bit)
+        self._pack_block = struct.Struct(f"={self._block.size}d").pack_into
+        self._block_bytes = self._block.data  # its memory, for pack_into
 
     def _make_leg(self, leg: LegConfig, params: ControlParams, bus: CanBus) -> Leg:
         names = tuple(j.name for j in leg.joints)
@@ -735,15 +739,8 @@ class Daemon:
 
     def _account_replies(self, sync_ns: int) -> None:
         """After the torque: this cycle's reply latency and missed replies (step 6)."""
-        last_ns: int | None = -(1 << 62)
-        for leg in self.legs:
-            missed = len(leg.q) - leg.n_fresh
-            if missed:
-                leg.counters.missed_replies += missed
-                last_ns = None
-            elif last_ns is not None:
-                last_ns = max(last_ns, *leg.stamp_ns)
-        if last_ns is not None:
+        last_ns = _hot.newest_reply(self.legs)  # the missed replies counted
+        if last_ns != _hot.MISSING:
             # SYNC sent -> the last reply received (cycles with a missing reply are counted
             # in missed_replies instead)
             self.reply_latency.add(last_ns - sync_ns)
@@ -870,7 +867,10 @@ class Daemon:
         if self.state is DaemonState.FAULT:
             return
         stale_ns = self.stale_ns
-        for leg in self.legs:
+        first = _hot.first_stale(self.legs, now_ns, stale_ns)
+        if first < 0:
+            return  # none is stale (a joint never heard has the oldest stamp of all)
+        for leg in self.legs[first:]:
             if now_ns - min(leg.stamp_ns) <= stale_ns:
                 continue  # none is stale (a joint never heard has the oldest stamp of all)
             for i, (heard, stamp_ns) in enumerate(zip(leg.heard, leg.stamp_ns, strict=True)):
@@ -1018,15 +1018,9 @@ class Daemon:
         running = self.state is DaemonState.RUNNING
         q_d, dq_d = self._desired
         if self._legs_in_order and type(q_d) is list and type(dq_d) is list:
-            # the whole block in one conversion (SAMPLE_ARRAYS order), not one per array
-            q = [x for leg in legs for x in leg.q]
-            block = q + q_d if running else q + q
-            block += [x for leg in legs for x in leg.dq]
-            block += dq_d if running else self._zeros
-            block += [x for leg in legs for x in leg.tau_cmd]
-            for leg in legs:
-                block += leg.kernel.gains
-            self._block[:] = block
+            # the whole block in one list and one copy (SAMPLE_ARRAYS order)
+            self._pack_block(self._block_bytes, 0,
+                             *_hot.sample_block(legs, q_d, dq_d, self._zeros, running))
         else:
             self._emit_arrays(running)
         t_ns = wake_ns - self.t_start_ns

@@ -41,7 +41,8 @@ from typing import Any, Final
 
 from tdarc_hil.base import compiled
 
-__all__ = ["IMPLEMENTATION", "WHY", "command_legs", "take_states", "torque_payload"]
+__all__ = ["IMPLEMENTATION", "WHY", "command_legs", "first_stale", "newest_reply", "sample_block",
+           "take_states", "torque_payload"]
 
 # The wire's constants (drivers.protocol's, written out: a compiled build keeps them native;
 # tests/test_hotpath.py holds them to the protocol module's)
@@ -176,9 +177,71 @@ def torque_payload(tau_nm: Sequence[float], counter: int, enable: bool) -> bytes
     return _TORQUE_PACK(r0, r1, r2, counter & COUNTER8_MASK, 1 if enable else 0)
 
 
+def first_stale(legs: Sequence[Any], now_ns: int, stale_ns: int) -> int:
+    """The index of the first of ``legs`` with a joint whose stamp (``stamp_ns``) is more
+    than ``stale_ns`` old at ``now_ns`` (a joint never heard has the oldest stamp of all),
+    -1 if none has."""
+    for index, leg in enumerate(legs):
+        stamps: list[int] = leg.stamp_ns
+        for stamp in stamps:
+            if now_ns - stamp > stale_ns:
+                return index
+    return -1
+
+
+#: :func:`newest_reply`'s answer when a reply is missing.
+MISSING: Final = -(1 << 63)
+
+
+def newest_reply(legs: Sequence[Any]) -> int:
+    """After the torque: each leg's joints that did not reply this cycle added to its
+    ``counters.missed_replies``; the receipt stamp of the newest reply of all if every joint
+    replied, else :data:`MISSING`."""
+    newest = -(1 << 62)
+    complete = True
+    for leg in legs:
+        stamps: list[int] = leg.stamp_ns
+        missed = len(stamps) - leg.n_fresh
+        if missed:
+            leg.counters.missed_replies += missed
+            complete = False
+        elif complete:
+            for stamp in stamps:
+                newest = max(newest, stamp)
+    return newest if complete else MISSING
+
+
+def sample_block(legs: Sequence[Any], q_d: list[float], dq_d: list[float],
+                 zeros: list[float], running: bool) -> list[float]:
+    """A cycle's sample as one list, in :data:`tdarc_hil.loop.daemon.SAMPLE_ARRAYS` order,
+    for legs whose joints, one leg after the other, are the scenario's: every leg's ``q``,
+    the desired positions (``q_d`` while ``running``, else ``q`` again), every ``dq``, the
+    desired velocities (``dq_d``, else ``zeros``), every ``tau_cmd``, every kernel's
+    ``gains``."""
+    block: list[float] = []
+    for leg in legs:
+        block.extend(leg.q)
+    n = len(block)
+    if running:
+        block.extend(q_d)
+    else:
+        for i in range(n):
+            block.append(block[i])
+    for leg in legs:
+        block.extend(leg.dq)
+    block.extend(dq_d if running else zeros)
+    for leg in legs:
+        block.extend(leg.tau_cmd)
+    for leg in legs:
+        block.extend(leg.kernel.gains)
+    return block
+
+
 #: The interpreted functions, whichever build the module's names are after the import.
 interpreted_take_states, interpreted_command_legs, interpreted_torque_payload = (
     take_states, command_legs, torque_payload)
+interpreted_first_stale, interpreted_newest_reply, interpreted_sample_block = (
+    first_stale, newest_reply, sample_block)
 #: ``"compiled"`` or ``"interpreted"``: which build the module's functions are.
 IMPLEMENTATION = "interpreted"
 #: Why, in one line (as :func:`tdarc_hil.base.compiled.load` said).
@@ -188,4 +251,6 @@ if __name__ == "tdarc_hil.loop.hotpath":  # this source, interpreted (not its co
     _compiled, WHY = compiled.load(__name__, __file__)
     if _compiled is not None:
         globals().update(take_states=_compiled.take_states, command_legs=_compiled.command_legs,
-                         torque_payload=_compiled.torque_payload, IMPLEMENTATION="compiled")
+                         torque_payload=_compiled.torque_payload,
+                         first_stale=_compiled.first_stale, newest_reply=_compiled.newest_reply,
+                         sample_block=_compiled.sample_block, IMPLEMENTATION="compiled")
