@@ -15,6 +15,7 @@ import hashlib
 import importlib
 import math
 import os
+import struct
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -473,3 +474,19 @@ def test_the_environment_can_ask_for_every_interpreted_module(
          " print(sorted(set(compiled.status.values())))"],
         capture_output=True, text=True, check=True).stdout.strip()
     assert out == "['interpreted: TDARC_KERNEL=interpreted']"
+
+
+@settings(max_examples=300, deadline=None)
+@given(dt_s=st.one_of(st.floats(1e-6, 1.0), st.floats(allow_nan=True, allow_infinity=True)),
+       cutoff_hz=st.one_of(st.just(0.0), st.floats(-10.0, 1e4), st.floats(allow_nan=True)))
+def test_the_kernels_filter_gain_is_the_estimators_bit_for_bit(dt_s: float,
+                                                               cutoff_hz: float) -> None:
+    """The kernel's own copy of the low-pass gain (no call into the interpreter when the
+    sample interval changes) is :func:`lowpass_gain`, in both builds."""
+    from tdarc_hil.control.estimation import lowpass_gain
+    builds = [kernel._lowpass_gain]  # the source's, interpreted
+    if TWIN is not None:
+        builds.append(importlib.import_module(kernel.COMPILED_MODULE)._lowpass_gain)
+    want = struct.pack("<d", lowpass_gain(dt_s, cutoff_hz))
+    for gain in builds:
+        assert struct.pack("<d", gain(dt_s, cutoff_hz)) == want
