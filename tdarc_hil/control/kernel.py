@@ -56,7 +56,10 @@ GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 
 __all__ = ["COMPILED_MODULE", "IMPLEMENTATION", "InterpretedLegKernel", "LegKernel", "describe"]
 
-_TDC, _ARTDC, _TDARC = 0, 1, 2
+# the laws as Final ints (a compiled build reads them without a dictionary lookup)
+_TDC: Final = 0
+_ARTDC: Final = 1
+_TDARC: Final = 2
 # the reference's constants, bound here once (a compiled build reads them as its own)
 AT_LOWER: Final = laws.AT_LOWER
 INSIDE: Final = laws.INSIDE
@@ -445,8 +448,11 @@ class LegKernel:
         if not _finite(0.0 + u0 + u1 + u2):
             return None
         # saturation and envelopes, as :meth:`step`
-        (m0, m1, m2), (lo0, lo1, lo2) = self._tau_max, self._lo
-        (hi0, hi1, hi2), (dm0, dm1, dm2) = self._hi, self._dq_max
+        # one list at a time (a pair of lists to unpack is a tuple and two iterators compiled)
+        m0, m1, m2 = self._tau_max
+        lo0, lo1, lo2 = self._lo
+        hi0, hi1, hi2 = self._hi
+        dm0, dm1, dm2 = self._dq_max
         w0, w1, w2 = dq
         u0 = m0 if u0 > m0 else -m0 if u0 < -m0 else u0
         u1 = m1 if u1 > m1 else -m1 if u1 < -m1 else u1
