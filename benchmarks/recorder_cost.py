@@ -60,7 +60,7 @@ _ARRAYS = {"gains": GAIN_FIELDS, "timing": TIMING_FIELDS, "joints": JOINT_FIELDS
 
 def _per_cycle(path: Path) -> dict[str, tuple[str, np.ndarray[Any, Any]]]:
     """Per CDR topic: its schema name and its payloads as a structured array."""
-    types = {schemas.TIMING.name: schemas.TIMING, schemas.GAINS.name: schemas.GAINS}
+    types = {t.schema_data: t for t in (schemas.TIMING, schemas.GAINS)}
     raw: dict[str, list[bytes]] = {}
     names: dict[str, str] = {}
     definitions: dict[str, bytes] = {}
@@ -69,9 +69,10 @@ def _per_cycle(path: Path) -> dict[str, tuple[str, np.ndarray[Any, Any]]]:
         for record in reader.iter_metadata():
             if record.name == META_RUN:
                 meta = json.loads(record.metadata["json"])
-                cycle = schemas.cycle_type([(str(leg["name"]), list(leg["joints"]))
-                                            for leg in meta["legs"]])
-                types[cycle.name] = cycle
+                legs = [(str(leg["name"]), list(leg["joints"])) for leg in meta["legs"]]
+                for make in (schemas.cycle_type, schemas.cycle_type_v3):
+                    cycle = make(legs)
+                    types[cycle.schema_data] = cycle
         for schema, channel, message in reader.iter_messages():
             if channel.message_encoding == "cdr" and schema is not None:
                 raw.setdefault(channel.topic, []).append(message.data)
@@ -79,7 +80,7 @@ def _per_cycle(path: Path) -> dict[str, tuple[str, np.ndarray[Any, Any]]]:
                 definitions[channel.topic] = schema.data
     out: dict[str, tuple[str, np.ndarray[Any, Any]]] = {}
     for topic, payloads in raw.items():
-        mtype = types.get(names[topic]) or _state_type(topic, definitions[topic])
+        mtype = types.get(definitions[topic]) or _state_type(topic, definitions[topic])
         out[topic] = (names[topic], _copy(schemas.decode(mtype, payloads)))
     return out
 

@@ -139,7 +139,7 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
     assert {"beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper"} == set(
         first.left.gains.__slots__)
     assert first.state == run.recorder.state[0] == DaemonState.ARMED
-    assert {"lateness_ns", "compute_ns", "end_to_end_ns", "overruns",
+    assert {"lateness_us", "compute_us", "end_to_end_us", "overruns",
             "skipped_periods"} <= set(first.__slots__)
     # the first message is the first cycle, the values as the loop had them
     assert first.cycle == 0
@@ -157,16 +157,19 @@ def test_a_viewer_decodes_every_field_as_the_reader_does(
     meta = rec.meta
     mtype = schemas.cycle_type([(leg["name"], leg["joints"]) for leg in meta["legs"]])
     with path.open("rb") as f:
-        raw = [m.data for _, ch, m in make_reader(f).iter_messages()
-               if ch.topic == "/tdarc/ccub/cycle"]
-    ours = schemas.decode(mtype, raw)
+        msgs = [m for _, ch, m in make_reader(f).iter_messages()
+                if ch.topic == "/tdarc/ccub/cycle"]
+    ours = schemas.decode(mtype, [m.data for m in msgs])
+    # the cycle numbers the messages (MCAP's sequence 0: none), in the file's order
+    assert {m.sequence for m in msgs} == {0}
+    assert (np.diff(ours["cycle"]) > 0).all()
     viewed = [msg for topic, _, _, msg in _decoded(path) if topic == "/tdarc/ccub/cycle"]
     assert len(viewed) == len(ours) == 1000
     names = list(meta["joint_names"])
     q, q_d = run.recorder.view("q"), run.recorder.view("q_d")
     for k in (0, 1, 500, 999):
         msg, row = viewed[k], ours[k]
-        for field in ("cycle", "t_ns", "lateness_ns", "compute_ns", "end_to_end_ns",
+        for field in ("cycle", "t_ns", "lateness_us", "compute_us", "end_to_end_us",
                       "overruns", "skipped_periods", "state"):
             assert getattr(msg, field) == row[field], field
         for leg in meta["legs"]:
@@ -343,15 +346,19 @@ def test_non_finite_values_are_recorded_as_they_are_or_counted(
     recs["tau"][1, 0] = math.nan
     recs["tau"][2, 1] = 1e6
     recs["dq"][2, 3] = -math.inf
+    # a wake-up 40 minutes late (a stopped process) is beyond int32's us
+    recs["lateness_ns"][1] = 2400 * 10**9
+    recs["compute_ns"][1] = 2_147_483_647_499  # the last ns that rounds into range
     w.write_cycles(recs)
     w.close()
     rec = read_run(path)
     assert math.isnan(rec.recorder.q_d[0, 5]) and rec.recorder.q_d[1, 5] == 0.0
     assert rec.recorder.gains[2, 1, 2] == math.inf
     assert rec.recorder.tau[1, 0] == 0.0 and rec.recorder.tau[2, 1] == 32767 * 0.005
-    assert rec.end is not None and rec.end["values_unrepresentable"] == 4
-    assert rec.problems == ["4 joint values were not finite or beyond the protocol's range"
-                            " and were recorded as the nearest limit"]
+    assert rec.recorder.lateness_ns[1] == rec.recorder.compute_ns[1] == (2**31 - 1) * 1000
+    assert rec.end is not None and rec.end["values_unrepresentable"] == 5
+    assert rec.problems == ["5 joint or timing values were not finite or beyond the range of"
+                            " their recorded type and were recorded as the nearest limit"]
 
 
 def test_not_a_recording_is_an_error(tmp_path: Path) -> None:

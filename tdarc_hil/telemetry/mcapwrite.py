@@ -121,15 +121,20 @@ class McapWriter:
         zstd compression level.
     message_index:
         Write a Message Index record per channel after each chunk.
+    sequence:
+        Number each channel's messages 0, 1, 2, ... in their Message records; False: 0 in
+        every one, which the specification reads as "no sequence number" (for messages that
+        carry their own, as the per-cycle ones their ``cycle``).
     """
 
     def __init__(self, out: IO[bytes], *, library: str, profile: str = "",
                  compression: str = "zstd", level: int = 3,
-                 message_index: bool = True) -> None:
+                 message_index: bool = True, sequence: bool = True) -> None:
         if compression not in ("zstd", ""):
             raise ValueError(f"MCAP compression {compression!r}: 'zstd' or '' (none)")
         self._out = out
         self._message_index = message_index
+        self._sequence = sequence
         self._pos = 0
         self._crc = 0
         self._compression = compression
@@ -186,7 +191,8 @@ class McapWriter:
     def add_message(self, channel_id: int, log_time: int, data: bytes,
                     publish_time: int | None = None) -> None:
         """One message into the open chunk; its sequence number is its index on the channel."""
-        seq = self._next_sequence(channel_id, 1)
+        seq = self._next_sequence(channel_id, 1)  # counted whether numbered or not
+        seq = seq if self._sequence else 0
         pub = log_time if publish_time is None else publish_time
         rec = _MESSAGE_HEAD.pack(OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id,
                                  seq & 0xFFFFFFFF, log_time, pub) + data
@@ -207,7 +213,10 @@ class McapWriter:
         recs["length"] = _MESSAGE_FIXED + size
         recs["channel_id"] = channel_id
         seq0 = self._next_sequence(channel_id, n)
-        recs["sequence"] = (np.arange(seq0, seq0 + n, dtype=np.uint64) & 0xFFFFFFFF)
+        if self._sequence:
+            recs["sequence"] = (np.arange(seq0, seq0 + n, dtype=np.uint64) & 0xFFFFFFFF)
+        else:
+            recs["sequence"] = 0
         times = np.asarray(log_times, dtype=np.uint64)
         recs["log_time"] = times
         recs["publish_time"] = times

@@ -9,8 +9,9 @@ which is what ``report`` uses, so recordings made before (log times from 0) read
 Channels, for robot ``R`` (names, fields and metadata records:
 :mod:`tdarc_hil.telemetry.contract`)::
 
-    /tdarc/R/cycle         every cycle   the loop: lateness_ns, compute_ns, end_to_end_ns,
-                                         overruns, skipped_periods, state; per leg L:
+    /tdarc/R/cycle         every cycle   the loop: overruns, skipped_periods,
+                                         lateness_us, compute_us, end_to_end_us,
+                                         state; per leg L:
                                          L.joints.<joint>: q_urad, dq_2mrad_s (as the
                                          STATE frame), q_d_rad, dq_d_2mrad_s, e_urad
                                          (= q_d - q), tau_5mnm (the command, as the
@@ -32,9 +33,8 @@ every joint value float32) and the JSON ones (JSON on every channel, with ``e_de
 
 Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
 with its phases; written first), ``tdarc.time`` (the time base, before the first cycle) and
-``tdarc.end`` (key ``json``: messages written per channel,
-cycles dropped by the ring, joint values the protocol units could not hold; written by a
-clean stop only).
+``tdarc.end`` (key ``json``: messages written per channel, cycles dropped by the ring,
+joint and timing values their recorded units could not hold; written by a clean stop only).
 
 The writer finishes a chunk at least every ``flush_s`` (<= 1 s) of wall-clock time and flushes
 the file, so a killed worker or daemon leaves everything up to the last flush readable.
@@ -224,9 +224,12 @@ class McapRunWriter:
             self._file: IO[bytes] = self.path.open("wb")
         except OSError as err:
             raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
-        self._w = McapWriter(self._file, library="tdarc-hil", message_index=False)
+        # no sequence numbers: every message carries its cycle
+        self._w = McapWriter(self._file, library="tdarc-hil", message_index=False,
+                             sequence=False)
         self.counts: dict[str, int] = {}
-        #: joint values the protocol units could not hold (non-finite or out of range):
+        #: joint and timing values their recorded units could not hold (non-finite or out
+        #: of range):
         #: written as the nearest limit, counted here and in the end record
         self.unrepresentable = 0
         self._channels: dict[str, int] = {}
@@ -303,8 +306,9 @@ class McapRunWriter:
         payloads, bad = schemas.encode_cycle(self._cycle_type, recs, self._leg_idx)
         if bad:
             if not self.unrepresentable:
-                log.warning("%s: %d joint values are not finite or beyond the protocol's"
-                            " range; recorded as the nearest limit (counted in tdarc.end)",
+                log.warning("%s: %d joint or timing values are not finite or beyond the"
+                            " range of their recorded type; recorded as the nearest limit"
+                            " (counted in tdarc.end)",
                             self.path, bad)
             self.unrepresentable += bad
         self._w.add_block(self._cycle, t, payloads)
@@ -520,8 +524,9 @@ def read_run(path: str | Path) -> RecordedRun:
         problems.append(f"{sc.end['cycles_dropped']} cycles were dropped by the telemetry ring"
                         " (the worker fell behind); they are missing from every channel")
     if sc.end and sc.end.get("values_unrepresentable"):
-        problems.append(f"{sc.end['values_unrepresentable']} joint values were not finite or"
-                        " beyond the protocol's range and were recorded as the nearest limit")
+        problems.append(f"{sc.end['values_unrepresentable']} joint or timing values were not"
+                        " finite or beyond the range of their recorded type and were recorded"
+                        " as the nearest limit")
     run = _assemble(path, sc.meta, sc.raw, sc.encodings, sc.definitions, counts,
                     summary_counts, sc.end, sc.complete, problems)
     run.epoch_ns = sc.epoch_ns
@@ -548,15 +553,24 @@ class _Columns:
     gains: list[tuple[NDArray[np.int64], NDArray[np.float64]]]
 
 
-def _columns_cycle(meta: dict[str, Any], raw: dict[str, list[bytes]]) -> _Columns:
-    """One message a cycle (:func:`~tdarc_hil.telemetry.schemas.cycle_type`)."""
+def _columns_cycle(meta: dict[str, Any], raw: dict[str, list[bytes]],
+                   definitions: dict[str, bytes]) -> _Columns:
+    """One message a cycle (:func:`~tdarc_hil.telemetry.schemas.cycle_type`), or its layout
+    before the timing was in us (:func:`~tdarc_hil.telemetry.schemas.cycle_type_v3`)."""
     legs = _legs(meta)
+    topic = topic_cycle(str(meta["robot"]))
     mtype = schemas.cycle_type(legs)
-    msgs = schemas.decode(mtype, raw.get(topic_cycle(str(meta["robot"])), []))
+    v3 = schemas.cycle_type_v3(legs)
+    in_ns = definitions.get(topic) == v3.schema_data
+    msgs = schemas.decode(v3 if in_ns else mtype, raw.get(topic, []))
     cycles = msgs["cycle"].astype(np.int64)
+    if in_ns:
+        lateness, compute = msgs["lateness_ns"], msgs["compute_ns"]
+    else:  # us in the file: the loop's ns to within 0.5 us
+        lateness = msgs["lateness_us"].astype(np.int64) * 1000
+        compute = msgs["compute_us"].astype(np.int64) * 1000
     col = _Columns(cycles, msgs["t_ns"].astype(np.int64), msgs["state"].astype(np.int64),
-                   msgs["lateness_ns"].astype(np.int64), msgs["compute_ns"].astype(np.int64),
-                   [], [])
+                   lateness.astype(np.int64), compute.astype(np.int64), [], [])
     for leg, _ in legs:
         j = msgs[leg]["joints"]
         # q exactly as the loop had it (decoded from the STATE frame: raw * LSB), q_d as the
@@ -658,7 +672,7 @@ def _assemble(
     cdr = encodings.get(topic_timing(robot), ("json", ""))[0] == schemas.MESSAGE_ENCODING
     try:
         if topic_cycle(robot) in encodings:
-            col = _columns_cycle(meta, raw)
+            col = _columns_cycle(meta, raw, definitions)
         elif cdr:
             col = _columns_cdr(robot, legs, raw, definitions)
         else:

@@ -38,11 +38,23 @@ Resolutions, each for a physical reason (none below what the daemon measures or 
   a thirtieth of the torque frame's 5 mN m step, and of ``c = beta0 + beta1 ||xi||`` below
   anything a plot shows. ``at_upper`` (bits, 0-7) is exact.
 
-Integers (cycle, loop time, timing) are ``int64``. In Foxglove a protocol unit is turned into
-SI by the path (``tau_5mnm.@div(200)`` is N m, ``q_urad.@div(1000000)`` rad,
-``e_urad.@div(1000)`` mrad).
+- the loop's durations (``lateness_us``, ``compute_us``, ``end_to_end_us``) int32 in us,
+  rounded half to even from the loop's ns: what they measure moves by microseconds from one
+  cycle to the next for reasons no nanosecond records (the host's scheduler: a bare
+  absolute-deadline sleep on the development VM wakes 45 us late at p50, 187 us at p99; the
+  interpreter's own steps, a microsecond or more each), and a percentile of the recorded
+  values is within 0.5 us of the loop's (``tdarc-hil bench`` computes its figures from the
+  loop's ns, not from a file). int32 holds +-35 minutes; a longer duration (a stopped
+  process) is recorded as the limit and counted as unrepresentable. In lock-step all three
+  are 0.
 
-Recordings of the earlier layouts are read through :func:`leg_state_type_v2` (state, gains
+The cycle number, the loop time ``t_ns`` (the wake-up's, exact: the MCAP log time is the
+run's time base plus it) and the counters (``overruns``, ``skipped_periods``: counts since
+the start, no bound) are ``int64``. In Foxglove a protocol unit is turned into SI by the path
+(``tau_5mnm.@div(200)`` is N m, ``q_urad.@div(1000000)`` rad, ``e_urad.@div(1000)`` mrad).
+
+Recordings of the earlier layouts are read through :func:`cycle_type_v3` (one message a
+cycle, the timing int64 in ns), :func:`leg_state_type_v2` (state, gains
 and timing on three channels; joints in protocol units, the computed values float32) and
 :func:`leg_state_type_v1` (the first CDR writer: every joint value float32), with
 :data:`GAINS` and :data:`TIMING`.
@@ -77,8 +89,10 @@ __all__ = [
     "SCHEMA_ENCODING",
     "TAU_UNITS_PER_NM",
     "TIMING",
+    "TIMING_US",
     "MessageType",
     "cycle_type",
+    "cycle_type_v3",
     "decode",
     "encode_cycle",
     "leg_state_type_v1",
@@ -207,15 +221,28 @@ _TIMING_LINES = (
     "int64 overruns       # overruns so far",
     "int64 skipped_periods  # periods skipped so far",
 )
+#: The cycle message's loop timing: the counters (int64), then the durations in us (int32).
+_CYCLE_TIMING_LINES = (
+    "int64 overruns       # overruns so far",
+    "int64 skipped_periods  # periods skipped so far",
+    "int32 lateness_us    # wake-up minus deadline, us (rounded from the loop's ns)",
+    "int32 compute_us     # replies in to torque frames out, us",
+    "int32 end_to_end_us  # SYNC sent to torque frames sent, us",
+)
+#: The ring record's durations (ns) as the cycle message's fields (us).
+TIMING_US: Final = {"lateness_ns": "lateness_us", "compute_ns": "compute_us",
+                    "end_to_end_ns": "end_to_end_us"}
+_COUNTERS: Final = ("overruns", "skipped_periods")
 _STATE_LINE = "uint8 state          # the daemon's state (the constants above)"
 #: The cycle message's own fields, which no leg may be named as.
-_CYCLE_FIELDS: Final = ("cycle", "t_ns", *TIMING_FIELDS, "state")
+_CYCLE_FIELDS: Final = ("cycle", "t_ns", *_COUNTERS, *TIMING_US.values(), "state")
+_CYCLE_FIELDS_V3: Final = ("cycle", "t_ns", *TIMING_FIELDS, "state")
 
 
 def cycle_type(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
     """The cycle message of a robot with ``legs`` (``(leg, joints)`` in order): the loop's
-    timing, then per leg its joints (one nested JointSample each) and its gains, then the
-    daemon's state.
+    timing (the counters int64, the durations int32 in us), then per leg its joints (one
+    nested JointSample each) and its gains, then the daemon's state.
 
     Raises
     ------
@@ -223,11 +250,25 @@ def cycle_type(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
         A leg or joint name cannot name a ROS 2 message field, or a leg is named as one of
         the cycle's own fields.
     """
+    return _cycle_type(legs, _CYCLE_TIMING_LINES, [
+        *((name, "<i8") for name in _COUNTERS),
+        *((name, "<i4") for name in TIMING_US.values())], _CYCLE_FIELDS)
+
+
+def cycle_type_v3(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
+    """The cycle message of the recordings made before the timing was in us (every timing
+    field int64, the durations in ns), for the reader."""
+    return _cycle_type(legs, _TIMING_LINES, [(name, "<i8") for name in TIMING_FIELDS],
+                       _CYCLE_FIELDS_V3)
+
+
+def _cycle_type(legs: Sequence[tuple[str, Sequence[str]]], timing_lines: Sequence[str],
+                timing_dtype: list[tuple[str, str]], own: Sequence[str]) -> MessageType:
     for leg, joints in legs:
         _check_field(leg, "leg name")
-        if leg in _CYCLE_FIELDS:
+        if leg in own:
             raise ConfigError(f"leg name {leg!r} is a field of the cycle message: name the leg"
-                              f" otherwise than {', '.join(_CYCLE_FIELDS)}")
+                              f" otherwise than {', '.join(own)}")
         for joint in joints:
             _check_field(joint, "joint name")
     sections = []
@@ -244,7 +285,7 @@ def cycle_type(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
         "# its joints and its adaptation",
         *(f"uint8 {name}={value}" for value, name in enumerate(STATE_NAMES)),
         _HEAD,
-        *_TIMING_LINES,
+        *timing_lines,
         *(f"tdarc/{_camel(leg)}Leg {leg}" for leg, _ in legs),
         _STATE_LINE,
         *sections,
@@ -253,8 +294,7 @@ def cycle_type(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
         "",
     ])
     dtype = np.dtype([
-        ("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"),
-        *((name, "<i8") for name in TIMING_FIELDS),
+        ("header", "<u4"), ("cycle", "<i8"), ("t_ns", "<i8"), *timing_dtype,
         *((leg, [("joints", JOINT_DTYPE, (len(joints),)),
                  ("gains", "<f4", (len(GAIN_FIELDS),))]) for leg, joints in legs),
         ("state", "u1"),
@@ -363,23 +403,28 @@ def round_significand(values: NDArray[Any], bits: int) -> NDArray[np.float32]:
 def encode_cycle(mtype: MessageType, recs: NDArray[Any],
                  legs: Sequence[Sequence[int]]) -> tuple[NDArray[Any], int]:
     """Cycle payloads (:func:`cycle_type`) for a block of ring records (``cycle_dtype``), one
-    per row, and the number of joint values that the protocol units could not hold
-    (:func:`to_units`).
+    per row, and the number of values that the recorded units could not hold
+    (:func:`to_units`: joint values, and durations beyond int32's us).
 
     ``legs`` gives, per leg of ``mtype`` in order, its joints' indexes in the records' joint
     order.
     """
     out = np.zeros(recs.shape[0], dtype=mtype.dtype)  # CDR's padding bytes: zero
     out["header"] = _HEADER_U32
-    for name in _CYCLE_FIELDS:
+    for name in ("cycle", "t_ns", *_COUNTERS, "state"):
         out[name] = recs[name]
+    bad = 0
+    for ns, us in TIMING_US.items():
+        # ns / 1000 is exact to the half (a tie is x.5 exactly): rounded half to even
+        out[us], n = to_units(recs[ns] / 1000.0, 1.0, "<i4")
+        bad += n
     names = mtype.dtype.names or ()
+    first_leg = names.index("state") - len(legs)
     q_all, q_d_all, tau_all = recs["q"], recs["q_d"], recs["tau"]
     dq_all, dq_d_all = recs["dq"], recs["dq_d"]
     gains = round_significand(recs["gains"], GAIN_SIGNIFICANT_BITS)  # at_upper (0-7): exact
-    bad = 0
     for li, idx in enumerate(legs):
-        leg = out[names[3 + len(TIMING_FIELDS) + li]]
+        leg = out[names[first_leg + li]]
         j = leg["joints"]
         q, q_d = q_all[:, idx], q_d_all[:, idx]
         j["q_urad"], n_q = to_units(q, Q_URAD_PER_RAD, "<i4")
