@@ -14,7 +14,9 @@ affinity if that is restricted), opens the MCAP file and the Zenoh session, repo
 - Zenoh: per leg, state and gains in batches of ``batch_cycles`` (a partial batch after
   ``batch_s``), the loop statistics at 10 Hz and the status at 2 Hz and on every event, all
   with congestion control DROP: a slow subscriber costs samples, never a stall;
-- sleep until the next wake-up, every :data:`WAKE_PERIOD_S` (at once if it fell behind).
+- sleep until the next wake-up, every :data:`WAKE_PERIOD_S` (at once if it fell behind); a
+  real-time run that is only recorded (no Zenoh, no live Foxglove server) every
+  :data:`RECORD_WAKE_PERIOD_S`.
 
 It stops when the loop's side marks the rings finished (after draining them completely) or when
 the daemon's process is gone (end of file on stdin); either way it finishes the MCAP file
@@ -73,6 +75,12 @@ log = logging.getLogger(__name__)
 #: each wake costs tens of microseconds of Python whatever it finds, so it finds many cycles.
 #: A pop that comes back full (it fell behind) is followed at once by the next.
 WAKE_PERIOD_S = 0.02
+#: A real-time run only recorded: nothing waits on the worker between flushes (every
+#: ``flush_s``, 0.5 s by default) and the ring holds 16 s, so it wakes five times less often
+#: (100 cycles at 1 kHz): at 20 ms the wake-ups cost more than the recording (measured
+#: 20.6 against 11.4 us of worker CPU a cycle, real-time S1-slow, load 3). Lock-step runs keep
+#: :data:`WAKE_PERIOD_S`: their end waits for the worker to see the rings finished.
+RECORD_WAKE_PERIOD_S = 0.1
 LOOP_PERIOD_S = 0.1
 STATUS_PERIOD_S = 0.5
 #: Cycles of the loop-statistics window.
@@ -158,6 +166,12 @@ class Worker:
         except BaseException:
             self.close(finish=False)
             raise
+        only_recorded = self.session is None and self.live is None
+        #: the sleep between two wake-ups: a quarter of the ring's time at most
+        self.wake_s = WAKE_PERIOD_S
+        if only_recorded and not spec.meta.get("lockstep"):
+            ring_s = self.cycles.capacity * float(spec.meta.get("period_s", 0.001))
+            self.wake_s = max(WAKE_PERIOD_S, min(RECORD_WAKE_PERIOD_S, ring_s / 4))
 
     def _open_zenoh(self) -> None:
         import zenoh
@@ -193,7 +207,7 @@ class Worker:
             if _closed(parent_fd):
                 parent_gone = True
                 break
-            time.sleep(max(0.0, t0 + WAKE_PERIOD_S - time.perf_counter()))
+            time.sleep(max(0.0, t0 + self.wake_s - time.perf_counter()))
         while self._step():  # whatever was written before the stop mark
             pass
         self._periodic(time.monotonic(), final=True)
