@@ -81,6 +81,9 @@ def _per_cycle(path: Path) -> dict[str, tuple[str, np.ndarray[Any, Any]]]:
     out: dict[str, tuple[str, np.ndarray[Any, Any]]] = {}
     for topic, payloads in raw.items():
         mtype = types.get(definitions[topic]) or _state_type(topic, definitions[topic])
+        if names[topic] == cycle.name:  # told apart by a field, as the reader does
+            in_ns = b"\nint64 lateness_ns " in definitions[topic]
+            mtype = (schemas.cycle_type_v3 if in_ns else schemas.cycle_type)(legs)
         out[topic] = (names[topic], _copy(schemas.decode(mtype, payloads)))
     return out
 

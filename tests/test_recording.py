@@ -55,16 +55,20 @@ def test_clean_stop_reads_back_every_message_per_channel(
     assert [c["state"] for c in rec.state_changes] == ["ARMED", "RUNNING", "DISARMED"]
     # the recording holds what the loop did, cycle for cycle: q exactly (as the STATE frames
     # carried it), the torque as the TORQUE frames carried it, q_d in float32, the gains
-    # rounded to 11 significant bits
+    # rounded to 8 significant bits
     np.testing.assert_array_equal(rec.recorder.view("q"), run.recorder.view("q"))
     tau = run.recorder.view("tau")
     framed = [_framed(row) for row in tau.reshape(-1, 3).tolist()]
     np.testing.assert_array_equal(rec.recorder.view("tau"), np.reshape(framed, tau.shape))
     gains = run.recorder.view("gains")
     np.testing.assert_array_equal(rec.recorder.view("gains"),
-                                  schemas.round_significand(gains, 11))
+                                  schemas.round_significand(gains, 8))
     assert float(np.abs(gains[..., :5]).max()) > 0.1  # the run adapted
-    np.testing.assert_allclose(rec.recorder.view("gains"), gains, rtol=2.0**-11, atol=0)
+    np.testing.assert_allclose(rec.recorder.view("gains"), gains, rtol=2.0**-8, atol=0)
+    # their share of the torque, Mbar alpha c, within an eighth of the TORQUE frame's step
+    c = run.daemon.cfg.controller
+    share = c.mbar * c.alpha * np.abs(rec.recorder.view("gains")[..., 2] - gains[..., 2])
+    assert float(share.max()) <= 0.005 / 8
     np.testing.assert_array_equal(rec.recorder.view("state"), run.recorder.view("state"))
     np.testing.assert_array_equal(rec.recorder.view("q_d"),
                                   run.recorder.view("q_d").astype(np.float32))

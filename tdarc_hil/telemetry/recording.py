@@ -561,7 +561,8 @@ def _columns_cycle(meta: dict[str, Any], raw: dict[str, list[bytes]],
     topic = topic_cycle(str(meta["robot"]))
     mtype = schemas.cycle_type(legs)
     v3 = schemas.cycle_type_v3(legs)
-    in_ns = definitions.get(topic) == v3.schema_data
+    # told apart by a field (comments in the schema text changed between versions)
+    in_ns = b"\nint64 lateness_ns " in definitions.get(topic, b"")
     msgs = schemas.decode(v3 if in_ns else mtype, raw.get(topic, []))
     cycles = msgs["cycle"].astype(np.int64)
     if in_ns:

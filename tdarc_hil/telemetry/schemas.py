@@ -30,14 +30,19 @@ Resolutions, each for a physical reason (none below what the daemon measures or 
   50 s S2 run's tables, where float32 q_d gives the loop's digit for digit:
   ``tests/test_report.py``);
 - the adaptation (``beta0_hat``, ``beta1_hat``, ``c``, ``s_norm``, ``xi_norm``) float32 rounded
-  to 11 significant bits (:func:`round_significand`; IEEE half's precision, 3.3 digits, a
-  relative error of at most 2**-11 = 0.05 %, in float32 because ROS 2 messages have no
-  float16): they are estimates of a bound on the time-delay-estimation error and the norms
-  that drive it, relative quantities over several decades; 0.05 % of the robust term
-  ``Mbar alpha c`` is 0.15 mN m at the shipped gains (0.037 * 4 * c_max 2.1 = 0.31 N m),
-  a thirtieth of the torque frame's 5 mN m step, and of ``c = beta0 + beta1 ||xi||`` below
-  anything a plot shows. ``at_upper`` (bits, 0-7) is exact.
-
+  to 8 significant bits (:func:`round_significand`; a relative error of at most 2**-9 =
+  0.2 %; float32 because ROS 2 messages have no narrower float, and float32's exponent
+  because these values span decades): the resolution of their effect on the commanded
+  torque as the TORQUE frame carries it. The gains enter the torque through the robust
+  term ``Mbar alpha c`` (``c = beta0_hat + beta1_hat ||xi||``), at most 0.31 N m at the
+  shipped gains (0.037 * 4 * c_max 2.1); 0.2 % of it is 0.6 mN m, an eighth of the torque
+  frame's 5 mN m step (7 bits would still be within half a step; 8 keep a margin and leave
+  each value's significand in one byte). ``s_norm`` and ``xi_norm`` drive the adaptation
+  and enter ``c``: relative quantities over several decades, at the same relative
+  resolution. Nothing is recomputed from them: ``report``'s tables do not use them, its
+  gain figures plot them (0.2 % is below a plot's line). Recordings before kept 11 bits
+  (IEEE half's precision, which no physical bound asked for). ``at_upper`` (bits, 0-7) is
+  exact.
 - the loop's durations (``lateness_us``, ``compute_us``, ``end_to_end_us``) int32 in us,
   rounded half to even from the loop's ns: what they measure moves by microseconds from one
   cycle to the next for reasons no nanosecond records (the host's scheduler: a bare
@@ -178,12 +183,21 @@ _GAIN_LINES = (
 
 _GAINS_DEFINITION = "\n".join([
     "# tdarc-hil: one leg's adaptation at one control cycle. beta0_hat ... xi_norm are float32",
+    "# rounded to 8 significant bits (0.2 %: their share of the torque within an eighth of the",
+    "# TORQUE frame's 5 mN m step; tdarc_hil.telemetry.schemas)",
+    *_GAIN_LINES,
+])
+
+#: The gains' definition in the recordings with the timing in ns (11 significant bits).
+_GAINS_DEFINITION_V3 = "\n".join([
+    "# tdarc-hil: one leg's adaptation at one control cycle. beta0_hat ... xi_norm are float32",
     "# rounded to 11 significant bits (IEEE half's precision, 0.05 %; tdarc_hil.telemetry.schemas)",
     *_GAIN_LINES,
 ])
 
-#: Significant bits the adaptation keeps (the float32 significand has 24).
-GAIN_SIGNIFICANT_BITS: Final = 11
+#: Significant bits the adaptation keeps (the float32 significand has 24): see the module
+#: docstring (the gains' share of the torque within an eighth of the TORQUE frame's step).
+GAIN_SIGNIFICANT_BITS: Final = 8
 
 
 @dataclass(frozen=True)
@@ -252,18 +266,19 @@ def cycle_type(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
     """
     return _cycle_type(legs, _CYCLE_TIMING_LINES, [
         *((name, "<i8") for name in _COUNTERS),
-        *((name, "<i4") for name in TIMING_US.values())], _CYCLE_FIELDS)
+        *((name, "<i4") for name in TIMING_US.values())], _CYCLE_FIELDS, _GAINS_DEFINITION)
 
 
 def cycle_type_v3(legs: Sequence[tuple[str, Sequence[str]]]) -> MessageType:
     """The cycle message of the recordings made before the timing was in us (every timing
-    field int64, the durations in ns), for the reader."""
+    field int64, the durations in ns; the gains to 11 significant bits), for the reader."""
     return _cycle_type(legs, _TIMING_LINES, [(name, "<i8") for name in TIMING_FIELDS],
-                       _CYCLE_FIELDS_V3)
+                       _CYCLE_FIELDS_V3, _GAINS_DEFINITION_V3)
 
 
 def _cycle_type(legs: Sequence[tuple[str, Sequence[str]]], timing_lines: Sequence[str],
-                timing_dtype: list[tuple[str, str]], own: Sequence[str]) -> MessageType:
+                timing_dtype: list[tuple[str, str]], own: Sequence[str],
+                gains_definition: str) -> MessageType:
     for leg, joints in legs:
         _check_field(leg, "leg name")
         if leg in own:
@@ -289,7 +304,7 @@ def _cycle_type(legs: Sequence[tuple[str, Sequence[str]]], timing_lines: Sequenc
         *(f"tdarc/{_camel(leg)}Leg {leg}" for leg, _ in legs),
         _STATE_LINE,
         *sections,
-        _SEPARATOR, "MSG: tdarc/Gains", _GAINS_DEFINITION,
+        _SEPARATOR, "MSG: tdarc/Gains", gains_definition,
         _SEPARATOR, "MSG: tdarc/JointSample", _JOINT_DEFINITION,
         "",
     ])
