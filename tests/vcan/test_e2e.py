@@ -9,6 +9,7 @@ relaxed overrun and staleness limits and report, rather than assert, the loop's 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -128,8 +129,11 @@ def test_real_time_keeps_its_schedule_and_reports_overruns(procs: Procs, tmp_pat
           f" {s['cycle']} cycles, {s['overruns']} overruns, {s['skipped_periods']} skipped,"
           f" lateness {s['lateness']}, reply latency {s['reply_latency']}")
     print(f"frames: {s['legs']['right']['counters']}")
-    # the schedule: cycle numbers follow the wall clock, overruns skip periods, no burst
-    assert 3000 <= s["cycle"] <= 3050  # the last cycle may skip a few periods too
+    # the schedule: cycle numbers follow the wall clock, overruns skip periods, no burst;
+    # the last cycle may skip periods too, as many as the run's longest stall (a busy host
+    # stalls a UML guest for tens of milliseconds)
+    worst = (s["late_cycles"] or {}).get("worst") or {"delay_ms": 0.0}
+    assert 3000 <= s["cycle"] <= 3050 + math.ceil(worst["delay_ms"]), worst
     assert s["cycle"] == s["lateness"]["count"] + s["skipped_periods"]
     if not IN_UML:  # natively the round trip fits the period and the robot runs
         assert s["faults"] == [] and "RUNNING" in [c["state"] for c in s["state_changes"]]
