@@ -446,3 +446,15 @@ def test_sample_block_is_the_samples_arrays_in_order(data: st.DataObject, runnin
     for sample_block in [hotpath.sample_block] + (
             [hotpath.interpreted_sample_block] if TWIN else []):
         assert _bits(sample_block(legs, q_d, dq_d, [0.0] * n, running)) == _bits(want)
+
+
+@pytest.mark.parametrize("sync_payload", [hotpath.sync_payload] + (
+    [hotpath.interpreted_sync_payload] if TWIN else []))
+def test_sync_payload_is_make_sync_frames_bytes_and_its_refusal(
+        sync_payload: Callable[[int], bytes]) -> None:
+    for counter in (0, 1, 255, 256, 0x1234, p.COUNTER_MASK):
+        assert sync_payload(counter) == p.make_sync_frame(counter)[1]
+    for counter in (-1, p.COUNTER_MASK + 1):
+        with pytest.raises(EncodeError) as info:
+            sync_payload(counter)
+        assert str(info.value) == f"sync counter = {counter} out of range [0, 65535]"

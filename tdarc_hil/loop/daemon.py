@@ -98,6 +98,7 @@ _WATCHDOG = int(p.StatusBits.WATCHDOG)
 _ENABLED = int(p.StatusBits.ENABLED)
 #: The newest cycles whose timing a control-socket answer reports (the summary reports all).
 STATUS_TIMING_CYCLES = 1000
+_new_tuple = tuple.__new__
 #: The ids of STATE frames (any node): the daemon's hot path.
 _STATE_FIRST = p.STATE_BASE + p.NODE_ID_MIN
 _STATE_LAST = p.STATE_BASE + p.NODE_ID_MAX
@@ -827,9 +828,9 @@ class Daemon:
         wake = self.clock.sleep_until(self.deadline_ns)
         self.lateness.add(wake - self.deadline_ns)
         counter = self.cycle & p.COUNTER_MASK
-        sync_id, sync_data = p.make_sync_frame(counter)  # the same frame on every bus
+        sync_data = _hot.sync_payload(counter)  # the same frame on every bus
         for leg in self.legs:
-            self._send(leg, sync_id, sync_data)
+            self._send(leg, p.SYNC_ID, sync_data)
             if leg.bus.state is BusState.BUS_OFF:
                 self._bus_fault(leg, FaultReason.BUS_ERROR,
                                 BusError(f"{leg.cfg.channel} is bus-off"))
@@ -967,8 +968,9 @@ class Daemon:
         # Python floats, as the kernel takes them (bit for bit the arrays of ``desired``)
         q_d, dq_d, ddq_d = traj.desired_floats((deadline_ns - self._t_run_ns) * 1e-9)
         total = sum(q_d) + sum(dq_d) + sum(ddq_d)
-        return _Ahead(deadline_ns, traj, q_d, dq_d, ddq_d, traj.holds - holds,
-                      math.isfinite(total))
+        # tuple.__new__: the named tuple's own __new__ is Python code
+        return _new_tuple(_Ahead, (deadline_ns, traj, q_d, dq_d, ddq_d, traj.holds - holds,
+                                   math.isfinite(total)))
 
     def _evaluate_ahead(self) -> None:
         """After the torque: the next sample's desired state (module docstring, step 6)."""
@@ -1024,13 +1026,10 @@ class Daemon:
         else:
             self._emit_arrays(running)
         t_ns = wake_ns - self.t_start_ns
-        sample = CycleSample(
-            cycle=self.cycle, t_ns=t_ns, state=self.state,
-            q=self._q_all, q_d=self._qd_all, dq=self._dq_all, dq_d=self._dqd_all,
-            tau=self._tau_all, gains=self._gains, lateness_ns=wake_ns - self.deadline_ns,
-            compute_ns=compute_ns, end_to_end_ns=done_ns - wake_ns,
-            overruns=self.overruns, skipped_periods=self.skipped_periods, block=self._block,
-        )
+        sample = CycleSample(  # positionally, in the fields' order: a third cheaper
+            self.cycle, t_ns, self.state, self._q_all, self._qd_all, self._dq_all,
+            self._dqd_all, self._tau_all, self._gains, wake_ns - self.deadline_ns, compute_ns,
+            done_ns - wake_ns, self.overruns, self.skipped_periods, self._block)
         for on_cycle in self._on_cycle:
             on_cycle(sample)
         self._emitted += 1

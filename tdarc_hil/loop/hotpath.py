@@ -39,10 +39,11 @@ import struct
 from collections.abc import Sequence
 from typing import Any, Final
 
+from drivers import protocol as _protocol
 from tdarc_hil.base import compiled
 
 __all__ = ["IMPLEMENTATION", "WHY", "command_legs", "first_stale", "newest_reply", "sample_block",
-           "take_states", "torque_payload"]
+           "sync_payload", "take_states", "torque_payload"]
 
 # The wire's constants (drivers.protocol's, written out: a compiled build keeps them native;
 # tests/test_hotpath.py holds them to the protocol module's)
@@ -63,6 +64,8 @@ COUNTER_MASK: Final = 0xFFFF
 COUNTER8_MASK: Final = 0xFF
 # TORQUE: | 0-1 tau0 i16 | 2-3 tau1 i16 | 4-5 tau2 i16 | 6 counter low byte u8 | 7 flags u8 |
 _TORQUE_PACK: Final = struct.Struct("<hhhBB").pack
+# SYNC: | 0-1 cycle counter u16 |
+_SYNC_PACK: Final = struct.Struct("<H").pack
 
 #: :func:`command_legs`'s answers: every leg done (commanded or holding), or the check that
 #: failed, in the low two bits of ``leg index * 4 + check``.
@@ -70,6 +73,14 @@ ALL_DONE: Final = -1
 NON_FINITE_FEEDBACK: Final = 1
 CLOCK_STALLED: Final = 2
 LAW_NON_FINITE: Final = 3
+
+
+def sync_payload(counter: int) -> bytes:
+    """The data of the SYNC frame of ``counter`` (:func:`drivers.protocol.make_sync_frame`,
+    which this calls for a counter outside 0..65535, to raise its error)."""
+    if counter < 0 or counter > COUNTER_MASK:
+        return _protocol.make_sync_frame(counter)[1]
+    return _SYNC_PACK(counter)
 
 
 def take_states(frames: Sequence[tuple[int, bytes, int]], start: int, counter: int,
@@ -242,6 +253,7 @@ interpreted_take_states, interpreted_command_legs, interpreted_torque_payload = 
     take_states, command_legs, torque_payload)
 interpreted_first_stale, interpreted_newest_reply, interpreted_sample_block = (
     first_stale, newest_reply, sample_block)
+interpreted_sync_payload = sync_payload
 #: ``"compiled"`` or ``"interpreted"``: which build the module's functions are.
 IMPLEMENTATION = "interpreted"
 #: Why, in one line (as :func:`tdarc_hil.base.compiled.load` said).
@@ -253,4 +265,5 @@ if __name__ == "tdarc_hil.loop.hotpath":  # this source, interpreted (not its co
         globals().update(take_states=_compiled.take_states, command_legs=_compiled.command_legs,
                          torque_payload=_compiled.torque_payload,
                          first_stale=_compiled.first_stale, newest_reply=_compiled.newest_reply,
-                         sample_block=_compiled.sample_block, IMPLEMENTATION="compiled")
+                         sample_block=_compiled.sample_block,
+                         sync_payload=_compiled.sync_payload, IMPLEMENTATION="compiled")
