@@ -8,7 +8,8 @@ the Zenoh batches (JSON) on 127.0.0.1, whose cost is then included.
 
 ``--fields`` then says which fields carry the bytes: it takes the per-cycle messages of the
 last file, and for each field of each message type writes them again with that field set to
-0 (same grouping: blocks of 250 cycles per channel, 64 KiB chunks, zstd level 3); the bytes
+0 (the recorder's grouping: blocks of 250 cycles per channel, 64 KiB chunks, zstd level 3, no
+sequence numbers); the bytes
 the file loses are the field's compressed cost, per cycle, for all legs and joints (the
 record headers: all fields at 0).
 
@@ -24,7 +25,8 @@ recorded cycle (a real-time run also records its arming).
 Usage: ``python benchmarks/recorder_cost.py [--seconds 20] [--repeat 3] [--scenario s2]
 [--publish] [--fields] [--realtime [--rt-priority 80]] [--keep RUN.mcap]``; ``--fields-of
 RUN.mcap`` does the field costs for a file (any CDR layout: one message a cycle, or state,
-gains and timing per channel).
+gains and timing per channel); ``--reencode RUN.mcap`` writes the cycles of a recording of
+one message a cycle (either layout) again with today's writer: the same run, before and now.
 
 Targets of issue #14: <= 15 us of worker time per cycle, <= 6 MB per minute.
 """
@@ -52,6 +54,7 @@ from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry import schemas
 from tdarc_hil.telemetry.contract import GAIN_FIELDS, JOINT_FIELDS, META_RUN, TIMING_FIELDS
 from tdarc_hil.telemetry.mcapwrite import McapWriter
+from tdarc_hil.telemetry.recording import BLOCK_CYCLES, CHUNK_BYTES
 from tdarc_hil.telemetry.sink import TelemetryOptions
 
 #: the names of the values of the array fields
@@ -110,15 +113,15 @@ def _size(msgs: dict[str, tuple[str, np.ndarray[Any, Any]]],
     """Bytes of an MCAP file of these messages at these log times, grouped as the recorder
     groups them."""
     f = io.BytesIO()
-    w = McapWriter(f, library="recorder_cost", message_index=False)
+    w = McapWriter(f, library="recorder_cost", message_index=False, sequence=False)
     ids = {t: w.register_channel(t, "cdr", w.register_schema(name, "ros2msg", b""))
            for t, (name, _) in msgs.items()}
     n = min(len(a) for _, a in msgs.values())
-    for start in range(0, n, 250):
+    for start in range(0, n, BLOCK_CYCLES):
         for topic, (_, arr) in msgs.items():
-            block = arr[start:start + 250]
-            w.add_block(ids[topic], times[topic][start:start + 250], block)
-        if w.pending_bytes >= 64 * 1024:
+            block = arr[start:start + BLOCK_CYCLES]
+            w.add_block(ids[topic], times[topic][start:start + BLOCK_CYCLES], block)
+        if w.pending_bytes >= CHUNK_BYTES:
             w.flush()
     w.finish()
     return len(f.getvalue())
@@ -262,6 +265,45 @@ def realtime_run(cfg: RobotConfig, sc: Scenario, seconds: float, path: Path,
     return {**session.telemetry_stats, "overruns": daemon.overruns}
 
 
+def reencode(path: Path) -> None:
+    """Write the per-cycle messages of a one-message-a-cycle recording (any of its layouts)
+    again through today's writer, and print both sizes: the same run, before and now."""
+    from drivers.protocol import SCALES
+    from tdarc_hil.telemetry.contract import cycle_dtype
+    from tdarc_hil.telemetry.recording import McapRunWriter, read_run
+
+    run = read_run(path)
+    meta = run.meta
+    (_, msgs), = [v for t, v in _per_cycle(path).items() if t.endswith("/cycle")]
+    names = list(meta["joint_names"])
+    recs = np.zeros(len(msgs), dtype=cycle_dtype(len(names), len(meta["legs"])))
+    recs["seq"] = np.arange(len(msgs))
+    for f in ("cycle", "t_ns", "overruns", "skipped_periods", "state"):
+        recs[f] = msgs[f]
+    for ns in ("lateness_ns", "compute_ns", "end_to_end_ns"):
+        us = ns.replace("_ns", "_us")
+        recs[ns] = msgs[ns] if ns in (msgs.dtype.names or ()) else msgs[us].astype(np.int64) * 1000
+    for li, leg in enumerate(meta["legs"]):
+        idx = [names.index(j) for j in leg["joints"]]
+        j = msgs[leg["name"]]["joints"]
+        recs["q"][:, idx] = j["q_urad"] * SCALES["Position"].lsb
+        recs["q_d"][:, idx] = j["q_d_rad"]
+        recs["dq"][:, idx] = j["dq_2mrad_s"] * SCALES["Velocity"].lsb
+        recs["dq_d"][:, idx] = j["dq_d_2mrad_s"] * SCALES["Velocity"].lsb
+        recs["tau"][:, idx] = j["tau_5mnm"] * SCALES["Torque"].lsb
+        recs["gains"][:, li] = msgs[leg["name"]]["gains"]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "now.mcap"
+        w = McapRunWriter(out, meta)
+        w.set_epoch(run.epoch_ns or 0)
+        w.write_cycles(recs)
+        w.close()
+        now = out.stat().st_size
+    per_min = 60.0 / float(meta["period_s"]) / 1e6 / len(msgs)
+    print(f"{path}: {len(msgs)} cycles, {path.stat().st_size * per_min:.2f} MB per minute as"
+          f" recorded, {now * per_min:.2f} written again now (its events and status left out)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -272,6 +314,8 @@ def main() -> int:
                     help="then the compressed bytes per cycle of each field")
     ap.add_argument("--fields-of", type=Path, metavar="MCAP",
                     help="only the bytes per cycle of each field, of this recording")
+    ap.add_argument("--reencode", type=Path, metavar="MCAP",
+                    help="only: this recording's cycles written again by today's writer")
     ap.add_argument("--realtime", action="store_true",
                     help="the daemon and the emulator in real time (virtual bus, one process)"
                          " instead of lock-step: the timing fields as a real-time loop has them")
@@ -282,6 +326,9 @@ def main() -> int:
     args = ap.parse_args()
     if args.fields_of is not None:
         field_costs(args.fields_of)
+        return 0
+    if args.reencode is not None:
+        reencode(args.reencode)
         return 0
     cfg = load_robot(config_path("ccub.toml"))
     sc = Scenario.load(config_path(f"scenarios/{args.scenario}.toml"))
