@@ -94,7 +94,7 @@ SLICES = 20
 #: The shortest slice: a p50 of fewer cycles says little.
 MIN_SLICE_S = 0.1
 #: Cycles stepped after the host snapshot that precedes a measured part, before it starts
-#: (the snapshot takes a few ms: the schedule skips them here, not in the measured part).
+#: (the snapshot's fraction of a millisecond is taken up here, not in the measured part).
 RESYNC_CYCLES = 50
 #: Overran cycles kept one by one per variant (all are counted).
 MAX_OVERRUN_RECORDS = 200
@@ -467,12 +467,15 @@ class HostSnapshot:
     peers: tuple[int, int] | None = None  # the responders' run and run-queue ns, summed
 
     @classmethod
-    def take(cls, rt_priority: int = 0, peers: Sequence[str] = ()) -> HostSnapshot:
+    def take(cls, rt_priority: int = 0, peers: Sequence[str] = (),
+             rt: dict[int, tuple[int, str, int, int, int]] | None = None) -> HostSnapshot:
         """Now; with ``rt_priority`` (the loop's), other processes' real-time tasks at or
-        above it too (:func:`rt_tasks`, a scan of /proc: a few ms); with ``peers`` (the
-        responders' ``schedstat`` files), their time on the CPU and on the run queue."""
+        above it too (:func:`rt_tasks`, a scan of /proc: a few ms; ``rt``: that scan, taken
+        before); with ``peers`` (the responders' ``schedstat`` files), their time on the CPU
+        and on the run queue. Without the scan, a fraction of a millisecond."""
         load = _read("/proc/loadavg").split()
-        rt = rt_tasks(rt_priority) if rt_priority > 0 else {}
+        if rt is None:
+            rt = rt_tasks(rt_priority) if rt_priority > 0 else {}
         peer: tuple[int, int] | None = None
         if peers:
             stats = [_read(path).split() for path in peers]
@@ -860,6 +863,10 @@ def run_variant(
     ``peers``: the responders' ``schedstat`` files (:meth:`Responder.schedstat_paths`).
     """
     t0_ns = time.monotonic_ns() if t0_ns is None else t0_ns
+    # what takes milliseconds is taken before the loop runs: the speed probe, the scan of
+    # other processes' real-time tasks (their CPU time counts in 10 ms ticks anyway)
+    probe0 = speed_probe_us()
+    rt0 = rt_tasks(_loop_priority()) if _loop_priority() > 0 else {}
     session = Session(cfg, scenario, MonotonicClock(spin_ns),
                       open_buses=_echo_buses if echo else open_buses, telemetry=telemetry,
                       control=control, auto_arm=True, bypass_law=bypass_law,
@@ -889,10 +896,9 @@ def run_variant(
                 raise TdarcError(f"benchmark {name}: the daemon faulted: {daemon.fault}")
             if time.monotonic() > warm_end + 5.0:
                 raise TdarcError(f"benchmark {name}: not RUNNING after {WARMUP_S + 5} s")
-        # the host's state and the probe before the measured part, then cycles enough for the
-        # schedule to skip the periods they took (an overrun of the warm-up, not measured)
-        probe0 = speed_probe_us()
-        host0 = HostSnapshot.take(_loop_priority(), peers)
+        # the host's state before the measured part, then cycles enough for the schedule to
+        # take up the fraction of a millisecond that took
+        host0 = HostSnapshot.take(_loop_priority(), peers, rt=rt0)
         for _ in range(RESYNC_CYCLES):
             step()
         windows = (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end)

@@ -21,7 +21,8 @@ HELP = "measure the loop: lateness, compute, latencies, and the ratio to the bar
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_robot_arguments(parser, scenario_default="s1-slow")
     parser.add_argument("--seconds", type=argtypes.seconds(argtypes.MAX_INPROCESS_S), default=10.0,
-                        help="measured seconds per variant (default 10)")
+                        help="measured seconds per variant (default 10; tdarc's and bare's"
+                             " in --slices slices)")
     parser.add_argument("--interface", choices=["virtual", "socketcan", "echo"], default="virtual",
                         help="virtual (python-can, in-process responders), socketcan (responder"
                              " processes), or echo (no transport: the daemon's own cost)")
@@ -142,5 +143,8 @@ def _host_line(h: dict[str, object]) -> str:
     names = (("steal_ms", "steal {} ms"), ("others_busy_cpus", "others' load {} CPUs"),
              ("loadavg_1min", "load {}"), ("thread_cpu_per_cycle_us", "thread CPU {} us/cycle"),
              ("involuntary_switches", "{} involuntary switches"),
-             ("migrations", "{} migrations"), ("probe_us", "probe {} us"))
+             ("migrations", "{} migrations"),
+             ("rt_others_cpu_ms", "others' real-time tasks {} ms of CPU"),
+             ("responders_cpu_ms", "responders {} ms of CPU"),
+             ("responders_run_queue_ms", "{} ms on the run queue"), ("probe_us", "probe {} us"))
     return "; ".join(fmt.format(h[k]) for k, fmt in names if k in h)
