@@ -77,6 +77,22 @@ class Percentiles:
                 "p999_us": self.p999_us, "max_us": self.max_us}
 
 
+def percentiles_of(values_ns: NDArray[np.int64]) -> Percentiles:
+    """p50, p99, p99.9 and max in microseconds of samples in ns (zeros for none): numpy's
+    linear interpolation on one sort (a quarter of ``np.percentile``'s cost on int64)."""
+    if values_ns.size == 0:
+        return Percentiles(0, 0.0, 0.0, 0.0, 0.0)
+    s = np.sort(values_ns)
+    last = s.size - 1
+    p = []
+    for q in (0.5, 0.99, 0.999):
+        x = q * last
+        lo = int(x)
+        hi = min(lo + 1, last)
+        p.append((float(s[lo]) + (x - lo) * (float(s[hi]) - float(s[lo]))) / 1e3)
+    return Percentiles(int(values_ns.size), p[0], p[1], p[2], float(s[last]) / 1e3)
+
+
 class Window:
     """The last ``size`` samples of one timing quantity (ns), kept without allocation."""
 
@@ -121,19 +137,7 @@ class Window:
 
     def percentiles(self, last: int | None = None) -> Percentiles:
         """p50, p99, p99.9 and max in microseconds, over the window or its newest ``last``."""
-        v = self.values_ns(last)
-        if v.size == 0:
-            return Percentiles(0, 0.0, 0.0, 0.0, 0.0)
-        # np.percentile's linear interpolation on one sort: a quarter of its cost on int64
-        s = np.sort(v)
-        last = s.size - 1
-        p = []
-        for q in (0.5, 0.99, 0.999):
-            x = q * last
-            lo = int(x)
-            hi = min(lo + 1, last)
-            p.append((float(s[lo]) + (x - lo) * (float(s[hi]) - float(s[lo]))) / 1e3)
-        return Percentiles(int(v.size), p[0], p[1], p[2], float(s[last]) / 1e3)
+        return percentiles_of(self.values_ns(last))
 
     def reset(self) -> None:
         self._i = 0

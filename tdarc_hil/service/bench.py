@@ -73,7 +73,7 @@ from tdarc_hil.base.errors import TdarcError
 from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.loop.latency import Cause, GcPolicy, LateCycle, classify
-from tdarc_hil.loop.timing import MonotonicClock, Window
+from tdarc_hil.loop.timing import MonotonicClock, Window, percentiles_of
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
@@ -600,20 +600,8 @@ def pool_host(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def percentiles_us(values_ns: NDArray[np.int64]) -> dict[str, float]:
     """p50/p99/p99.9/max (us) and count of samples, as :meth:`Window.percentiles` computes
-    them (linear interpolation on one sort): a pool of slices' samples is summed up exactly as
-    one window would be."""
-    if values_ns.size == 0:
-        return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "p999_us": 0.0, "max_us": 0.0}
-    s = np.sort(values_ns)
-    last = s.size - 1
-    p = []
-    for q in (0.5, 0.99, 0.999):
-        x = q * last
-        lo = int(x)
-        hi = min(lo + 1, last)
-        p.append((float(s[lo]) + (x - lo) * (float(s[hi]) - float(s[lo]))) / 1e3)
-    return {"count": int(s.size), "p50_us": p[0], "p99_us": p[1], "p999_us": p[2],
-            "max_us": float(s[last]) / 1e3}
+    them: a pool of slices' samples is summed up exactly as one window would be."""
+    return percentiles_of(values_ns).as_dict()
 
 
 #: The phases of a cycle an overrun is put down to (its longest).
