@@ -134,7 +134,7 @@ def main() -> int:
     b = statistics.median(r[1] for r in runs["bare"])
     print(f"end-to-end p50 TDARC / bare {t / b:.2f}; {args.repeat} runs of {args.cycles}"
           f" cycles each; host load average {min(load):.1f}-{max(load):.1f} on"
-          f" {os.cpu_count()} CPUs; control kernel {kernel.describe()}")
+          f" {os.cpu_count()} CPUs; control kernel {kernel.WHY}")
     return 0
 
 

@@ -74,15 +74,15 @@ def main() -> int:
 
     ref = [reference() for _ in range(args.repeat)]
     line = [f"reference {figure(ref)}"]
-    builds = {"interpreted": fused.InterpretedLegKernel}
-    if fused.LegKernel is not fused.InterpretedLegKernel:
+    builds = {"interpreted": fused.interpreted["LegKernel"]}
+    if fused.IMPLEMENTATION == "compiled":
         builds["compiled"] = fused.LegKernel
     for name, build in builds.items():
         ker = [kernel(build) for _ in range(args.repeat)]
         line.append(f"kernel {name} {figure(ker)},"
                     f" {statistics.median(ref) / statistics.median(ker):.1f}x")
     print(f"per leg and sample, thread CPU, {args.repeat} runs of {N}: " + "; ".join(line)
-          + f" (the daemon runs: {fused.describe()})")
+          + f" (the daemon runs: {fused.WHY})")
     return 0
 
 

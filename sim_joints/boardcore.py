@@ -466,16 +466,8 @@ class DriveCore:
 #: The names a compiled build replaces, and what they are in this source.
 API: Final = ("BoardCore", "DriveCore", "answer_sync", "applied_torques", "deliver_torque",
               "measure", "tick_boards")
-#: ``"compiled"`` or ``"interpreted"``: which build the module's names are.
-IMPLEMENTATION = "interpreted"
-#: Why, in one line (as :func:`tdarc_hil.base.compiled.load` said).
-WHY = "this is the compiled build"
 #: The interpreted source's definitions of :data:`API`, whichever build the names are.
-interpreted: dict[str, Any] = {}
-
-if __name__ == "sim_joints.boardcore":  # this source, interpreted (not its compiled copy)
-    interpreted = {name: globals()[name] for name in API}
-    _compiled, WHY = compiled.load(__name__, __file__)
-    if _compiled is not None:
-        globals().update({name: getattr(_compiled, name) for name in API},
-                         IMPLEMENTATION="compiled")
+interpreted: Final = {name: globals()[name] for name in API}
+#: ``"compiled"`` or ``"interpreted"``: which build the module's names are; and why, in one
+#: line (:func:`tdarc_hil.base.compiled.adopt`).
+IMPLEMENTATION, WHY = compiled.adopt(globals(), API)

@@ -30,9 +30,9 @@ from tests.helpers.robot import shipped_robot
 
 TWIN = hotpath.IMPLEMENTATION == "compiled"
 #: Each function as the module runs it, and its interpreted source beside it when compiled.
-TAKE = [hotpath.take_states] + ([hotpath.interpreted_take_states] if TWIN else [])
-PAYLOAD = [hotpath.torque_payload] + ([hotpath.interpreted_torque_payload] if TWIN else [])
-COMMAND = [hotpath.command_legs] + ([hotpath.interpreted_command_legs] if TWIN else [])
+TAKE = [hotpath.take_states] + ([hotpath.interpreted["take_states"]] if TWIN else [])
+PAYLOAD = [hotpath.torque_payload] + ([hotpath.interpreted["torque_payload"]] if TWIN else [])
+COMMAND = [hotpath.command_legs] + ([hotpath.interpreted["command_legs"]] if TWIN else [])
 HYPOTHESIS = settings(max_examples=400, deadline=None,
                       suppress_health_check=[HealthCheck.too_slow])
 
@@ -45,7 +45,7 @@ def _bits(values: list[float]) -> bytes:
 def test_the_module_runs_compiled_where_it_was_built() -> None:
     """CI builds every compiled module (scripts/setup.sh): there a missing build fails."""
     assert TWIN, hotpath.WHY
-    assert hotpath.take_states is not hotpath.interpreted_take_states
+    assert hotpath.take_states is not hotpath.interpreted["take_states"]
 
 
 def test_the_wire_constants_are_the_protocols() -> None:
@@ -254,7 +254,7 @@ def test_torque_payload_leaves_every_other_setpoint_to_make_torque_frame() -> No
         assert payload([0.0, math.nan, 0.0], 7, False) is None
         assert payload([0.0, 0.0], 7, False) is None
         assert payload([0.0, 0.0, 0.0], 1 << 16, False) is None
-        assert payload(["1", 0.0, 0.0], 7, False) is None  # type: ignore[list-item]
+        assert payload(["1", 0.0, 0.0], 7, False) is None
         assert _reference(["1", 0.0, 0.0], 7, False) is None
 
 
@@ -352,7 +352,7 @@ def test_the_compiled_command_legs_is_its_interpreted_source_bit_for_bit(
         desired = [[data.draw(angle) for _ in range(6)] for _ in range(3)]
         answers = []
         for command, legs in ((hotpath.command_legs, compiled_legs),
-                              (hotpath.interpreted_command_legs, source_legs)):
+                              (hotpath.interpreted["command_legs"], source_legs)):
             for i, leg in enumerate(legs):
                 leg.q[:] = q[3 * i:3 * i + 3]
                 leg.n_fresh = n_fresh[i]
@@ -404,7 +404,7 @@ def test_first_stale_is_the_first_leg_whose_oldest_stamp_is_too_old(data: st.Dat
     stale_ns = data.draw(st.sampled_from([0, 3_000_000, 10**12]))
     want = next((i for i, leg in enumerate(legs) if now_ns - min(leg.stamp_ns) > stale_ns), -1)
     for first_stale in [hotpath.first_stale] + (
-            [hotpath.interpreted_first_stale] if TWIN else []):
+            [hotpath.interpreted["first_stale"]] if TWIN else []):
         assert first_stale(legs, now_ns, stale_ns) == want
 
 
@@ -418,7 +418,7 @@ def test_newest_reply_counts_the_missed_and_finds_the_last_reply(data: st.DataOb
     complete = not any(missed)
     want = max([NEVER, *[s for leg in legs for s in leg.stamp_ns]]) if complete else None
     for newest_reply in [hotpath.newest_reply] + (
-            [hotpath.interpreted_newest_reply] if TWIN else []):
+            [hotpath.interpreted["newest_reply"]] if TWIN else []):
         before = [leg.counters.missed_replies for leg in legs]
         got = newest_reply(legs)
         assert (None if got == hotpath.MISSING else got) == want
@@ -444,12 +444,12 @@ def test_sample_block_is_the_samples_arrays_in_order(data: st.DataObject, runnin
             + (dq_d if running else [0.0] * n) + [x for leg in legs for x in leg.tau_cmd]
             + [x for leg in legs for x in leg.kernel.gains])
     for sample_block in [hotpath.sample_block] + (
-            [hotpath.interpreted_sample_block] if TWIN else []):
+            [hotpath.interpreted["sample_block"]] if TWIN else []):
         assert _bits(sample_block(legs, q_d, dq_d, [0.0] * n, running)) == _bits(want)
 
 
 @pytest.mark.parametrize("sync_payload", [hotpath.sync_payload] + (
-    [hotpath.interpreted_sync_payload] if TWIN else []))
+    [hotpath.interpreted["sync_payload"]] if TWIN else []))
 def test_sync_payload_is_make_sync_frames_bytes_and_its_refusal(
         sync_payload: Callable[[int], bytes]) -> None:
     for counter in (0, 1, 255, 256, 0x1234, p.COUNTER_MASK):

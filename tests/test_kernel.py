@@ -30,7 +30,7 @@ from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import ParameterError
 from tdarc_hil.control import kernel
 from tdarc_hil.control.estimation import DelayEstimator
-from tdarc_hil.control.kernel import InterpretedLegKernel, LegKernel
+from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.laws import AT_UPPER, Branch, JointController
 from tdarc_hil.control.safety import JointLimits, limit_torque
 from tdarc_hil.model.params import ControllerKind, ControlParams
@@ -38,7 +38,7 @@ from tdarc_hil.model.params import ControllerKind, ControlParams
 TOL = 1e-12
 #: The interpreted kernel, run beside the compiled one (when that is what LegKernel is) by
 #: every test below: the two must give the very same doubles, state included.
-TWIN = None if LegKernel is InterpretedLegKernel else InterpretedLegKernel
+TWIN = None if kernel.IMPLEMENTATION == "interpreted" else kernel.interpreted["LegKernel"]
 
 
 @dataclass
@@ -399,14 +399,14 @@ def wild_samples(draw: st.DrawFn, n: int) -> list[Sample]:
             for _ in range(draw(st.integers(1, 10)))]
 
 
-@pytest.mark.skipif(TWIN is None and not os.environ.get("CI"), reason=kernel.describe())
+@pytest.mark.skipif(TWIN is None and not os.environ.get("CI"), reason=kernel.WHY)
 @settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_compiled_kernel_is_its_interpreted_source_bit_for_bit(data: st.DataObject) -> None:
     """Compiled by scripts/build_compiled.py (CI builds it: there a missing build fails), the
     kernel must compute what its source interpreted computes: the same doubles, the same
     state and branch, the same refusals, for any parameters, state and input."""
-    assert TWIN is not None, kernel.describe()
+    assert TWIN is not None, kernel.WHY
     params, limits, vc, ac, scale = data.draw(law())
     ker, twin = (cls(params, limits, velocity_cutoff_hz=vc, accel_cutoff_hz=ac,
                      torque_scale=scale) for cls in (LegKernel, TWIN))
@@ -456,8 +456,8 @@ def test_every_compiled_module_is_named_and_reported_alike() -> None:
     for module in compiled.MODULES:
         importlib.import_module(module)
         assert compiled.status[module].startswith(("compiled (mypyc): ", "interpreted: "))
-    assert compiled.status["tdarc_hil.control.kernel"] == kernel.describe()
-    assert kernel.describe().startswith(kernel.IMPLEMENTATION)
+    assert compiled.status["tdarc_hil.control.kernel"] == kernel.WHY
+    assert kernel.WHY.startswith(kernel.IMPLEMENTATION)
 
 
 def test_the_environment_can_ask_for_every_interpreted_module(

@@ -599,11 +599,11 @@ def test_the_compiled_trajectory_is_its_interpreted_source_bit_for_bit(
     times += [t_start, t_start + blend, t_start + 0.5 * blend, 0.0, ramp, -0.0]
     for t in times:
         args = (t, omega, ramp, amp, home, lo, hi, q0, t_start, blend)
-        got, want = trajectory.desired(*args), trajectory.interpreted_desired(*args)
+        got, want = trajectory.desired(*args), trajectory.interpreted["desired"](*args)
         assert [_bits(x) for x in got[:3]] == [_bits(x) for x in want[:3]], args
         assert got[3] is want[3], args
         assert _bits(list(trajectory.shape(t, omega, ramp))) == _bits(
-            list(trajectory.interpreted_shape(t, omega, ramp)))
+            list(trajectory.interpreted["shape"](t, omega, ramp)))
 
 
 def test_the_trajectory_cases_reach_every_branch() -> None:
@@ -630,6 +630,6 @@ def test_the_trajectory_cases_reach_every_branch() -> None:
     assert start.desired_floats(t_held) == held[0][:3] and start.holds == 1
     if TWIN:  # the compiled build on these very cases
         for t in [1.5, *times]:
-            got, want = trajectory.desired(t, *args), trajectory.interpreted_desired(t, *args)
+            got, want = trajectory.desired(t, *args), trajectory.interpreted["desired"](t, *args)
             assert [_bits(x) for x in got[:3]] == [_bits(x) for x in want[:3]]
             assert got[3] is want[3]

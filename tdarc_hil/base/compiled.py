@@ -4,11 +4,13 @@ A few modules of plain float code (:data:`MODULES`) are compiled by mypyc
 (``scripts/build_compiled.py``, which ``scripts/setup.sh`` runs where a C compiler and the Python
 headers exist). Each build is a byte-for-byte copy of its source compiled beside it as
 ``_<name>_compiled`` (:func:`compiled_name`), with the SHA-256 of the source it was built from
-in ``_<name>_compiled.sha256`` (:func:`stamp_path`). The source stays the one definition: on
-import it asks :func:`load` for its compiled copy, which is used only when that stamp is the
-source's own hash (a build of another version of the source never runs); otherwise, or with
+in ``_<name>_compiled.sha256`` (:func:`stamp_path`). The source stays the one definition: its
+module body ends with :func:`adopt`, which puts the compiled copy's definitions of the
+module's ``API`` in place of its own only when that stamp is the source's own hash (a build of
+another version of the source never runs; :func:`load`); otherwise, or with
 ``TDARC_KERNEL=interpreted`` in the environment (for every module alike), the interpreted
-source runs, and :func:`load` says why in one line. The builds use ``-ffp-contract=off`` (no
+source runs. Either way the module keeps its own definitions as ``interpreted`` and says which
+build runs and why in ``IMPLEMENTATION`` and ``WHY``. The builds use ``-ffp-contract=off`` (no
 fused multiply-add), so a compiled module does its source's IEEE double operations in the same
 order: the tests hold each pair bit for bit equal.
 
@@ -22,12 +24,13 @@ import hashlib
 import importlib
 import importlib.util
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
-from typing import Final
+from typing import Any, Final
 
 #: The modules with a compiled build, bottom layer first. A source's module body ends with
-#: ``load(__name__, __file__)`` (guarded so that the compiled copy does not run it).
+#: ``IMPLEMENTATION, WHY = adopt(globals(), API)`` (:func:`adopt`).
 MODULES: Final = ("tdarc_hil.control.kernel", "tdarc_hil.model.trajectory",
                   "sim_joints.boardcore", "tdarc_hil.loop.hotpath")
 
@@ -84,3 +87,23 @@ def load(module: str, source_file: str) -> tuple[ModuleType | None, str]:
     build, why = compiled_build(source, stamp_path(source), compiled_name(module))
     status[module] = why
     return build, why
+
+
+def adopt(namespace: dict[str, Any], api: Sequence[str]) -> tuple[str, str]:
+    """Put the compiled copy's definitions of ``api`` in place of the source's, in the
+    module whose globals are ``namespace``, if its build may run (:func:`load`).
+
+    Every compiled module calls it once, at its end: ``IMPLEMENTATION, WHY =
+    compiled.adopt(globals(), API)``, after keeping its own definitions as ``interpreted``
+    (the twin tests compare the two). Returns ``("compiled" | "interpreted", why)``. The
+    compiled copy runs the same line when it is imported and is left as it is.
+    """
+    name = namespace["__name__"]
+    leaf = name.rpartition(".")[2]
+    if leaf.startswith("_") and leaf.endswith("_compiled"):  # the compiled copy itself
+        return "compiled", "this is the compiled build"
+    build, why = load(name, namespace["__file__"])
+    if build is None:
+        return "interpreted", why
+    namespace.update({attr: getattr(build, attr) for attr in api})
+    return "compiled", why

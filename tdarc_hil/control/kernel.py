@@ -29,7 +29,7 @@ the compiled copy of itself, :data:`COMPILED_MODULE`, and uses its :class:`LegKe
 the SHA-256 recorded beside it at the build is this file's (:func:`tdarc_hil.base.compiled.load`,
 the rule of every compiled module; a build of another version of the source is never run);
 otherwise, or with ``TDARC_KERNEL=interpreted`` in the environment, the
-interpreted class below runs. :data:`IMPLEMENTATION` says which; :func:`describe` says why (the
+interpreted class below runs. :data:`IMPLEMENTATION` says which; :data:`WHY` says why (the
 daemon logs it, ``bench --json`` reports it). Both do the same IEEE double operations in the
 same order (the build adds ``-ffp-contract=off``, so that no multiply-add is fused);
 ``tests/test_kernel.py`` holds them bit for bit equal over random states and every branch.
@@ -54,7 +54,7 @@ from tdarc_hil.model.params import ControllerKind, ControlParams
 #: at c_max), so that a gain held by a bound is seen, never silent.
 GAIN_NAMES = ("beta0_hat", "beta1_hat", "c", "s_norm", "xi_norm", "at_upper")
 
-__all__ = ["COMPILED_MODULE", "IMPLEMENTATION", "InterpretedLegKernel", "LegKernel", "describe"]
+__all__ = ["API", "COMPILED_MODULE", "IMPLEMENTATION", "WHY", "LegKernel", "interpreted"]
 
 # the laws as Final ints (a compiled build reads them without a dictionary lookup)
 _TDC: Final = 0
@@ -627,19 +627,11 @@ class LegKernel:
 
 #: The compiled copy of this source (``scripts/build_compiled.py``), beside it in the package.
 COMPILED_MODULE: Final = compiled.compiled_name("tdarc_hil.control.kernel")
-#: The interpreted class, whichever build :data:`LegKernel` names after the import.
-InterpretedLegKernel = LegKernel
-#: ``"compiled"`` or ``"interpreted"``: which build :class:`LegKernel` is.
-IMPLEMENTATION = "interpreted"
-_why = "this is the compiled build"
-
-
-def describe() -> str:
-    """Which build of the kernel runs and why, in one line (the daemon logs it)."""
-    return _why
-
-
-if __name__ == "tdarc_hil.control.kernel":  # this source, interpreted (not its compiled copy)
-    _compiled, _why = compiled.load(__name__, __file__)
-    if _compiled is not None:
-        globals().update(LegKernel=_compiled.LegKernel, IMPLEMENTATION="compiled")
+#: The names a compiled build replaces.
+API: Final = ("LegKernel",)
+#: The interpreted source's definitions of :data:`API`, whichever build the names are.
+interpreted: Final = {name: globals()[name] for name in API}
+#: ``"compiled"`` or ``"interpreted"``: which build :class:`LegKernel` is; and why, in one
+#: line (:func:`tdarc_hil.base.compiled.adopt`; the daemon logs it, ``bench --json`` reports
+#: it).
+IMPLEMENTATION, WHY = compiled.adopt(globals(), API)

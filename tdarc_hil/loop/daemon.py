@@ -394,7 +394,7 @@ class Daemon:
         self.state_changes: list[tuple[int, DaemonState, str]] = []
         self._bus_error_reported: set[str] = set()
         self.latency, self.gc_policy = self._discipline(gc_policy)
-        log.info("control kernel: %s", _kernel.describe())
+        log.info("control kernel: %s", _kernel.WHY)
 
     # -- construction -------------------------------------------------------------------
 

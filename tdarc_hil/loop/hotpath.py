@@ -248,22 +248,11 @@ def sample_block(legs: Sequence[Any], q_d: list[float], dq_d: list[float],
     return block
 
 
-#: The interpreted functions, whichever build the module's names are after the import.
-interpreted_take_states, interpreted_command_legs, interpreted_torque_payload = (
-    take_states, command_legs, torque_payload)
-interpreted_first_stale, interpreted_newest_reply, interpreted_sample_block = (
-    first_stale, newest_reply, sample_block)
-interpreted_sync_payload = sync_payload
-#: ``"compiled"`` or ``"interpreted"``: which build the module's functions are.
-IMPLEMENTATION = "interpreted"
-#: Why, in one line (as :func:`tdarc_hil.base.compiled.load` said).
-WHY = "this is the compiled build"
-
-if __name__ == "tdarc_hil.loop.hotpath":  # this source, interpreted (not its compiled copy)
-    _compiled, WHY = compiled.load(__name__, __file__)
-    if _compiled is not None:
-        globals().update(take_states=_compiled.take_states, command_legs=_compiled.command_legs,
-                         torque_payload=_compiled.torque_payload,
-                         first_stale=_compiled.first_stale, newest_reply=_compiled.newest_reply,
-                         sample_block=_compiled.sample_block,
-                         sync_payload=_compiled.sync_payload, IMPLEMENTATION="compiled")
+#: The names a compiled build replaces.
+API: Final = ("take_states", "command_legs", "torque_payload", "first_stale", "newest_reply",
+              "sample_block", "sync_payload")
+#: The interpreted source's definitions of :data:`API`, whichever build the names are.
+interpreted: Final = {name: globals()[name] for name in API}
+#: ``"compiled"`` or ``"interpreted"``: which build the module's names are; and why, in one
+#: line (:func:`tdarc_hil.base.compiled.adopt`).
+IMPLEMENTATION, WHY = compiled.adopt(globals(), API)

@@ -25,6 +25,7 @@ times and every branch.
 from __future__ import annotations
 
 import math
+from typing import Final
 
 from tdarc_hil.base import compiled
 
@@ -105,15 +106,10 @@ def desired(t_s: float, omega: float, ramp_s: float, amp: Floats, home: Floats, 
     return q, dq, ddq, held
 
 
-#: The interpreted functions, whichever build the module's names are after the import.
-interpreted_desired, interpreted_shape = desired, shape
-#: ``"compiled"`` or ``"interpreted"``: which build :func:`desired` and :func:`shape` are.
-IMPLEMENTATION = "interpreted"
-#: Why, in one line (as :func:`tdarc_hil.base.compiled.load` said).
-WHY = "this is the compiled build"
-
-if __name__ == "tdarc_hil.model.trajectory":  # this source, interpreted (not its compiled copy)
-    _compiled, WHY = compiled.load(__name__, __file__)
-    if _compiled is not None:
-        globals().update(smootherstep=_compiled.smootherstep, shape=_compiled.shape,
-                         desired=_compiled.desired, IMPLEMENTATION="compiled")
+#: The names a compiled build replaces.
+API: Final = ("smootherstep", "shape", "desired")
+#: The interpreted source's definitions of :data:`API`, whichever build the names are.
+interpreted: Final = {name: globals()[name] for name in API}
+#: ``"compiled"`` or ``"interpreted"``: which build the module's names are; and why, in one
+#: line (:func:`tdarc_hil.base.compiled.adopt`).
+IMPLEMENTATION, WHY = compiled.adopt(globals(), API)

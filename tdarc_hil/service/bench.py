@@ -1153,7 +1153,7 @@ def bench(
             "spin_us": spin_us, "telemetry": telemetry is not None, **rt.as_dict(),
             # which build of the control kernel ran: "compiled" (mypyc) or "interpreted"; and
             # of every compiled module (tdarc_hil.base.compiled.MODULES), why
-            "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.describe(),
+            "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.WHY,
             "compiled_modules": dict(compiled.status),
             "responders": "none (echo)" if responder is None else responder.describe(),
             "cpufreq_khz": _cpufreq_khz(),
