@@ -18,51 +18,25 @@ import os
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any
+
+from tdarc_hil.service.bench import rt_tasks
 
 #: Seconds between two readings of /proc.
 PERIOD_S = 0.25
-_SCHED_FIFO, _SCHED_RR = 1, 2
 _NS_PER_TICK = 1_000_000_000 // os.sysconf("SC_CLK_TCK")
-
-
-def _rt_tasks(min_priority: int, ignore: set[int]) -> dict[int, tuple[int, str, int, int]]:
-    """tid -> (pid, comm, rt priority, CPU ticks) of real-time tasks at >= ``min_priority``."""
-    out: dict[int, tuple[int, str, int, int]] = {}
-    for pid_dir in Path("/proc").iterdir():
-        if not pid_dir.name.isdigit() or int(pid_dir.name) in ignore:
-            continue
-        try:
-            tasks = list((pid_dir / "task").iterdir())
-        except OSError:
-            continue
-        for task in tasks:
-            try:
-                raw = (task / "stat").read_bytes()
-            except OSError:
-                continue
-            close = raw.rfind(b")")
-            comm = raw[raw.find(b"(") + 1:close].decode(errors="replace")
-            f = raw[close + 2:].split()  # f[0] is field 3 (state)
-            if len(f) < 39:
-                continue
-            prio, policy = int(f[37]), int(f[38])  # fields 40 (rt_priority) and 41 (policy)
-            if policy in (_SCHED_FIFO, _SCHED_RR) and prio >= min_priority:
-                out[int(task.name)] = (int(pid_dir.name), comm, prio, int(f[11]) + int(f[12]))
-    return out
 
 
 def _census(min_priority: int, ignore: list[int], conn: Connection, stop: Any) -> None:
     ignore_set = {*ignore, os.getpid()}
     notes: list[tuple[int, int, int, int, str, int, int]] = []
-    prev = _rt_tasks(min_priority, ignore_set)
+    prev = rt_tasks(min_priority, ignore_set)
     t_prev = time.monotonic_ns()
     conn.send("ready")
     while not stop.wait(PERIOD_S):
-        now_tasks = _rt_tasks(min_priority, ignore_set)
+        now_tasks = rt_tasks(min_priority, ignore_set)
         t = time.monotonic_ns()
-        for tid, (pid, comm, prio, ticks) in now_tasks.items():
+        for tid, (pid, comm, prio, ticks, _cpu) in now_tasks.items():
             grown = ticks - prev[tid][3] if tid in prev else 0
             if grown > 0:
                 notes.append((t_prev, t, pid, tid, comm, prio, grown * _NS_PER_TICK))

@@ -59,7 +59,7 @@ import platform
 import statistics
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -391,21 +391,23 @@ def _thread_sched() -> dict[str, int]:
 _SCHED_FIFO, _SCHED_RR = 1, 2
 
 
-def rt_tasks(min_priority: int) -> dict[int, tuple[int, str, int, int, int]]:
+def rt_tasks(min_priority: int, ignore: Collection[int] = ()
+             ) -> dict[int, tuple[int, str, int, int, int]]:
     """Other processes' real-time tasks at ``min_priority`` or above: tid -> (pid, name,
-    priority, CPU ticks so far, CPU it last ran on), from ``/proc/<pid>/task/<tid>/stat``.
+    priority, CPU ticks so far, CPU it last ran on), from ``/proc/<pid>/task/<tid>/stat``;
+    neither this process's nor those of the pids in ``ignore``.
 
     Under ``SCHED_FIFO`` such a task keeps a CPU until it blocks: on the loop's CPU, the
     loop waits on the run queue meanwhile (other benchmarks on a shared host do this).
     """
     out: dict[int, tuple[int, str, int, int, int]] = {}
-    me = os.getpid()
+    skip = {os.getpid(), *ignore}
     try:
         pids = [int(n) for n in os.listdir("/proc") if n.isdigit()]
     except OSError:
         return out
     for pid in pids:
-        if pid == me:
+        if pid in skip:
             continue
         try:
             tids = os.listdir(f"/proc/{pid}/task")
