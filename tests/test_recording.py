@@ -445,3 +445,34 @@ def test_the_recorded_torque_is_the_torque_frames_own_rounding() -> None:
     assert bad == 0
     framed = np.array([_framed(row) for row in recs["tau"].tolist()])
     np.testing.assert_array_equal(payloads["right"]["joints"]["tau_5mnm"] * lsb, framed)
+
+
+def test_a_real_time_recording_compresses_harder_and_reads_back_the_same(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    n = 3000
+    rng = np.random.default_rng(7)
+    recs = np.zeros(n, dtype=cycle_dtype(6, 2))
+    recs["cycle"] = np.arange(n)
+    recs["t_ns"] = recs["cycle"] * 1_000_000 + rng.integers(0, 50_000, n)
+    recs["state"] = int(DaemonState.RUNNING)
+    t = np.arange(n)[:, None] * 1e-3
+    recs["q_d"] = 0.3 * np.sin(2 * np.pi * 0.5 * t + np.arange(6))
+    recs["q"] = recs["q_d"] + rng.normal(0, 1e-4, (n, 6))
+    recs["tau"] = np.round(rng.normal(0, 2, (n, 6)), 2)
+    recs["lateness_ns"] = rng.integers(0, 80_000, n)
+    files = {}
+    for lockstep in (True, False):
+        path = tmp_path / f"lockstep-{lockstep}.mcap"
+        w = McapRunWriter(path, run_meta(cfg, sc, lockstep=lockstep))
+        w.write_cycles(recs)
+        w.close()
+        files[lockstep] = path
+    assert files[False].stat().st_size < files[True].stat().st_size
+    a, b = read_run(files[True]).recorder, read_run(files[False]).recorder
+    assert a.n == b.n == n
+    for name in ("q", "q_d", "tau", "lateness_ns", "t_s", "gains"):
+        assert np.array_equal(getattr(a, name)[:n], getattr(b, name)[:n]), name
+    # mcap's own reader (what Foxglove's readers follow) decompresses it as well
+    with files[False].open("rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == n

@@ -9,6 +9,11 @@ and Foxglove read back: magic, Header, Schema and Channel records, chunks (zstd)
 followed by its Message Index records, Metadata, Data End, and a summary (schemas, channels,
 statistics, chunk and metadata indexes, summary offsets) with the Footer.
 
+Chunks are compressed with zstd, level 3 by default (about 0.8 us a cycle at 1 kHz for the
+recorder's ~250 bytes of records a cycle, to ~98 bytes); ``zstd_params`` sets zstd's
+parameters one by one instead, which is how real-time recordings use its optimal parser
+(:data:`tdarc_hil.telemetry.recording.REALTIME_ZSTD`: 8 % smaller for ~7 us a cycle).
+
 Records in a chunk are grouped by channel, not interleaved by time (allowed by the
 specification); grouped, zstd finds more in the fixed-size payloads. Message Index records
 (16 uncompressed bytes per message: at 5 messages a cycle, 4.8 MB a minute at 1 kHz, as much
@@ -118,7 +123,10 @@ class McapWriter:
     compression:
         ``"zstd"`` or ``""`` (none).
     level:
-        zstd compression level.
+        zstd compression level (when ``zstd_params`` is not given).
+    zstd_params:
+        zstd's parameters one by one (the names of ``zstandard.ZstdCompressionParameters``:
+        ``strategy``, ``window_log``, ``min_match``, ...), instead of a level.
     message_index:
         Write a Message Index record per channel after each chunk.
     sequence:
@@ -129,6 +137,7 @@ class McapWriter:
 
     def __init__(self, out: IO[bytes], *, library: str, profile: str = "",
                  compression: str = "zstd", level: int = 3,
+                 zstd_params: Mapping[str, int] | None = None,
                  message_index: bool = True, sequence: bool = True) -> None:
         if compression not in ("zstd", ""):
             raise ValueError(f"MCAP compression {compression!r}: 'zstd' or '' (none)")
@@ -142,7 +151,11 @@ class McapWriter:
         if compression == "zstd":
             import zstandard
 
-            self._zstd = zstandard.ZstdCompressor(level=level)
+            if zstd_params is None:
+                self._zstd = zstandard.ZstdCompressor(level=level)
+            else:
+                self._zstd = zstandard.ZstdCompressor(
+                    compression_params=zstandard.ZstdCompressionParameters(**zstd_params))
         self._schemas: list[bytes] = []
         self._channels: list[bytes] = []
         self._channel_ids: set[int] = set()

@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import zstandard
 from numpy.typing import NDArray
 
 from drivers.protocol import SCALES
@@ -83,12 +84,29 @@ from tdarc_hil.telemetry.mcapwrite import McapWriter
 
 log = logging.getLogger(__name__)
 
-#: Cycles the writer gathers before it encodes them (a flush encodes what there is).
-BLOCK_CYCLES = 250
+#: Cycles the writer gathers before it encodes them (a flush encodes what there is): the
+#: encoding is some forty numpy operations a block whatever its length, so one block a
+#: chunk (0.5 s at 1 kHz, what a real-time worker finds at a wake-up) costs the least.
+BLOCK_CYCLES = 500
 #: Uncompressed bytes after which a chunk is finished and the file flushed, whatever the
-#: time (a block of 250 cycles of two legs is about 63 KiB): a lock-step run faster than
+#: time (a block of 500 cycles of two legs is about 121 KiB): a lock-step run faster than
 #: real time still leaves a file readable up to a few hundred cycles from where it stops.
 CHUNK_BYTES = 64 * 1024
+#: zstd for real-time runs: the optimal parser (``btopt``) at nearly its cheapest settings
+#: that still find the short repeats of the cycle messages (matches from 3 bytes, a 32 KiB
+#: window, one candidate searched, parsing stopped at a 6-byte match). Its entropy-aware
+#: choice of matches and literals is what helps: zstd's levels 1-12 and the greedy, lazy
+#: and btlazy2 parsers, at any of these settings, stay within 1 % of level 3. Measured on
+#: the chunks of 20 s real-time recordings (the cost in a tight loop, one core of this VM):
+#: S1-slow 89.6 against 97.8 bytes a cycle (-8 %), S1-fast 93.7 against 101.8, for 6.8
+#: against 0.8 us of compression a cycle; a target length of 4 saves 1 us for half the
+#: gain, 8 costs 0.5 us more for -11 %. In a real-time run the worker's CPU goes from
+#: 5.5-6.6 to 11.5-11.7 us a cycle (issue #14: <= 15 us, <= 6 MB a minute; the figures in
+#: README's Benchmarks). Lock-step runs keep level 3: their size is met (5.3-5.7 MB a
+#: minute) and their worker shares the host with a loop running faster than real time.
+REALTIME_ZSTD: dict[str, int] = {
+    "strategy": zstandard.STRATEGY_BTOPT, "window_log": 15, "min_match": 3, "search_log": 1,
+    "chain_log": 6, "hash_log": 16, "target_length": 6}
 
 
 # -- schemas ------------------------------------------------------------------------------
@@ -226,7 +244,8 @@ class McapRunWriter:
             raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
         # no sequence numbers: every message carries its cycle
         self._w = McapWriter(self._file, library="tdarc-hil", message_index=False,
-                             sequence=False)
+                             sequence=False,
+                             zstd_params=None if meta.get("lockstep") else REALTIME_ZSTD)
         self.counts: dict[str, int] = {}
         #: joint and timing values their recorded units could not hold (non-finite or out
         #: of range):

@@ -10,7 +10,8 @@ affinity if that is restricted), opens the MCAP file and the Zenoh session, repo
 (:func:`~tdarc_hil.telemetry.contract.pipe_line`), then loops:
 
 - pop every cycle and event record the loop has written;
-- MCAP: every cycle on its channels, every event; a chunk flush at least every ``flush_s``;
+- MCAP: every cycle on its channels, every event; a chunk flush every ``flush_s`` (at the
+  first wake-up after it);
 - Zenoh: per leg, state and gains in batches of ``batch_cycles`` (a partial batch after
   ``batch_s``), the loop statistics at 10 Hz and the status at 2 Hz and on every event, all
   with congestion control DROP: a slow subscriber costs samples, never a stall;
@@ -76,11 +77,17 @@ log = logging.getLogger(__name__)
 #: A pop that comes back full (it fell behind) is followed at once by the next.
 WAKE_PERIOD_S = 0.02
 #: A real-time run only recorded: nothing waits on the worker between flushes (every
-#: ``flush_s``, 0.5 s by default) and the ring holds 16 s, so it wakes five times less often
-#: (100 cycles at 1 kHz): at 20 ms the wake-ups cost more than the recording (measured
-#: 20.6 against 11.4 us of worker CPU a cycle, real-time S1-slow, load 3). Lock-step runs keep
+#: ``flush_s``, 0.5 s by default) and the ring holds 16 s, so it wakes once a flush (500
+#: cycles at 1 kHz, a chunk's worth), never more than ``flush_s`` nor a quarter of the
+#: ring's time apart. Each wake-up finds the caches cold (the worker slept while the loop
+#: and the emulator ran on the host's two cores): it pays its ring pops, its status events
+#: and the start of the encoding several times over what they cost in a tight loop, which is
+#: why a real-time run cost twice a lock-step one's worker CPU. Measured, real-time S1-slow,
+#: 20 s, level-3 zstd, load 1.2-1.7: 8.6-9.4 us of worker CPU a cycle waking every 0.1 s,
+#: 6.4-6.6 every 0.25 s, 5.5-6.2 every 0.5 s (and 20.6 against 11.4 us at 20 ms and 0.1 s
+#: before, load 3). A stop is seen up to one wake-up later. Lock-step runs keep
 #: :data:`WAKE_PERIOD_S`: their end waits for the worker to see the rings finished.
-RECORD_WAKE_PERIOD_S = 0.1
+RECORD_WAKE_PERIOD_S = 0.5
 LOOP_PERIOD_S = 0.1
 STATUS_PERIOD_S = 0.5
 #: Cycles of the loop-statistics window.
@@ -167,11 +174,12 @@ class Worker:
             self.close(finish=False)
             raise
         only_recorded = self.session is None and self.live is None
-        #: the sleep between two wake-ups: a quarter of the ring's time at most
+        #: the sleep between two wake-ups: ``flush_s`` and a quarter of the ring's time at most
         self.wake_s = WAKE_PERIOD_S
         if only_recorded and not spec.meta.get("lockstep"):
             ring_s = self.cycles.capacity * float(spec.meta.get("period_s", 0.001))
-            self.wake_s = max(WAKE_PERIOD_S, min(RECORD_WAKE_PERIOD_S, ring_s / 4))
+            self.wake_s = max(WAKE_PERIOD_S, min(RECORD_WAKE_PERIOD_S, self.opts.flush_s,
+                                                 ring_s / 4))
 
     def _open_zenoh(self) -> None:
         import zenoh
