@@ -8,10 +8,9 @@ the Zenoh batches (JSON) on 127.0.0.1, whose cost is then included.
 
 ``--fields`` then says which fields carry the bytes: it takes the per-cycle messages of the
 last file, and for each field of each message type writes them again with that field set to
-0 (the recorder's grouping: blocks of 250 cycles per channel, 64 KiB chunks, zstd level 3, no
-sequence numbers); the bytes
-the file loses are the field's compressed cost, per cycle, for all legs and joints (the
-record headers: all fields at 0).
+0 (the recorder's grouping: blocks of ``BLOCK_CYCLES`` cycles per channel, 64 KiB chunks,
+zstd level 3, no sequence numbers); the bytes the file loses are the field's compressed
+cost, per cycle, for all legs and joints (the record headers: all fields at 0).
 
 ``--realtime`` runs the daemon's loop in real time instead (on the host's clock, armed, with
 the emulator in real time in a thread of the same process under the loop's scheduling, over
