@@ -101,7 +101,7 @@ CHUNK_BYTES = 64 * 1024
 #: S1-slow 89.6 against 97.8 bytes a cycle (-8 %), S1-fast 93.7 against 101.8, for 6.8
 #: against 0.8 us of compression a cycle; a target length of 4 saves 1 us for half the
 #: gain, 8 costs 0.5 us more for -11 %. In a real-time run the worker's CPU goes from
-#: 5.5-6.6 to 11.5-11.7 us a cycle (issue #14: <= 15 us, <= 6 MB a minute; the figures in
+#: 5.5-6.6 to 11.5-13.1 us a cycle (issue #14: <= 15 us, <= 6 MB a minute; the figures in
 #: README's Benchmarks). Lock-step runs keep level 3: their size is met (5.3-5.7 MB a
 #: minute) and their worker shares the host with a loop running faster than real time.
 REALTIME_ZSTD: dict[str, int] = {
