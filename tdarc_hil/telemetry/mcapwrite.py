@@ -12,7 +12,9 @@ statistics, chunk and metadata indexes, summary offsets) with the Footer.
 Chunks are compressed with zstd, level 3 by default (about 0.8 us a cycle at 1 kHz for the
 recorder's ~250 bytes of records a cycle, to ~98 bytes); ``zstd_params`` sets zstd's
 parameters one by one instead, which is how real-time recordings use its optimal parser
-(:data:`tdarc_hil.telemetry.recording.REALTIME_ZSTD`: 8 % smaller for ~7 us a cycle).
+(:data:`tdarc_hil.telemetry.recording.REALTIME_ZSTD`: 8-10 % smaller for ~7 us a cycle;
+:data:`~tdarc_hil.telemetry.recording.LOCKSTEP_ZSTD`: level 3 pinned to its parameters for
+chunks up to 128 KiB).
 
 Records in a chunk are grouped by channel, not interleaved by time (allowed by the
 specification); grouped, zstd finds more in the fixed-size payloads. Message Index records

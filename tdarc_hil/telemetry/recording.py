@@ -94,19 +94,29 @@ BLOCK_CYCLES = 500
 CHUNK_BYTES = 64 * 1024
 #: zstd for real-time runs: the optimal parser (``btopt``) at nearly its cheapest settings
 #: that still find the short repeats of the cycle messages (matches from 3 bytes, a 32 KiB
-#: window, one candidate searched, parsing stopped at a 6-byte match). Its entropy-aware
+#: window, one candidate searched, parsing stopped at an 8-byte match). Its entropy-aware
 #: choice of matches and literals is what helps: zstd's levels 1-12 and the greedy, lazy
 #: and btlazy2 parsers, at any of these settings, stay within 1 % of level 3. Measured on
 #: the chunks of 20 s real-time recordings (the cost in a tight loop, one core of this VM):
-#: S1-slow 89.6 against 97.8 bytes a cycle (-8 %), S1-fast 93.7 against 101.8, for 6.8
-#: against 0.8 us of compression a cycle; a target length of 4 saves 1 us for half the
-#: gain, 8 costs 0.5 us more for -11 %. In a real-time run the worker's CPU goes from
-#: 5.5-6.6 to 11.5-13.1 us a cycle (issue #14: <= 15 us, <= 6 MB a minute; the figures in
-#: README's Benchmarks). Lock-step runs keep level 3: their size is met (5.3-5.7 MB a
-#: minute) and their worker shares the host with a loop running faster than real time.
+#: at a target length of 6, S1-slow 89.6 against 97.8 bytes a cycle (-8 %), S1-fast 93.7
+#: against 101.8, for 6.8 against 0.8 us of compression a cycle; 8 costs 0.5 us more and
+#: writes a 60 s S1-fast recording 2.5 % smaller again (``recorder_cost.py --reencode``:
+#: 5.90 against 6.05 MB a minute); a 128 KiB window changes nothing. In a real-time run the
+#: worker's CPU goes from 5.5-6.6 to 11.5-13.1 us a cycle (issue #14: <= 15 us, <= 6 MB a
+#: minute; the figures in README's Benchmarks).
 REALTIME_ZSTD: dict[str, int] = {
     "strategy": zstandard.STRATEGY_BTOPT, "window_log": 15, "min_match": 3, "search_log": 1,
-    "chain_log": 6, "hash_log": 16, "target_length": 6}
+    "chain_log": 6, "hash_log": 16, "target_length": 8}
+#: zstd for lock-step runs (their size is met, and their worker shares the host with a loop
+#: running faster than real time): level 3, with the parameters zstd itself takes for an input
+#: of at most 128 KiB (``ZstdCompressionParameters.from_level(3, source_size=100_000)``). A
+#: chunk of one 500-cycle block is just over that (about 121 KiB of cycle records and the
+#: events), where level 3 switches to 4-byte matches and a 256 KiB window and writes these
+#: records about 4 % larger (S1-slow 5.43 against 5.21 MB a minute, 20 s); fixed here, a
+#: chunk's compression does not depend on which side of that line it falls.
+LOCKSTEP_ZSTD: dict[str, int] = {
+    "strategy": zstandard.STRATEGY_DFAST, "window_log": 17, "chain_log": 15, "hash_log": 16,
+    "search_log": 2, "min_match": 5, "target_length": 0}
 
 
 # -- schemas ------------------------------------------------------------------------------
@@ -245,7 +255,7 @@ class McapRunWriter:
         # no sequence numbers: every message carries its cycle
         self._w = McapWriter(self._file, library="tdarc-hil", message_index=False,
                              sequence=False,
-                             zstd_params=None if meta.get("lockstep") else REALTIME_ZSTD)
+                             zstd_params=LOCKSTEP_ZSTD if meta.get("lockstep") else REALTIME_ZSTD)
         self.counts: dict[str, int] = {}
         #: joint and timing values their recorded units could not hold (non-finite or out
         #: of range):
