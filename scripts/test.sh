@@ -13,28 +13,39 @@
 # neither native vcan nor UML is available the vcan step is SKIPPED, loudly, and with CI=true
 # that is a failure.
 #
-# Options: --no-setup (skip step 1), --no-vcan (skip step 5); further arguments go to both
-# pytest runs (e.g. -x, -k expr).
+# Options: --no-setup (skip step 1), --no-vcan (skip step 5), --latest (every step in
+# .venv-latest, the newest releases within pyproject.toml's ranges resolved today instead of
+# requirements/dev.lock: how a new mypy, ruff or numpy is found before it reaches the lock;
+# never in CI); further arguments go to both pytest runs (e.g. -x, -k expr).
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-PY="$ROOT/.venv/bin/python"
 
 run_setup=1
 run_vcan=1
+latest=0
 pytest_extra=()
 for arg in "$@"; do
     case "$arg" in
         --no-setup) run_setup=0 ;;
         --no-vcan) run_vcan=0 ;;
+        --latest) latest=1 ;;
         -h | --help)
-            sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+            sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
             exit 0
             ;;
         *) pytest_extra+=("$arg") ;;
     esac
 done
+setup_args=(--vcan)
+if [[ "$latest" == 1 ]]; then
+    VENV="$ROOT/.venv-latest"
+    setup_args+=(--latest)
+else
+    VENV="$ROOT/.venv"
+fi
+PY="$VENV/bin/python"
 
 in_ci=0
 [[ "${CI:-}" == "true" || "${CI:-}" == "1" ]] && in_ci=1
@@ -88,7 +99,7 @@ summary() {
 
 # 1. set-up
 if [[ "$run_setup" == 1 ]]; then
-    run_step setup bash "$ROOT/scripts/setup.sh" --vcan
+    run_step setup bash "$ROOT/scripts/setup.sh" "${setup_args[@]}"
     if [[ "$step_rc" != 0 ]]; then
         summary
         exit 1
@@ -97,13 +108,17 @@ else
     record setup SKIP "--no-setup"
 fi
 if [[ ! -x "$PY" ]]; then
-    echo "scripts/test.sh: $PY missing: run scripts/setup.sh first" >&2
+    echo "scripts/test.sh: $PY missing: run scripts/setup.sh${setup_args[1]:+ ${setup_args[1]}} first" >&2
     exit 1
 fi
 
 # 2.-4. lint, types, host tests
-run_step ruff "$ROOT/.venv/bin/ruff" check .
-run_step mypy "$ROOT/.venv/bin/mypy"
+if [[ "$latest" == 1 ]]; then
+    banner "versions: what --latest resolved, where it differs from requirements/dev.lock"
+    "$PY" "$ROOT/scripts/locktool.py" diff || true
+fi
+run_step ruff "$VENV/bin/ruff" check .
+run_step mypy "$VENV/bin/mypy"
 run_step pytest "$PY" -m pytest -m "not vcan" ${pytest_extra[@]+"${pytest_extra[@]}"}
 
 # 5. vcan tests through the harness

@@ -254,8 +254,9 @@ def test_torque_payload_leaves_every_other_setpoint_to_make_torque_frame() -> No
         assert payload([0.0, math.nan, 0.0], 7, False) is None
         assert payload([0.0, 0.0], 7, False) is None
         assert payload([0.0, 0.0, 0.0], 1 << 16, False) is None
-        assert payload(["1", 0.0, 0.0], 7, False) is None
-        assert _reference(["1", 0.0, 0.0], 7, False) is None
+        not_a_number: Any = "1"  # a setpoint of the wrong type, as a caller's bug would pass it
+        assert payload([not_a_number, 0.0, 0.0], 7, False) is None
+        assert _reference([not_a_number, 0.0, 0.0], 7, False) is None
 
 
 # -- command_legs -------------------------------------------------------------------------
