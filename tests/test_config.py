@@ -62,9 +62,10 @@ BAD_INPUTS = [
      "controller.kp = -144.0: out of range (0, 1e+06] 1/s^2"),
     ("bool-is-no-number", "kd = 24.0", "kd = true", "controller.kd = true: must be a number"),
     ("bad-kind", 'kind = "tdarc"', 'kind = "pid"',
-     'controller.kind = "pid": must be one of tdc, artdc, tdarc'),
+     'controller.kind = "pid": must be one of tdc, artdc, tdarc, tdc-robust-fixed'),
     ("kind-typo", 'kind = "tdarc"', 'kind = "tdark"',
-     'controller.kind = "tdark": must be one of tdc, artdc, tdarc; did you mean tdarc?'),
+     'controller.kind = "tdark": must be one of tdc, artdc, tdarc, tdc-robust-fixed;'
+     ' did you mean tdarc?'),
     ("period-range", "period_s = 0.001", "period_s = 1.0",
      "robot.period_s = 1.0: out of range [0.0001, 0.1] s"),
     ("deadline-after-period", "reply_deadline_s = 0.0006", "reply_deadline_s = 0.002",

@@ -265,7 +265,35 @@ def test_alpha_at_most_one_warns_that_theorem_1_needs_more() -> None:
 
 
 def test_kind_enum_values_are_the_config_names() -> None:
-    assert [k.value for k in ControllerKind] == ["tdc", "artdc", "tdarc"]
+    assert [k.value for k in ControllerKind] == ["tdc", "artdc", "tdarc", "tdc-robust-fixed"]
+
+
+def test_fixed_robust_term_is_tdc_plus_a_constant_gain() -> None:
+    """tdc-robust-fixed: TDC plus alpha Mbar c_fixed sig(s, eps) from the first sample on,
+    with c never moving, whatever ||s|| does."""
+    tdc = ccub_params("tdc")
+    fixed = ccub_params("tdc-robust-fixed", c_fixed=1.5, c_max=1.0)  # no cap on a fixed c
+    st_tdc, st_fixed = ControlState.initial(tdc), ControlState.initial(fixed)
+    rng = np.random.default_rng(2)
+    for k in range(50):
+        e, de = rng.normal(0, 0.01 * (k + 1), N), rng.normal(0, 0.1, N)
+        ddq_d, qdd_l, tau_l = rng.normal(0, 1, N), rng.normal(0, 1, N), rng.normal(0, 3, N)
+        a = control_step(tdc, st_tdc, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
+        b = control_step(fixed, st_fixed, e, de, ddq_d, qdd_l, tau_l, 1e-3).copy()
+        s_vec = st_fixed.s
+        expected = fixed.alpha * fixed.mbar * 1.5 * s_vec / math.sqrt(
+            float(s_vec @ s_vec) + fixed.eps)
+        np.testing.assert_allclose(b - a, expected, rtol=1e-9, atol=1e-12)
+        assert st_fixed.c == 1.5 and not st_fixed.c_at_max
+        assert st_fixed.branch is Branch.NONE
+    np.testing.assert_array_equal(st_fixed.beta, fixed.beta_init)  # no gain is adapted
+
+
+def test_fixed_gain_must_be_a_finite_non_negative_number() -> None:
+    with pytest.raises(ParameterError, match=r"c_fixed = -1\.0 must be a finite number >= 0"):
+        ccub_params("tdc-robust-fixed", c_fixed=-1.0)
+    with pytest.raises(ParameterError, match="c_fixed = nan"):
+        ccub_params("tdc-robust-fixed", c_fixed=math.nan)
 
 
 @pytest.mark.parametrize("kind", ["tdarc", "artdc"])

@@ -60,6 +60,7 @@ __all__ = ["API", "COMPILED_MODULE", "IMPLEMENTATION", "WHY", "LegKernel", "inte
 _TDC: Final = 0
 _ARTDC: Final = 1
 _TDARC: Final = 2
+_FIXED: Final = 3
 # the reference's constants, bound here once (a compiled build reads them as its own)
 AT_LOWER: Final = laws.AT_LOWER
 INSIDE: Final = laws.INSIDE
@@ -68,7 +69,8 @@ _NONE: Final = Branch.NONE
 _INCREASE: Final = Branch.INCREASE
 _DECREASE: Final = Branch.DECREASE
 _HOLD: Final = Branch.HOLD
-_KINDS = {ControllerKind.TDC: _TDC, ControllerKind.ARTDC: _ARTDC, ControllerKind.TDARC: _TDARC}
+_KINDS = {ControllerKind.TDC: _TDC, ControllerKind.ARTDC: _ARTDC, ControllerKind.TDARC: _TDARC,
+          ControllerKind.FIXED: _FIXED}
 
 
 def _finite(x: float) -> bool:
@@ -162,6 +164,7 @@ class LegKernel:
         "_beta_init",
         "_btp",
         "_btp_sparse",
+        "_c_fixed",
         "_c_max",
         "_dq_max",
         "_eps",
@@ -275,6 +278,7 @@ class LegKernel:
         self._leak0, self._leak1 = _floats(params.leakage)
         self.deadzone = float(params.deadzone)
         self._c_max = float(params.c_max)
+        self._c_fixed = float(params.c_fixed)
         self.c_at_max = False
         self._tau_max = _floats(limits.tau_max_nm)
         self._lo = _floats(limits.q_min_rad)
@@ -295,7 +299,7 @@ class LegKernel:
         self.at_bound = self._initial_bounds()
 
     def _initial_bounds(self) -> list[int]:
-        if self._kind == _TDC:
+        if self._kind in (_TDC, _FIXED):
             return [INSIDE, INSIDE]
         b0 = _where(self.beta0, self._lower0, self._upper0)
         b1 = INSIDE if self._kind == _ARTDC else _where(self.beta1, self._lower1, self._upper1)
@@ -553,7 +557,11 @@ class LegKernel:
         """The adaptive law of this sample, ``c`` capped at ``c_max``; the robust term's
         gain ``alpha c / sqrt(||s||^2 + eps)``."""
         self.s_norm, self.xi_norm = s_norm, xi_norm
-        if self.has_s_prev:
+        if self._kind == _FIXED:
+            self.branch = _NONE
+            self.c = self._c_fixed
+            self.has_s_prev = True
+        elif self.has_s_prev:
             if self._kind == _TDARC:
                 self._adapt_tdarc(s, self._s, dt_s)
             else:
@@ -563,7 +571,7 @@ class LegKernel:
             self.c = (self.beta0 + self.beta1 * xi_norm if self._kind == _TDARC
                       else self.beta0)
             self.has_s_prev = True
-        self.c_at_max = self.c > self._c_max
+        self.c_at_max = self.c > self._c_max and self._kind != _FIXED
         if self.c_at_max:
             self.c = self._c_max
         self._s = s

@@ -20,6 +20,13 @@ ARTDC, eq. (49), adapts a single gain ``c`` on the change of ``||s||``::
     dc/dt = +gamma_0 ||s||  if c <= beta_lower_0 or ||s|| - ||s_L|| > 0
             -gamma_0 ||s||  otherwise
 
+``tdc-robust-fixed``, the baseline against which the adaptation is judged: TDC plus the same
+robust term with a constant gain (no adaptive law, no bounds)::
+
+    tau += alpha Mbar c_fixed sig(s, eps)
+
+(``c_max`` does not apply to it: the fixed gain is its own bound.)
+
 Safeguards and units (:meth:`ControlParams.build`; the defaults give exactly the law above):
 
 - ``adaptive_units``: ``"rad"`` or ``"deg"``, the unit of ``e`` and ``de`` inside ``xi``, ``s``,
@@ -132,7 +139,7 @@ def _where(value: float, lower: float, upper: float) -> int:
 def _initial_bounds(params: ControlParams) -> NDArray[np.int8]:
     """Where the initial gains sit (TDC has none; ARTDC only ``c``)."""
     out = np.zeros(2, dtype=np.int8)
-    if params.kind is not ControllerKind.TDC:
+    if params.kind.adaptive:
         for j in range(1 if params.kind is ControllerKind.ARTDC else 2):
             out[j] = _where(params.beta_init[j], params.beta_lower[j], params.beta_max[j])
     return out
@@ -234,7 +241,11 @@ def control_step(
         np.matmul(params.btp, xi, out=st.s)
         st.s_norm = math.sqrt(float(np.dot(st.s, st.s)))
         st.xi_norm = math.sqrt(float(np.dot(xi, xi)))
-        if st.has_s_prev:
+        if params.kind is ControllerKind.FIXED:
+            st.branch = Branch.NONE
+            st.c = params.c_fixed
+            st.has_s_prev = True
+        elif st.has_s_prev:
             if params.kind is ControllerKind.TDARC:
                 _adapt_tdarc(params, st, dt_s)
             else:
@@ -248,7 +259,8 @@ def control_step(
                 else float(st.beta[0])
             )
             st.has_s_prev = True
-        st.c_at_max = st.c > params.c_max
+        # the cap bounds an adapted gain; a fixed one is its own bound
+        st.c_at_max = st.c > params.c_max and params.kind is not ControllerKind.FIXED
         if st.c_at_max:
             st.c = params.c_max
         # Delta u = alpha c sig(s, eps)

@@ -130,6 +130,8 @@ class ControllerConfig:
     leakage: tuple[float, float] = (0.0, 0.0)
     beta_max: tuple[float, float] = (math.inf, math.inf)
     c_max: float = math.inf
+    #: tdc-robust-fixed's constant switching gain c (the config key ``controller.c_fixed``).
+    c_fixed: float = 1.0
 
     def params(self, kind: ControllerKind, n: int) -> ControlParams:
         """Build the validated :class:`ControlParams` for one leg of ``n`` joints."""
@@ -138,7 +140,7 @@ class ControllerConfig:
             alpha=self.alpha, gamma=self.gamma, beta_lower=self.beta_lower,
             beta_init=self.beta_init, adaptive_units=self.adaptive_units,
             deadzone=self.deadzone, leakage=self.leakage, beta_max=self.beta_max,
-            c_max=self.c_max,
+            c_max=self.c_max, c_fixed=self.c_fixed,
         )
 
     def literal(self) -> ControllerConfig:
@@ -431,6 +433,8 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         # inf (no cap) or a number > 0
         c_max=math.inf if c.get("c_max", math.inf) == math.inf
         else c.number("c_max", gt=0.0, le=1e6),
+        # tdc-robust-fixed only: c in the units of the adaptive laws' c (adaptive_units)
+        c_fixed=c.number("c_fixed", 1.0, ge=0.0, le=1e3),
     )
     c.done()
 

@@ -27,6 +27,19 @@ class ControllerKind(enum.Enum):
     TDC = "tdc"
     ARTDC = "artdc"
     TDARC = "tdarc"
+    #: TDC plus the robust term with a constant gain, ``c = c_fixed``: the baseline that tells
+    #: what the adaptation of ARTDC (49) and TDARC (33) adds over a robust term of the right size
+    FIXED = "tdc-robust-fixed"
+
+    @property
+    def adaptive(self) -> bool:
+        """ARTDC and TDARC: the laws whose gain adapts."""
+        return self in (ControllerKind.ARTDC, ControllerKind.TDARC)
+
+    @property
+    def robust(self) -> bool:
+        """Every law with the robust term ``alpha Mbar c sig(s, eps)`` (all but TDC)."""
+        return self is not ControllerKind.TDC
 
 
 class AdaptiveUnits(enum.Enum):
@@ -115,6 +128,12 @@ def _safeguards(
     return units, leak_a, max_a
 
 
+def _non_negative_scalar(name: str, value: float) -> float:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
+        raise ParameterError(f"{name} = {value!r} must be a finite number >= 0")
+    return float(value)
+
+
 def _positive_scalar(name: str, value: float) -> float:
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
         raise ParameterError(f"{name} = {value!r} must be a finite number > 0")
@@ -167,6 +186,7 @@ class ControlParams:
     leakage: FloatArray  # (2,) sigma_j >= 0, 1/s
     beta_max: FloatArray  # (2,) upper bounds of the gains (inf: none)
     c_max: float  # upper bound of the switching gain c used in the torque (inf: none)
+    c_fixed: float  # tdc-robust-fixed's constant switching gain c (>= 0); unused by the others
     p: FloatArray = field(repr=False)  # (2n, 2n) Lyapunov solution
     btp: FloatArray = field(repr=False)  # (n, 2n) B^T P
     kp_diag: FloatArray | None = field(default=None, repr=False)  # KP's diagonal if diagonal
@@ -192,12 +212,13 @@ class ControlParams:
         leakage: ArrayLike = (0.0, 0.0),
         beta_max: ArrayLike = (math.inf, math.inf),
         c_max: float = math.inf,
+        c_fixed: float = 1.0,
     ) -> ControlParams:
         """Validate the parameters and solve the Lyapunov equation.
 
         Scalars mean a multiple of the identity, vectors a diagonal matrix. ``adaptive_units``,
         ``deadzone``, ``leakage``, ``beta_max`` and ``c_max`` are the safeguards of the module
-        docstring;
+        docstring; ``c_fixed`` is the constant gain of ``tdc-robust-fixed``;
         their defaults give the paper's literal law. Raises
         :class:`~tdarc_hil.base.errors.ParameterError` naming the parameter and its bad value;
         warns (``UserWarning``) when ``alpha <= 1``, which Theorem 1 excludes.
@@ -242,7 +263,8 @@ class ControlParams:
             )
         units, leak_a, max_a = _safeguards(adaptive_units, deadzone, leakage, beta_max, init_a,
                                            c_max)
-        if alpha_f <= 1.0 and kind is not ControllerKind.TDC:
+        _non_negative_scalar("c_fixed", c_fixed)
+        if alpha_f <= 1.0 and kind.adaptive:
             warnings.warn(
                 f"alpha = {alpha_f:g} <= 1: Theorem 1 needs alpha > 1 for the ultimate bound",
                 UserWarning,
@@ -254,6 +276,6 @@ class ControlParams:
             kind=kind, n=n, mbar=mbar_arr, kp=kp_m, kd=kd_m, q_lyap=q_m, eps=eps_f, alpha=alpha_f,
             gamma=gamma_a, beta_lower=lower_a, beta_init=init_a, adaptive_units=units,
             error_scale=units.error_scale, deadzone=float(deadzone), leakage=leak_a,
-            beta_max=max_a, c_max=float(c_max), p=P, btp=btp,
+            beta_max=max_a, c_max=float(c_max), c_fixed=float(c_fixed), p=P, btp=btp,
             kp_diag=_diagonal_or_none(kp_m), kd_diag=_diagonal_or_none(kd_m),
         )
