@@ -95,7 +95,9 @@ Params = dict[str, Scalar]
 Record = dict[str, Any]
 
 #: Metric groups a spec may keep; all four by default.
-METRIC_GROUPS = ("error", "torque", "gains", "divergence")
+METRIC_GROUPS = ("error", "torque", "gains", "divergence", "windows", "phases")
+#: The groups a spec gets when it names none (``windows`` is asked for: the fair study's).
+DEFAULT_METRIC_GROUPS = ("error", "torque", "gains", "divergence")
 #: Largest number of runs one spec may expand to.
 MAX_RUNS = 1_000_000
 #: Kinds of run.
@@ -148,7 +150,7 @@ class ParamSpec:
             raise SweepError(str(err)) from err
 
 
-_CONTROLLERS = ("tdc", "artdc", "tdarc")
+_CONTROLLERS = ("tdc", "artdc", "tdarc", "tdc-robust-fixed")
 
 #: The academic example's parameters (:func:`tdarc_hil.studies.paper.simulate`), defaults as in
 #: ``tdarc-hil paper run`` and Section V-A.
@@ -178,6 +180,17 @@ EMULATOR_PARAMS: dict[str, ParamSpec] = {
     "seconds": ParamSpec(float, None, gt=0.0, le=86_400.0,
                          doc="simulated seconds (default: the scenario's duration)"),
     "seed": ParamSpec(int, 0, ge=0, doc="seed of the emulator (encoder noise, fault draws)"),
+    "bandwidth_rad_s": ParamSpec(float, None, gt=0.0, le=500.0,
+                                 doc="natural frequency wn of the error dynamics: KP = wn^2,"
+                                     " KD = 2 zeta wn (default: the config's KP, KD)"),
+    "damping": ParamSpec(float, None, gt=0.0, le=10.0,
+                         doc="damping ratio zeta with bandwidth_rad_s (default 1)"),
+    "transient_s": ParamSpec(float, None, gt=0.0, le=86_400.0,
+                             doc="metrics group windows: the first window, from the start"
+                                 " (default 30)"),
+    "steady_s": ParamSpec(float, None, gt=0.0, le=86_400.0,
+                          doc="metrics group windows: the last window, up to the end"
+                              " (default 60)"),
 }
 
 
@@ -350,8 +363,18 @@ _DISTRIBUTIONS = ("uniform", "loguniform", "normal", "integers", "choice")
 def _draws(sec: Table) -> tuple[int, int, tuple[Draw, ...]]:
     samples = sec.integer("samples", ge=1, le=MAX_RUNS)
     seed = sec.integer("seed", ge=0)
-    names = sorted(_keys(sec, "params"))
-    params = sec.table("params")
+    draws = parse_draws(sec, "params")
+    if not draws:
+        raise SweepError(f"{sec.file}: random.params names no parameter")
+    sec.done()
+    return samples, seed, draws
+
+
+def parse_draws(sec: Table, key: str) -> tuple[Draw, ...]:
+    """The distributions of the table ``key`` of ``sec`` (``name = { uniform = [lo, hi] }``
+    and so on, :data:`_DISTRIBUTIONS`), each checked; in parameter-name order."""
+    names = sorted(_keys(sec, key))
+    params = sec.table(key)
     draws = []
     for name in names:
         _param_name(f"{sec.file}: {params.where(name)}", name)
@@ -384,10 +407,7 @@ def _draws(sec: Table) -> tuple[int, int, tuple[Draw, ...]]:
                                  " (high included)")
         draws.append(Draw(name, dist, vals))
     params.done()
-    if not draws:
-        raise SweepError(f"{sec.file}: random.params names no parameter")
-    sec.done()
-    return samples, seed, tuple(draws)
+    return tuple(draws)
 
 
 def draw_samples(samples: int, seed: int, draws: Sequence[Draw]) -> list[Params]:
@@ -470,7 +490,8 @@ def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after 
     function = _opt_string(sw, "function") if kind == "function" else ""
     if kind == "function" and not re.fullmatch(r"[\w.]+:\w+", function):
         raise sw.error("function", "must be 'package.module:function'")
-    raw_metrics = sw.get("metrics", list(METRIC_GROUPS) if kind != "function" else None)
+    raw_metrics = sw.get("metrics", list(DEFAULT_METRIC_GROUPS) if kind != "function"
+                         else None)
     if not isinstance(raw_metrics, list) or not raw_metrics or not all(
             isinstance(m, str) for m in raw_metrics):
         raise sw.error("metrics", "must be a non-empty list of names"
@@ -517,14 +538,34 @@ def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after 
     return _expand(spec)
 
 
-def _expand(spec: SweepSpec) -> SweepSpec:
-    """Fill in the runs, their keys, the context the workers need and the CSV columns."""
-    grid_rows = [dict(zip(itertools.chain.from_iterable(a.params for a in spec.axes),
-                          itertools.chain.from_iterable((v,) * len(a.params)
-                                                        for a, v in zip(spec.axes, combo,
-                                                                        strict=True)),
-                          strict=True))
-                 for combo in itertools.product(*(a.values for a in spec.axes))]
+def spec_of_rows(source: str, name: str, kind: str, rows: Sequence[Params], *,
+                 metrics: Sequence[str] = DEFAULT_METRIC_GROUPS,
+                 description: str = "") -> SweepSpec:
+    """A sweep of the given runs (each a parameter set) instead of a grid: what a study that
+    chooses its runs itself (``tdarc-hil tune``) hands the engine. ``source`` stands for the
+    spec file (relative config paths, error messages). Validated and keyed as a grid's runs,
+    so such a sweep resumes in its folder like any other."""
+    names = list(dict.fromkeys(k for row in rows for k in row))
+    axes = tuple(Axis((n,), tuple(dict.fromkeys(row[n] for row in rows if n in row)))
+                 for n in names)
+    for m in metrics:
+        if m not in METRIC_GROUPS:
+            raise SweepError(f"{source}: metrics {m!r} is not one of {', '.join(METRIC_GROUPS)}")
+    if len(rows) > MAX_RUNS:
+        raise SweepError(f"{source}: {len(rows)} runs, more than {MAX_RUNS}")
+    spec = SweepSpec(source, name, kind, description, tuple(metrics), {}, axes, 1, 0, (), ())
+    return _expand(spec, [dict(row) for row in rows])
+
+
+def _expand(spec: SweepSpec, rows: Sequence[Params] | None = None) -> SweepSpec:
+    """Fill in the runs, their keys, the context the workers need and the CSV columns (of the
+    grid, or of the given ``rows``)."""
+    grid_rows = list(rows) if rows is not None else [
+        dict(zip(itertools.chain.from_iterable(a.params for a in spec.axes),
+                 itertools.chain.from_iterable((v,) * len(a.params)
+                                               for a, v in zip(spec.axes, combo, strict=True)),
+                 strict=True))
+        for combo in itertools.product(*(a.values for a in spec.axes))]
     draws = draw_samples(spec.samples, spec.random_seed, spec.draws) if spec.draws else [{}]
     kind = _KIND_IMPLS[spec.kind]
     context, fill = kind.prepare(spec)
@@ -714,6 +755,12 @@ def _emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
             _set_path(scen, parts[1:], value, where)
         else:
             _set_path(robot, parts, value, where)
+    if params.get("bandwidth_rad_s") is not None:
+        # the natural frequency and damping of the nominal error dynamics (the paper's
+        # "Selection of Various Design Parameters"): KP = wn^2, KD = 2 zeta wn
+        wn, zeta = float(params["bandwidth_rad_s"]), float(params.get("damping") or 1.0)
+        ctl = robot.setdefault("controller", {})
+        ctl["kp"], ctl["kd"] = wn * wn, 2.0 * zeta * wn
     cfg = robot_from_dict(robot, files[str(params["config"])]["path"])
     if params.get("controller") is not None:
         cfg = cfg.with_controller(ControllerKind(str(params["controller"])))
@@ -785,6 +832,12 @@ class _EmulatorKind(_Kind):
             for leg in cfg.legs:
                 cols += [f"{leg.name}.max_c", f"{leg.name}.max_beta0_hat",
                          f"{leg.name}.max_beta1_hat"]
+        if "windows" in spec.metrics:
+            cols += window_columns(cfg)
+        if "phases" in spec.metrics:
+            _, scenario, _ = _emulator_inputs(runs[0].params, context, spec.source)
+            cols += [f"{j.name}.{ph.name}.{m}" for ph in scenario.phases for j in cfg.joints
+                     for m in ("rms_error_deg", "rms_tau_nm")]
         return cols
 
     def run(self, params: Params, context: Mapping[str, Any], groups: Sequence[str],
@@ -823,7 +876,93 @@ class _EmulatorKind(_Kind):
                     g = gains[:, i, GAIN_NAMES.index(gname)] if gains.size else gains
                     out[f"{leg.name}.max_{gname}"] = (
                         _finite_or_none(float(np.max(g))) if applies and g.size else None)
+        if "windows" in groups:
+            out.update(window_metrics(rec, cfg, float(params.get("transient_s") or 30.0),
+                                      float(params.get("steady_s") or 60.0)))
+        if "phases" in groups:
+            from tdarc_hil.analysis.record import phase_metrics
+
+            names = tuple(j.name for j in cfg.joints)
+            for ph in phase_metrics(rec, scenario, joint_names=names):
+                for name in names:
+                    m = ph.joints[name]
+                    out[f"{name}.{ph.name}.rms_error_deg"] = _finite_or_none(m.rms_error_deg)
+                    out[f"{name}.{ph.name}.rms_tau_nm"] = _finite_or_none(m.rms_tau_nm)
         return out
+
+
+#: The windows of the metrics group ``windows``: the first ``transient_s`` of running and the
+#: last ``steady_s`` of the run.
+WINDOWS = ("transient", "steady")
+
+
+def window_columns(cfg: Any) -> list[str]:
+    """The metric columns of the group ``windows`` for the robot ``cfg``."""
+    cols: list[str] = []
+    for w in WINDOWS:
+        for j in cfg.joints:
+            cols += [f"{j.name}.{w}.rms_error_deg", f"{j.name}.{w}.rms_tau_nm",
+                     f"{j.name}.{w}.rms_dtau_nm"]
+        for leg in cfg.legs:
+            cols += [f"{leg.name}.{w}.mean_c", f"{leg.name}.{w}.upper_share",
+                     f"{leg.name}.{w}.lower_share"]
+    cols += [f"{j.name}.max_abs_dtau_nm" for j in cfg.joints]
+    return cols
+
+
+def window_metrics(rec: Any, cfg: Any, transient_s: float,
+                   steady_s: float) -> dict[str, Scalar | None]:
+    """Per window (:data:`WINDOWS`) of the RUNNING cycles: per joint the RMS error (deg), the
+    RMS torque and the RMS change of the torque from one period to the next (N m: the
+    chatter a robust term can cause); per leg the mean switching gain c and the share of
+    cycles on which a gain sat on an upper bound (beta_max or c_max) or on a lower bound
+    (beta0_hat, or ARTDC's c, at beta_lower); and per joint the largest torque change of the
+    whole run. A window the run does not reach is empty (None)."""
+    from tdarc_hil.control.kernel import GAIN_NAMES
+    from tdarc_hil.loop.daemon import DaemonState
+
+    out: dict[str, Scalar | None] = {}
+    running = rec.view("state") == DaemonState.RUNNING
+    t = rec.view("t_s").astype(np.float64)
+    tau_all = rec.view("tau")
+    dtau_all = np.diff(tau_all, axis=0, prepend=tau_all[:1]) if len(tau_all) else tau_all
+    # a torque change counts where this cycle and the one before both ran the law
+    ran_before = np.concatenate([[False], running[:-1]]) if running.size else running
+    t0 = float(t[np.argmax(running)]) if running.any() else math.nan
+    t_end = float(t[running][-1]) if running.any() else math.nan
+    spans = {"transient": (t0, t0 + transient_s), "steady": (t_end - steady_s, t_end)}
+    e_all = rec.view("q_d") - rec.view("q")
+    gains = rec.view("gains")
+    col = {name: GAIN_NAMES.index(name) for name in ("beta0_hat", "c", "at_upper")}
+    for w in WINDOWS:
+        lo, hi = spans[w]
+        sel = running & (t >= lo) & (t <= hi) if running.any() else running
+        both = sel & ran_before
+        for i, j in enumerate(cfg.joints):
+            e, tau, dtau = e_all[sel, i], tau_all[sel, i], dtau_all[both, i]
+            out[f"{j.name}.{w}.rms_error_deg"] = (
+                _finite_or_none(float(np.degrees(np.sqrt(np.mean(e * e))))) if e.size else None)
+            out[f"{j.name}.{w}.rms_tau_nm"] = (
+                _finite_or_none(float(np.sqrt(np.mean(tau * tau)))) if tau.size else None)
+            out[f"{j.name}.{w}.rms_dtau_nm"] = (
+                _finite_or_none(float(np.sqrt(np.mean(dtau * dtau)))) if dtau.size else None)
+        for k, leg in enumerate(cfg.legs):
+            g = gains[sel, k, :] if gains.size else gains
+            robust = leg.controller.robust
+            lower = cfg.controller.beta_lower[0]
+            have = robust and g.size > 0
+            out[f"{leg.name}.{w}.mean_c"] = (
+                _finite_or_none(float(np.mean(g[:, col["c"]]))) if have else None)
+            out[f"{leg.name}.{w}.upper_share"] = (
+                float(np.mean(g[:, col["at_upper"]] != 0.0)) if have else None)
+            out[f"{leg.name}.{w}.lower_share"] = (
+                float(np.mean(g[:, col["beta0_hat"]] <= lower))
+                if have and leg.controller.adaptive else None)
+    for i, j in enumerate(cfg.joints):
+        d = dtau_all[running & ran_before, i]
+        out[f"{j.name}.max_abs_dtau_nm"] = _finite_or_none(float(np.max(np.abs(d)))) if (
+            d.size) else None
+    return out
 
 
 class _FunctionKind(_Kind):
@@ -1142,13 +1281,16 @@ def run_sweep(
     on_result: OnResult | None = None,
     plots: bool = True,
     allowed_failures: int = 3,
+    engine: Any = None,
 ) -> SweepReport:
     """Run what is not yet done of ``spec``, streaming every result to ``out``.
 
     ``workers=0`` (and no ``scheduler``) runs in this process, without Dask; otherwise a
     :class:`~tdarc_hil.studies.sweep_dask.DaskEngine`: a LocalCluster of ``workers`` processes
     (default: one per core), or the cluster of ``scheduler``. ``allowed_failures``: how
-    often a run may lose its worker before it is recorded as failed. A KeyboardInterrupt
+    often a run may lose its worker before it is recorded as failed. ``engine``: an open
+    :class:`~tdarc_hil.studies.sweep_dask.DaskEngine` to use (and leave open) instead of
+    starting one, for a study of several sweeps on one cluster. A KeyboardInterrupt
     (or an exception of ``on_result``) stops the sweep: what finished is kept, and a rerun
     goes on from there.
     """
@@ -1156,13 +1298,14 @@ def run_sweep(
     store = ResultStore(out, spec)  # reads what is there; creates nothing yet
     todo = store.pending(retry_failed)
     prog = Progress(total=len(spec.runs), skipped=len(spec.runs) - len(todo))
-    serial = workers == 0 and scheduler is None
+    serial = workers == 0 and scheduler is None and engine is None
     engine_name, n_workers, startup = "none", 0, 0.0
     interrupted = False
     ran = ok = failed = 0
     with contextlib.ExitStack() as stack:
-        engine = None
-        if todo and not serial:
+        if engine is not None and todo:
+            engine_name, n_workers = engine.description, engine.n_workers
+        elif todo and not serial:
             from tdarc_hil.studies.sweep_dask import DaskEngine
 
             # the cluster first: one that cannot be reached leaves no half-begun sweep
@@ -1179,7 +1322,7 @@ def run_sweep(
         _write_json(out / SWEEP_JSON, meta_start)
         prog.started = time.perf_counter()
         try:
-            if engine is not None:
+            if engine is not None and todo:
                 results = engine.map(spec, todo)
                 try:
                     ran, ok, failed = _consume(results, store, prog, on_result)
