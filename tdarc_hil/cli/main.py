@@ -22,7 +22,7 @@ from tdarc_hil.base.errors import TdarcError
 
 #: Sub-command modules under ``tdarc_hil.cli.commands``, in the order ``--help`` lists them.
 COMMANDS = ("demo", "run", "monitor", "ctl", "compare", "report", "watch", "paper", "sweep",
-            "busload", "bench", "export")
+            "tune", "calibrate", "busload", "bench", "export")
 
 #: Exit code for bad input (config, arguments) and for refusing to start.
 EXIT_USAGE = 2

@@ -87,6 +87,7 @@ from tdarc_hil import __version__
 from tdarc_hil.base.errors import ConfigError, SweepError
 from tdarc_hil.base.inputs import Table, did_you_mean, fmt_value
 from tdarc_hil.model.config import read_toml
+from tdarc_hil.model.params import ControllerKind
 
 log = logging.getLogger(__name__)
 
@@ -150,12 +151,13 @@ class ParamSpec:
             raise SweepError(str(err)) from err
 
 
-_CONTROLLERS = ("tdc", "artdc", "tdarc", "tdc-robust-fixed")
+#: The control laws a run may name (``controller``), the config's names.
+CONTROLLERS = tuple(k.value for k in ControllerKind)
 
 #: The academic example's parameters (:func:`tdarc_hil.studies.paper.simulate`), defaults as in
 #: ``tdarc-hil paper run`` and Section V-A.
 PAPER_PARAMS: dict[str, ParamSpec] = {
-    "controller": ParamSpec(str, "tdarc", choices=_CONTROLLERS, doc="control law"),
+    "controller": ParamSpec(str, "tdarc", choices=CONTROLLERS, doc="control law"),
     "kp": ParamSpec(float, 4.0, gt=0.0, doc="KP"),
     "kd": ParamSpec(float, 4.0, gt=0.0, doc="KD"),
     "L": ParamSpec(float, 0.001, gt=0.0, le=1.0, doc="sampling period = delay L, s"),
@@ -173,7 +175,7 @@ PAPER_PARAMS: dict[str, ParamSpec] = {
 #: robot config (``controller.kp``, ``plant.encoder_noise_rad``...) and ``scenario.TABLE.KEY``
 #: one of the scenario (array items by index: ``scenario.phases.0.payload``).
 EMULATOR_PARAMS: dict[str, ParamSpec] = {
-    "controller": ParamSpec(str, None, choices=_CONTROLLERS,
+    "controller": ParamSpec(str, None, choices=CONTROLLERS,
                             doc="control law of every leg (default: the config's)"),
     "config": ParamSpec(str, "ccub.toml", doc="robot config: a path, or a shipped file name"),
     "scenario": ParamSpec(str, "s1-slow", doc="scenario: a shipped name or a path"),
@@ -277,7 +279,7 @@ class SweepSpec:
         }
 
 
-def _scalar(where: str, value: object) -> Scalar:
+def scalar(where: str, value: object) -> Scalar:
     if isinstance(value, bool | int | str):
         return value
     if isinstance(value, float):
@@ -287,7 +289,7 @@ def _scalar(where: str, value: object) -> Scalar:
     raise SweepError(f"{where} = {fmt_value(value)}: must be a number, a string or a boolean")
 
 
-def _param_name(where: str, name: object) -> str:
+def param_name(where: str, name: object) -> str:
     if not isinstance(name, str) or not _PARAM_RE.fullmatch(name):
         raise SweepError(f"{where} = {fmt_value(name)}: not a parameter name (letters,"
                          " digits, _, dotted for config keys)")
@@ -308,12 +310,12 @@ def _axis(sec: Table) -> Axis:  # noqa: PLR0912 - one form after another
     if sec.has("param") == sec.has("params"):
         raise SweepError(f"{sec.file}: {sec.prefix} needs exactly one of param or params")
     if sec.has("param"):
-        names: tuple[str, ...] = (_param_name(sec.where("param"), sec.string("param")),)
+        names: tuple[str, ...] = (param_name(sec.where("param"), sec.string("param")),)
     else:
         raw = sec.get("params", None)
         if not isinstance(raw, list) or not raw:
             raise sec.error("params", "must be a non-empty list of parameter names")
-        names = tuple(_param_name(sec.where("params"), n) for n in raw)
+        names = tuple(param_name(sec.where("params"), n) for n in raw)
         if len(set(names)) != len(names):
             raise sec.error("params", "names a parameter twice")
     forms = [k for k in ("values", "start", "range") if sec.has(k)]
@@ -325,7 +327,7 @@ def _axis(sec: Table) -> Axis:  # noqa: PLR0912 - one form after another
         raw_values = sec.get("values", None)
         if not isinstance(raw_values, list) or not raw_values:
             raise sec.error("values", "must be a non-empty list")
-        values = tuple(_scalar(f"{sec.file}: {sec.where('values')}[{i}]", v)
+        values = tuple(scalar(f"{sec.file}: {sec.where('values')}[{i}]", v)
                        for i, v in enumerate(raw_values))
     elif forms[0] == "start":
         start = sec.number("start")
@@ -377,7 +379,7 @@ def parse_draws(sec: Table, key: str) -> tuple[Draw, ...]:
     params = sec.table(key)
     draws = []
     for name in names:
-        _param_name(f"{sec.file}: {params.where(name)}", name)
+        param_name(f"{sec.file}: {params.where(name)}", name)
         spec = params.get(name, None)
         where = f"{sec.file}: {params.where(name)}"
         if not isinstance(spec, dict) or len(spec) != 1:
@@ -389,7 +391,7 @@ def parse_draws(sec: Table, key: str) -> tuple[Draw, ...]:
                              f" {', '.join(_DISTRIBUTIONS)}")
         if not isinstance(args, list) or not args:
             raise SweepError(f"{where}.{dist} = {fmt_value(args)}: must be a list")
-        vals = tuple(_scalar(f"{where}.{dist}", a) for a in args)
+        vals = tuple(scalar(f"{where}.{dist}", a) for a in args)
         if dist != "choice":
             if len(vals) != 2 or not all(isinstance(v, int | float) and not isinstance(v, bool)
                                          for v in vals):
@@ -446,7 +448,7 @@ def _plot(sec: Table, index: int) -> PlotSpec:
         for i, m in enumerate(raw_marks):
             ms = Table(m, sec.file, f"{sec.where('marks')}[{i}]")
             marks.append((ms.number("x"), ms.number("y"), ms.string("label"),
-                          str(_scalar(ms.where("panel"), ms.get("panel", "")))))
+                          str(scalar(ms.where("panel"), ms.get("panel", "")))))
             ms.done()
         p = PlotSpec("map", sec.string("name", f"map-{y}-vs-{x}"),
                      _opt_string(sec, "title"), x=x, y=y, panels=panels, metric=metric,
@@ -508,8 +510,8 @@ def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after 
     fixed_sec = top.table("fixed", {})
     fixed: Params = {}
     for key in fixed_keys:
-        _param_name(f"{source}: fixed.{key}", key)
-        fixed[key] = _scalar(f"{source}: fixed.{key}", fixed_sec.get(key, None))
+        param_name(f"{source}: fixed.{key}", key)
+        fixed[key] = scalar(f"{source}: fixed.{key}", fixed_sec.get(key, None))
     fixed_sec.done()
 
     axes = tuple(_axis(s) for s in top.tables("axes")) if top.has("axes") else ()
@@ -735,7 +737,7 @@ def _set_path(data: dict[str, Any], path: Sequence[str], value: Scalar, where: s
             raise SweepError(f"{where}: {'.'.join(path[:i])} is a value, not a table")
 
 
-def _emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
+def emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
                      where: str = "emulator run") -> tuple[Any, Any, float]:
     """The robot config, scenario and simulated seconds of one emulator run."""
     import copy
@@ -801,7 +803,7 @@ class _EmulatorKind(_Kind):
             load(str(p["scenario"]), "scenarios")
             ctx = {"files": files}
             try:
-                cfg, _, seconds = _emulator_inputs(p, ctx, spec.source)
+                cfg, _, seconds = emulator_inputs(p, ctx, spec.source)
             except ConfigError as err:
                 raise SweepError(f"{spec.source}: run {_short(p)}: {err}") from err
             p["controller"] = sorted({leg.controller.value for leg in cfg.legs})[0] if (
@@ -819,7 +821,7 @@ class _EmulatorKind(_Kind):
 
     def columns(self, spec: SweepSpec, context: Mapping[str, Any],
                 runs: Sequence[Run]) -> list[str]:
-        cfg, _, _ = _emulator_inputs(runs[0].params, context, spec.source)
+        cfg, _, _ = emulator_inputs(runs[0].params, context, spec.source)
         cols: list[str] = []
         if "divergence" in spec.metrics:
             cols += ["diverged", "t_diverged_s", "fault", "cycles"]
@@ -835,7 +837,7 @@ class _EmulatorKind(_Kind):
         if "windows" in spec.metrics:
             cols += window_columns(cfg)
         if "phases" in spec.metrics:
-            _, scenario, _ = _emulator_inputs(runs[0].params, context, spec.source)
+            _, scenario, _ = emulator_inputs(runs[0].params, context, spec.source)
             cols += [f"{j.name}.{ph.name}.{m}" for ph in scenario.phases for j in cfg.joints
                      for m in ("rms_error_deg", "rms_tau_nm")]
         return cols
@@ -847,7 +849,7 @@ class _EmulatorKind(_Kind):
         from tdarc_hil.loop.daemon import DaemonState
         from tdarc_hil.service.inprocess import run_in_process
 
-        cfg, scenario, seconds = _emulator_inputs(params, context)
+        cfg, scenario, seconds = emulator_inputs(params, context)
         result = run_in_process(cfg, scenario, seconds, seed=int(params["seed"]))
         rec, d = result.recorder, result.daemon
         out: dict[str, Scalar | None] = {}

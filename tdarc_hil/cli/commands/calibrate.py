@@ -1,0 +1,71 @@
+"""``tdarc-hil calibrate``: the plant fitted to Table I's TDC row, the other rows predicted
+(:mod:`tdarc_hil.studies.calibrate`)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from tdarc_hil.base.errors import ConfigError
+
+NAME = "calibrate"
+HELP = ("fit the emulator's plant parameters to the paper's TDC row only, then predict the"
+        " ARTDC and TDARC rows on it")
+EPILOG = """\
+examples:
+  tdarc-hil calibrate calibrate-tdc             the shipped spec (configs/studies/),
+                                                out/calibrate/calibrate-tdc/report.md
+  tdarc-hil calibrate calibrate-tdc --workers 0 in this process, without Dask
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", metavar="SPEC",
+                        help="calibration spec: a TOML file, or a shipped name in configs/studies"
+                             " (calibrate-tdc)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes of the local Dask cluster (default: one per"
+                             " core); 0 runs in this process without Dask")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="results folder (default out/calibrate/<spec name>)")
+    parser.add_argument("--json", action="store_true",
+                        help="print report.json's content instead of the markdown report")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tdarc_hil.base.errors import SweepError
+    from tdarc_hil.base.resources import resolve_named
+    from tdarc_hil.cli.commands.tune import conditions, study_runner, write_report
+    from tdarc_hil.studies import calibrate
+
+    if args.workers is not None and args.workers < 0:
+        raise ConfigError(f"--workers {args.workers} must be >= 0 (0: in this process)")
+    try:
+        path = resolve_named(args.spec, "studies")
+    except ConfigError as err:
+        raise SweepError(f"SPEC {args.spec!r}: {err}") from err
+    spec = calibrate.load_calibration_spec(path)
+    out: Path = args.out or Path("out/calibrate") / spec.name
+    t0, load0 = time.time(), os.getloadavg()
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(f"calibrate {spec.name}: {text}", file=sys.stderr, flush=True)
+
+    say(f"{spec.run_count()} runs in all; results in {out}")
+    try:
+        with study_runner(args.workers, out, say) as runner:
+            result = calibrate.run_calibration(spec, out, runner)
+    except KeyboardInterrupt:
+        print(f"calibrate {spec.name}: interrupted; the finished runs are in {out}, run the"
+              " same command again to go on", file=sys.stderr)
+        return 130
+    command = "tdarc-hil calibrate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    write_report(out, calibrate.report_markdown(spec, result, command, conditions(t0, load0)),
+                 {"spec": spec.name, **result}, args.json)
+    return 0

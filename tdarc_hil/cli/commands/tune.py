@@ -1,0 +1,138 @@
+"""``tdarc-hil tune``: the fair study of the laws (:mod:`tdarc_hil.studies.tune`)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from tdarc_hil.base.errors import ConfigError
+
+NAME = "tune"
+HELP = ("tune every law with the same budget on training seeds, then compare the winners on"
+        " held-out seeds (transient and steady state, robustness, a mid-run change)")
+EPILOG = """\
+examples:
+  tdarc-hil tune fair-s1-slow                   the shipped study (configs/studies/), one worker
+                                                process per core, out/tune/fair-s1-slow/
+  tdarc-hil tune fair-s1-fast --workers 2
+  tdarc-hil tune my-study.toml --workers 0      in this process, without Dask
+
+Each phase's runs are a sweep of their own under DIR (train/<law>, heldout/<law>,
+robust/<variation>/<law>, midrun/<law>): an interrupted study goes on where it stopped when the
+same command runs again. DIR/report.md and DIR/report.json hold the tables.
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", metavar="SPEC",
+                        help="study spec: a TOML file, or a shipped name in configs/studies"
+                             " (fair-s1-slow, fair-s1-fast)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes of the local Dask cluster (default: one per"
+                             " core); 0 runs in this process without Dask")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="results folder (default out/tune/<spec name>)")
+    parser.add_argument("--json", action="store_true",
+                        help="print report.json's content instead of the markdown report")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def conditions(t0: float, load0: tuple[float, float, float]) -> str:
+    """What a study's figures were measured under: when, how long, the load, the machine."""
+    load1 = os.getloadavg()
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"Run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, "
+            f"{(time.time() - t0) / 60:.1f} min wall; load average (1 min) {load0[0]:.1f}"
+            f" at the start, {load1[0]:.1f} at the end; {platform.machine()}"
+            f" {os.cpu_count()} CPUs{f' ({cpu})' if cpu else ''}, Python"
+            f" {platform.python_version()}.")
+
+
+@contextlib.contextmanager
+def study_runner(workers: int | None, out: Path,
+                 say: Callable[[str], None]) -> Iterator[Callable[..., Any]]:
+    """A runner for a study's sweeps (:data:`tdarc_hil.studies.tune.Runner`): every sweep on
+    one Dask cluster of ``workers`` processes (0: in this process), each into its folder,
+    its records in the spec's order."""
+    from tdarc_hil.studies import sweep as sw
+
+    with contextlib.ExitStack() as stack:
+        engine = None
+        if workers != 0:
+            from tdarc_hil.studies.sweep_dask import DaskEngine
+
+            engine = stack.enter_context(DaskEngine(workers=workers))
+
+        def runner(sweep: sw.SweepSpec, folder: Path) -> Sequence[Mapping[str, Any]]:
+            t = time.perf_counter()
+            report = sw.run_sweep(sweep, folder, workers=0 if engine is None else None,
+                                  engine=engine, plots=False)
+            if report.ran:
+                say(f"{folder.relative_to(out)}: {report.ran} runs in"
+                    f" {time.perf_counter() - t:.0f} s ({report.failed} failed)")
+            return sw.ResultStore(folder, sweep).ordered()
+
+        yield runner
+
+
+def write_report(out: Path, markdown: str, data: Mapping[str, Any], as_json: bool) -> None:
+    """report.md and report.json into ``out``, and one of them to stdout."""
+    (out / "report.md").write_text(markdown, encoding="utf-8")
+    (out / "report.json").write_text(json.dumps(data, indent=1, default=str) + "\n",
+                                     encoding="utf-8")
+    if as_json:
+        json.dump(data, sys.stdout, default=str)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(markdown)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tdarc_hil.base.errors import SweepError
+    from tdarc_hil.base.resources import resolve_named
+    from tdarc_hil.studies import tune
+
+    if args.workers is not None and args.workers < 0:
+        raise ConfigError(f"--workers {args.workers} must be >= 0 (0: in this process)")
+    try:
+        path = resolve_named(args.spec, "studies")
+    except ConfigError as err:
+        raise SweepError(f"SPEC {args.spec!r}: {err}") from err
+    spec = tune.load_tune_spec(path)
+    out: Path = args.out or Path("out/tune") / spec.name
+    t0, load0 = time.time(), os.getloadavg()
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(f"tune {spec.name}: {text}", file=sys.stderr, flush=True)
+
+    say(f"{spec.run_count()} runs in all ({len(spec.laws)} laws, budget {spec.budget}); "
+        f"results in {out}")
+    try:
+        with study_runner(args.workers, out, say) as runner:
+            result = tune.run_study(spec, out, runner, say)
+    except KeyboardInterrupt:
+        print(f"tune {spec.name}: interrupted; the finished runs are in {out}, run the same"
+              " command again to go on", file=sys.stderr)
+        return 130
+    result.wall_s = time.time() - t0
+    command = "tdarc-hil tune " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    write_report(out, tune.report_markdown(result, command, conditions(t0, load0)),
+                 result.as_dict(), args.json)
+    return 0 if result.winners else 1
