@@ -86,3 +86,32 @@ def test_the_verdict_says_whether_the_papers_ordering_holds() -> None:
 def test_compare_refuses_an_unknown_scenario(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["compare", "--scenario", "s9", "--seconds", "1"]) == 2
     assert "s1-slow, s1-fast, s2" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_compare_runs_the_baselines_beside_the_three_laws(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["compare", "--seconds", "2", "--json", "--no-plots", "--jobs", "2",
+                 "--baseline", "tdc-robust-fixed:c=1.5", "--baseline", "tdc:bandwidth=36"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc["baselines"]) == ["tdc-robust-fixed(c=1.5)", "tdc(bandwidth=36)"]
+    tdc = doc["controllers"]["tdc"]["joints"]
+    for label, base in doc["baselines"].items():
+        assert base["fault"] is None and base["cycles"] == 2000
+        # a robust term of that size, or a stiffer TDC, tracks better than the paper's TDC
+        for name in ("r_hip_pitch", "r_knee", "r_ankle_pitch"):
+            assert base["joints"][name]["rms_error_deg"] < tdc[name]["rms_error_deg"], label
+
+
+@pytest.mark.parametrize(("arg", "message"), [
+    ("pid", "'pid': the law must be one of tdc-robust-fixed, tdc"),
+    ("tdc-robust-fixed:c=-1", "'tdc-robust-fixed:c=-1': c = -1 is not in [0, 1000]"),
+    ("tdc-robust-fixed:gain=1", "tdc-robust-fixed takes c=VALUE, eps=VALUE"),
+    ("tdc", "'tdc': tdc as a baseline needs bandwidth=W"),
+])
+def test_a_bad_baseline_is_refused(arg: str, message: str,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["compare", "--baseline", arg])
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err

@@ -9,6 +9,11 @@ absolute error in degrees, RMS torque in N m; TDARC's improvement over a law is
 joint and as the minimum over the joints (the paper's "minimum performance improvements").
 For s1-slow and s1-fast the paper's Table I stands beside ours. The overlay plots of the three
 laws (tracking error, torque, switching gains: the paper's Figs. 5-7) go to ``--out``.
+
+``--baseline`` adds runs beside the three: ``tdc-robust-fixed:c=X`` (TDC plus the robust term
+with the constant gain X) and ``tdc:bandwidth=W`` (TDC with KP = W^2, KD = 2 W), each printed
+with TDARC's difference from it. They are what any claim for the adaptation must beat; the
+tuned comparison of all of them is ``tdarc-hil tune``.
 """
 
 from __future__ import annotations
@@ -58,6 +63,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for the overlay plots (default out/compare-<scenario>)")
     parser.add_argument("--no-plots", action="store_true", help="skip the overlay plots")
+    parser.add_argument("--baseline", type=baseline, action="append", default=[],
+                        metavar="LAW[:KEY=VALUE,...]",
+                        help="a baseline run beside the three laws (repeatable):"
+                             " tdc-robust-fixed:c=X (a constant robust gain, default the"
+                             " config's c_fixed; eps=E too), tdc:bandwidth=W (KP = W^2,"
+                             " KD = 2 W, rad/s)")
+
+
+#: The keys each baseline law takes, with their ranges.
+BASELINE_KEYS = {"tdc-robust-fixed": {"c": (0.0, 1e3), "eps": (1e-12, 1.0)},
+                 "tdc": {"bandwidth": (1e-3, 500.0)}}
+
+
+def baseline(text: str) -> dict[str, Any]:
+    """``--baseline`` text -> ``{"label", "kind", <key>: float}``; argparse's error naming the
+    law, key and range otherwise."""
+    law, _, rest = text.partition(":")
+    if law not in BASELINE_KEYS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: the law must be one of {', '.join(BASELINE_KEYS)}")
+    out: dict[str, Any] = {"kind": law}
+    for item in filter(None, rest.split(",")):
+        key, eq, value = item.partition("=")
+        if key not in BASELINE_KEYS[law] or not eq:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: {law} takes {', '.join(f'{k}=VALUE' for k in BASELINE_KEYS[law])}")
+        lo, hi = BASELINE_KEYS[law][key]
+        try:
+            x = float(value)
+        except ValueError:
+            x = math.nan
+        if not (math.isfinite(x) and lo <= x <= hi):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: {key} = {value} is not in [{lo:g}, {hi:g}]")
+        out[key] = x
+    if law == "tdc" and "bandwidth" not in out:
+        raise argparse.ArgumentTypeError(f"{text!r}: tdc as a baseline needs bandwidth=W")
+    out["label"] = law + ("(" + ",".join(f"{k}={out[k]:g}" for k in BASELINE_KEYS[law]
+                                         if k in out) + ")" if len(out) > 1 else "")
+    return out
 
 
 def whole_run_metrics(recorder: Any, joint_names: tuple[str, ...]) -> dict[str, Any]:
@@ -73,15 +118,29 @@ def whole_run_metrics(recorder: Any, joint_names: tuple[str, ...]) -> dict[str, 
 
 
 def _child(kind: str, args: dict[str, Any], out: Any) -> None:
-    """One law's run in its own process; reports progress and the result on ``out``."""
+    """One law's run in its own process (``kind``: a law of :data:`KINDS` or a baseline's
+    label, ``args["baselines"]``); reports progress and the result on ``out``."""
     try:
+        import dataclasses
+
         from tdarc_hil.control.kernel import GAIN_NAMES
         from tdarc_hil.model.params import ControllerKind
         from tdarc_hil.service.inprocess import run_in_process
 
         ns = argparse.Namespace(**args)  # the same options as the parent's
         cfg, scenario = load_robot_and_scenario(ns)
-        cfg = cfg.with_controller(ControllerKind(kind))
+        base = args["baselines"].get(kind)
+        if base is None:
+            cfg = cfg.with_controller(ControllerKind(kind))
+        else:
+            ctl = cfg.controller
+            if "bandwidth" in base:
+                wn = base["bandwidth"]
+                ctl = dataclasses.replace(ctl, kp=wn * wn, kd=2.0 * wn)
+            ctl = dataclasses.replace(ctl, c_fixed=base.get("c", ctl.c_fixed),
+                                      eps=base.get("eps", ctl.eps))
+            cfg = dataclasses.replace(cfg, controller=ctl).with_controller(
+                ControllerKind(base["kind"]))
         last = [0.0]
 
         def progress(done: float, total: float) -> None:
@@ -115,7 +174,7 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
 
 
 def _progress_line(done: dict[str, float], total: float, t0: float) -> str:
-    parts = [f"{k} {done.get(k, 0.0):5.1f}/{total:g} s" for k in KINDS]
+    parts = [f"{k} {done.get(k, 0.0):5.1f}/{total:g} s" for k in dict.fromkeys([*KINDS, *done])]
     return f"\rcompare: {' | '.join(parts)}  ({time.monotonic() - t0:.0f} s)"
 
 
@@ -138,8 +197,9 @@ def run_all(args: argparse.Namespace, seconds: float) -> dict[str, dict[str, Any
     say = _progress_writer(args)
     child_args = {"config": args.config, "scenario": args.scenario, "seconds": seconds,
                   "seed": args.seed, "literal": args.literal,
-                  "adaptive_units": args.adaptive_units, "ideal_plant": args.ideal_plant}
-    waiting = list(KINDS)
+                  "adaptive_units": args.adaptive_units, "ideal_plant": args.ideal_plant,
+                  "baselines": {b["label"]: b for b in getattr(args, "baseline", [])}}
+    waiting = list(dict.fromkeys([*KINDS, *child_args["baselines"]]))
     running: dict[str, Any] = {}
     results: dict[str, dict[str, Any]] = {}
     errors: dict[str, str] = {}
@@ -265,6 +325,23 @@ def minimum_line(results: dict[str, dict[str, Any]], scenario: str, side: str = 
     return f"TDARC's minimum improvement over the {leg} leg's joints: " + "; ".join(parts)
 
 
+def baseline_table(results: dict[str, dict[str, Any]], labels: list[str]) -> str:
+    """Each baseline's RMS error and torque per joint, and TDARC's difference from it."""
+    names = list(results["tdarc"]["joints"])
+    lines = ["| joint | run | RMS error (deg) | TDARC vs it | RMS tau (N m) |",
+             "|---|---|---|---|---|"]
+    for name in names:
+        ref = results["tdarc"]["joints"][name]["rms_error_deg"]
+        lines.append(f"| {name} | tdarc | {ref:.4f} | | "
+                     f"{results['tdarc']['joints'][name]['rms_tau_nm']:.3f} |")
+        for label in labels:
+            m = results[label]["joints"][name]
+            lines.append(f"| {name} | {label} | {m['rms_error_deg']:.4f} |"
+                         f" {improvement_pct(ref, m['rms_error_deg']):+.1f} % |"
+                         f" {m['rms_tau_nm']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def verdict(results: dict[str, dict[str, Any]]) -> str:
     """One honest sentence on what the numbers show."""
     names = list(results["tdarc"]["joints"])
@@ -284,6 +361,28 @@ def verdict(results: dict[str, dict[str, Any]]) -> str:
     return (f"the paper's ordering TDARC < ARTDC < TDC does not hold on every joint here;"
             f" the laws differ by at most {spread:.2f} % in RMS error (max c of TDARC"
             f" {c_max:.3g}: the adaptive-robust term stays small on this emulator).")
+
+
+def json_doc(results: dict[str, dict[str, Any]], scenario: str,
+             labels: list[str]) -> dict[str, Any]:
+    """``--json``'s document: the three laws, TDARC's improvements, the paper's, the
+    baselines."""
+    values = {k: results[k]["joints"] for k in KINDS}
+    paper = paper_values(scenario)
+    doc: dict[str, Any] = {
+        "scenario": scenario,
+        "controllers": {k: {"joints": results[k]["joints"]} for k in KINDS},
+        "improvements": improvements(values),
+        "runs": {k: {"cycles": results[k]["cycles"], "fault": results[k]["fault"],
+                     "gains_max": results[k]["gains_max"]} for k in KINDS},
+        "paper": None if paper is None else {
+            "controllers": {k: {"joints": paper[k]} for k in KINDS},
+            "improvements": improvements(paper)},
+    }
+    if labels:
+        doc["baselines"] = {b: {"joints": results[b]["joints"], "cycles": results[b]["cycles"],
+                                "fault": results[b]["fault"]} for b in labels}
+    return doc
 
 
 def run(args: argparse.Namespace) -> int:
@@ -320,23 +419,13 @@ def run(args: argparse.Namespace) -> int:
         if out is not None:
             plotter.prepare(compare_layouts(scenario, out, title))
         results = run_all(args, seconds)
+        labels = list(dict.fromkeys(b["label"] for b in args.baseline))
         pngs: list[Path] = []
         if out is not None:
             pngs = plot_compare({k: results[k]["series"] for k in KINDS}, scenario, out,
                                 title, plotter=plotter)
     if args.json:
-        values = {k: results[k]["joints"] for k in KINDS}
-        paper = paper_values(scenario.name)
-        print(json.dumps({
-            "scenario": scenario.name,
-            "controllers": {k: {"joints": results[k]["joints"]} for k in KINDS},
-            "improvements": improvements(values),
-            "runs": {k: {"cycles": results[k]["cycles"], "fault": results[k]["fault"],
-                         "gains_max": results[k]["gains_max"]} for k in KINDS},
-            "paper": None if paper is None else {
-                "controllers": {k: {"joints": paper[k]} for k in KINDS},
-                "improvements": improvements(paper)},
-        }, indent=1))
+        print(json.dumps(json_doc(results, scenario.name, labels), indent=1))
         return 0 if all(r["fault"] is None for r in results.values()) else 1
     wall = max(r["wall_s"] for r in results.values())
     print(f"# {scenario.name}: TDC, ARTDC and TDARC, {seconds:g} s simulated each, lock-step,"
@@ -351,6 +440,10 @@ def run(args: argparse.Namespace) -> int:
     print(table(results, scenario.name))
     print(minimum_line(results, scenario.name))
     print(verdict(results))
+    if labels:
+        print()
+        print("Baselines (TDARC vs it: positive where TDARC tracks better):")
+        print(baseline_table(results, labels))
     if pngs:
         print(f"wrote {', '.join(str(p) for p in pngs)}")
     return 0 if all(r["fault"] is None for r in results.values()) else 1
