@@ -6,16 +6,25 @@ matplotlib, then forks one process for each ``FD`` after the first (each keeps i
 socket), and every process serves figures on its socket
 (:func:`tdarc_hil.analysis.plots.serve`) until the parent sends None or goes away; then it
 ends at once, without the interpreter's teardown, the first once the others have ended.
+
+The terminating signals of :data:`~tdarc_hil.service.stopsignals.STOP_SIGNALS` are ignored
+(a Ctrl-C or a SIGTERM to the process group is the parent's to act on: it stops its run and
+closes these), and a parent that went away mid-answer ends a process quietly.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 
 
 def main(argv: list[str]) -> int:
+    from tdarc_hil.service.stopsignals import STOP_SIGNALS
+
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
     nice, fds = int(argv[0]), [int(a) for a in argv[1:]]
     with contextlib.suppress(OSError):
         os.nice(nice)

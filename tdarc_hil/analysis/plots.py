@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tdarc_hil.base.errors import MissingExtraError
+from tdarc_hil.base.errors import MissingExtraError, OutputError
 from tdarc_hil.base.extras import require
 
 if TYPE_CHECKING:  # a plotter's process imports numpy and matplotlib only
@@ -83,10 +83,15 @@ def _finish(plt: Any, fig: Any, title: str, path: Path) -> Path:
     more before drawing it (the same pixels either way)."""
     from matplotlib.layout_engine import TightLayoutEngine
 
+    from tdarc_hil.base.outputs import atomic_output
+
     fig.suptitle(title)
     TightLayoutEngine().execute(fig)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    try:
+        with atomic_output(path, what="plot") as f:  # complete or not at all, no symlink
+            fig.savefig(f, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -412,7 +417,8 @@ def serve(conn: Connection) -> None:
     imported at once, then one message at a time until None or the end of the connection:
     ``("prepare", layout)`` builds that figure ahead (:func:`prepare`; no answer), a
     :class:`Figure` is drawn, with what was prepared for its path, and answered ("ok", path),
-    ("missing", message) or ("error", message)."""
+    ("missing", message), ("output", message: it could not be written) or ("error",
+    message)."""
     try:
         pyplot()
         missing = None
@@ -437,12 +443,18 @@ def serve(conn: Connection) -> None:
             continue
         figure: Figure = message
         if missing is not None:
-            conn.send(("missing", missing))
-            continue
+            answer: tuple[str, Any] = ("missing", missing)
+        else:
+            try:
+                answer = ("ok", draw(figure, ahead.pop(str(figure.path), None)))
+            except OutputError as err:  # the parent's error too: not drawn again there
+                answer = ("output", str(err))
+            except Exception as err:  # reported to the parent, which draws it itself
+                answer = ("error", f"{type(err).__name__}: {err}")
         try:
-            conn.send(("ok", draw(figure, ahead.pop(str(figure.path), None))))
-        except Exception as err:  # reported to the parent, which draws the figure itself
-            conn.send(("error", f"{type(err).__name__}: {err}"))
+            conn.send(answer)
+        except OSError:  # the parent has gone (stopped, killed): nobody to answer
+            return
 
 
 class Plotter:
@@ -586,6 +598,8 @@ class PlotJob:
                 status, body = conn.recv()
             if status == "missing":
                 raise MissingExtraError(body)
+            if status == "output":
+                raise OutputError(body)
             if status != "ok":
                 log.warning("plot process failed on %s (%s): drawing it here",
                             figure.path.name, body)

@@ -19,6 +19,7 @@ also inherit the matching built-in so that callers may catch either::
     ├── TelemetryError(TdarcError, RuntimeError)    the telemetry worker cannot start
     ├── RingError(TdarcError, ValueError)           a shared-memory ring cannot be made or used
     ├── RecordingError(TdarcError, OSError)         an MCAP file cannot be written or read
+    ├── OutputError(TdarcError, OSError)            an output file cannot be written safely
     └── FoxgloveError(TdarcError, OSError)          the live Foxglove server cannot start
 
 Every class of the tree is defined here, so that a module's errors can be caught without
@@ -95,6 +96,11 @@ class RingError(TdarcError, ValueError):
 
 class RecordingError(TdarcError, OSError):
     """An MCAP file could not be written or is not a tdarc-hil recording."""
+
+
+class OutputError(TdarcError, OSError):
+    """An output (report, plot, summary, exported file) cannot be written: a symbolic link
+    in its place, an unwritable folder, a full disk."""
 
 
 class FoxgloveError(TdarcError, OSError):

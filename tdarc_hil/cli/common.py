@@ -123,6 +123,10 @@ def telemetry_options(args: Any, *, record: Path | None = None) -> TelemetryOpti
     if not 0 < args.telemetry_port < 65536:
         raise TelemetryError(f"--telemetry-port {args.telemetry_port} must be in 1..65535")
     path = getattr(args, "record", None) if record is None else record
+    if path is not None:  # refused now, not by the worker once the run has started
+        from tdarc_hil.base.outputs import check_output
+
+        check_output(path, what="--record")
     opts = TelemetryOptions.for_port(
         args.telemetry_port, publish=bool(args.telemetry or args.zenoh_config is not None),
         zenoh_config=args.zenoh_config, record_path=path,

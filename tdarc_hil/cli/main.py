@@ -3,6 +3,11 @@
 Each command module exposes ``NAME``, ``HELP``, ``add_arguments(parser)`` and
 ``run(args) -> int``. Only this module turns errors into exit codes: a
 :class:`~tdarc_hil.base.errors.TdarcError` prints ``tdarc-hil: error: ...`` and exits 2.
+
+A command whose standard output is closed under it (``tdarc-hil report x.mcap | head -1``)
+ends quietly, as a program that SIGPIPE ends would in a shell: exit 141, no traceback, for
+every command, here and nowhere else (:data:`EXIT_CLOSED_PIPE`). SIGPIPE itself stays
+ignored (Python's default): a write to a socket whose peer left is that write's error.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import gc
 import importlib
 import logging
 import os
+import select
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -26,6 +32,9 @@ COMMANDS = ("demo", "run", "monitor", "ctl", "compare", "report", "watch", "pape
 
 #: Exit code for bad input (config, arguments) and for refusing to start.
 EXIT_USAGE = 2
+#: Exit code when standard output was closed by its reader: 128 + SIGPIPE, what a shell
+#: shows for a program that the signal ended (``yes | head -1``).
+EXIT_CLOSED_PIPE = 141
 
 
 def _load_commands(names: Sequence[str] = COMMANDS) -> list[ModuleType]:
@@ -127,6 +136,28 @@ def setup_logging(level: str) -> None:
     )
 
 
+def stdout_closed() -> bool:
+    """Whether the reader of standard output has gone (a pipe or socket closed at its other
+    end): poll reports POLLERR on a pipe's write end once nobody can read it."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return False
+    poller = select.poll()
+    poller.register(fd, 0)  # POLLERR and POLLHUP are reported whatever is asked for
+    return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+
+
+def _silence_stdout() -> None:
+    """Point standard output at /dev/null, so that what is still buffered (flushed at the
+    interpreter's exit) goes nowhere instead of raising again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     # no command renders MuJoCo: without this its import loads GLFW for a renderer nobody
     # uses (about 0.1 s of every emulator command's start); a MUJOCO_GL given is kept
@@ -134,6 +165,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     program = argv is None  # the program itself (not a caller's main([...])): it exits next
     if argv is None:
         argv = sys.argv[1:]
+    ended: SystemExit | None = None  # --help, --version, a usage error: argparse's exits
+    try:
+        try:
+            code = _main(argv, program)
+        except SystemExit as done:
+            if not program:
+                raise
+            ended, code = done, 0
+        if program:
+            sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+    except BrokenPipeError:
+        if not (program and stdout_closed()):
+            raise
+        _silence_stdout()
+        return EXIT_CLOSED_PIPE
+    if ended is not None:
+        raise ended
+    return code
+
+
+def _main(argv: Sequence[str], program: bool) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     setup_logging("WARNING" if args.quiet and args.log_level in ("DEBUG", "INFO")

@@ -27,6 +27,7 @@ from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.session import Session, open_buses
+from tdarc_hil.service.stopsignals import StopSignals
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,8 @@ class InProcessRun:
     sim_s: float
     #: The telemetry worker's final statistics (empty without telemetry).
     telemetry: dict[str, Any] = field(default_factory=dict)
+    #: The signal that stopped the run before its end (``stop``), or None.
+    signal: int | None = None
 
     @property
     def realtime_factor(self) -> float:
@@ -62,6 +65,7 @@ def run_in_process(
     bus: Literal["inprocess", "virtual"] = "inprocess",
     control: ControlServer | None = None,
     on_end: Callable[[RunRecorder], None] | None = None,
+    stop: StopSignals | None = None,
 ) -> InProcessRun:
     """Run daemon and emulator in lock-step for ``seconds`` of simulated time, armed.
 
@@ -79,6 +83,10 @@ def run_in_process(
     ``on_end(recorder)`` is called once the last cycle is recorded and the robot left safe,
     before the telemetry worker finishes its recording and the emulator stops (the demo
     hands its plots over there, to draw while those finish).
+
+    With ``stop`` (entered by the caller), a signal it notes ends the run after the cycle
+    under way, the orderly way: the robot left safe, the recording finished; ``on_end`` is
+    then not called and the result's ``signal`` names it.
     """
     from sim_joints.emulator import Emulator
 
@@ -114,17 +122,23 @@ def run_in_process(
     with emulator, session:
         daemon = session.daemon
         step = session.step if session.control is not None else daemon.step
-        while daemon.cycle < cycles:
-            step()
+        if stop is None:
+            while daemon.cycle < cycles:
+                step()
+        else:
+            while daemon.cycle < cycles and stop.signal is None:
+                step()
         session.shutdown()
         wall = time.perf_counter() - t0
-        if on_end is not None:
+        stopped_by = None if stop is None or daemon.cycle >= cycles else stop.signal
+        if on_end is not None and stopped_by is None:
             on_end(rec)
     tele = session.telemetry
     stats = {} if tele is None else {**session.telemetry_stats, "sink": tele.status()}
     if progress is not None:
         progress(seconds, seconds)
-    return InProcessRun(daemon, rec, wall, seconds, stats)
+    sim_s = seconds if stopped_by is None else daemon.cycle * cfg.period_s
+    return InProcessRun(daemon, rec, wall, sim_s, stats, stopped_by)
 
 
 def _opener(net: InProcessNetwork | None) -> Callable[[RobotConfig], list[CanBus]]:

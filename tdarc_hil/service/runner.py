@@ -5,24 +5,24 @@ bus load), then opens the run's :class:`~tdarc_hil.service.session.Session` (bus
 socket, telemetry, daemon: nothing is left half-started, and its shutdown order holds on every
 exit path), sets up real time and enters the loop DISARMED. systemd is told READY=1 once
 every board has been heard, WATCHDOG=1 from the loop while it keeps its schedule, STATUS= once
-a second and STOPPING=1 on the way out. SIGTERM and SIGINT disarm (zero, disabled torque
-frames last on every bus) and exit 0.
+a second and STOPPING=1 on the way out. Every terminating signal of
+:data:`~tdarc_hil.service.stopsignals.STOP_SIGNALS` (HUP, INT, QUIT, USR1, USR2, TERM), from
+the start of :func:`run` to its end, disarms (zero, disabled torque frames, then DISARM, last
+on every bus), closes the recording and exits 0; more of them change nothing.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import signal
-import types
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.bus import CanBus
 from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.base.outputs import check_output, write_text
 from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, SimulatedClock
@@ -32,6 +32,7 @@ from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
 from tdarc_hil.service.sdnotify import Notifier
 from tdarc_hil.service.session import Session
+from tdarc_hil.service.stopsignals import StopSignals
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
@@ -69,26 +70,6 @@ def check_startup(cfg: RobotConfig) -> None:
     check_bus_load(cfg)
 
 
-class _Stop:
-    """SIGTERM/SIGINT set a flag the loop checks once per cycle."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-
-    def __call__(self, signum: int, frame: types.FrameType | None) -> None:
-        self.signal = signum
-
-
-@contextlib.contextmanager
-def _signals(stop: _Stop) -> Iterator[None]:
-    old = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def run(
     cfg: RobotConfig,
     scenario: Scenario,
@@ -98,7 +79,15 @@ def run(
     sinks: Sequence[DaemonSink] = (),
 ) -> int:
     """Run the daemon until ``opts.seconds`` pass or a signal arrives; return the exit code."""
+    with StopSignals() as stop:  # from here on a signal is an orderly stop, even in start-up
+        return _run(cfg, scenario, opts, stop, buses, sinks)
+
+
+def _run(cfg: RobotConfig, scenario: Scenario, opts: RunOptions, stop: StopSignals,
+         buses: Sequence[CanBus] | None, sinks: Sequence[DaemonSink]) -> int:
     check_startup(cfg)
+    if opts.summary_path is not None:  # refused now, not after the run
+        check_output(opts.summary_path, what="--summary")
     notifier = Notifier()
     clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
     tracking = TrackingStats(cfg.joint_names) if opts.summary_path is not None else None
@@ -112,9 +101,7 @@ def run(
             rt = (RealtimeReport() if opts.lockstep else
                   setup_realtime(priority=opts.rt_priority, lock_memory=opts.lock_memory,
                                  cpus=opts.cpus))
-            stop = _Stop()
-            with _signals(stop):
-                code = _loop(session, opts, notifier, stop, rt)
+            code = _loop(session, opts, notifier, stop, rt)
     finally:
         notifier.stopping()
         notifier.close()
@@ -136,14 +123,14 @@ def _write_summary(path: Path, daemon: Daemon, rt: RealtimeReport,
         summary["tracking"] = {"running_cycles": tracking.samples, "joints": tracking.as_dict()}
     if tele is not None:
         summary["telemetry"] = tele.status()
-    path.write_text(json.dumps(summary, indent=1))
+    write_text(path, json.dumps(summary, indent=1), what="--summary")
 
 
 def _loop(
     session: Session,
     opts: RunOptions,
     notifier: Notifier,
-    stop: _Stop,
+    stop: StopSignals,
     rt: RealtimeReport,
 ) -> int:
     daemon = session.daemon
@@ -191,7 +178,8 @@ def _loop(
         # (the session would on its way out; here the log below follows it)
         session.shutdown()
     if stop.signal is not None:
-        log.info("signal %d: disarmed and stopping", stop.signal)
+        log.info("%s: disarmed and stopping (%d signal(s) received)", stop.name,
+                 stop.received)
     log.info("stopped after %d cycles, %d overruns, state %s", daemon.cycle, daemon.overruns,
              daemon.state.name)
     if stop.signal is None and daemon.state is DaemonState.FAULT:

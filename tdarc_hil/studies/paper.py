@@ -281,5 +281,10 @@ def plot_figure(
     axes[-1, 0].set_xlabel("t (s)")
     fig.suptitle(spec.title)
     fig.tight_layout()
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    from tdarc_hil.base.outputs import atomic_output
+
+    try:
+        with atomic_output(png, what="figure") as f:  # complete or not at all, no symlink
+            fig.savefig(f, dpi=110, format="png")
+    finally:
+        plt.close(fig)

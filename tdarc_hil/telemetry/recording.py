@@ -44,9 +44,12 @@ keeps what precedes it and says what was lost.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import math
+import os
 import struct
 import time
 from dataclasses import dataclass, field
@@ -249,9 +252,14 @@ class McapRunWriter:
         #: Unix time (ns) of loop time 0: log_time = epoch_ns + t_ns (see set_epoch)
         self.epoch_ns = 0
         try:
-            self._file: IO[bytes] = self.path.open("wb")
+            # never through a symbolic link (a dangling one included: ELOOP)
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW
+                         | os.O_CLOEXEC, 0o666)
         except OSError as err:
-            raise RecordingError(f"cannot write MCAP file {self.path}: {err.strerror}") from err
+            hint = (": it is a symbolic link, not followed (remove it or choose another path)"
+                    if err.errno == errno.ELOOP else f": {err.strerror}")
+            raise RecordingError(f"cannot write MCAP file {self.path}{hint}") from err
+        self._file: IO[bytes] = os.fdopen(fd, "wb")
         # no sequence numbers: every message carries its cycle
         self._w = McapWriter(self._file, library="tdarc-hil", message_index=False,
                              sequence=False,
@@ -377,15 +385,22 @@ class McapRunWriter:
                     "values_unrepresentable": self.unrepresentable, **(end or {})}
             self._w.add_metadata(META_END, {"json": json.dumps(body)})
             self._w.finish()
-        finally:
-            self._file.close()
+        except BaseException:
+            with contextlib.suppress(OSError):  # the error above is the one to tell
+                self._file.close()
+            raise
+        self._file.close()
         return dict(self.counts)
 
     def abandon(self) -> None:
         """Close the file without a summary (after an error); what was flushed stays."""
         if not self._closed:
             self._closed = True
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError as err:  # what is still buffered cannot be written (full disk)
+                log.warning("%s: closed without its last buffered bytes (%s)", self.path,
+                            err.strerror or err)
 
 
 # -- reader -------------------------------------------------------------------------------

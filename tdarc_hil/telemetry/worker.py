@@ -27,6 +27,7 @@ the daemon's process is gone (end of file on stdin); either way it finishes the 
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -448,11 +449,19 @@ class Worker:
         if self.mcap is not None and not finish:
             try:  # keep the file whole if the writer itself is fine
                 self.mcap.close({"error": "the telemetry worker failed (see its log)"})
+            except OSError as err:  # a full disk: said once, above, by worker_main
+                log.error("could not finish %s (%s); it keeps what was flushed",
+                          self.mcap.path, err.strerror or err)
+                self.mcap.abandon()
             except Exception:
                 log.exception("could not finish %s; it keeps what was flushed", self.mcap.path)
                 self.mcap.abandon()
         self.cycles.close()
         self.events.close()
+
+
+#: errno values of a full disk or file-size limit: the environment, said in one line.
+_NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 
 
 def _state_name(value: int) -> str:
@@ -517,7 +526,10 @@ def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
         where = f" {err.filename}" if err.filename else ""
         _send(stdout, PipeKind.ERROR, f"recording or publishing stopped:{where}"
                                       f" {err.strerror or err} ({type(err).__name__})")
-        log.exception("telemetry worker stopped")
+        if err.errno in _NO_ROOM:  # not a bug: no traceback
+            log.error("telemetry worker stopped:%s %s", where, err.strerror)
+        else:
+            log.exception("telemetry worker stopped")
         worker.close(finish=False)
         return 1
     except Exception:

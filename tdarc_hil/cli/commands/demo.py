@@ -1,4 +1,10 @@
-"""``tdarc-hil demo``: daemon and emulator in one process, lock-step, over in-process buses."""
+"""``tdarc-hil demo``: daemon and emulator in one process, lock-step, over in-process buses.
+
+A terminating signal (:data:`~tdarc_hil.service.stopsignals.STOP_SIGNALS`) ends the run after
+the cycle under way, the orderly way (the robot left safe, the recording finished, the plots'
+processes closed), with one line on stderr and exit 128 + its number (130 for Ctrl-C, 143 for
+SIGTERM); the report of a run cut short is not written.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +23,7 @@ from tdarc_hil.analysis.record import (
     phase_metrics,
 )
 from tdarc_hil.base.errors import ConfigError, MissingExtraError
+from tdarc_hil.base.outputs import check_output_dir, write_text
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import (
     add_robot_arguments,
@@ -29,6 +36,7 @@ from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.inprocess import InProcessRun, progress_bar, run_in_process
+from tdarc_hil.service.stopsignals import StopSignals, exit_code_for
 
 #: A run of at least two of these is a long run: its first and last are compared, s.
 LONG_RUN_MINUTE_S = 60.0
@@ -54,17 +62,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    with StopSignals() as stop:  # from the start: a signal in start-up is an orderly stop too
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: StopSignals) -> int:
     import sim_joints.emulator  # noqa: F401  (without mujoco: one line naming the extra)
 
     cfg, scenario = load_robot_and_scenario(args)
     seconds = scenario.duration_s if args.seconds is None else args.seconds
     if not seconds > 0:
         raise ConfigError(f"--seconds {seconds} must be > 0")
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+    out: Path = check_output_dir(args.out, what="--out")
     kinds = sorted({leg.controller.value for leg in cfg.legs})
     label = f"{scenario.name} {'/'.join(k.upper() for k in kinds)}"
     mcap = None if args.no_record else out / "run.mcap"
@@ -83,8 +92,17 @@ def run(args: argparse.Namespace) -> int:
             result = run_in_process(cfg, scenario, seconds, seed=args.seed,
                                     progress=progress_bar(label, quiet=args.quiet),
                                     telemetry=telemetry_options(args, record=mcap),
-                                    control=control, on_end=draw)
-        return _report(result, cfg, scenario, seconds, label, kinds, out, mcap, plots[0])
+                                    control=control, on_end=draw, stop=stop)
+        if result.signal is not None:
+            d = result.daemon
+            recording = "" if mcap is None else f", the recording {mcap} finished"
+            print(f"tdarc-hil demo: stopped by {stop.name} at cycle {d.cycle}"
+                  f" ({result.sim_s:.3f} s of {seconds:g} s simulated): the robot was left"
+                  f" safe (zero torque, DISARM){recording}; no report", file=sys.stderr)
+            return exit_code_for(result.signal)
+        code = _report(result, cfg, scenario, seconds, label, kinds, out, mcap, plots[0])
+    # a signal once the run was over: its report is written, the exit code still says so
+    return exit_code_for(stop.signal) if stop.signal is not None else code
 
 
 def _report(result: InProcessRun, cfg: RobotConfig, scenario: Scenario, seconds: float,
@@ -128,9 +146,9 @@ def _report(result: InProcessRun, cfg: RobotConfig, scenario: Scenario, seconds:
     except MissingExtraError as err:
         print(f"tdarc-hil demo: no plots: {err}", file=sys.stderr)
         pngs = []
-    (out / "report.md").write_text(header + "\n" + table + "\n"
-                                   + "".join(f"![{p.stem}]({p.name})\n" for p in pngs))
-    (out / "report.json").write_text(json.dumps({
+    write_text(out / "report.md", header + "\n" + table + "\n"
+               + "".join(f"![{p.stem}]({p.name})\n" for p in pngs), what="report")
+    write_text(out / "report.json", json.dumps({
         "scenario": scenario.name, "controllers": kinds, "seconds": seconds,
         "wall_s": result.wall_s, "cycles": d.cycle,
         "fault": None if d.fault is None else d.fault.message,
@@ -140,7 +158,7 @@ def _report(result: InProcessRun, cfg: RobotConfig, scenario: Scenario, seconds:
             "path": mcap.name, "bytes": mcap.stat().st_size,
             "messages": result.telemetry.get("mcap_counts", {}),
             "cycles_dropped": result.telemetry.get("ring_dropped", 0)},
-    }, indent=1))
+    }, indent=1), what="report")
     print(header)
     print(table)
     print(f"wrote {out / 'report.md'}, {out / 'report.json'} and"

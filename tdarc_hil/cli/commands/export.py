@@ -7,17 +7,22 @@
 - ``configs``: the robot config, the scenarios, the paper's figures and the above, as a tree.
 
 Existing files are not overwritten unless ``--force`` is given; nothing is written when one
-would be refused.
+would be refused. A symbolic link in DEST where a file goes (dangling or not) is refused, with
+or without ``--force``: never written through. Every file is written to a temporary name and
+renamed (:mod:`tdarc_hil.base.outputs`); a failure half-way (a full disk) removes the files
+this run created, so that a rerun starts from the same DEST.
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
+import contextlib
+import os
 import sys
 from pathlib import Path
 
-from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.base.errors import ConfigError, OutputError
+from tdarc_hil.base.outputs import no_symlink, write_bytes
 
 NAME = "export"
 HELP = "write the shipped systemd unit, Foxglove layout or configs to a folder"
@@ -67,19 +72,29 @@ def _plan(what: str, dest: Path) -> list[tuple[Path, Path | str]]:
 
 def run(args: argparse.Namespace) -> int:
     plan = _plan(args.what, args.dest)
+    for target, _ in plan:  # a link where a file goes: refused whatever --force says
+        no_symlink(target, what=f"export {args.what}:")
     if not args.force:
-        exists = [str(target) for target, _ in plan if target.exists()]
+        exists = [str(target) for target, _ in plan if os.path.lexists(target)]
         if exists:
             raise ConfigError(f"export {args.what}: {len(exists)} file(s) exist, first"
                               f" {exists[0]}: nothing written (--force overwrites)")
+    created: list[Path] = []  # files and folders this run made, removed if it fails
     try:
         for target, source in plan:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            if isinstance(source, str):
-                target.write_text(source)
-            else:
-                shutil.copyfile(source, target)
-    except OSError as err:
+            _make_folders(target.parent, created)
+            data = source.encode() if isinstance(source, str) else source.read_bytes()
+            new = not os.path.lexists(target)
+            write_bytes(target, data, what=f"export {args.what}:", overwrite=args.force)
+            if new:
+                created.append(target)
+    except (OSError, OutputError) as err:
+        for made in reversed(created):
+            with contextlib.suppress(OSError):
+                made.rmdir() if made.is_dir() and not made.is_symlink() else made.unlink()
+        if isinstance(err, OutputError):
+            raise OutputError(f"{err}; the {len(created)} file(s) and folder(s) it had"
+                              " created were removed") from err
         raise ConfigError(f"export {args.what} {args.dest}: {err.strerror}"
                           f" ({err.filename})") from err
     for target, _ in plan:
@@ -89,3 +104,14 @@ def run(args: argparse.Namespace) -> int:
               " put the config at /etc/tdarc-hil/ccub.toml (docs/commissioning.md)",
               file=sys.stderr)
     return 0
+
+
+def _make_folders(folder: Path, created: list[Path]) -> None:
+    """``folder`` and its missing parents, each noted in ``created`` (outermost first)."""
+    missing = []
+    while not os.path.lexists(folder):
+        missing.append(folder)
+        folder = folder.parent
+    for f in reversed(missing):
+        f.mkdir()
+        created.append(f)

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.base.outputs import check_output_dir, write_text
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.cli import argtypes
 from tdarc_hil.studies import paper
@@ -45,18 +45,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _run_figure(args: argparse.Namespace) -> int:
     source = args.scenarios or config_path(f"paper/{args.paper_command}.toml")
     spec = paper.load_figure(source)
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+    out: Path = check_output_dir(args.out, what="--out")
     t0 = time.perf_counter()
     results = paper.run_figure(spec)
     elapsed = time.perf_counter() - t0
     png = out / f"{args.paper_command}.png"
     table = paper.figure_table(results)
     paper.plot_figure(spec, results, png)
-    (out / f"{args.paper_command}.md").write_text(f"# {spec.title}\n\n{table}")
+    write_text(out / f"{args.paper_command}.md", f"# {spec.title}\n\n{table}", what="table")
     print(f"{spec.title} ({source})\n")
     print(table)
     print(f"simulated {len(results)} runs in {elapsed:.2f} s; wrote {png} and"

@@ -18,7 +18,8 @@ from tdarc_hil.analysis.record import (
     phase_spread,
     table_ii,
 )
-from tdarc_hil.base.errors import ConfigError, MissingExtraError, TdarcError
+from tdarc_hil.base.errors import MissingExtraError, TdarcError
+from tdarc_hil.base.outputs import check_output_dir
 from tdarc_hil.telemetry.recording import RecordedRun, read_run
 
 NAME = "report"
@@ -79,11 +80,8 @@ def _report(args: argparse.Namespace, plotter: Plotter) -> int:
     phases = analyse(rec)
     pngs: list[Path] = []
     if not args.no_plots and rec.recorder.n and rec.scenario is not None:
-        out: Path = args.out or args.mcap.with_name(args.mcap.stem + "-report")
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise ConfigError(f"--out {out}: cannot create the folder: {err.strerror}") from err
+        out: Path = check_output_dir(args.out or args.mcap.with_name(args.mcap.stem + "-report"),
+                                     what="--out")
         kinds = sorted({leg["controller"] for leg in rec.meta["legs"]})
         label = f"{rec.scenario.name} {'/'.join(k.upper() for k in kinds)}"
         try:
