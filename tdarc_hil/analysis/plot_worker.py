@@ -7,7 +7,7 @@ socket), and every process serves figures on its socket
 (:func:`tdarc_hil.analysis.plots.serve`) until the parent sends None or goes away; then it
 ends at once, without the interpreter's teardown, the first once the others have ended.
 
-The terminating signals of :data:`~tdarc_hil.service.stopsignals.STOP_SIGNALS` are ignored
+The terminating signals of :data:`~tdarc_hil.base.stopsignals.STOP_SIGNALS` are ignored
 (a Ctrl-C or a SIGTERM to the process group is the parent's to act on: it stops its run and
 closes these), and a parent that went away mid-answer ends a process quietly.
 """
@@ -21,7 +21,7 @@ import sys
 
 
 def main(argv: list[str]) -> int:
-    from tdarc_hil.service.stopsignals import STOP_SIGNALS
+    from tdarc_hil.base.stopsignals import STOP_SIGNALS
 
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)

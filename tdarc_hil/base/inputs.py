@@ -27,6 +27,7 @@ from __future__ import annotations
 import difflib
 import enum
 import errno
+import json
 import math
 import os
 import re
@@ -215,6 +216,40 @@ def read_toml(path: str | Path, *, what: str = "config") -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: {err}") from err
     except RecursionError as err:  # arrays nested thousands deep
         raise ConfigError(f"{path}: not valid TOML: nested too deep") from err
+
+
+#: The deepest nesting a JSON record of a file may have (the project's are 4 deep).
+MAX_JSON_DEPTH = 32
+
+
+def read_json(data: str | bytes, *, where: str, max_bytes: int = MAX_TEXT_BYTES) -> Any:
+    """Parse one JSON document from a file's record (an MCAP metadata record, a message):
+    every problem is one ConfigError naming ``where``: not UTF-8, not JSON, larger than
+    ``max_bytes``, nested deeper than :data:`MAX_JSON_DEPTH`."""
+    if len(data) > max_bytes:
+        raise ConfigError(f"{where}: {len(data)} bytes, more than {max_bytes}")
+    if isinstance(data, bytes):
+        try:
+            data = data.decode()
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"{where}: not UTF-8 (byte {err.start}): not JSON") from err
+    try:
+        value = json.loads(data)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{where}: not JSON: {err.msg} at character {err.pos}") from err
+    except RecursionError as err:
+        raise ConfigError(f"{where}: not JSON: nested too deep") from err
+    depth, stack = 0, [(value, 1)]
+    while stack:
+        item, level = stack.pop()
+        depth = max(depth, level)
+        if depth > MAX_JSON_DEPTH:
+            raise ConfigError(f"{where}: nested more than {MAX_JSON_DEPTH} deep")
+        if isinstance(item, dict):
+            stack.extend((v, level + 1) for v in item.values())
+        elif isinstance(item, list):
+            stack.extend((v, level + 1) for v in item)
+    return value
 
 
 def _number_problem(

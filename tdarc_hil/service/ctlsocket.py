@@ -52,6 +52,7 @@ import os
 import select
 import socket
 import stat
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -104,13 +105,52 @@ MAX_CLIENT_TIMEOUT_S = 3600.0
 Handler = Callable[[str], dict[str, Any]]
 
 
-def default_socket_path(robot: str) -> Path:
-    """``/run/tdarc-hil/<robot>.sock`` under systemd, else in ``$XDG_RUNTIME_DIR`` or /tmp."""
+def default_socket_path(robot: str, *, create: bool = False) -> Path:
+    """``/run/tdarc-hil/<robot>.sock`` under systemd, else in ``$XDG_RUNTIME_DIR`` or, without
+    one, in the private folder ``$TMPDIR/tdarc-hil-<uid>`` (``/tmp`` without ``TMPDIR``, as
+    ssh-agent; :func:`private_folder`: made 0700
+    with ``create``, refused when another user could have put or replaced what is in it)."""
     runtime = os.environ.get("RUNTIME_DIRECTORY")  # set by systemd's RuntimeDirectory=
     if runtime:
         return Path(runtime.split(":")[0]) / f"{robot}.sock"
-    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/tdarc-hil-{os.getuid()}"
-    return Path(base) / "tdarc-hil" / f"{robot}.sock"
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    base = Path(xdg) if xdg else private_folder(
+        Path(tempfile.gettempdir()) / f"tdarc-hil-{os.getuid()}", create=create)
+    return base / "tdarc-hil" / f"{robot}.sock"
+
+
+def private_folder(path: Path, *, create: bool) -> Path:
+    """``path`` as a folder only this user can change, as ssh-agent and tmux want theirs:
+    made 0700 if missing (with ``create``); refused, in one line naming the fix, when it is
+    a symbolic link or not a folder, is owned by another user, or is group- or
+    world-writable (anyone else could move the socket aside and answer in its place)."""
+    if create:
+        try:
+            os.mkdir(path, 0o700)
+        except FileExistsError:
+            pass
+        except OSError as err:
+            raise ConfigError(f"control socket folder {path}: cannot create it:"
+                              f" {err.strerror}") from err
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return path  # nothing to trust yet: the client's request finds no socket
+    except OSError as err:
+        raise ConfigError(f"control socket folder {path}: cannot check it: {err.strerror}"
+                          ) from err
+    fix = (f"remove it (rm -r {path}) or set XDG_RUNTIME_DIR to a private folder,"
+           " or pass --control-socket")
+    if not stat.S_ISDIR(st.st_mode):
+        kind = "a symbolic link" if stat.S_ISLNK(st.st_mode) else "not a folder"
+        raise ConfigError(f"control socket folder {path} is {kind}: refused; {fix}")
+    if st.st_uid != os.getuid():
+        raise ConfigError(f"control socket folder {path} is owned by uid {st.st_uid}, not by"
+                          f" this user (uid {os.getuid()}): refused; {fix}")
+    if st.st_mode & 0o022:
+        raise ConfigError(f"control socket folder {path} has mode {stat.S_IMODE(st.st_mode):04o}:"
+                          f" others may write in it: refused; chmod 700 {path}, or {fix}")
+    return path
 
 
 def _encode(reply: dict[str, Any]) -> bytes:

@@ -21,13 +21,13 @@ from typing import Any, Literal
 
 from drivers.bus import CanBus, InProcessNetwork, daemon_filters
 from tdarc_hil.analysis.record import RunRecorder
+from tdarc_hil.base.stopsignals import StopSignals
 from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonSink, OnCycle
 from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.session import Session, open_buses
-from tdarc_hil.service.stopsignals import StopSignals
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 log = logging.getLogger(__name__)

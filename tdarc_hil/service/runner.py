@@ -6,7 +6,7 @@ socket, telemetry, daemon: nothing is left half-started, and its shutdown order 
 exit path), sets up real time and enters the loop DISARMED. systemd is told READY=1 once
 every board has been heard, WATCHDOG=1 from the loop while it keeps its schedule, STATUS= once
 a second and STOPPING=1 on the way out. Every terminating signal of
-:data:`~tdarc_hil.service.stopsignals.STOP_SIGNALS` (HUP, INT, QUIT, USR1, USR2, TERM), from
+:data:`~tdarc_hil.base.stopsignals.STOP_SIGNALS` (HUP, INT, QUIT, USR1, USR2, TERM), from
 the start of :func:`run` to its end, disarms (zero, disabled torque frames, then DISARM, last
 on every bus), closes the recording and exits 0; more of them change nothing.
 """
@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 from drivers.bus import CanBus
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.outputs import check_output, write_text
+from tdarc_hil.base.stopsignals import StopSignals
 from tdarc_hil.loop.daemon import Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock, SimulatedClock
@@ -32,7 +33,6 @@ from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
 from tdarc_hil.service.sdnotify import Notifier
 from tdarc_hil.service.session import Session
-from tdarc_hil.service.stopsignals import StopSignals
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink

@@ -46,12 +46,14 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import io
 import json
 import logging
 import math
 import os
 import struct
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -62,7 +64,7 @@ from numpy.typing import NDArray
 
 from drivers.protocol import SCALES
 from tdarc_hil.analysis.record import RunRecorder
-from tdarc_hil.base.errors import RecordingError
+from tdarc_hil.base.errors import ConfigError, RecordingError
 from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.model.config import JointTable
 from tdarc_hil.model.scenario import Scenario
@@ -475,44 +477,223 @@ class _Scan:
     problems: list[str] = field(default_factory=list)
 
 
-def _metadata(out: _Scan, name: str, metadata: dict[str, str]) -> None:
+#: The largest chunk the reader decompresses, whatever the file says: a chunk declaring more
+#: is refused before any of it is decompressed, one that turns out larger as soon as it
+#: passes its declared size (the writer's chunks are 64-130 KiB; other writers' 1-4 MiB).
+MAX_CHUNK_BYTES = 16 << 20
+#: All chunks of a file decompress to at most this many times its size (plus one chunk):
+#: the recordings compress about 3:1, a zstd bomb 1000:1 and more.
+MAX_EXPANSION = 64
+#: The largest JSON record (metadata, event message) read.
+MAX_JSON_RECORD_BYTES = 1 << 20
+#: The most legs and joints a recording's tdarc.run may describe.
+MAX_LEGS = 16
+MAX_JOINTS = 64
+
+
+class _ChunkError(Exception):
+    """One chunk cannot be used: why, in a sentence."""
+
+
+class _BudgetError(_ChunkError):
+    """The file's chunks decompress to more than :data:`MAX_EXPANSION` times its size."""
+
+
+def _decompress(chunk: Any, limit: int) -> bytes:
+    """A chunk's records, at most ``limit`` bytes decompressed, streamed (a frame without a
+    content size is never trusted: it is read ``limit + 1`` bytes at most)."""
+    if chunk.compression == "":
+        return bytes(chunk.data)
+    if chunk.compression == "zstd":
+        reader = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True)
+        parts: list[bytes] = []
+        got = 0
+        while got <= limit:
+            part = reader.read(min(1 << 20, limit + 1 - got))
+            if not part:
+                break
+            parts.append(part)
+            got += len(part)
+        return b"".join(parts)
+    if chunk.compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError as err:
+            raise _ChunkError("lz4-compressed, and the lz4 package is not installed") from err
+        out: bytes = lz4.frame.LZ4FrameDecompressor().decompress(bytes(chunk.data),
+                                                                 max_length=limit + 1)
+        return out
+    raise _ChunkError(f"compression {chunk.compression[:20]!r} is unknown")
+
+
+def _chunk_records(chunk: Any, budget: int) -> list[Any]:
+    """The schema, channel and message records of one chunk, or _ChunkError: beyond the cap
+    or the budget, not decompressible, another size than declared, a CRC mismatch."""
+    declared = int(chunk.uncompressed_size)
+    if declared > MAX_CHUNK_BYTES:
+        raise _ChunkError(f"declares {declared} bytes decompressed, beyond the reader's cap"
+                          f" of {MAX_CHUNK_BYTES} a chunk; not decompressed")
+    if declared > budget:
+        raise _BudgetError(f"declares {declared} bytes decompressed, beyond the {budget} left"
+                           f" of {MAX_EXPANSION} x the file's size (a compression bomb?)")
+    try:
+        data = _decompress(chunk, declared)
+    except (zstandard.ZstdError, RuntimeError, ValueError) as err:
+        raise _ChunkError(f"does not decompress ({type(err).__name__}: {err})") from err
+    if len(data) != declared:
+        more = "more" if len(data) > declared else f"{len(data)},"
+        raise _ChunkError(f"decompresses to {more} bytes than the {declared} it declares")
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise _ChunkError(f"CRC mismatch: {crc:08x}, the chunk says"
+                            f" {chunk.uncompressed_crc:08x} (damaged)")
+    return _chunk_parse(data)
+
+
+def _chunk_parse(data: bytes) -> list[Any]:
+    """The schema, channel and message records in a chunk's decompressed bytes."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+
+    stream = ReadDataStream(io.BytesIO(data))
+    records: list[Any] = []
+    try:
+        while stream.count < len(data):
+            opcode = stream.read1()
+            length = stream.read8()
+            if opcode == 0:  # reserved: never a record (a run of zeros, say)
+                raise _ChunkError(f"holds an invalid record (opcode 0) at byte {stream.count - 9}")
+            if length > len(data) - stream.count:
+                raise _ChunkError(f"a record of {length} bytes runs past the chunk's end")
+            if opcode == Opcode.CHANNEL:
+                records.append(Channel.read(stream))
+            elif opcode == Opcode.MESSAGE:
+                records.append(Message.read(stream, length))
+            elif opcode == Opcode.SCHEMA:
+                records.append(Schema.read(stream))
+            else:
+                stream.read(length)
+    except _damage_errors() as err:
+        raise _ChunkError(f"holds a malformed record ({type(err).__name__})") from err
+    return records
+
+
+def _json_record(name: str, metadata: dict[str, str], where: str) -> Any:
+    from tdarc_hil.base.inputs import read_json
+
+    if "json" not in metadata:
+        raise ConfigError(f"{where}: {name}: no key \"json\"")
+    return read_json(metadata["json"], where=f"{where}: {name}", max_bytes=MAX_JSON_RECORD_BYTES)
+
+
+def check_run_meta(meta: Any, where: str) -> dict[str, Any]:
+    """The ``tdarc.run`` record through the strict reader: what the reader and ``report``
+    use of it must be there with its type (robot, legs with their names, controllers and
+    joints, joint_names the legs' joints in order); one ConfigError line otherwise."""
+    from tdarc_hil.base.inputs import NAME_RE, Table, fmt_value
+
+    top = Table(meta, where)
+    top.name("robot")
+    names: list[str] = []
+    for leg in top.tables("legs", max_count=MAX_LEGS,
+                          hint="the run's legs, each with name, controller and joints"):
+        leg.name("name")
+        leg.string("controller", max_len=32)
+        joints = leg.get("joints")
+        if (not isinstance(joints, list) or not joints or len(joints) > MAX_JOINTS
+                or not all(isinstance(j, str) and NAME_RE.fullmatch(j) for j in joints)):
+            raise leg.error("joints", f"must be a list of 1 to {MAX_JOINTS} joint names")
+        names += joints
+    joint_names = top.get("joint_names")
+    if joint_names != names:
+        raise ConfigError(f"{where}: joint_names = {fmt_value(joint_names)}: must be the legs'"
+                          f" joints in order, {fmt_value(names)}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{where}: joint_names = {fmt_value(names)}: a joint is named twice")
+    if "scenario" in meta and not isinstance(meta["scenario"], dict):
+        raise top.error("scenario", "must be a table")
+    return dict(meta)
+
+
+def _metadata(out: _Scan, name: str, metadata: dict[str, str], where: str) -> None:
+    from tdarc_hil.base.inputs import Table
+
     if name == META_RUN:
-        out.meta = json.loads(metadata["json"])
+        out.meta = check_run_meta(_json_record(name, metadata, where), f"{where}: {name}")
     elif name == META_END:
-        out.end = json.loads(metadata["json"])
+        end = Table(_json_record(name, metadata, where), f"{where}: {name}")
+        messages = end.get("messages", {})
+        if not isinstance(messages, dict) or not all(
+                isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool)
+                for k, v in messages.items()):
+            raise end.error("messages", "must be a table of message counts")
+        end.integer("cycles_dropped", 0, ge=0)
+        end.integer("values_unrepresentable", 0, ge=0)
+        out.end = dict(end._data)
     elif name == META_TIME:
-        out.epoch_ns = int(json.loads(metadata["json"])["epoch_ns"])
+        out.epoch_ns = Table(_json_record(name, metadata, where),
+                             f"{where}: {name}").integer("epoch_ns", ge=0, le=2**63 - 1)
 
 
-def _scan(f: IO[bytes], size: int) -> _Scan:
+def _take(out: _Scan, rec: Any, where: str) -> None:
+    """One record of the file (or of one of its chunks) into ``out``."""
     from mcap.records import Channel, Footer, Message, Metadata, Schema, Statistics
+
+    if isinstance(rec, Message):
+        topic = out.channels.get(rec.channel_id)
+        if topic is not None:
+            out.raw[topic].append(rec.data)
+    elif isinstance(rec, Channel):
+        if rec.id not in out.channels:
+            out.channels[rec.id] = rec.topic
+            out.encodings[rec.topic] = (rec.message_encoding, out.schemas.get(rec.schema_id, ""))
+            out.definitions[rec.topic] = out.schema_data.get(rec.schema_id, b"")
+            out.raw.setdefault(rec.topic, [])
+    elif isinstance(rec, Schema):
+        out.schemas[rec.id] = rec.name
+        out.schema_data[rec.id] = bytes(rec.data)
+    elif isinstance(rec, Metadata):
+        _metadata(out, rec.name, rec.metadata, where)
+    elif isinstance(rec, Statistics):
+        out.stats = rec
+    elif isinstance(rec, Footer):
+        out.complete = True
+
+
+def _scan(f: IO[bytes], size: int, where: str) -> _Scan:
+    from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
 
     out = _Scan()
-    reader = StreamReader(f, record_size_limit=max(size, 1 << 20))
+    reader = StreamReader(f, record_size_limit=max(size, 1 << 20), emit_chunks=True)
+    budget = MAX_EXPANSION * size + MAX_CHUNK_BYTES  # all chunks, decompressed
+    chunks = 0
     try:
-        for rec in reader.records:
-            if isinstance(rec, Message):
-                topic = out.channels.get(rec.channel_id)
-                if topic is not None:
-                    out.raw[topic].append(rec.data)
-            elif isinstance(rec, Channel):
-                if rec.id not in out.channels:
-                    out.channels[rec.id] = rec.topic
-                    out.encodings[rec.topic] = (rec.message_encoding,
-                                                out.schemas.get(rec.schema_id, ""))
-                    out.definitions[rec.topic] = out.schema_data.get(rec.schema_id, b"")
-                    out.raw.setdefault(rec.topic, [])
-            elif isinstance(rec, Schema):
-                out.schemas[rec.id] = rec.name
-                out.schema_data[rec.id] = bytes(rec.data)
-            elif isinstance(rec, Metadata):
-                _metadata(out, rec.name, rec.metadata)
-            elif isinstance(rec, Statistics):
-                out.stats = rec
-            elif isinstance(rec, Footer):
-                out.complete = True
+        for item in reader.records:
+            if not isinstance(item, Chunk):
+                _take(out, item, where)
+                continue
+            chunks += 1
+            declared = int(item.uncompressed_size)
+            spent = declared if declared <= min(MAX_CHUNK_BYTES, budget) else 0
+            try:
+                inner = _chunk_records(item, budget)
+            except _ChunkError as bad:
+                budget -= spent  # decompressed, even if refused then
+                out.problems.append(f"chunk {chunks} (ending at byte {f.tell()}) {bad}:"
+                                    " its messages are left out")
+                if isinstance(bad, _BudgetError):
+                    out.problems.append("the rest of the file is not read")
+                    break
+                continue
+            budget -= spent
+            for rec in inner:
+                _take(out, rec, where)
     except _damage_errors() as err:
+        if isinstance(err, ConfigError):
+            raise
         out.problems.append(
             f"file damaged or truncated near byte {f.tell()} of {size}"
             f" ({type(err).__name__}{': ' + str(err) if str(err) else ''}): the writer did"
@@ -532,7 +713,6 @@ def read_run(path: str | Path) -> RecordedRun:
     RecordingError
         The file cannot be opened, is not MCAP, or holds no ``tdarc.run`` metadata.
     """
-    from tdarc_hil.base.errors import ConfigError
     from tdarc_hil.base.inputs import check_file
 
     path = Path(path)
@@ -542,7 +722,9 @@ def read_run(path: str | Path) -> RecordedRun:
         raise RecordingError(str(err)) from err
     try:
         with path.open("rb") as f:
-            sc = _scan(f, path.stat().st_size)
+            sc = _scan(f, path.stat().st_size, str(path))
+    except ConfigError as err:  # a metadata record the strict reader refused
+        raise RecordingError(str(err)) from err
     except OSError as err:
         raise RecordingError(f"cannot read {path}: {err.strerror}") from err
     problems = sc.problems
@@ -578,7 +760,49 @@ def read_run(path: str | Path) -> RecordedRun:
 
 
 def _loads(msgs: list[bytes]) -> list[dict[str, Any]]:
-    return [json.loads(m) for m in msgs]
+    """JSON messages of the per-cycle channels of the first recordings: one bad one is a
+    ConfigError (the per-cycle data cannot be trusted then)."""
+    from tdarc_hil.base.inputs import read_json
+
+    out = [read_json(m, where=f"message {i}", max_bytes=MAX_JSON_RECORD_BYTES)
+           for i, m in enumerate(msgs)]
+    if not all(isinstance(m, dict) for m in out):
+        raise ConfigError("a JSON message is not an object")
+    return out
+
+
+#: The fields of the event channels that are used, and their types.
+_EVENT_FIELDS: dict[str, dict[str, type]] = {
+    "state_changes": {"cycle": int, "state": str, "why": str},
+    "faults": {"cycle": int, "reason": str, "message": str},
+    "status": {"cycle": int},
+}
+
+
+def _events(topic: str, msgs: list[bytes], problems: list[str]) -> list[dict[str, Any]]:
+    """The JSON event messages of ``topic`` through the strict reader: a message that is not
+    a JSON object with its fields (:data:`_EVENT_FIELDS`) is left out, and said once."""
+    from tdarc_hil.base.inputs import read_json
+
+    fields = _EVENT_FIELDS[topic.rsplit("/", 1)[-1]]
+    out: list[dict[str, Any]] = []
+    bad: list[str] = []
+    for i, raw in enumerate(msgs):
+        try:
+            m = read_json(raw, where=f"{topic} message {i}", max_bytes=MAX_JSON_RECORD_BYTES)
+        except ConfigError as err:
+            bad.append(str(err))
+            continue
+        if not isinstance(m, dict) or not all(
+                isinstance(m.get(k), t) and not isinstance(m.get(k), bool)
+                for k, t in fields.items()):
+            bad.append(f"{topic} message {i}: not an object with"
+                       f" {', '.join(f'{k} ({t.__name__})' for k, t in fields.items())}")
+            continue
+        out.append(m)
+    if bad:
+        problems.append(f"{len(bad)} message(s) on {topic} left out, the first: {bad[0]}")
+    return out
 
 
 @dataclass
@@ -722,7 +946,8 @@ def _assemble(
             col = _columns_cdr(robot, legs, raw, definitions)
         else:
             col = _columns_json(robot, legs, raw)
-    except ValueError as err:  # ConfigError too: names the recorded meta cannot type
+    except (ValueError, KeyError, TypeError) as err:  # ConfigError too: names the
+        # recorded meta cannot type; a JSON message of the first recordings without a field
         raise RecordingError(f"{path}: a per-cycle message does not match its schema: {err}"
                              ) from err
     common = col.timing_cycle
@@ -768,9 +993,10 @@ def _assemble(
     return RecordedRun(
         path=path, meta=meta, recorder=rec, scenario=scenario, counts=counts,
         summary_counts=summary_counts, end=end, complete=complete, problems=problems,
-        state_changes=_loads(raw.get(topic_state_changes(robot), [])),
-        faults=_loads(raw.get(topic_faults(robot), [])),
-        statuses=_loads(raw.get(topic_status(robot), [])),
+        state_changes=_events(topic_state_changes(robot),
+                              raw.get(topic_state_changes(robot), []), problems),
+        faults=_events(topic_faults(robot), raw.get(topic_faults(robot), []), problems),
+        statuses=_events(topic_status(robot), raw.get(topic_status(robot), []), problems),
         cycles=common,
     )
 

@@ -58,6 +58,9 @@ class ShmRing:
             if capacity < 2 or capacity & (capacity - 1):
                 raise RingError(f"ring capacity {capacity} must be a power of two >= 2")
             size = HEADER_BYTES + capacity * dtype.itemsize
+            from tdarc_hil.base.stopsignals import start_resource_tracker
+
+            start_resource_tracker()  # before the segment registers with it
             self._shm = shared_memory.SharedMemory(create=True, size=size)
         else:
             try:

@@ -22,7 +22,9 @@ affinity if that is restricted), opens the MCAP file and the Zenoh session, repo
 It stops when the loop's side marks the rings finished (after draining them completely) or when
 the daemon's process is gone (end of file on stdin); either way it finishes the MCAP file
 (summary and index) and reports ``DONE`` with its statistics. A failure is reported as
-``ERROR`` with the traceback, and exit code 1.
+``ERROR`` with the traceback, and exit code 1. The terminating signals that stop the daemon
+(:data:`~tdarc_hil.base.stopsignals.STOP_SIGNALS`) are ignored here: the daemon, which
+gets them too when they go to the process group, finishes the worker in its own shutdown.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import logging
 import os
 import pickle
 import select
+import signal
 import sys
 import time
 import traceback
@@ -504,6 +507,10 @@ def _read_spec(stream: IO[bytes]) -> WorkerSpec:
 
 def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     """The worker process (see the module docstring); returns its exit code."""
+    from tdarc_hil.base.stopsignals import STOP_SIGNALS
+
+    for s in STOP_SIGNALS:  # a Ctrl-C or systemd's stop to the process group is the
+        signal.signal(s, signal.SIG_IGN)  # daemon's to act on: it finishes this worker
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
     spec = _read_spec(stdin)

@@ -1,6 +1,6 @@
 """``tdarc-hil demo``: daemon and emulator in one process, lock-step, over in-process buses.
 
-A terminating signal (:data:`~tdarc_hil.service.stopsignals.STOP_SIGNALS`) ends the run after
+A terminating signal (:data:`~tdarc_hil.base.stopsignals.STOP_SIGNALS`) ends the run after
 the cycle under way, the orderly way (the robot left safe, the recording finished, the plots'
 processes closed), with one line on stderr and exit 128 + its number (130 for Ctrl-C, 143 for
 SIGTERM); the report of a run cut short is not written.
@@ -24,6 +24,7 @@ from tdarc_hil.analysis.record import (
 )
 from tdarc_hil.base.errors import ConfigError, MissingExtraError
 from tdarc_hil.base.outputs import check_output_dir, write_text
+from tdarc_hil.base.stopsignals import StopSignals, exit_code_for
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import (
     add_robot_arguments,
@@ -36,7 +37,6 @@ from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.inprocess import InProcessRun, progress_bar, run_in_process
-from tdarc_hil.service.stopsignals import StopSignals, exit_code_for
 
 #: A run of at least two of these is a long run: its first and last are compared, s.
 LONG_RUN_MINUTE_S = 60.0

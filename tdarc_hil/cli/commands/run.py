@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--rt-priority {args.rt_priority} must be in 0..99")
     argtypes.check_spin(args.spin_us, cfg.period_s)
     sock = None if args.no_control_socket else (
-        args.control_socket or default_socket_path(cfg.name))
+        args.control_socket or default_socket_path(cfg.name, create=True))
     opts = runner.RunOptions(
         seconds=args.seconds, arm=args.arm, lockstep=args.lockstep, control_socket=sock,
         summary_path=args.summary, rt_priority=args.rt_priority, lock_memory=args.mlockall,

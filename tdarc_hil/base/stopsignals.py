@@ -29,7 +29,7 @@ import types
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["STOP_SIGNALS", "StopSignals", "exit_code_for"]
+__all__ = ["STOP_SIGNALS", "StopSignals", "exit_code_for", "start_resource_tracker"]
 
 #: Ends a run the orderly way (module docstring), in the order of their numbers.
 STOP_SIGNALS: tuple[signal.Signals, ...] = (
@@ -91,3 +91,23 @@ class StopSignals:
         for s, old in self._old.items():
             signal.signal(s, old if old is not None else signal.SIG_DFL)
         self._old.clear()
+
+
+def start_resource_tracker() -> None:
+    """Start :mod:`multiprocessing`'s resource tracker (the shared-memory rings' janitor) with
+    :data:`STOP_SIGNALS` ignored: it is in the process group, and ignores only SIGINT and
+    SIGTERM itself, so a SIGHUP to the group would end it and its relaunch print
+    tracebacks. A tracker already running is left as it is."""
+    from multiprocessing import resource_tracker
+
+    old: dict[signal.Signals, _Handler] = {}
+    try:
+        for s in STOP_SIGNALS:
+            old[s] = signal.signal(s, signal.SIG_IGN)  # inherited across its exec
+    except ValueError:  # not the main thread: started as it is
+        pass
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
