@@ -61,7 +61,11 @@ class ShmRing:
             from tdarc_hil.base.stopsignals import start_resource_tracker
 
             start_resource_tracker()  # before the segment registers with it
-            self._shm = shared_memory.SharedMemory(create=True, size=size)
+            try:
+                self._shm = shared_memory.SharedMemory(create=True, size=size)
+            except OSError as err:  # /dev/shm full, a file-size limit
+                raise RingError(f"shared-memory ring of {size} bytes cannot be made:"
+                                f" {err.strerror} (is /dev/shm full?)") from err
         else:
             try:
                 self._shm = shared_memory.SharedMemory(name=name)
