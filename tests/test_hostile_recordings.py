@@ -54,7 +54,7 @@ def _make_chunk(inner: list[object]) -> Chunk:
     b = RecordBuilder()
     for rec in inner:
         rec.write(b)  # type: ignore[attr-defined]
-    data = bytes(b.end())
+    data = bytes(b.end())  # type: ignore[no-untyped-call]
     return Chunk(compression="zstd", data=zstandard.compress(data), message_start_time=0,
                  message_end_time=0, uncompressed_crc=zlib.crc32(data),
                  uncompressed_size=len(data))
@@ -64,7 +64,7 @@ def _write(records: list[object], path: Path) -> Path:
     b = RecordBuilder()
     for rec in records:
         rec.write(b)  # type: ignore[attr-defined]
-    path.write_bytes(MAGIC + bytes(b.end()) + MAGIC)
+    path.write_bytes(MAGIC + bytes(b.end()) + MAGIC)  # type: ignore[no-untyped-call]
     return path
 
 

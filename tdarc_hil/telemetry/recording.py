@@ -517,7 +517,7 @@ def _decompress(chunk: Any, limit: int) -> bytes:
         return b"".join(parts)
     if chunk.compression == "lz4":
         try:
-            import lz4.frame
+            import lz4.frame  # type: ignore[import-untyped]
         except ImportError as err:
             raise _ChunkError("lz4-compressed, and the lz4 package is not installed") from err
         out: bytes = lz4.frame.LZ4FrameDecompressor().decompress(bytes(chunk.data),

@@ -20,6 +20,7 @@ import can
 
 from drivers import protocol as p
 from sim_joints.emulator import Emulator
+from tdarc_hil.base.errors import DecodeError
 from tdarc_hil.cli.main import main
 from tests.helpers.robot import scenario, virtual_robot
 
@@ -36,7 +37,7 @@ def _listen(channel: str, frames: collections.deque[tuple[int, str]], seen: thre
                 continue
             try:
                 frame = p.decode(msg.arbitration_id, bytes(msg.data))
-            except p.DecodeError:
+            except DecodeError:
                 continue
             if isinstance(frame, p.SyncFrame | p.CommandFrame | p.TorqueFrame):
                 frames.append((msg.arbitration_id, bytes(msg.data).hex()))
