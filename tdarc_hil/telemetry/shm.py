@@ -58,7 +58,14 @@ class ShmRing:
             if capacity < 2 or capacity & (capacity - 1):
                 raise RingError(f"ring capacity {capacity} must be a power of two >= 2")
             size = HEADER_BYTES + capacity * dtype.itemsize
-            self._shm = shared_memory.SharedMemory(create=True, size=size)
+            from tdarc_hil.base.stopsignals import start_resource_tracker
+
+            start_resource_tracker()  # before the segment registers with it
+            try:
+                self._shm = shared_memory.SharedMemory(create=True, size=size)
+            except OSError as err:  # /dev/shm full, a file-size limit
+                raise RingError(f"shared-memory ring of {size} bytes cannot be made:"
+                                f" {err.strerror} (is /dev/shm full?)") from err
         else:
             try:
                 self._shm = shared_memory.SharedMemory(name=name)

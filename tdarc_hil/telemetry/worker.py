@@ -22,16 +22,20 @@ affinity if that is restricted), opens the MCAP file and the Zenoh session, repo
 It stops when the loop's side marks the rings finished (after draining them completely) or when
 the daemon's process is gone (end of file on stdin); either way it finishes the MCAP file
 (summary and index) and reports ``DONE`` with its statistics. A failure is reported as
-``ERROR`` with the traceback, and exit code 1.
+``ERROR`` with the traceback, and exit code 1. The terminating signals that stop the daemon
+(:data:`~tdarc_hil.base.stopsignals.STOP_SIGNALS`) are ignored here: the daemon, which
+gets them too when they go to the process group, finishes the worker in its own shutdown.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 import pickle
 import select
+import signal
 import sys
 import time
 import traceback
@@ -448,11 +452,19 @@ class Worker:
         if self.mcap is not None and not finish:
             try:  # keep the file whole if the writer itself is fine
                 self.mcap.close({"error": "the telemetry worker failed (see its log)"})
+            except OSError as err:  # a full disk: said once, above, by worker_main
+                log.error("could not finish %s (%s); it keeps what was flushed",
+                          self.mcap.path, err.strerror or err)
+                self.mcap.abandon()
             except Exception:
                 log.exception("could not finish %s; it keeps what was flushed", self.mcap.path)
                 self.mcap.abandon()
         self.cycles.close()
         self.events.close()
+
+
+#: errno values of a full disk or file-size limit: the environment, said in one line.
+_NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 
 
 def _state_name(value: int) -> str:
@@ -495,6 +507,10 @@ def _read_spec(stream: IO[bytes]) -> WorkerSpec:
 
 def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     """The worker process (see the module docstring); returns its exit code."""
+    from tdarc_hil.base.stopsignals import STOP_SIGNALS
+
+    for s in STOP_SIGNALS:  # a Ctrl-C or systemd's stop to the process group is the
+        signal.signal(s, signal.SIG_IGN)  # daemon's to act on: it finishes this worker
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
     spec = _read_spec(stdin)
@@ -517,7 +533,10 @@ def worker_main(stdin: IO[bytes], stdout: IO[bytes]) -> int:
         where = f" {err.filename}" if err.filename else ""
         _send(stdout, PipeKind.ERROR, f"recording or publishing stopped:{where}"
                                       f" {err.strerror or err} ({type(err).__name__})")
-        log.exception("telemetry worker stopped")
+        if err.errno in _NO_ROOM:  # not a bug: no traceback
+            log.error("telemetry worker stopped:%s %s", where, err.strerror)
+        else:
+            log.exception("telemetry worker stopped")
         worker.close(finish=False)
         return 1
     except Exception:
