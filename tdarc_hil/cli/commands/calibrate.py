@@ -50,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as err:
         raise SweepError(f"SPEC {args.spec!r}: {err}") from err
     spec = calibrate.load_calibration_spec(path)
-    out: Path = args.out or Path("out/calibrate") / spec.name
+    from tdarc_hil.base.outputs import check_output_dir
+
+    out: Path = check_output_dir(args.out or Path("out/calibrate") / spec.name, what="--out")
     t0, load0 = time.time(), os.getloadavg()
 
     def say(text: str) -> None:

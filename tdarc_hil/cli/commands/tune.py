@@ -93,9 +93,11 @@ def study_runner(workers: int | None, out: Path,
 
 def write_report(out: Path, markdown: str, data: Mapping[str, Any], as_json: bool) -> None:
     """report.md and report.json into ``out``, and one of them to stdout."""
-    (out / "report.md").write_text(markdown, encoding="utf-8")
-    (out / "report.json").write_text(json.dumps(data, indent=1, default=str) + "\n",
-                                     encoding="utf-8")
+    from tdarc_hil.base.outputs import write_text
+
+    write_text(out / "report.md", markdown, what="the study's report")
+    write_text(out / "report.json", json.dumps(data, indent=1, default=str) + "\n",
+               what="the study's numbers")
     if as_json:
         json.dump(data, sys.stdout, default=str)
         sys.stdout.write("\n")
@@ -115,7 +117,9 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as err:
         raise SweepError(f"SPEC {args.spec!r}: {err}") from err
     spec = tune.load_tune_spec(path)
-    out: Path = args.out or Path("out/tune") / spec.name
+    from tdarc_hil.base.outputs import check_output_dir
+
+    out: Path = check_output_dir(args.out or Path("out/tune") / spec.name, what="--out")
     t0, load0 = time.time(), os.getloadavg()
 
     def say(text: str) -> None:
