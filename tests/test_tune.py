@@ -260,3 +260,11 @@ def test_a_calibration_searches_the_plant_only(tmp_path: Path) -> None:
     with pytest.raises(SweepError, match=r"search\.controller\.kp: a calibration searches"
                                          r" \[plant\] parameters only"):
         calibrate.load_calibration_spec(path)
+
+
+def test_a_bad_mid_run_scenario_is_refused_at_load(tmp_path: Path) -> None:
+    text = SMALL.format(max_rms_dtau=40.0).replace(
+        "robust_seconds = 0.6", 'robust_seconds = 0.6\nmidrun_scenario = "s9"\nmidrun_seconds = 1')
+    path = write(tmp_path, text)
+    with pytest.raises(SweepError, match="s9"):
+        tune.load_tune_spec(path)

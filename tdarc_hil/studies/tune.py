@@ -153,22 +153,18 @@ _STUDY_SETS = ("controller", "seed", "seconds", "scenario", "config", "transient
 
 
 def load_tune_spec(path: str | Path) -> TuneSpec:
-    """Read and check a study spec; SweepError naming the file, key and value. The runs of
-    every phase are validated too (:func:`train_specs` of the search spaces' first draws and
-    the variations), so a bad parameter is refused before anything runs."""
+    """Read and check a study spec; SweepError naming the file, key and value. Every training
+    run, every variation and the mid-run scenario go through the emulator kind's checks too,
+    so that a bad parameter is refused before anything runs, not after an hour of it."""
     try:
         spec = _load(path)
-    except ConfigError as err:
-        raise SweepError(str(err)) from err
-    # every law's first candidate and every variation, through the emulator kind's checks
-    try:
         for law in spec.laws:
-            sw.spec_of_rows(spec.source, f"{spec.name}-check", "emulator",
-                            [_train_rows(spec, law)[0]], metrics=("windows",))
+            train_spec(spec, law)
+            first = candidates(spec, law)[0]
             for var in spec.variations:
-                sw.spec_of_rows(spec.source, f"{spec.name}-check", "emulator",
-                                [{**_base(spec, law, spec.heldout_seeds[0], 1.0),
-                                  **var.params}], metrics=("windows",))
+                robust_spec(spec, law, first, var)
+            if spec.midrun_scenario:
+                midrun_spec(spec, law, first)
     except ConfigError as err:
         raise SweepError(str(err)) from err
     return spec
