@@ -672,6 +672,8 @@ def report_markdown(result: StudyResult, command: str, conditions: str) -> str:
                 + f"{_ci(r['lower_share'], 3)} |")
     for ref, per_law in tab["versus"].items():
         lines += ["", f"## Each law against {ref} (paired over the held-out seeds)", "",
+                  f"The law's leg RMS error minus {ref}'s, seed by seed: negative (verdict"
+                  " lower) where the law tracks better.", "",
                   "| law | window | leg RMS error difference (deg) | verdict |",
                   "|---|---|---|---|"]
         for law, ws in per_law.items():
@@ -680,7 +682,8 @@ def report_markdown(result: StudyResult, command: str, conditions: str) -> str:
     if tab["robust"]:
         lines += ["", "## Robustness: the winners under plant and scenario changes", "",
                   f"{spec.robust_seconds:g} s runs on the held-out seeds; leg RMS error (deg) over"
-                  " the whole run, and the difference from tdc-robust-fixed (paired).", "",
+                  " the whole run, and the law's minus tdc-robust-fixed's, seed by seed"
+                  " (negative, verdict lower: the law tracks better).", "",
                   "| variation | law | RMS error (deg) | vs tdc-robust-fixed | verdict | faults |",
                   "|---|---|---|---|---|---|"]
         for var, per_law in tab["robust"].items():
