@@ -181,6 +181,7 @@ class BusStats:
     tx_dropped: int = 0  #: frames refused because the transmit queue was full (ENOBUFS)
     rx_frames: int = 0  #: data frames returned by recv / drain
     rx_ignored: int = 0  #: RTR and extended-id frames dropped
+    rx_filtered: int = 0  #: frames the software filters refused (python-can's virtual bus)
     error_frames: int = 0  #: SocketCAN error frames seen
     bus_off: int = 0  #: bus-off events
     lost_arbitration: int = 0  #: error frames reporting lost arbitration
@@ -228,8 +229,11 @@ def interpret_error_frame(
 
 
 def daemon_filters(node_ids: Iterable[int]) -> list[CanFilter]:
-    """Receive filters of the daemon on one bus: STATE, HEARTBEAT and EMCY of its boards."""
-    filters = []
+    """Receive filters of the daemon on one bus: STATE, HEARTBEAT and EMCY of its boards,
+    and the master's own frames (SYNC, COMMAND, TORQUE of any leg slot): own frames are not
+    echoed, so one that arrives was sent by another master, which the daemon must see."""
+    filters = [CanFilter(p.SYNC_ID), CanFilter(p.COMMAND_ID),
+               CanFilter(p.TORQUE_BASE, CAN_SFF_MASK & ~(p.MAX_LEG_SLOTS - 1))]
     for node in node_ids:
         if not p.NODE_ID_MIN <= node <= p.NODE_ID_MAX:
             raise ConfigError(
@@ -388,6 +392,13 @@ class CanBus(metaclass=_BusMeta):
     def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
         """Return the next data frame, waiting at most ``timeout_s`` (0: poll), or None."""
 
+    def link_frames(self) -> int | None:
+        """Every frame the bus has carried so far as far as this host can tell (others' and
+        this bus's own, whatever the receive filters took), or None where it cannot: what
+        tells a flooded bus from a silent board. Not for the 1 kHz path (SocketCAN: a read
+        of the interface's statistics in sysfs)."""
+        return None
+
     def fileno(self) -> int | None:
         """The file descriptor a caller may ``select`` on, or None where there is none."""
         return None
@@ -454,6 +465,15 @@ class CanBus(metaclass=_BusMeta):
 # --------------------------------------------------------------------------------------
 
 
+def sysfs_link_frames(channel: str) -> int | None:
+    """The frames interface ``channel`` has received (``statistics/rx_packets``: on vcan
+    every frame sent on it, on a CAN controller every frame of other nodes), or None."""
+    try:
+        return int((SYSFS_NET / channel / "statistics" / "rx_packets").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 class RawSocketBus(CanBus):
     """SocketCAN through a nonblocking ``AF_CAN`` / ``CAN_RAW`` socket.
 
@@ -497,6 +517,9 @@ class RawSocketBus(CanBus):
         self._fileno = sock.fileno()
         log.debug("opened raw CAN socket on %s with %s filters", channel,
                   "no" if filters is None else len(filters))
+
+    def link_frames(self) -> int | None:
+        return sysfs_link_frames(self.channel)
 
     def fileno(self) -> int:
         """The socket's file descriptor, for a caller's own select / poll."""
@@ -774,7 +797,15 @@ class PythonCanBus(CanBus):
         ):
             self.stats.rx_frames += 1
             return RxFrame(msg.arbitration_id, bytes(msg.data), stamp_ns)
+        else:
+            self.stats.rx_filtered += 1
         return None
+
+    def link_frames(self) -> int | None:
+        if self.interface == "socketcan":
+            return sysfs_link_frames(self.channel)
+        st = self.stats  # virtual: every other bus's frame comes through recv, filtered here
+        return st.rx_frames + st.rx_ignored + st.rx_filtered + st.tx_frames
 
     def _next_message(self, deadline_ns: int) -> Any:
         """python-can's next message, waiting until ``deadline_ns`` at most, or None: with a
@@ -806,12 +837,13 @@ Service = Callable[[], None]
 class _Medium:
     """One channel of an :class:`InProcessNetwork`: the buses attached to it."""
 
-    __slots__ = ("buses", "name", "serving")
+    __slots__ = ("buses", "name", "sent", "serving")
 
     def __init__(self, name: str) -> None:
         self.name = name
         self.buses: list[InProcessBus] = []
         self.serving = False
+        self.sent = 0  #: frames sent on the channel, by any bus
 
 
 class InProcessNetwork:
@@ -919,6 +951,7 @@ class InProcessBus(CanBus):
         if type(data) is not bytes:
             data = bytes(data)  # a caller's bytearray must not change under the receiver
         frame = (can_id, data)
+        self._medium.sent += 1
         delivered = True
         for peer in self._peers:
             accept = peer._accept
@@ -983,6 +1016,9 @@ class InProcessBus(CanBus):
         if not self._queue:
             self._serve_peers()
         return bool(self._queue)
+
+    def link_frames(self) -> int | None:
+        return self._medium.sent
 
     def pending(self) -> int:
         """Frames queued for this bus."""

@@ -345,6 +345,8 @@ def test_error_counters_are_recorded() -> None:
 
 def test_filters_for_each_side() -> None:
     assert b.daemon_filters([1, 3]) == [
+        # the master's frames: only another master's arrive (own frames are not echoed)
+        CanFilter(0x080), CanFilter(0x000), CanFilter(0x200, 0x7F0),
         CanFilter(0x181), CanFilter(0x701), CanFilter(0x081),
         CanFilter(0x183), CanFilter(0x703), CanFilter(0x083),
     ]

@@ -180,13 +180,13 @@ def test_fault_resets_gains_and_history_and_needs_an_explicit_clear(r: Rig) -> N
 
 
 def test_rearming_after_a_clear_is_bumpless(r: Rig) -> None:
-    r.boards.status = p.StatusBits(0)
-    r.cycle(q_rad=0.2)
+    r.boards.status = p.StatusBits(0)  # every joint at 0.04 rad: within every range
+    r.cycle(q_rad=0.04)
     r.daemon.request("arm")
     r.boards.status = p.StatusBits.ENABLED
-    r.cycle(q_rad=0.2)
+    r.cycle(q_rad=0.04)
     assert state(r) is DaemonState.RUNNING
-    first = [torque_frames(r.cycle(q_rad=0.2)) for _ in range(5)]
+    first = [torque_frames(r.cycle(q_rad=0.04)) for _ in range(5)]
     # robot at rest at its measured pose: the trajectory starts there, no step in torque
     assert all(abs(x) < 0.05 for ts in first for t in ts for x in t.tau_nm)
 

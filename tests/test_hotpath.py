@@ -76,30 +76,50 @@ class Buffers:
     dq: list[float] = field(default_factory=lambda: [7.0, 7.0, 7.0])
     stamp_ns: list[int] = field(default_factory=lambda: [-1, -1, -1])
     status: list[int] = field(default_factory=lambda: [99, 99, 99])
+    # the plausibility bounds: by default wider than anything the wire can carry
+    q_lo: list[float] = field(default_factory=lambda: [-10.0] * 3)
+    q_hi: list[float] = field(default_factory=lambda: [10.0] * 3)
+    dq_lim: list[float] = field(default_factory=lambda: [100.0] * 3)
+    jitter_s: float = 1.0
+    jump_rad: float = 100.0
+    need_bits: int = 0
 
     def copy(self) -> Buffers:
         return Buffers(list(self.heard), list(self.fresh), list(self.q), list(self.dq),
-                       list(self.stamp_ns), list(self.status))
+                       list(self.stamp_ns), list(self.status), self.q_lo, self.q_hi,
+                       self.dq_lim, self.jitter_s, self.jump_rad, self.need_bits)
+
+    def bounds(self) -> tuple[Any, ...]:
+        """take_states' last arguments."""
+        return (self.q_lo, self.q_hi, self.dq_lim, self.jitter_s, self.jump_rad,
+                self.need_bits)
 
     def state(self) -> tuple[object, ...]:
         return (self.heard, self.fresh, _bits(self.q), _bits(self.dq), self.stamp_ns,
                 self.status)
 
 
-def common_case(frame: tuple[int, bytes, int], counter: int, b: Buffers) -> bool:
+def common_case(frame: tuple[int, bytes, int], counter: int, b: Buffers, rx_ns: int) -> bool:
     """The daemon's common case of a received frame, by the protocol's decoder: a STATE frame
     that decodes, of a node of the leg already heard and not yet fresh, answering ``counter``
-    with neither fault bit set."""
+    with neither fault bit set and every bit of ``need_bits``, plausible (the daemon's
+    ``_implausible``: position in range, speed within its limit, a move since the last
+    sample that the limit explains)."""
     can_id, data, _ = frame
     if not p.STATE_BASE + p.NODE_ID_MIN <= can_id <= p.STATE_BASE + p.NODE_ID_MAX:
         return False
     try:
-        node, _, _, echoed, bits = p.parse_state_fields(can_id, data)
+        node, q, dq, echoed, bits = p.parse_state_fields(can_id, data)
     except DecodeError:
         return False
     slot = NODES.get(node)
-    return (slot is not None and echoed == counter and not bits & hotpath.STATUS_BAD
-            and b.heard[slot] and not b.fresh[slot])
+    if not (slot is not None and echoed == counter and not bits & hotpath.STATUS_BAD
+            and bits & b.need_bits == b.need_bits and b.heard[slot] and not b.fresh[slot]):
+        return False
+    limit = b.dq_lim[slot]
+    bound = limit * ((rx_ns - b.stamp_ns[slot]) * 1e-9 + b.jitter_s) + b.jump_rad
+    return (b.q_lo[slot] <= q <= b.q_hi[slot] and abs(dq) <= limit
+            and abs(q - b.q[slot]) <= bound)
 
 
 @st.composite
@@ -143,11 +163,11 @@ def _take_all(take: Callable[..., int], frames: list[tuple[int, bytes, int]], co
     while True:
         before = b.copy()
         j = take(frames, i, counter, NODES, rx_ns, b.q, b.dq, b.stamp_ns, b.status, b.fresh,
-                 b.heard)
+                 b.heard, *b.bounds())
         assert i <= j <= len(frames)
         # every frame taken was the common case, and wrote its decoded fields to its slot
         for frame in frames[i:j]:
-            assert common_case(frame, counter, before)
+            assert common_case(frame, counter, before, rx_ns)
             node, q, dq, _, bits = p.parse_state_fields(frame[0], frame[1])
             slot = NODES[node]
             before.fresh[slot] = True
@@ -156,7 +176,7 @@ def _take_all(take: Callable[..., int], frames: list[tuple[int, bytes, int]], co
         assert b.state() == before.state()
         if j == len(frames):
             return stops
-        assert not common_case(frames[j], counter, b)  # the frame it stopped at is not
+        assert not common_case(frames[j], counter, b, rx_ns)  # the frame it stopped at is not
         stops.append(j)
         i = j + 1
 
@@ -169,9 +189,19 @@ def test_take_states_takes_exactly_the_common_case_in_order(data: st.DataObject)
     heard = data.draw(st.lists(st.booleans(), min_size=3, max_size=3))
     fresh = data.draw(st.lists(st.booleans(), min_size=3, max_size=3))
     rx_ns = data.draw(st.integers(0, 1 << 62))
+    # the cCub knee's bounds with their margins, or none to speak of
+    narrow = data.draw(st.booleans())
+    q = data.draw(st.lists(st.integers(-(1 << 23), (1 << 23) - 1).map(lambda r: r * 1e-6),
+                           min_size=3, max_size=3))
+    stamps = data.draw(st.lists(st.integers(-1, 1 << 62), min_size=3, max_size=3))
+    need_bits = data.draw(st.sampled_from([0, 1]))
     results = []
     for take in TAKE:
-        b = Buffers(list(heard), list(fresh))
+        b = Buffers(list(heard), list(fresh), list(q), stamp_ns=list(stamps),
+                    need_bits=need_bits)
+        if narrow:
+            b.q_lo, b.q_hi, b.dq_lim = [-2.1] * 3, [0.15] * 3, [15.0] * 3
+            b.jitter_s, b.jump_rad = 1e-3, 0.02
         results.append((_take_all(take, frames, counter, b, rx_ns), b.state()))
     assert all(r == results[0] for r in results)  # compiled and interpreted alike
 
@@ -192,17 +222,30 @@ def test_take_states_reaches_every_exception_to_the_common_case() -> None:
         "duplicate": ok,
         "not heard": p.make_state_frame(3, 0.0, 0.0, counter, 0),
     }
+    bounded = {  # the knee's bounds with their margins; its last sample -0.125 rad at 41 ns
+        "position below its range": p.make_state_frame(2, -2.2, 0.0, counter, 1),
+        "position above its range": p.make_state_frame(2, 0.35, 0.0, counter, 1),
+        "velocity beyond its limit": p.make_state_frame(2, -0.125, -15.002, counter, 1),
+        "a jump its speed cannot explain": p.make_state_frame(2, -0.089, 0.0, counter, 1),
+        "a jump down": p.make_state_frame(2, -0.161, 0.0, counter, 1),
+        "disabled while running": p.make_state_frame(2, -0.125, 0.0, counter, 0),
+    }
     for take in TAKE:
-        for why, frame in cases.items():
+        for why, frame in [*cases.items(), *bounded.items()]:
             b = Buffers(heard=[True, True, False], fresh=[False, False, False])
+            if why in bounded:
+                b.q_lo, b.q_hi, b.dq_lim = [-2.1] * 3, [0.3] * 3, [15.0] * 3
+                b.jitter_s, b.jump_rad, b.need_bits = 1e-3, 0.02, 1
+                b.q[:2], b.stamp_ns[:2] = [0.25, -0.125], [41, 41]  # a move of 0.035 rad allowed
+            stamp1 = b.stamp_ns[1]
             frames = [(*ok, 5), (*frame, 5), (*state, 5)]
             assert take(frames, 0, counter, NODES, 42, b.q, b.dq, b.stamp_ns, b.status,
-                        b.fresh, b.heard) == 1, why
-            assert b.fresh == [True, False, False] and b.stamp_ns == [42, -1, -1], why
+                        b.fresh, b.heard, *b.bounds()) == 1, why
+            assert b.fresh == [True, False, False] and b.stamp_ns == [42, stamp1, -1], why
             assert (b.q[0], b.dq[0], b.status[0]) == (0.25, -1.5, 1), why
             # from the next frame on it goes on: the second joint's frame is taken
             assert take(frames, 2, counter, NODES, 43, b.q, b.dq, b.stamp_ns, b.status,
-                        b.fresh, b.heard) == 3, why
+                        b.fresh, b.heard, *b.bounds()) == 3, why
             assert (b.q[1], b.dq[1], b.stamp_ns[1]) == (-0.125, 3.0, 43), why
 
 
@@ -215,7 +258,7 @@ def test_take_states_decodes_the_extremes_of_position_and_velocity() -> None:
         for take in TAKE:
             b = Buffers(heard=[True] * 3, fresh=[False] * 3)
             assert take([(*frame, 0)], 0, counter, NODES, 0, b.q, b.dq, b.stamp_ns, b.status,
-                        b.fresh, b.heard) == 1
+                        b.fresh, b.heard, *b.bounds()) == 1
             assert _bits([b.q[0], b.dq[0]]) == _bits([q, dq]), (q_raw, dq_raw)
 
 

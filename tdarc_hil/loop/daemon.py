@@ -96,6 +96,12 @@ LOCKSTEP_REPLY_TIMEOUT_S = 2.0
 _BAD_STATUS = int(p.StatusBits.FAULT | p.StatusBits.WATCHDOG)
 _WATCHDOG = int(p.StatusBits.WATCHDOG)
 _ENABLED = int(p.StatusBits.ENABLED)
+#: Cycles between two marks of each bus's traffic (what a stale fault's hint compares with).
+_LOAD_MARK_CYCLES = 100
+#: A bus carrying more than this many times its own traffic (SYNC, replies, TORQUE,
+#: heartbeats), or the daemon receiving more frames that are not replies than replies, is
+#: called flooded in a stale fault's message.
+_FLOOD_FACTOR = 2.0
 #: The newest cycles whose timing a control-socket answer reports (the summary reports all).
 STATUS_TIMING_CYCLES = 1000
 _new_tuple = tuple.__new__
@@ -133,6 +139,10 @@ class FaultReason(enum.IntEnum):
     NON_FINITE = 7
     ARM_TIMEOUT = 8
     CLOCK = 9
+    IMPLAUSIBLE_FEEDBACK = 10  # a received position, velocity or jump beyond its bound
+    DUPLICATE_NODE = 11  # two STATE frames of one node for one SYNC, with different values
+    ANOTHER_MASTER = 12  # a SYNC, COMMAND or TORQUE frame that this daemon did not send
+    BOARD_DISABLED = 13  # a board reports itself disabled while the daemon is RUNNING
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,9 +193,14 @@ class Leg:
     status: list[int]  # the last StatusBits of each joint, as an int
     fresh: list[bool]  # replied to this cycle's SYNC
     n_fresh: int  # how many have (a plain count: cheaper than reducing the list each time)
-    heard: list[bool]  # any state frame ever
+    heard: list[bool]  # any plausible state frame ever
     board_state: list[p.BoardState | None]
     tau_cmd: list[float]  # the command framed while enabled
+    # the plausibility bounds of a received sample (:meth:`Daemon._implausible`), per joint:
+    # the position range with its margin, the speed limit with its margin
+    q_lo: list[float] = field(default_factory=list)
+    q_hi: list[float] = field(default_factory=list)
+    dq_lim: list[float] = field(default_factory=list)
     last_sample_ns: int = -1
     counters: FrameCounters = field(default_factory=FrameCounters)
 
@@ -352,6 +367,8 @@ class Daemon:
         self.period_ns = round(cfg.period_s * 1e9)
         self.reply_deadline_ns = round(cfg.bus.reply_deadline_s * 1e9)
         self.stale_ns = cfg.safety.stale_periods * self.period_ns
+        #: the jump check's margin, and the receipt jitter it allows for: one period (s)
+        self.jump_margin_rad, self._jitter_s = cfg.safety.jump_margin_rad, self.period_ns * 1e-9
         self.arm_timeout_ns = round(cfg.safety.arm_timeout_s * 1e9)
         self._lockstep_timeout_s = lockstep_reply_timeout_s
         # the control parameters were built (and checked) once, with the config
@@ -394,6 +411,9 @@ class Daemon:
         self.state_changes: list[tuple[int, DaemonState, str]] = []
         self._bus_error_reported: set[str] = set()
         self.latency, self.gc_policy = self._discipline(gc_policy)
+        #: per leg: (cycle, frames the link carried, frames not replies) at the last two marks
+        self._load_marks = [[self._load_mark(leg)] * 2 for leg in self.legs]
+        self._next_mark = 0
         log.info("control kernel: %s", _kernel.WHY)
 
     # -- construction -------------------------------------------------------------------
@@ -441,6 +461,9 @@ class Daemon:
             status=[0] * n, fresh=[False] * n, n_fresh=0,
             heard=[False] * n, board_state=[None] * n,
             tau_cmd=[0.0] * n,
+            q_lo=[j.q_min_rad - self.cfg.safety.position_margin_rad for j in leg.joints],
+            q_hi=[j.q_max_rad + self.cfg.safety.position_margin_rad for j in leg.joints],
+            dq_lim=[j.dq_max_rad_s + self.cfg.safety.velocity_margin_rad_s for j in leg.joints],
         )
 
     # -- commands (control socket, CLI, tests) --------------------------------------------
@@ -648,6 +671,9 @@ class Daemon:
         except DecodeError:
             leg.counters.decode_errors += 1
             return
+        if isinstance(msg, p.SyncFrame | p.CommandFrame | p.TorqueFrame):
+            self._another_master(leg, frame.can_id, msg)
+            return
         slot = leg.node_slot.get(getattr(msg, "node_id", -1))
         if slot is None or not isinstance(msg, p.HeartbeatFrame | p.EmcyFrame):
             leg.counters.unexpected_frames += 1
@@ -656,14 +682,84 @@ class Daemon:
         else:
             self._on_emcy(leg, slot, msg)
 
+    def _another_master(self, leg: Leg, can_id: int,
+                        msg: p.SyncFrame | p.CommandFrame | p.TorqueFrame) -> None:
+        """A frame only a master sends, which this daemon did not (its own are not echoed):
+        a fault in every state; the boards are disarmed unless they should be running, since
+        the other master may have enabled them."""
+        leg.counters.unexpected_frames += 1
+        if isinstance(msg, p.CommandFrame):
+            what = f"COMMAND {msg.command.name} (node {msg.node_id or 'all'})"
+        elif isinstance(msg, p.SyncFrame):
+            what = f"SYNC {msg.counter}"
+        else:
+            what = (f"TORQUE {'enabled' if msg.enable else 'disabled'} for slot {msg.leg_slot}"
+                    f" ({', '.join(f'{t:g}' for t in msg.tau_nm)} N m)")
+        was_active = self._board_should_run()
+        self.raise_fault(FaultReason.ANOTHER_MASTER,
+                         f"leg {leg.cfg.name!r}: a {what} frame (id 0x{can_id:03x}) on"
+                         f" {leg.cfg.channel} that this daemon did not send: another master"
+                         " on the bus")
+        if not was_active and self.cfg.safety.fault_torque is not FaultTorque.ZERO:
+            self._command_all(p.Command.DISARM)  # (raise_fault sent it with "zero")
+
+    def _implausible(self, leg: Leg, slot: int, q_rad: float, dq_rad_s: float, now_ns: int,
+                     jump: bool) -> str:
+        """What is implausible in a received sample of joint ``slot``, or "": a position
+        beyond the joint's range and its margin, a speed beyond its limit and margin, or
+        (``jump``) a move since the joint's last accepted sample that its speed limit
+        cannot explain (:class:`~tdarc_hil.model.config.SafetyConfig`)."""
+        safety = self.cfg.safety
+        joint = leg.cfg.joints[slot]
+        where = (f"joint {joint.name!r} (board {joint.node_id} on {leg.cfg.channel}):"
+                 " received")
+        if not leg.q_lo[slot] <= q_rad <= leg.q_hi[slot]:  # NaN included
+            return (f"{where} position {q_rad:.6f} rad outside [{joint.q_min_rad:g},"
+                    f" {joint.q_max_rad:g}] rad by more than its margin"
+                    f" {safety.position_margin_rad:g} rad")
+        if not abs(dq_rad_s) <= leg.dq_lim[slot]:
+            return (f"{where} velocity {dq_rad_s:.3f} rad/s beyond +-{joint.dq_max_rad_s:g}"
+                    f" rad/s by more than its margin {safety.velocity_margin_rad_s:g} rad/s")
+        if jump and leg.heard[slot]:
+            dt_s = (now_ns - leg.stamp_ns[slot]) * 1e-9
+            bound = leg.dq_lim[slot] * (dt_s + self._jitter_s) + self.jump_margin_rad
+            moved = q_rad - leg.q[slot]
+            if not abs(moved) <= bound:
+                return (f"{where} position {q_rad:.6f} rad, {moved:+.6f} rad from its last"
+                        f" sample {dt_s * 1e3:.1f} ms before: more than the {bound:.6f} rad"
+                        f" its speed limit allows ({leg.dq_lim[slot]:g} rad/s x"
+                        f" ({dt_s * 1e3:.1f} + {self._jitter_s * 1e3:g}) ms +"
+                        f" {self.jump_margin_rad:g} rad)")
+        return ""
+
     def _on_state(
         self, leg: Leg, slot: int, q_rad: float, dq_rad_s: float, echoed: int, bits: int,
         counter: int, now_ns: int,
     ) -> None:
+        """A STATE frame of this leg's board ``slot`` that the hot path did not take: first
+        contact, late, a duplicate, fault or disabled bits, or an implausible value."""
         leg.counters.state_frames += 1
+        joint = leg.cfg.joints[slot]
+        current = echoed == counter
+        if current and leg.fresh[slot]:  # a second reply to this SYNC
+            leg.counters.duplicate_frames += 1
+            if q_rad != leg.q[slot] or dq_rad_s != leg.dq[slot]:
+                self.raise_fault(
+                    FaultReason.DUPLICATE_NODE,
+                    f"joint {joint.name!r}: two boards answer as node {joint.node_id} on"
+                    f" {leg.cfg.channel}: SYNC {counter} answered with {leg.q[slot]:.6f} rad,"
+                    f" {leg.dq[slot]:.3f} rad/s and {q_rad:.6f} rad, {dq_rad_s:.3f} rad/s")
+            return
+        # a late frame is an older sample: its range and speed are checked, not its jump
+        problem = self._implausible(leg, slot, q_rad, dq_rad_s, now_ns, current)
+        if problem:
+            # never taken: not heard, not fresh, not its status bits; in FAULT only refused
+            self.raise_fault(FaultReason.IMPLAUSIBLE_FEEDBACK, problem)
+            return
         if not leg.heard[slot]:
             leg.heard[slot] = True
             leg.stamp_ns[slot] = now_ns  # its age counts from the first frame heard
+            leg.q[slot], leg.dq[slot] = q_rad, dq_rad_s  # what later jumps are measured from
         leg.status[slot] = bits
         if bits & _BAD_STATUS and self._board_should_run():
             watchdog = bool(bits & _WATCHDOG)
@@ -672,10 +768,15 @@ class Daemon:
                 f"board of joint {leg.names[slot]!r} reports"
                 f" {'watchdog timeout' if watchdog else 'a fault'} in its state frame",
             )
-        if echoed != counter:
+        elif current and not bits & _ENABLED and self.state is DaemonState.RUNNING:
+            # (a late reply may predate the ARM: only this SYNC's says what the board is now)
+            self.raise_fault(
+                FaultReason.BOARD_DISABLED,
+                f"board of joint {joint.name!r} (node {joint.node_id} on {leg.cfg.channel})"
+                f" reports itself disabled (status 0x{bits:02x}) while the daemon is RUNNING:"
+                " disarmed by another master, or reset?")
+        if not current:
             leg.counters.late_frames += 1
-        elif leg.fresh[slot]:
-            leg.counters.duplicate_frames += 1
         else:
             leg.fresh[slot] = True
             leg.n_fresh += 1
@@ -755,6 +856,9 @@ class Daemon:
         place in the order, goes through :meth:`_frame`."""
         rx_ns = None
         take = _hot.take_states
+        jitter_s, jump_rad = self._jitter_s, self.jump_margin_rad
+        # while RUNNING a reply must say its board is enabled (else _on_state faults)
+        need_bits = _ENABLED if self.state is DaemonState.RUNNING else 0
         for leg in self.legs:
             try:
                 frames = leg.bus.drain()
@@ -769,11 +873,12 @@ class Daemon:
             rx_ns = self.clock.now_ns()
             node_slot, q, dq, stamp_ns = leg.node_slot, leg.q, leg.dq, leg.stamp_ns
             status, fresh, heard = leg.status, leg.fresh, leg.heard
+            q_lo, q_hi, dq_lim = leg.q_lo, leg.q_hi, leg.dq_lim
             i, n = 0, len(frames)
             while True:
                 # the common case of a run of frames in one call; then the one that is not
                 j = take(frames, i, counter, node_slot, rx_ns, q, dq, stamp_ns, status, fresh,
-                         heard)
+                         heard, q_lo, q_hi, dq_lim, jitter_s, jump_rad, need_bits)
                 if j != i:
                     leg.counters.state_frames += j - i  # _on_state's common case
                     leg.n_fresh += j - i
@@ -861,6 +966,8 @@ class Daemon:
         if self.latency is not None:
             self.latency.end_cycle(self.cycle, self.deadline_ns, wake, self.clock.now_ns(),
                                    self.t_start_ns)
+        if self.cycle >= self._next_mark:
+            self._mark_loads()
         self._advance(self.clock.now_ns())
         self._evaluate_ahead()
 
@@ -871,7 +978,7 @@ class Daemon:
         first = _hot.first_stale(self.legs, now_ns, stale_ns)
         if first < 0:
             return  # none is stale (a joint never heard has the oldest stamp of all)
-        for leg in self.legs[first:]:
+        for index, leg in enumerate(self.legs[first:], first):
             if now_ns - min(leg.stamp_ns) <= stale_ns:
                 continue  # none is stale (a joint never heard has the oldest stamp of all)
             for i, (heard, stamp_ns) in enumerate(zip(leg.heard, leg.stamp_ns, strict=True)):
@@ -883,10 +990,44 @@ class Daemon:
                     self.raise_fault(
                         FaultReason.STALE_FEEDBACK,
                         f"joint {leg.names[i]!r} feedback stale: {age / 1e6:.1f} ms old,"
-                        f" limit {self.stale_ns / 1e6:.1f} ms (board {node} on"
-                        f" {leg.cfg.channel} silent?)",
+                        f" limit {self.stale_ns / 1e6:.1f} ms ({self._stale_hint(index, node)})",
                     )
                     return
+
+    def _load_mark(self, leg: Leg) -> tuple[int, int | None, int]:
+        """(cycle, frames its bus carried, frames the daemon received that were not replies)."""
+        c = leg.counters
+        return (self.cycle, leg.bus.link_frames(),
+                c.late_frames + c.duplicate_frames + c.unexpected_frames + c.decode_errors)
+
+    def _mark_loads(self) -> None:
+        """After the torque, every :data:`_LOAD_MARK_CYCLES` cycles: each bus's traffic, the
+        two newest marks kept (what :meth:`_stale_hint` compares with)."""
+        self._next_mark = self.cycle + _LOAD_MARK_CYCLES
+        for leg, marks in zip(self.legs, self._load_marks, strict=True):
+            marks[0], marks[1] = marks[1], self._load_mark(leg)
+
+    def _stale_hint(self, index: int, node: int) -> str:
+        """A stale joint's likely cause: its bus flooded (what it carried, and what the daemon
+        received that was not a reply, since the newest mark at least a staleness window
+        old, against the bus's own traffic), else its board silent."""
+        leg = self.legs[index]
+        marks = self._load_marks[index]
+        mark = marks[1] if self.cycle - marks[1][0] >= self.cfg.safety.stale_periods else marks[0]
+        cycle0, link0, others0 = mark
+        now_cycle, link, others = self._load_mark(leg)
+        cycles = max(1, now_cycle - cycle0)
+        n = len(leg.names)
+        own = 2 + n + n * self.cfg.period_s / self.cfg.boards.heartbeat_period_s
+        carried = None if link is None or link0 is None else link - link0
+        foreign = others - others0
+        if (carried is not None and carried > _FLOOD_FACTOR * own * cycles) or foreign > n * cycles:
+            seen = ("" if carried is None else
+                    f"{carried} frames on it in the last {cycles} cycles, {carried / cycles:.0f}"
+                    f" a cycle where its own traffic is {own:.1f}; ")
+            return (f"bus {leg.cfg.channel} flooded: {seen}{foreign} frames received that were"
+                    f" not replies; board {node} may be answering unheard")
+        return f"board {node} on {leg.cfg.channel} silent?"
 
     def _control(self, sample_ns: int) -> None:
         """This cycle's command of every leg, by state."""

@@ -6,7 +6,8 @@ native integers and doubles:
 
 - :func:`take_states`: the drain's STATE frames, parsed and checked into the leg's flat
   lists (position, velocity, receipt stamp, status bits, fresh), as long as each frame is the
-  common case (a joint already heard, healthy, answering this SYNC for the first time); it
+  common case (a joint already heard, healthy, enabled while RUNNING, answering this SYNC for
+  the first time, with a plausible position, velocity and move since its last sample); it
   stops at the first frame that is not and says where, and the daemon takes that one frame
   through its general path (decode errors, late and duplicate frames, first contact, a board's
   fault bits, any other frame) before it calls again from the next one. The frames are taken
@@ -86,12 +87,16 @@ def sync_payload(counter: int) -> bytes:
 def take_states(frames: Sequence[tuple[int, bytes, int]], start: int, counter: int,
                 node_slot: dict[int, int], rx_ns: int, q: list[float], dq: list[float],
                 stamp_ns: list[int], status: list[int], fresh: list[bool],
-                heard: list[bool]) -> int:
+                heard: list[bool], q_lo: list[float], q_hi: list[float], dq_lim: list[float],
+                jitter_s: float, jump_rad: float, need_bits: int) -> int:
     """Take ``frames[start:]``, in order, while each is a STATE frame of a joint of this leg
-    (``node_slot``) already heard, healthy, answering SYNC ``counter`` for the first time:
-    its position and velocity (the protocol's scalings), ``rx_ns``, its status bits and
-    fresh written to the joint's slot. Returns the index of the first frame that is not such
-    a frame (``len(frames)`` if all were): every frame before it was taken."""
+    (``node_slot``) already heard, healthy, with every bit of ``need_bits`` set, answering
+    SYNC ``counter`` for the first time, and plausible: its position within ``[q_lo, q_hi]``,
+    its speed within ``dq_lim``, its move since the joint's last sample (at ``stamp_ns``)
+    within ``dq_lim * (dt + jitter_s) + jump_rad``; its position and velocity (the
+    protocol's scalings), ``rx_ns``, its status bits and fresh written to the joint's slot.
+    Returns the index of the first frame that is not such a frame (``len(frames)`` if all
+    were): every frame before it was taken."""
     n = len(frames)
     i = start
     while i < n:
@@ -103,9 +108,8 @@ def take_states(frames: Sequence[tuple[int, bytes, int]], start: int, counter: i
         if len(data) != 8:
             return i
         bits = data[7]
-        if bits & (STATUS_RESERVED | STATUS_BAD):
-            return i
-        if data[5] + (data[6] << 8) != counter:
+        if (bits & (STATUS_RESERVED | STATUS_BAD) or bits & need_bits != need_bits
+                or data[5] + (data[6] << 8) != counter):
             return i
         slot = node_slot.get(can_id - STATE_BASE, -1)
         if slot < 0 or not heard[slot] or fresh[slot]:
@@ -116,10 +120,18 @@ def take_states(frames: Sequence[tuple[int, bytes, int]], start: int, counter: i
         v = data[3] + (data[4] << 8)
         if v >= 32768:
             v -= 65536
+        q_rad = (data[0] + (data[1] << 8) + (hi << 16)) * POS_LSB
+        dq_rad_s = v * VEL_LSB
+        limit = dq_lim[slot]
+        moved = q_rad - q[slot]
+        bound = limit * ((rx_ns - stamp_ns[slot]) * 1e-9 + jitter_s) + jump_rad
+        if not (q_lo[slot] <= q_rad <= q_hi[slot] and -limit <= dq_rad_s <= limit
+                and -bound <= moved <= bound):
+            return i
         status[slot] = bits
         fresh[slot] = True
-        q[slot] = (data[0] + (data[1] << 8) + (hi << 16)) * POS_LSB
-        dq[slot] = v * VEL_LSB
+        q[slot] = q_rad
+        dq[slot] = dq_rad_s
         stamp_ns[slot] = rx_ns
         i += 1
     return n

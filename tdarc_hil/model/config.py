@@ -160,6 +160,15 @@ class SafetyConfig:
     velocity_cutoff_hz: float
     #: Every commanded torque of the laws times this, 0 < x <= 1 (commissioning: 0.1 first).
     torque_scale: float = 1.0
+    #: A received position beyond a joint's ``[q_min_rad, q_max_rad]`` by more than this is
+    #: implausible (a fault): the margin covers a joint that overshoots its limit a little.
+    position_margin_rad: float = 0.1
+    #: A received velocity beyond a joint's ``dq_max_rad_s`` by more than this is implausible.
+    velocity_margin_rad_s: float = 5.0
+    #: Between two accepted samples of a joint, ``dt`` apart on the loop's clock, its
+    #: position may move by at most ``(dq_max_rad_s + velocity_margin_rad_s) * (dt +
+    #: period_s) + jump_margin_rad`` (the extra period: receipt jitter); more is implausible.
+    jump_margin_rad: float = 0.02
 
 
 @dataclass(frozen=True, slots=True)
@@ -450,6 +459,11 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
         velocity_cutoff_hz=s.number("velocity_cutoff_hz", 0.0, ge=0.0, lt=nyquist_hz,
                                     unit="Hz"),
         torque_scale=s.number("torque_scale", 1.0, gt=0.0, le=1.0),
+        # the plausibility of received values: far below the wire's ranges (8.4 rad, 65 rad/s)
+        position_margin_rad=s.number("position_margin_rad", 0.1, ge=0.0, le=1.0, unit="rad"),
+        velocity_margin_rad_s=s.number("velocity_margin_rad_s", 5.0, ge=0.0, le=20.0,
+                                       unit="rad/s"),
+        jump_margin_rad=s.number("jump_margin_rad", 0.02, ge=0.0, le=1.0, unit="rad"),
     )
     s.done()
 
