@@ -8,14 +8,16 @@ true joints do meanwhile (their worst excursion beyond a limit: none).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from drivers import protocol as p
-from drivers.bus import open_bus
+from drivers.bus import CanBus, CanFilter, InProcessNetwork, daemon_filters, open_bus
 from tdarc_hil.loop.daemon import DaemonState, FaultReason
+from tdarc_hil.model.config import FaultTorque
 from tests.helpers.peers import Rig, rig
 from tests.helpers.robot import emulated_robot, virtual_robot
 
@@ -174,6 +176,25 @@ def test_a_frame_only_a_master_sends_is_another_master(
     assert commands == ([] if when == "running" else [p.Command.DISARM] * 2)
 
 
+@pytest.mark.parametrize("mode", [FaultTorque.ZERO, FaultTorque.DAMPING], ids=lambda m: m.value)
+def test_another_masters_arm_while_faulted_is_disarmed_again_with_zero_torque(
+    mode: FaultTorque,
+) -> None:
+    cfg = virtual_robot()
+    cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, fault_torque=mode))
+    for rg in rig(cfg):
+        running(rg)
+        rg.daemon.raise_fault(FaultReason.BUS_ERROR, "scripted")
+        rg.boards.drain()
+        rg.boards.send(0, p.make_command_frame(p.Command.ARM, 0))
+        sent = rg.cycle()
+        commands = [f.command for leg in sent for f in leg if isinstance(f, p.CommandFrame)]
+        # zero torque: the boards must stay disabled; damping: they are meant to be enabled
+        assert commands == ([p.Command.DISARM] * 2 if mode is FaultTorque.ZERO else [])
+        assert [f.reason for f in rg.daemon.faults] == [FaultReason.BUS_ERROR]  # latched
+        assert rg.daemon.legs[0].counters.unexpected_frames == 1
+
+
 def test_a_board_disabled_under_a_running_daemon_is_a_fault(r: Rig) -> None:
     running(r)
     cycle = r.daemon.cycle
@@ -210,6 +231,24 @@ def test_stale_feedback_names_a_flood_as_a_flood(r: Rig, flood: bool) -> None:
             " may be answering unheard)"), message
     else:
         assert message.endswith(f"ms (board 2 on {channel} silent?)"), message
+
+
+@pytest.mark.parametrize("kind", ["inprocess", "virtual"])
+def test_link_frames_counts_every_frame_on_the_channel_whatever_the_filters_take(
+    kind: str,
+) -> None:
+    channel = virtual_robot().legs[0].channel
+    net = InProcessNetwork()
+    def bus(filters: list[CanFilter] | None = None) -> CanBus:
+        return (net.open(channel, filters=filters) if kind == "inprocess"
+                else open_bus("virtual", channel, filters=filters))
+    with bus(daemon_filters([1, 2, 3])) as daemon, bus() as other:
+        daemon.send(*p.make_sync_frame(0))
+        for node in (1, 2, 9):  # node 9 is no board of this leg: filtered out
+            other.send(*p.make_state_frame(node, 0.0, 0.0, 0, 0))
+        other.send(0x7A0, bytes(8))
+        assert len(daemon.drain()) == 2
+        assert daemon.link_frames() == 5
 
 
 # -- what the true joints do ---------------------------------------------------------------------

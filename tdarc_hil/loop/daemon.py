@@ -685,8 +685,9 @@ class Daemon:
     def _another_master(self, leg: Leg, can_id: int,
                         msg: p.SyncFrame | p.CommandFrame | p.TorqueFrame) -> None:
         """A frame only a master sends, which this daemon did not (its own are not echoed):
-        a fault in every state; the boards are disarmed unless they should be running, since
-        the other master may have enabled them."""
+        a fault in every state; boards that should be disabled (the daemon was DISARMED, or
+        is faulted with zero torque) are disarmed again, since the other master may have
+        armed them."""
         leg.counters.unexpected_frames += 1
         if isinstance(msg, p.CommandFrame):
             what = f"COMMAND {msg.command.name} (node {msg.node_id or 'all'})"
@@ -695,13 +696,14 @@ class Daemon:
         else:
             what = (f"TORQUE {'enabled' if msg.enable else 'disabled'} for slot {msg.leg_slot}"
                     f" ({', '.join(f'{t:g}' for t in msg.tau_nm)} N m)")
-        was_active = self._board_should_run()
+        before = self.state
         self.raise_fault(FaultReason.ANOTHER_MASTER,
                          f"leg {leg.cfg.name!r}: a {what} frame (id 0x{can_id:03x}) on"
                          f" {leg.cfg.channel} that this daemon did not send: another master"
                          " on the bus")
-        if not was_active and self.cfg.safety.fault_torque is not FaultTorque.ZERO:
-            self._command_all(p.Command.DISARM)  # (raise_fault sent it with "zero")
+        zero = self.cfg.safety.fault_torque is FaultTorque.ZERO
+        if (before is DaemonState.FAULT and zero) or (before is DaemonState.DISARMED and not zero):
+            self._command_all(p.Command.DISARM)  # (raise_fault has just sent it otherwise)
 
     def _implausible(self, leg: Leg, slot: int, q_rad: float, dq_rad_s: float, now_ns: int,
                      jump: bool) -> str:
