@@ -268,3 +268,19 @@ def test_a_bad_mid_run_scenario_is_refused_at_load(tmp_path: Path) -> None:
     path = write(tmp_path, text)
     with pytest.raises(SweepError, match="s9"):
         tune.load_tune_spec(path)
+
+
+def test_a_study_runs_on_the_files_as_they_were_when_it_began(tmp_path: Path) -> None:
+    """Every phase uses the config read at load: an edit meanwhile (a new key, a changed
+    gain) neither stops a later phase nor mixes two configs in one study."""
+    config = tmp_path / "robot.toml"
+    config.write_text((configs_dir() / "ccub.toml").read_text())
+    path = write(tmp_path, SMALL.format(max_rms_dtau=40.0).replace(
+        'scenario = "s1-slow"', 'scenario = "s1-slow"\nconfig = "robot.toml"'))
+    spec = tune.load_tune_spec(path)
+    law = spec.laws[1]
+    before = [r.key for r in tune.train_spec(spec, law).runs]
+    config.write_text("[robot]\nname = 'edited'\nunknown_key = 1\n")
+    assert [r.key for r in tune.train_spec(spec, law).runs] == before
+    held = tune.heldout_spec(spec, law, tune.candidates(spec, law)[0])
+    assert len(held.runs) == len(spec.heldout_seeds)

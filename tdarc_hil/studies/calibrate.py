@@ -20,7 +20,7 @@ import json
 import math
 import re
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,8 @@ class CalibrationSpec:
     budget: int
     search_seed: int
     search: tuple[sw.Draw, ...]
+    #: The config and scenario files as read at load: both phases run on these.
+    files: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def run_count(self) -> int:
         return len(self.scenarios) * (self.budget + len(PREDICTED))
@@ -86,9 +88,10 @@ def load_calibration_spec(path: str | Path) -> CalibrationSpec:
         if not d.param.startswith("plant."):
             raise SweepError(f"{source}: search.{d.param}: a calibration searches [plant]"
                              " parameters only (plant.KEY)")
-    spec = CalibrationSpec(source, name, description, config, tuple(scenarios), seconds, seed,
-                           budget, search_seed, search)
     try:  # every candidate through the emulator kind's checks, before anything runs
+        spec = CalibrationSpec(source, name, description, config, tuple(scenarios), seconds,
+                               seed, budget, search_seed, search,
+                               sw.read_files(source, config, scenarios))
         _fit_spec(spec)
     except ConfigError as err:
         raise SweepError(str(err)) from err
@@ -108,7 +111,7 @@ def _fit_spec(spec: CalibrationSpec) -> sw.SweepSpec:
     rows = [{**_row(spec, scen, "tdc"), **cand} for cand in candidates(spec)
             for scen in spec.scenarios]
     return sw.spec_of_rows(spec.source, f"{spec.name}-fit", "emulator", rows,
-                           metrics=("error", "torque", "divergence"),
+                           metrics=("error", "torque", "divergence"), files=spec.files,
                            description=f"{spec.name}: TDC on candidate plants")
 
 
@@ -116,7 +119,7 @@ def _predict_spec(spec: CalibrationSpec, plant: sw.Params) -> sw.SweepSpec:
     rows = [{**_row(spec, scen, law), **plant} for law in ("tdc", *PREDICTED)
             for scen in spec.scenarios]
     return sw.spec_of_rows(spec.source, f"{spec.name}-predict", "emulator", rows,
-                           metrics=("error", "torque", "divergence"),
+                           metrics=("error", "torque", "divergence"), files=spec.files,
                            description=f"{spec.name}: the laws on the fitted plant")
 
 

@@ -542,11 +542,14 @@ def _load_spec(path: str | Path) -> SweepSpec:  # noqa: PLR0912 - one key after 
 
 def spec_of_rows(source: str, name: str, kind: str, rows: Sequence[Params], *,
                  metrics: Sequence[str] = DEFAULT_METRIC_GROUPS,
-                 description: str = "") -> SweepSpec:
+                 description: str = "",
+                 files: Mapping[str, dict[str, Any]] | None = None) -> SweepSpec:
     """A sweep of the given runs (each a parameter set) instead of a grid: what a study that
     chooses its runs itself (``tdarc-hil tune``) hands the engine. ``source`` stands for the
     spec file (relative config paths, error messages). Validated and keyed as a grid's runs,
-    so such a sweep resumes in its folder like any other."""
+    so such a sweep resumes in its folder like any other. ``files``: the emulator's config and
+    scenario files as already read (:func:`read_files`), so that every sweep of a study runs
+    on the files as they were when it began, whatever is edited meanwhile."""
     names = list(dict.fromkeys(k for row in rows for k in row))
     axes = tuple(Axis((n,), tuple(dict.fromkeys(row[n] for row in rows if n in row)))
                  for n in names)
@@ -555,7 +558,8 @@ def spec_of_rows(source: str, name: str, kind: str, rows: Sequence[Params], *,
             raise SweepError(f"{source}: metrics {m!r} is not one of {', '.join(METRIC_GROUPS)}")
     if len(rows) > MAX_RUNS:
         raise SweepError(f"{source}: {len(rows)} runs, more than {MAX_RUNS}")
-    spec = SweepSpec(source, name, kind, description, tuple(metrics), {}, axes, 1, 0, (), ())
+    spec = SweepSpec(source, name, kind, description, tuple(metrics), {}, axes, 1, 0, (), (),
+                     context={"files": dict(files)} if files is not None else {})
     return _expand(spec, [dict(row) for row in rows])
 
 
@@ -737,6 +741,23 @@ def _set_path(data: dict[str, Any], path: Sequence[str], value: Scalar, where: s
             raise SweepError(f"{where}: {'.'.join(path[:i])} is a value, not a table")
 
 
+def read_files(source: str, config: str, scenarios: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """The robot config and the scenarios as an emulator sweep reads them (a path, relative to
+    the spec's folder ``source`` or as given, or a shipped name): name -> path and content."""
+    from tdarc_hil.base.resources import config_path, resolve_named
+
+    spec_dir = Path(source).parent
+    p = Path(config)
+    if not p.is_file() and (spec_dir / p).is_file():
+        p = spec_dir / p
+    cfg_path = p if p.is_file() else config_path(config)
+    out = {config: {"path": str(cfg_path), "data": read_toml(cfg_path)}}
+    for name in scenarios:
+        path = resolve_named(name, "scenarios")
+        out[name] = {"path": str(path), "data": read_toml(path)}
+    return out
+
+
 def emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
                      where: str = "emulator run") -> tuple[Any, Any, float]:
     """The robot config, scenario and simulated seconds of one emulator run."""
@@ -779,7 +800,7 @@ class _EmulatorKind(_Kind):
         from tdarc_hil.base.resources import config_path, resolve_named
 
         check = _check_params(spec, EMULATOR_PARAMS, allow_dotted=True)
-        files: dict[str, dict[str, Any]] = {}
+        files: dict[str, dict[str, Any]] = dict(spec.context.get("files", {}))
         spec_dir = Path(spec.source).parent
 
         def load(name: str, folder: str | None) -> None:

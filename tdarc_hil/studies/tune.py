@@ -114,6 +114,9 @@ class TuneSpec:
     midrun_scenario: str = ""
     midrun_seconds: float = 0.0
     joints: tuple[str, ...] = ()
+    #: The config and scenario files as read when the spec was loaded: every phase runs on
+    #: these (:func:`tdarc_hil.studies.sweep.read_files`), whatever is edited meanwhile.
+    files: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
 
     def run_count(self) -> int:
         """The runs of the whole study (before any is done)."""
@@ -256,8 +259,9 @@ def _load(path: str | Path) -> TuneSpec:  # noqa: PLR0912, PLR0915 - one key aft
     if midrun_scenario and midrun_seconds <= 0.0:
         raise SweepError(f"{source}: tune.midrun_seconds must be > 0 with midrun_scenario")
 
-    cfg, _, _ = sw.emulator_inputs(
-        {"config": config, "scenario": scenario}, _files(source, config, scenario))
+    files = sw.read_files(source, config, [scenario] + (
+        [midrun_scenario] if midrun_scenario and midrun_scenario != scenario else []))
+    cfg, _, _ = sw.emulator_inputs({"config": config, "scenario": scenario}, {"files": files})
     legs = {lg.name: lg for lg in cfg.legs}
     if leg not in legs:
         raise SweepError(f"{source}: tune.leg = {leg!r} is not a leg of {config}"
@@ -266,25 +270,11 @@ def _load(path: str | Path) -> TuneSpec:  # noqa: PLR0912, PLR0915 - one key aft
                     train_seeds, train_seconds, heldout_seeds, heldout_seconds, transient_s,
                     steady_s, metric, window, constraints, tuple(laws), tuple(variations),
                     robust_seconds, midrun_scenario, midrun_seconds,
-                    tuple(j.name for j in legs[leg].joints))
+                    tuple(j.name for j in legs[leg].joints), files)
     count = spec.run_count()
     if count > MAX_STUDY_RUNS:
         raise SweepError(f"{source}: the study needs {count} runs, more than {MAX_STUDY_RUNS}")
     return spec
-
-
-def _files(source: str, config: str, scenario: str) -> dict[str, Any]:
-    """The config and scenario files as a sweep's context holds them."""
-    from tdarc_hil.base.resources import config_path, resolve_named
-
-    spec_dir = Path(source).parent
-    p = Path(config)
-    if not p.is_file() and (spec_dir / p).is_file():
-        p = spec_dir / p
-    cfg_path = p if p.is_file() else config_path(config)
-    scen_path = resolve_named(scenario, "scenarios")
-    return {"files": {config: {"path": str(cfg_path), "data": read_toml(cfg_path)},
-                      scenario: {"path": str(scen_path), "data": read_toml(scen_path)}}}
 
 
 # --- the runs of each phase ------------------------------------------------------------------
@@ -317,7 +307,7 @@ def _metrics() -> tuple[str, ...]:
 
 def train_spec(spec: TuneSpec, law: Law) -> sw.SweepSpec:
     return sw.spec_of_rows(spec.source, f"{spec.name}-train-{law.name}", "emulator",
-                           _train_rows(spec, law), metrics=_metrics(),
+                           _train_rows(spec, law), metrics=_metrics(), files=spec.files,
                            description=f"{spec.name}: training runs of {law.name}")
 
 
@@ -325,7 +315,7 @@ def heldout_spec(spec: TuneSpec, law: Law, winner: sw.Params) -> sw.SweepSpec:
     rows = [{**_base(spec, law, seed, spec.heldout_seconds), **winner}
             for seed in spec.heldout_seeds]
     return sw.spec_of_rows(spec.source, f"{spec.name}-heldout-{law.name}", "emulator", rows,
-                           metrics=_metrics(),
+                           metrics=_metrics(), files=spec.files,
                            description=f"{spec.name}: {law.name}'s winner, held-out seeds")
 
 
@@ -336,7 +326,7 @@ def robust_spec(spec: TuneSpec, law: Law, winner: sw.Params,
     rows = [{**_base(spec, law, seed, spec.robust_seconds), "transient_s": transient,
              "steady_s": steady, **winner, **var.params} for seed in spec.heldout_seeds]
     return sw.spec_of_rows(spec.source, f"{spec.name}-robust-{law.name}-{var.name}",
-                           "emulator", rows, metrics=_metrics(),
+                           "emulator", rows, metrics=_metrics(), files=spec.files,
                            description=f"{spec.name}: {law.name}'s winner, {var.name}")
 
 
@@ -347,7 +337,7 @@ def midrun_spec(spec: TuneSpec, law: Law, winner: sw.Params) -> sw.SweepSpec:
              "steady_s": min(spec.steady_s, seconds), **winner}
             for seed in spec.heldout_seeds]
     return sw.spec_of_rows(spec.source, f"{spec.name}-midrun-{law.name}", "emulator", rows,
-                           metrics=(*_metrics(), "phases"),
+                           metrics=(*_metrics(), "phases"), files=spec.files,
                            description=f"{spec.name}: {law.name}'s winner, {spec.midrun_scenario}")
 
 
