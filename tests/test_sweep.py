@@ -428,3 +428,30 @@ def test_a_monte_carlo_distribution_plot_counts_every_run(tmp_path: Path) -> Non
     median = ys[len(ys) // 2] if len(ys) % 2 else (ys[len(ys) // 2 - 1] + ys[len(ys) // 2]) / 2
     assert f"| 0.0 | {len(xs)} | 0 | {failed} | {median:.4g} |" in summary
     assert (tmp_path / "out" / "dist-y.png").stat().st_size > 5_000
+
+
+def test_a_paper_run_too_large_for_memory_is_refused_before_it_starts(tmp_path: Path) -> None:
+    ten_minutes = PAPER_SPEC.format(T=600.0)
+    assert sweep.load_spec(write(tmp_path, ten_minutes)).runs  # 6e5 samples: within limits
+    with pytest.raises(SweepError, match=r"T / L = 600000000 samples, more than 10000000"
+                                         r" \(31\.29 GiB kept in memory\): raise L or lower T"):
+        sweep.load_spec(write(tmp_path, ten_minutes.replace("L = 0.001", "L = 1e-6")))
+
+
+def test_a_huge_range_or_substeps_is_refused_before_anything_is_built(tmp_path: Path) -> None:
+    spec = PAPER_SPEC.format(T=0.2) + '\n[[axes]]\nparam = "substeps"\nrange = [1, 1000000001]\n'
+    with pytest.raises(SweepError, match="holds 1000000000 values, more than the 1000000 runs"):
+        sweep.load_spec(write(tmp_path, spec))
+    big = PAPER_SPEC.format(T=0.2).replace("L = 0.001", "L = 0.001\nsubsteps = 1000000000")
+    with pytest.raises(SweepError, match=r"substeps = 1000000000: out of range \[1, 10000\]"):
+        sweep.load_spec(write(tmp_path, big))
+
+
+def test_out_into_a_folder_that_holds_no_sweep_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "results.csv").write_text("my own data\n")
+    spec = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=0.2)))
+    with pytest.raises(SweepError, match="holds files but no sweep"):
+        sweep.run_sweep(spec, out, workers=0)
+    assert (out / "results.csv").read_text() == "my own data\n"

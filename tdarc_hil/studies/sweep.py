@@ -168,7 +168,8 @@ PAPER_PARAMS: dict[str, ParamSpec] = {
     "alpha": ParamSpec(float, 1.0, gt=0.0, doc="alpha"),
     "beta_init": ParamSpec(float, 0.01, ge=0.0, doc="beta0_hat(0) = beta1_hat(0) = c(0)"),
     "beta_lower": ParamSpec(float, 1e-4, ge=0.0, doc="lower bounds of the gains"),
-    "substeps": ParamSpec(int, None, ge=1, doc="RK4 steps per sample (default: <= 0.5 ms)"),
+    "substeps": ParamSpec(int, None, ge=1, le=10_000,
+                          doc="RK4 steps per sample (default: <= 0.5 ms)"),
 }
 
 #: The emulator run's own parameters; besides these, ``TABLE.KEY`` overrides a key of the
@@ -179,8 +180,9 @@ EMULATOR_PARAMS: dict[str, ParamSpec] = {
                             doc="control law of every leg (default: the config's)"),
     "config": ParamSpec(str, "ccub.toml", doc="robot config: a path, or a shipped file name"),
     "scenario": ParamSpec(str, "s1-slow", doc="scenario: a shipped name or a path"),
-    "seconds": ParamSpec(float, None, gt=0.0, le=86_400.0,
-                         doc="simulated seconds (default: the scenario's duration)"),
+    "seconds": ParamSpec(float, None, gt=0.0, le=3600.0,
+                         doc="simulated seconds (default: the scenario's duration; at most an"
+                             " hour: a run keeps every cycle in memory)"),
     "seed": ParamSpec(int, 0, ge=0, doc="seed of the emulator (encoder noise, fault draws)"),
     "bandwidth_rad_s": ParamSpec(float, None, gt=0.0, le=500.0,
                                  doc="natural frequency wn of the error dynamics: KP = wn^2,"
@@ -352,6 +354,9 @@ def _axis(sec: Table) -> Axis:  # noqa: PLR0912 - one form after another
                 or rng[1] <= rng[0]):
             raise sec.error("range", "must be [first, stop] integers with stop >"
                             " first (stop excluded)")
+        if rng[1] - rng[0] > MAX_RUNS:  # counted before anything is built
+            raise sec.error("range", f"holds {rng[1] - rng[0]} values, more than the"
+                            f" {MAX_RUNS} runs a sweep may have")
         values = tuple(range(rng[0], rng[1]))
     if len(set(values)) != len(values):
         raise SweepError(f"{sec.file}: {sec.prefix} repeats a value: {list(values)!r}")
@@ -659,9 +664,37 @@ def _check_params(spec: SweepSpec, table: Mapping[str, ParamSpec],
     return fill
 
 
+#: A paper run's limits, checked from its parameters before it runs: the samples it keeps in
+#: memory (7 float64 per sample: 10 M samples are 560 MB) and its RK4 steps (its time).
+MAX_PAPER_SAMPLES = 10_000_000
+MAX_PAPER_RK4_STEPS = 1_000_000_000
+
+
 class _PaperKind(_Kind):
     def prepare(self, spec: SweepSpec) -> tuple[dict[str, Any], Callable[[Params], Params]]:
-        return {}, _check_params(spec, PAPER_PARAMS, allow_dotted=False)
+        from tdarc_hil.studies.paper import MAX_STEP_S
+
+        check = _check_params(spec, PAPER_PARAMS, allow_dotted=False)
+
+        def fill(params: Params) -> Params:
+            p = check(params)
+            L, T = float(p["L"]), float(p["T"])
+            samples = round(T / L)
+            sub = p.get("substeps")
+            substeps = int(sub) if sub is not None else max(1, math.ceil(L / MAX_STEP_S - 1e-9))
+            if samples > MAX_PAPER_SAMPLES:
+                raise SweepError(
+                    f"{spec.source}: run {_short(p)}: T / L = {samples} samples, more than"
+                    f" {MAX_PAPER_SAMPLES} ({samples * 56 / 2**30:.2f} GiB kept in memory):"
+                    " raise L or lower T")
+            if samples * substeps > MAX_PAPER_RK4_STEPS:
+                raise SweepError(
+                    f"{spec.source}: run {_short(p)}: {samples} samples x {substeps} substeps"
+                    f" = {samples * substeps} RK4 steps, more than {MAX_PAPER_RK4_STEPS}:"
+                    " lower substeps or T")
+            return p
+
+        return {}, fill
 
     def columns(self, spec: SweepSpec, context: Mapping[str, Any],
                 runs: Sequence[Run]) -> list[str]:
@@ -1138,6 +1171,9 @@ class ResultStore:
     def _check_owner(self) -> None:
         meta = self.out / SWEEP_JSON
         if not meta.is_file():
+            if self.out.is_dir() and any(self.out.iterdir()):
+                raise SweepError(f"--out {self.out} holds files but no sweep ({SWEEP_JSON}):"
+                                 " give an empty or a new folder")
             return
         try:
             name = json.loads(meta.read_text()).get("spec", {}).get("name")
