@@ -5,12 +5,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
-import sys
 import time
 from pathlib import Path
-
-from tdarc_hil.base.errors import ConfigError
 
 NAME = "calibrate"
 HELP = ("fit the emulator's plant parameters to the paper's TDC row only, then predict the"
@@ -38,36 +34,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tdarc_hil.base.errors import SweepError
-    from tdarc_hil.base.resources import resolve_named
-    from tdarc_hil.cli.commands.tune import conditions, study_runner, write_report
+    from tdarc_hil.cli.commands.tune import (
+        command_line,
+        conditions,
+        interrupted,
+        out_folder,
+        progress,
+        study_path,
+        study_runner,
+        write_report,
+    )
     from tdarc_hil.studies import calibrate
 
-    if args.workers is not None and args.workers < 0:
-        raise ConfigError(f"--workers {args.workers} must be >= 0 (0: in this process)")
-    try:
-        path = resolve_named(args.spec, "studies")
-    except ConfigError as err:
-        raise SweepError(f"SPEC {args.spec!r}: {err}") from err
-    spec = calibrate.load_calibration_spec(path)
-    from tdarc_hil.base.outputs import check_output_dir
-
-    out: Path = check_output_dir(args.out or Path("out/calibrate") / spec.name, what="--out")
+    spec = calibrate.load_calibration_spec(study_path(args))
+    out = out_folder(args, Path("out/calibrate") / spec.name)
     t0, load0 = time.time(), os.getloadavg()
-
-    def say(text: str) -> None:
-        if not args.quiet:
-            print(f"calibrate {spec.name}: {text}", file=sys.stderr, flush=True)
-
+    say = progress(args, f"calibrate {spec.name}")
     say(f"{spec.run_count()} runs in all; results in {out}")
     try:
         with study_runner(args.workers, out, say) as runner:
             result = calibrate.run_calibration(spec, out, runner)
     except KeyboardInterrupt:
-        print(f"calibrate {spec.name}: interrupted; the finished runs are in {out}, run the"
-              " same command again to go on", file=sys.stderr)
-        return 130
-    command = "tdarc-hil calibrate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-    write_report(out, calibrate.report_markdown(spec, result, command, conditions(t0, load0)),
+        return interrupted(f"calibrate {spec.name}", out)
+    write_report(out, calibrate.report_markdown(spec, result, command_line(),
+                                                conditions(t0, load0)),
                  {"spec": spec.name, **result}, args.json)
     return 0

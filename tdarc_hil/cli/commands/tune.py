@@ -105,38 +105,61 @@ def write_report(out: Path, markdown: str, data: Mapping[str, Any], as_json: boo
         sys.stdout.write(markdown)
 
 
-def run(args: argparse.Namespace) -> int:
+def study_path(args: argparse.Namespace) -> Path:
+    """SPEC as a file or a shipped name in configs/studies, once --workers is checked."""
     from tdarc_hil.base.errors import SweepError
     from tdarc_hil.base.resources import resolve_named
-    from tdarc_hil.studies import tune
 
     if args.workers is not None and args.workers < 0:
         raise ConfigError(f"--workers {args.workers} must be >= 0 (0: in this process)")
     try:
-        path = resolve_named(args.spec, "studies")
+        return resolve_named(args.spec, "studies")
     except ConfigError as err:
         raise SweepError(f"SPEC {args.spec!r}: {err}") from err
-    spec = tune.load_tune_spec(path)
+
+
+def out_folder(args: argparse.Namespace, default: Path) -> Path:
+    """--out (or ``default``), made and proven writable before the first run."""
     from tdarc_hil.base.outputs import check_output_dir
 
-    out: Path = check_output_dir(args.out or Path("out/tune") / spec.name, what="--out")
-    t0, load0 = time.time(), os.getloadavg()
+    return check_output_dir(args.out or default, what="--out")
 
+
+def progress(args: argparse.Namespace, what: str) -> Callable[[str], None]:
+    """A study's progress lines on stderr (none with --quiet)."""
     def say(text: str) -> None:
         if not args.quiet:
-            print(f"tune {spec.name}: {text}", file=sys.stderr, flush=True)
+            print(f"{what}: {text}", file=sys.stderr, flush=True)
 
+    return say
+
+
+def interrupted(what: str, out: Path) -> int:
+    print(f"{what}: interrupted; the finished runs are in {out}, run the same command again"
+          " to go on", file=sys.stderr)
+    return 130
+
+
+def command_line() -> str:
+    """The command as typed, for the report."""
+    return "tdarc-hil " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def run(args: argparse.Namespace) -> int:
+    from tdarc_hil.studies import tune
+
+    spec = tune.load_tune_spec(study_path(args))
+    out = out_folder(args, Path("out/tune") / spec.name)
+    t0, load0 = time.time(), os.getloadavg()
+    say = progress(args, f"tune {spec.name}")
     say(f"{spec.run_count()} runs in all ({len(spec.laws)} laws, budget {spec.budget}); "
         f"results in {out}")
     try:
         with study_runner(args.workers, out, say) as runner:
             result = tune.run_study(spec, out, runner, say)
     except KeyboardInterrupt:
-        print(f"tune {spec.name}: interrupted; the finished runs are in {out}, run the same"
-              " command again to go on", file=sys.stderr)
-        return 130
+        return interrupted(f"tune {spec.name}", out)
     result.wall_s = time.time() - t0
-    command = "tdarc-hil tune " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-    write_report(out, tune.report_markdown(result, command, conditions(t0, load0)),
+    write_report(out, tune.report_markdown(result, command_line(), conditions(t0, load0)),
                  result.as_dict(), args.json)
     return 0 if result.winners else 1
