@@ -53,7 +53,7 @@ class CalibrationSpec:
     files: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def run_count(self) -> int:
-        return len(self.scenarios) * (self.budget + len(PREDICTED))
+        return len(self.scenarios) * (self.budget + 1 + len(PREDICTED))  # fit, then 3 laws
 
 
 def load_calibration_spec(path: str | Path) -> CalibrationSpec:
