@@ -95,7 +95,7 @@ Scalar = bool | int | float | str
 Params = dict[str, Scalar]
 Record = dict[str, Any]
 
-#: Metric groups a spec may keep; all four by default.
+#: Metric groups a spec may keep; :data:`DEFAULT_METRIC_GROUPS` when it names none.
 METRIC_GROUPS = ("error", "torque", "gains", "divergence", "windows", "phases")
 #: The groups a spec gets when it names none (``windows`` is asked for: the fair study's).
 DEFAULT_METRIC_GROUPS = ("error", "torque", "gains", "divergence")
@@ -774,21 +774,27 @@ def _set_path(data: dict[str, Any], path: Sequence[str], value: Scalar, where: s
             raise SweepError(f"{where}: {'.'.join(path[:i])} is a value, not a table")
 
 
-def read_files(source: str, config: str, scenarios: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """The robot config and the scenarios as an emulator sweep reads them (a path, relative to
-    the spec's folder ``source`` or as given, or a shipped name): name -> path and content."""
+def _read_file(source: str, name: str, folder: str | None) -> dict[str, Any]:
+    """One file of an emulator sweep, its path and content: the robot config (``folder``
+    None: a path relative to the spec's folder or as given, or a shipped name) or a scenario
+    (a shipped name in ``folder`` or a path)."""
     from tdarc_hil.base.resources import config_path, resolve_named
 
-    spec_dir = Path(source).parent
-    p = Path(config)
-    if not p.is_file() and (spec_dir / p).is_file():
-        p = spec_dir / p
-    cfg_path = p if p.is_file() else config_path(config)
-    out = {config: {"path": str(cfg_path), "data": read_toml(cfg_path)}}
-    for name in scenarios:
-        path = resolve_named(name, "scenarios")
-        out[name] = {"path": str(path), "data": read_toml(path)}
-    return out
+    if folder is None:
+        p = Path(name)
+        if not p.is_file() and (Path(source).parent / p).is_file():
+            p = Path(source).parent / p
+        path = p if p.is_file() else config_path(name)
+    else:
+        path = resolve_named(name, folder)
+    return {"path": str(path), "data": read_toml(path)}
+
+
+def read_files(source: str, config: str, scenarios: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """The robot config and the scenarios as an emulator sweep reads them: name -> path and
+    content (a study reads them once, :func:`spec_of_rows`)."""
+    return {config: _read_file(source, config, None),
+            **{name: _read_file(source, name, "scenarios") for name in scenarios}}
 
 
 def emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
@@ -830,24 +836,14 @@ def emulator_inputs(params: Mapping[str, Scalar], context: Mapping[str, Any],
 
 class _EmulatorKind(_Kind):
     def prepare(self, spec: SweepSpec) -> tuple[dict[str, Any], Callable[[Params], Params]]:
-        from tdarc_hil.base.resources import config_path, resolve_named
-
         check = _check_params(spec, EMULATOR_PARAMS, allow_dotted=True)
         files: dict[str, dict[str, Any]] = dict(spec.context.get("files", {}))
-        spec_dir = Path(spec.source).parent
 
         def load(name: str, folder: str | None) -> None:
             if name in files:
                 return
             try:
-                if folder is None:
-                    p = Path(name)
-                    if not p.is_file() and (spec_dir / p).is_file():
-                        p = spec_dir / p
-                    path = p if p.is_file() else config_path(name)
-                else:
-                    path = resolve_named(name, folder)
-                files[name] = {"path": str(path), "data": read_toml(path)}
+                files[name] = _read_file(spec.source, name, folder)
             except ConfigError as err:
                 raise SweepError(f"{spec.source}: {err}") from err
 
