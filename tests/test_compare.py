@@ -23,7 +23,7 @@ def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str], tmp_pat
                  "--adaptive-units", "deg", "--out", str(out)]) == 0
     captured = capsys.readouterr()
     doc = json.loads(captured.out)
-    assert list(doc) == ["scenario", "controllers", "improvements", "runs", "paper"]
+    assert list(doc) == ["scenario", "controllers", "improvements", "runs", "windows", "paper"]
     assert doc["scenario"] == "s1-slow"
     assert list(doc["controllers"]) == ["tdc", "artdc", "tdarc"]
     for law in doc["controllers"].values():
@@ -40,6 +40,12 @@ def test_compare_json_on_a_short_run(capsys: pytest.CaptureFixture[str], tmp_pat
     assert imp["vs_artdc"]["min"]["rms_error_deg"] == min(
         j["rms_error_deg"] for j in imp["vs_artdc"]["joints"].values())
     assert doc["runs"]["tdarc"]["fault"] is None and doc["runs"]["tdarc"]["cycles"] >= 1000
+    # the first and the last third apart, with the gain's mean and its time on a bound
+    windows = doc["windows"]
+    assert windows["tdc"]["right.steady.mean_c"] is None
+    assert windows["tdarc"]["right.steady.mean_c"] >= 0.0
+    assert 0.0 <= windows["tdarc"]["right.steady.upper_share"] <= 1.0
+    assert windows["tdarc"]["r_knee.transient.rms_error_deg"] > 0.0
     # the paper's Table I beside ours, with its own improvements (53.7 % at the hip)
     paper = doc["paper"]
     assert paper["controllers"]["tdarc"]["joints"]["r_knee"]["rms_error_deg"] == 0.023

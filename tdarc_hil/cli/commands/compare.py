@@ -155,8 +155,12 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
         gains = rec.view("gains")
         d = result.daemon
         step = max(1, rec.n // PLOT_POINTS)
+        from tdarc_hil.studies.sweep import window_metrics
+
+        seconds = float(args["seconds"])
         out.put(("result", kind, {
             "joints": whole_run_metrics(rec, cfg.joint_names),
+            "windows": window_metrics(rec, cfg, *windows_s(seconds)),
             "wall_s": result.wall_s, "cycles": d.cycle,
             "fault": None if d.fault is None else d.fault.message,
             "gains_max": dict(zip(GAIN_NAMES, gains.max(axis=(0, 1)).tolist(), strict=True))
@@ -171,6 +175,35 @@ def _child(kind: str, args: dict[str, Any], out: Any) -> None:
     except BaseException as err:  # handed back to the parent, which reports it
         out.put(("error", kind, f"{type(err).__name__}: {err}"))
         raise
+
+
+def windows_s(seconds: float) -> tuple[float, float]:
+    """The first and the last window of a run of ``seconds``: the first 30 s (a third of a
+    shorter run) and the last third, the transient and the steady state apart."""
+    return min(30.0, seconds / 3.0), seconds / 3.0
+
+
+def window_table(results: dict[str, dict[str, Any]], seconds: float,
+                 labels: list[str], side: str = "r") -> str:
+    """Per law: the leg's mean RMS error in the first and the last window, and in the last
+    the mean c and the share of cycles c sat on an upper bound (beta_max or c_max)."""
+    first, last = windows_s(seconds)
+    leg = "right" if side == "r" else "left"
+    lines = [f"| run | {leg} leg RMS error, first {first:g} s (deg) | last {last:g} s |"
+             " mean c, last | on an upper bound, last |", "|---|---|---|---|---|"]
+    for k in (*KINDS, *labels):
+        w = results[k]["windows"]
+
+        def leg_mean(window: str, w: dict[str, Any] = w) -> str:
+            vals = [v for key, v in w.items() if key.startswith(side + "_")
+                    and key.endswith(f".{window}.rms_error_deg") and v is not None]
+            return f"{sum(vals) / len(vals):.4f}" if vals else "-"
+
+        c, cap = w.get(f"{leg}.steady.mean_c"), w.get(f"{leg}.steady.upper_share")
+        lines.append(f"| {k} | {leg_mean('transient')} | {leg_mean('steady')} | "
+                     f"{'-' if c is None else f'{c:.3g}'} | "
+                     f"{'-' if cap is None else f'{100 * cap:.1f} %'} |")
+    return "\n".join(lines) + "\n"
 
 
 def _progress_line(done: dict[str, float], total: float, t0: float) -> str:
@@ -375,6 +408,7 @@ def json_doc(results: dict[str, dict[str, Any]], scenario: str,
         "improvements": improvements(values),
         "runs": {k: {"cycles": results[k]["cycles"], "fault": results[k]["fault"],
                      "gains_max": results[k]["gains_max"]} for k in KINDS},
+        "windows": {k: results[k]["windows"] for k in (*KINDS, *labels)},
         "paper": None if paper is None else {
             "controllers": {k: {"joints": paper[k]} for k in KINDS},
             "improvements": improvements(paper)},
@@ -427,9 +461,19 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(json_doc(results, scenario.name, labels), indent=1))
         return 0 if all(r["fault"] is None for r in results.values()) else 1
-    wall = max(r["wall_s"] for r in results.values())
     print(f"# {scenario.name}: TDC, ARTDC and TDARC, {seconds:g} s simulated each, lock-step,"
-          f" same parameters ({wall:.1f} s wall for the slowest); {law}; {plant}")
+          f" same parameters ({max(r['wall_s'] for r in results.values()):.1f} s wall for the"
+          f" slowest); {law}; {plant}")
+    _print_text(results, scenario.name, seconds, labels)
+    if pngs:
+        print(f"wrote {', '.join(str(p) for p in pngs)}")
+    return 0 if all(r["fault"] is None for r in results.values()) else 1
+
+
+def _print_text(results: dict[str, dict[str, Any]], scenario: str, seconds: float,
+                labels: list[str]) -> None:
+    """The text report after its title line: the runs, Table I, the verdict, the windows and
+    the baselines."""
     for k in KINDS:
         r = results[k]
         g = r["gains_max"]
@@ -437,13 +481,14 @@ def run(args: argparse.Namespace) -> int:
               + (f", max c {g['c']:.3g}, max beta0_hat {g['beta0_hat']:.3g}"
                  if k != "tdc" and g else ""))
     print()
-    print(table(results, scenario.name))
-    print(minimum_line(results, scenario.name))
+    print(table(results, scenario))
+    print(minimum_line(results, scenario))
     print(verdict(results))
+    print()
+    print("The first and the last part of the run apart (a gain still adapting, or held by a"
+          " bound, shows here):")
+    print(window_table(results, seconds, labels))
     if labels:
         print()
         print("Baselines (TDARC vs it: positive where TDARC tracks better):")
         print(baseline_table(results, labels))
-    if pngs:
-        print(f"wrote {', '.join(str(p) for p in pngs)}")
-    return 0 if all(r["fault"] is None for r in results.values()) else 1
