@@ -151,25 +151,36 @@ def test_enobufs_bursts_are_counted_short_ones_ride_through_long_ones_fault_for_
     need_root("tc qdisc")
     # the staleness limit (0.95 s) and the boards' watchdog (1 s, the config's maximum) far
     # from the short burst: its two `tc` calls alone take a few hundred ms inside UML
-    cfg = config(tmp_path, stale_s=0.95, watchdog_s=1.0)
-    daemon, sock, summary = start(procs, cfg, tmp_path)
-    before = status(sock)
-    with tx_queue_refusing(VCAN0):
-        time.sleep(0.05)
-    time.sleep(0.5)
-    after = status(sock)
-    right, left = counters(after, "right"), counters(after, "left")
-    refused = right["tx_failed"] - counters(before, "right")["tx_failed"]
-    print(f"\nshort ENOBUFS burst on {VCAN0}: {refused} sends refused,"
-          f" {right['missed_replies'] - counters(before, 'right')['missed_replies']}"
-          " replies missed, state", after["state"])
-    if after["state"] != "RUNNING" or after["fault"] is not None:
+    stale_s = 0.95
+    cfg = config(tmp_path, stale_s=stale_s, watchdog_s=1.0)
+    for attempt in (1, 2):
+        daemon, sock, summary = start(procs, cfg, tmp_path)
+        before = status(sock)
+        with tx_queue_refusing(VCAN0):
+            time.sleep(0.05)
+        time.sleep(0.5)
+        after = status(sock)
+        right, left = counters(after, "right"), counters(after, "left")
+        refused = right["tx_failed"] - counters(before, "right")["tx_failed"]
+        print(f"\nshort ENOBUFS burst on {VCAN0}: {refused} sends refused,"
+              f" {right['missed_replies'] - counters(before, 'right')['missed_replies']}"
+              " replies missed, state", after["state"])
+        if after["state"] == "RUNNING" and after["fault"] is None:
+            break
         # what the emulator says of its own stalls (its dropped time) goes with the failure:
-        # a guest that a loaded host stalls for a second faults the run, burst or not
-        emulator = next(proc for proc in procs.procs if proc.name == "sim-joints")
+        # a single-CPU guest that the host stalls can starve the emulator for seconds
+        # (10.0 s dropped in a 4.8 s run once, load 1), which faults the run, burst or not.
+        # Only then, and once, the run is made again; a fault with the emulator on time fails
+        emulator = next(proc for proc in reversed(procs.procs) if proc.name == "sim-joints")
         emulator.popen.send_signal(signal.SIGTERM)
         emulator.wait(30)
         stopped = re.findall(r".*emulator stopped.*", emulator.text())
+        dropped = [float(x) for x in re.findall(r"\(([0-9.]+) s dropped\)", emulator.text())]
+        if attempt == 1 and dropped and dropped[-1] >= stale_s:
+            print(f"the emulator was starved ({stopped}): the run is made again")
+            daemon.popen.send_signal(signal.SIGTERM)
+            daemon.wait(60)
+            continue
         pytest.fail(f"the short burst ({refused} sends refused) left the run {after['state']}:"
                     f" {after['fault']}; the daemon's worst late cycle"
                     f" {after['late_cycles']['worst']}; {stopped}")
