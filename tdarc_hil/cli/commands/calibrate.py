@@ -20,17 +20,9 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("spec", metavar="SPEC",
-                        help="calibration spec: a TOML file, or a shipped name in configs/studies"
-                             " (calibrate-tdc)")
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
-                        help="worker processes of the local Dask cluster (default: one per"
-                             " core); 0 runs in this process without Dask")
-    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
-                        help="results folder (default out/calibrate/<spec name>)")
-    parser.add_argument("--json", action="store_true",
-                        help="print report.json's content instead of the markdown report")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    from tdarc_hil.cli.commands.tune import add_study_arguments
+
+    add_study_arguments(parser, "calibration", "calibrate-tdc", "out/calibrate")
 
 
 def run(args: argparse.Namespace) -> int:

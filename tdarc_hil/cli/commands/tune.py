@@ -33,14 +33,20 @@ same command runs again. DIR/report.md and DIR/report.json hold the tables.
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_study_arguments(parser, "study", "fair-s1-slow, fair-s1-fast", "out/tune")
+
+
+def add_study_arguments(parser: argparse.ArgumentParser, what: str, shipped: str,
+                        out_root: str) -> None:
+    """The options every study command takes (``tune``, ``calibrate``)."""
     parser.add_argument("spec", metavar="SPEC",
-                        help="study spec: a TOML file, or a shipped name in configs/studies"
-                             " (fair-s1-slow, fair-s1-fast)")
+                        help=f"{what} spec: a TOML file, or a shipped name in configs/studies"
+                             f" ({shipped})")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="worker processes of the local Dask cluster (default: one per"
                              " core); 0 runs in this process without Dask")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
-                        help="results folder (default out/tune/<spec name>)")
+                        help=f"results folder (default {out_root}/<spec name>)")
     parser.add_argument("--json", action="store_true",
                         help="print report.json's content instead of the markdown report")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
