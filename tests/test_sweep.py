@@ -216,6 +216,29 @@ def test_two_dask_workers_give_the_serial_results(
     assert meta["status"] == "done" and meta["counts"]["ok"] == 12
 
 
+def test_several_sweeps_on_one_engine_each_get_their_own_results(
+    tmp_path: Path, cluster: str, serial_records: dict[str, Any],
+) -> None:
+    from tdarc_hil.studies.sweep_dask import DaskEngine
+
+    whole = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=2.0)))
+    # the same runs again with one axis fewer: a second sweep whose run keys are those of a
+    # part of the first, so that the two streams share keys on the cluster
+    part = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=2.0).replace(
+        'values = ["tdc", "tdarc"]', 'values = ["tdarc"]').replace(
+        'name = "small-map"', 'name = "part"'), name="part.toml"))
+    with DaskEngine(scheduler=cluster) as engine:
+        reports = sweep.run_sweeps([(whole, tmp_path / "a"), (part, tmp_path / "b")],
+                                   engine=engine, plots=False)
+    assert [(r.ran, r.failed) for r in reports] == [(12, 0), (6, 0)]
+    assert metrics_by_key(read_jsonl(tmp_path / "a")) == serial_records
+    b = metrics_by_key(read_jsonl(tmp_path / "b"))
+    assert b == {k: v for k, v in serial_records.items() if k in b} and len(b) == 6
+    with pytest.raises(SweepError, match="same folder"):
+        sweep.run_sweeps([(whole, tmp_path / "c"), (part, tmp_path / "c")], workers=0)
+    assert not (tmp_path / "c").exists()
+
+
 @pytest.mark.allow_leaks("the nanny of the module's cluster starts a new worker; the"
                         " cluster fixture stops it")
 def test_a_worker_killed_mid_sweep_loses_no_result(

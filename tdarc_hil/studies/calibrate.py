@@ -144,12 +144,14 @@ def _cand_key(params: Mapping[str, Any], spec: CalibrationSpec) -> str:
     return json.dumps({d.param: params.get(d.param) for d in spec.search}, sort_keys=True)
 
 
-Runner = Callable[[sw.SweepSpec, Path], Sequence[Mapping[str, Any]]]
+
+
+Runner = Callable[[Sequence[tuple[sw.SweepSpec, Path]]], Sequence[Sequence[Mapping[str, Any]]]]
 
 
 def run_calibration(spec: CalibrationSpec, out: Path, runner: Runner) -> dict[str, Any]:
     """Fit on the TDC row, predict the others; the report's numbers."""
-    recs = runner(_fit_spec(spec), out / "fit")
+    (recs,) = runner([(_fit_spec(spec), out / "fit")])
     by_cand: dict[str, dict[str, Mapping[str, Any]]] = {}
     for rec in recs:
         if rec.get("status") == "ok":
@@ -160,7 +162,7 @@ def run_calibration(spec: CalibrationSpec, out: Path, runner: Runner) -> dict[st
     best_res, _, best = scored[0]
     if not math.isfinite(best_res):
         raise SweepError(f"{spec.source}: no candidate plant ran every scenario without a fault")
-    preds = runner(_predict_spec(spec, best), out / "predict")
+    (preds,) = runner([(_predict_spec(spec, best), out / "predict")])
     rows: dict[str, dict[str, Mapping[str, Any]]] = {}
     for rec in preds:
         if rec.get("status") == "ok":

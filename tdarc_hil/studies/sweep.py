@@ -1349,66 +1349,111 @@ def run_sweep(
     (or an exception of ``on_result``) stops the sweep: what finished is kept, and a rerun
     goes on from there.
     """
-    t0 = time.perf_counter()
-    store = ResultStore(out, spec)  # reads what is there; creates nothing yet
-    todo = store.pending(retry_failed)
-    prog = Progress(total=len(spec.runs), skipped=len(spec.runs) - len(todo))
-    serial = workers == 0 and scheduler is None and engine is None
-    engine_name, n_workers, startup = "none", 0, 0.0
-    interrupted = False
-    ran = ok = failed = 0
-    with contextlib.ExitStack() as stack:
-        if engine is not None and todo:
-            engine_name, n_workers = engine.description, engine.n_workers
-        elif todo and not serial:
-            from tdarc_hil.studies.sweep_dask import DaskEngine
+    return run_sweeps([(spec, out)], workers=workers, scheduler=scheduler,
+                      retry_failed=retry_failed, on_result=on_result, plots=plots,
+                      allowed_failures=allowed_failures, engine=engine)[0]
 
-            # the cluster first: one that cannot be reached leaves no half-begun sweep
-            engine = stack.enter_context(DaskEngine(workers=workers, scheduler=scheduler,
-                                                    allowed_failures=allowed_failures))
-            engine_name, n_workers = engine.description, engine.n_workers
-            startup = time.perf_counter() - t0
-        elif todo:
-            engine_name, n_workers = "serial", 1
-        store.open()
-        stack.callback(store.close)
-        meta_start = {"spec": spec.as_dict(), "started": _now(), "status": "running",
-                      "version": __version__}
-        _write_json(out / SWEEP_JSON, meta_start)
-        prog.started = time.perf_counter()
+
+def run_sweeps(
+    jobs: Sequence[tuple[SweepSpec, Path]],
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    retry_failed: bool = False,
+    on_result: OnResult | None = None,
+    plots: bool = True,
+    allowed_failures: int = 3,
+    engine: Any = None,
+) -> list[SweepReport]:
+    """:func:`run_sweep` for several sweeps at once, each into its own folder, their runs one
+    stream of work on one engine (a study's small sweeps would otherwise leave workers idle
+    at the end of each). Returns one report per job, in order; ``on_result`` is called with
+    the progress of the run's own sweep. The folders must differ."""
+    folders = [Path(out).resolve() for _, out in jobs]
+    if len(set(folders)) != len(folders):
+        raise SweepError("two sweeps of one call write into the same folder")
+    t0 = time.perf_counter()
+    stores = [ResultStore(out, spec) for spec, out in jobs]  # reads; creates nothing yet
+    todos = [store.pending(retry_failed) for store in stores]
+    progs = [Progress(total=len(spec.runs), skipped=len(spec.runs) - len(todo))
+             for (spec, _), todo in zip(jobs, todos, strict=True)]
+    any_todo = any(todos)
+    interrupted = False
+    reports: list[SweepReport] = []
+    with contextlib.ExitStack() as stack:
+        engine, engine_name, n_workers = _engine_for(
+            stack, any_todo, engine, workers, scheduler, allowed_failures)
+        startup = time.perf_counter() - t0 if engine_name not in ("none", "serial") else 0.0
+        metas = []
+        for (spec, out), store in zip(jobs, stores, strict=True):
+            store.open()
+            stack.callback(store.close)
+            meta_start = {"spec": spec.as_dict(), "started": _now(), "status": "running",
+                          "version": __version__}
+            _write_json(out / SWEEP_JSON, meta_start)
+            metas.append(meta_start)
+        for prog in progs:
+            prog.started = time.perf_counter()
         try:
-            if engine is not None and todo:
-                results = engine.map(spec, todo)
+            if engine is not None and any_todo:
+                results = engine.map_jobs([(spec, todo) for (spec, _), todo
+                                           in zip(jobs, todos, strict=True)])
                 try:
-                    ran, ok, failed = _consume(results, store, prog, on_result)
+                    _consume(results, stores, progs, on_result)
                 finally:
                     results.close()  # cancels what is left, while the client lives
-            elif todo:
-                ran, ok, failed = _consume(_serial(todo, spec), store, prog, on_result)
+            elif any_todo:
+                _consume(((j, rec) for j, ((spec, _), todo) in enumerate(zip(jobs, todos,
+                                                                              strict=True))
+                          for rec in _serial(todo, spec)), stores, progs, on_result)
         except KeyboardInterrupt:
             interrupted = True
-            ran, ok, failed = prog.done, prog.done - prog.failed, prog.failed
         wall = time.perf_counter() - t0
-        files = [RESULTS_JSONL, RESULTS_CSV, SWEEP_JSON]
-        report = SweepReport(spec.name, out, len(spec.runs), prog.skipped, ran, ok, failed,
-                             wall, engine_name, n_workers, startup, files, interrupted)
-        meta = {**meta_start, "finished": _now(),
-                "status": "interrupted" if interrupted else "done", "counts": _counts(store),
-                "last_call": report.as_dict()}
-        _write_json(out / SWEEP_JSON, meta)
-    if plots and not interrupted and spec.plots:
-        from tdarc_hil.studies.sweep_plots import draw_plots
-
-        report.files += draw_plots(spec, store.ordered(), out)
+        for (spec, out), store, prog, meta_start in zip(jobs, stores, progs, metas,
+                                                        strict=True):
+            files = [RESULTS_JSONL, RESULTS_CSV, SWEEP_JSON]
+            report = SweepReport(spec.name, out, len(spec.runs), prog.skipped, prog.done,
+                                 prog.done - prog.failed, prog.failed, wall, engine_name,
+                                 n_workers, startup, files, interrupted)
+            meta = {**meta_start, "finished": _now(),
+                    "status": "interrupted" if interrupted else "done",
+                    "counts": _counts(store), "last_call": report.as_dict()}
+            _write_json(out / SWEEP_JSON, meta)
+            reports.append(report)
     if interrupted:
         raise KeyboardInterrupt
-    return report
+    if plots:
+        for (spec, out), store, report in zip(jobs, stores, reports, strict=True):
+            if spec.plots:
+                from tdarc_hil.studies.sweep_plots import draw_plots
+
+                report.files += draw_plots(spec, store.ordered(), out)
+    return reports
 
 
-def _consume(records: Iterator[Record], store: ResultStore, prog: Progress,
-             on_result: OnResult | None) -> tuple[int, int, int]:
-    for rec in records:
-        store.add(rec)
+def _engine_for(stack: contextlib.ExitStack[Any], any_todo: bool, engine: Any,
+                workers: int | None, scheduler: str | None,
+                allowed_failures: int) -> tuple[Any, str, int]:
+    """The engine to run on (None: in this process), its name and its worker count."""
+    if not any_todo:
+        return engine, "none", 0
+    if engine is not None:
+        return engine, engine.description, engine.n_workers
+    if workers == 0 and scheduler is None:
+        return None, "serial", 1
+    from tdarc_hil.studies.sweep_dask import DaskEngine
+
+    # the cluster first: one that cannot be reached leaves no half-begun sweep
+    engine = stack.enter_context(DaskEngine(workers=workers, scheduler=scheduler,
+                                            allowed_failures=allowed_failures))
+    return engine, engine.description, engine.n_workers
+
+
+def _consume(records: Iterator[tuple[int, Record]], stores: Sequence[ResultStore],
+             progs: Sequence[Progress], on_result: OnResult | None) -> None:
+    for j, rec in records:
+        stores[j].add(rec)
+        prog = progs[j]
         prog.done += 1
         if rec.get("status") != "ok":
             prog.failed += 1
@@ -1416,7 +1461,6 @@ def _consume(records: Iterator[Record], store: ResultStore, prog: Progress,
                         rec.get("error"))
         if on_result is not None:
             on_result(rec, prog)
-    return prog.done, prog.done - prog.failed, prog.failed
 
 
 def _counts(store: ResultStore) -> dict[str, int]:

@@ -156,27 +156,44 @@ class DaskEngine:
         Leaving the generator early (an exception in the caller, Ctrl-C) cancels the runs
         not yet finished.
         """
+        jobs = self.map_jobs([(spec, runs)])
+        try:
+            for _, record in jobs:
+                yield record
+        finally:
+            jobs.close()
+
+    def map_jobs(self, jobs: Sequence[tuple[SweepSpec, Sequence[Run]]]
+                 ) -> Generator[tuple[int, Record], None, None]:
+        """The runs of several sweeps as one stream of work: yield ``(job index, record)`` as
+        each run finishes, so that the workers never wait for the tail of one small sweep
+        before the next begins. Runs are submitted in the jobs' order, a few ahead of the
+        workers; leaving the generator early cancels what is not finished."""
         _, distributed = _import_dask()
-        by_key = {f"run-{r.key}": r for r in runs}
-        pending = list(runs)
+        order = [(j, run) for j, (_, runs) in enumerate(jobs) for run in runs]
+        by_key = {f"run-{j}-{r.key}": (j, r) for j, r in order}
         live: dict[str, Any] = {}
 
-        def submit(batch: Sequence[Run]) -> list[Any]:
-            futs = [self.client.submit(execute, spec.kind, r.key, r.params, spec.context,
-                                       spec.metrics, spec.function, key=f"run-{r.key}",
-                                       pure=False, retries=self.retries)
-                    for r in batch]
+        def submit(batch: Sequence[tuple[int, Run]]) -> list[Any]:
+            futs = []
+            for j, r in batch:
+                spec = jobs[j][0]
+                futs.append(self.client.submit(
+                    execute, spec.kind, r.key, r.params, spec.context, spec.metrics,
+                    spec.function, key=f"run-{j}-{r.key}", pure=False, retries=self.retries))
             live.update((f.key, f) for f in futs)
             return futs
 
         per = (IN_FLIGHT_PER_THREAD_LOCAL if self.scheduler is None
                else IN_FLIGHT_PER_THREAD_REMOTE)
         ahead = max(1, per * self.n_threads)
-        first, pending = pending[:ahead], pending[ahead:]
+        first, pending = order[:ahead], order[ahead:]
+        if not first:
+            return
         ac = distributed.as_completed(submit(first), with_results=True, raise_errors=False)
         try:
             for fut, result in ac:
-                run = by_key[fut.key]
+                j, run = by_key[fut.key]
                 if fut.status == "finished" and isinstance(result, dict):
                     record: Record = result
                 else:
@@ -187,7 +204,7 @@ class DaskEngine:
                 if pending:
                     ac.update(submit(pending[:1]))
                     pending = pending[1:]
-                yield record
+                yield j, record
         finally:
             if live and self.client is not None:
                 self.client.cancel(list(live.values()))

@@ -450,7 +450,7 @@ def verdict(lo: float, hi: float) -> str:
 # --- the study -------------------------------------------------------------------------------
 
 
-Runner = Callable[[sw.SweepSpec, Path], Sequence[Mapping[str, Any]]]
+Runner = Callable[[Sequence[tuple[sw.SweepSpec, Path]]], Sequence[Sequence[Mapping[str, Any]]]]
 
 
 @dataclass
@@ -484,12 +484,16 @@ class StudyResult:
 
 def run_study(spec: TuneSpec, out: Path, runner: Runner,
               say: Callable[[str], None] = lambda _: None) -> StudyResult:
-    """Run every phase of ``spec`` through ``runner`` (a sweep of the given spec into the given
-    folder, returning its records in the spec's order) and choose the winners."""
+    """Run every phase of ``spec`` through ``runner`` and choose the winners.
+
+    ``runner`` takes a phase's sweeps (spec and folder each; every law's, and in the robust
+    phase every variation's, at once, so that a cluster's workers stay busy) and returns each
+    sweep's records in its spec's order.
+    """
     ranking: dict[str, list[Candidate]] = {}
     winners: dict[str, sw.Params] = {}
-    for law in spec.laws:
-        recs = runner(train_spec(spec, law), out / "train" / law.name)
+    trained = runner([(train_spec(spec, law), out / "train" / law.name) for law in spec.laws])
+    for law, recs in zip(spec.laws, trained, strict=True):
         ranking[law.name] = rank(spec, law, recs)
         best = ranking[law.name][0]
         if best.feasible:
@@ -500,18 +504,31 @@ def run_study(spec: TuneSpec, out: Path, runner: Runner,
         else:
             say(f"{law.name}: no feasible candidate of {len(ranking[law.name])}"
                 f" (best broke {'; '.join(best.why) or 'a run failed'})")
-    heldout = {name: list(runner(heldout_spec(spec, law, winners[name]),
-                                 out / "heldout" / name))
-               for law in spec.laws if (name := law.name) in winners}
-    robust: dict[str, dict[str, list[Mapping[str, Any]]]] = {}
+    laws = [law for law in spec.laws if law.name in winners]
+    later: list[tuple[str, str, Law, sw.SweepSpec, Path]] = []
+    for law in laws:
+        later.append(("heldout", "", law, heldout_spec(spec, law, winners[law.name]),
+                      out / "heldout" / law.name))
     for var in spec.variations:
-        robust[var.name] = {
-            law.name: list(runner(robust_spec(spec, law, winners[law.name], var),
-                                  out / "robust" / var.name / law.name))
-            for law in spec.laws if law.name in winners}
-    midrun = ({law.name: list(runner(midrun_spec(spec, law, winners[law.name]),
-                                     out / "midrun" / law.name))
-               for law in spec.laws if law.name in winners} if spec.midrun_scenario else {})
+        for law in laws:
+            later.append(("robust", var.name, law,
+                          robust_spec(spec, law, winners[law.name], var),
+                          out / "robust" / var.name / law.name))
+    if spec.midrun_scenario:
+        for law in laws:
+            later.append(("midrun", "", law, midrun_spec(spec, law, winners[law.name]),
+                          out / "midrun" / law.name))
+    done = runner([(sweep, folder) for *_, sweep, folder in later])
+    heldout: dict[str, list[Mapping[str, Any]]] = {}
+    robust: dict[str, dict[str, list[Mapping[str, Any]]]] = {v.name: {} for v in spec.variations}
+    midrun: dict[str, list[Mapping[str, Any]]] = {}
+    for (phase, var_name, law, *_), recs in zip(later, done, strict=True):
+        if phase == "heldout":
+            heldout[law.name] = list(recs)
+        elif phase == "robust":
+            robust[var_name][law.name] = list(recs)
+        else:
+            midrun[law.name] = list(recs)
     return StudyResult(spec, ranking, winners, heldout, robust, midrun)
 
 

@@ -85,14 +85,18 @@ def study_runner(workers: int | None, out: Path,
 
             engine = stack.enter_context(DaskEngine(workers=workers))
 
-        def runner(sweep: sw.SweepSpec, folder: Path) -> Sequence[Mapping[str, Any]]:
+        def runner(jobs: Sequence[tuple[sw.SweepSpec, Path]]
+                   ) -> list[Sequence[Mapping[str, Any]]]:
             t = time.perf_counter()
-            report = sw.run_sweep(sweep, folder, workers=0 if engine is None else None,
-                                  engine=engine, plots=False)
-            if report.ran:
-                say(f"{folder.relative_to(out)}: {report.ran} runs in"
-                    f" {time.perf_counter() - t:.0f} s ({report.failed} failed)")
-            return sw.ResultStore(folder, sweep).ordered()
+            reports = sw.run_sweeps(jobs, workers=0 if engine is None else None,
+                                    engine=engine, plots=False)
+            ran = sum(r.ran for r in reports)
+            if ran:
+                where = (str(jobs[0][1].relative_to(out)) if len(jobs) == 1
+                         else f"{len(jobs)} sweeps")
+                say(f"{where}: {ran} runs in {time.perf_counter() - t:.0f} s"
+                    f" ({sum(r.failed for r in reports)} failed)")
+            return [sw.ResultStore(folder, sweep).ordered() for sweep, folder in jobs]
 
         yield runner
 
