@@ -228,8 +228,12 @@ def test_several_sweeps_on_one_engine_each_get_their_own_results(
         'values = ["tdc", "tdarc"]', 'values = ["tdarc"]').replace(
         'name = "small-map"', 'name = "part"'), name="part.toml"))
     with DaskEngine(scheduler=cluster) as engine:
+        before = engine.worker_cpu_s()
         reports = sweep.run_sweeps([(whole, tmp_path / "a"), (part, tmp_path / "b")],
                                    engine=engine, plots=False)
+        after = engine.worker_cpu_s()
+    assert len(before) == 2 and set(after) == set(before)
+    assert sum(after.values()) > sum(before.values())  # the workers did the runs
     assert [(r.ran, r.failed) for r in reports] == [(12, 0), (6, 0)]
     assert metrics_by_key(read_jsonl(tmp_path / "a")) == serial_records
     b = metrics_by_key(read_jsonl(tmp_path / "b"))

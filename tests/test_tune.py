@@ -185,10 +185,15 @@ def test_a_small_study_tunes_judges_and_resumes(tmp_path: Path,
     assert "vs_fixed" not in data["tables"]["robust"]["noise-0"]["fixed"]
     lines = {p: p.read_text().count("\n") for p in out.rglob("results.jsonl")}
     assert len(lines) == 3 + 3 + 3  # train, heldout and robust sweeps of each law
+    # the report names what the runs cost: in this process, at least their simulated time
+    # cannot have been free
+    assert data["cpu_s"] > 0.1 and "min of CPU time in 1 process" in report
     # run again: every run is found done, the same report
     assert main(["tune", str(path), "--workers", "0", "--out", str(out), "--quiet"]) == 0
     assert {p: p.read_text().count("\n") for p in out.rglob("results.jsonl")} == lines
-    assert json.loads((out / "report.json").read_text())["winners"] == data["winners"]
+    again = json.loads((out / "report.json").read_text())
+    assert again["winners"] == data["winners"]
+    assert again["cpu_s"] < data["cpu_s"]  # nothing was run again
 
 
 def test_window_metrics_of_an_emulator_run(tmp_path: Path) -> None:

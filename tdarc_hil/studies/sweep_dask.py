@@ -29,6 +29,7 @@ import logging
 import os
 import re
 import socket
+import time
 from collections.abc import Generator, Sequence
 from types import TracebackType
 from typing import Any
@@ -55,6 +56,10 @@ def _worker_info() -> dict[str, Any]:
     import tdarc_hil
 
     return {"version": tdarc_hil.__version__, "pid": os.getpid()}
+
+
+def _worker_cpu() -> tuple[int, float]:
+    return os.getpid(), time.process_time()
 
 
 def _import_dask() -> tuple[Any, Any]:
@@ -145,6 +150,11 @@ class DaskEngine:
         self.n_threads = sum(self.client.nthreads().values())
         if self.scheduler is not None:
             self.description += f" ({self.n_workers} workers)"
+
+    def worker_cpu_s(self) -> dict[int, float]:
+        """Each worker process's CPU time so far (seconds, all its threads), by process id:
+        a study adds up what its sweeps cost the workers, whatever else shares the cores."""
+        return {int(pid): float(cpu) for pid, cpu in self.client.run(_worker_cpu).values()}
 
     def worker_pids(self) -> dict[str, int]:
         """The worker processes by address (the tests kill one)."""

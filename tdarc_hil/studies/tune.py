@@ -464,6 +464,7 @@ class StudyResult:
     robust: dict[str, dict[str, list[Mapping[str, Any]]]]
     midrun: dict[str, list[Mapping[str, Any]]]
     wall_s: float = 0.0
+    cpu_s: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -479,6 +480,7 @@ class StudyResult:
             "winners": self.winners,
             "tables": tables(self),
             "wall_s": self.wall_s,
+            "cpu_s": self.cpu_s,
         }
 
 

@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tdarc_hil.cli.commands.tune import (
+        CpuMeter,
         command_line,
         conditions,
         interrupted,
@@ -43,12 +44,13 @@ def run(args: argparse.Namespace) -> int:
     t0, load0 = time.time(), os.getloadavg()
     say = progress(args, f"calibrate {spec.name}")
     say(f"{spec.run_count()} runs in all; results in {out}")
+    meter: list[CpuMeter] = []
     try:
-        with study_runner(args.workers, out, say) as runner:
+        with study_runner(args.workers, out, say, meter) as runner:
             result = calibrate.run_calibration(spec, out, runner)
     except KeyboardInterrupt:
         return interrupted(f"calibrate {spec.name}", out)
     write_report(out, calibrate.report_markdown(spec, result, command_line(),
-                                                conditions(t0, load0)),
+                                                conditions(t0, load0, meter)),
                  {"spec": spec.name, **result}, args.json)
     return 0

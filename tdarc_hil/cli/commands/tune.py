@@ -52,9 +52,17 @@ def add_study_arguments(parser: argparse.ArgumentParser, what: str, shipped: str
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
-def conditions(t0: float, load0: tuple[float, float, float]) -> str:
-    """What a study's figures were measured under: when, how long, the load, the machine."""
+def conditions(t0: float, load0: tuple[float, float, float],
+               meter: Sequence[CpuMeter] = ()) -> str:
+    """What a study's figures were measured under: when, how long, the load, the machine, and
+    the CPU time its runs took."""
     load1 = os.getloadavg()
+    spent = ""
+    if meter and meter[0].last:
+        n = len(meter[0].last)
+        spent = (f" The runs took {meter[0].seconds / 60:.1f} min of CPU time in {n}"
+                 f" {'process' if n == 1 else 'processes'}"
+                 f" ({meter[0].seconds / 60 / n:.1f} min each).")
     cpu = ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -67,15 +75,38 @@ def conditions(t0: float, load0: tuple[float, float, float]) -> str:
             f"{(time.time() - t0) / 60:.1f} min wall; load average (1 min) {load0[0]:.1f}"
             f" at the start, {load1[0]:.1f} at the end; {platform.machine()}"
             f" {os.cpu_count()} CPUs{f' ({cpu})' if cpu else ''}, Python"
-            f" {platform.python_version()}.")
+            f" {platform.python_version()}.{spent}")
+
+
+class CpuMeter:
+    """The CPU time a study's runs cost: the workers' (each process counted from when it was
+    first seen), or this process's when the runs are in it."""
+
+    def __init__(self, engine: Any) -> None:
+        self.engine = engine
+        self.first: dict[int, float] = {}
+        self.last: dict[int, float] = {}
+        self.sample()
+
+    def sample(self) -> None:
+        now = (self.engine.worker_cpu_s() if self.engine is not None
+               else {os.getpid(): time.process_time()})
+        for pid, cpu in now.items():
+            self.first.setdefault(pid, cpu)
+            self.last[pid] = cpu
+
+    @property
+    def seconds(self) -> float:
+        return sum(self.last[pid] - self.first[pid] for pid in self.last)
 
 
 @contextlib.contextmanager
-def study_runner(workers: int | None, out: Path,
-                 say: Callable[[str], None]) -> Iterator[Callable[..., Any]]:
+def study_runner(workers: int | None, out: Path, say: Callable[[str], None],
+                 meter: list[CpuMeter] | None = None) -> Iterator[Callable[..., Any]]:
     """A runner for a study's sweeps (:data:`tdarc_hil.studies.tune.Runner`): every sweep on
     one Dask cluster of ``workers`` processes (0: in this process), each into its folder,
-    its records in the spec's order."""
+    its records in the spec's order. ``meter``: a list to receive the study's
+    :class:`CpuMeter`."""
     from tdarc_hil.studies import sweep as sw
 
     with contextlib.ExitStack() as stack:
@@ -84,12 +115,18 @@ def study_runner(workers: int | None, out: Path,
             from tdarc_hil.studies.sweep_dask import DaskEngine
 
             engine = stack.enter_context(DaskEngine(workers=workers))
+        cpu = CpuMeter(engine)
+        if meter is not None:
+            meter.append(cpu)
 
         def runner(jobs: Sequence[tuple[sw.SweepSpec, Path]]
                    ) -> list[Sequence[Mapping[str, Any]]]:
             t = time.perf_counter()
-            reports = sw.run_sweeps(jobs, workers=0 if engine is None else None,
-                                    engine=engine, plots=False)
+            try:
+                reports = sw.run_sweeps(jobs, workers=0 if engine is None else None,
+                                        engine=engine, plots=False)
+            finally:
+                cpu.sample()
             ran = sum(r.ran for r in reports)
             if ran:
                 where = (str(jobs[0][1].relative_to(out)) if len(jobs) == 1
@@ -164,12 +201,15 @@ def run(args: argparse.Namespace) -> int:
     say = progress(args, f"tune {spec.name}")
     say(f"{spec.run_count()} runs in all ({len(spec.laws)} laws, budget {spec.budget}); "
         f"results in {out}")
+    meter: list[CpuMeter] = []
     try:
-        with study_runner(args.workers, out, say) as runner:
+        with study_runner(args.workers, out, say, meter) as runner:
             result = tune.run_study(spec, out, runner, say)
     except KeyboardInterrupt:
         return interrupted(f"tune {spec.name}", out)
     result.wall_s = time.time() - t0
-    write_report(out, tune.report_markdown(result, command_line(), conditions(t0, load0)),
+    result.cpu_s = meter[0].seconds
+    write_report(out, tune.report_markdown(result, command_line(),
+                                           conditions(t0, load0, meter)),
                  result.as_dict(), args.json)
     return 0 if result.winners else 1
