@@ -151,7 +151,7 @@ def test_a_wait_gives_the_other_side_its_turn_and_returns_at_once() -> None:
 def test_wait_any_over_virtual_buses_wakes_on_a_frame_from_another_thread_without_polling(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from drivers.virtual import SignalledVirtualBus
+    from drivers.bus.virtual import SignalledVirtualBus
 
     reads = [0]
     take_all = SignalledVirtualBus.take_all
@@ -192,9 +192,9 @@ def test_without_a_descriptor_a_virtual_bus_is_waited_on_by_reading_and_keeps_th
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     # a python-can whose virtual bus cannot be given a descriptor: python-can's own bus
-    import drivers.virtual
+    import drivers.bus.virtual
 
-    monkeypatch.setattr(drivers.virtual, "open_signalled", lambda *args: None)
+    monkeypatch.setattr(drivers.bus.virtual, "open_signalled", lambda *args: None)
     tag = uuid.uuid4().hex[:8]
     a, b2 = (b.open_bus("virtual", f"{tag}-{i}") for i in range(2))
     peer = b.open_bus("virtual", f"{tag}-1")

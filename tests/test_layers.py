@@ -40,7 +40,7 @@ def _package(module: str) -> str | None:
 
 
 def _modules() -> list[tuple[str, Path]]:
-    paths = [*ROOT.glob("tdarc_hil/**/*.py"), *ROOT.glob("drivers/*.py"),
+    paths = [*ROOT.glob("tdarc_hil/**/*.py"), *ROOT.glob("drivers/**/*.py"),
              *ROOT.glob("sim_joints/*.py")]
     out = []
     for path in sorted(paths):
