@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
-from tdarc_hil.service.bench import rt_tasks
+from tdarc_hil.bench.host import rt_tasks
 
 #: Seconds between two readings of /proc.
 PERIOD_S = 0.25

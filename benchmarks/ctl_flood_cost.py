@@ -30,12 +30,12 @@ from typing import Any
 import numpy as np
 
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.bench import responders, suite
 from tdarc_hil.loop.daemon import Daemon, DaemonState
 from tdarc_hil.loop.latency import GcPolicy
 from tdarc_hil.loop.timing import MonotonicClock
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service import bench
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.service.rt import setup_realtime
 
@@ -96,15 +96,15 @@ def main() -> None:  # noqa: PLR0915 - one measurement, read top to bottom
             setattr(server, name, _timed(calls[name], getattr(server, name)))
         stop, ready = ctx.Event(), ctx.Event()
         counts = ctx.Array("q", 3)
-        flood = ctx.Process(target=bench._ctl_flood, args=(path, stop, ready, counts))
+        flood = ctx.Process(target=responders._ctl_flood, args=(path, stop, ready, counts))
         if not args.no_flood:
             flood.start()
             ready.wait(30.0)
-        buses = [bench.EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
+        buses = [responders.EchoBus(leg.channel, leg.node_ids) for leg in cfg.legs]
         daemon = Daemon(cfg, scenario, buses, MonotonicClock(0), auto_arm=True,
                         gc_policy=GcPolicy())
         server.handler = _timed(calls["handler"], daemon.request)
-        warm_end = time.monotonic() + bench.WARMUP_S
+        warm_end = time.monotonic() + suite.WARMUP_S
         while time.monotonic() < warm_end or daemon.state is not DaemonState.RUNNING:
             daemon.step()
             server.on_cycle(daemon.clock.now_ns(), daemon.deadline_ns)

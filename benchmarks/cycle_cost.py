@@ -3,7 +3,7 @@
 ``tdarc-hil bench --interface echo`` times the real-time loop, whose figures on a shared VM
 depend on what the host does while the loop sleeps (caches, frequency, other guests). This
 runs the same :class:`~tdarc_hil.loop.daemon.Daemon` on the same
-:class:`~tdarc_hil.service.bench.EchoBus` with a clock that does not sleep, so every cycle
+:class:`~tdarc_hil.bench.responders.EchoBus` with a clock that does not sleep, so every cycle
 starts warm: ``compute`` (replies in -> torque frames out, the bench's figure), end-to-end
 and the CPU time of the thread per cycle (``time.thread_time``), for TDARC and for the bare
 exchange (``bypass_law``), ``--repeat`` times each, alternating. What it gives is the code's
@@ -30,12 +30,12 @@ import statistics
 import time
 
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.bench.responders import EchoBus
 from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import Daemon, DaemonState
 from tdarc_hil.loop.timing import MonotonicClock
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service.bench import EchoBus
 
 
 class _NoSleep(MonotonicClock):

@@ -2,9 +2,9 @@
 
 The daemon runs its own loop (:class:`tdarc_hil.loop.daemon.Daemon` on
 :class:`~tdarc_hil.loop.timing.MonotonicClock`, armed and RUNNING the configured TDARC law) against
-the light board responder of :mod:`tdarc_hil.service.bench` (a thread on python-can's virtual bus, a
-separate process on SocketCAN), while ``stress-ng --cpu N`` keeps the CPUs busy. Every cycle's
-wake-up lateness and its SYNC-to-torque time are kept (not only the last window), and every
+the light board responder of :mod:`tdarc_hil.bench.responders` (a thread on python-can's virtual
+bus, a separate process on SocketCAN), while ``stress-ng --cpu N`` keeps the CPUs busy. Every
+cycle's wake-up lateness and its SYNC-to-torque time are kept (not only the last window), and every
 overrun is listed: the cycle, when, by how much the cycle ended past the next deadline, and how
 many periods the schedule skipped. It is a benchmark, not a test: nothing is asserted; the
 staleness and overrun limits are lifted so that the run measures instead of faulting, and it
@@ -61,12 +61,12 @@ from benchmarks.census import Census, RtNote, competitors
 from benchmarks.witness import Witnesses, WitnessReport, overlap
 from tdarc_hil.base.errors import TdarcError
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.bench.responders import Responder
 from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonSink, DaemonState
 from tdarc_hil.loop.latency import CAUSES, GcPolicy, LateCycle
 from tdarc_hil.loop.timing import MonotonicClock
 from tdarc_hil.model.config import BusInterface, RobotConfig, load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service.bench import Responder
 from tdarc_hil.service.rt import setup_realtime
 from tdarc_hil.service.session import open_buses
 
@@ -241,7 +241,7 @@ def responder_realtime(priority: int) -> str:
     The boards of a robot are micro-controllers that the host's load does not slow down; a
     responder left under normal scheduling next to ``stress-ng`` would measure itself (and, as
     a thread, hold the GIL while preempted, which the loop would then wait for). The
-    responders of :class:`tdarc_hil.service.bench.Responder` are found by their names.
+    responders of :class:`tdarc_hil.bench.responders.Responder` are found by their names.
     """
     ids = [t.native_id for t in threading.enumerate()
            if t.name.startswith("bench-responder") and t.native_id is not None]

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.bench.suite import bench
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service.bench import bench
 
 
 def test_bench_reports_the_ctl_flood_ratio_and_extra_overruns() -> None:
@@ -36,7 +36,7 @@ def test_the_flood_is_a_client_under_normal_scheduling() -> None:
     import os
     import threading
 
-    from tdarc_hil.service.bench import _ctl_flood
+    from tdarc_hil.bench.responders import _ctl_flood
 
     seen: list[int] = []
     cpus = tuple(sorted(os.sched_getaffinity(0)))

@@ -7,7 +7,7 @@ import threading
 
 from drivers import protocol as p
 from drivers.bus import RxFrame, daemon_filters, open_bus
-from tdarc_hil.service.bench import Responder
+from tdarc_hil.bench.responders import Responder
 from tdarc_hil.service.rt import RealtimeReport, join_realtime
 from tests.helpers.robot import virtual_robot
 
@@ -72,7 +72,7 @@ def test_join_realtime_reports_what_it_could_not_take() -> None:
 
 
 def test_the_bench_reports_the_responders_cpu_and_run_queue_time() -> None:
-    from tdarc_hil.service.bench import bench
+    from tdarc_hil.bench.suite import bench
     from tests.helpers.robot import scenario
 
     result = bench(virtual_robot("resphost"), scenario(), 0.3, slices=1)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.bench import host as bh
+from tdarc_hil.bench import suite as b
 from tdarc_hil.cli.main import main
 from tdarc_hil.loop.timing import Window
-from tdarc_hil.service import bench as b
 from tests.helpers.robot import scenario, shipped_robot
 
 
@@ -86,8 +87,8 @@ def test_the_ratio_of_each_slice_pair_and_its_spread() -> None:
 
 
 def _snapshot(wall_s: float, process_s: float, cpu_ticks: list[list[int]],
-              rt: dict[int, tuple[int, str, int, int, int]] | None = None) -> b.HostSnapshot:
-    return b.HostSnapshot(
+              rt: dict[int, tuple[int, str, int, int, int]] | None = None) -> bh.HostSnapshot:
+    return bh.HostSnapshot(
         wall_ns=int(wall_s * 1e9), thread_cpu_ns=int(process_s * 0.5e9),
         process_cpu_ns=int(process_s * 1e9), cpus=cpu_ticks,
         sched={"involuntary_switches": 3, "nr_migrations": 1, "wait_ns": 0, "cpu": 1},
@@ -95,7 +96,7 @@ def _snapshot(wall_s: float, process_s: float, cpu_ticks: list[list[int]],
 
 
 def test_host_figures_steal_others_load_and_real_time_competitors() -> None:
-    hz = 1e9 / b._NS_PER_TICK  # ticks a second
+    hz = 1e9 / bh._NS_PER_TICK  # ticks a second
     # user nice system idle iowait irq softirq steal: all CPUs, then cpu0, cpu1
     a = _snapshot(0.0, 0.0, [[0] * 8, [0] * 8, [0] * 8],
                   rt={7: (7, "other-bench", 80, 5, 1)})
@@ -107,8 +108,8 @@ def test_host_figures_steal_others_load_and_real_time_competitors() -> None:
     c = _snapshot(1.0, 0.5, [total, busy0, busy1],
                   rt={7: (7, "other-bench", 80, 5 + one_s // 10, 1),
                       9: (9, "idle-rt", 90, 0, 0)})
-    h = b.host_figures(a, c, 1000, (500.0, 510.0))
-    assert h["steal_ms"] == 2 * b._NS_PER_TICK / 1e6
+    h = bh.host_figures(a, c, 1000, (500.0, 510.0))
+    assert h["steal_ms"] == 2 * bh._NS_PER_TICK / 1e6
     assert h["busy_cpus"] == 1.5
     assert h["others_busy_cpus"] == 1.0  # 1.5 busy, 0.5 of it this process
     assert h["busy_by_cpu"] == [0.5, 1.0]

@@ -1,6 +1,6 @@
 """Real-time discipline: late cycles attributed, the collector kept out, nothing retained.
 
-The daemon runs against :class:`tdarc_hil.service.bench.EchoBus` (the boards answered inside
+The daemon runs against :class:`tdarc_hil.bench.responders.EchoBus` (the boards answered inside
 ``send``), on a clock that does not sleep (so 10,000 cycles take seconds, while the loop still
 runs its real-time path: attribution on, overruns counted) or on the real monotonic clock.
 """
@@ -21,13 +21,13 @@ from pathlib import Path
 import pytest
 
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.bench.responders import EchoBus
 from tdarc_hil.cli.commands import run as run_command
 from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonState, OnCycle
 from tdarc_hil.loop.latency import Cause, GcPolicy, LateCycle, classify
 from tdarc_hil.loop.timing import Clock, MonotonicClock, SimulatedClock
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
-from tdarc_hil.service.bench import EchoBus
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 STEADY_CYCLES = 10_000

@@ -24,6 +24,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("tdarc_hil.analysis",),
     ("tdarc_hil.telemetry",),
     ("tdarc_hil.service",),
+    ("tdarc_hil.bench",),
     ("tdarc_hil.studies",),
     ("tdarc_hil.cli",),
 )

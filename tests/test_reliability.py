@@ -29,6 +29,7 @@ from drivers import protocol as p
 from drivers.bus import board_filters, open_bus
 from tdarc_hil.base.errors import ParameterError
 from tdarc_hil.base.resources import config_path
+from tdarc_hil.bench.responders import Responder
 from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.safety import JointLimits, first_non_finite
 from tdarc_hil.loop.daemon import DaemonState, FaultReason
@@ -36,7 +37,6 @@ from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import SmoothStart, default_joints
 from tdarc_hil.service import runner
-from tdarc_hil.service.bench import Responder
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry.recording import read_run
 from tdarc_hil.telemetry.sink import TelemetryOptions

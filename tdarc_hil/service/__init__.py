@@ -1,8 +1,5 @@
-"""The service shell around the loop: buses opened, real time set up, control socket, systemd,
-benchmarks.
+"""The service shell around the loop: buses opened, real time set up, control socket, systemd.
 
-* :mod:`tdarc_hil.service.bench`: ``tdarc-hil bench``: the real-time loop's timing, its cost, and
-  its ratio to the bare exchange.
 * :mod:`tdarc_hil.service.ctlsocket`: Local control of a running daemon over a UNIX stream socket
   (mode 0660, no network).
 * :mod:`tdarc_hil.service.inprocess`: The daemon and the emulator together in one process, in

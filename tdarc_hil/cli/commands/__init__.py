@@ -2,7 +2,7 @@
 :data:`tdarc_hil.cli.main.COMMANDS`.
 
 * :mod:`tdarc_hil.cli.commands.bench`: ``tdarc-hil bench``: measure the real-time loop on this
-  machine (see :mod:`tdarc_hil.service.bench`).
+  machine (see :mod:`tdarc_hil.bench`).
 * :mod:`tdarc_hil.cli.commands.busload`: ``tdarc-hil busload [--config CONFIG] [--json]``:
   worst-case CAN bus load per bus.
 * :mod:`tdarc_hil.cli.commands.compare`: ``tdarc-hil compare``: TDC, ARTDC and TDARC on one

@@ -1,5 +1,5 @@
 """``tdarc-hil bench``: measure the real-time loop on this machine (see
-:mod:`tdarc_hil.service.bench`)."""
+:mod:`tdarc_hil.bench`)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import os
 from typing import Any
 
 from tdarc_hil.base.errors import ConfigError
+from tdarc_hil.bench.suite import MIN_SLICE_S, SLICES, SinkFactory, bench
 from tdarc_hil.cli import argtypes
 from tdarc_hil.cli.common import add_robot_arguments, load_robot_and_scenario
-from tdarc_hil.service.bench import MIN_SLICE_S, SLICES, SinkFactory, bench
 
 NAME = "bench"
 HELP = "measure the loop: lateness, compute, latencies, and the ratio to the bare exchange"

@@ -50,26 +50,32 @@ bus on SocketCAN (under normal scheduling, started before the loop's real-time s
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import dataclasses
 import multiprocessing
 import os
 import platform
 import statistics
-import threading
 import time
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers import protocol as p
-from drivers.bus import CanBus, CanFilter, RxFrame, open_bus
+from drivers.bus import CanBus
 from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import TdarcError
+from tdarc_hil.bench.host import (
+    HostSnapshot,
+    cpufreq_khz,
+    host_figures,
+    loop_priority,
+    pool_host,
+    rt_tasks,
+    speed_probe_us,
+)
+from tdarc_hil.bench.responders import FLOOD_IDLE, FLOOD_STATUS_HZ, EchoBus, Responder, _ctl_flood
 from tdarc_hil.control import kernel
 from tdarc_hil.loop.daemon import DaemonState
 from tdarc_hil.loop.latency import Cause, GcPolicy, LateCycle, classify
@@ -77,7 +83,7 @@ from tdarc_hil.loop.timing import MonotonicClock, Window, percentiles_of
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.rt import RealtimeReport, join_realtime, setup_realtime
+from tdarc_hil.service.rt import RealtimeReport, setup_realtime
 from tdarc_hil.service.session import Session, open_buses
 from tdarc_hil.telemetry.sink import TelemetrySink
 
@@ -100,505 +106,7 @@ RESYNC_CYCLES = 50
 MAX_OVERRUN_RECORDS = 200
 #: Cycles per bucket of the steal-time series against which overruns are placed.
 STEAL_BUCKET_CYCLES = 100
-#: Iterations of the speed probe's pure-Python loop (about 0.5 ms on this VM).
-PROBE_LOOPS = 10_000
-#: The control-socket flood: idle connections held open, and status requests per second.
-FLOOD_IDLE = 1000
-FLOOD_STATUS_HZ = 100.0
 
-
-def _ctl_flood(path: str, stop: Any, ready: Any, counts: Any,  # noqa: PLR0912, PLR0915
-               cpus: tuple[int, ...] = ()) -> None:
-    """Hold FLOOD_IDLE idle connections to ``path`` and ask ``status`` FLOOD_STATUS_HZ a second.
-
-    Connections the server closes (busy, expired) are opened again; ``counts`` gets the number
-    of status replies that were answers (``ok``) and refusals (``busy``), and of status
-    connections the kernel refused because the listen queue was full.
-
-    The flood is a client, under normal scheduling: started by the loop's process, it would
-    inherit the loop's real-time policy and CPUs, and at the loop's priority on the loop's CPU
-    it would hold the CPU until it blocks, which no ``tdarc-hil ctl`` does. It takes
-    ``cpus`` (default: every CPU online).
-    """
-    import resource
-    import socket
-
-    with contextlib.suppress(OSError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError):
-        os.sched_setaffinity(0, cpus or range(os.cpu_count() or 1))
-
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    want = FLOOD_IDLE + 64
-    if soft < want:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (min(want, hard), hard))
-    idle: list[socket.socket] = []
-
-    def connect() -> socket.socket | None:
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.setblocking(False)
-        try:
-            s.connect(path)
-        except OSError:
-            s.close()
-            return None
-        return s
-
-    ready.set()
-    period = 1.0 / FLOOD_STATUS_HZ
-    next_status = time.monotonic()
-    pending: list[socket.socket] = []
-    next_check = 0.0
-    while not stop.is_set():
-        now = time.monotonic()
-        # the status request first, retried like ctl until its slot ends: it competes for the
-        # listen queue with the idle connections, which take every place left
-        if now >= next_status:
-            s = connect()
-            if s is not None:
-                next_status += period
-                try:
-                    s.send(b"status\n")
-                    pending.append(s)
-                except OSError:
-                    s.close()
-            elif now >= next_status + period:
-                next_status += period
-                counts[2] += 1  # the listen queue stayed full (EAGAIN) for a whole period
-        while len(idle) < FLOOD_IDLE:
-            s = connect()
-            if s is None:
-                break
-            idle.append(s)
-        for s in list(pending):
-            try:
-                data = s.recv(65536)
-            except BlockingIOError:
-                continue
-            except OSError:
-                data = b""
-            counts[0 if b'"ok": true' in data else 1] += 1
-            pending.remove(s)
-            s.close()
-        if now < next_check:
-            time.sleep(0.002)
-            continue
-        next_check = now + 0.5
-        # drop the idle ones the server closed (busy or expired), to open them again
-        alive = []
-        for s in idle:
-            try:
-                gone = s.recv(4096, socket.MSG_DONTWAIT | socket.MSG_PEEK) == b""
-            except BlockingIOError:
-                gone = False
-            except OSError:
-                gone = True
-            if gone:
-                s.close()
-            else:
-                alive.append(s)
-        idle = alive
-        time.sleep(0.002)
-    for s in idle + pending:
-        s.close()
-
-
-def _respond(interface: str, channel: str, nodes: tuple[int, ...], stop: Any,
-             ready: Any, rt: RealtimeReport | None = None,
-             notes: list[str] | None = None) -> None:
-    """Answer SYNC on one bus with a STATE frame per node, ENABLED once armed.
-
-    It blocks in ``recv`` between frames (on the virtual bus a ``select`` on the bus's
-    descriptor): a polling responder would hold the GIL of the daemon's process (on the
-    virtual bus they share it) and distort what is measured. With ``rt`` (a thread of the
-    loop's process), it first takes the loop's scheduling (:func:`join_realtime`), and what
-    was refused goes to ``notes``.
-    """
-    if rt is not None:
-        refused = join_realtime(rt)
-        if notes is not None:
-            notes.extend(refused)
-    filters = [CanFilter(p.SYNC_ID), CanFilter(p.COMMAND_ID)]
-    with open_bus(interface, channel, filters=filters) as bus:
-        enabled = False
-        ready.set()
-        while not stop.is_set():
-            frame = bus.recv(0.05)
-            if frame is None:
-                continue
-            if frame.can_id == p.SYNC_ID:
-                counter = p.parse_sync(frame.can_id, frame.data).counter
-                status = p.StatusBits.ENABLED if enabled else p.StatusBits(0)
-                for node in nodes:
-                    bus.send(*p.make_state_frame(node, 0.1, 0.0, counter, status))
-            elif frame.can_id == p.COMMAND_ID:
-                cmd = p.parse_command(frame.can_id, frame.data).command
-                enabled = cmd is p.Command.ARM or (enabled and cmd is not p.Command.DISARM)
-
-
-class Responder:
-    """The board side for a benchmark, one worker per bus: threads on the virtual bus (they
-    share the daemon's process), processes on SocketCAN.
-
-    With ``rt`` (the loop's :class:`RealtimeReport`), the threads take the loop's scheduling
-    and CPUs: they hold the loop's interpreter lock while they answer, so under normal
-    scheduling the host's load would stall the loop through them, and on another CPU every
-    reply would wake the loop there only for it to wait for the lock. On one CPU at the
-    loop's priority, a SYNC is answered by a switch on that CPU: the loop sends it and blocks,
-    the responder answers and blocks, the loop reads the replies. Processes ignore ``rt``:
-    they share no lock with the loop.
-    """
-
-    def __init__(self, cfg: RobotConfig, rt: RealtimeReport | None = None):
-        interface = cfg.bus.interface.value
-        self._workers: list[threading.Thread | multiprocessing.process.BaseProcess] = []
-        ready: list[Any] = []
-        #: what the threads could not take of ``rt``
-        self.notes: list[str] = []
-        self.threads = cfg.bus.interface is BusInterface.VIRTUAL
-        self.rt = rt if self.threads else None
-        if self.threads:
-            self._stop: Any = threading.Event()
-            for leg in cfg.legs:
-                ready.append(threading.Event())
-                self._workers.append(threading.Thread(
-                    target=_respond, name=f"bench-responder-{leg.channel}",
-                    args=(interface, leg.channel, leg.node_ids, self._stop, ready[-1], rt,
-                          self.notes)))
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            self._stop = ctx.Event()
-            for leg in cfg.legs:
-                ready.append(ctx.Event())
-                self._workers.append(ctx.Process(
-                    target=_respond, name=f"bench-responder-{leg.channel}",
-                    args=(interface, leg.channel, leg.node_ids, self._stop, ready[-1])))
-        for worker in self._workers:
-            worker.start()
-        if not all(r.wait(30.0) for r in ready):
-            self.close()
-            raise TdarcError("the benchmark's board responders did not start within 30 s")
-
-    def schedstat_paths(self) -> tuple[str, ...]:
-        """Each worker's ``schedstat`` (its time on the CPU and on the run queue)."""
-        paths = []
-        for w in self._workers:
-            if isinstance(w, threading.Thread):
-                paths.append(f"/proc/self/task/{w.native_id}/schedstat")
-            else:
-                paths.append(f"/proc/{w.pid}/schedstat")
-        return tuple(paths)
-
-    def describe(self) -> str:
-        """How the responders run, for the benchmark's report."""
-        kind = "threads" if self.threads else "processes"
-        if self.rt is None:
-            return f"{len(self._workers)} {kind}, normal scheduling"
-        cpus = ",".join(map(str, self.rt.affinity))
-        sched = (f"{self.rt.scheduler} {self.rt.priority}" if self.rt.priority
-                 else self.rt.scheduler)
-        refused = "".join(f"; {n}" for n in dict.fromkeys(self.notes))
-        return f"{len(self._workers)} {kind}, the loop's scheduling ({sched}, CPUs {cpus}){refused}"
-
-    def close(self) -> None:
-        self._stop.set()
-        for worker in self._workers:
-            worker.join(10.0)
-
-
-class EchoBus(CanBus):
-    """``--interface echo``: the boards answered inside ``send``, without any transport.
-
-    Sending a SYNC queues one pre-encoded STATE frame per node (ENABLED once an ARM command
-    was sent), ``recv`` hands them back. No thread, no copy, no system call: what remains is
-    the daemon's own cost (estimation, law, safety, codec, bookkeeping) and the precision of
-    its sleeps: the figures the loop would show over a bus that costs nothing.
-    """
-
-    def __init__(self, channel: str, nodes: tuple[int, ...]):
-        super().__init__("echo", channel)
-        self._nodes = nodes
-        self._enabled = False
-        self._queue: collections.deque[RxFrame] = collections.deque()
-
-    def send(self, can_id: int, data: bytes) -> bool:
-        self.stats.tx_frames += 1
-        if can_id == p.SYNC_ID:
-            counter = p.parse_sync(can_id, data).counter
-            status = p.StatusBits.ENABLED if self._enabled else p.StatusBits(0)
-            now = time.monotonic_ns()
-            for node in self._nodes:
-                self._queue.append(RxFrame(*p.make_state_frame(node, 0.1, 0.0, counter, status),
-                                           now))
-        elif can_id == p.COMMAND_ID:
-            cmd = p.parse_command(can_id, data).command
-            self._enabled = cmd is p.Command.ARM or (self._enabled and cmd is not p.Command.DISARM)
-        return True
-
-    synchronous = True  # every reply is queued inside send: nothing comes later
-
-    def recv(self, timeout_s: float = 0.0) -> RxFrame | None:
-        if self._queue:
-            self.stats.rx_frames += 1
-            return self._queue.popleft()
-        return None
-
-    def wait(self, timeout_s: float) -> bool:
-        return bool(self._queue)
-
-    def _close(self) -> None:
-        self._queue.clear()
-
-
-# -- what the host did meanwhile -------------------------------------------------------------
-
-_USER_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-_NS_PER_TICK = 1_000_000_000 // _USER_HZ
-
-
-def _read(path: str) -> str:
-    try:
-        with open(path, encoding="ascii") as f:
-            return f.read()
-    except OSError:
-        return ""
-
-
-def _proc_stat_cpus() -> list[list[int]]:
-    """``/proc/stat``'s ``cpu`` lines (all CPUs first, then each), their fields in ticks."""
-    return [[int(x) for x in line.split()[1:]] for line in _read("/proc/stat").splitlines()
-            if line.startswith("cpu")]
-
-
-def _thread_sched() -> dict[str, int]:
-    """The calling thread's scheduler counters (``/proc/thread-self/sched``, ``schedstat``,
-    and the CPU it last ran on from ``stat``); the keys the kernel does not give are left out."""
-    out: dict[str, int] = {}
-    for line in _read("/proc/thread-self/sched").splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key in ("se.nr_migrations", "nr_voluntary_switches", "nr_involuntary_switches"):
-            out[key.removeprefix("se.")] = int(value)
-    stat = _read("/proc/thread-self/schedstat").split()
-    if len(stat) >= 2:
-        out["run_ns"], out["wait_ns"] = int(stat[0]), int(stat[1])
-    fields = _read("/proc/thread-self/stat").rpartition(")")[2].split()
-    if len(fields) > 36:
-        out["cpu"] = int(fields[36])  # field 39, "processor"
-    return out
-
-
-_SCHED_FIFO, _SCHED_RR = 1, 2
-
-
-def rt_tasks(min_priority: int, ignore: Collection[int] = ()
-             ) -> dict[int, tuple[int, str, int, int, int]]:
-    """Other processes' real-time tasks at ``min_priority`` or above: tid -> (pid, name,
-    priority, CPU ticks so far, CPU it last ran on), from ``/proc/<pid>/task/<tid>/stat``;
-    neither this process's nor those of the pids in ``ignore``.
-
-    Under ``SCHED_FIFO`` such a task keeps a CPU until it blocks: on the loop's CPU, the
-    loop waits on the run queue meanwhile (other benchmarks on a shared host do this).
-    """
-    out: dict[int, tuple[int, str, int, int, int]] = {}
-    skip = {os.getpid(), *ignore}
-    try:
-        pids = [int(n) for n in os.listdir("/proc") if n.isdigit()]
-    except OSError:
-        return out
-    for pid in pids:
-        if pid in skip:
-            continue
-        try:
-            tids = os.listdir(f"/proc/{pid}/task")
-        except OSError:
-            continue
-        for tid in tids:
-            try:
-                with open(f"/proc/{pid}/task/{tid}/stat", "rb") as f:
-                    raw = f.read()
-            except OSError:
-                continue
-            close = raw.rfind(b")")
-            fields = raw[close + 2:].split()  # fields[0] is field 3 (state)
-            if len(fields) < 39:
-                continue
-            prio, policy = int(fields[37]), int(fields[38])  # fields 40 and 41
-            if policy in (_SCHED_FIFO, _SCHED_RR) and prio >= min_priority:
-                name = raw[raw.find(b"(") + 1:close].decode(errors="replace")
-                out[int(tid)] = (pid, name, prio, int(fields[11]) + int(fields[12]),
-                                 int(fields[36]))
-    return out
-
-
-def _loop_priority() -> int:
-    """The calling thread's real-time priority (0 under normal scheduling)."""
-    if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-        return os.sched_getparam(0).sched_priority
-    return 0
-
-
-def speed_probe_us(loops: int = PROBE_LOOPS, repeat: int = 3) -> float:
-    """The thread CPU time (us) of a fixed pure-Python loop, the least of ``repeat`` runs.
-
-    Thread CPU time leaves out preemption: what it shows is how fast this host runs the
-    interpreter just now (a slow phase of the VM makes every line of Python slower, the
-    daemon's and the echo's alike, and shows here first).
-    """
-    best = 1 << 62
-    for _ in range(repeat):
-        t0 = time.thread_time_ns()
-        x = 0
-        for i in range(loops):
-            x = (x + i * i) % 1_000_003
-        best = min(best, time.thread_time_ns() - t0)
-    return best / 1e3
-
-
-@dataclass(frozen=True, slots=True)
-class HostSnapshot:
-    """What the host and the calling (loop) thread had done until one moment."""
-
-    wall_ns: int
-    thread_cpu_ns: int
-    process_cpu_ns: int
-    cpus: list[list[int]]  # /proc/stat's cpu lines, ticks
-    sched: dict[str, int]
-    loadavg_1min: float | None
-    rt: dict[int, tuple[int, str, int, int, int]]  # rt_tasks(), empty without a priority
-    peers: tuple[int, int] | None = None  # the responders' run and run-queue ns, summed
-
-    @classmethod
-    def take(cls, rt_priority: int = 0, peers: Sequence[str] = (),
-             rt: dict[int, tuple[int, str, int, int, int]] | None = None) -> HostSnapshot:
-        """Now; with ``rt_priority`` (the loop's), other processes' real-time tasks at or
-        above it too (:func:`rt_tasks`, a scan of /proc: a few ms; ``rt``: that scan, taken
-        before); with ``peers`` (the responders' ``schedstat`` files), their time on the CPU
-        and on the run queue. Without the scan, a fraction of a millisecond."""
-        load = _read("/proc/loadavg").split()
-        if rt is None:
-            rt = rt_tasks(rt_priority) if rt_priority > 0 else {}
-        peer: tuple[int, int] | None = None
-        if peers:
-            stats = [_read(path).split() for path in peers]
-            if all(len(s) >= 2 for s in stats):
-                peer = (sum(int(s[0]) for s in stats), sum(int(s[1]) for s in stats))
-        return cls(wall_ns=time.monotonic_ns(), thread_cpu_ns=time.thread_time_ns(),
-                   process_cpu_ns=time.process_time_ns(), cpus=_proc_stat_cpus(),
-                   sched=_thread_sched(), loadavg_1min=float(load[0]) if load else None,
-                   rt=rt, peers=peer)
-
-
-def _busy(fields: list[int]) -> int:
-    """Busy ticks of a ``cpu`` line: user, nice, system, irq, softirq (not idle, iowait,
-    steal; guest time is inside user already)."""
-    return fields[0] + fields[1] + fields[2] + fields[5] + fields[6]
-
-
-def host_figures(a: HostSnapshot, b: HostSnapshot, cycles: int,
-                 probe_us: Sequence[float] = ()) -> dict[str, Any]:
-    """What happened between ``a`` and ``b`` (``cycles`` of the loop ran), for a reader to
-    judge a variant's or a slice's figures by.
-
-    ``steal_ms``: time the hypervisor ran something else while one of our CPUs wanted to run
-    (all CPUs; 10 ms ticks); ``busy_cpus``: CPUs' worth of busy time over the interval, all
-    processes, and ``others_busy_cpus`` the same without this process (others' load);
-    ``busy_by_cpu`` each CPU's busy fraction; the loop thread's CPU time per cycle, its
-    context switches, migrations between CPUs and run-queue wait, and the CPU it ended on;
-    ``probe_us`` the speed probe (:func:`speed_probe_us`) around the interval; with the loop
-    under a real-time policy, ``rt_others`` the other processes' real-time tasks at its
-    priority or above that used CPU meanwhile (:func:`rt_tasks`) and ``rt_others_cpu_ms``
-    their CPU time in all; with responders (threads or processes), ``responders_cpu_ms`` and
-    ``responders_run_queue_ms`` their time on the CPU and waiting on the run queue.
-    """
-    wall = max(b.wall_ns - a.wall_ns, 1)
-    ticks = wall / _NS_PER_TICK
-    out: dict[str, Any] = {"wall_s": round(wall / 1e9, 3)}
-    if a.cpus and b.cpus and len(a.cpus) == len(b.cpus):
-        total_a, total_b = a.cpus[0], b.cpus[0]
-        steal = total_b[7] - total_a[7] if len(total_a) > 7 else 0
-        busy = (_busy(total_b) - _busy(total_a)) / ticks
-        mine = (b.process_cpu_ns - a.process_cpu_ns) / wall
-        out |= {"steal_ms": steal * _NS_PER_TICK / 1e6, "busy_cpus": round(busy, 3),
-                "others_busy_cpus": round(max(busy - mine, 0.0), 3),
-                "busy_by_cpu": [round((_busy(y) - _busy(x)) / ticks, 3)
-                                for x, y in zip(a.cpus[1:], b.cpus[1:], strict=True)]}
-    out["loadavg_1min"] = b.loadavg_1min
-    out["process_cpu_s"] = round((b.process_cpu_ns - a.process_cpu_ns) / 1e9, 4)
-    out["thread_cpu_per_cycle_us"] = (round((b.thread_cpu_ns - a.thread_cpu_ns) / cycles / 1e3,
-                                            2) if cycles else None)
-    for key in ("voluntary_switches", "involuntary_switches", "nr_migrations"):
-        if key in a.sched and key in b.sched:
-            out[key.removeprefix("nr_")] = b.sched[key] - a.sched[key]
-    if "wait_ns" in a.sched and "wait_ns" in b.sched:
-        out["run_queue_ms"] = round((b.sched["wait_ns"] - a.sched["wait_ns"]) / 1e6, 3)
-    if "cpu" in b.sched:
-        out["cpu"] = b.sched["cpu"]
-    if probe_us:
-        out["probe_us"] = [round(v, 1) for v in probe_us]
-    if a.peers is not None and b.peers is not None:
-        out["responders_cpu_ms"] = round((b.peers[0] - a.peers[0]) / 1e6, 2)
-        out["responders_run_queue_ms"] = round((b.peers[1] - a.peers[1]) / 1e6, 2)
-    rt = _rt_competitors(a.rt, b.rt)
-    if rt or a.rt or b.rt:
-        out["rt_others_cpu_ms"] = round(sum(t["cpu_ms"] for t in rt), 1)
-        out["rt_others"] = rt
-    return out
-
-
-def _rt_competitors(a: dict[int, tuple[int, str, int, int, int]],
-                    b: dict[int, tuple[int, str, int, int, int]]) -> list[dict[str, Any]]:
-    """Other processes' real-time tasks that used CPU between two :func:`rt_tasks` readings
-    (10 ms ticks; a task that started in between counts from zero), most CPU first."""
-    out = []
-    for tid, (pid, name, prio, ticks, cpu) in b.items():
-        grown = ticks - a[tid][3] if tid in a else ticks
-        if grown > 0:
-            out.append({"pid": pid, "tid": tid, "name": name, "priority": prio,
-                        "cpu_ms": grown * _NS_PER_TICK / 1e6, "cpu": cpu})
-    return sorted(out, key=lambda t: -t["cpu_ms"])
-
-
-def pool_host(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Slices' :func:`host_figures` of one variant taken together: sums of the counts and
-    times, wall-weighted means of the loads and of the CPU per cycle, the range of the load
-    average and every probe, the CPUs the thread ended its slices on."""
-    if len(parts) == 1:
-        return dict(parts[0])
-    wall = sum(part["wall_s"] for part in parts)
-    out: dict[str, Any] = {"wall_s": round(wall, 3), "slices": len(parts)}
-    for key in ("steal_ms", "process_cpu_s", "voluntary_switches", "involuntary_switches",
-                "migrations", "run_queue_ms", "responders_cpu_ms", "responders_run_queue_ms"):
-        if all(key in part for part in parts):
-            out[key] = round(sum(part[key] for part in parts), 4)
-    for key in ("busy_cpus", "others_busy_cpus", "thread_cpu_per_cycle_us"):
-        if all(part.get(key) is not None for part in parts):
-            out[key] = round(sum(part[key] * part["wall_s"] for part in parts) / wall, 3)
-    if all("busy_by_cpu" in part for part in parts):
-        out["busy_by_cpu"] = [round(sum(part["busy_by_cpu"][k] * part["wall_s"] for part in parts)
-                                    / wall, 3) for k in range(len(parts[0]["busy_by_cpu"]))]
-    loads = [part["loadavg_1min"] for part in parts if part.get("loadavg_1min") is not None]
-    if loads:
-        out["loadavg_1min"] = [min(loads), max(loads)]
-    if all("cpu" in part for part in parts):
-        out["cpus"] = sorted({part["cpu"] for part in parts})
-    if any("rt_others" in part for part in parts):
-        merged: dict[int, dict[str, Any]] = {}
-        for part in parts:
-            for t in part.get("rt_others", ()):
-                m = merged.setdefault(t["tid"], {**t, "cpu_ms": 0.0})
-                m["cpu_ms"] += t["cpu_ms"]
-                m["cpu"] = t["cpu"]
-        out["rt_others_cpu_ms"] = round(sum(part.get("rt_others_cpu_ms", 0.0)
-                                            for part in parts), 1)
-        out["rt_others"] = sorted(merged.values(), key=lambda t: -t["cpu_ms"])
-    probes = [v for part in parts for v in part.get("probe_us", ())]
-    if probes:
-        out["probe_us"] = [min(probes), statistics.median(probes), max(probes)]
-    return out
-
-
-# -- the loop's figures ------------------------------------------------------------------------
 
 def percentiles_us(values_ns: NDArray[np.int64]) -> dict[str, float]:
     """p50/p99/p99.9/max (us) and count of samples, as :meth:`Window.percentiles` computes
@@ -757,7 +265,7 @@ def run_sleep_reference(seconds: float, period_s: float, *, spin_ns: int = 0,
     period_ns = round(period_s * 1e9)
     n = round(seconds / period_s)
     late = np.zeros(n, dtype=np.int64)
-    host0 = HostSnapshot.take(_loop_priority())
+    host0 = HostSnapshot.take(loop_priority())
     deadline = clock.now_ns() + 10 * period_ns  # the snapshot's few ms behind it
     for i in range(n):
         wake = clock.sleep_until(deadline)
@@ -766,7 +274,7 @@ def run_sleep_reference(seconds: float, period_s: float, *, spin_ns: int = 0,
         now = clock.now_ns()
         if now > deadline:
             deadline += (now - deadline) // period_ns * period_ns + period_ns
-    host = host_figures(host0, HostSnapshot.take(_loop_priority()), n)
+    host = host_figures(host0, HostSnapshot.take(loop_priority()), n)
     host["t_s"] = round((host0.wall_ns - t0_ns) / 1e9, 3)
     return late, host
 
@@ -856,7 +364,7 @@ def run_variant(
     # what takes milliseconds is taken before the loop runs: the speed probe, the scan of
     # other processes' real-time tasks (their CPU time counts in 10 ms ticks anyway)
     probe0 = speed_probe_us()
-    rt0 = rt_tasks(_loop_priority()) if _loop_priority() > 0 else {}
+    rt0 = rt_tasks(loop_priority()) if loop_priority() > 0 else {}
     session = Session(cfg, scenario, MonotonicClock(spin_ns),
                       open_buses=_echo_buses if echo else open_buses, telemetry=telemetry,
                       control=control, auto_arm=True, bypass_law=bypass_law,
@@ -888,7 +396,7 @@ def run_variant(
                 raise TdarcError(f"benchmark {name}: not RUNNING after {WARMUP_S + 5} s")
         # the host's state before the measured part, then cycles enough for the schedule to
         # take up the fraction of a millisecond that took
-        host0 = HostSnapshot.take(_loop_priority(), peers, rt=rt0)
+        host0 = HostSnapshot.take(loop_priority(), peers, rt=rt0)
         for _ in range(RESYNC_CYCLES):
             step()
         windows = (daemon.lateness, daemon.compute, daemon.reply_latency, daemon.end_to_end)
@@ -903,7 +411,7 @@ def run_variant(
         t_start_s = (time.monotonic_ns() - t0_ns) / 1e9
         end = cycle0 + round(seconds / cfg.period_s)
         overruns, steal = _measure(daemon, step, end, cfg.period_s, t0_ns)
-        host1 = HostSnapshot.take(_loop_priority(), peers)
+        host1 = HostSnapshot.take(loop_priority(), peers)
         host = host_figures(host0, host1, RESYNC_CYCLES + daemon.lateness.count,
                             (probe0, speed_probe_us()))
         session.shutdown()
@@ -1114,7 +622,7 @@ def bench(
             responder = Responder(cfg, rt)
         if responder is not None:
             common["peers"] = responder.schedstat_paths()
-        host0 = HostSnapshot.take(_loop_priority())
+        host0 = HostSnapshot.take(loop_priority())
         sleep_parts: list[tuple[NDArray[np.int64], dict[str, Any]]] = []
         for name, k in slice_order(slices):
             parts[name].append(run_variant(cfg, scenario, name, each, **ratio_kw[name],
@@ -1124,7 +632,7 @@ def bench(
             if sleep_reference and len(parts["tdarc"]) == len(parts["bare"]) == k + 1:
                 sleep_parts.append(run_sleep_reference(each, cfg.period_s,
                                                        spin_ns=spin_us * 1000, t0_ns=t0_ns))
-        ratio_host = host_figures(host0, HostSnapshot.take(_loop_priority()), 0)
+        ratio_host = host_figures(host0, HostSnapshot.take(loop_priority()), 0)
         variants = {"tdarc": pool("tdarc", parts["tdarc"]), **variants,
                     "bare": pool("bare", parts["bare"])}
         if slices > 1 and telemetry is not None:
@@ -1158,18 +666,6 @@ def bench(
             "control_kernel": kernel.IMPLEMENTATION, "control_kernel_build": kernel.WHY,
             "compiled_modules": dict(compiled.status),
             "responders": "none (echo)" if responder is None else responder.describe(),
-            "cpufreq_khz": _cpufreq_khz(),
+            "cpufreq_khz": cpufreq_khz(),
         },
     }
-
-
-def _cpufreq_khz() -> list[int] | None:
-    """Each CPU's current frequency where the kernel exposes it (cpufreq), else None (a VM
-    mostly does not)."""
-    out = []
-    for k in range(os.cpu_count() or 0):
-        text = _read(f"/sys/devices/system/cpu/cpu{k}/cpufreq/scaling_cur_freq").strip()
-        if not text:
-            return None
-        out.append(int(text))
-    return out
