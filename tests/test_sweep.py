@@ -78,7 +78,7 @@ def cluster() -> Iterator[str]:
     run is retried only once after its worker died (the engine's default: three times)."""
     import dask
 
-    from tdarc_hil.studies.sweep_dask import LOCAL_SCHEDULER_CONFIG
+    from tdarc_hil.studies.sweep.dask_engine import LOCAL_SCHEDULER_CONFIG
 
     with dask.config.set(LOCAL_SCHEDULER_CONFIG | {"distributed.scheduler.allowed-failures": 1}):
         lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
@@ -219,7 +219,7 @@ def test_two_dask_workers_give_the_serial_results(
 def test_several_sweeps_on_one_engine_each_get_their_own_results(
     tmp_path: Path, cluster: str, serial_records: dict[str, Any],
 ) -> None:
-    from tdarc_hil.studies.sweep_dask import DaskEngine
+    from tdarc_hil.studies.sweep.dask_engine import DaskEngine
 
     whole = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=2.0)))
     # the same runs again with one axis fewer: a second sweep whose run keys are those of a
@@ -244,7 +244,7 @@ def test_several_sweeps_on_one_engine_each_get_their_own_results(
 def test_a_worker_killed_mid_sweep_loses_no_result(
     tmp_path: Path, cluster: str, serial_records: dict[str, Any],
 ) -> None:
-    from tdarc_hil.studies.sweep_dask import DaskEngine
+    from tdarc_hil.studies.sweep.dask_engine import DaskEngine
 
     spec = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=2.0)))
     with DaskEngine(scheduler=cluster) as engine:

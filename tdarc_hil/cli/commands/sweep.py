@@ -27,7 +27,7 @@ examples:
 
 A rerun of the same spec into the same folder runs only what is missing; results stream to
 DIR/results.jsonl and DIR/results.csv as runs finish, DIR/sweep.json and the plots are written
-at the end. The spec format is in tdarc_hil/studies/sweep.py and the shipped examples.
+at the end. The spec format is in tdarc_hil/studies/sweep/__init__.py and the shipped examples.
 """
 
 

@@ -81,7 +81,7 @@ def study_runner(workers: int | None, out: Path,
     with contextlib.ExitStack() as stack:
         engine = None
         if workers != 0:
-            from tdarc_hil.studies.sweep_dask import DaskEngine
+            from tdarc_hil.studies.sweep.dask_engine import DaskEngine
 
             engine = stack.enter_context(DaskEngine(workers=workers))
 

@@ -11,15 +11,15 @@ started on the machines that should do the work::
 Every worker needs the same tdarc-hil version installed (with the ``[sweep]`` extra); this is
 checked before anything is submitted.
 
-Each run is one task (:func:`tdarc_hil.studies.sweep.execute`, keyed by the run's key); results are
-taken in the order they finish (``as_completed``) and handed to the caller at once, and each
-result that comes back lets the next run go out (one per worker thread ahead on the local
+Each run is one task (:func:`tdarc_hil.studies.sweep.kinds.execute`, keyed by the run's key);
+results are taken in the order they finish (``as_completed``) and handed to the caller at once,
+and each result that comes back lets the next run go out (one per worker thread ahead on the local
 cluster, two on an existing one). A run
 whose worker dies (killed, out of memory, a crash in a native library) is rescheduled by the
 scheduler on another worker; after ``allowed_failures`` such losses (the scheduler's
 ``distributed.scheduler.allowed-failures``; on an existing cluster, its own setting) it comes
 back as ``KilledWorker`` and is recorded as failed. An exception that escapes a run (none
-should: :func:`~tdarc_hil.studies.sweep.execute` records the run's own errors) is retried
+should: :func:`~tdarc_hil.studies.sweep.kinds.execute` records the run's own errors) is retried
 ``retries`` times.
 """
 
@@ -35,7 +35,8 @@ from typing import Any
 
 from tdarc_hil import __version__
 from tdarc_hil.base.errors import SweepError
-from tdarc_hil.studies.sweep import Record, Run, SweepSpec, default_workers, execute, failed_record
+from tdarc_hil.studies.sweep.kinds import execute, failed_record
+from tdarc_hil.studies.sweep.spec import Record, Run, SweepSpec
 
 log = logging.getLogger(__name__)
 
@@ -248,3 +249,11 @@ def _describe(result: object, allowed_failures: int | None) -> str:
         return (f"KilledWorker: the run's worker died {times} while running it (a crash in"
                 " the run, or out of memory); not retried again")
     return f"{name}: {exc}"
+
+
+def default_workers() -> int:
+    """One worker per core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from tdarc_hil.studies.sweep import PlotSpec, Record, Scalar, SweepSpec
+from tdarc_hil.studies.sweep.spec import PlotSpec, Record, Scalar, SweepSpec
 
 DIVERGED_COLOUR = "#e07070"
 FAILED_COLOUR = "#b0b0b0"
