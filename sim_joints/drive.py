@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 
 from sim_joints.boardcore import DriveCore
 from tdarc_hil.base.inputs import Table
-from tdarc_hil.model.config import PlantConfig, read_plant
+from tdarc_hil.model.config import DriveConfig, PlantConfig, read_plant
 
 FloatArray = NDArray[np.float64]
 
@@ -51,15 +51,10 @@ __all__ = ["DriveParams", "Drives"]
 
 
 @dataclass(frozen=True, slots=True)
-class DriveParams:
-    """The drive non-idealities; the defaults are an ideal drive (the rigid, exact model)."""
-
-    torque_lag_s: float = 0.0
-    transport_delay_periods: int = 0
-    ripple_nm: float = 0.0
-    ripple_cycles_per_rev: float = 200.0
-    stribeck_nm: float = 0.0
-    stribeck_velocity_rad_s: float = 0.02
+class DriveParams(DriveConfig):
+    """The drive non-idealities, range-checked; the defaults are an ideal drive (the rigid,
+    exact model). The fields are the robot config's (:class:`~tdarc_hil.model.config.DriveConfig`,
+    the drive's part of :class:`~tdarc_hil.model.config.PlantConfig`), declared there once."""
 
     def __post_init__(self) -> None:
         """The ranges of the robot config's ``[plant]`` keys

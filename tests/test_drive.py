@@ -17,7 +17,7 @@ from sim_joints.drive import DriveParams, Drives
 from sim_joints.physics import CcubPhysics
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path
-from tdarc_hil.model.config import PlantConfig, load_robot
+from tdarc_hil.model.config import PLANT_RANGES, DriveConfig, PlantConfig, load_robot
 
 Q0 = np.array([0.2, -0.4, 0.2, 0.2, -0.4, 0.2])
 
@@ -209,3 +209,22 @@ def test_the_compiled_drive_is_its_interpreted_source_bit_for_bit(data: st.DataO
     assert interpreted is not boardcore.DriveCore
     assert _substeps(boardcore.DriveCore, params, steps, coulomb, beyond) == _substeps(
         interpreted, params, steps, coulomb, beyond)
+
+
+def test_the_drive_parameters_are_the_plant_configs_drive_keys_declared_once() -> None:
+    drive = [f.name for f in dataclasses.fields(DriveParams)]
+    plant = [f.name for f in dataclasses.fields(PlantConfig)]
+    # DriveParams adds no field of its own: its fields are DriveConfig's, which the plant has
+    assert drive == [f.name for f in dataclasses.fields(DriveConfig)]
+    # a new [plant] key is either the drive's (then in DriveConfig) or one of these
+    assert sorted(set(plant) - set(drive)) == ["encoder_noise_rad", "payload_mass_kg"]
+    # ... and the config reader checks every key, with the same ranges for both
+    assert set(PLANT_RANGES) | {"transport_delay_periods"} == set(plant)
+    # a plant far from the defaults reaches the drive whole
+    plant_cfg = PlantConfig(torque_lag_s=0.003, transport_delay_periods=2, stribeck_nm=0.5,
+                            stribeck_velocity_rad_s=0.1, ripple_nm=0.04,
+                            ripple_cycles_per_rev=120.0, encoder_noise_rad=1e-4,
+                            payload_mass_kg=2.0)
+    params = DriveParams.of(plant_cfg)
+    assert {n: getattr(params, n) for n in drive} == {n: getattr(plant_cfg, n) for n in drive}
+    assert params != DriveParams()

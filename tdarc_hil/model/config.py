@@ -179,20 +179,30 @@ class BoardsConfig:
 
 
 @dataclass(frozen=True, slots=True)
-class PlantConfig:
-    """The emulator's model of the joint hardware (``[plant]``; the daemon does not read it).
+class DriveConfig:
+    """The drive's part of ``[plant]``: what lies between a board's torque setpoint and the
+    torque on the joint (:mod:`sim_joints.drive`). Declared here once: :class:`PlantConfig`
+    and the emulator's :class:`sim_joints.drive.DriveParams` both derive from it.
+    """
+
+    torque_lag_s: float = 0.0
+    transport_delay_periods: int = 0
+    stribeck_nm: float = 0.0
+    stribeck_velocity_rad_s: float = 0.02
+    ripple_nm: float = 0.0
+    ripple_cycles_per_rev: float = 200.0
+
+
+@dataclass(frozen=True, slots=True)
+class PlantConfig(DriveConfig):
+    """The emulator's model of the joint hardware (``[plant]``; the daemon does not read it):
+    the drive's keys (:class:`DriveConfig`) and these.
 
     The defaults here are an ideal plant; ``configs/ccub.toml`` gives the values of the cCub's
     hardware with their sources (``sim_joints/README.md``, ``docs/fidelity.md``).
     """
 
-    torque_lag_s: float = 0.0
-    transport_delay_periods: int = 0
     encoder_noise_rad: float = 0.0
-    stribeck_nm: float = 0.0
-    stribeck_velocity_rad_s: float = 0.02
-    ripple_nm: float = 0.0
-    ripple_cycles_per_rev: float = 200.0
     payload_mass_kg: float = 3.3
 
     def ideal(self) -> PlantConfig:
