@@ -132,6 +132,13 @@ def interpret_error_frame(
     return state
 
 
+def filter_pairs(filters: Sequence[CanFilter]) -> tuple[tuple[int, int], ...]:
+    """``filters`` as 11-bit ``(can_id, mask)`` pairs, ``can_id`` already masked: a frame
+    passes one when ``frame_id & mask == can_id`` (what a bus without kernel filters tests)."""
+    return tuple((f.can_id & f.can_mask & CAN_SFF_MASK, f.can_mask & CAN_SFF_MASK)
+                 for f in filters)
+
+
 def check_frame(can_id: int, data: bytes) -> None:
     """Raise :class:`~tdarc_hil.base.errors.EncodeError` unless ``can_id`` fits 11 bits and
     ``data`` 8 bytes."""

@@ -19,6 +19,7 @@ from drivers.bus.base import (
     CanFilter,
     RxFrame,
     check_frame,
+    filter_pairs,
 )
 from tdarc_hil.base.errors import ConfigError
 
@@ -124,8 +125,7 @@ class InProcessBus(CanBus):
         #: the 11-bit ids the filters take, None: every id
         self._accept: frozenset[int] | None = None
         if filters is not None:
-            pairs = [(f.can_id & f.can_mask & CAN_SFF_MASK, f.can_mask & CAN_SFF_MASK)
-                     for f in filters]
+            pairs = filter_pairs(filters)
             self._accept = frozenset(i for i in range(CAN_SFF_MASK + 1)
                                      if any(i & mask == can_id for can_id, mask in pairs))
         self._service: Service | None = None

@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING, Any
 
 from drivers.bus.base import (
     CAN_ERR_MASK,
-    CAN_SFF_MASK,
     DRAIN_MAX_FRAMES,
     CanBus,
     CanFilter,
     RxFrame,
     check_frame,
+    filter_pairs,
     interpret_error_frame,
 )
 from drivers.bus.netdev import check_interface, down_error, sysfs_link_frames
@@ -75,10 +75,7 @@ class PythonCanBus(CanBus):
         elif interface == "virtual":
             kwargs["rx_queue_size"] = rx_queue_size
             if filters is not None:
-                self._soft_filters = tuple(
-                    (f.can_id & f.can_mask & CAN_SFF_MASK, f.can_mask & CAN_SFF_MASK)
-                    for f in filters
-                )
+                self._soft_filters = filter_pairs(filters)
         else:
             raise ConfigError(
                 f"CAN interface {interface!r} not supported; use 'socketcan' or 'virtual'"
