@@ -17,9 +17,13 @@ Leaks
     as are multiprocessing's own helper processes.  A test that means to leave something
     running marks itself ``@pytest.mark.allow_leaks("why")``.
 
-This file imports nothing from the project but :func:`drivers.bus.unclosed_buses`, and that
-only where ``drivers`` can be imported, so that it works while the project's modules are
-being written.
+The bus registry holds its buses weakly: a bus dropped without ``close()`` may be collected
+before the check looks, and then counts as leaked all the same, named by
+:func:`drivers.bus.collected_unclosed`.
+
+This file imports nothing from the project but :func:`drivers.bus.unclosed_buses` and
+:func:`drivers.bus.collected_unclosed`, and those only where ``drivers`` can be imported, so
+that it works while the project's modules are being written.
 """
 
 from __future__ import annotations
@@ -47,16 +51,21 @@ LEAK_GRACE_S = float(os.environ.get("TDARC_LEAK_GRACE_S") or 2.0)
 LEAK_POLL_S = 0.02
 
 
-def _bus_registry() -> Callable[[], Sequence[Any]]:
-    """drivers.bus.unclosed_buses, or a registry that is always empty without the project."""
+def _bus_registry() -> tuple[Callable[[], Sequence[Any]], Callable[[], Sequence[str]]]:
+    """drivers.bus.unclosed_buses and collected_unclosed, or registries that are always empty
+    without the project."""
     try:
         from drivers.bus import unclosed_buses
     except ImportError:
-        return list
-    return unclosed_buses
+        return list, list
+    try:
+        from drivers.bus import collected_unclosed
+    except ImportError:
+        return unclosed_buses, list
+    return unclosed_buses, collected_unclosed
 
 
-_unclosed_buses = _bus_registry()
+_unclosed_buses, _collected_buses = _bus_registry()
 
 # Threads started by libraries for the life of the process, matched against Thread.name.
 # Threads that a foreign runtime (zenoh's Rust tokio workers, for one) creates are visible to
@@ -152,8 +161,9 @@ def _describe_pid(pid: int) -> str:
 
 
 def _leaks(
-    threads_before: set[threading.Thread], children_before: set[int], buses_before: set[Any]
-) -> tuple[list[threading.Thread], list[int], list[Any]]:
+    threads_before: set[threading.Thread], children_before: set[int], buses_before: set[Any],
+    collected_before: int,
+) -> tuple[list[threading.Thread], list[int], list[Any], list[str]]:
     multiprocessing.active_children()  # joins (reaps) multiprocessing children that finished
     threads = [
         t
@@ -162,7 +172,7 @@ def _leaks(
     ]
     children = sorted(_child_pids() - children_before - _helper_pids())
     buses = [b for b in _unclosed_buses() if b not in buses_before]
-    return threads, children, buses
+    return threads, children, buses, list(_collected_buses()[collected_before:])
 
 
 def _describe_bus(bus: Any) -> str:
@@ -174,24 +184,28 @@ def _no_leaked_threads_or_processes(request: pytest.FixtureRequest) -> Iterator[
     threads_before = set(threading.enumerate())
     children_before = _child_pids()
     buses_before = set(_unclosed_buses())
+    collected_before = len(_collected_buses())
     yield
     if request.node.get_closest_marker("allow_leaks") is not None:
         return
     deadline = time.monotonic() + LEAK_GRACE_S
-    threads, children, buses = _leaks(threads_before, children_before, buses_before)
+    threads, children, buses, collected = _leaks(threads_before, children_before,
+                                                 buses_before, collected_before)
     while (threads or children or buses) and time.monotonic() < deadline:
         time.sleep(LEAK_POLL_S)
-        threads, children, buses = _leaks(threads_before, children_before, buses_before)
-    if not (threads or children or buses):
+        threads, children, buses, collected = _leaks(threads_before, children_before,
+                                                     buses_before, collected_before)
+    if not (threads or children or buses or collected):
         return
     lines = [f"thread {t.name!r} ({type(t).__name__}, daemon={t.daemon})" for t in threads]
     lines += [_describe_pid(pid) for pid in children]
     lines += [_describe_bus(bus) for bus in buses]
+    lines += [f"{name} collected without close()" for name in collected]
     for bus in buses:  # the next test starts without them
         bus.close()
     pytest.fail(
         f"test leaked {len(threads)} thread(s), {len(children)} child process(es) and"
-        f" {len(buses)} bus(es), still there {LEAK_GRACE_S:.0f} s after it ended"
+        f" {len(buses) + len(collected)} bus(es), still there {LEAK_GRACE_S:.0f} s after it ended"
         " (stop/join/close what you start, or mark the test allow_leaks):\n  "
         + "\n  ".join(lines),
         pytrace=False,

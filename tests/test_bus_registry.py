@@ -9,9 +9,10 @@ import weakref
 
 import pytest
 
-from drivers.bus import InProcessNetwork, open_bus, unclosed_buses
+from drivers.bus import InProcessNetwork, collected_unclosed, open_bus, unclosed_buses
 
 
+@pytest.mark.allow_leaks("drops a bus unclosed on purpose: the registry must let it go")
 def test_a_live_bus_is_found_and_a_dropped_one_is_collected(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
@@ -28,6 +29,7 @@ def test_a_live_bus_is_found_and_a_dropped_one_is_collected(
         assert gone() is None, "the registry kept a dropped bus alive"
         assert unclosed_buses()[-1:] == [live]
         assert f"{name} was collected without close()" in caplog.messages
+        assert collected_unclosed()[-1] == name
     finally:
         live.close()
     assert live not in unclosed_buses()
@@ -36,6 +38,7 @@ def test_a_live_bus_is_found_and_a_dropped_one_is_collected(
 def test_a_bus_closed_and_collected_leaves_no_warning(caplog: pytest.LogCaptureFixture) -> None:
     net = InProcessNetwork()
     bus = net.open(f"{uuid.uuid4().hex[:8]}-leg")
+    name = repr(bus)
     assert bus in unclosed_buses()
     gone = weakref.ref(bus)
     bus.close()
@@ -44,3 +47,4 @@ def test_a_bus_closed_and_collected_leaves_no_warning(caplog: pytest.LogCaptureF
         gc.collect()
     assert gone() is None
     assert caplog.messages == []
+    assert name not in collected_unclosed()

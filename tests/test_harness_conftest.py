@@ -55,6 +55,11 @@ SUITE = textwrap.dedent(
         InProcessNetwork().open("leaky-leg")   # dropped, never closed
         open_bus("virtual", "leaky-virtual")
 
+    def test_collected_bus_leak():
+        import gc
+        open_bus("virtual", "collected-virtual")   # dropped, never closed, collected at once
+        gc.collect()
+
     def test_closed_buses():
         with open_bus("virtual", "tidy-virtual"):
             pass
@@ -75,7 +80,10 @@ def run_suite(tmp_path: Path, **env: str) -> dict[str, tuple[str, str]]:
     (tmp_path / "test_suite.py").write_text(SUITE)
     report = tmp_path / "report.xml"
     child_env = {k: v for k, v in os.environ.items() if not k.startswith("TDARC_")}
+    # the child imports this checkout's project, whatever else is installed
+    path = os.pathsep.join(filter(None, [str(CONFTEST.parents[1]), os.environ.get("PYTHONPATH")]))
     child_env.update(
+        PYTHONPATH=path,
         TDARC_LEAK_GRACE_S="0.5", TDARC_VCAN0="no-such-can0", TDARC_VCAN1="no-such-can1", **env
     )
     subprocess.run(
@@ -138,8 +146,23 @@ def test_a_bus_left_open_fails_the_test_and_is_named(
     outcome, message = outcomes["test_bus_leak"]
     assert outcome == "error"
     assert "test leaked 0 thread(s), 0 child process(es) and 2 bus(es)" in message
-    assert "bus 'leaky-leg' (InProcessBus, interface 'inprocess') not closed" in message
-    assert "bus 'leaky-virtual' (PythonCanBus, interface 'virtual') not closed" in message
+    # each bus named: still open at the check, or collected before it (the registry is weak)
+    for kind, interface, channel in (("InProcessBus", "inprocess", "leaky-leg"),
+                                     ("PythonCanBus", "virtual", "leaky-virtual")):
+        assert (f"bus {channel!r} ({kind}, interface {interface!r}) not closed" in message
+                or f"{kind}({interface!r}, {channel!r}, ERROR_ACTIVE) collected without"
+                   " close()" in message), message
+
+
+def test_a_bus_collected_unclosed_fails_the_test_and_is_named(
+    outcomes: dict[str, tuple[str, str]],
+) -> None:
+    # the registry holds buses weakly: gone before the check looks, the leak still counts
+    outcome, message = outcomes["test_collected_bus_leak"]
+    assert outcome == "error"
+    assert "test leaked 0 thread(s), 0 child process(es) and 1 bus(es)" in message
+    assert "PythonCanBus('virtual', 'collected-virtual', ERROR_ACTIVE) collected without close()" \
+        in message
 
 
 def test_a_vcan_test_without_interfaces_is_skipped_with_directions(

@@ -57,8 +57,9 @@ Behaviour common to both
   :class:`~tdarc_hil.base.errors.BusError`.
 * **Open buses are known**: every bus, once constructed, is in a registry of the process
   until it is closed (:func:`unclosed_buses`); the test suite fails a test that leaves one
-  open. The registry holds its buses weakly: one dropped without ``close()`` is collected
-  (and a warning logged), not kept alive by the registry. It costs one dict entry and a
+  open. The registry holds its buses weakly: one dropped without ``close()`` is collected,
+  not kept alive by the registry; a warning is logged and :func:`collected_unclosed` names it,
+  so that the suite's check still sees the leak. It costs one dict entry and a
   finalizer per open bus, touched at open and close only.
 * The kernel receive filters are :mod:`drivers.bus.filters`; the interface checks and the
   sysfs counters :mod:`drivers.bus.netdev`.
@@ -99,6 +100,7 @@ from drivers.bus.base import (
     CanBus,
     CanFilter,
     RxFrame,
+    collected_unclosed,
     interpret_error_frame,
     unclosed_buses,
     wait_any,
@@ -147,6 +149,7 @@ __all__ = [
     "RxFrame",
     "board_filters",
     "check_interface",
+    "collected_unclosed",
     "daemon_filters",
     "interpret_error_frame",
     "open_bus",

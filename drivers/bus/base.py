@@ -152,9 +152,13 @@ def check_frame(can_id: int, data: bytes) -> None:
 #: references are weak: a bus dropped without ``close()`` is collected (its socket or
 #: python-can bus with it) and leaves the registry, with a warning in the log.
 _UNCLOSED: weakref.WeakKeyDictionary[CanBus, None] = weakref.WeakKeyDictionary()
+#: The ``repr`` of every bus collected without ``close()``, oldest first: a leak the registry
+#: no longer holds, kept (as a string, not the bus) for the leak check of the test suite.
+_COLLECTED_UNCLOSED: list[str] = []
 
 
 def _collected_unclosed(name: str) -> None:
+    _COLLECTED_UNCLOSED.append(name)
     log.warning("%s was collected without close()", name)
 
 
@@ -174,6 +178,12 @@ def unclosed_buses() -> list[CanBus]:
     """The buses of this process constructed, not closed yet and still referenced, oldest
     first."""
     return list(_UNCLOSED)
+
+
+def collected_unclosed() -> list[str]:
+    """The buses of this process collected without ``close()``, as their ``repr`` at open,
+    oldest first (one line per leak; what :func:`unclosed_buses` no longer lists)."""
+    return list(_COLLECTED_UNCLOSED)
 
 
 class CanBus(metaclass=_BusMeta):
