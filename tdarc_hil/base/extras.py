@@ -1,12 +1,13 @@
 """The optional parts of the install and the one-line error when one is missing.
 
 A control PC needs ``pip install tdarc-hil`` only: the daemon, ``ctl``, ``watch``, ``monitor``,
-``report`` (tables), ``busload`` and ``export``. Three parts need more, each an extra of the
+``report`` (tables), ``busload`` and ``export``. Some parts need more, each an extra of the
 package::
 
     tdarc-hil[emulator]   mujoco       the cCub emulator: demo, compare, sim-joints
     tdarc-hil[plots]      matplotlib   the PNG plots of demo, report and paper
-    tdarc-hil[dbc]        cantools     regenerating drivers/joint_board.dbc
+    tdarc-hil[dbc]        cantools     regenerating drivers/joint_board.dbc and drivers/odrive.dbc
+    tdarc-hil[cia402]     canopen      the CANopen set-up of CiA 402 drives (drivers/cia402.py)
     tdarc-hil[foxglove]   foxglove-sdk the live Foxglove server (run/demo --foxglove)
     tdarc-hil[sweep]      dask         parameter sweeps on Dask distributed
     tdarc-hil[all]        all of them
@@ -25,7 +26,7 @@ from tdarc_hil.base.errors import MissingExtraError
 
 #: Top-level module -> the extra of ``tdarc-hil`` that installs it.
 EXTRA_OF: Final = {"mujoco": "emulator", "matplotlib": "plots", "cantools": "dbc",
-                   "foxglove": "foxglove", "dask": "sweep"}
+                   "canopen": "cia402", "foxglove": "foxglove", "dask": "sweep"}
 
 
 def install_hint(module: str) -> str:
