@@ -55,11 +55,15 @@ def _signal(
     choices: Mapping[int, Any] | None = None,
     comment: str,
     receivers: list[str],
+    is_float: bool = False,
 ) -> Any:
     require("cantools", "the DBC generator")
     from cantools.database.can import Signal
     from cantools.database.conversion import BaseConversion
 
+    if is_float:
+        minimum = -3.4e38 if minimum is None else minimum
+        maximum = 3.4e38 if maximum is None else maximum
     if minimum is None:
         raw_min = -(1 << (length - 1)) if signed else 0
         minimum = raw_min * scale
@@ -73,7 +77,8 @@ def _signal(
         byte_order="little_endian",
         is_signed=signed,
         conversion=BaseConversion.factory(
-            scale=scale, offset=0, choices=OrderedDict(choices) if choices else None
+            scale=scale, offset=0, choices=OrderedDict(choices) if choices else None,
+            is_float=is_float,
         ),
         minimum=minimum,
         maximum=maximum,

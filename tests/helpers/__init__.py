@@ -13,5 +13,7 @@ module                              what it gives a test
 :mod:`tests.helpers.vcan`           the vcan tests' child processes (daemon, emulator,
                                     candump), the capture read back, the daemon's state
 :mod:`tests.helpers.sweep_tasks`    the functions of the ``function`` sweeps (Dask imports them)
+:mod:`tests.helpers.drivebus`       a master and drives on one python-can virtual bus, the
+                                    frames seen, candump-style transcripts of them
 ==================================  ==========================================================
 """
