@@ -18,7 +18,9 @@ A cycle, in the ros2_control manner of three phases::
     out = link.command(counter, tau_nm, now_ns)  # torque commands, zero unless ARMED
 
 Arming, disarming and clearing are small state machines driven by received frames and
-time (:meth:`DriveLink.poll`), never blocking: :meth:`DriveLink.arm` starts one, each
+time (:meth:`DriveLink.poll`, called once per cycle after every frame received so far has
+been given to :meth:`DriveLink.receive`: a stalled master must not judge its drives by
+frames still queued), never blocking: :meth:`DriveLink.arm` starts one, each
 :meth:`DriveLink.poll` returns the frames due now, and :attr:`DriveLink.state` says where it
 is. A step that waits longer than its timeout is a :class:`DriveFault`, and the link falls
 back to its safe state.

@@ -212,7 +212,7 @@ class Bench:
         if master:
             for msg in wire.received(wire.master):
                 self.link.receive(msg.arbitration_id, bytes(msg.data), now)
-            out = self.link.poll(now) + self.link.begin_cycle(self.counter, now)
+            out = self.link.poll(now) + self.link.begin_cycle(self.counter, now)  # after rx
             out += self.link.command(self.counter, tau_nm, now)
             wire.send(wire.master, out, now)
         self.counter = (self.counter + 1) & 0xFFFF
