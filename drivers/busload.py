@@ -17,6 +17,26 @@ What one bus carries per cycle (:func:`bus_load`), all at worst-case stuffing:
 Not counted: COMMAND and EMCY frames (sporadic, outside steady state), error frames and
 retransmissions, and the blocking of the cycle by a heartbeat frame already on the wire.
 The limit (``[bus] load_limit_percent``, default 80 %) leaves room for them.
+
+The drive protocols (:mod:`drivers.cia402`, :mod:`drivers.odrive`) count their frames from
+their mapping instead (:func:`cia402_traffic`, :func:`odrive_traffic`, :func:`link_traffic`),
+with the same frame lengths and the same worst-case rule (:func:`check_drive_loads`), and
+report the nominal figure beside it. Three drives at 1 kHz on 1 Mbit/s:
+
+===============================================  ===============  ==============
+traffic                                          nominal bits/ms  worst case
+===============================================  ===============  ==============
+CiA 402 lean: RPDO torque, TPDO1 pos + vel        569 (56.9 %)     685 (68.5 %)
+CiA 402 full: + controlword, TPDO2 sw + torque    854 (85.4 %)     1030 (103 %)
+ODrive: 8-byte Set_Input_Torque + estimates       666 (66.6 %)     810 (81.0 %)
+ODrive: the same + Get_Torques                    999 (99.9 %)     1215 (121.5 %)
+ODrive: 4-byte Set_Input_Torque (the default)     570 (57.0 %)     690 (69.0 %)
+===============================================  ===============  ==============
+
+The lean mapping's statusword TPDO goes on change only, and is not counted.
+Heartbeats at 100 ms add 1.65 (CiA 402, 1 byte) and 3.33 (ODrive, 8 bytes) nominal bits per
+cycle. Under the worst-case rule the 8-byte Set_Input_Torque of ODrive's own DBC is over
+the default 80 % limit (814 bits with heartbeats): the link sends the 4-byte form.
 """
 
 from __future__ import annotations
@@ -233,3 +253,132 @@ def check_bus_load(config: RobotLike, limit_percent: float | None = None) -> lis
     loads = config_bus_loads(config)
     check_loads(loads, config.bus.load_limit_percent if limit_percent is None else limit_percent)
     return loads
+
+
+# --------------------------------------------------------------------------------------
+# The drive protocols (CiA 402, ODrive CANSimple): the budget from the mapping
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Traffic:
+    """One kind of frame on a bus: ``data_bytes`` long, ``per_cycle`` of them per cycle
+    (fractional where a frame comes at a lower rate than the cycle's)."""
+
+    name: str
+    data_bytes: int
+    per_cycle: float
+
+
+@dataclass(frozen=True, slots=True)
+class DriveBusLoad:
+    """Wire use of one bus of drives per control cycle, worst case (the budget) and nominal.
+
+    Attributes
+    ----------
+    protocol, channel, bitrate, period_s:
+        What runs where.
+    traffic:
+        The frames counted.
+    bits_per_cycle, load_percent:
+        At worst-case bit stuffing: what :func:`check_drive_loads` holds to the limit.
+    nominal_bits_per_cycle, nominal_percent:
+        Without stuffing (the figure data sheets quote).
+    """
+
+    protocol: str
+    channel: str
+    bitrate: int
+    period_s: float
+    traffic: tuple[Traffic, ...]
+    frames_per_cycle: float
+    bits_per_cycle: float
+    nominal_bits_per_cycle: float
+    load_percent: float
+    nominal_percent: float
+
+    @property
+    def wire_time_s(self) -> float:
+        return self.bits_per_cycle / self.bitrate
+
+
+def drive_bus_load(protocol: str, channel: str, traffic: Sequence[Traffic], *, bitrate: int,
+                   period_s: float) -> DriveBusLoad:
+    """The load of ``traffic`` on one bus."""
+    if bitrate <= 0 or period_s <= 0:
+        raise ConfigError(
+            f"bus {channel}: bitrate {bitrate} bit/s and period {period_s} s must be positive")
+    worst = sum(t.per_cycle * can_frame_bits(t.data_bytes) for t in traffic)
+    nominal = sum(t.per_cycle * can_frame_bits(t.data_bytes, bitstuffing=False)
+                  for t in traffic)
+    per_cycle_bits = bitrate * period_s
+    return DriveBusLoad(protocol, channel, bitrate, period_s, tuple(traffic),
+                        sum(t.per_cycle for t in traffic), worst, nominal,
+                        100.0 * worst / per_cycle_bits, 100.0 * nominal / per_cycle_bits)
+
+
+def cia402_traffic(mapping: object, drives: int, *, period_s: float,
+                   heartbeat_ms: int | None = None) -> list[Traffic]:
+    """A bus of ``drives`` CiA 402 drives in ``mapping`` (a :class:`drivers.cia402.Mapping402`):
+    one SYNC (no data), each drive's RPDO1, and its SYNC-driven TPDOs; a TPDO sent on change
+    (the lean mapping's statusword) and the SDO of arming are outside steady state and not
+    counted; heartbeats (1 byte) amortised when ``heartbeat_ms`` is given."""
+    from drivers import cia402
+
+    rpdo1, tpdo1, tpdo2 = cia402.LAYOUTS[cia402.Mapping402(mapping)]
+    out = [Traffic("SYNC", 0, 1.0), Traffic("RPDO1", rpdo1.data_bytes, float(drives))]
+    out += [Traffic(name, pdo.data_bytes, float(drives)) for name, pdo in
+            (("TPDO1", tpdo1), ("TPDO2", tpdo2)) if 1 <= pdo.transmission <= 240]
+    if heartbeat_ms:
+        out.append(Traffic("heartbeat", 1, drives * period_s * 1000.0 / heartbeat_ms))
+    return out
+
+
+def odrive_traffic(axes: int, *, period_s: float, torque_bytes: int = 4,
+                   encoder_rate_ms: int = 1, heartbeat_rate_ms: int | None = None,
+                   torques_feedback: bool = False) -> list[Traffic]:
+    """A bus of ``axes`` ODrive axes: a Set_Input_Torque per axis per cycle, the estimates
+    (and Get_Torques, if on) at ``encoder_rate_ms``, heartbeats (8 bytes) amortised when
+    ``heartbeat_rate_ms`` is given. No SYNC."""
+    rate = period_s * 1000.0 / encoder_rate_ms
+    out = [Traffic("Set_Input_Torque", torque_bytes, float(axes)),
+           Traffic("Get_Encoder_Estimates", 8, axes * rate)]
+    if torques_feedback:
+        out.append(Traffic("Get_Torques", 8, axes * rate))
+    if heartbeat_rate_ms:
+        out.append(Traffic("Heartbeat", 8, axes * period_s * 1000.0 / heartbeat_rate_ms))
+    return out
+
+
+def link_traffic(config: object, period_s: float) -> tuple[str, list[Traffic]]:
+    """``(protocol, traffic)`` of one leg's drive config (a
+    :class:`drivers.cia402.Cia402Config` or :class:`drivers.odrive.OdriveConfig`)."""
+    from drivers import cia402, odrive
+
+    if isinstance(config, cia402.Cia402Config):
+        return "cia402", cia402_traffic(config.mapping, len(config.node_ids),
+                                        period_s=period_s, heartbeat_ms=config.heartbeat_ms)
+    if isinstance(config, odrive.OdriveConfig):
+        return "odrive", odrive_traffic(
+            len(config.node_ids), period_s=period_s, torque_bytes=config.torque_bytes,
+            encoder_rate_ms=config.encoder_rate_ms, heartbeat_rate_ms=config.heartbeat_rate_ms,
+            torques_feedback=config.torques_feedback)
+    raise ConfigError(f"no bus-load budget for a {type(config).__name__}")
+
+
+def check_drive_loads(loads: Sequence[DriveBusLoad],
+                      limit_percent: float = DEFAULT_LIMIT_PERCENT) -> None:
+    """Raise ConfigError naming every bus of drives over ``limit_percent`` (worst case)."""
+    over = [load for load in loads if load.load_percent > limit_percent]
+    if over:
+        details = "; ".join(
+            f"bus {load.channel} ({load.protocol}): {load.load_percent:.1f} % > limit"
+            f" {limit_percent:g} % ({load.bits_per_cycle:.0f} bits worst case,"
+            f" {load.nominal_bits_per_cycle:.0f} nominal, of"
+            f" {load.bitrate * load.period_s:.0f} per cycle: "
+            + ", ".join(f"{t.per_cycle:g} x {t.name} ({t.data_bytes} B)" for t in load.traffic)
+            + ")"
+            for load in over
+        )
+        raise ConfigError(f"CAN bus load over the limit: {details}; map fewer objects, use"
+                          " fewer drives per bus, a longer period or a higher bitrate")
