@@ -49,8 +49,19 @@ from typing import ClassVar, Final, TypeAlias
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.inputs import Table
 
-__all__ = ["DriveFault", "DriveLink", "Frame", "GearedAxis", "JointSample", "LinkState",
-           "load_axes", "load_node_ids", "stale_joints"]
+__all__ = [
+    "PROTOCOLS",
+    "DriveFault",
+    "DriveLink",
+    "Frame",
+    "GearedAxis",
+    "JointSample",
+    "LinkState",
+    "load_axes",
+    "load_node_ids",
+    "make_link",
+    "stale_joints",
+]
 
 Frame: TypeAlias = tuple[int, bytes]
 
@@ -255,3 +266,33 @@ def load_axes(table: Table, joints: int) -> tuple[GearedAxis, ...]:
             or any(isinstance(s, bool) or s not in (1, -1) for s in signs)):
         raise table.error("sign", f"must be a list of {joints} values, each 1 or -1")
     return tuple(GearedAxis(r, int(s)) for r, s in zip(ratios, signs, strict=True))
+
+
+#: The protocols a leg may name (``protocol = "..."`` in the robot config).
+PROTOCOLS: Final = ("tdarc", "cia402", "odrive")
+
+
+def make_link(protocol: str, table: Table | None, *, node_ids: Sequence[int], leg: str,
+              period_s: float, leg_slot: int = 0) -> DriveLink:
+    """The link of one leg, from its ``protocol`` and its protocol table (``[legs.cia402]``,
+    ``[legs.odrive]``; None for ``tdarc``, whose node ids are the joints' ``node_id``).
+
+    This is the one place a config loader and the daemon's cycle need: it checks the
+    protocol's keys (ConfigError naming key, value and limit) and builds the link.
+    """
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"{leg}: protocol = {protocol!r}: must be one of"
+                          f" {', '.join(PROTOCOLS)}")
+    if protocol == "tdarc":
+        from drivers.tdarc_link import TdarcLink
+
+        return TdarcLink(node_ids, leg_slot=leg_slot, leg=leg)
+    if table is None:
+        raise ConfigError(f"{leg}: protocol = {protocol!r} needs its [{protocol}] table")
+    if protocol == "cia402":
+        from drivers import cia402
+
+        return cia402.Cia402Link(cia402.load_config(table, len(node_ids)), leg=leg)
+    from drivers import odrive
+
+    return odrive.OdriveLink(odrive.load_config(table, len(node_ids), period_s), leg=leg)

@@ -12,10 +12,12 @@ import pytest
 
 from drivers import cia402, odrive
 from drivers import protocol as p
-from drivers.drive import DriveLink, GearedAxis, LinkState, stale_joints
+from drivers.drive import DriveLink, GearedAxis, LinkState, make_link, stale_joints
 from drivers.tdarc_link import TdarcLink
 from sim_joints.boards import JointBoard
+from sim_joints.drive_boards import deliver, drives_for
 from tdarc_hil.base.errors import ConfigError, DecodeError
+from tdarc_hil.base.inputs import Table
 
 MS = 1_000_000
 
@@ -171,3 +173,79 @@ def test_arm_is_refused_outside_disarmed(make: Callable[[], DriveLink]) -> None:
     link.state = LinkState.FAULT
     assert link.arm(0) == []
     assert link.state is LinkState.FAULT
+
+
+# --------------------------------------------------------------------------------------
+# from the config tables to armed drives, the same cycle for every protocol
+# --------------------------------------------------------------------------------------
+
+TABLES: dict[str, dict[str, Any]] = {
+    "cia402": {"node_ids": [1, 2, 3], "gear_ratio": [100, 100, 50],
+               "rated_torque_nm": [0.5, 0.5, 0.5], "encoder_counts_per_rev": [4096] * 3,
+               "heartbeat_ms": 10},
+    "odrive": {"node_ids": [0, 1, 2], "gear_ratio": [100, 100, 50], "heartbeat_rate_ms": 10},
+}
+
+
+def _startup(protocol: str) -> list[p.Frame]:
+    """What the set-up leaves behind (configure() for CiA 402; nothing for ODrive)."""
+    if protocol != "cia402":
+        return []
+    out = [cia402.make_nmt(cia402.NmtCommand.START)]
+    for node in (1, 2, 3):
+        out.append(cia402.make_sdo_download(node, cia402.PRODUCER_HEARTBEAT, 0, 10, 2))
+        out.append(cia402.make_sdo_download(node, cia402.MODES_OF_OPERATION, 0, 10, 1))
+    return out
+
+
+@pytest.mark.parametrize("protocol", ["cia402", "odrive"])
+def test_config_to_armed_drives_through_one_cycle(protocol: str) -> None:
+    table = Table(dict(TABLES[protocol]), "robot.toml", f"legs[0].{protocol}")
+    link = make_link(protocol, table, node_ids=(1, 2, 3), leg="right", period_s=0.001)
+    cfg = cia402.load_config(Table(dict(TABLES[protocol]), "t", "t"), 3) \
+        if protocol == "cia402" else odrive.load_config(Table(dict(TABLES[protocol]), "t",
+                                                               "t"), 3, 0.001)
+    drives = drives_for(cfg, (50.0, 50.0, 25.0))
+    to_master: list[p.Frame] = []
+    errors = 0
+
+    def to_drives(frames: list[p.Frame], now: int) -> None:
+        nonlocal errors
+        for can_id, data in frames:
+            replies, bad = deliver(drives, can_id, data, now)
+            to_master.extend(replies)
+            errors += bad
+
+    for d in drives:
+        to_master.extend(d.tick(0))
+    to_drives(_startup(protocol), 0)
+    for can_id, data in to_master:  # the boot-up and the set-up's replies
+        link.receive(can_id, data, 0)
+    to_master.clear()
+    to_drives(link.arm(0), 0)
+    tau = (5.0, -5.0, 2.5)
+    for cycle in range(40):
+        now = cycle * MS
+        for d in drives:
+            to_master.extend(d.tick(now))
+        for can_id, data in to_master:
+            link.receive(can_id, data, now)
+        to_master.clear()
+        to_drives(link.poll(now) + link.begin_cycle(cycle, now), now)
+        for can_id, data in to_master:
+            link.receive(can_id, data, now)
+        to_master.clear()
+        to_drives(link.command(cycle, tau, now), now)
+    assert link.state is LinkState.ARMED, link.take_faults()
+    assert errors == 0
+    assert [d.applied_torque() for d in drives] == pytest.approx(tau, rel=1e-6)
+    to_drives(link.disarm(40 * MS), 40 * MS)
+    assert [d.applied_torque() for d in drives] == [0.0, 0.0, 0.0]
+
+
+def test_make_link_refuses_an_unknown_protocol_and_a_missing_table() -> None:
+    with pytest.raises(ConfigError, match=r"right: protocol = 'canopen': must be one of tdarc,"
+                                          r" cia402, odrive"):
+        make_link("canopen", None, node_ids=(1, 2, 3), leg="right", period_s=0.001)
+    with pytest.raises(ConfigError, match=r"right: protocol = 'odrive' needs its \[odrive\]"):
+        make_link("odrive", None, node_ids=(1, 2, 3), leg="right", period_s=0.001)
