@@ -226,10 +226,15 @@ def build_database() -> Any:
     return Database(messages=messages, nodes=nodes, version="1")
 
 
-def dbc_text() -> str:
-    """The DBC file's text as generated now (``\n`` line ends, which cantools reads)."""
-    text: str = build_database().as_dbc_string()
+def text_of(database: Any) -> str:
+    """A cantools database as DBC text with ``\n`` line ends (which cantools reads)."""
+    text: str = database.as_dbc_string()
     return text.replace("\r\n", "\n")
+
+
+def dbc_text() -> str:
+    """The DBC file's text as generated now."""
+    return text_of(build_database())
 
 
 def main() -> int:

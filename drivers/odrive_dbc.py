@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from drivers import odrive as o
-from drivers.dbc import _signal
+from drivers.dbc import _signal, text_of
 from tdarc_hil.base.extras import require
 
 #: Node ids (axes) that get their own messages in the DBC.
@@ -99,14 +99,9 @@ def build_database() -> Any:
 
 
 def dbc_text() -> str:
-    text: str = build_database().as_dbc_string()
-    return text.replace("\r\n", "\n")
-
-
-def main() -> int:
-    sys.stdout.write(dbc_text())
-    return 0
+    """The DBC file's text as generated now."""
+    return text_of(build_database())
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.stdout.write(dbc_text())

@@ -50,6 +50,7 @@ class TdarcLink(DriveLink):
         self.arm_timeout_ns = round(arm_timeout_s * 1e9)
         self._joint_of = {node: j for j, node in enumerate(self.node_ids)}
         self._ids = frozenset(self.receive_ids())
+        self._state_joint = {p.STATE_BASE + node: j for j, node in enumerate(self.node_ids)}
         n = len(self.node_ids)
         self._samples: list[JointSample | None] = [None] * n
         self._status: list[int | None] = [None] * n
@@ -119,18 +120,20 @@ class TdarcLink(DriveLink):
         return [p.make_sync_frame(counter)]
 
     def receive(self, can_id: int, data: bytes, stamp_ns: int) -> None:
+        j = self._state_joint.get(can_id)
+        if j is not None:  # the cycle's frame: the fields alone, the same checks
+            _, q, dq, counter, status = p.parse_state_fields(can_id, data)
+            self._samples[j] = JointSample(j, q, dq, stamp_ns, counter)
+            self._status[j] = status
+            if status & _LATCHED and self.state not in (LinkState.FAULT, LinkState.CLEARING):
+                self._fail(j, 0, f"{self._name(j)}: status {p.StatusBits(status)!r}")
+            return
         if can_id not in self._ids:
             return
         frame = p.decode(can_id, data)
         j = self._joint_of[getattr(frame, "node_id", -1)]
         quiet = self.state in (LinkState.FAULT, LinkState.CLEARING)
-        if isinstance(frame, p.StateFrame):
-            self._samples[j] = JointSample(j, frame.q_rad, frame.dq_rad_s, stamp_ns,
-                                           frame.counter)
-            self._status[j] = int(frame.status)
-            if frame.status & _LATCHED and not quiet:
-                self._fail(j, 0, f"{self._name(j)}: status {frame.status!r}")
-        elif isinstance(frame, p.EmcyFrame):
+        if isinstance(frame, p.EmcyFrame):
             if not quiet:
                 self._fail(j, int(frame.fault), f"{self._name(j)}: EMCY {frame.fault.name}"
                                                 f" ({frame.state.name}, detail {frame.detail})")
