@@ -792,8 +792,8 @@ def describe_frame(can_id: int, data: bytes, mapping: Mapping402 = Mapping402.LE
     """One frame of a CiA 402 bus in words, for transcripts and ``monitor`` (never raises)."""
     try:
         return _describe(can_id, data, mapping)
-    except (DecodeError, struct.error, ValueError) as err:
-        return f"malformed: {err}"
+    except (DecodeError, struct.error, ValueError, IndexError) as err:
+        return f"malformed ({len(data)} data bytes): {err}"
 
 
 def _describe(can_id: int, data: bytes, mapping: Mapping402) -> str:  # noqa: PLR0911, PLR0912 - one frame type after another

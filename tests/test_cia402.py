@@ -14,6 +14,8 @@ import can
 import canopen
 import pytest
 from canopen.profiles.p402 import State402
+from hypothesis import given
+from hypothesis import strategies as st
 
 from drivers import cia402 as c
 from drivers.cia402 import Controlword, DriveState
@@ -510,3 +512,20 @@ def test_config_errors_name_key_value_and_limit(keys: dict[str, Any], message: s
     with pytest.raises(ConfigError) as err:
         _load(**keys)
     assert str(err.value) == message
+
+
+@pytest.mark.parametrize(("period_s", "record"), [
+    (0.001, (1, -3)), (0.0005, (5, -4)), (0.002, (2, -3)), (0.000125, (125, -6)),
+], ids=["1ms", "500us", "2ms", "125us"])
+def test_interpolation_period_record(period_s: float, record: tuple[int, int]) -> None:
+    assert c._period_record(period_s) == record
+
+
+def test_a_period_without_a_0x60c2_form_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"control period 0.3 s has no 0x60C2 interpolation"):
+        c._period_record(0.3)
+
+
+@given(st.integers(0, 0x7FF), st.binary(max_size=8))
+def test_describe_frame_never_raises(can_id: int, data: bytes) -> None:
+    assert isinstance(c.describe_frame(can_id, data), str)
