@@ -32,7 +32,7 @@ from typing import Any, Final
 #: The modules with a compiled build, bottom layer first. A source's module body ends with
 #: ``IMPLEMENTATION, WHY = adopt(globals(), API)`` (:func:`adopt`).
 MODULES: Final = ("tdarc_hil.control.kernel", "tdarc_hil.model.trajectory",
-                  "sim_joints.boardcore", "tdarc_hil.loop.hotpath")
+                  "sim_joints.boardcore")
 
 #: ``TDARC_KERNEL=interpreted`` in the environment: every module runs its interpreted source.
 ENV: Final = "TDARC_KERNEL"
