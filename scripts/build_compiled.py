@@ -109,23 +109,6 @@ def up_to_date() -> bool:
     return all(t.up_to_date() for t in TARGETS)
 
 
-def _toolchain() -> str:
-    """Why this interpreter cannot build extensions here, or "" if it can."""
-    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
-    if shutil.which(cc) is None:
-        return f"no C compiler ({cc!r} not found)"
-    header = Path(sysconfig.get_paths()["include"]) / "Python.h"
-    if not header.is_file():
-        return f"no Python headers ({header} missing)"
-    for module, what in (("mypyc", "mypyc (it comes with mypy, a test dependency)"),
-                         ("setuptools", "setuptools (mypyc builds with it)")):
-        try:
-            importlib.import_module(module)
-        except ImportError:
-            return f"{what} is not installed"
-    return ""
-
-
 def _build(target: Target) -> int:
     digest = hashlib.sha256(target.source.read_bytes()).hexdigest()
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
@@ -182,7 +165,7 @@ def main() -> int:
             _say(f"compiled {target.module} up to date with {target.source.name}")
     if not todo:
         return 0
-    missing = _toolchain()
+    missing = _REGISTRY.toolchain()
     if missing:
         for target in todo:
             target.clean()  # a build of another source must not stay beside this one

@@ -17,9 +17,17 @@ Leaks
     as are multiprocessing's own helper processes.  A test that means to leave something
     running marks itself ``@pytest.mark.allow_leaks("why")``.
 
-This file imports nothing from the project but :func:`drivers.bus.unclosed_buses`, and that
-only where ``drivers`` can be imported, so that it works while the project's modules are
-being written.
+Compiled builds
+    A compiled module's build beside a source it was not built from (the source edited, the
+    build not rebuilt: :func:`tdarc_hil.base.compiled.stale_builds`) fails the session at its
+    start with the rebuild command, where a C compiler exists: the suite would otherwise run
+    the interpreted source, about 4x slower, and the twin tests would test nothing. Where a
+    module has no build at all its twin test is skipped, saying so
+    (``tests/helpers/builds.py``), except in CI (``CI=true``), where that fails.
+
+This file imports nothing from the project but :func:`drivers.bus.unclosed_buses` and
+:mod:`tdarc_hil.base.compiled`, and those only where they can be imported, so that it works
+while the project's modules are being written.
 """
 
 from __future__ import annotations
@@ -68,6 +76,18 @@ THREAD_ALLOWLIST = (
     re.compile(r"uml-console"),  # harness/vcan.py's console reader, in the harness's tests
     re.compile(r"Dask-Offload_\d+"),  # Dask distributed's process-wide offload executor
 )
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Stop at once if a compiled build is stale and could be rebuilt here (module docstring)."""
+    try:
+        from tdarc_hil.base import compiled
+    except ImportError:
+        return
+    stale = compiled.stale_builds()
+    if stale and not compiled.toolchain():
+        pytest.exit("stale compiled builds (rebuild them, then run the tests again):\n  "
+                    + "\n  ".join(stale), returncode=pytest.ExitCode.USAGE_ERROR)
 
 
 def pytest_configure(config: pytest.Config) -> None:

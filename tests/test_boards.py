@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import struct
 from typing import Any
 
@@ -16,6 +15,7 @@ from drivers import protocol as p
 from sim_joints import boardcore
 from sim_joints.boards import JointBoard, applied_torques
 from tdarc_hil.base.errors import DecodeError
+from tests.helpers.builds import needs_build
 
 MS = 1_000_000  # ns
 TAU_MAX = 40.0
@@ -426,7 +426,7 @@ def _run(api: dict[str, Any], ops: list[tuple[Any, ...]], steps: list[int],
     return seen
 
 
-@pytest.mark.skipif(not TWIN and not os.environ.get("CI"), reason=boardcore.WHY)
+@needs_build("sim_joints.boardcore", boardcore.IMPLEMENTATION, boardcore.WHY)
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ops=hs.lists(_OPS, min_size=1, max_size=60), data=hs.data(),
        noise=hs.sampled_from([0.0, 2e-5]))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from typing import Any
 
 import numpy as np
@@ -18,6 +17,7 @@ from sim_joints.physics import CcubPhysics
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import PlantConfig, load_robot
+from tests.helpers.builds import needs_build
 
 Q0 = np.array([0.2, -0.4, 0.2, 0.2, -0.4, 0.2])
 
@@ -183,7 +183,7 @@ def _substeps(drive_core: type, params: tuple[float, float, float, float, float,
     return out
 
 
-@pytest.mark.skipif(not TWIN and not os.environ.get("CI"), reason=boardcore.WHY)
+@needs_build("sim_joints.boardcore", boardcore.IMPLEMENTATION, boardcore.WHY)
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_compiled_drive_is_its_interpreted_source_bit_for_bit(data: st.DataObject) -> None:

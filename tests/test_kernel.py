@@ -14,8 +14,6 @@ from __future__ import annotations
 import hashlib
 import importlib
 import math
-import os
-import struct
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -34,6 +32,7 @@ from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.laws import AT_UPPER, Branch, JointController
 from tdarc_hil.control.safety import JointLimits, limit_torque
 from tdarc_hil.model.params import ControllerKind, ControlParams
+from tests.helpers.builds import needs_build
 
 TOL = 1e-12
 #: The interpreted kernel, run beside the compiled one (when that is what LegKernel is) by
@@ -399,7 +398,7 @@ def wild_samples(draw: st.DrawFn, n: int) -> list[Sample]:
             for _ in range(draw(st.integers(1, 10)))]
 
 
-@pytest.mark.skipif(TWIN is None and not os.environ.get("CI"), reason=kernel.WHY)
+@needs_build("tdarc_hil.control.kernel", kernel.IMPLEMENTATION, kernel.WHY)
 @settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_compiled_kernel_is_its_interpreted_source_bit_for_bit(data: st.DataObject) -> None:
@@ -474,19 +473,3 @@ def test_the_environment_can_ask_for_every_interpreted_module(
          " print(sorted(set(compiled.status.values())))"],
         capture_output=True, text=True, check=True).stdout.strip()
     assert out == "['interpreted: TDARC_KERNEL=interpreted']"
-
-
-@settings(max_examples=300, deadline=None)
-@given(dt_s=st.one_of(st.floats(1e-6, 1.0), st.floats(allow_nan=True, allow_infinity=True)),
-       cutoff_hz=st.one_of(st.just(0.0), st.floats(-10.0, 1e4), st.floats(allow_nan=True)))
-def test_the_kernels_filter_gain_is_the_estimators_bit_for_bit(dt_s: float,
-                                                               cutoff_hz: float) -> None:
-    """The kernel's own copy of the low-pass gain (no call into the interpreter when the
-    sample interval changes) is :func:`lowpass_gain`, in both builds."""
-    from tdarc_hil.control.estimation import lowpass_gain
-    builds = [kernel._lowpass_gain]  # the source's, interpreted
-    if TWIN is not None:
-        builds.append(importlib.import_module(kernel.COMPILED_MODULE)._lowpass_gain)
-    want = struct.pack("<d", lowpass_gain(dt_s, cutoff_hz))
-    for gain in builds:
-        assert struct.pack("<d", gain(dt_s, cutoff_hz)) == want

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import struct
 import tomllib
 from pathlib import Path
@@ -26,6 +25,7 @@ from tdarc_hil.model.scenario import (
     SmoothStart,
     default_joints,
 )
+from tests.helpers.builds import needs_build
 
 #: The shipped robot's joints (configs/ccub.toml), the order of every per-joint array.
 JOINT_NAMES = default_joints().names
@@ -574,7 +574,7 @@ def _bits(values: list[float]) -> bytes:
     return struct.pack(f"<{len(values)}d", *values)
 
 
-@pytest.mark.skipif(not TWIN and not os.environ.get("CI"), reason=trajectory.WHY)
+@needs_build("tdarc_hil.model.trajectory", trajectory.IMPLEMENTATION, trajectory.WHY)
 @settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_the_compiled_trajectory_is_its_interpreted_source_bit_for_bit(

@@ -24,6 +24,8 @@ import hashlib
 import importlib
 import importlib.util
 import os
+import shutil
+import sysconfig
 from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
@@ -36,6 +38,8 @@ MODULES: Final = ("tdarc_hil.control.kernel", "tdarc_hil.model.trajectory",
 
 #: ``TDARC_KERNEL=interpreted`` in the environment: every module runs its interpreted source.
 ENV: Final = "TDARC_KERNEL"
+#: What rebuilds the compiled modules (run from the checkout; ``scripts/setup.sh`` runs it).
+REBUILD: Final = "python scripts/build_compiled.py"
 
 #: What each module loaded by :func:`load` runs, ``"compiled (mypyc): <path>"`` or
 #: ``"interpreted: <why>"`` (``bench --json`` reports it, the daemon logs it).
@@ -107,3 +111,44 @@ def adopt(namespace: dict[str, Any], api: Sequence[str]) -> tuple[str, str]:
         return "interpreted", why
     namespace.update({attr: getattr(build, attr) for attr in api})
     return "compiled", why
+
+
+def stale_builds(modules: Sequence[str] = MODULES) -> list[str]:
+    """The modules whose compiled build lies beside a source it was not built from (the source
+    edited since, the build not rebuilt): one line each, naming the module and the rebuild
+    command. Such a module runs interpreted, about 4x slower (:func:`compiled_build`); a
+    module without any build is not stale (``scripts/setup.sh`` found no C compiler)."""
+    found = []
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    for module in modules:
+        spec = importlib.util.find_spec(module)
+        if spec is None or spec.origin is None:
+            continue
+        source = Path(spec.origin)
+        build = source.with_name(compiled_name(module).rpartition(".")[2] + suffix)
+        if not build.is_file():
+            continue
+        stamp = stamp_path(source)
+        built_from = stamp.read_text().strip() if stamp.is_file() else "(no stamp)"
+        if built_from != hashlib.sha256(source.read_bytes()).hexdigest():
+            found.append(f"{module}: the compiled build {build.name} was built from another"
+                         f" {source.name}: the interpreted source runs, about 4x slower;"
+                         f" rebuild with `{REBUILD}`")
+    return found
+
+
+def toolchain() -> str:
+    """Why this interpreter cannot build the compiled modules here, or "" if it can."""
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        return f"no C compiler ({cc!r} not found)"
+    header = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if not header.is_file():
+        return f"no Python headers ({header} missing)"
+    for module, what in (("mypyc", "mypyc (it comes with mypy, a test dependency)"),
+                         ("setuptools", "setuptools (mypyc builds with it)")):
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            return f"{what} is not installed"
+    return ""

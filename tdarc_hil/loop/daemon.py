@@ -42,6 +42,7 @@ import numpy as np
 
 from drivers import protocol as p
 from drivers.bus import CanBus
+from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import BusError, ConfigError
 from tdarc_hil.control import kernel as _kernel
 from tdarc_hil.loop.cycle import (
@@ -137,6 +138,8 @@ class Daemon(Cycle):
         self._holds_before = 0  # envelope holds of the trajectories before this one
         self._armed_at_cycle = 0
         log.info("control kernel: %s", _kernel.WHY)
+        for stale in compiled.stale_builds(compiled.MODULES):  # never a silent 4x
+            log.warning("STALE COMPILED BUILD: %s", stale)
 
     # -- commands (control socket, CLI, tests) --------------------------------------------
 
