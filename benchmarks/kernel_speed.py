@@ -8,7 +8,8 @@ on lists of floats (as the daemon calls it), interpreted and, when built
 (``scripts/build_kernel.py``), compiled. The figure is the CPU time of this thread per sample
 (not wall time, which a shared machine inflates), over ``--repeat`` runs.
 
-Usage: ``python benchmarks/kernel_speed.py [--repeat 5]``.
+Usage: ``python benchmarks/kernel_speed.py [--repeat 5] [--general]`` (``--general`` also times
+the kernel's general path, its unrolled ``_step3`` left out).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ N = 20_000
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--general", action="store_true",
+                    help="also time the kernel's general path (not the unrolled _step3)")
     args = ap.parse_args()
     cfg = load_robot(config_path("ccub.toml"))
     leg, c = cfg.legs[0], cfg.controller
@@ -59,10 +62,11 @@ def main() -> int:
     q_lists = [q.tolist() for q in qs]
     dq_list = [0.0] * 3
 
-    def kernel(build: type[fused.LegKernel]) -> float:
+    def kernel(build: type[fused.LegKernel], unrolled: bool = True) -> float:
         ker = build(params, limits, (0, 1, 2),
                     velocity_cutoff_hz=cfg.safety.velocity_cutoff_hz,
                     accel_cutoff_hz=c.accel_cutoff_hz)
+        ker._fast3 = ker._fast3 and unrolled
         step = ker.step
         t0 = time.thread_time()
         for k in range(N):
@@ -81,6 +85,9 @@ def main() -> int:
         ker = [kernel(build) for _ in range(args.repeat)]
         line.append(f"kernel {name} {figure(ker)},"
                     f" {statistics.median(ref) / statistics.median(ker):.1f}x")
+        if args.general:
+            gen = [kernel(build, unrolled=False) for _ in range(args.repeat)]
+            line.append(f"its general path {figure(gen)}")
     print(f"per leg and sample, thread CPU, {args.repeat} runs of {N}: " + "; ".join(line)
           + f" (the daemon runs: {fused.WHY})")
     return 0

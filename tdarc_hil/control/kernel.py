@@ -19,7 +19,7 @@ Nothing is allocated per call but the returned list of torques; the state is Pyt
 and lists updated in place. A leg of three joints (the TORQUE frame's) with diagonal KP and
 KD, the robot's case, runs :meth:`LegKernel._step3`, the same operations in the same order
 unrolled on local variables: bit for bit the general path (a test holds them equal), at about
-60 % of its cost.
+a third of its cost compiled, half of it interpreted (``benchmarks/kernel_speed.py --general``).
 
 Compiled build. The same source, compiled by mypyc (``scripts/build_compiled.py``, which
 ``scripts/setup.sh`` runs where a C compiler and the Python headers exist), runs a sample in
@@ -44,6 +44,7 @@ from typing import Any, Final
 from tdarc_hil.base import compiled
 from tdarc_hil.base.errors import ParameterError
 from tdarc_hil.control import laws
+from tdarc_hil.control.estimation import lowpass_gain
 from tdarc_hil.control.laws import Branch
 from tdarc_hil.control.safety import JointLimits
 from tdarc_hil.model.params import ControllerKind, ControlParams
@@ -77,16 +78,6 @@ def _finite(x: float) -> bool:
     """``math.isfinite(x)``: ``x - x`` is 0 for a finite ``x``, NaN for NaN and +-inf (the
     same test as one float operation, which a compiled build does without a call)."""
     return x - x == 0.0
-
-
-def _lowpass_gain(dt_s: float, cutoff_hz: float) -> float:
-    """:func:`tdarc_hil.control.estimation.lowpass_gain`, the same operations in this module:
-    a real-time loop's sample interval differs from sample to sample, and the compiled
-    build then computes both filters' gains without a call into the interpreter
-    (``tests/test_kernel.py`` holds the two bit for bit equal)."""
-    if cutoff_hz <= 0.0:
-        return 1.0
-    return dt_s / (dt_s + 1.0 / (2.0 * math.pi * cutoff_hz))
 
 
 def _floats(values: Any) -> list[float]:
@@ -385,13 +376,14 @@ class LegKernel:
         """:meth:`step` once the estimator has two samples, for the leg :attr:`_fast3`
         describes: :meth:`_estimate`, :meth:`_law` and the limits written out for three
         joints on local variables, operation for operation (so bit for bit) the general
-        path, at about half its cost (``tests/test_kernel.py`` holds the two equal)."""
+        path, at about a third of its cost compiled (``tests/test_kernel.py`` holds the two
+        equal)."""
         if not dt_s > 0.0:
             raise ParameterError(f"estimator sample interval dt_s = {dt_s!r} must be > 0")
         if dt_s != self._gains_dt:
             self._gains_dt = dt_s
-            self._gv = _lowpass_gain(dt_s, self._velocity_cutoff_hz)
-            self._ga = _lowpass_gain(dt_s, self._accel_cutoff_hz)
+            self._gv = lowpass_gain(dt_s, self._velocity_cutoff_hz)
+            self._ga = lowpass_gain(dt_s, self._accel_cutoff_hz)
         gv = self._gv
         ga = self._ga if self.samples > 2 else 1.0
         q0, q1, q2 = q
@@ -494,8 +486,8 @@ class LegKernel:
             return False
         if dt_s != self._gains_dt:  # the same period every sample, mostly
             self._gains_dt = dt_s
-            self._gv = _lowpass_gain(dt_s, self._velocity_cutoff_hz)
-            self._ga = _lowpass_gain(dt_s, self._accel_cutoff_hz)
+            self._gv = lowpass_gain(dt_s, self._velocity_cutoff_hz)
+            self._ga = lowpass_gain(dt_s, self._accel_cutoff_hz)
         gv = self._gv
         ga = self._ga if samples > 2 else 1.0
         for i in range(n):
