@@ -3,8 +3,9 @@
 Two lock-step runs of one config, scenario and seed must record the same samples, events
 and snapshots whatever the code's speed; their files differ in what is not the run: the
 wall-clock epoch of the start (metadata ``tdarc.time``, ``started_unix_ns`` in ``tdarc.run``,
-every message's log and publish time offset by it), the in-process buses' names, and the
-order in which the recorder interleaves its channels. This compares, per channel (topic,
+every message's log and publish time offset by it), the in-process buses' names (which hold
+the process id, in the metadata and in a fault's message), and the order in which the
+recorder interleaves its channels. This compares, per channel (topic,
 schema), every message's time since the epoch, its sequence number and its bytes, in order,
 and the metadata with the run's own values (epoch, channels' names) left out; it prints what
 differs first and exits 1 if anything does.
@@ -27,6 +28,7 @@ from mcap.reader import make_reader
 #: Metadata values that are the run's, not its content: removed before comparing.
 _WALL_KEYS = ("started_unix_ns", "epoch_ns")
 _INPROC = re.compile(r"inproc\d+-\d+-")
+_INPROC_BYTES = re.compile(rb"inproc\d+-\d+-")
 
 
 def _scrub(value: Any) -> Any:
@@ -56,7 +58,8 @@ def read(path: Path) -> tuple[dict[tuple[str, str], list[tuple[int, int, int, by
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
             key = (channel.topic, schema.name if schema is not None else "")
             channels[key].append((message.log_time - epoch, message.publish_time - epoch,
-                                  message.sequence, bytes(message.data)))
+                                  message.sequence,
+                                  _INPROC_BYTES.sub(b"inproc-", bytes(message.data))))
     return dict(channels), metadata
 
 
