@@ -230,7 +230,7 @@ def _finite(*xs: FloatArray | float) -> bool:
 def test_fuzz_the_chain_in_the_daemons_order(samples: list[Sample]) -> None:
     """Positions, velocities, the desired q/dq/ddq, tau_L and dt, any of them NaN, +-inf,
     huge or subnormal, through estimation, the law and the safety layer in the daemon's order
-    (``Daemon._control``): a non-finite input where the law runs is always a fault; what is
+    (``Cycle.update``): a non-finite input where the law runs is always a fault; what is
     framed is always finite, within the limit, and never pushes further out of an envelope;
     a non-positive or NaN dt is the estimator's ParameterError (the daemon's dt is integer
     nanoseconds between strictly increasing wake-ups, always > 0)."""
