@@ -2,7 +2,7 @@
 
 :class:`Session` is the shell ``tdarc-hil run`` (:mod:`tdarc_hil.service.runner`), the
 in-process lock-step runs (:mod:`tdarc_hil.service.inprocess`: demo, compare, sweeps, tests)
-and every variant of ``tdarc-hil bench`` (:mod:`tdarc_hil.service.bench`) run in::
+and every variant of ``tdarc-hil bench`` (:mod:`tdarc_hil.bench`) run in::
 
     with Session(cfg, scenario, clock, telemetry=opts, control=path, auto_arm=True) as s:
         while ...:
