@@ -24,6 +24,7 @@ from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
+from tdarc_hil.telemetry import schemas
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
@@ -146,7 +147,8 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: 
     assert set(got) <= set(recorded)  # same log time, same bytes
     changes = client.got["/tdarc/ccub/state_changes"]
     assert changes and set(changes) <= set(rec_messages["/tdarc/ccub/state_changes"])
-    assert json.loads(changes[-1][1])["state"] in ("RUNNING", "DISARMED")
+    last = schemas.decode_state_change(changes[-1][1], "the last state change")
+    assert last["state"] in ("RUNNING", "DISARMED")
     # lock-step: the start's Unix time plus simulated time
     t0 = min(t for t, _ in rec_messages["/tdarc/ccub/cycle"])
     assert t_before <= t0 <= time.time_ns()

@@ -268,8 +268,8 @@ def test_crafted_run_metadata_is_one_line_and_exit_2(original: Path, tmp_path: P
     assert expect in line, line
 
 
-def test_a_non_json_state_change_is_left_out_with_one_warning(original: Path,
-                                                             tmp_path: Path) -> None:
+def test_a_malformed_state_change_is_left_out_with_one_warning(original: Path,
+                                                              tmp_path: Path) -> None:
     good = read_run(original)
     changes = [cid for cid, topic in _channels(original).items()
                if topic.endswith("/state_changes")]
@@ -283,7 +283,8 @@ def test_a_non_json_state_change_is_left_out_with_one_warning(original: Path,
             if isinstance(r, Message) and r.channel_id in changes:
                 inner[j] = Message(channel_id=r.channel_id, sequence=r.sequence,
                                    log_time=r.log_time, publish_time=r.publish_time,
-                                   data=b"\xff not json {")
+                                   # CDR, but the reason not UTF-8
+                                   data=r.data[:-3] + b"\xff\xfe\x00")
                 break
         else:
             raise AssertionError("no state change in the first chunk")
@@ -296,7 +297,7 @@ def test_a_non_json_state_change_is_left_out_with_one_warning(original: Path,
     line = _one_line(stderr)
     assert code == 0
     assert "1 message(s) on /tdarc/ccub/state_changes left out" in line, line
-    assert "not UTF-8" in line, line
+    assert "a string that is not UTF-8" in line, line
 
 
 def _channels(path: Path) -> dict[int, str]:

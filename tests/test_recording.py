@@ -89,8 +89,9 @@ def _framed(tau_nm: list[float]) -> tuple[float, float, float]:
 
 
 def _decoded(path: Path) -> list[tuple[str, str, int, Any]]:
-    """(topic, message encoding, log time, message) for every message: JSON parsed, CDR
-    decoded by ``mcap-ros2-support`` from the schema text alone, as a viewer would."""
+    """(topic, message encoding, log time, message) for every message: JSON (recordings
+    before) parsed, CDR decoded by ``mcap-ros2-support`` from the schema text alone, as a
+    viewer would."""
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
     out = []
@@ -117,11 +118,12 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
     for ch in summary.channels.values():
         schema = summary.schemas[ch.schema_id]
         encodings[ch.topic] = (ch.message_encoding, schema.encoding)
-    per_cycle = {"/tdarc/ccub/cycle"}
-    assert {t: encodings[t] for t in per_cycle} == dict.fromkeys(per_cycle,
-                                                                 ("cdr", "ros2msg"))
-    assert {t: encodings[t] for t in TOPICS - per_cycle} == dict.fromkeys(
-        TOPICS - per_cycle, ("json", "jsonschema"))
+    # every channel a ROS 2 message, in a file of the ROS 2 profile
+    assert encodings == dict.fromkeys(TOPICS, ("cdr", "ros2msg"))
+    assert {s.name for s in summary.schemas.values()} == {
+        "tdarc/msg/Cycle", "tdarc/msg/StateChange", "tdarc/msg/Fault", "tdarc/msg/Status"}
+    with path.open("rb") as f:
+        assert make_reader(f).get_header().profile == "ros2"
     seen: dict[str, Any] = {}
     epoch = read_run(path).epoch_ns  # lock-step: the start's Unix time
     assert epoch is not None and epoch > 1_700_000_000 * 10**9
@@ -129,6 +131,15 @@ def test_per_cycle_channels_are_ros2_cdr_and_log_time_is_unix_plus_loop_time(
         t_ns = msg["t_ns"] if isinstance(msg, dict) else msg.t_ns
         assert log_time == epoch + t_ns
         seen.setdefault(topic, msg)
+    # the rare channels, decoded by a viewer from their schema text, as the reader has them
+    rec = read_run(path)
+    change = seen["/tdarc/ccub/state_changes"]
+    assert (change.cycle, change.state, change.why) == (
+        rec.state_changes[0]["cycle"], DaemonState.ARMED, rec.state_changes[0]["why"])
+    status = seen["/tdarc/ccub/status"]
+    assert [leg.leg for leg in status.legs] == ["right", "left"]
+    assert status.legs[0].state_frames == rec.statuses[0]["legs"]["right"]["counters"][
+        "state_frames"] > 0
     first = seen["/tdarc/ccub/cycle"]
     joint = first.right.joints.r_knee
     assert set(joint.__slots__) == {"q_urad", "dq_2mrad_s", "q_d_rad", "dq_d_2mrad_s",
@@ -278,6 +289,66 @@ def test_a_one_message_a_cycle_recording_with_timing_in_ns_still_reads() -> None
     assert [c["state"] for c in rec.state_changes] == ["ARMED"]
     assert rec.epoch_ns == 1_765_000_000_000_000_000
     assert rec.scenario is not None and rec.problems == []
+
+
+def test_a_recording_with_json_events_and_no_message_indexes_still_reads() -> None:
+    # tests/data/recording-cdr-v4.mcap: 200 synthetic cycles written by the writer of one CDR
+    # message a cycle with the timing in us (the layout before the ROS 2 profile: no message
+    # indexes, an empty profile, state changes, faults and status in JSON)
+    rec = read_run(Path(__file__).parent / "data" / "recording-cdr-v4.mcap")
+    assert rec.complete and rec.lost == ""
+    assert rec.recorder.n == 200 and rec.cycles.tolist() == list(range(200))
+    k = np.arange(200)
+    q = np.round((0.2 + 0.001 * k[:, None] + 0.01 * np.arange(6)) * 1e6) * 1e-6
+    np.testing.assert_array_equal(rec.recorder.view("q"), q)
+    np.testing.assert_allclose(rec.recorder.view("tau"),
+                               np.repeat(3 * np.cos(k)[:, None] + 0.2, 6, axis=1), atol=0.0025)
+    np.testing.assert_allclose(rec.recorder.view("gains")[:, 1, 4], 5e-3 * k, rtol=2**-8)
+    assert rec.recorder.view("lateness_ns").tolist() == (1_000_000 + 1000 * k).tolist()
+    assert rec.recorder.view("compute_ns").tolist() == (20_000 + 1000 * k).tolist()
+    assert rec.state_changes == [{"cycle": 0, "t_ns": 0, "state": "ARMED",
+                                  "why": "arm requested"}]
+    assert rec.faults == [{"cycle": 150, "t_ns": 150_000_000, "reason": "STALE_FEEDBACK",
+                           "message": 'joint "r_knee" feedback stale'}]
+    assert rec.statuses[0]["legs"]["right"]["counters"]["state_frames"] == 300
+    assert rec.epoch_ns == 1_765_000_000_000_000_000
+    assert rec.scenario is not None and rec.problems == []
+
+
+def test_events_read_back_as_the_worker_wrote_them(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    path = tmp_path / "events.mcap"
+    w = McapRunWriter(path, run_meta(cfg, sc, lockstep=True))
+    body = {"state": "RUNNING", "ring_dropped": 2, "events_dropped": 1,
+            "legs": {"right": {"counters": {"state_frames": 7, "tx_failed": 1}},
+                     "left": {"counters": {"missed_replies": 3}}},
+            "late_cycles_by_cause": {"scheduler": 4, "unknown": 0}}
+    w.write_state_change(0, 0, "ARMED", "arm requested: \u00e9t\u00e9")
+    w.write_status(100, 100_000_000, body)
+    w.write_fault(150, 150_000_000, "BOARD_FAULT", "")
+    w.close()
+    rec = read_run(path)
+    assert rec.state_changes == [{"cycle": 0, "t_ns": 0, "state": "ARMED",
+                                  "why": "arm requested: \u00e9t\u00e9"}]
+    assert rec.faults == [{"cycle": 150, "t_ns": 150_000_000, "reason": "BOARD_FAULT",
+                           "message": ""}]
+    (status,) = rec.statuses
+    assert status["late_cycles_by_cause"] == {"scheduler": 4, "unknown": 0}
+    assert status["legs"]["right"]["counters"]["tx_failed"] == 1
+    assert status["legs"]["left"]["counters"]["missed_replies"] == 3
+    assert status["legs"]["left"]["counters"]["state_frames"] == 0
+    assert (status["state"], status["ring_dropped"], status["events_dropped"]) == (
+        "RUNNING", 2, 1)
+
+
+def test_a_state_the_daemon_has_not_is_refused_by_name(
+        robot: tuple[RobotConfig, Scenario], tmp_path: Path) -> None:
+    cfg, sc = robot
+    w = McapRunWriter(tmp_path / "bad.mcap", run_meta(cfg, sc, lockstep=True))
+    with pytest.raises(ValueError, match="daemon state 'PAUSED' is none of DISARMED, ARMED"):
+        w.write_state_change(0, 0, "PAUSED", "")
+    w.close()
 
 
 def test_a_recorded_scenario_is_checked_like_a_file(

@@ -4,10 +4,10 @@
 --foxglove``), beside the MCAP writer, and takes the same calls (:meth:`write_cycles`,
 :meth:`write_state_change`, :meth:`write_fault`, :meth:`write_status`). Its channels are
 :func:`tdarc_hil.telemetry.recording.channel_definitions`, its payloads the recording's bytes
-(ROS 2 CDR for the per-cycle channels, JSON for the rare ones) and its log times the recording's
-Unix times, so the shipped layout ``configs/foxglove/tdarc.json`` shows a live run exactly as it
-shows a file. The server is foxglove-sdk's (the ``foxglove`` extra), bound to 127.0.0.1 only
-(port 8765 by default); from another machine, tunnel it: ``ssh -L 8765:127.0.0.1:8765 robot``.
+(ROS 2 CDR on every channel) and its log times the recording's Unix times, so the shipped
+layout ``configs/foxglove/tdarc.json`` shows a live run exactly as it shows a file. The server
+is foxglove-sdk's (the ``foxglove`` extra), bound to 127.0.0.1 only (port 8765 by default);
+from another machine, tunnel it: ``ssh -L 8765:127.0.0.1:8765 robot``.
 
 Nothing is encoded for a channel no client subscribes to; a client that cannot keep up loses
 its oldest messages (foxglove-sdk's per-client backlog), never the loop's time.

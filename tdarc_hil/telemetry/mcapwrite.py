@@ -18,11 +18,11 @@ chunks up to 128 KiB).
 
 Records in a chunk are grouped by channel, not interleaved by time (allowed by the
 specification); grouped, zstd finds more in the fixed-size payloads. Message Index records
-(16 uncompressed bytes per message: at 5 messages a cycle, 4.8 MB a minute at 1 kHz, as much
-as the compressed messages themselves) are written only with ``message_index=True``; without
-them a reader decompresses a whole chunk to find a message in it, as it does for files of
-``mcap``'s own writer with ``index_types`` lacking ``MESSAGE``. Chunk indexes are always
-written, so seeking in time still goes straight to the chunk.
+(``message_index``, on by default) follow each chunk: 16 uncompressed bytes per message, 0.96
+MB a minute at one message a cycle at 1 kHz. They are what indexed readers select and seek
+messages by: without them Foxglove's ``@mcap/core`` ``McapIndexedReader`` refuses the file
+and rosbags reads none of its messages (``mcap``'s own reader decompresses whole chunks and
+reads it either way).
 """
 
 from __future__ import annotations
@@ -256,6 +256,10 @@ class McapWriter:
     def pending_bytes(self) -> int:
         """Uncompressed bytes of the open chunk."""
         return self._chunk.size
+
+    def time_span(self) -> tuple[int, int]:
+        """The first and the last log time written so far (0, 0 before any message)."""
+        return max(self._first, 0), max(self._last, 0)
 
     def message_counts(self) -> dict[int, int]:
         """Messages written so far, per channel id."""

@@ -21,20 +21,28 @@ Channels, for robot ``R`` (names, fields and metadata records:
     /tdarc/R/faults        on fault      reason, message
     /tdarc/R/status        10 Hz         frame counters per leg, ring drops
 
-The per-cycle channel is one ROS 2 message a cycle in CDR (:mod:`tdarc_hil.telemetry.schemas`:
-``ros2msg`` schema, fixed-size payloads, each field at a resolution given there), written a
-block of cycles at a time by :class:`~tdarc_hil.telemetry.mcapwrite.McapWriter`; the rare ones
-are JSON with JSON-Schema schemas. Foxglove reads both natively. The recording's channels are
-the recorder's choice: Zenoh publishes per leg (``tdarc/R/L/state``, ``.../gains``), the file
-holds a cycle in one message (a third of the record headers of a channel per leg and kind).
-Recordings made before are read as well: those with state, gains and timing on channels of
-their own (``/tdarc/R/L/state`` with the joints in protocol units, or, the first CDR ones,
-every joint value float32) and the JSON ones (JSON on every channel, with ``e_deg``).
+Every channel is a ROS 2 message in CDR, in a file of the ``ros2`` profile, so that Foxglove,
+rosbags and the ROS 2 tools read all of it (:mod:`tdarc_hil.telemetry.schemas`: the ``ros2msg``
+schema texts). The per-cycle channel is one fixed-size message a cycle (each field at a
+resolution given there), written a block of cycles at a time by
+:class:`~tdarc_hil.telemetry.mcapwrite.McapWriter`; the rare ones (``tdarc/msg/StateChange``,
+``Fault``, ``Status``) are encoded field by field (:mod:`tdarc_hil.telemetry.cdr`). Each chunk
+is followed by its message indexes, which indexed readers (Foxglove's ``@mcap/core``, rosbags,
+rosbag2) select and seek messages by. The recording's channels are the recorder's choice:
+Zenoh publishes per leg (``tdarc/R/L/state``, ``.../gains``), the file holds a cycle in one
+message (a third of the record headers of a channel per leg and kind). Recordings made before
+are read as well: those with the rare channels in JSON and no message indexes, those with
+state, gains and timing on channels of their own (``/tdarc/R/L/state`` with the joints in
+protocol units, or, the first CDR ones, every joint value float32) and the JSON ones (JSON on
+every channel, with ``e_deg``).
 
 Metadata records: ``tdarc.run`` (key ``json``: robot, legs, controller parameters, scenario
-with its phases; written first), ``tdarc.time`` (the time base, before the first cycle) and
+with its phases; written first), ``tdarc.time`` (the time base, before the first cycle),
 ``tdarc.end`` (key ``json``: messages written per channel, cycles dropped by the ring,
-joint and timing values their recorded units could not hold; written by a clean stop only).
+joint and timing values their recorded units could not hold) and ``rosbag2`` (key
+``serialized_metadata``: the bag's description as rosbag2 writes it, :func:`rosbag2_metadata`;
+:func:`rosbag2_folder` makes a bag folder of it); the last two are written by a clean stop
+only.
 
 The writer finishes a chunk at least every ``flush_s`` (<= 1 s) of wall-clock time and flushes
 the file, so a killed worker or daemon leaves everything up to the last flush readable.
@@ -75,7 +83,6 @@ from tdarc_hil.telemetry.contract import (
     META_END,
     META_RUN,
     META_TIME,
-    STATE_NAMES,
     scenario_from_dict,
     topic_cycle,
     topic_faults,
@@ -119,44 +126,16 @@ REALTIME_ZSTD: dict[str, int] = {
 #: events), where level 3 switches to 4-byte matches and a 256 KiB window and writes these
 #: records about 4 % larger (S1-slow 5.43 against 5.21 MB a minute, 20 s); fixed here, a
 #: chunk's compression does not depend on which side of that line it falls.
+#: The MCAP Header's profile: the ROS 2 profile (every channel a ROS 2 message in CDR).
+ROS2_PROFILE = "ros2"
+#: The Metadata record rosbag2 writes at the end of its MCAP files (key ``serialized_metadata``,
+#: the bag's ``rosbag2_bagfile_information`` as YAML): see :func:`rosbag2_metadata`.
+META_ROSBAG2 = "rosbag2"
+#: The version of rosbag2's metadata written (8: Jazzy's; QoS profiles as a YAML string).
+ROSBAG2_VERSION = 8
 LOCKSTEP_ZSTD: dict[str, int] = {
     "strategy": zstandard.STRATEGY_DFAST, "window_log": 17, "chain_log": 15, "hash_log": 16,
     "search_log": 2, "min_match": 5, "target_length": 0}
-
-
-# -- schemas ------------------------------------------------------------------------------
-
-def _num(desc: str) -> dict[str, str]:
-    return {"type": "number", "description": desc}
-
-
-def _int(desc: str) -> dict[str, str]:
-    return {"type": "integer", "description": desc}
-
-
-_HEAD = {"cycle": _int("loop cycle number"), "t_ns": _int("loop time since the first cycle")}
-
-
-def state_change_schema() -> dict[str, Any]:
-    return {"title": "tdarc.StateChange", "type": "object", "properties": {
-        **_HEAD, "state": {"type": "string", "enum": list(STATE_NAMES)},
-        "why": {"type": "string"}}}
-
-
-def fault_schema() -> dict[str, Any]:
-    return {"title": "tdarc.Fault", "type": "object", "properties": {
-        **_HEAD, "reason": {"type": "string"}, "message": {"type": "string"}}}
-
-
-def status_schema() -> dict[str, Any]:
-    return {"title": "tdarc.Status", "type": "object", "properties": {
-        **_HEAD, "state": {"type": "string", "enum": list(STATE_NAMES)},
-        "legs": {"type": "object", "description": "per leg: frame counters"},
-        "ring_dropped": _int("cycles the telemetry ring refused (worker behind)"),
-        "events_dropped": _int("events the telemetry ring refused"),
-        "late_cycles_by_cause": {"type": "object", "description": "cycles late by 1 ms or"
-                                 " more, by likely cause (tdarc_hil.loop.latency);"
-                                 " real time only"}}}
 
 
 # -- the channels, once: the recording's and the live server's ------------------------------
@@ -167,10 +146,10 @@ class ChannelDef:
 
     topic: str
     schema_name: str
-    schema_encoding: str  #: ``ros2msg`` or ``jsonschema``
+    schema_encoding: str  #: ``ros2msg``
     schema_data: bytes
-    message_encoding: str  #: ``cdr`` or ``json``
-    mtype: schemas.MessageType | None = None  #: the CDR layout, per-cycle channels only
+    message_encoding: str  #: ``cdr``
+    mtype: schemas.MessageType | None = None  #: the fixed CDR layout, per-cycle channels only
 
 
 def _legs(meta: dict[str, Any]) -> list[tuple[str, list[str]]]:
@@ -189,27 +168,54 @@ def channel_definitions(meta: dict[str, Any]) -> list[ChannelDef]:
     robot = str(meta["robot"])
     cycle = schemas.cycle_type(_legs(meta))
 
-    def js(topic: str, schema: dict[str, Any]) -> ChannelDef:
-        return ChannelDef(topic, str(schema["title"]), "jsonschema",
-                          json.dumps(schema).encode(), "json")
+    def ros2(topic: str, mtype: tuple[str, str]) -> ChannelDef:
+        name, definition = mtype
+        return ChannelDef(topic, name, schemas.SCHEMA_ENCODING, definition.encode(),
+                          schemas.MESSAGE_ENCODING)
 
     return [ChannelDef(topic_cycle(robot), cycle.name, schemas.SCHEMA_ENCODING,
                        cycle.schema_data, schemas.MESSAGE_ENCODING, cycle),
-            js(topic_state_changes(robot), state_change_schema()),
-            js(topic_faults(robot), fault_schema()), js(topic_status(robot), status_schema())]
+            ros2(topic_state_changes(robot), schemas.STATE_CHANGE_TYPE),
+            ros2(topic_faults(robot), schemas.FAULT_TYPE),
+            ros2(topic_status(robot), schemas.STATUS_TYPE)]
 
 
 def state_change_payload(cycle: int, t_ns: int, state: str, why: str) -> bytes:
-    return json.dumps({"cycle": cycle, "t_ns": t_ns, "state": state, "why": why}).encode()
+    return schemas.encode_state_change(cycle, t_ns, state, why)
 
 
 def fault_payload(cycle: int, t_ns: int, reason: str, message: str) -> bytes:
-    return json.dumps({"cycle": cycle, "t_ns": t_ns, "reason": reason,
-                       "message": message}).encode()
+    return schemas.encode_fault(cycle, t_ns, reason, message)
 
 
 def status_payload(cycle: int, t_ns: int, body: dict[str, Any]) -> bytes:
-    return json.dumps({"cycle": cycle, "t_ns": t_ns, **body}).encode()
+    return schemas.encode_status(cycle, t_ns, body)
+
+
+def rosbag2_metadata(file_name: str, topics: list[tuple[str, str, int]], start_ns: int,
+                     end_ns: int) -> dict[str, Any]:
+    """rosbag2's description of a bag of one MCAP file (``rosbag2_bagfile_information``, the
+    content of a bag folder's ``metadata.yaml``, and of the file's ``rosbag2`` Metadata
+    record): ``topics`` as (topic, ROS 2 type, messages), log times ``start_ns``-``end_ns``."""
+    count = sum(n for _, _, n in topics)
+    start = start_ns if count else 0
+    duration = end_ns - start_ns if count else 0
+    return {
+        "version": ROSBAG2_VERSION, "storage_identifier": "mcap",
+        "relative_file_paths": [file_name],
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": count,
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": topic, "type": mtype,
+                                "serialization_format": schemas.MESSAGE_ENCODING,
+                                "offered_qos_profiles": "", "type_description_hash": ""},
+             "message_count": n}
+            for topic, mtype, n in topics],
+        "compression_format": "", "compression_mode": "",
+        "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
+                   "duration": {"nanoseconds": duration}, "message_count": count}],
+    }
 
 
 def leg_joint_indexes(meta: dict[str, Any]) -> list[list[int]]:
@@ -262,9 +268,10 @@ class McapRunWriter:
                     if err.errno == errno.ELOOP else f": {err.strerror}")
             raise RecordingError(f"cannot write MCAP file {self.path}{hint}") from err
         self._file: IO[bytes] = os.fdopen(fd, "wb")
-        # no sequence numbers: every message carries its cycle
-        self._w = McapWriter(self._file, library="tdarc-hil", message_index=False,
-                             sequence=False,
+        # no sequence numbers: every message carries its cycle; the message indexes are
+        # what indexed readers (Foxglove's, rosbags, rosbag2) select and seek messages by
+        self._w = McapWriter(self._file, library="tdarc-hil", profile=ROS2_PROFILE,
+                             message_index=True, sequence=False,
                              zstd_params=LOCKSTEP_ZSTD if meta.get("lockstep") else REALTIME_ZSTD)
         self.counts: dict[str, int] = {}
         #: joint and timing values their recorded units could not hold (non-finite or out
@@ -386,6 +393,13 @@ class McapRunWriter:
             body = {"messages": dict(self.counts),
                     "values_unrepresentable": self.unrepresentable, **(end or {})}
             self._w.add_metadata(META_END, {"json": json.dumps(body)})
+            counts = self._w.message_counts()
+            first, last = self._w.time_span()
+            bag = rosbag2_metadata(self.path.name, [
+                (d.topic, d.schema_name, counts[self._channels[d.topic]]) for d in self.defs],
+                first, last)
+            # JSON is YAML: what rosbag2 and rosbags read
+            self._w.add_metadata(META_ROSBAG2, {"serialized_metadata": json.dumps(bag)})
             self._w.finish()
         except BaseException:
             with contextlib.suppress(OSError):  # the error above is the one to tell
@@ -759,6 +773,53 @@ def read_run(path: str | Path) -> RecordedRun:
     return run
 
 
+def rosbag2_folder(recording: str | Path, folder: str | Path) -> Path:
+    """A rosbag2 bag folder of ``recording``: ``folder`` (created) with the file linked into it
+    (copied across file systems) and ``metadata.yaml`` from the file's ``rosbag2`` record, for
+    readers that open a bag folder only (rosbags' ``Reader`` and ``AnyReader``, ``ros2 bag``
+    before Iron). Returns the folder.
+
+    Raises
+    ------
+    RecordingError
+        The file cannot be read, or has no ``rosbag2`` record (a recording made before it, or
+        one whose writer did not stop cleanly: ``ros2 bag reindex`` rebuilds the metadata).
+    """
+    import shutil
+
+    from mcap.reader import make_reader
+
+    src, dst = Path(recording), Path(folder)
+    try:
+        with src.open("rb") as f:
+            records = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    except _damage_errors() as err:  # OSError among them
+        raise RecordingError(f"cannot read {src}: {err}") from err
+    text = records.get(META_ROSBAG2, {}).get("serialized_metadata")
+    if text is None:
+        raise RecordingError(f"{src}: no {META_ROSBAG2} metadata record (recorded before it, or"
+                             " the writer did not stop cleanly): `ros2 bag reindex` on a folder"
+                             " holding the file writes its metadata.yaml")
+    info = json.loads(text)
+    info["relative_file_paths"] = [src.name]
+    for item in info.get("files", []):
+        item["path"] = src.name
+    try:
+        dst.mkdir(parents=True, exist_ok=True)
+        target = dst / src.name
+        if not target.exists():
+            try:
+                os.link(src, target)
+            except OSError:
+                shutil.copyfile(src, target)
+        (dst / "metadata.yaml").write_text(
+            json.dumps({"rosbag2_bagfile_information": info}, indent=1) + "\n",
+            encoding="utf-8")
+    except OSError as err:
+        raise RecordingError(f"cannot write the bag folder {dst}: {err.strerror}") from err
+    return dst
+
+
 def _loads(msgs: list[bytes]) -> list[dict[str, Any]]:
     """JSON messages of the per-cycle channels of the first recordings: one bad one is a
     ConfigError (the per-cycle data cannot be trusted then)."""
@@ -779,24 +840,41 @@ _EVENT_FIELDS: dict[str, dict[str, type]] = {
 }
 
 
-def _events(topic: str, msgs: list[bytes], problems: list[str]) -> list[dict[str, Any]]:
-    """The JSON event messages of ``topic`` through the strict reader: a message that is not
-    a JSON object with its fields (:data:`_EVENT_FIELDS`) is left out, and said once."""
+#: The CDR decoders of the event channels, by the topic's last part.
+_EVENT_DECODERS = {"state_changes": schemas.decode_state_change, "faults": schemas.decode_fault,
+                   "status": schemas.decode_status}
+
+
+def _events(topic: str, msgs: list[bytes], encoding: str,
+            problems: list[str]) -> list[dict[str, Any]]:
+    """The event messages of ``topic``: ROS 2 CDR (``encoding`` ``cdr``) or, in recordings
+    made before, JSON through the strict reader. A message that does not decode, or a JSON
+    one that is not an object with its fields (:data:`_EVENT_FIELDS`), is left out, and said
+    once."""
     from tdarc_hil.base.inputs import read_json
 
-    fields = _EVENT_FIELDS[topic.rsplit("/", 1)[-1]]
+    kind = topic.rsplit("/", 1)[-1]
+    fields = _EVENT_FIELDS[kind]
+    cdr = encoding == schemas.MESSAGE_ENCODING
     out: list[dict[str, Any]] = []
     bad: list[str] = []
     for i, raw in enumerate(msgs):
+        where = f"{topic} message {i}"
+        if cdr:
+            try:
+                out.append(_EVENT_DECODERS[kind](raw, where))
+            except ValueError as err:
+                bad.append(str(err))
+            continue
         try:
-            m = read_json(raw, where=f"{topic} message {i}", max_bytes=MAX_JSON_RECORD_BYTES)
+            m = read_json(raw, where=where, max_bytes=MAX_JSON_RECORD_BYTES)
         except ConfigError as err:
             bad.append(str(err))
             continue
         if not isinstance(m, dict) or not all(
                 isinstance(m.get(k), t) and not isinstance(m.get(k), bool)
                 for k, t in fields.items()):
-            bad.append(f"{topic} message {i}: not an object with"
+            bad.append(f"{where}: not an object with"
                        f" {', '.join(f'{k} ({t.__name__})' for k, t in fields.items())}")
             continue
         out.append(m)
@@ -981,6 +1059,10 @@ def _assemble(
     lost_cycles = len(col.timing_cycle) - n
     if lost_cycles:
         problems.append(f"{lost_cycles} cycles lack a message on some channel and were left out")
+    def events(topic: str) -> list[dict[str, Any]]:
+        return _events(topic, raw.get(topic, []), encodings.get(topic, ("json", ""))[0],
+                       problems)
+
     scenario = None
     if "scenario" in meta:
         try:
@@ -993,10 +1075,9 @@ def _assemble(
     return RecordedRun(
         path=path, meta=meta, recorder=rec, scenario=scenario, counts=counts,
         summary_counts=summary_counts, end=end, complete=complete, problems=problems,
-        state_changes=_events(topic_state_changes(robot),
-                              raw.get(topic_state_changes(robot), []), problems),
-        faults=_events(topic_faults(robot), raw.get(topic_faults(robot), []), problems),
-        statuses=_events(topic_status(robot), raw.get(topic_status(robot), []), problems),
+        state_changes=events(topic_state_changes(robot)),
+        faults=events(topic_faults(robot)),
+        statuses=events(topic_status(robot)),
         cycles=common,
     )
 

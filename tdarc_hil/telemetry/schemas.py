@@ -80,11 +80,20 @@ from numpy.typing import NDArray
 
 from drivers.protocol import SCALES
 from tdarc_hil.base.errors import ConfigError
-from tdarc_hil.telemetry.contract import GAIN_FIELDS, JOINT_FIELDS, STATE_NAMES, TIMING_FIELDS
+from tdarc_hil.telemetry.cdr import CDR_HEADER, CdrReader, CdrWriter
+from tdarc_hil.telemetry.contract import (
+    COUNTER_FIELDS,
+    GAIN_FIELDS,
+    JOINT_FIELDS,
+    STATE_NAMES,
+    TIMING_FIELDS,
+)
 
 __all__ = [
     "CDR_HEADER",
     "DQ_UNITS_PER_RAD_S",
+    "FAULT_DEFINITION",
+    "FAULT_TYPE",
     "GAINS",
     "GAIN_SIGNIFICANT_BITS",
     "JOINT_DTYPE",
@@ -92,6 +101,10 @@ __all__ = [
     "MESSAGE_ENCODING",
     "Q_URAD_PER_RAD",
     "SCHEMA_ENCODING",
+    "STATE_CHANGE_DEFINITION",
+    "STATE_CHANGE_TYPE",
+    "STATUS_DEFINITION",
+    "STATUS_TYPE",
     "TAU_UNITS_PER_NM",
     "TIMING",
     "TIMING_US",
@@ -99,7 +112,13 @@ __all__ = [
     "cycle_type",
     "cycle_type_v3",
     "decode",
+    "decode_fault",
+    "decode_state_change",
+    "decode_status",
     "encode_cycle",
+    "encode_fault",
+    "encode_state_change",
+    "encode_status",
     "leg_state_type_v1",
     "leg_state_type_v2",
     "round_significand",
@@ -108,8 +127,6 @@ __all__ = [
 
 SCHEMA_ENCODING: Final = "ros2msg"
 MESSAGE_ENCODING: Final = "cdr"
-#: CDR encapsulation: representation CDR_LE (0x0001, big-endian on the wire), options 0.
-CDR_HEADER: Final = b"\x00\x01\x00\x00"
 _HEADER_U32: Final = int.from_bytes(CDR_HEADER, "little")
 _SEPARATOR: Final = "=" * 80
 _FIELD_NAME: Final = re.compile(r"[a-z](?:[a-z0-9]|_(?!_))*(?<!_)")
@@ -462,4 +479,151 @@ def decode(mtype: MessageType, payloads: Sequence[bytes]) -> NDArray[Any]:
     out = np.frombuffer(b"".join(payloads), dtype=mtype.dtype)
     if out.size and not (out["header"] == _HEADER_U32).all():
         raise ValueError(f"{mtype.name}: a payload is not little-endian CDR")
+    return out
+
+
+# -- the rare messages: state changes, faults, status (variable size, field by field) ------
+
+_STATE_CONSTANTS = tuple(f"uint8 {name}={value}" for value, name in enumerate(STATE_NAMES))
+
+#: ``/tdarc/<robot>/state_changes``: one message a change of the daemon's state.
+STATE_CHANGE_DEFINITION: Final = "\n".join([
+    "# tdarc-hil: a change of the daemon's state",
+    *_STATE_CONSTANTS,
+    _HEAD,
+    "uint8 state          # the daemon's new state (the constants above)",
+    "string why           # why it changed",
+    "",
+])
+
+#: ``/tdarc/<robot>/faults``: one message a fault.
+FAULT_DEFINITION: Final = "\n".join([
+    "# tdarc-hil: a fault of the daemon (it disarms the robot)",
+    _HEAD,
+    "string reason        # the fault's kind: STALE_FEEDBACK, BOARD_FAULT, OVERRUNS, ...",
+    "string message       # what happened: the object, the value, the limit, a hint",
+    "",
+])
+
+#: ``/tdarc/<robot>/status``: the frame counters, 10 times a second.
+STATUS_DEFINITION: Final = "\n".join([
+    "# tdarc-hil: the daemon's state and frame counters, and the telemetry ring's drops",
+    *_STATE_CONSTANTS,
+    _HEAD,
+    "uint8 state          # the daemon's state (the constants above)",
+    "int64 ring_dropped   # cycles the telemetry ring refused (its worker behind)",
+    "int64 events_dropped  # events the telemetry ring refused",
+    "tdarc/LegCounters[] legs  # per leg, its frame counters",
+    "string[] late_causes  # likely causes of late cycles (real time only; empty in lock-step)",
+    "int64[] late_cycles  # cycles late by 1 ms or more, per cause in late_causes",
+    _SEPARATOR,
+    "MSG: tdarc/LegCounters",
+    "string leg           # the leg's name",
+    *(f"int64 {name}" for name in COUNTER_FIELDS),
+    "",
+])
+
+#: The ROS 2 types of the rare channels (schema name, definition).
+STATE_CHANGE_TYPE: Final = ("tdarc/msg/StateChange", STATE_CHANGE_DEFINITION)
+FAULT_TYPE: Final = ("tdarc/msg/Fault", FAULT_DEFINITION)
+STATUS_TYPE: Final = ("tdarc/msg/Status", STATUS_DEFINITION)
+
+
+def _state_value(state: str) -> int:
+    try:
+        return STATE_NAMES.index(state)
+    except ValueError:
+        raise ValueError(f"daemon state {state!r} is none of {', '.join(STATE_NAMES)}") from None
+
+
+def _state_name(value: int, what: str) -> str:
+    if not 0 <= value < len(STATE_NAMES):
+        raise ValueError(f"{what}: state {value}, expected 0 to {len(STATE_NAMES) - 1}")
+    return STATE_NAMES[value]
+
+
+def _head(w: CdrWriter, cycle: int, t_ns: int) -> None:
+    w.int64(cycle)
+    w.int64(t_ns)
+
+
+def encode_state_change(cycle: int, t_ns: int, state: str, why: str) -> bytes:
+    """A :data:`STATE_CHANGE_DEFINITION` payload."""
+    w = CdrWriter()
+    _head(w, cycle, t_ns)
+    w.uint8(_state_value(state))
+    w.string(why)
+    return w.payload()
+
+
+def decode_state_change(data: bytes, what: str) -> dict[str, Any]:
+    """``{"cycle", "t_ns", "state", "why"}`` of a state-change payload (ValueError if bad)."""
+    r = CdrReader(data, what)
+    out = {"cycle": r.int64(), "t_ns": r.int64(), "state": _state_name(r.uint8(), what),
+           "why": r.string()}
+    r.end()
+    return out
+
+
+def encode_fault(cycle: int, t_ns: int, reason: str, message: str) -> bytes:
+    """A :data:`FAULT_DEFINITION` payload."""
+    w = CdrWriter()
+    _head(w, cycle, t_ns)
+    w.string(reason)
+    w.string(message)
+    return w.payload()
+
+
+def decode_fault(data: bytes, what: str) -> dict[str, Any]:
+    """``{"cycle", "t_ns", "reason", "message"}`` of a fault payload (ValueError if bad)."""
+    r = CdrReader(data, what)
+    out = {"cycle": r.int64(), "t_ns": r.int64(), "reason": r.string(), "message": r.string()}
+    r.end()
+    return out
+
+
+def encode_status(cycle: int, t_ns: int, body: dict[str, Any]) -> bytes:
+    """A :data:`STATUS_DEFINITION` payload from the worker's status ``body`` (``state``,
+    ``legs`` ``{leg: {"counters": {COUNTER_FIELDS...}}}``, ``ring_dropped``,
+    ``events_dropped``, ``late_cycles_by_cause``); a counter it lacks is 0."""
+    w = CdrWriter()
+    _head(w, cycle, t_ns)
+    w.uint8(_state_value(str(body["state"])))
+    w.int64(int(body.get("ring_dropped", 0)))
+    w.int64(int(body.get("events_dropped", 0)))
+    legs: dict[str, Any] = body.get("legs", {})
+    w.count(len(legs))
+    for leg, item in legs.items():
+        w.string(leg)
+        counters = item.get("counters", {})
+        for name in COUNTER_FIELDS:
+            w.int64(int(counters.get(name, 0)))
+    late: dict[str, int] = body.get("late_cycles_by_cause") or {}
+    w.count(len(late))
+    for cause in late:
+        w.string(cause)
+    w.count(len(late))
+    for n in late.values():
+        w.int64(int(n))
+    return w.payload()
+
+
+def decode_status(data: bytes, what: str) -> dict[str, Any]:
+    """A status payload as the worker's body was (``cycle``, ``t_ns``, ``state``, ``legs``,
+    ``ring_dropped``, ``events_dropped``, ``late_cycles_by_cause``); ValueError if bad."""
+    r = CdrReader(data, what)
+    out: dict[str, Any] = {"cycle": r.int64(), "t_ns": r.int64(),
+                           "state": _state_name(r.uint8(), what), "ring_dropped": r.int64(),
+                           "events_dropped": r.int64()}
+    legs: dict[str, Any] = {}
+    for _ in range(r.count()):
+        leg = r.string()
+        legs[leg] = {"counters": {name: r.int64() for name in COUNTER_FIELDS}}
+    out["legs"] = legs
+    causes = [r.string() for _ in range(r.count())]
+    counts = [r.int64() for _ in range(r.count())]
+    if len(causes) != len(counts):
+        raise ValueError(f"{what}: {len(causes)} late causes, {len(counts)} counts")
+    out["late_cycles_by_cause"] = dict(zip(causes, counts, strict=True))
+    r.end()
     return out
