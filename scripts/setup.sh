@@ -7,6 +7,9 @@
 #                              SocketCAN that runs as a process), kmod (insmod), can-utils
 #                              (candump), iproute2 (ip) and a C compiler (for the harness's
 #                              small preload shim, scripts/uml/xstate_shim.c)
+#   scripts/setup.sh --js      also what the JavaScript reader tests need: Debian's nodejs and
+#                              npm, and tests/js's packages exactly as its package-lock.json
+#                              pins them (npm ci; again only when the lock changed)
 #   --latest                   instead: a venv of its own (.venv-latest) with the newest
 #                              releases within pyproject.toml's ranges, resolved now (what
 #                              `scripts/test.sh --latest` tests; never used by CI)
@@ -24,15 +27,17 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 LOCK="$ROOT/requirements/dev.lock"
 
 want_vcan=0
+want_js=0
 force=0
 latest=0
 for arg in "$@"; do
     case "$arg" in
         --vcan) want_vcan=1 ;;
+        --js) want_js=1 ;;
         --force) force=1 ;;
         --latest) latest=1 ;;
         -h | --help)
-            sed -n '2,21p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+            sed -n '2,23p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
             exit 0
             ;;
         *)
@@ -93,6 +98,10 @@ if [[ "$want_vcan" == 1 ]]; then
     have candump || missing+=(can-utils)
     have ip || missing+=(iproute2)
     have cc || missing+=(gcc libc6-dev)
+fi
+if [[ "$want_js" == 1 ]]; then
+    have node || missing+=(nodejs)
+    have npm || missing+=(npm)
 fi
 if ((${#missing[@]})); then
     apt_install "${missing[@]}"
@@ -159,4 +168,20 @@ build_args=()
 "$VENV/bin/python" "$ROOT/scripts/build_compiled.py" ${build_args[@]+"${build_args[@]}"}
 mkdir -p "$ROOT/build"
 echo "$VENV $want_stamp" >"$built_for"
+
+# --- the JavaScript readers (tests/js: @mcap/core, pinned by its package-lock.json) -----------
+if [[ "$want_js" == 1 ]]; then
+    JS="$ROOT/tests/js"
+    js_stamp="$JS/node_modules/.tdarc-setup-stamp"
+    js_want="$(sha256sum "$JS/package-lock.json" | cut -d' ' -f1)"
+    if ! have npm; then
+        log "WARNING: no npm: the JavaScript reader tests will skip (run as root to install nodejs)"
+    elif [[ "$force" == 1 || "$(cat "$js_stamp" 2>/dev/null || true)" != "$js_want" ]]; then
+        log "npm ci in tests/js"
+        (cd "$JS" && npm ci --no-audit --no-fund --loglevel=error)
+        echo "$js_want" >"$js_stamp"
+    else
+        log "tests/js/node_modules is up to date with its package-lock.json"
+    fi
+fi
 log "done"

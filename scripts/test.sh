@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The project's test command (the README's, and what .ci/run runs):
 #
-#   1. scripts/setup.sh --vcan    venv + project, and what the vcan tests need
+#   1. scripts/setup.sh --vcan --js
+#                                 venv + project, what the vcan tests need, and Node with the
+#                                 npm packages of the JavaScript reader tests (tests/js)
 #   2. ruff check .
 #   3. mypy                       (files and strictness from pyproject.toml)
 #   4. pytest -m "not vcan"       on this machine
@@ -32,13 +34,13 @@ for arg in "$@"; do
         --no-vcan) run_vcan=0 ;;
         --latest) latest=1 ;;
         -h | --help)
-            sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+            sed -n '2,21p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
             exit 0
             ;;
         *) pytest_extra+=("$arg") ;;
     esac
 done
-setup_args=(--vcan)
+setup_args=(--vcan --js)
 if [[ "$latest" == 1 ]]; then
     VENV="$ROOT/.venv-latest"
     setup_args+=(--latest)
@@ -108,7 +110,7 @@ else
     record setup SKIP "--no-setup"
 fi
 if [[ ! -x "$PY" ]]; then
-    echo "scripts/test.sh: $PY missing: run scripts/setup.sh${setup_args[1]:+ ${setup_args[1]}} first" >&2
+    echo "scripts/test.sh: $PY missing: run scripts/setup.sh ${setup_args[*]} first" >&2
     exit 1
 fi
 
