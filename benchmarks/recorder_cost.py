@@ -25,7 +25,9 @@ Usage: ``python benchmarks/recorder_cost.py [--seconds 20] [--repeat 3] [--scena
 [--publish] [--fields] [--realtime [--rt-priority 80]] [--keep RUN.mcap]``; ``--fields-of
 RUN.mcap`` does the field costs for a file (any CDR layout: one message a cycle, or state,
 gains and timing per channel); ``--reencode RUN.mcap`` writes the cycles of a recording of
-one message a cycle (either layout) again with today's writer: the same run, before and now.
+one message a cycle (either layout) again with today's writer: the same run, before and now;
+``--index-cost RUN.mcap`` times the writer alone on its cycle messages, with and without
+message indexes.
 
 Targets of issue #14: <= 15 us of worker time per cycle, <= 6 MB per minute.
 """
@@ -303,6 +305,43 @@ def reencode(path: Path) -> None:
           f" recorded, {now * per_min:.2f} written again now (its events and status left out)")
 
 
+def index_cost(path: Path, repeat: int) -> None:
+    """The writer alone on a recording's cycle messages, with and without message indexes:
+    CPU (``process_time``) per message and bytes per minute, ``repeat`` times each, in turn."""
+    import time
+
+    from tdarc_hil.telemetry.recording import LOCKSTEP_ZSTD
+
+    times, data = [], []
+    with path.open("rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            if ch.topic.endswith("/cycle"):
+                times.append(m.log_time)
+                data.append(m.data)
+    payloads = np.frombuffer(b"".join(data), dtype=np.uint8).reshape(len(data), -1)
+    log_times = np.array(times, dtype=np.uint64)
+    per_min = 60_000 / len(times) / 1e6  # 1 kHz
+    cost: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(repeat):
+        for index in (False, True):
+            out = io.BytesIO()
+            w = McapWriter(out, library="recorder_cost", profile="ros2", sequence=False,
+                           zstd_params=LOCKSTEP_ZSTD, message_index=index)
+            cid = w.register_channel("/cycle", "cdr", w.register_schema("c", "ros2msg", b""))
+            start = time.process_time()
+            for i in range(0, len(times), BLOCK_CYCLES):
+                w.add_block(cid, log_times[i:i + BLOCK_CYCLES], payloads[i:i + BLOCK_CYCLES])
+                w.flush()
+            w.finish()
+            cost[index].append((time.process_time() - start) / len(times) * 1e6)
+            size = out.tell() * per_min
+            print(f"  message indexes {'on ' if index else 'off'}:"
+                  f" {cost[index][-1]:.2f} us a message, {size:.3f} MB a minute")
+    for index in (False, True):
+        print(f"message indexes {'on' if index else 'off'}: {statistics.median(cost[index]):.2f}"
+              f" us a message ({min(cost[index]):.2f}-{max(cost[index]):.2f})")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -318,6 +357,9 @@ def main() -> int:
     ap.add_argument("--realtime", action="store_true",
                     help="the daemon and the emulator in real time (virtual bus, one process)"
                          " instead of lock-step: the timing fields as a real-time loop has them")
+    ap.add_argument("--index-cost", type=Path, metavar="MCAP",
+                    help="only: the writer's CPU and size on this recording's cycle messages,"
+                         " with and without message indexes (--repeat times)")
     ap.add_argument("--keep", type=Path, metavar="MCAP",
                     help="copy the last run's recording here")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -328,6 +370,9 @@ def main() -> int:
         return 0
     if args.reencode is not None:
         reencode(args.reencode)
+        return 0
+    if args.index_cost is not None:
+        index_cost(args.index_cost, args.repeat)
         return 0
     cfg = load_robot(config_path("ccub.toml"))
     sc = Scenario.load(config_path(f"scenarios/{args.scenario}.toml"))
