@@ -103,7 +103,16 @@ def test_rosbags_reads_and_decodes_every_message(recording: Path, tmp_path: Path
 def test_rosbags_reader_sees_the_bag_as_rosbag2_describes_it(demo: Path,
                                                              tmp_path: Path) -> None:
     counts, times = _summary(demo)
-    with Reader(rosbag2_folder(demo, tmp_path / "bag")) as reader:
+    bag = rosbag2_folder(demo, tmp_path / "bag")
+    # every key rosbag2's version 8 metadata has (its yaml reader asks for each)
+    info = json.loads((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert set(info) == {"version", "storage_identifier", "relative_file_paths", "duration",
+                         "starting_time", "message_count", "topics_with_message_count",
+                         "compression_format", "compression_mode", "files", "custom_data",
+                         "ros_distro"}
+    assert (info["version"], info["storage_identifier"], info["files"][0]["path"]) == (
+        8, "mcap", demo.name)
+    with Reader(bag) as reader:
         assert reader.message_count == sum(counts.values())
         assert (reader.start_time, reader.end_time) == (min(times), max(times) + 1)
         assert {c.topic: c.msgcount for c in reader.connections} == counts

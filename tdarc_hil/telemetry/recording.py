@@ -215,6 +215,8 @@ def rosbag2_metadata(file_name: str, topics: list[tuple[str, str, int]], start_n
         "compression_format": "", "compression_mode": "",
         "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
                    "duration": {"nanoseconds": duration}, "message_count": count}],
+        # read by rosbag2 from version 6 and 8 on: present, empty (no ROS 2 distribution)
+        "custom_data": {}, "ros_distro": "",
     }
 
 
