@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -390,11 +389,10 @@ def test_the_foxglove_layout_plots_recorded_fields(
         topic, _, field_path = p.partition(".")
         assert topic in first or topic in ("/tdarc/ccub/faults",), p  # no fault in this run
         node: Any = first.get(topic, {})
-        # Foxglove's functions (FoxQL: ".@degrees", ".@div(200)") apply to the value the
-        # path reaches: a protocol unit becomes an SI one
-        functions = [x for x in field_path.split(".") if x.startswith("@")]
-        assert all(re.fullmatch(r"@degrees|@div\([1-9][0-9]*\)", f) for f in functions), p
-        assert ("tau_5mnm" in p) == ("@div(200)" in functions), p
+        # Lichtblick's message-path grammar takes one modifier, ".@name", at the end and no
+        # arguments (".@div(200)" is Foxglove's alone): the layout uses none, so that both
+        # apps open it; the panels' titles name the protocol's units
+        assert "@" not in p, p
         for part in (x for x in field_path.split(".") if x and not x.startswith("@")):
             if isinstance(node, dict):
                 assert part in node, p
