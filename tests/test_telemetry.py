@@ -193,6 +193,43 @@ def test_every_control_sample_reaches_a_subscriber_in_order(
     assert status["legs"]["right"]["counters"]["state_frames"] == 3 * n
 
 
+def test_every_state_change_has_a_status_of_its_own_cycle_when_the_worker_is_behind(
+        robot: tuple[RobotConfig, Scenario],
+        started: tuple[TelemetrySink, Collector]) -> None:
+    """The worker reads, at one wake-up, every event and up to 4096 cycles the loop wrote
+    since the last one; behind (still starting, or stopped), a status built after them said
+    the state of the last cycle read, thousands of cycles after the changes, and no status
+    of cycles 0 and 1 ever arrived. Each state change is now published as of its cycle."""
+    cfg, sc = robot
+    sink, col = started
+    pid = sink.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGSTOP)  # behind: the loop's first 2000 cycles wait in the ring
+    stopped = [True]
+
+    def resume(done_s: float, total_s: float) -> None:
+        if stopped[0] and done_s >= 2.0:
+            os.kill(pid, signal.SIGCONT)
+            stopped[0] = False
+
+    try:
+        run = run_in_process(cfg, sc, 3.0, telemetry=sink, progress=resume)
+    finally:
+        if stopped[0]:
+            os.kill(pid, signal.SIGCONT)
+    assert run.daemon.cycle == 3000
+    deadline = time.monotonic() + 5.0
+    while (not any(m["state"] == "DISARMED" and m["cycle"] == 3000
+                   for m in col.get("tdarc/ccub/status")) and time.monotonic() < deadline):
+        time.sleep(0.05)
+    at = [(m["cycle"], m["state"]) for m in col.get("tdarc/ccub/status")
+          if m["cycle"] is not None]
+    assert at[:2] == [(0, "ARMED"), (1, "RUNNING")], at
+    assert (3000, "DISARMED") in at, at
+    first = next(m for m in col.get("tdarc/ccub/status") if m["cycle"] == 0)
+    assert [c["cycle"] for c in first["state_changes"]] == [0]
+
+
 def test_values_that_are_not_finite_reach_a_subscriber_as_null(
         started: tuple[TelemetrySink, Collector]) -> None:
     sink, col = started

@@ -293,13 +293,26 @@ class Worker:
                 self.state_changes = self.state_changes[-20:]
                 for out in self.outputs:
                     out.write_state_change(cycle, t_ns, body["state"], body["why"])
-                self.status_dirty = True
+                self._event_status(cycle, t_ns, body["state"])
             elif kind == EventKind.FAULT:
                 self.faults.append({"cycle": cycle, "t_ns": t_ns, **body})
                 self.faults = self.faults[-50:]
                 for out in self.outputs:
                     out.write_fault(cycle, t_ns, body["reason"], body["message"])
-                self.status_dirty = True
+                self._event_status(cycle, t_ns, None)
+
+    def _event_status(self, cycle: int, t_ns: int, state: str | None) -> None:
+        """A status as of an event's cycle, published as the event is read.
+
+        One wake-up reads every event and every cycle the loop wrote since the last one: a
+        status built at the end of it would say the last cycle's state, thousands of cycles
+        on when the worker was behind (a lock-step run starts before its worker is ready).
+        """
+        if self.session is None:
+            return
+        if state is None:
+            state = self.state_changes[-1]["state"] if self.state_changes else None
+        self._put(status_key(self.robot), self._status_payload(at=(cycle, t_ns, state)))
 
     def _on_counters(self, cycle: int, t_ns: int, data: bytes) -> None:
         c = parse_counters(data, [name for name, _, _ in self.legs])
@@ -378,21 +391,25 @@ class Worker:
                 "zenoh_puts": self.stats["zenoh_puts"],
                 "mcap_messages": self.mcap_count(), "worker_pid": os.getpid()}
 
-    def _status_payload(self) -> dict[str, Any]:
+    def _status_payload(self, at: tuple[int, int, str | None] | None = None
+                        ) -> dict[str, Any]:
+        """The status as of the last cycle read, or ``at`` (an event's cycle, time, state)."""
         last = self.last
         state = self.counters.get("state") if last is None else _state_name(int(last["state"]))
         if self.state_changes and (last is None
                                    or self.state_changes[-1]["cycle"] > int(last["cycle"])):
             state = self.state_changes[-1]["state"]
+        cycle = None if last is None else int(last["cycle"])
+        t_ns = None if last is None else int(last["t_ns"])
+        if at is not None:
+            cycle, t_ns, state = at
         legs = {
             leg["name"]: {"channel": leg["channel"], "controller": leg["controller"],
                           "joints": leg["joints"],
                           "counters": self.counters.get("legs", {}).get(leg["name"], {})}
             for leg in self.meta["legs"]}
         return {
-            "schema": SCHEMA_STATUS, "robot": self.robot,
-            "cycle": None if last is None else int(last["cycle"]),
-            "t_ns": None if last is None else int(last["t_ns"]),
+            "schema": SCHEMA_STATUS, "robot": self.robot, "cycle": cycle, "t_ns": t_ns,
             "state": state,
             "fault": self.faults[-1] if self.faults and state == "FAULT" else None,
             "faults": self.faults, "state_changes": self.state_changes, "legs": legs,
