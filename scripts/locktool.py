@@ -28,7 +28,7 @@ README = ROOT / "README.md"
 #: The packages the README's line names, in its order: the runtime dependencies, then the
 #: extras' main packages, then the tools.
 TESTED_WITH = ("python-can", "numpy", "eclipse-zenoh", "mcap", "orjson", "mujoco", "matplotlib",
-               "cantools", "foxglove-sdk", "dask", "scipy", "pytest", "hypothesis", "ruff",
+               "cantools", "websockets", "dask", "scipy", "pytest", "hypothesis", "ruff",
                "mypy")
 
 #: README.md's markers around the line.

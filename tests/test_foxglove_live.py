@@ -27,18 +27,17 @@ from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
-pytest.importorskip("foxglove")
 
-SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 SECONDS = 1.0
 
 
 class Client(threading.Thread):
     """Subscribes to every advertised channel; keeps (log_time, payload) per topic."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, subprotocol: str) -> None:
         super().__init__(name="foxglove-client", daemon=True)
-        self.ws = websockets_sync.connect(url, subprotocols=SUBPROTOCOLS, legacy=True)
+        self.ws = websockets_sync.connect(url, subprotocols=[subprotocol], legacy=True)
+        assert self.ws.subprotocol == subprotocol
         self.server_info: dict[str, Any] = {}
         self.channels: dict[int, dict[str, Any]] = {}
         self.got: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
@@ -113,7 +112,9 @@ def _real_time_pace() -> Callable[[float, float], None]:
 
 
 @pytest.mark.timeout(180)
-def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: Path) -> None:
+@pytest.mark.parametrize("subprotocol", ["foxglove.sdk.v1", "foxglove.websocket.v1"])
+def test_a_websocket_client_gets_the_recordings_channels_and_messages(
+        tmp_path: Path, subprotocol: str) -> None:
     cfg = load_robot(config_path("ccub.toml"))
     sc = Scenario.load(config_path("scenarios/s1-slow.toml"))
     mcap = tmp_path / "run.mcap"
@@ -122,7 +123,7 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: 
                                                         foxglove_port=0), lockstep=True)
     url = sink.status()["foxglove"]
     assert url.startswith("ws://127.0.0.1:")
-    client = Client(url)
+    client = Client(url, subprotocol)
     client.start()
     try:
         assert client.subscribed.wait(10.0), "no advertise from the server"
@@ -140,7 +141,7 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(tmp_path: 
     got, recorded = client.got["/tdarc/ccub/cycle"], rec_messages["/tdarc/ccub/cycle"]
     assert len(recorded) == cycles
     # paced to real time, as a live run goes, this client keeps up; the server would drop
-    # the oldest messages of one that fell behind (foxglove-sdk's per-client backlog), so
+    # the oldest messages of one that fell behind (its per-client backlog), so
     # a loaded host may still cost a few
     assert len(got) >= 0.9 * cycles, len(got)
     assert set(got) <= set(recorded)  # same log time, same bytes

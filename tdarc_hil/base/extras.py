@@ -7,7 +7,7 @@ package::
     tdarc-hil[emulator]   mujoco       the cCub emulator: demo, compare, sim-joints
     tdarc-hil[plots]      matplotlib   the PNG plots of demo, report and paper
     tdarc-hil[dbc]        cantools     regenerating drivers/joint_board.dbc
-    tdarc-hil[foxglove]   foxglove-sdk the live Foxglove server (run/demo --foxglove)
+    tdarc-hil[foxglove]   websockets   the live Foxglove server (run/demo --foxglove)
     tdarc-hil[sweep]      dask         parameter sweeps on Dask distributed
     tdarc-hil[all]        all of them
 
@@ -25,7 +25,7 @@ from tdarc_hil.base.errors import MissingExtraError
 
 #: Top-level module -> the extra of ``tdarc-hil`` that installs it.
 EXTRA_OF: Final = {"mujoco": "emulator", "matplotlib": "plots", "cantools": "dbc",
-                   "foxglove": "foxglove", "dask": "sweep"}
+                   "websockets": "foxglove", "dask": "sweep"}
 
 
 def install_hint(module: str) -> str:
