@@ -13,18 +13,17 @@ import struct
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
-from mcap.reader import make_reader
 
 from tdarc_hil.base.resources import config_path
 from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
+from tests.helpers.live import real_time_pace, recording
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 
@@ -76,41 +75,6 @@ class Client(threading.Thread):
         self.ws.close()
 
 
-def _recording(path: Path) -> tuple[dict[str, dict[str, Any]], dict[str, list[tuple[int, bytes]]]]:
-    channels: dict[str, dict[str, Any]] = {}
-    messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
-    with path.open("rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        for channel in summary.channels.values():
-            schema = summary.schemas[channel.schema_id]
-            channels[channel.topic] = {"encoding": channel.message_encoding,
-                                       "schemaName": schema.name,
-                                       "schemaEncoding": schema.encoding,
-                                       "schema": schema.data.decode()}
-        for _, channel, message in reader.iter_messages():
-            messages[channel.topic].append((message.log_time, message.data))
-    return channels, messages
-
-
-def _real_time_pace() -> Callable[[float, float], None]:
-    """A progress callback that holds the lock-step run to real time (a live run's rate).
-
-    Unpaced, the run goes several times faster than real time and this client's thread
-    competes with it for the GIL: what it receives then depends on the host's speed, not on
-    the server.
-    """
-    t0 = time.monotonic()
-
-    def pace(t_s: float, _total_s: float) -> None:
-        ahead = t0 + t_s - time.monotonic()
-        if ahead > 0:
-            time.sleep(ahead)
-
-    return pace
-
-
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("subprotocol", ["foxglove.sdk.v1", "foxglove.websocket.v1"])
 def test_a_websocket_client_gets_the_recordings_channels_and_messages(
@@ -128,10 +92,10 @@ def test_a_websocket_client_gets_the_recordings_channels_and_messages(
     try:
         assert client.subscribed.wait(10.0), "no advertise from the server"
         time.sleep(0.5)  # the subscriptions reach the server before the first cycle
-        run_in_process(cfg, sc, SECONDS, telemetry=sink, progress=_real_time_pace())
+        run_in_process(cfg, sc, SECONDS, telemetry=sink, progress=real_time_pace())
     finally:
         client.close()
-    rec_channels, rec_messages = _recording(mcap)
+    rec_channels, rec_messages = recording(mcap)
     live = {ch["topic"]: {k: ch[k] for k in ("encoding", "schemaName", "schemaEncoding",
                                               "schema")}
             for ch in client.channels.values()}

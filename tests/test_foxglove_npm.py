@@ -30,7 +30,7 @@ from tdarc_hil.model.config import load_robot
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.inprocess import run_in_process
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
-from tests.test_foxglove_live import _real_time_pace, _recording
+from tests.helpers.live import real_time_pace, recording
 
 JS = Path(__file__).parent / "js-ws"
 SECONDS = 2.0
@@ -86,14 +86,14 @@ def test_the_stock_npm_client_decodes_every_channel_as_recorded(
         assert line.startswith("subscribed 4 protocol=foxglove.websocket.v1"), (
             line + proc.stderr.read() if proc.stderr else line)
         time.sleep(0.5)  # the subscriptions reach the server before the first cycle
-        run_in_process(cfg, sc, SECONDS, telemetry=sink, progress=_real_time_pace())
+        run_in_process(cfg, sc, SECONDS, telemetry=sink, progress=real_time_pace())
     finally:
         sink.close()  # the server closes the connection: the client writes what it got
         if proc is not None:
             proc.wait(60)
     assert proc.returncode == 0, proc.stderr.read() if proc.stderr else ""
     live = json.loads(out.read_text())
-    rec_channels, rec_messages = _recording(mcap)
+    rec_channels, rec_messages = recording(mcap)
     assert {ch["topic"]: {k: ch[k] for k in ("encoding", "schemaName", "schemaEncoding",
                                               "schema")}
             for ch in live["channels"]} == rec_channels

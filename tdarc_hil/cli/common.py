@@ -15,6 +15,7 @@ from tdarc_hil.model.params import AdaptiveUnits, ControllerKind
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.runner import parse_channels
 from tdarc_hil.telemetry.contract import DEFAULT_PORT
+from tdarc_hil.telemetry.ros2 import Ros2Options
 from tdarc_hil.telemetry.sink import TelemetryOptions
 
 
@@ -116,10 +117,25 @@ def add_telemetry_arguments(parser: Any, *, record: bool = True) -> None:
                        help="serve the run live to Foxglove on ws://127.0.0.1:PORT (8765"
                             " without a PORT; the recording's channels, so the shipped layout"
                             " works live; needs tdarc-hil[foxglove]; default: off)")
+    group.add_argument("--ros2", action="store_true",
+                       help="also publish the run as ROS 2 topics over Zenoh for rmw_zenoh"
+                            " (/<ns>/joint_states ...; the config's [telemetry] domain id and"
+                            " namespace; implies --telemetry; default: the config's ros2)")
 
 
-def telemetry_options(args: Any, *, record: Path | None = None) -> TelemetryOptions | None:
-    """The options ``run``/``demo`` build from :func:`add_telemetry_arguments`' flags, or None."""
+def ros2_options(cfg: RobotConfig) -> Ros2Options:
+    """The ROS 2 topics' options from the config's ``[telemetry]``."""
+    t = cfg.telemetry
+    namespace = t.ros2_namespace or cfg.name.replace("-", "_")  # ROS 2 names have no -
+    return Ros2Options(domain_id=t.ros2_domain_id, namespace=namespace,
+                       joint_states_every=t.ros2_joint_states_every,
+                       gains_every=t.ros2_gains_every)
+
+
+def telemetry_options(args: Any, cfg: RobotConfig, *,
+                      record: Path | None = None) -> TelemetryOptions | None:
+    """The options ``run``/``demo`` build from :func:`add_telemetry_arguments`' flags and the
+    config's ``[telemetry]``, or None."""
     if not 0 < args.telemetry_port < 65536:
         raise TelemetryError(f"--telemetry-port {args.telemetry_port} must be in 1..65535")
     path = getattr(args, "record", None) if record is None else record
@@ -127,8 +143,10 @@ def telemetry_options(args: Any, *, record: Path | None = None) -> TelemetryOpti
         from tdarc_hil.base.outputs import check_output
 
         check_output(path, what="--record")
+    ros2 = ros2_options(cfg) if (getattr(args, "ros2", False) or cfg.telemetry.ros2) else None
     opts = TelemetryOptions.for_port(
-        args.telemetry_port, publish=bool(args.telemetry or args.zenoh_config is not None),
+        args.telemetry_port,
+        publish=bool(args.telemetry or args.zenoh_config is not None or ros2 is not None),
         zenoh_config=args.zenoh_config, record_path=path,
-        foxglove_port=getattr(args, "foxglove", None))
+        foxglove_port=getattr(args, "foxglove", None), ros2=ros2)
     return opts if opts.enabled else None

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -200,6 +201,27 @@ class PlantConfig:
         return PlantConfig(payload_mass_kg=self.payload_mass_kg)
 
 
+#: A ROS 2 name: tokens of letters, digits and _ (not first a digit) between single slashes.
+ROS_NAMESPACE_RE = re.compile(r"/?|/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryConfig:
+    """What the telemetry worker publishes beyond its own keys (``[telemetry]``, optional).
+
+    ``ros2``: the run as ROS 2 topics over Zenoh, in rmw_zenoh's format (docs/telemetry.md),
+    on domain ``ros2_domain_id`` in namespace ``ros2_namespace`` (empty: ``/<robot.name>``),
+    the joint states every ``ros2_joint_states_every`` cycles, the gains every
+    ``ros2_gains_every`` (both: 1 for every cycle).
+    """
+
+    ros2: bool = False
+    ros2_domain_id: int = 0
+    ros2_namespace: str = ""
+    ros2_joint_states_every: int = 10
+    ros2_gains_every: int = 20
+
+
 @dataclass(frozen=True, slots=True)
 class RobotConfig:
     """A validated robot description (``configs/ccub.toml``)."""
@@ -213,6 +235,7 @@ class RobotConfig:
     boards: BoardsConfig
     legs: tuple[LegConfig, ...]
     plant: PlantConfig = PlantConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
     #: Each leg's validated control-law parameters, built once from ``controller`` (with the
     #: leg's law and joint count) whenever a config is made, ``dataclasses.replace`` included.
     leg_params: tuple[ControlParams, ...] = field(init=False, repr=False, compare=False)
@@ -478,7 +501,27 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
     bd.done()
 
     plant = _load_plant(top.table("plant", {}))
+    telemetry = _load_telemetry(top.table("telemetry", {}), rate_hz)
     legs = _load_legs(top, controller.kind)
     top.done()
 
-    return RobotConfig(file, name, period_s, bus, controller, safety, boards, legs, plant)
+    return RobotConfig(file, name, period_s, bus, controller, safety, boards, legs, plant,
+                       telemetry)
+
+
+def _load_telemetry(t: Table, rate_hz: float) -> TelemetryConfig:
+    # ROS 2's domain ids: 0..232 (what ROS_DOMAIN_ID takes on Linux)
+    domain = t.integer("ros2_domain_id", 0, ge=0, le=232)
+    ns = t.get("ros2_namespace", "")
+    if not isinstance(ns, str) or ROS_NAMESPACE_RE.fullmatch(ns) is None or len(ns) > 200:
+        raise t.error("ros2_namespace", "must be a ROS 2 namespace: tokens of letters, digits"
+                                        " and _ (not first a digit) between single slashes,"
+                                        " or empty for /<robot.name>")
+    # decimations of the loop's rate: at most one message a second
+    top = max(1, round(rate_hz))
+    cfg = TelemetryConfig(
+        ros2=t.boolean("ros2", False), ros2_domain_id=domain, ros2_namespace=ns,
+        ros2_joint_states_every=t.integer("ros2_joint_states_every", 10, ge=1, le=top),
+        ros2_gains_every=t.integer("ros2_gains_every", 20, ge=1, le=top))
+    t.done()
+    return cfg

@@ -67,6 +67,7 @@ from tdarc_hil.telemetry.contract import (
     parse_pipe_line,
     run_meta,
 )
+from tdarc_hil.telemetry.ros2 import Ros2Options
 from tdarc_hil.telemetry.shm import DROPPED, HEAD, TAIL, USER, ShmRing
 
 if TYPE_CHECKING:
@@ -183,6 +184,9 @@ class TelemetryOptions:
         Wall-clock seconds between MCAP chunk flushes (at most 1 s of data lost on a crash).
     measure_cost
         Time every sink call (adds about 0.2 us) into :attr:`TelemetrySink.cost`.
+    ros2
+        Also publish the run as ROS 2 topics in rmw_zenoh's format
+        (:mod:`tdarc_hil.telemetry.ros2`); implies ``publish``.
     """
 
     publish: bool = True
@@ -197,8 +201,12 @@ class TelemetryOptions:
     #: Serve the run live over the Foxglove WebSocket protocol on 127.0.0.1:<port>.
     foxglove_port: int | None = None
     measure_cost: bool = False
+    ros2: Ros2Options | None = None
 
     def __post_init__(self) -> None:
+        if self.ros2 is not None and not self.publish:
+            raise TelemetryError("telemetry ros2 publishes on the Zenoh session: it needs"
+                                 " publish = True (--ros2 implies --telemetry)")
         if not 1 <= self.batch_cycles <= 100:
             raise TelemetryError(f"telemetry batch_cycles = {self.batch_cycles} must be in"
                                  " 1..100")

@@ -73,6 +73,7 @@ from tdarc_hil.telemetry.sink import WorkerSpec, percentiles_us, zenoh_config
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.foxglove_live import FoxgloveLive
+    from tdarc_hil.telemetry.ros2 import Ros2Bridge
 
 log = logging.getLogger(__name__)
 
@@ -144,6 +145,7 @@ class Worker:
         self.epoch_ns = 0  # Unix time of loop time 0, from the ring's header (0: not yet)
         self.session: Any = None
         self.pubs: dict[str, Any] = {}
+        self.ros2: Ros2Bridge | None = None
         self.stats: dict[str, Any] = {
             "cycles_read": 0, "events_read": 0, "zenoh_puts": 0, "zenoh_samples": 0,
             "mcap_messages": 0, "mcap_flushes": 0, "busy_s": 0.0, "started": time.time(),
@@ -198,6 +200,10 @@ class Worker:
         for key in keys:
             self.pubs[key] = self.session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=drop)
+        if self.opts.ros2 is not None:
+            from tdarc_hil.telemetry.ros2 import Ros2Bridge
+
+            self.ros2 = Ros2Bridge(self.session, self.opts.ros2)
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -265,6 +271,21 @@ class Worker:
             self.pending_n += int(recs.size)
             if self.pending_n >= self.opts.batch_cycles:
                 self._publish_batches(partial=False)
+        if self.ros2 is not None:
+            self._ros2_cycles(self.ros2, recs)
+
+    def _ros2_cycles(self, ros2: Ros2Bridge, recs: NDArray[Any]) -> None:
+        """JointState and AdaptiveGains of the cycles their decimations pick."""
+        opts = ros2.opts
+        cycles = recs["cycle"]
+        names = self.meta["joint_names"]
+        for rec in recs[cycles % opts.joint_states_every == 0]:
+            ros2.joint_states(self.epoch_ns + int(rec["t_ns"]), names, rec["q"].tolist(),
+                              rec["dq"].tolist(), rec["tau"].tolist())
+        legs = [leg for leg, _, _ in self.legs]
+        for rec in recs[cycles % opts.gains_every == 0]:
+            ros2.adaptive_gains(self.epoch_ns + int(rec["t_ns"]), int(rec["cycle"]), legs,
+                                rec["gains"].tolist())
 
     def _window_add(self, recs: NDArray[Any]) -> None:
         """Into the loop-statistics window (only published: kept only with Zenoh on)."""
@@ -312,7 +333,15 @@ class Worker:
             return
         if state is None:
             state = self.state_changes[-1]["state"] if self.state_changes else None
-        self._put(status_key(self.robot), self._status_payload(at=(cycle, t_ns, state)))
+        self._put_status(self._status_payload(at=(cycle, t_ns, state)))
+
+    def _unix_ns(self, t_ns: int | None) -> int:
+        return time.time_ns() if t_ns is None or not self.epoch_ns else self.epoch_ns + t_ns
+
+    def _put_status(self, payload: dict[str, Any]) -> None:
+        self._put(status_key(self.robot), payload)
+        if self.ros2 is not None:
+            self.ros2.diagnostics(self._unix_ns(payload["t_ns"]), payload)
 
     def _on_counters(self, cycle: int, t_ns: int, data: bytes) -> None:
         c = parse_counters(data, [name for name, _, _ in self.legs])
@@ -432,10 +461,13 @@ class Worker:
                 if now > t_mark:
                     self.cycles_per_s = (self.stats["cycles_read"] - c_mark) / (now - t_mark)
                 self.rate_mark = (now, self.stats["cycles_read"])
-                self._put(loop_key(self.robot), self._loop_payload())
+                loop = self._loop_payload()
+                self._put(loop_key(self.robot), loop)
+                if self.ros2 is not None:
+                    self.ros2.loop_timing(self._unix_ns(loop["t_ns"]), loop)
                 self.next_loop = now + LOOP_PERIOD_S
             if final or self.status_dirty or now >= self.next_status:
-                self._put(status_key(self.robot), self._status_payload())
+                self._put_status(self._status_payload())
                 self.status_dirty = False
                 self.next_status = now + STATUS_PERIOD_S
         if self.mcap is not None and (self.mcap.maybe_flush(now) or final):
@@ -460,6 +492,10 @@ class Worker:
         if self.live is not None:
             self.live.close()
             self.live = None
+        if self.ros2 is not None:
+            self.stats["ros2_messages"] = dict(self.ros2.counts)
+            self.ros2.close()
+            self.ros2 = None
         if self.session is not None:
             for pub in self.pubs.values():
                 pub.undeclare()

@@ -91,7 +91,7 @@ def _run(args: argparse.Namespace, stop: StopSignals) -> int:
                        else stack.enter_context(ControlServer(args.control_socket)))
             result = run_in_process(cfg, scenario, seconds, seed=args.seed,
                                     progress=progress_bar(label, quiet=args.quiet),
-                                    telemetry=telemetry_options(args, record=mcap),
+                                    telemetry=telemetry_options(args, cfg, record=mcap),
                                     control=control, on_end=draw, stop=stop)
         if result.signal is not None:
             d = result.daemon

@@ -69,6 +69,6 @@ def run(args: argparse.Namespace) -> int:
     opts = runner.RunOptions(
         seconds=args.seconds, arm=args.arm, lockstep=args.lockstep, control_socket=sock,
         summary_path=args.summary, rt_priority=args.rt_priority, lock_memory=args.mlockall,
-        cpus=args.cpus, spin_us=args.spin_us, telemetry=telemetry_options(args),
+        cpus=args.cpus, spin_us=args.spin_us, telemetry=telemetry_options(args, cfg),
     )
     return runner.run(cfg, scenario, opts)
