@@ -9,6 +9,8 @@ MCAP.
   messages in one numpy pass.
 * :mod:`tdarc_hil.telemetry.recording`: MCAP recording of a run: the writer (in the telemetry
   worker) and the reader (``report``).
+* :mod:`tdarc_hil.telemetry.ros2`: ROS 2 over Zenoh: the run as rmw_zenoh publishes it, for ROS
+  2 nodes and tools.
 * :mod:`tdarc_hil.telemetry.schemas`: The per-cycle messages of the loop: one definition for the
   recording and for live viewers.
 * :mod:`tdarc_hil.telemetry.shm`: A single-producer single-consumer ring of fixed-size records in
