@@ -8,6 +8,7 @@ and a real Zenoh session on 127.0.0.1 (scouting off) subscribing to the exact ke
 
 from __future__ import annotations
 
+import os
 import re
 import threading
 import time
@@ -30,7 +31,10 @@ from tdarc_hil.telemetry.sink import (
 )
 from tests.helpers.robot import scenario, shipped_robot
 
-typesys = pytest.importorskip("rosbags.typesys")
+if os.environ.get("CI") == "true":  # the reference reader is part of the test environment
+    from rosbags import typesys
+else:
+    typesys = pytest.importorskip("rosbags.typesys")
 
 #: std_msgs/msg/String's type hash, as ROS 2 Jazzy publishes it (rmw_zenoh's design.md)
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
