@@ -278,3 +278,39 @@ def test_ros2_flag_and_config_key_turn_it_on_with_the_configs_domain_and_namespa
     opts = telemetry_options(parser.parse_args([]), on)
     assert opts is not None and opts.ros2 == ros2.Ros2Options(
         domain_id=42, namespace="/lab/ccub", joint_states_every=1)
+
+
+def test_forged_samples_on_the_namespaces_topics_never_reach_a_subscriber() -> None:
+    """The worker's access control refuses puts on its ROS 2 topics' keys (of any type hash)
+    from other sessions, as it does on tdarc/<robot>/**; /diagnostics stays every node's."""
+    cfg, sc = shipped_robot(), scenario()
+    port = free_loopback_port()
+    opts = ros2.Ros2Options(domain_id=9, namespace="/ccub")
+    with TelemetrySink.start(cfg, sc, TelemetryOptions.for_port(port, ros2=opts),
+                             lockstep=True):
+        listener = Ros2Listener(port, 9)
+        forger = zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+        try:
+            t = {x.topic: x for x in ros2.ros2_topics(opts, "z")}
+            js_key = t["/ccub/joint_states"].key
+            forged = ros2.encode(ros2.registry(), "sensor_msgs/msg/JointState", {
+                "header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "forged"},
+                "name": [], "position": [], "velocity": [], "effort": []})
+            for _ in range(50):
+                forger.put(js_key, forged)
+                forger.put("9/ccub/joint_states/sensor_msgs::msg::dds_::JointState_/other",
+                           forged)
+                forger.put("9/diagnostics/forged/type", b"x")  # every node's topic: passes
+                time.sleep(0.002)
+            deadline = time.monotonic() + 10
+            while (not any(k.startswith("9/diagnostics/forged") for k in listener.samples)
+                   and time.monotonic() < deadline):
+                time.sleep(0.02)
+            assert "9/diagnostics/forged/type" in listener.samples  # the forger's works...
+            # ...but nothing it put on the namespace's topics was routed to the subscriber
+            # (no run: the daemon itself publishes no joint states, only its loop timing)
+            assert not any(k.startswith("9/ccub/joint_states/") for k in listener.samples)
+            assert any(k.startswith("9/ccub/loop_timing/") for k in listener.samples)
+        finally:
+            forger.close()  # type: ignore[no-untyped-call]
+            listener.close()

@@ -425,6 +425,14 @@ def ros2_topics(opts: Ros2Options, zid: str, reg: Registry | None = None) -> lis
     return out
 
 
+def own_key_patterns(opts: Ros2Options) -> list[str]:
+    """The key expressions of the namespace's topics, of any type: only the daemon publishes
+    there (the worker's access control refuses them from other sessions). ``/diagnostics``
+    is every node's and stays open."""
+    return [f"{opts.domain_id}/{fully_qualified(opts.namespace, topic).strip('/')}/*/*"
+            for topic in TOPICS if not topic.startswith("/")]
+
+
 class Ros2Bridge:
     """Publishes the run's ROS 2 topics on an open Zenoh session (the worker's).
 

@@ -82,7 +82,7 @@ TX_QUEUE_BATCHES = 16
 START_TIMEOUT_S = 30.0
 
 
-def access_control_json(own_keys: str) -> dict[str, Any]:
+def access_control_json(own_keys: str | Sequence[str]) -> dict[str, Any]:
     """Zenoh access control refusing every put or delete on ``own_keys`` from other sessions.
 
     Applied to the daemon's telemetry session: its own publications leave (egress is not
@@ -95,7 +95,8 @@ def access_control_json(own_keys: str) -> dict[str, Any]:
         "enabled": True,
         "default_permission": "allow",
         "rules": [{"id": "daemon-keys-read-only", "permission": "deny", "flows": ["ingress"],
-                   "messages": ["put", "delete"], "key_exprs": [own_keys]}],
+                   "messages": ["put", "delete"],
+                   "key_exprs": [own_keys] if isinstance(own_keys, str) else list(own_keys)}],
         "subjects": [{"id": "every-remote-session"}],
         "policies": [{"rules": ["daemon-keys-read-only"], "subjects": ["every-remote-session"]}],
     }
@@ -103,7 +104,7 @@ def access_control_json(own_keys: str) -> dict[str, Any]:
 
 def zenoh_config_json(
     *, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
-    own_keys: str | None = None,
+    own_keys: str | Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """The project's safe defaults as Zenoh configuration keys (see the module docstring).
 
@@ -129,7 +130,7 @@ def zenoh_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     config_file: Path | None = None,
-    own_keys: str | None = None,
+    own_keys: str | Sequence[str] | None = None,
 ) -> Any:
     """A ``zenoh.Config``: the user's file as it is, or the safe defaults with these endpoints."""
     import zenoh

@@ -68,6 +68,7 @@ from tdarc_hil.telemetry.contract import (
     status_key,
 )
 from tdarc_hil.telemetry.recording import McapRunWriter
+from tdarc_hil.telemetry.ros2 import own_key_patterns
 from tdarc_hil.telemetry.shm import USER, ShmRing
 from tdarc_hil.telemetry.sink import WorkerSpec, percentiles_us, zenoh_config
 
@@ -191,7 +192,9 @@ class Worker:
         import zenoh
 
         cfg = zenoh_config(listen=self.opts.listen, config_file=self.opts.zenoh_config,
-                           own_keys=robot_keys(self.robot))
+                           own_keys=[robot_keys(self.robot), *(
+                               () if self.opts.ros2 is None
+                               else own_key_patterns(self.opts.ros2))])
         self.session = zenoh.open(cfg)
         drop = zenoh.CongestionControl.DROP
         keys = [loop_key(self.robot), status_key(self.robot)]
