@@ -169,19 +169,22 @@ build_args=()
 mkdir -p "$ROOT/build"
 echo "$VENV $want_stamp" >"$built_for"
 
-# --- the JavaScript readers (tests/js: @mcap/core, pinned by its package-lock.json) -----------
+# --- the JavaScript clients (tests/js: @mcap/core; tests/js-ws: @foxglove/ws-protocol), each
+# pinned by its package-lock.json -------------------------------------------------------------
 if [[ "$want_js" == 1 ]]; then
-    JS="$ROOT/tests/js"
-    js_stamp="$JS/node_modules/.tdarc-setup-stamp"
-    js_want="$(sha256sum "$JS/package-lock.json" | cut -d' ' -f1)"
-    if ! have npm; then
-        log "WARNING: no npm: the JavaScript reader tests will skip (run as root to install nodejs)"
-    elif [[ "$force" == 1 || "$(cat "$js_stamp" 2>/dev/null || true)" != "$js_want" ]]; then
-        log "npm ci in tests/js"
-        (cd "$JS" && npm ci --no-audit --no-fund --loglevel=error)
-        echo "$js_want" >"$js_stamp"
-    else
-        log "tests/js/node_modules is up to date with its package-lock.json"
-    fi
+    for JS in "$ROOT/tests/js" "$ROOT/tests/js-ws"; do
+        js_name="tests/$(basename "$JS")"
+        js_stamp="$JS/node_modules/.tdarc-setup-stamp"
+        js_want="$(sha256sum "$JS/package-lock.json" | cut -d' ' -f1)"
+        if ! have npm; then
+            log "WARNING: no npm: the tests of $js_name will skip (run as root to install nodejs)"
+        elif [[ "$force" == 1 || "$(cat "$js_stamp" 2>/dev/null || true)" != "$js_want" ]]; then
+            log "npm ci in $js_name"
+            (cd "$JS" && npm ci --no-audit --no-fund --loglevel=error)
+            echo "$js_want" >"$js_stamp"
+        else
+            log "$js_name/node_modules is up to date with its package-lock.json"
+        fi
+    done
 fi
 log "done"

@@ -10,8 +10,6 @@ by both, N of N. Node and the npm packages (``tests/js``, ``npm ci``: ``scripts/
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from tdarc_hil.base.errors import RecordingError
 from tdarc_hil.cli.main import main
 from tdarc_hil.telemetry.recording import read_run, rosbag2_folder
+from tests.helpers.node import node_for
 from tests.helpers.robot import scenario, shipped_robot
 
 JS = Path(__file__).resolve().parent / "js"
@@ -137,18 +136,7 @@ def test_a_recording_without_the_rosbag2_record_is_refused_by_name(tmp_path: Pat
 
 def _node() -> str:
     """Node with the npm packages of tests/js, or a skip (a failure with CI=true)."""
-    node = shutil.which("node")
-    why = None
-    if node is None:
-        why = "no node on PATH (scripts/setup.sh --js installs Debian's nodejs)"
-    elif not (JS / "node_modules" / "@mcap" / "core").is_dir():
-        why = "tests/js/node_modules lacks @mcap/core (scripts/setup.sh --js runs npm ci there)"
-    if why is None:
-        assert node is not None
-        return node
-    if os.environ.get("CI") in ("true", "1"):
-        pytest.fail(f"{why}, and CI=true: the JavaScript readers must run in CI")
-    pytest.skip(why)
+    return node_for(JS, "@mcap/core")
 
 
 def _read_js(path: Path, window: tuple[int, int] | None = None) -> dict[str, Any]:

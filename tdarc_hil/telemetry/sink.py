@@ -67,6 +67,7 @@ from tdarc_hil.telemetry.contract import (
     parse_pipe_line,
     run_meta,
 )
+from tdarc_hil.telemetry.ros2 import Ros2Options
 from tdarc_hil.telemetry.shm import DROPPED, HEAD, TAIL, USER, ShmRing
 
 if TYPE_CHECKING:
@@ -81,7 +82,7 @@ TX_QUEUE_BATCHES = 16
 START_TIMEOUT_S = 30.0
 
 
-def access_control_json(own_keys: str) -> dict[str, Any]:
+def access_control_json(own_keys: str | Sequence[str]) -> dict[str, Any]:
     """Zenoh access control refusing every put or delete on ``own_keys`` from other sessions.
 
     Applied to the daemon's telemetry session: its own publications leave (egress is not
@@ -94,7 +95,8 @@ def access_control_json(own_keys: str) -> dict[str, Any]:
         "enabled": True,
         "default_permission": "allow",
         "rules": [{"id": "daemon-keys-read-only", "permission": "deny", "flows": ["ingress"],
-                   "messages": ["put", "delete"], "key_exprs": [own_keys]}],
+                   "messages": ["put", "delete"],
+                   "key_exprs": [own_keys] if isinstance(own_keys, str) else list(own_keys)}],
         "subjects": [{"id": "every-remote-session"}],
         "policies": [{"rules": ["daemon-keys-read-only"], "subjects": ["every-remote-session"]}],
     }
@@ -102,7 +104,7 @@ def access_control_json(own_keys: str) -> dict[str, Any]:
 
 def zenoh_config_json(
     *, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
-    own_keys: str | None = None,
+    own_keys: str | Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """The project's safe defaults as Zenoh configuration keys (see the module docstring).
 
@@ -128,7 +130,7 @@ def zenoh_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     config_file: Path | None = None,
-    own_keys: str | None = None,
+    own_keys: str | Sequence[str] | None = None,
 ) -> Any:
     """A ``zenoh.Config``: the user's file as it is, or the safe defaults with these endpoints."""
     import zenoh
@@ -183,6 +185,9 @@ class TelemetryOptions:
         Wall-clock seconds between MCAP chunk flushes (at most 1 s of data lost on a crash).
     measure_cost
         Time every sink call (adds about 0.2 us) into :attr:`TelemetrySink.cost`.
+    ros2
+        Also publish the run as ROS 2 topics in rmw_zenoh's format
+        (:mod:`tdarc_hil.telemetry.ros2`); implies ``publish``.
     """
 
     publish: bool = True
@@ -197,8 +202,12 @@ class TelemetryOptions:
     #: Serve the run live over the Foxglove WebSocket protocol on 127.0.0.1:<port>.
     foxglove_port: int | None = None
     measure_cost: bool = False
+    ros2: Ros2Options | None = None
 
     def __post_init__(self) -> None:
+        if self.ros2 is not None and not self.publish:
+            raise TelemetryError("telemetry ros2 publishes on the Zenoh session: it needs"
+                                 " publish = True (--ros2 implies --telemetry)")
         if not 1 <= self.batch_cycles <= 100:
             raise TelemetryError(f"telemetry batch_cycles = {self.batch_cycles} must be in"
                                  " 1..100")

@@ -68,11 +68,13 @@ from tdarc_hil.telemetry.contract import (
     status_key,
 )
 from tdarc_hil.telemetry.recording import McapRunWriter
+from tdarc_hil.telemetry.ros2 import own_key_patterns
 from tdarc_hil.telemetry.shm import USER, ShmRing
 from tdarc_hil.telemetry.sink import WorkerSpec, percentiles_us, zenoh_config
 
 if TYPE_CHECKING:
     from tdarc_hil.telemetry.foxglove_live import FoxgloveLive
+    from tdarc_hil.telemetry.ros2 import Ros2Bridge
 
 log = logging.getLogger(__name__)
 
@@ -144,6 +146,7 @@ class Worker:
         self.epoch_ns = 0  # Unix time of loop time 0, from the ring's header (0: not yet)
         self.session: Any = None
         self.pubs: dict[str, Any] = {}
+        self.ros2: Ros2Bridge | None = None
         self.stats: dict[str, Any] = {
             "cycles_read": 0, "events_read": 0, "zenoh_puts": 0, "zenoh_samples": 0,
             "mcap_messages": 0, "mcap_flushes": 0, "busy_s": 0.0, "started": time.time(),
@@ -189,7 +192,9 @@ class Worker:
         import zenoh
 
         cfg = zenoh_config(listen=self.opts.listen, config_file=self.opts.zenoh_config,
-                           own_keys=robot_keys(self.robot))
+                           own_keys=[robot_keys(self.robot), *(
+                               () if self.opts.ros2 is None
+                               else own_key_patterns(self.opts.ros2))])
         self.session = zenoh.open(cfg)
         drop = zenoh.CongestionControl.DROP
         keys = [loop_key(self.robot), status_key(self.robot)]
@@ -198,6 +203,10 @@ class Worker:
         for key in keys:
             self.pubs[key] = self.session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=drop)
+        if self.opts.ros2 is not None:
+            from tdarc_hil.telemetry.ros2 import Ros2Bridge
+
+            self.ros2 = Ros2Bridge(self.session, self.opts.ros2)
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -265,6 +274,21 @@ class Worker:
             self.pending_n += int(recs.size)
             if self.pending_n >= self.opts.batch_cycles:
                 self._publish_batches(partial=False)
+        if self.ros2 is not None:
+            self._ros2_cycles(self.ros2, recs)
+
+    def _ros2_cycles(self, ros2: Ros2Bridge, recs: NDArray[Any]) -> None:
+        """JointState and AdaptiveGains of the cycles their decimations pick."""
+        opts = ros2.opts
+        cycles = recs["cycle"]
+        names = self.meta["joint_names"]
+        for rec in recs[cycles % opts.joint_states_every == 0]:
+            ros2.joint_states(self.epoch_ns + int(rec["t_ns"]), names, rec["q"].tolist(),
+                              rec["dq"].tolist(), rec["tau"].tolist())
+        legs = [leg for leg, _, _ in self.legs]
+        for rec in recs[cycles % opts.gains_every == 0]:
+            ros2.adaptive_gains(self.epoch_ns + int(rec["t_ns"]), int(rec["cycle"]), legs,
+                                rec["gains"].tolist())
 
     def _window_add(self, recs: NDArray[Any]) -> None:
         """Into the loop-statistics window (only published: kept only with Zenoh on)."""
@@ -293,13 +317,34 @@ class Worker:
                 self.state_changes = self.state_changes[-20:]
                 for out in self.outputs:
                     out.write_state_change(cycle, t_ns, body["state"], body["why"])
-                self.status_dirty = True
+                self._event_status(cycle, t_ns, body["state"])
             elif kind == EventKind.FAULT:
                 self.faults.append({"cycle": cycle, "t_ns": t_ns, **body})
                 self.faults = self.faults[-50:]
                 for out in self.outputs:
                     out.write_fault(cycle, t_ns, body["reason"], body["message"])
-                self.status_dirty = True
+                self._event_status(cycle, t_ns, None)
+
+    def _event_status(self, cycle: int, t_ns: int, state: str | None) -> None:
+        """A status as of an event's cycle, published as the event is read.
+
+        One wake-up reads every event and every cycle the loop wrote since the last one: a
+        status built at the end of it would say the last cycle's state, thousands of cycles
+        on when the worker was behind (a lock-step run starts before its worker is ready).
+        """
+        if self.session is None:
+            return
+        if state is None:
+            state = self.state_changes[-1]["state"] if self.state_changes else None
+        self._put_status(self._status_payload(at=(cycle, t_ns, state)))
+
+    def _unix_ns(self, t_ns: int | None) -> int:
+        return time.time_ns() if t_ns is None or not self.epoch_ns else self.epoch_ns + t_ns
+
+    def _put_status(self, payload: dict[str, Any]) -> None:
+        self._put(status_key(self.robot), payload)
+        if self.ros2 is not None:
+            self.ros2.diagnostics(self._unix_ns(payload["t_ns"]), payload)
 
     def _on_counters(self, cycle: int, t_ns: int, data: bytes) -> None:
         c = parse_counters(data, [name for name, _, _ in self.legs])
@@ -378,21 +423,25 @@ class Worker:
                 "zenoh_puts": self.stats["zenoh_puts"],
                 "mcap_messages": self.mcap_count(), "worker_pid": os.getpid()}
 
-    def _status_payload(self) -> dict[str, Any]:
+    def _status_payload(self, at: tuple[int, int, str | None] | None = None
+                        ) -> dict[str, Any]:
+        """The status as of the last cycle read, or ``at`` (an event's cycle, time, state)."""
         last = self.last
         state = self.counters.get("state") if last is None else _state_name(int(last["state"]))
         if self.state_changes and (last is None
                                    or self.state_changes[-1]["cycle"] > int(last["cycle"])):
             state = self.state_changes[-1]["state"]
+        cycle = None if last is None else int(last["cycle"])
+        t_ns = None if last is None else int(last["t_ns"])
+        if at is not None:
+            cycle, t_ns, state = at
         legs = {
             leg["name"]: {"channel": leg["channel"], "controller": leg["controller"],
                           "joints": leg["joints"],
                           "counters": self.counters.get("legs", {}).get(leg["name"], {})}
             for leg in self.meta["legs"]}
         return {
-            "schema": SCHEMA_STATUS, "robot": self.robot,
-            "cycle": None if last is None else int(last["cycle"]),
-            "t_ns": None if last is None else int(last["t_ns"]),
+            "schema": SCHEMA_STATUS, "robot": self.robot, "cycle": cycle, "t_ns": t_ns,
             "state": state,
             "fault": self.faults[-1] if self.faults and state == "FAULT" else None,
             "faults": self.faults, "state_changes": self.state_changes, "legs": legs,
@@ -415,10 +464,13 @@ class Worker:
                 if now > t_mark:
                     self.cycles_per_s = (self.stats["cycles_read"] - c_mark) / (now - t_mark)
                 self.rate_mark = (now, self.stats["cycles_read"])
-                self._put(loop_key(self.robot), self._loop_payload())
+                loop = self._loop_payload()
+                self._put(loop_key(self.robot), loop)
+                if self.ros2 is not None:
+                    self.ros2.loop_timing(self._unix_ns(loop["t_ns"]), loop)
                 self.next_loop = now + LOOP_PERIOD_S
             if final or self.status_dirty or now >= self.next_status:
-                self._put(status_key(self.robot), self._status_payload())
+                self._put_status(self._status_payload())
                 self.status_dirty = False
                 self.next_status = now + STATUS_PERIOD_S
         if self.mcap is not None and (self.mcap.maybe_flush(now) or final):
@@ -443,6 +495,10 @@ class Worker:
         if self.live is not None:
             self.live.close()
             self.live = None
+        if self.ros2 is not None:
+            self.stats["ros2_messages"] = dict(self.ros2.counts)
+            self.ros2.close()
+            self.ros2 = None
         if self.session is not None:
             for pub in self.pubs.values():
                 pub.undeclare()
