@@ -3,7 +3,7 @@
 Two lock-step runs of one config, scenario and seed must record the same samples, events
 and snapshots whatever the code's speed; their files differ in what is not the run: the
 wall-clock epoch of the start (metadata ``tdarc.time``, ``started_unix_ns`` in ``tdarc.run``,
-every message's log and publish time offset by it), the in-process buses' names (which hold
+the start time and the file name in the ``rosbag2`` record, every message's log and publish time offset by it), the in-process buses' names (which hold
 the process id, in the metadata and in a fault's message), and the order in which the
 recorder interleaves its channels. This compares, per channel (topic,
 schema), every message's time since the epoch, its sequence number and its bytes, in order,
@@ -25,8 +25,12 @@ from typing import Any
 
 from mcap.reader import make_reader
 
-#: Metadata values that are the run's, not its content: removed before comparing.
-_WALL_KEYS = ("started_unix_ns", "epoch_ns")
+#: Metadata values that are the run's, not its content: removed before comparing (the
+#: ``rosbag2`` record's start time and the file's name are among them).
+_WALL_KEYS = ("started_unix_ns", "epoch_ns", "starting_time", "relative_file_paths", "path")
+#: Metadata values that hold JSON: the project's records (``json``) and the ``rosbag2``
+#: record's (YAML that rosbag2 reads; the recorder writes it as JSON).
+_JSON_VALUES = ("json", "serialized_metadata")
 _INPROC = re.compile(r"inproc\d+-\d+-")
 _INPROC_BYTES = re.compile(rb"inproc\d+-\d+-")
 
@@ -47,7 +51,7 @@ def read(path: Path) -> tuple[dict[tuple[str, str], list[tuple[int, int, int, by
     epoch, sequence, data) in file order; and its metadata, scrubbed."""
     with path.open("rb") as f:
         reader = make_reader(f)
-        metadata = [(m.name, _scrub({k: json.loads(v) if k == "json" else v
+        metadata = [(m.name, _scrub({k: json.loads(v) if k in _JSON_VALUES else v
                                      for k, v in m.metadata.items()}))
                     for m in reader.iter_metadata()]
         f.seek(0)
