@@ -213,9 +213,11 @@ class RobotLike(Protocol):
 
 
 def config_bus_loads(config: RobotLike) -> list[BusLoad]:
-    """Loads of every bus of a robot config, one entry per distinct channel."""
+    """Loads of every bus of the project's own protocol in a robot config, one entry per
+    distinct channel (the buses of other drives: :func:`config_drive_loads`)."""
     return robot_bus_loads(
-        ((leg.channel, len(leg.joints)) for leg in config.legs),
+        ((leg.channel, len(leg.joints)) for leg in config.legs
+         if getattr(leg, "drive", None) is None),
         bitrate=config.bus.bitrate,
         period_s=config.period_s,
         heartbeat_period_s=config.boards.heartbeat_period_s,
@@ -245,13 +247,18 @@ def check_bus_load(config: RobotLike, limit_percent: float | None = None) -> lis
     The daemon calls this before opening anything. ``limit_percent`` defaults to the
     config's ``[bus] load_limit_percent``. Returns the loads when they are within it.
 
+    The buses of other drives are held to the same limit (:func:`config_drive_loads`,
+    :func:`check_drive_loads`); the loads returned are the project's own buses'.
+
     Raises
     ------
     ConfigError
         Naming each bus over the limit with its load, bits and wire time per cycle.
     """
+    limit = config.bus.load_limit_percent if limit_percent is None else limit_percent
     loads = config_bus_loads(config)
-    check_loads(loads, config.bus.load_limit_percent if limit_percent is None else limit_percent)
+    check_loads(loads, limit)
+    check_drive_loads(config_drive_loads(config), limit)
     return loads
 
 
@@ -364,6 +371,19 @@ def link_traffic(config: object, period_s: float) -> tuple[str, list[Traffic]]:
             encoder_rate_ms=config.encoder_rate_ms, heartbeat_rate_ms=config.heartbeat_rate_ms,
             torques_feedback=config.torques_feedback)
     raise ConfigError(f"no bus-load budget for a {type(config).__name__}")
+
+
+def config_drive_loads(config: RobotLike) -> list[DriveBusLoad]:
+    """Loads of the buses of other drives (CiA 402, ODrive) in a robot config: one per leg
+    whose ``drive`` is a protocol config, from its mapping and rates."""
+    loads = []
+    for leg in config.legs:
+        drive = getattr(leg, "drive", None)
+        if drive is not None:
+            protocol, traffic = link_traffic(drive, config.period_s)
+            loads.append(drive_bus_load(protocol, leg.channel, traffic,
+                                        bitrate=config.bus.bitrate, period_s=config.period_s))
+    return loads
 
 
 def check_drive_loads(loads: Sequence[DriveBusLoad],

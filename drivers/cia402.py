@@ -78,6 +78,7 @@ __all__ = [
     "make_sync",
     "parse_emcy",
     "parse_sdo_response",
+    "period_record",
 ]
 
 #: The object dictionary shared by the master's set-up and the emulated drive.
@@ -459,7 +460,7 @@ def load_config(table: Table, joints: int) -> Cia402Config:
 # --------------------------------------------------------------------------------------
 
 
-def _period_record(period_s: float) -> tuple[int, int]:
+def period_record(period_s: float) -> tuple[int, int]:
     """0x60C2: (value u8, index i8) with value * 10**index = period_s."""
     for index in (-3, -4, -5, -6):
         value = period_s * 10.0 ** -index
@@ -497,7 +498,7 @@ def configure(node: canopen.RemoteNode, config: Cia402Config, joint: int,
                           f" {held:g} N m, config rated_torque_nm[{joint}] = {want:g} N m;"
                           " set the config to the drive's motor data")
     node.sdo[MODES_OF_OPERATION].raw = MODE_CST
-    value, index = _period_record(period_s)
+    value, index = period_record(period_s)
     node.sdo[INTERPOLATION_PERIOD][1].raw = value
     node.sdo[INTERPOLATION_PERIOD][2].raw = index
     node.sdo[PRODUCER_HEARTBEAT].raw = config.heartbeat_ms

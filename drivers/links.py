@@ -15,7 +15,7 @@ from drivers.tdarc_link import TdarcLink
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.base.inputs import Table
 
-__all__ = ["PROTOCOLS", "make_link"]
+__all__ = ["PROTOCOLS", "link_of", "make_link"]
 
 
 #: The protocols a leg may name (``protocol = "..."`` in the robot config).
@@ -40,3 +40,12 @@ def make_link(protocol: str, table: Table | None, *, node_ids: Sequence[int], le
     if protocol == "cia402":
         return cia402.Cia402Link(cia402.load_config(table, len(node_ids)), leg=leg)
     return odrive.OdriveLink(odrive.load_config(table, len(node_ids), period_s), leg=leg)
+
+
+def link_of(config: cia402.Cia402Config | odrive.OdriveConfig, *, leg: str) -> DriveLink:
+    """A fresh link of one drive leg from its checked protocol config (what
+    :func:`make_link` built it from: the robot config keeps the config, each daemon its
+    own link)."""
+    if isinstance(config, cia402.Cia402Config):
+        return cia402.Cia402Link(config, leg=leg)
+    return odrive.OdriveLink(config, leg=leg)

@@ -22,8 +22,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers import cia402
 from drivers import protocol as p
 from drivers.bus import CanBus
+from drivers.cia402 import Cia402Config
 from sim_joints.boards import (
     JointBoard,
     answer_sync,
@@ -33,6 +35,7 @@ from sim_joints.boards import (
     tick_boards,
 )
 from sim_joints.drive import DriveParams, Drives
+from sim_joints.drive_boards import RawDrive, commission, deliver, drives_for, inject
 from sim_joints.injection import Injector
 from sim_joints.physics import DEFAULT_SUBSTEPS, CcubPhysics
 from sim_joints.ports import BusFactory, Port, leg_slots, open_ports
@@ -173,6 +176,11 @@ class EmulatorCore:
         #: Their states (:attr:`JointBoard.core`), in the same order.
         self.cores = [board.core for board in self.boards]
         self.port_of_joint = {b.core.joint: port for port in self.ports for b in port.boards}
+        #: The joints played by drives of another protocol: (joint, its drive), and each
+        #: drive port's frames of the set-up, sent in the first period
+        self.drive_joints: list[tuple[int, RawDrive]] = []
+        self._startup: dict[int, list[p.Frame]] = {}
+        self._make_drives(slots)
 
         self.phases: tuple[Phase, ...] = scenario.phases if scenario is not None else ()
         self.phase_index = 0
@@ -211,8 +219,33 @@ class EmulatorCore:
                     joint=j,
                 )
                 boards.append(board)
-                self.ports[port_index].add(board)
+                if leg.drive is None:  # (a drive leg's bus has its drives: _make_drives)
+                    self.ports[port_index].add(board)
         return tuple(boards)
+
+    def _make_drives(self, slots: Sequence[tuple[int, int]]) -> None:
+        """The drive legs' emulated drives on their ports (one leg per such bus), set up as
+        lock-step runs set them up (:func:`sim_joints.drive_boards.commission`)."""
+        robot = self.robot
+        first = 0
+        for leg, (port_index, _) in zip(robot.legs, slots, strict=True):
+            n = len(leg.joints)
+            port = self.ports[port_index]
+            if leg.drive is not None:
+                if port.boards or port.drives:
+                    raise ConfigError(f"leg {leg.name!r} ({leg.protocol}) shares bus"
+                                      f" {leg.channel} with another leg: the emulator plays"
+                                      " one leg of drives per bus")
+                port.protocol = leg.protocol
+                port.drives = drives_for(leg.drive, [j.tau_max_nm for j in leg.joints])
+                self.drive_joints += list(zip(range(first, first + n), port.drives,
+                                              strict=True))
+                if isinstance(leg.drive, Cia402Config):
+                    self._startup[port_index] = [
+                        frame for drive in port.drives
+                        for frame in commission(drive, leg.drive,  # type: ignore[arg-type]
+                                                robot.period_s, 0)]
+            first += n
 
     def reset_physics(self) -> None:
         """The physics at the scenario's home pose and first phase; the boards sample it."""
@@ -231,11 +264,16 @@ class EmulatorCore:
         """The boards sample the physics' joint state."""
         qs, dqs = self.physics.joint_state()
         measure(self.cores, qs, dqs)
+        for joint, drive in self.drive_joints:
+            drive.set_joint_state(qs[joint], dqs[joint])
 
     def begin_step(self, t_ns: int) -> None:
         """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""
         t_s = t_ns * 1e-9
         for trig in self.injector.update(t_s):
+            if trig.joint not in self.port_of_joint:  # a drive of another protocol
+                self._inject_drive(trig.joint, trig.fault)
+                continue
             port = self.port_of_joint[trig.joint]
             for frame in self.boards[trig.joint].inject_fault(trig.fault, trig.detail):
                 self.send_other(port, trig.joint, frame)
@@ -263,6 +301,8 @@ class EmulatorCore:
         """One physics step of ``dt_ns`` with the torques the boards apply now."""
         tau = self.tau
         tau[:] = applied_torques(self.cores)
+        for joint, drive in self.drive_joints:
+            tau[joint] = drive.applied_torque()
         whole = dt_ns == self.period_ns
         drives = self.drives
         motor = (tau if drives is None or not drives.params.transport_delay_periods
@@ -402,6 +442,46 @@ class EmulatorCore:
         for board in port.boards:
             for out_frame in board.receive(frame, now_ns):
                 self.send_other(port, board.core.joint, out_frame)
+
+    # -- the drives of the other protocols (sim_joints.drive_boards) -------------------------
+
+    def _inject_drive(self, joint: int, fault: p.FaultCode) -> None:
+        for port in self.ports:
+            for j, drive in self.drive_joints:
+                if j == joint and drive in port.drives:
+                    self._send_drive_frames(port, inject(drive, fault))
+
+    def _send_drive_frames(self, port: Port, frames: Sequence[p.Frame]) -> None:
+        for frame in frames:
+            self.send(port, frame, port.protocol)
+
+    def receive_drive(self, port: Port, can_id: int, data: bytes) -> bool:
+        """One received frame to the drives of ``port`` (their replies sent now); True for
+        the frame that opens a lock-step period there: a CiA 402 bus's SYNC (the drives answer
+        it in :meth:`reply_drives`, after the physics step)."""
+        stats = self.stats
+        stats.rx_frames += 1
+        if port.protocol == "cia402" and can_id == cia402.SYNC_ID:
+            stats.syncs += 1
+            stats.rx_by_kind["SYNC"] += 1
+            return True
+        out, errors = deliver(port.drives, can_id, data, self.t_ns)
+        stats.rx_decode_errors += errors
+        stats.rx_by_kind[port.protocol] += 1
+        self._send_drive_frames(port, out)
+        return False
+
+    def reply_drives(self, port: Port, now_ns: int) -> None:
+        """A drive port's period, after the physics step: the set-up's frames the first
+        time, the SYNC's TPDOs (CiA 402), then every drive's timers (heartbeats, an ODrive
+        axis's estimates, the watchdogs)."""
+        startup = self._startup.pop(port.index, None)
+        if startup:
+            self._send_drive_frames(port, startup)
+        if port.protocol == "cia402":
+            self._send_drive_frames(port, deliver(port.drives, cia402.SYNC_ID, b"", now_ns)[0])
+        for drive in port.drives:
+            self._send_drive_frames(port, drive.tick(now_ns))
 
     # -- what the facade shows ------------------------------------------------------------
 

@@ -11,7 +11,7 @@ benchmarks, through :mod:`sim_joints.testing`).
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Final
 
 from drivers import protocol as p
@@ -60,6 +60,9 @@ class LockstepDriver:
             took = False
             for port in tuple(self.waiting):
                 pop = port.bus.take  # type: ignore[attr-defined]
+                if port.drives:
+                    took |= self._serve_drives(port, pop)
+                    continue
                 while (frame := pop()) is not None:
                     took = True
                     can_id, data = frame
@@ -73,9 +76,30 @@ class LockstepDriver:
                     else:
                         self.take(port, data, can_id, 0)
 
+    def _serve_drives(self, port: Port, pop: Callable[[], tuple[int, bytes] | None]) -> bool:
+        """The queued frames of a bus of drives (:meth:`serve_queued`): up to a CiA 402
+        SYNC, which holds the bus as the project's own does. An ODrive bus has no SYNC: the
+        frames the master sent since its last period (the torque commands of its cycle,
+        which it sends every cycle) open its next one, as the master waits for the
+        estimates. Whether a frame was taken."""
+        core = self.core
+        took = False
+        while (frame := pop()) is not None:
+            took = True
+            if core.receive_drive(port, frame[0], frame[1]):
+                self._synced(port, 0)
+                return True
+        if took and port.protocol == "odrive":
+            self._synced(port, 0)
+        return took
+
     def take(self, port: Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
         """One frame in lock-step: a SYNC holds its bus until every bus has sent one."""
         core = self.core
+        if port.drives:
+            if core.receive_drive(port, can_id, data):
+                self._synced(port, 0)
+            return
         frame = core.receive(port, can_id, data)
         if frame is None:
             return
@@ -109,7 +133,10 @@ class LockstepDriver:
                 break
         for port in ports:
             assert port.sync is not None
-            core.reply(port, port.sync, now, now, 0.0)
+            if port.drives:
+                core.reply_drives(port, now)
+            else:
+                core.reply(port, port.sync, now, now, 0.0)
             port.sync = None
         core.stats.lockstep_periods += 1  # after every reply of the period has been sent
 

@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 
 from drivers.bus import CanBus, CanFilter, board_filters, open_bus, wait_any
 from sim_joints.boards import BoardCore, JointBoard
+from sim_joints.drive_boards import RawDrive, drive_filters
 from tdarc_hil.base.errors import ConfigError
 from tdarc_hil.model.config import RobotConfig
 
@@ -25,7 +26,8 @@ BusFactory = Callable[[str, str, Sequence[CanFilter]], CanBus]
 class Port:
     """One bus and the boards on it (:meth:`add`)."""
 
-    __slots__ = ("boards", "bus", "channel", "cores", "index", "owned", "sync")
+    __slots__ = ("boards", "bus", "channel", "cores", "drives", "index", "owned", "protocol",
+                 "sync")
 
     def __init__(self, index: int, channel: str, bus: CanBus, owned: bool) -> None:
         self.index = index
@@ -35,6 +37,10 @@ class Port:
         self.boards: list[JointBoard] = []
         self.cores: list[BoardCore] = []  # their states, which the per-period passes run
         self.sync: int | None = None  # lock-step: counter of the SYNC this bus waits at
+        #: the board protocol on this bus (:data:`drivers.links.PROTOCOLS`), and the drives
+        #: that take raw frames where it is not the project's own (``"tdarc"``)
+        self.protocol = "tdarc"
+        self.drives: list[RawDrive] = []
 
 
     def add(self, board: JointBoard) -> None:
@@ -94,7 +100,9 @@ def open_ports(
         for i, channel in enumerate(channels):
             slots_here = [slot for port, slot in slots if port == i]
             interface = str(robot.bus.interface.value)
-            bus = factory(interface, channel, board_filters(slots_here))
+            drive = next((leg.drive for leg in robot.legs if leg.channel == channel), None)
+            filters = board_filters(slots_here) if drive is None else drive_filters(drive)
+            bus = factory(interface, channel, filters)
             ports.append(Port(i, channel, bus, owned=True))
     except BaseException:
         for port in ports:

@@ -92,10 +92,10 @@ def test_cli_json_has_exactly_the_documented_keys(capsys: pytest.CaptureFixture[
     assert set(doc) == {"limit_percent", "buses"}
     assert doc["limit_percent"] == 80.0
     assert [set(bus) for bus in doc["buses"]] == [
-        {"channel", "bitrate", "frames_per_cycle", "bits_per_cycle", "load_percent"}
+        {"channel", "protocol", "bitrate", "frames_per_cycle", "bits_per_cycle", "load_percent"}
     ] * 2
     assert doc["buses"][0] == {
-        "channel": "can0", "bitrate": 1_000_000, "frames_per_cycle": 5.03,
+        "channel": "can0", "protocol": "tdarc", "bitrate": 1_000_000, "frames_per_cycle": 5.03,
         "bits_per_cycle": 617.85, "load_percent": 61.785,
     }
 

@@ -5,12 +5,9 @@ master's set-up), and the link's arming, safe states and faults against emulated
 from __future__ import annotations
 
 import itertools
-import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
-import can
 import canopen
 import pytest
 from canopen.profiles.p402 import State402
@@ -23,7 +20,7 @@ from drivers.drive import GearedAxis, LinkState, stale_joints
 from sim_joints.cia402_drive import TRANSITIONS, Cia402Drive
 from tdarc_hil.base.errors import ConfigError, DecodeError, EncodeError
 from tdarc_hil.base.inputs import Table
-from tests.helpers.drivebus import Wire, candump
+from tests.helpers.drivebus import DrivePump, Wire, candump
 
 MS = 1_000_000
 NODES = (1, 2, 3)
@@ -174,41 +171,6 @@ def test_torque_out_of_the_int16_range_names_the_joint_and_the_limit() -> None:
 # --------------------------------------------------------------------------------------
 # canopen as the counterpart
 # --------------------------------------------------------------------------------------
-
-
-class DrivePump:
-    """Emulated drives answering on a python-can virtual bus from a thread (canopen's SDO
-    client blocks for each answer), with every frame kept for the transcript."""
-
-    def __init__(self, channel: str, drives: list[Cia402Drive]) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.drives = drives
-        self.log: list[tuple[int, str, int, bytes]] = []
-        self._stop = threading.Event()
-        self._t0 = time.monotonic_ns()
-        self._thread = threading.Thread(target=self._run, name="drive-pump")
-        self._thread.start()
-
-    def _send(self, frames: list[tuple[int, bytes]], now: int, side: str = "D") -> None:
-        for can_id, data in frames:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-            self.log.append((now, side, can_id, bytes(data)))
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            now = time.monotonic_ns() - self._t0
-            msg = self.bus.recv(timeout=0.001)
-            if msg is not None:
-                self.log.append((now, "M", msg.arbitration_id, bytes(msg.data)))
-                for drive in self.drives:
-                    self._send(drive.receive(msg.arbitration_id, bytes(msg.data), now), now)
-            for drive in self.drives:
-                self._send(drive.tick(now), now)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.bus.shutdown()
 
 
 _CHANNELS = iter(range(1 << 30))
@@ -518,12 +480,12 @@ def test_config_errors_name_key_value_and_limit(keys: dict[str, Any], message: s
     (0.001, (1, -3)), (0.0005, (5, -4)), (0.002, (2, -3)), (0.000125, (125, -6)),
 ], ids=["1ms", "500us", "2ms", "125us"])
 def test_interpolation_period_record(period_s: float, record: tuple[int, int]) -> None:
-    assert c._period_record(period_s) == record
+    assert c.period_record(period_s) == record
 
 
 def test_a_period_without_a_0x60c2_form_is_refused() -> None:
     with pytest.raises(ConfigError, match=r"control period 0.3 s has no 0x60C2 interpolation"):
-        c._period_record(0.3)
+        c.period_record(0.3)
 
 
 @given(st.integers(0, 0x7FF), st.binary(max_size=8))

@@ -61,7 +61,9 @@ from numpy.typing import NDArray
 
 from drivers import protocol as p
 from drivers.bus import BusState, CanBus, RxFrame, wait_any
-from tdarc_hil.base.errors import BusError, DecodeError, InterfaceDownError
+from drivers.drive import DriveLink, Frame, LinkState, stale_joints
+from drivers.links import link_of
+from tdarc_hil.base.errors import BusError, DecodeError, EncodeError, InterfaceDownError
 from tdarc_hil.control.kernel import LegKernel
 from tdarc_hil.control.safety import JointLimits, first_non_finite
 from tdarc_hil.loop.events import (
@@ -161,6 +163,9 @@ class Leg:
     dq_lim: list[float] = field(default_factory=list)
     last_sample_ns: int = -1
     counters: FrameCounters = field(default_factory=FrameCounters)
+    #: The leg's drives behind the board-protocol seam (:mod:`drivers.drive`); None on the
+    #: project's own protocol, whose frames the cycle handles itself (the fast path).
+    link: DriveLink | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -218,6 +223,8 @@ class Cycle:
         # the control parameters were built (and checked) once, with the config
         self.legs = [self._make_leg(leg, params, bus)
                      for leg, params, bus in zip(cfg.legs, cfg.leg_params, buses, strict=True)]
+        #: the legs whose drives speak another protocol, through their link
+        self._drive_legs = [leg for leg in self.legs if leg.link is not None]
         self._make_sample_arrays(len(self.joint_names))
         self._zero_tau: dict[int, list[float]] = {len(leg.names): [0.0] * len(leg.names)
                                                   for leg in self.legs}
@@ -296,6 +303,7 @@ class Cycle:
             q_lo=[j.q_min_rad - self.cfg.safety.position_margin_rad for j in leg.joints],
             q_hi=[j.q_max_rad + self.cfg.safety.position_margin_rad for j in leg.joints],
             dq_lim=[j.dq_max_rad_s + self.cfg.safety.velocity_margin_rad_s for j in leg.joints],
+            link=None if leg.drive is None else link_of(leg.drive, leg=leg.name),
         )
 
     # -- the state machine's side (the subclass's) ----------------------------------------
@@ -309,8 +317,33 @@ class Cycle:
         raise NotImplementedError
 
     def _command_all(self, command: p.Command) -> None:
+        """``command`` to every leg: a COMMAND frame to the project's boards, the link's
+        sequence (:meth:`_command_links`) to the other drives."""
         for leg in self.legs:
-            self._send(leg, *p.make_command_frame(command, 0))
+            if leg.link is None:
+                self._send(leg, *p.make_command_frame(command, 0))
+        self._command_links(command)
+
+    def _command_links(self, command: p.Command) -> None:
+        """ARM, DISARM or CLEAR_FAULT to the drive legs' links: arm, disarm or clear; a
+        DISARM to a link that is clearing its drives' faults is left out (the clear ends
+        disarmed)."""
+        if not self._drive_legs:
+            return
+        now = self.clock.now_ns()
+        for leg in self._drive_legs:
+            link = leg.link
+            assert link is not None
+            if command is p.Command.ARM:
+                frames = link.arm(now)
+            elif command is p.Command.CLEAR_FAULT:
+                frames = link.clear(now)
+            elif link.state is LinkState.CLEARING:
+                frames = []
+            else:
+                frames = link.disarm(now)
+            for frame in frames:
+                self._send(leg, *frame)
 
     def _board_should_run(self) -> bool:
         return self.state in (DaemonState.ARMED, DaemonState.RUNNING)
@@ -340,12 +373,17 @@ class Cycle:
         when the replies were in (the loop's clock)."""
         sync_id, sync_data = p.make_sync_frame(counter)  # the same frame on every bus
         for leg in self.legs:
-            self._send(leg, sync_id, sync_data)
+            if leg.link is None:
+                self._send(leg, sync_id, sync_data)
+            else:
+                self._open_drive_cycle(leg, counter, wake_ns)
             if leg.bus.state is BusState.BUS_OFF:
                 self._bus_fault(leg, FaultReason.BUS_ERROR,
                                 BusError(f"{leg.cfg.channel} is bus-off"))
         self._collect(counter, wake_ns)
         now = self.clock.now_ns()
+        for leg in self._drive_legs:
+            self._close_drive_read(leg, counter, now)
         self._check_fresh(now)
         return now
 
@@ -372,6 +410,9 @@ class Cycle:
         for leg in self.legs:
             # outside the enabled states the frame is zero whatever tau_cmd holds
             tau = leg.tau_cmd if enable else self._zero_tau[len(leg.names)]
+            if leg.link is not None:
+                self._write_drives(leg, counter, tau)
+                continue
             # every leg has its own bus: its TORQUE frame is slot 0's
             self._send(leg, *make(0, tau, counter, enable=enable))
 
@@ -442,6 +483,12 @@ class Cycle:
                 continue
             except BusError as err:
                 self._bus_fault(leg, FaultReason.BUS_ERROR, err)
+                continue
+            if leg.link is not None:
+                if frames:
+                    rx_ns = self.clock.now_ns()
+                    self._feed(leg, frames, rx_ns)
+                leg.n_fresh = len(leg.q) if self._drive_done(leg, counter) else 0
                 continue
             if not frames:
                 continue
@@ -638,6 +685,101 @@ class Cycle:
             return wait_any(buses, timeout_s)
         except BusError:
             return True  # the drain that follows meets the error on its leg and faults
+
+    # -- read, update, write: the legs of other drives (drivers.drive) ---------------------
+
+    def _open_drive_cycle(self, leg: Leg, counter: int, now_ns: int) -> None:
+        """A drive leg's start of cycle ``counter``: every frame received since the last
+        cycle to its link first (a stalled loop must not judge its drives by frames still
+        queued), then the sequence's frames due (:meth:`DriveLink.poll`) and the cycle's
+        opening frames (a SYNC)."""
+        link = leg.link
+        assert link is not None
+        try:
+            frames = leg.bus.drain()
+        except InterfaceDownError as err:
+            self._bus_fault(leg, FaultReason.INTERFACE_DOWN, err)
+            frames = []
+        except BusError as err:
+            self._bus_fault(leg, FaultReason.BUS_ERROR, err)
+            frames = []
+        if frames:
+            self._feed(leg, frames, self.clock.now_ns())
+        for frame in link.poll(now_ns) + link.begin_cycle(counter, now_ns):
+            self._send(leg, *frame)
+
+    def _feed(self, leg: Leg, frames: Sequence[RxFrame], rx_ns: int) -> None:
+        """Received frames to the leg's link, stamped ``rx_ns`` (the loop's clock, as the
+        project's own STATE frames are); a malformed one is counted as a decode error."""
+        receive = leg.link.receive  # type: ignore[union-attr]
+        for frame in frames:
+            try:
+                receive(frame[0], frame[1], rx_ns)
+            except DecodeError:
+                leg.counters.decode_errors += 1
+
+    def _drive_done(self, leg: Leg, counter: int) -> bool:
+        """Whether the drive leg has what cycle ``counter`` waits for: every joint's answer to
+        its SYNC; with no SYNC (ODrive), nothing in real time, and in lock-step an estimate
+        of every joint received in this cycle (the axes' timers run while the loop waits)."""
+        link = leg.link
+        assert link is not None
+        if link.synchronous or not self.lockstep:
+            return link.complete(counter)
+        deadline = self.deadline_ns
+        return all(s is not None and s.stamp_ns >= deadline for s in link.samples())
+
+    def _close_drive_read(self, leg: Leg, counter: int, now_ns: int) -> None:
+        """A drive leg's samples after the wait: the fresh ones (this SYNC's; without SYNC,
+        younger than a period in lock-step, two in real time) checked for plausibility as
+        every STATE frame is (:meth:`_implausible`) and taken; the link's faults into the
+        daemon's; the link's state as the joints' status bits (what arming waits for)."""
+        link = leg.link
+        assert link is not None
+        n = len(leg.q)
+        leg.fresh[:] = self._no_replies[n]
+        leg.n_fresh = 0
+        max_age_ns = 0 if self.lockstep else 2 * self.period_ns
+        stale = stale_joints(link, counter, now_ns, max_age_ns)
+        for slot, sample in enumerate(link.samples()):
+            if sample is None or slot in stale:
+                continue
+            if not (leg.heard[slot] and sample.stamp_ns == leg.stamp_ns[slot]):  # a new one
+                q_rad, dq_rad_s = sample.q_rad, sample.dq_rad_s
+                problem = self._implausible(leg, slot, q_rad, dq_rad_s, sample.stamp_ns, True)
+                if problem:
+                    self.raise_fault(FaultReason.IMPLAUSIBLE_FEEDBACK, problem)
+                    continue
+                leg.heard[slot] = True
+                leg.counters.state_frames += 1
+                leg.q[slot], leg.dq[slot] = q_rad, dq_rad_s
+                leg.stamp_ns[slot] = sample.stamp_ns
+            leg.fresh[slot] = True
+            leg.n_fresh += 1
+        for fault in link.take_faults():
+            self.raise_fault(FaultReason.ARM_TIMEOUT if fault.joint is None
+                             else FaultReason.BOARD_FAULT, fault.message)
+        state = link.state
+        bits, board = ((_ENABLED, p.BoardState.ENABLED) if state is LinkState.ARMED else
+                       (int(p.StatusBits.FAULT), p.BoardState.FAULT)
+                       if state is LinkState.FAULT else (0, p.BoardState.DISABLED))
+        leg.status[:] = [bits] * n
+        leg.board_state[:] = [board] * n
+
+    def _write_drives(self, leg: Leg, counter: int, tau_nm: Sequence[float]) -> None:
+        """A drive leg's torque commands (zero unless its link is ARMED); one that does not
+        fit the wire faults the daemon and sends zero instead."""
+        link = leg.link
+        assert link is not None
+        now = self.clock.now_ns()
+        frames: list[Frame]
+        try:
+            frames = link.command(counter, tau_nm, now)
+        except EncodeError as err:
+            self.raise_fault(FaultReason.NON_FINITE, f"leg {leg.cfg.name!r}: {err}")
+            frames = link.command(counter, self._zero_tau[len(leg.names)], now)
+        for frame in frames:
+            self._send(leg, *frame)
 
     # -- read: freshness ----------------------------------------------------------------
 

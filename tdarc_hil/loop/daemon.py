@@ -305,6 +305,8 @@ class Daemon(Cycle):
         self._trajectory = None
         if self.cfg.safety.fault_torque is FaultTorque.ZERO:
             self._command_all(p.Command.DISARM)
+        else:  # the other drives damp nothing: their safe state (quick stop, IDLE) at once
+            self._command_links(p.Command.DISARM)
 
     def _clear(self) -> None:
         self._command_all(p.Command.CLEAR_FAULT)
@@ -354,8 +356,14 @@ class Daemon(Cycle):
     def shutdown(self) -> None:
         """Leave the robot safe: zero, disabled torque frames, then DISARM, on every bus."""
         counter = self._counter16
+        now = self.clock.now_ns()
         for leg in self.legs:
             leg.tau_cmd[:] = [0.0] * len(leg.tau_cmd)
+            if leg.link is not None:  # zero torque, then the drives' safe state
+                safe = leg.link.disarm(now)  # (disarming first: the commands are zeros)
+                for frame in [*leg.link.command(counter, leg.tau_cmd, now), *safe]:
+                    self._send_final(leg, "safe-state frame", *frame)
+                continue
             frame = p.make_torque_frame(0, leg.tau_cmd, counter, enable=False)
             self._send_final(leg, "zero torque frame", *frame)
             self._send_final(leg, "DISARM", *p.make_command_frame(p.Command.DISARM, 0))

@@ -25,6 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from drivers import protocol as p
+from drivers.cia402 import Cia402Config
+from drivers.links import PROTOCOLS, make_link
+from drivers.odrive import OdriveConfig
 from tdarc_hil.base.errors import ConfigError, ParameterError
 from tdarc_hil.base.inputs import CHANNEL_RE, Table
 from tdarc_hil.base.inputs import read_toml as _read_toml
@@ -66,6 +69,11 @@ class LegConfig:
     channel: str
     controller: ControllerKind
     joints: tuple[JointConfig, ...]
+    #: The leg's board protocol (:data:`drivers.links.PROTOCOLS`): the project's own
+    #: ``"tdarc"``, ``"cia402"`` or ``"odrive"``.
+    protocol: str = "tdarc"
+    #: The protocol's own keys (``[legs.cia402]``, ``[legs.odrive]``); None for ``"tdarc"``.
+    drive: Cia402Config | OdriveConfig | None = None
 
     @property
     def node_ids(self) -> tuple[int, ...]:
@@ -267,7 +275,7 @@ class RobotConfig:
         if len(set(channels)) != len(channels):
             raise ConfigError(f"--channel names a channel twice: {','.join(channels)}")
         legs = tuple(
-            LegConfig(leg.name, ch, leg.controller, leg.joints)
+            dataclasses.replace(leg, channel=ch)
             for leg, ch in zip(self.legs, channels, strict=True)
         )
         return _replace(self, legs=legs)
@@ -297,7 +305,7 @@ class RobotConfig:
 
     def with_controller(self, kind: ControllerKind) -> RobotConfig:
         """Every leg on one control law (``--controller``), other parameters unchanged."""
-        legs = tuple(LegConfig(leg.name, leg.channel, kind, leg.joints) for leg in self.legs)
+        legs = tuple(dataclasses.replace(leg, controller=kind) for leg in self.legs)
         return _replace(self, legs=legs)
 
 
@@ -305,9 +313,15 @@ def _replace(cfg: RobotConfig, **changes: Any) -> RobotConfig:
     return dataclasses.replace(cfg, **changes)
 
 
-def _load_joint(sec: Table) -> JointConfig:
+def _load_joint(sec: Table, protocol: str = "tdarc") -> JointConfig:
     name = sec.name("name")
-    node_id = sec.integer("node_id", ge=p.NODE_ID_MIN, le=p.NODE_ID_MAX)
+    if protocol == "tdarc":
+        node_id = sec.integer("node_id", ge=p.NODE_ID_MIN, le=p.NODE_ID_MAX)
+    elif sec.has("node_id"):
+        raise sec.error("node_id", f"a {protocol} leg's node ids are its [legs.{protocol}]"
+                                   " node_ids (one per joint, in joint order)")
+    else:
+        node_id = -1  # the protocol table's, set by _load_legs
     # 160 N m: well above the cCub's 40 N m joints, below any torque a joint board encodes
     tau_max = sec.number("tau_max_nm", gt=0.0, le=160.0, unit="N m")
     # one turn at most: the boards report the angle in (-pi, pi]
@@ -320,7 +334,8 @@ def _load_joint(sec: Table) -> JointConfig:
     return JointConfig(name, node_id, tau_max, q_min, q_max, dq_max)
 
 
-def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...]:
+def _load_legs(top: Table, default_kind: ControllerKind, period_s: float
+               ) -> tuple[LegConfig, ...]:
     """The ``[[legs]]``: the robot's legs, each with its own joints in torque-frame slot order."""
     legs: list[LegConfig] = []
     joint_names: dict[str, str] = {}
@@ -337,14 +352,15 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
             raise leg_sec.error("channel", f"is already the channel of leg {channels[channel]!r}")
         channels[channel] = leg_name
         kind = leg_sec.choice("controller", ControllerKind, default_kind)
+        protocol = leg_sec.one_of("protocol", PROTOCOLS, "tdarc")
         joints: list[JointConfig] = []
         node_ids: dict[int, str] = {}
         for j_sec in leg_sec.tables("joints", max_count=p.JOINTS_PER_LEG):
-            joint = _load_joint(j_sec)
+            joint = _load_joint(j_sec, protocol)
             if joint.name in joint_names:
                 raise j_sec.error("name",
                                   f"is used twice (also in leg {joint_names[joint.name]!r})")
-            if joint.node_id in node_ids:
+            if protocol == "tdarc" and joint.node_id in node_ids:
                 raise j_sec.error("node_id", f"duplicates joint {node_ids[joint.node_id]!r} on"
                                              f" channel {channel!r}")
             node_ids[joint.node_id] = joint.name
@@ -353,9 +369,30 @@ def _load_legs(top: Table, default_kind: ControllerKind) -> tuple[LegConfig, ...
         if len(joints) != p.JOINTS_PER_LEG:
             raise leg_sec.error("joints", f"has {len(joints)} joint(s); a leg's torque frame"
                                           f" has {p.JOINTS_PER_LEG} slots")
+        drive = _load_drive(leg_sec, protocol, leg_name, joints, period_s)
+        if drive is not None:
+            joints = [dataclasses.replace(j, node_id=n)
+                      for j, n in zip(joints, drive.node_ids, strict=True)]
         leg_sec.done()
-        legs.append(LegConfig(leg_name, channel, kind, tuple(joints)))
+        legs.append(LegConfig(leg_name, channel, kind, tuple(joints), protocol, drive))
     return tuple(legs)
+
+
+def _load_drive(leg_sec: Table, protocol: str, leg_name: str, joints: Sequence[JointConfig],
+                period_s: float) -> Cia402Config | OdriveConfig | None:
+    """A drive leg's ``[legs.<protocol>]`` table, checked by building its link
+    (:func:`drivers.links.make_link`); None for a ``tdarc`` leg (which has no such table)."""
+    for other in PROTOCOLS[1:]:
+        if other != protocol and leg_sec.has(other):
+            raise leg_sec.error(other, f"is the table of protocol {other!r}; this leg's"
+                                       f" protocol is {protocol!r}")
+    if protocol == "tdarc":
+        return None
+    table = leg_sec.table(protocol, hint=f"the {protocol} keys: node_ids, gear_ratio, ...")
+    link = make_link(protocol, table, node_ids=[0] * len(joints), leg=leg_name,
+                     period_s=period_s)
+    config: Cia402Config | OdriveConfig = link.config  # type: ignore[attr-defined]
+    return config
 
 
 #: The range of every ``[plant]`` key: the one place both the config reader and the
@@ -488,7 +525,7 @@ def robot_from_dict(data: dict[str, Any], file: str) -> RobotConfig:
     bd.done()
 
     plant = _load_plant(top.table("plant", {}))
-    legs = _load_legs(top, controller.kind)
+    legs = _load_legs(top, controller.kind, period_s)
     top.done()
 
     return RobotConfig(file, name, period_s, bus, controller, safety, boards, legs, plant)

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from drivers.bus import CanBus, InProcessNetwork, daemon_filters
+from drivers.bus import CanBus, InProcessNetwork
 from tdarc_hil.analysis.record import RunRecorder
 from tdarc_hil.base.stopsignals import StopSignals
 from tdarc_hil.loop.daemon import CycleSample, Daemon, DaemonSink, OnCycle
@@ -27,7 +27,7 @@ from tdarc_hil.loop.timing import SimulatedClock
 from tdarc_hil.model.config import BusInterface, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
-from tdarc_hil.service.session import Session, open_buses
+from tdarc_hil.service.session import Session, leg_filters, open_buses
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 log = logging.getLogger(__name__)
@@ -150,7 +150,7 @@ def _opener(net: InProcessNetwork | None) -> Callable[[RobotConfig], list[CanBus
         buses: list[CanBus] = []
         try:
             for leg in cfg.legs:
-                buses.append(net.open(leg.channel, filters=daemon_filters(leg.node_ids)))
+                buses.append(net.open(leg.channel, filters=leg_filters(leg)))
         except BaseException:
             for b in buses:
                 b.close()

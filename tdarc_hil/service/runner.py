@@ -30,6 +30,7 @@ from tdarc_hil.loop.timing import MonotonicClock, SimulatedClock
 from tdarc_hil.loop.tracking import TrackingStats
 from tdarc_hil.model.config import RobotConfig
 from tdarc_hil.model.scenario import Scenario
+from tdarc_hil.service.drive_setup import set_up_drives
 from tdarc_hil.service.rt import RealtimeReport, setup_realtime
 from tdarc_hil.service.sdnotify import Notifier
 from tdarc_hil.service.session import Session
@@ -88,6 +89,8 @@ def _run(cfg: RobotConfig, scenario: Scenario, opts: RunOptions, stop: StopSigna
     check_startup(cfg)
     if opts.summary_path is not None:  # refused now, not after the run
         check_output(opts.summary_path, what="--summary")
+    if buses is None and not opts.lockstep:  # real drives: their set-up, then the loop's bus
+        set_up_drives(cfg)
     notifier = Notifier()
     clock = SimulatedClock() if opts.lockstep else MonotonicClock(opts.spin_us * 1000)
     tracking = TrackingStats(cfg.joint_names) if opts.summary_path is not None else None

@@ -45,15 +45,24 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from drivers.bus import CanBus, daemon_filters, open_bus
+from drivers.bus import CanBus, CanFilter, daemon_filters, open_bus
+from drivers.links import link_of
 from tdarc_hil.loop.daemon import Daemon, DaemonSink
 from tdarc_hil.loop.timing import Clock
-from tdarc_hil.model.config import RobotConfig
+from tdarc_hil.model.config import LegConfig, RobotConfig
 from tdarc_hil.model.scenario import Scenario
 from tdarc_hil.service.ctlsocket import ControlServer
 from tdarc_hil.telemetry.sink import TelemetryOptions, TelemetrySink
 
 log = logging.getLogger(__name__)
+
+
+def leg_filters(leg: LegConfig) -> list[CanFilter]:
+    """The daemon's receive filters on one leg's bus: the project's own
+    (:func:`drivers.bus.daemon_filters`), or every id the leg's drive link reads."""
+    if leg.drive is None:
+        return daemon_filters(leg.node_ids)
+    return [CanFilter(can_id) for can_id in link_of(leg.drive, leg=leg.name).receive_ids()]
 
 
 def open_buses(cfg: RobotConfig) -> list[CanBus]:
@@ -62,7 +71,7 @@ def open_buses(cfg: RobotConfig) -> list[CanBus]:
     try:
         for leg in cfg.legs:
             buses.append(open_bus(cfg.bus.interface.value, leg.channel,
-                                  filters=daemon_filters(leg.node_ids)))
+                                  filters=leg_filters(leg)))
     except BaseException:
         for bus in buses:
             bus.close()

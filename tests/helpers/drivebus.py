@@ -9,11 +9,15 @@ candump-style transcripts (:func:`candump`).
 from __future__ import annotations
 
 import itertools
+import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
+
+from sim_joints.cia402_drive import Cia402Drive
 
 _CHANNELS = itertools.count()
 
@@ -82,3 +86,38 @@ def cantools_describer(db: Any) -> Callable[[int, bytes], str]:
         return f"{message.name} " + " ".join(f"{k}={v}" for k, v in values.items())
 
     return describe
+
+
+class DrivePump:
+    """Emulated drives answering on a python-can virtual bus from a thread (canopen's SDO
+    client blocks for each answer), with every frame kept for the transcript."""
+
+    def __init__(self, channel: str, drives: list[Cia402Drive]) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.drives = drives
+        self.log: list[tuple[int, str, int, bytes]] = []
+        self._stop = threading.Event()
+        self._t0 = time.monotonic_ns()
+        self._thread = threading.Thread(target=self._run, name="drive-pump")
+        self._thread.start()
+
+    def _send(self, frames: list[tuple[int, bytes]], now: int, side: str = "D") -> None:
+        for can_id, data in frames:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            self.log.append((now, side, can_id, bytes(data)))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            now = time.monotonic_ns() - self._t0
+            msg = self.bus.recv(timeout=0.001)
+            if msg is not None:
+                self.log.append((now, "M", msg.arbitration_id, bytes(msg.data)))
+                for drive in self.drives:
+                    self._send(drive.receive(msg.arbitration_id, bytes(msg.data), now), now)
+            for drive in self.drives:
+                self._send(drive.tick(now), now)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.bus.shutdown()
