@@ -327,7 +327,7 @@ def test_the_run_sets_up_each_cia402_drive_by_canopen_before_the_loop() -> None:
             assert isinstance(leg.drive, cia402.Cia402Config)
             here = drives_for(leg.drive, [j.tau_max_nm for j in leg.joints])
             drives += here
-            pumps.append(DrivePump(leg.channel, here))  # type: ignore[arg-type]
+            pumps.append(DrivePump(leg.channel, here))
         set_up_drives(cfg)
     finally:
         for pump in pumps:

@@ -149,3 +149,63 @@ def test_the_cli_prints_one_json_view_and_says_which_boards_were_not_heard(
     err = capsys.readouterr().err
     assert err == ("tdarc-hil monitor: not heard within 0.2 s: r_hip_pitch, r_knee,"
                    " r_ankle_pitch, l_hip_pitch, l_knee, l_ankle_pitch\n")
+
+
+# the legs of other drives: decoded by their links
+
+
+@pytest.mark.parametrize("protocol", ["cia402", "odrive"])
+def test_a_leg_of_other_drives_is_decoded_by_its_link(protocol: str) -> None:
+
+    from drivers.cia402 import Cia402Config
+    from sim_joints.drive_boards import commission, drives_for
+    from tdarc_hil.model.config import BusInterface, load_robot
+    from tests.helpers.drivebus import DrivePump
+
+    cfg = load_robot(config_path(f"ccub-{protocol}.toml"))
+    cfg = cfg.with_interface(BusInterface.VIRTUAL).with_channels(
+        [f"mon-{protocol}-{id(cfg)}-{leg.name}" for leg in cfg.legs])
+    spies = [open_bus("virtual", leg.channel) for leg in cfg.legs]
+    pumps = []
+    try:
+        for leg in cfg.legs:
+            assert leg.drive is not None
+            drives = drives_for(leg.drive, [j.tau_max_nm for j in leg.joints])
+            for k, drive in enumerate(drives):
+                if isinstance(leg.drive, Cia402Config):
+                    commission(drive, leg.drive, cfg.period_s, 0)  # type: ignore[arg-type]
+                drive.set_joint_state(0.1 * (k + 1), -0.5)
+            pumps.append(DrivePump(leg.channel, drives))
+        buses = open_monitor_buses(cfg)
+        try:
+            mon = BusMonitor(cfg, buses, sync=True)
+            mon.run(0.5)
+            snap = mon.snapshot()
+        finally:
+            for bus in buses:
+                bus.close()
+        sent = [f for spy in spies for f in spy.drain(100_000)
+                if f.can_id in (0x080, 0x000) or f.can_id & 0x780 in (0x200, 0x600)]
+    finally:
+        for pump in pumps:
+            pump.close()
+        for spy in spies:
+            spy.close()
+    assert snap["all_heard"], render(snap)
+    # a CiA 402 drive's statusword TPDO goes out on change only (none since its start): its
+    # NMT state from the heartbeat; an ODrive axis's state from its heartbeat
+    state = "OPERATIONAL" if protocol == "cia402" else "IDLE"
+    for b in snap["boards"]:
+        k = [j.name for j in cfg.joints].index(b["joint"]) % 3
+        # joint side, through the gear ratio and the drive's units (8192 increments and rpm,
+        # float32 turns)
+        assert math.isclose(b["q_rad"], 0.1 * (k + 1), abs_tol=2e-5), b
+        assert math.isclose(b["dq_rad_s"], -0.5, abs_tol=0.002), b
+        assert b["board_state"] == state and b["heartbeats"] >= 1 and b["state_frames"] > 10, b
+    assert "not heard" not in render(snap)
+    # what the monitor sent: a CiA 402 bus's SYNC (no data) and nothing else; an ODrive bus
+    # nothing at all (its axes send their estimates on their own timers)
+    if protocol == "cia402":
+        assert sent and {(f.can_id, bytes(f.data)) for f in sent} == {(0x080, b"")}
+    else:
+        assert sent == []

@@ -12,6 +12,14 @@ put a frame on the wire even by mistake. With ``sync=True`` it sends SYNC frames
 config's period (normal scheduling, absolute deadlines), so that the boards answer with STATE
 frames; a board never enables without an ARM command, which the monitor cannot send.
 
+A leg of CiA 402 drives or ODrive axes (``protocol`` in the robot config) is decoded by its
+own link (:mod:`drivers.drive`, listen-only: the link's frames are never sent): each drive's
+joint-side position and velocity from its PDO or estimates, its state (a CiA 402 drive's from
+its statusword, else its NMT state; an ODrive axis's from its heartbeat), its heartbeats and
+the faults the link reads (an EMCY decoded, an axis error named). ``--sync`` sends a CiA 402
+bus its SYNC (no data; the drives answer with their TPDOs) and an ODrive bus nothing (the axes
+send on their own timers).
+
 Note on the wire: sending nothing also means acknowledging nothing on a bus whose controller is
 in listen-only mode (``ip link set can0 type can bitrate 1000000 listen-only on``); in normal
 mode the controller still acknowledges the frames it receives, as every CAN node does.
@@ -25,8 +33,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from drivers import cia402, odrive
 from drivers import protocol as p
 from drivers.bus import BusState, CanBus, RxFrame, open_bus
+from drivers.drive import DriveLink, JointSample
+from drivers.links import link_of
 from tdarc_hil.base.errors import ConfigError, DecodeError, ListenOnlyError
 from tdarc_hil.model.config import JointConfig, RobotConfig
 
@@ -87,17 +98,30 @@ class BoardView:
     state: p.StateFrame | None = None
     heartbeat: p.HeartbeatFrame | None = None
     emcy: p.EmcyFrame | None = None
+    #: a drive of another protocol: its last sample, state and fault (the link's words)
+    sample: JointSample | None = None
+    drive_state: str | None = None
+    drive_fault: str | None = None
+
+    @property
+    def q_dq(self) -> tuple[float, float] | None:
+        """The last reported position and velocity, joint side, or None."""
+        if self.state is not None:
+            return self.state.q_rad, self.state.dq_rad_s
+        if self.sample is not None:
+            return self.sample.q_rad, self.sample.dq_rad_s
+        return None
 
     def limits_problem(self) -> str | None:
         """Why the last reported position is outside the config's limits, or None."""
-        if self.state is None:
+        if self.q_dq is None:
             return None
-        q = self.state.q_rad
+        q, dq = self.q_dq
         if q < self.joint.q_min_rad or q > self.joint.q_max_rad:
             lo, hi = math.degrees(self.joint.q_min_rad), math.degrees(self.joint.q_max_rad)
             return f"q {math.degrees(q):.2f} deg outside [{lo:.1f}, {hi:.1f}] deg"
-        if abs(self.state.dq_rad_s) > self.joint.dq_max_rad_s:
-            return (f"|dq| {abs(self.state.dq_rad_s):.2f} rad/s above"
+        if abs(dq) > self.joint.dq_max_rad_s:
+            return (f"|dq| {abs(dq):.2f} rad/s above"
                     f" {self.joint.dq_max_rad_s:g} rad/s")
         return None
 
@@ -132,6 +156,11 @@ class BusMonitor:
             for j in leg.joints:
                 self.boards[(i, j.node_id)] = BoardView(j, leg.channel)
         self.bus_views = [BusView(leg.channel) for leg in cfg.legs]
+        #: per leg, the link that decodes a leg of other drives (None: the project's own)
+        self.links: list[DriveLink | None] = [
+            None if leg.drive is None else link_of(leg.drive, leg=leg.name) for leg in cfg.legs]
+        self._drive_ids = [frozenset(() if link is None else link.receive_ids())
+                           for link in self.links]
         self.period_ns = round(cfg.period_s * 1e9)
         self.t0_ns = time.monotonic_ns()
         self._next_sync_ns = self.t0_ns
@@ -141,6 +170,10 @@ class BusMonitor:
         """Account one received frame of bus ``index``."""
         view = self.bus_views[index]
         view.frames += 1
+        link = self.links[index]
+        if link is not None:
+            self._handle_drive(index, link, frame)
+            return
         try:
             msg = p.decode(frame.can_id, frame.data)
         except DecodeError as err:
@@ -171,14 +204,60 @@ class BusMonitor:
             board.emcys += 1
             board.emcy = msg
 
+    def _handle_drive(self, index: int, link: DriveLink, frame: RxFrame) -> None:
+        """One frame of a bus of other drives, through its link (module docstring)."""
+        view = self.bus_views[index]
+        can_id, data = frame.can_id, frame.data
+        if can_id not in self._drive_ids[index]:  # a master's frame: the daemon's, or another's
+            view.commands += 1
+            return
+        node, beat = ((can_id & 0x7F, can_id & 0x780 == cia402.HEARTBEAT_BASE)
+                      if link.protocol == "cia402" else
+                      (can_id >> odrive.CMD_BITS,
+                       can_id & ((1 << odrive.CMD_BITS) - 1) == odrive.Cmd.HEARTBEAT))
+        board = self.boards.get((index, node))
+        if board is None:
+            view.unknown_nodes[node] = view.unknown_nodes.get(node, 0) + 1
+            return
+        try:
+            link.receive(can_id, data, frame.stamp_ns)
+            if beat and link.protocol == "odrive":
+                board.drive_state = odrive.parse_heartbeat(can_id, data).axis_state.name
+        except DecodeError as err:
+            view.undecodable += 1
+            view.last_error = str(err)
+            return
+        board.last_ns = frame.stamp_ns
+        joint = next(j for j, b in enumerate(self._leg_boards(index)) if b is board)
+        sample = link.samples()[joint]
+        if sample is not None and sample is not board.sample:
+            board.state_frames += 1
+            board.sample = sample
+        if beat:
+            board.heartbeats += 1
+            if link.protocol == "cia402" and data:
+                board.drive_state = cia402.NmtState(data[0]).name
+        if isinstance(link, cia402.Cia402Link):
+            state = link.drive_states()[joint]
+            if state is not None:
+                board.drive_state = state.name
+        for fault in link.take_faults():
+            if fault.joint is not None:
+                self._leg_boards(index)[fault.joint].drive_fault = fault.message
+
+    def _leg_boards(self, index: int) -> list[BoardView]:
+        return [self.boards[(index, j.node_id)] for j in self.cfg.legs[index].joints]
+
     def poll(self, timeout_s: float) -> int:
         """Send a SYNC if one is due (``sync`` only), then read what has arrived; frames read."""
         now = time.monotonic_ns()
         if self.sync and now >= self._next_sync_ns:
             sync = p.make_sync_frame(self._counter & p.COUNTER_MASK)
-            for bus, view in zip(self.buses, self.bus_views, strict=True):
-                if bus.send(*sync):
-                    view.sync_sent += 1
+            for bus, view, link in zip(self.buses, self.bus_views, self.links, strict=True):
+                # a bus of other drives: its protocol's SYNC (CiA 402), or none (ODrive)
+                for out in [sync] if link is None else link.begin_cycle(self._counter, now):
+                    if bus.send(*out):
+                        view.sync_sent += 1
             self._counter += 1
             self._next_sync_ns += self.period_ns
             if self._next_sync_ns <= now:  # behind (a slow machine): no burst of SYNCs
@@ -211,16 +290,17 @@ class BusMonitor:
         boards = []
         for (leg_i, node), b in self.boards.items():
             st, hb = b.state, b.heartbeat
+            q_dq = b.q_dq
             boards.append({
                 "joint": b.joint.name, "leg": self.cfg.legs[leg_i].name, "channel": b.channel,
                 "node_id": node,
                 "age_s": None if b.last_ns is None else (now - b.last_ns) * 1e-9,
                 "state_frames": b.state_frames, "heartbeats": b.heartbeats, "emcys": b.emcys,
-                "q_rad": None if st is None else st.q_rad,
-                "dq_rad_s": None if st is None else st.dq_rad_s,
+                "q_rad": None if q_dq is None else q_dq[0],
+                "dq_rad_s": None if q_dq is None else q_dq[1],
                 "status": None if st is None else _flags(st.status),
-                "board_state": None if hb is None else hb.state.name,
-                "board_fault": None if hb is None else hb.fault.name,
+                "board_state": b.drive_state if hb is None else hb.state.name,
+                "board_fault": b.drive_fault if hb is None else hb.fault.name,
                 "emcy": None if b.emcy is None else {"fault": b.emcy.fault.name,
                                                      "state": b.emcy.state.name},
                 "limits": b.limits_problem(),

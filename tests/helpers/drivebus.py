@@ -11,13 +11,13 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
 
-from sim_joints.cia402_drive import Cia402Drive
+from sim_joints.drive_boards import RawDrive
 
 _CHANNELS = itertools.count()
 
@@ -92,7 +92,7 @@ class DrivePump:
     """Emulated drives answering on a python-can virtual bus from a thread (canopen's SDO
     client blocks for each answer), with every frame kept for the transcript."""
 
-    def __init__(self, channel: str, drives: list[Cia402Drive]) -> None:
+    def __init__(self, channel: str, drives: Sequence[RawDrive]) -> None:
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.drives = drives
         self.log: list[tuple[int, str, int, bytes]] = []
