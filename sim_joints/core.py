@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers import cia402
+from drivers import cia402, odrive
 from drivers import protocol as p
 from drivers.bus import CanBus
 from drivers.cia402 import Cia402Config
@@ -57,6 +57,7 @@ _KIND_OF: dict[type, str] = {p.SyncFrame: "SYNC", p.TorqueFrame: "TORQUE",
                              p.CommandFrame: "COMMAND"}
 
 FloatArray = NDArray[np.float64]
+_ODRIVE_CMD_MASK = (1 << odrive.CMD_BITS) - 1
 
 
 @dataclass(slots=True)
@@ -180,6 +181,7 @@ class EmulatorCore:
         #: drive port's frames of the set-up, sent in the first period
         self.drive_joints: list[tuple[int, RawDrive]] = []
         self._startup: dict[int, list[p.Frame]] = {}
+        self._commanded: dict[int, set[int]] = {}  # ODrive: axes commanded since the period
         self._make_drives(slots)
 
         self.phases: tuple[Phase, ...] = scenario.phases if scenario is not None else ()
@@ -264,8 +266,14 @@ class EmulatorCore:
         """The boards sample the physics' joint state."""
         qs, dqs = self.physics.joint_state()
         measure(self.cores, qs, dqs)
+        cores = self.cores
         for joint, drive in self.drive_joints:
-            drive.set_joint_state(qs[joint], dqs[joint])
+            # the [plant] encoder noise, as a board adds it to its sample (from the joint's
+            # own generator); the drive quantises to its own encoder
+            q, noise = qs[joint], cores[joint].noise_rad
+            if noise:
+                q += noise * cores[joint].rng.standard_normal()
+            drive.set_joint_state(q, dqs[joint])
 
     def begin_step(self, t_ns: int) -> None:
         """Faults, board timers and scenario phase at board time ``t_ns``, before a step."""
@@ -458,7 +466,9 @@ class EmulatorCore:
     def receive_drive(self, port: Port, can_id: int, data: bytes) -> bool:
         """One received frame to the drives of ``port`` (their replies sent now); True for
         the frame that opens a lock-step period there: a CiA 402 bus's SYNC (the drives answer
-        it in :meth:`reply_drives`, after the physics step)."""
+        it in :meth:`reply_drives`, after the physics step); on an ODrive bus, which has no
+        SYNC, the master's cycle is its torque commands, one per axis every cycle: the last
+        axis's Set_Input_Torque since the previous period."""
         stats = self.stats
         stats.rx_frames += 1
         if port.protocol == "cia402" and can_id == cia402.SYNC_ID:
@@ -469,7 +479,15 @@ class EmulatorCore:
         stats.rx_decode_errors += errors
         stats.rx_by_kind[port.protocol] += 1
         self._send_drive_frames(port, out)
-        return False
+        if port.protocol != "odrive" or errors or \
+                can_id & _ODRIVE_CMD_MASK != odrive.Cmd.SET_INPUT_TORQUE:
+            return False
+        commanded = self._commanded.setdefault(port.index, set())
+        commanded.add(can_id >> odrive.CMD_BITS)
+        if len(commanded) < len(port.drives):
+            return False
+        commanded.clear()
+        return True
 
     def reply_drives(self, port: Port, now_ns: int) -> None:
         """A drive port's period, after the physics step: the set-up's frames the first

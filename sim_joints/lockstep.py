@@ -77,20 +77,17 @@ class LockstepDriver:
                         self.take(port, data, can_id, 0)
 
     def _serve_drives(self, port: Port, pop: Callable[[], tuple[int, bytes] | None]) -> bool:
-        """The queued frames of a bus of drives (:meth:`serve_queued`): up to a CiA 402
-        SYNC, which holds the bus as the project's own does. An ODrive bus has no SYNC: the
-        frames the master sent since its last period (the torque commands of its cycle,
-        which it sends every cycle) open its next one, as the master waits for the
-        estimates. Whether a frame was taken."""
+        """The queued frames of a bus of drives (:meth:`serve_queued`), up to the frame that
+        opens its period (:meth:`~sim_joints.core.EmulatorCore.receive_drive`: a CiA 402
+        SYNC; on an ODrive bus the master's last torque command of its cycle), which holds
+        the bus as a SYNC does. Whether a frame was taken."""
         core = self.core
         took = False
         while (frame := pop()) is not None:
             took = True
             if core.receive_drive(port, frame[0], frame[1]):
                 self._synced(port, 0)
-                return True
-        if took and port.protocol == "odrive":
-            self._synced(port, 0)
+                break
         return took
 
     def take(self, port: Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
