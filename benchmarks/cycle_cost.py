@@ -16,9 +16,13 @@ served in the same thread): the thread CPU per cycle from the first cycle to the
 set-up left out) and, of it, what the emulator's service took
 (:meth:`~sim_joints.lockstep.LockstepDriver.serve_queued`, timed around each call); the
 rest is the daemon's side: its cycle, its buses, the recorder. ``--lockstep-seconds 0``
-leaves it out.
+leaves it out. ``--config`` names the robot config of the lock-step figure (a drive
+protocol's, ``configs/ccub-cia402.toml``, ``configs/ccub-odrive.toml``: its legs through
+their links); the echo figure is the project's own protocol's (the echo bus plays its boards
+only), ``--cycles 0`` leaves it out.
 
-Usage: ``python benchmarks/cycle_cost.py [--cycles 10000] [--repeat 3] [--lockstep-seconds 10]``.
+Usage: ``python benchmarks/cycle_cost.py [--cycles 10000] [--repeat 3] [--lockstep-seconds 10]
+[--config configs/ccub.toml]``.
 """
 
 from __future__ import annotations
@@ -71,12 +75,12 @@ def _run(bypass: bool, cycles: int) -> tuple[float, float, float]:
             bus.close()
 
 
-def _lockstep(seconds: float) -> tuple[float, float]:
+def _lockstep(seconds: float, config: str) -> tuple[float, float]:
     """Thread CPU per cycle (us) of the in-process lock-step loop, and the emulator's part."""
     from sim_joints.lockstep import LockstepDriver
     from tdarc_hil.service.inprocess import run_in_process
 
-    cfg = load_robot(config_path("ccub.toml"))
+    cfg = load_robot(config)
     scenario = Scenario.load(config_path("scenarios/s1-slow.toml"))
     serve = LockstepDriver.serve_queued
     emulator_ns = [0]
@@ -107,33 +111,38 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--lockstep-seconds", type=float, default=10.0)
+    ap.add_argument("--config", default=str(config_path("ccub.toml")),
+                    help="robot config of the lock-step figure (default configs/ccub.toml)")
     args = ap.parse_args()
     runs: dict[str, list[tuple[float, float, float]]] = {"tdarc": [], "bare": []}
     load = [os.getloadavg()[0]]
-    for _ in range(args.repeat):
+    for _ in range(args.repeat if args.cycles > 0 else 0):
         for name, rows in runs.items():
             rows.append(_run(name == "bare", args.cycles))
             load.append(os.getloadavg()[0])
-    for name, rows in runs.items():
+    for name, rows in runs.items() if args.cycles > 0 else ():
         cols = list(zip(*rows, strict=True))
         print(f"{name:5s} " + ", ".join(
             f"{what} median {statistics.median(c):.1f} ({min(c):.1f}-{max(c):.1f})"
             for what, c in zip(("compute p50 us", "end-to-end p50 us", "CPU us/cycle"), cols,
                                strict=True)))
     if args.lockstep_seconds > 0:
-        steps = [_lockstep(args.lockstep_seconds) for _ in range(args.repeat)]
+        steps = [_lockstep(args.lockstep_seconds, args.config) for _ in range(args.repeat)]
         load.append(os.getloadavg()[0])
         total, emulator = ([row[i] for row in steps] for i in (0, 1))
         daemon = [a - b for a, b in zip(total, emulator, strict=True)]
-        print(f"lockstep ({args.lockstep_seconds:g} s of S1-slow in process) thread CPU per"
+        print(f"lockstep ({args.lockstep_seconds:g} s of S1-slow in process,"
+              f" {load_robot(args.config).legs[0].protocol}) thread CPU per"
               f" cycle median {statistics.median(total):.1f} us"
               f" ({min(total):.1f}-{max(total):.1f}): emulator {statistics.median(emulator):.1f},"
               f" daemon side"
               f" {statistics.median(daemon):.1f} ({min(daemon):.1f}-{max(daemon):.1f})")
-    t = statistics.median(r[1] for r in runs["tdarc"])
-    b = statistics.median(r[1] for r in runs["bare"])
-    print(f"end-to-end p50 TDARC / bare {t / b:.2f}; {args.repeat} runs of {args.cycles}"
-          f" cycles each; host load average {min(load):.1f}-{max(load):.1f} on"
+    if runs["tdarc"]:
+        t = statistics.median(r[1] for r in runs["tdarc"])
+        b = statistics.median(r[1] for r in runs["bare"])
+        print(f"end-to-end p50 TDARC / bare {t / b:.2f}; {args.repeat} runs of {args.cycles}"
+              " cycles each")
+    print(f"host load average {min(load):.1f}-{max(load):.1f} on"
           f" {os.cpu_count()} CPUs; control kernel {kernel.WHY}")
     return 0
 

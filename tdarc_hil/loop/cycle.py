@@ -39,6 +39,16 @@ The wire format is :mod:`drivers.protocol`'s, used as it is: a STATE frame is pa
 :func:`~drivers.protocol.parse_state_fields`, the SYNC and TORQUE frames are built by
 :func:`~drivers.protocol.make_sync_frame` and :func:`~drivers.protocol.make_torque_frame`.
 
+A leg of other drives (``protocol = "cia402"`` or ``"odrive"`` in the robot config) goes
+through its :class:`~drivers.drive.DriveLink` instead, in the same three phases: read gives
+the link every frame received since the last cycle, then sends what its sequence (arm, disarm,
+clear) has due and the frames that open the cycle (a CiA 402 SYNC; ODrive has none), waits with
+the other legs until the link has every joint's answer (:meth:`Cycle._drive_done`), and takes
+the link's samples through the same plausibility check as a STATE frame
+(:meth:`Cycle._implausible`) and its faults as the daemon's; write sends the link's torque
+commands. The link's state stands in for the boards' status bits (ENABLED once ARMED, FAULT
+once faulted), so the state machine arms and waits alike for both kinds of leg.
+
 :class:`Cycle` is the base of :class:`~tdarc_hil.loop.daemon.Daemon`, which keeps the state
 machine (arm, run, fault, clear), the requests of the control socket and the shutdown; the
 cycle calls it through :meth:`Cycle.raise_fault` and :meth:`Cycle._supervise`.
