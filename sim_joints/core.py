@@ -468,7 +468,10 @@ class EmulatorCore:
         the frame that opens a lock-step period there: a CiA 402 bus's SYNC (the drives answer
         it in :meth:`reply_drives`, after the physics step); on an ODrive bus, which has no
         SYNC, the master's cycle is its torque commands, one per axis every cycle: the last
-        axis's Set_Input_Torque since the previous period."""
+        axis's Set_Input_Torque since the previous period (what the emulator's own thread
+        goes by; an arm or a disarm, which add zero torques of their own, then costs one
+        extra period. Served in process, the lock-step driver goes by the master's waits:
+        :meth:`sim_joints.lockstep.LockstepDriver.serve_queued`)."""
         stats = self.stats
         stats.rx_frames += 1
         if port.protocol == "cia402" and can_id == cia402.SYNC_ID:

@@ -77,23 +77,27 @@ class LockstepDriver:
                         self.take(port, data, can_id, 0)
 
     def _serve_drives(self, port: Port, pop: Callable[[], tuple[int, bytes] | None]) -> bool:
-        """The queued frames of a bus of drives (:meth:`serve_queued`), up to the frame that
-        opens its period (:meth:`~sim_joints.core.EmulatorCore.receive_drive`: a CiA 402
-        SYNC; on an ODrive bus the master's last torque command of its cycle), which holds
-        the bus as a SYNC does. Whether a frame was taken."""
+        """The queued frames of a bus of drives (:meth:`serve_queued`): on a CiA 402 bus up
+        to its SYNC, which holds the bus as the project's own does. An ODrive bus has no
+        SYNC: every frame the master sent since the last period (its cycle's torque
+        commands, sent every cycle, and what an arm or a disarm added), taken when the master
+        waits for the estimates, opens the next one: one period per cycle, whatever the
+        cycle sent. Whether a frame was taken."""
         core = self.core
         took = False
         while (frame := pop()) is not None:
             took = True
-            if core.receive_drive(port, frame[0], frame[1]):
+            if core.receive_drive(port, frame[0], frame[1]) and port.protocol == "cia402":
                 self._synced(port, 0)
-                break
+                return True
+        if took and port.protocol == "odrive":
+            self._synced(port, 0)
         return took
 
     def take(self, port: Port, data: bytes, can_id: int, _stamp_ns: int) -> None:
         """One frame in lock-step: a SYNC holds its bus until every bus has sent one."""
         core = self.core
-        if port.drives:
+        if port.drives:  # (an ODrive bus: on its last axis's torque command of a cycle)
             if core.receive_drive(port, can_id, data):
                 self._synced(port, 0)
             return

@@ -150,6 +150,10 @@ def test_arm_runs_and_disarm_leaves_every_drive_safe(chain: Chain) -> None:
     assert d.request("arm")["ok"]
     chain.run(ARM_CYCLES)
     assert state(d) is DaemonState.RUNNING
+    # one period of the emulator per cycle, arming and disarming included (an ODrive bus's
+    # first comes with the master's first commands, in its second cycle)
+    first = 1 if chain.cfg.legs[0].protocol == "odrive" else 0
+    assert chain.emulator.core.stats.lockstep_periods == d.cycle - first
 
 
 #: What the daemon's fault says of an over-current of the right knee, per protocol.
