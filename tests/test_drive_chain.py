@@ -73,7 +73,8 @@ def test_s1_slow_tracks_as_on_the_projects_own_boards(protocol: str) -> None:
         assert c.decode_errors == 0
     (hung,) = phase_metrics(run.recorder, s1_slow())
     for name, m in hung.joints.items():
-        # the project's own boards: 0.033-0.044 deg RMS over 6 s (docs/commissioning.md)
+        # the project's own boards: 0.033-0.044 deg RMS over these first seconds, 0.025-0.032
+        # over the 30 s run (docs/commissioning.md, "Other drives")
         assert m.rms_error_deg < 0.1, (name, m)
         assert 0.5 < m.rms_tau_nm < 20.0, (name, m)  # the drives really hold the legs up
 
