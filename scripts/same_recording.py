@@ -3,12 +3,12 @@
 Two lock-step runs of one config, scenario and seed must record the same samples, events
 and snapshots whatever the code's speed; their files differ in what is not the run: the
 wall-clock epoch of the start (metadata ``tdarc.time``, ``started_unix_ns`` in ``tdarc.run``,
-the start time and the file name in the ``rosbag2`` record, every message's log and publish time offset by it), the in-process buses' names (which hold
-the process id, in the metadata and in a fault's message), and the order in which the
-recorder interleaves its channels. This compares, per channel (topic,
-schema), every message's time since the epoch, its sequence number and its bytes, in order,
-and the metadata with the run's own values (epoch, channels' names) left out; it prints what
-differs first and exits 1 if anything does.
+the start time and the file name in the ``rosbag2`` record, every message's log and publish
+time offset by it), the in-process buses' names (which hold the process id, in the metadata
+and in a fault's message), and the order in which the recorder interleaves its channels. This
+compares, per channel (topic, schema), every message's time since the epoch, its sequence
+number and its bytes, in order, and the metadata with the run's own values (epoch, channels'
+names) left out; it prints what differs first and exits 1 if anything does.
 
 Usage: ``python scripts/same_recording.py A.mcap B.mcap``.
 """
