@@ -105,10 +105,10 @@ def run_sweep(
     """Run what is not yet done of ``spec``, streaming every result to ``out``.
 
     ``workers=0`` (and no ``scheduler``) runs in this process, without Dask; otherwise a
-    :class:`~tdarc_hil.studies.dask_engine.DaskEngine`: a LocalCluster of ``workers`` processes
-    (default: one per core), or the cluster of ``scheduler``. ``allowed_failures``: how
+    :class:`~tdarc_hil.studies.sweep.dask_engine.DaskEngine`: a LocalCluster of ``workers``
+    processes (default: one per core), or the cluster of ``scheduler``. ``allowed_failures``: how
     often a run may lose its worker before it is recorded as failed. ``engine``: an open
-    :class:`~tdarc_hil.studies.dask_engine.DaskEngine` to use (and leave open) instead of
+    :class:`~tdarc_hil.studies.sweep.dask_engine.DaskEngine` to use (and leave open) instead of
     starting one, for a study of several sweeps on one cluster. A KeyboardInterrupt
     (or an exception of ``on_result``) stops the sweep: what finished is kept, and a rerun
     goes on from there.
