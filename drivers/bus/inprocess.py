@@ -83,10 +83,16 @@ class InProcessNetwork:
     def _detach(self, bus: InProcessBus) -> None:
         medium = bus._medium
         medium.buses.remove(bus)
-        for other in medium.buses:
-            other._peers = tuple(b for b in medium.buses if b is not other)
+        _link(medium)
         if not medium.buses:
             del self._media[medium.name]
+
+
+def _link(medium: _Medium) -> None:
+    """Every bus of ``medium`` told its peers (the other buses) and their routes."""
+    for bus in medium.buses:
+        bus._peers = tuple(b for b in medium.buses if b is not bus)
+        bus._routes = tuple((b._queue, b._accept, b._limit) for b in bus._peers)
 
 
 class InProcessBus(CanBus):
@@ -106,6 +112,8 @@ class InProcessBus(CanBus):
 
     synchronous = True
     _peers: tuple[InProcessBus, ...]  #: the other buses of the channel
+    #: where a frame sent goes: each peer's (queue, ids its filters take or None, queue bound)
+    _routes: tuple[tuple[deque[tuple[int, bytes]], frozenset[int] | None, int], ...]
 
     def __init__(
         self,
@@ -130,8 +138,7 @@ class InProcessBus(CanBus):
                                      if any(i & mask == can_id for can_id, mask in pairs))
         self._service: Service | None = None
         medium.buses.append(self)
-        for bus in medium.buses:
-            bus._peers = tuple(b for b in medium.buses if b is not bus)
+        _link(medium)
 
     def set_service(self, service: Service | None) -> None:
         """Run ``service()`` whenever another bus of this channel waits (None: no longer)."""
@@ -147,11 +154,9 @@ class InProcessBus(CanBus):
         frame = (can_id, data)
         self._medium.sent += 1
         delivered = True
-        for peer in self._peers:
-            accept = peer._accept
+        for queue, accept, limit in self._routes:
             if accept is None or can_id in accept:
-                queue = peer._queue
-                if peer._limit and len(queue) >= peer._limit:
+                if limit and len(queue) >= limit:
                     delivered = False
                 else:
                     queue.append(frame)
