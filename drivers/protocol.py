@@ -429,7 +429,8 @@ def make_command_frame(command: Command, node_id: int = 0) -> Frame:
 
 def make_sync_frame(counter: int) -> Frame:
     """Build the SYNC frame of cycle ``counter`` (0..65535; wrap it before calling)."""
-    _check_int("sync counter", counter, 0, COUNTER_MASK)
+    if type(counter) is not int or not 0 <= counter <= COUNTER_MASK:  # (sent every cycle)
+        _check_int("sync counter", counter, 0, COUNTER_MASK)
     return SYNC_ID, _SYNC.pack(counter)
 
 
