@@ -503,46 +503,51 @@ class Cycle:
             if not frames:
                 continue
             rx_ns = self.clock.now_ns()
-            for frame in frames:
-                take(leg, frame, counter, rx_ns, need_bits)
+            take(leg, frames, counter, rx_ns, need_bits)
         return rx_ns
 
-    def _take(self, leg: Leg, frame: RxFrame, counter: int, rx_ns: int, need_bits: int) -> None:
-        """One received frame, whatever it is: a STATE frame decoded (an error counted), of an
-        unknown node, or one of this leg's joints for :meth:`_on_state`; any other frame for
-        :meth:`_handle`."""
-        can_id = frame[0]
-        if not _STATE_FIRST <= can_id <= _STATE_LAST:
-            self._handle(leg, frame)
-            return
-        try:
-            node, q_rad, dq_rad_s, echoed, bits = _parse_state(can_id, frame[1])
-        except DecodeError:
-            leg.counters.decode_errors += 1
-            return
-        slot = leg.node_slot.get(node)
-        if slot is None:
-            leg.counters.unexpected_frames += 1
-            return
-        leg.counters.state_frames += 1
-        if (echoed == counter and not bits & _BAD_STATUS and bits & need_bits == need_bits
-                and leg.heard[slot] and not leg.fresh[slot]):
-            # the common case (every joint's every cycle): a joint already heard, healthy,
-            # answering this SYNC for the first time; taken if its sample is plausible
-            limit = leg.dq_lim[slot]
-            bound = limit * ((rx_ns - leg.stamp_ns[slot]) * 1e-9 + self._jitter_s) \
-                + self.jump_margin_rad
-            moved = q_rad - leg.q[slot]
-            if (leg.q_lo[slot] <= q_rad <= leg.q_hi[slot] and -limit <= dq_rad_s <= limit
-                    and -bound <= moved <= bound):
-                leg.status[slot] = bits
-                leg.fresh[slot] = True
-                leg.n_fresh += 1
-                leg.q[slot] = q_rad
-                leg.dq[slot] = dq_rad_s
-                leg.stamp_ns[slot] = rx_ns
-                return
-        self._on_state(leg, slot, q_rad, dq_rad_s, echoed, bits, counter, rx_ns)
+    def _take(self, leg: Leg, frames: Sequence[RxFrame], counter: int, rx_ns: int,
+              need_bits: int) -> None:
+        """The frames received on ``leg``'s bus, in order, whatever each is: a STATE frame
+        decoded (an error counted), of an unknown node, or one of this leg's joints for
+        :meth:`_on_state`; any other frame for :meth:`_handle`. (One call per batch: the
+        leg's lists are looked up once, not once a frame; they are never replaced.)"""
+        counters, node_slot, heard, fresh = leg.counters, leg.node_slot, leg.heard, leg.fresh
+        q_now, dq_now, stamps, status = leg.q, leg.dq, leg.stamp_ns, leg.status
+        q_lo, q_hi, dq_lim = leg.q_lo, leg.q_hi, leg.dq_lim
+        jitter_s, margin_rad = self._jitter_s, self.jump_margin_rad
+        for frame in frames:
+            can_id = frame[0]
+            if not _STATE_FIRST <= can_id <= _STATE_LAST:
+                self._handle(leg, frame)
+                continue
+            try:
+                node, q_rad, dq_rad_s, echoed, bits = _parse_state(can_id, frame[1])
+            except DecodeError:
+                counters.decode_errors += 1
+                continue
+            slot = node_slot.get(node)
+            if slot is None:
+                counters.unexpected_frames += 1
+                continue
+            counters.state_frames += 1
+            if (echoed == counter and not bits & _BAD_STATUS and bits & need_bits == need_bits
+                    and heard[slot] and not fresh[slot]):
+                # the common case (every joint's every cycle): a joint already heard, healthy,
+                # answering this SYNC for the first time; taken if its sample is plausible
+                limit = dq_lim[slot]
+                bound = limit * ((rx_ns - stamps[slot]) * 1e-9 + jitter_s) + margin_rad
+                moved = q_rad - q_now[slot]
+                if (q_lo[slot] <= q_rad <= q_hi[slot] and -limit <= dq_rad_s <= limit
+                        and -bound <= moved <= bound):
+                    status[slot] = bits
+                    fresh[slot] = True
+                    leg.n_fresh += 1
+                    q_now[slot] = q_rad
+                    dq_now[slot] = dq_rad_s
+                    stamps[slot] = rx_ns
+                    continue
+            self._on_state(leg, slot, q_rad, dq_rad_s, echoed, bits, counter, rx_ns)
 
     def _on_state(
         self, leg: Leg, slot: int, q_rad: float, dq_rad_s: float, echoed: int, bits: int,
