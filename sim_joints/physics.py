@@ -349,18 +349,20 @@ class CcubPhysics:
         bad_before = warning.number
         crane = self._crane
         drives = self._drives
-        if crane is None and drives is None:
-            mujoco.mj_step(m, d, n)
+        if crane is None:
+            if drives is None:
+                mujoco.mj_step(m, d, n)
+            else:
+                self._drive_steps(drives, cmd, n)
         else:
-            drive = None if drives is None else self._drive
             step = mujoco.mj_step
             for _ in range(n):
-                if crane is not None:
-                    self._set_stop(crane.position(d.time))
-                if drive is not None:
-                    drive(cmd)
-                step(m, d)
-            if crane is not None and d.time - crane.t0_s >= crane.duration_s:
+                self._set_stop(crane.position(d.time))
+                if drives is not None:
+                    self._drive_steps(drives, cmd, 1)
+                else:
+                    step(m, d)
+            if d.time - crane.t0_s >= crane.duration_s:
                 self._set_stop(crane.z1)
                 self._crane = None
         if warning.number != bad_before:
@@ -373,14 +375,18 @@ class CcubPhysics:
         levels: list[float] = self._coulomb.tolist()
         return levels
 
-    def _drive(self, cmd: list[float]) -> None:
-        """The drives' motor torques for the setpoints ``cmd`` and their friction limits, for
-        the next sub-step (the friction limits written only when they change)."""
-        drives = self._drives
-        assert drives is not None
-        self._at_coulomb = drives.core.substep(
-            cmd, self._h_s, self._qpos_j, self._qvel_j, self._ctrl, self._friction_j,
-            self._coulomb_f, self._coulomb_beyond, self._at_coulomb)
+    def _drive_steps(self, drives: Drives, cmd: list[float], n: int) -> None:
+        """``n`` MuJoCo steps, each after the drives' motor torques for the setpoints ``cmd``
+        and their friction limits for it (the friction limits written only when they
+        change)."""
+        m, d = self._model, self._data
+        step, substep = mujoco.mj_step, drives.core.substep
+        h_s, qpos, qvel, ctrl = self._h_s, self._qpos_j, self._qvel_j, self._ctrl
+        friction, coulomb, beyond = self._friction_j, self._coulomb_f, self._coulomb_beyond
+        for _ in range(n):
+            self._at_coulomb = substep(cmd, h_s, qpos, qvel, ctrl, friction, coulomb, beyond,
+                                       self._at_coulomb)
+            step(m, d)
 
     def _steps_for(self, dt_s: float) -> int:
         h = float(self._model.opt.timestep)
