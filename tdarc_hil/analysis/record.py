@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tdarc_hil.control.kernel import GAIN_NAMES
-from tdarc_hil.loop.daemon import CycleSample, DaemonSink, DaemonState
+from tdarc_hil.loop.daemon import SAMPLE_ARRAYS, CycleSample, DaemonSink, DaemonState
 from tdarc_hil.model.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -25,26 +25,44 @@ FloatArray = NDArray[np.float64]
 
 class RunRecorder(DaemonSink):
     """Keeps every cycle of a run; one of the daemon's ``sinks`` (the columns of
-    :attr:`gains` per leg: :data:`GAIN_NAMES`)."""
+    :attr:`gains` per leg: :data:`GAIN_NAMES`).
+
+    A sample's arrays are kept as its :attr:`~CycleSample.block` is laid out
+    (:data:`SAMPLE_ARRAYS`): one row of one array a cycle, a single copy; :attr:`q`,
+    :attr:`q_d`, :attr:`tau` and :attr:`gains` are views of those rows."""
 
     def __init__(self, expected_cycles: int = 1024, *, n_joints: int, n_legs: int = 2):
         cap = max(16, expected_cycles)
         self.n = 0
+        self._n_joints, self._n_legs = n_joints, n_legs
         self.t_s = np.zeros(cap)
         self.state = np.zeros(cap, dtype=np.int8)
-        self.q = np.zeros((cap, n_joints))
-        self.q_d = np.zeros((cap, n_joints))
-        self.tau = np.zeros((cap, n_joints))
-        self.gains = np.zeros((cap, n_legs, len(GAIN_NAMES)))
+        self._rows = np.zeros((cap, len(SAMPLE_ARRAYS[:-1]) * n_joints
+                               + n_legs * len(GAIN_NAMES)))
         self.lateness_ns = np.zeros(cap, dtype=np.int64)
         self.compute_ns = np.zeros(cap, dtype=np.int64)
+        self._views()
+
+    def _views(self) -> None:
+        """:attr:`q`, :attr:`q_d`, :attr:`tau` and :attr:`gains` as views of the rows."""
+        rows, n = self._rows, self._n_joints
+
+        def part(name: str) -> FloatArray:
+            i = SAMPLE_ARRAYS.index(name)
+            return rows[:, i * n:(i + 1) * n]
+
+        self.q, self.q_d, self.tau = part("q"), part("q_d"), part("tau")
+        gains = rows[:, len(SAMPLE_ARRAYS[:-1]) * n:]
+        self.gains = gains.reshape(rows.shape[0], self._n_legs, len(GAIN_NAMES))
+        assert np.shares_memory(self.gains, rows)  # a view, never a copy
 
     def _grow(self) -> None:
-        for name in ("t_s", "state", "q", "q_d", "tau", "gains", "lateness_ns", "compute_ns"):
+        for name in ("t_s", "state", "_rows", "lateness_ns", "compute_ns"):
             old = getattr(self, name)
             new = np.zeros((old.shape[0] * 2, *old.shape[1:]), dtype=old.dtype)
             new[: old.shape[0]] = old
             setattr(self, name, new)
+        self._views()
 
     def on_cycle(self, s: CycleSample) -> None:
         i = self.n
@@ -52,10 +70,14 @@ class RunRecorder(DaemonSink):
             self._grow()
         self.t_s[i] = s.t_ns * 1e-9
         self.state[i] = s.state
-        self.q[i] = s.q
-        self.q_d[i] = s.q_d
-        self.tau[i] = s.tau
-        self.gains[i] = s.gains
+        block = s.block
+        if block is not None and block.shape[0] == self._rows.shape[1]:
+            self._rows[i] = block
+        else:  # a sample built by hand
+            self.q[i] = s.q
+            self.q_d[i] = s.q_d
+            self.tau[i] = s.tau
+            self.gains[i] = s.gains
         self.lateness_ns[i] = s.lateness_ns
         self.compute_ns[i] = s.compute_ns
         self.n = i + 1
