@@ -116,17 +116,6 @@ def start(procs: Procs, cfg: Path, tmp_path: Path, *extra: str) -> tuple[Proc, P
     return daemon, sock, summary
 
 
-def stalled_past_the_watchdog(s: dict[str, Any], period_s: float) -> bool:
-    """Whether the daemon's own loop, by its summary, stood still long enough before its
-    first fault that the boards' watchdog (:data:`WATCHDOG_S`) was right to latch: its worst
-    late cycle, at or before the fault, left a gap between two torque frames (its delay plus
-    a period) of at least the watchdog time."""
-    worst = s["late_cycles"]["worst"]
-    first_fault = s["faults"][0]["cycle"] if s["faults"] else None
-    return (worst is not None and first_fault is not None and worst["cycle"] <= first_fault
-            and worst["delay_ms"] * 1e-3 + period_s >= WATCHDOG_S)
-
-
 # -- (a) ENOBUFS bursts ------------------------------------------------------------------------
 
 
@@ -294,13 +283,14 @@ def test_a_flood_of_unrelated_ids_is_filtered_by_the_kernel_and_changes_nothing(
     assert_schedule_followed_the_clock(s)
     if IN_UML:
         # the single-CPU guest stalls the emulator for a second at times, flood or not
-        # (seen in the quiet window too): that is stale feedback, safely latched. A loaded
-        # host stalls the daemon's loop as well: a board's watchdog is then allowed only where
-        # the daemon's own figures show its loop stood still for the watchdog time (a
-        # BOARD_WATCHDOG fault at load 7 had its right leg at 247 overruns in the quiet 3 s)
-        allowed = {"STALE_FEEDBACK"}
-        if stalled_past_the_watchdog(s, period_of(cfg)):
-            allowed.add("BOARD_WATCHDOG")
+        # (seen in the quiet window too): that is stale feedback, safely latched. The same
+        # stall of the emulator's process alone can outlast the boards' watchdog while the
+        # daemon's loop goes on (once, at host load 1: the daemon's worst delay 64 ms against
+        # the 250 ms watchdog, 308 overruns in the quiet 3 s): the board's watchdog latching
+        # is then the board's safe reaction to its own stall. Neither is a flood frame
+        # reaching the daemon, which the counters above rule out; natively (below) the run
+        # must go on untouched.
+        allowed = {"STALE_FEEDBACK", "BOARD_WATCHDOG"}
         # a stall that leaves the hung legs on a held torque for tens of milliseconds lets a
         # joint truly run past its speed limit (16.2 rad/s against 10 + 5 once, load 4) or
         # its range (the knee at 0.181 rad against 0.05 + 0.1 once, load 3): every STATE
