@@ -145,9 +145,12 @@ def run_sweeps(
     interrupted = False
     reports: list[SweepReport] = []
     with contextlib.ExitStack() as stack:
+        given = engine
         engine, engine_name, n_workers = _engine_for(
             stack, any_todo, engine, workers, scheduler, allowed_failures)
-        startup = time.perf_counter() - t0 if engine_name not in ("none", "serial") else 0.0
+        # the start-up is the cluster's this call started (none for an engine passed in)
+        started = engine is not None and engine is not given
+        startup = time.perf_counter() - t0 if started else 0.0
         metas = []
         for (spec, out), store in zip(jobs, stores, strict=True):
             store.open()
