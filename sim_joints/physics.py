@@ -20,6 +20,7 @@ Joint order of every (6,) array: right hip, knee, ankle, left hip, knee, ankle.
 
 from __future__ import annotations
 
+import ctypes
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -38,6 +39,30 @@ else:  # without the emulator extra: one line naming it, not a bare ModuleNotFou
     mujoco = require("mujoco", "the cCub emulator")
 
 FloatArray = NDArray[np.float64]
+
+
+def _stop_profiling_timers() -> None:
+    """Point MuJoCo's profiling clock (``mjcb_time``) at a native function that reads no clock.
+
+    MuJoCo 4 times every stage of a step for ``mjData.timer`` with ``clock_gettime``: some 20
+    readings a step. Natively they are vDSO calls (8.3 us a step with them, 7.2 us without,
+    measured); where a clock reading is a system call, as inside User-Mode Linux (about
+    90 us each), they made a 0.5 ms step cost 2.4 ms, five times real time. Nothing here reads
+    ``mjData.timer``, so its figures are left meaningless for the whole process: the callback
+    is libc's ``drand48``, a native ``double (void)`` (a Python callable would cost 7 us a
+    step). It leaves MuJoCo's numerics untouched.
+    """
+    if mujoco.get_mjcb_time() is None:  # a clock someone set on purpose is kept
+        mujoco.set_mjcb_time(_NO_CLOCK)
+
+
+def _load_model(path: Path) -> mujoco.MjModel:
+    _stop_profiling_timers()
+    return mujoco.MjModel.from_xml_path(str(path))
+
+
+#: libc's ``drand48`` as a native ``double (void)``, kept alive for MuJoCo's callback.
+_NO_CLOCK = ctypes.CFUNCTYPE(ctypes.c_double)(("drand48", ctypes.CDLL(None)))
 
 __all__ = [
     "DEFAULT_MODEL_PATH",
@@ -140,7 +165,7 @@ class CcubPhysics:
         if not hanger_speed_m_s > 0.0:
             raise ConfigError(f"hanger_speed_m_s must be > 0 m/s, got {hanger_speed_m_s!r}")
         path = DEFAULT_MODEL_PATH if model_path is None else Path(model_path)
-        self._model = mujoco.MjModel.from_xml_path(str(path))
+        self._model = _load_model(path)
         m = self._model
         m.opt.timestep = timestep_s
         m.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_ENERGY

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import time
 import tomllib
 from pathlib import Path
@@ -289,3 +290,34 @@ def test_physics_is_at_least_5x_faster_than_real_time() -> None:
         best = min(best, (time.perf_counter() - t0) / n)
     assert p.data.ncon >= 2
     assert best < 200e-6, f"{best * 1e6:.0f} us per 1 ms control step"
+
+
+def _trajectory(phys: CcubPhysics, steps: int) -> np.ndarray:
+    tau = np.array([1.0, -2.0, 0.5, -1.0, 2.0, -0.5])
+    out = []
+    for _ in range(steps):
+        phys.step(tau)
+        out.append(np.concatenate([phys.q_rad, phys.dq_rad_s]))
+    return np.array(out)
+
+
+def test_mujocos_profiling_clock_is_native_and_changes_no_number() -> None:
+    """MuJoCo reads a clock some 20 times a step for its profiling timers, a system call per
+    reading inside User-Mode Linux: the emulator swaps that clock for a native function that
+    reads none (a Python one would cost more than the step). The trajectory is the same."""
+    mujoco.set_mjcb_time(None)
+    phys = CcubPhysics()
+    ours = mujoco.get_mjcb_time()
+    assert isinstance(ours, ctypes.CFUNCTYPE(ctypes.c_double))  # native: no Python per step
+    with_ours = _trajectory(phys, 400)
+    reference = CcubPhysics()
+    mine = lambda: 0.0  # noqa: E731
+    mujoco.set_mjcb_time(None)  # MuJoCo's own clock for these steps
+    try:
+        with_mujocos = _trajectory(reference, 400)
+        mujoco.set_mjcb_time(mine)
+        CcubPhysics()
+        assert mujoco.get_mjcb_time() is mine  # a clock someone set on purpose is kept
+    finally:
+        mujoco.set_mjcb_time(ours)
+    np.testing.assert_array_equal(with_ours, with_mujocos)
