@@ -31,7 +31,8 @@ Lock-step (``lockstep=True``)
     is not used; injected reply delays count in simulated time, rounded up to whole periods.
 Real time (``lockstep=False``)
     The physics advances in fixed sub-steps of MuJoCo's time step (0.5 ms) on
-    ``time.monotonic_ns``; between sub-steps the emulator answers frames as they arrive. A
+    ``time.monotonic_ns``, stepped when a frame arrives (before it is handled) and at least
+    every :data:`~sim_joints.realtime.MAX_SLEEP_SUBSTEPS` sub-steps. A
     SYNC samples the encoders at once and the STATE frames leave ``reply_latency_s`` (plus
     any injected delay) later. If the emulator falls more than
     :data:`MAX_CATCHUP_SUBSTEPS` sub-steps behind (a stalled host), it counts an overrun and

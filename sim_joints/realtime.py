@@ -1,10 +1,14 @@
 """The real-time clock: the physics advances in fixed sub-steps on ``time.monotonic_ns``.
 
 :class:`RealtimeDriver` drives an :class:`~sim_joints.core.EmulatorCore` on the host's clock
-(see :mod:`sim_joints.emulator`): between sub-steps it answers frames as they arrive; a SYNC
-samples the encoders at once and its STATE frames leave ``reply_latency_s`` (plus any injected
-delay) later. Fallen more than :data:`MAX_CATCHUP_SUBSTEPS` behind, it counts an overrun and
-drops the lost time rather than racing to catch up.
+(see :mod:`sim_joints.emulator`): it sleeps until a frame arrives, a reply is due or
+:data:`MAX_SLEEP_SUBSTEPS` sub-steps have passed, steps the physics through the sub-steps due
+by then, and answers the frames: a SYNC samples the encoders at once and its STATE frames
+leave ``reply_latency_s`` (plus any injected delay) later. The boards' timers run at each
+sub-step's time; what they send (a heartbeat, a watchdog's EMCY) leaves when that sub-step is
+stepped: on a silent bus at most ``MAX_SLEEP_SUBSTEPS`` sub-steps late. Fallen more than
+:data:`MAX_CATCHUP_SUBSTEPS` behind, it counts an overrun and drops the lost time rather than
+racing to catch up.
 """
 
 from __future__ import annotations
@@ -17,10 +21,14 @@ from drivers import protocol as p
 from sim_joints.core import EmulatorCore
 from sim_joints.ports import FrameWait
 
-__all__ = ["MAX_CATCHUP_SUBSTEPS", "MAX_FRAMES_PER_WAKE", "RealtimeDriver"]
+__all__ = ["MAX_CATCHUP_SUBSTEPS", "MAX_FRAMES_PER_WAKE", "MAX_SLEEP_SUBSTEPS", "RealtimeDriver"]
 
 #: Real time: sub-steps the emulator catches up at most before it drops the lost time.
 MAX_CATCHUP_SUBSTEPS: Final = 20
+#: Real time: sub-steps the loop may sleep through while no frame comes (2 ms of MuJoCo's
+#: 0.5 ms step); it steps them on waking, before it handles a frame. A wake-up per sub-step
+#: would cost a host where system calls are dear (User-Mode Linux: all its CPU time).
+MAX_SLEEP_SUBSTEPS: Final = 4
 #: Frames the real-time loop handles in a row before it looks at the physics clock again.
 MAX_FRAMES_PER_WAKE: Final = 64
 
@@ -32,40 +40,32 @@ class RealtimeDriver:
         self.core = core
         self.reply_latency_s = reply_latency_s
         self.frames = FrameWait()
-        self._wall0_ns = self._lag_ns = 0
+        self._wall0_ns = self._lag_ns = self._next_ns = 0
 
     def run(self, stop: threading.Event, until_ns: float) -> None:
         """Serve the buses until ``stop`` is set or the simulated time reaches ``until_ns``."""
         core = self.core
-        sub_ns = core.sub_ns
         latency_ns = self.reply_latency_s * 1e9
         ports = core.ports
         lock = core.lock
         next_frame = self.frames.next_frame
+        catch_up = self._catch_up
+        idle_ns = (MAX_SLEEP_SUBSTEPS - 1) * core.sub_ns
         self._wall0_ns = time.monotonic_ns() - core.t_ns
         self._lag_ns = 0
-        next_ns = time.monotonic_ns() + sub_ns
+        self._next_ns = time.monotonic_ns() + core.sub_ns
         while not stop.is_set() and core.t_ns < until_ns:
-            now = time.monotonic_ns()
-            if now >= next_ns:
-                behind = (now - next_ns) // sub_ns + 1
-                with lock:
-                    if behind > MAX_CATCHUP_SUBSTEPS:
-                        core.stats.overruns += 1
-                        core.stats.dropped_s += (behind - 1) * sub_ns * 1e-9
-                        self._lag_ns += (behind - 1) * sub_ns
-                        next_ns += (behind - 1) * sub_ns
-                        behind = 1
-                    for _ in range(behind):
-                        core.begin_step(core.t_ns)
-                        core.step(sub_ns)
-                next_ns += behind * sub_ns
-                now = time.monotonic_ns()
+            now = catch_up()
             if core.pending:
                 with lock:
                     core.flush_due(now)
-            wake = next_ns if not core.pending else min(next_ns, core.pending[0][0])
+            wake: float = self._next_ns + idle_ns
+            if core.pending:
+                wake = min(wake, core.pending[0][0])
             got = next_frame(ports, max(wake - now, 0) * 1e-9)
+            if got is None:
+                continue
+            catch_up()  # the physics at the frame's time first: a SYNC samples it
             # what has arrived is answered before the physics steps again (up to a bound, so a
             # flood cannot stop the physics): on a host too slow for real time, stepping between
             # single frames would let them pile up and every reply come late
@@ -84,3 +84,27 @@ class RealtimeDriver:
                 if handled == MAX_FRAMES_PER_WAKE:
                     break  # the rest after the physics has had its turn
                 got = next_frame(ports, 0.0)
+
+    def _catch_up(self) -> int:
+        """Step the physics through every sub-step due by now; returns now (monotonic ns).
+
+        More than :data:`MAX_CATCHUP_SUBSTEPS` behind, the lost time is dropped (an overrun)."""
+        now = time.monotonic_ns()
+        next_ns = self._next_ns
+        if now < next_ns:
+            return now
+        core = self.core
+        sub_ns = core.sub_ns
+        behind = (now - next_ns) // sub_ns + 1
+        with core.lock:
+            if behind > MAX_CATCHUP_SUBSTEPS:
+                core.stats.overruns += 1
+                core.stats.dropped_s += (behind - 1) * sub_ns * 1e-9
+                self._lag_ns += (behind - 1) * sub_ns
+                next_ns += (behind - 1) * sub_ns
+                behind = 1
+            for _ in range(behind):
+                core.begin_step(core.t_ns)
+                core.step(sub_ns)
+        self._next_ns = next_ns + behind * sub_ns
+        return time.monotonic_ns()

@@ -125,6 +125,37 @@ def test_extended_and_rtr_frames_are_dropped_and_counted() -> None:
         assert bus.stats.rx_ignored == 2
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_drain_takes_the_queued_data_frames_in_order_and_counts_the_rest(backend: str) -> None:
+    frame = struct.Struct("=IB3x8s")
+    with (
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock,
+        b.open_bus("socketcan", VCAN0, backend=backend) as bus,
+    ):
+        sock.bind((VCAN0,))
+        sent = [(0x080, bytes([k, 0])) for k in range(5)]
+        for k, (can_id, data) in enumerate(sent):
+            sock.send(frame.pack(can_id, len(data), data.ljust(8, b"\0")))
+            if k == 2:  # one the bus drops between them
+                sock.send(frame.pack(0x181 | b.CAN_EFF_FLAG, 1, b"\x01"))
+        deadline = time.monotonic() + 2.0
+        got: list[b.RxFrame] = []
+        while len(got) < len(sent) and time.monotonic() < deadline:
+            assert bus.wait(0.5) or got
+            got += bus.drain()
+        after = time.monotonic_ns()
+        assert [(f.can_id, f.data) for f in got] == sent
+        assert all(0 < f.stamp_ns <= after for f in got)
+        assert bus.stats.rx_frames == len(sent) and bus.stats.rx_ignored == 1
+        assert bus.drain() == []
+        for k in range(3):
+            sock.send(frame.pack(0x080, 1, bytes([k]).ljust(8, b"\0")))
+        assert bus.wait(1.0)
+        time.sleep(0.05)  # all three queued
+        assert [f.data for f in bus.drain(max_frames=2)] == [b"\x00", b"\x01"]
+        assert [f.data for f in bus.drain()] == [b"\x02"]
+
+
 def test_error_frames_become_bus_state() -> None:
     # vcan has no controller; a raw socket may still inject an error frame, as a
     # controller driver would. Skip where the kernel refuses that.

@@ -21,6 +21,7 @@ from drivers.bus.base import (
     CAN_ERR_MASK,
     CAN_RTR_FLAG,
     CAN_SFF_MASK,
+    DRAIN_MAX_FRAMES,
     CanBus,
     CanFilter,
     RxFrame,
@@ -157,6 +158,33 @@ class RawSocketBus(CanBus):
                 continue
             self.stats.rx_frames += 1
             return RxFrame(can_id, payload[:length], stamp_ns)
+
+    def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
+        """The data frames already queued, at most ``max_frames`` reads (error frames count: a
+        flood of them cannot hold the caller); one receive time for the batch, read after it
+        (a clock reading is a system call on some hosts: inside User-Mode Linux, 10-90 us)."""
+        if self._closed:
+            raise self._closed_error()
+        recv = self._sock.recv
+        unpack = _CAN_FRAME.unpack
+        frames: list[tuple[int, bytes]] = []
+        for _ in range(max_frames):
+            try:
+                raw = recv(_CAN_FRAME_SIZE)
+            except BlockingIOError:
+                break
+            except OSError as err:
+                raise self._os_error("recv", err) from err
+            can_id, length, payload = unpack(raw)
+            if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG | CAN_EFF_FLAG):
+                self._other_frame(can_id, payload)
+                continue
+            frames.append((can_id, payload[:length]))
+        if not frames:
+            return []
+        self.stats.rx_frames += len(frames)
+        stamp_ns = time.monotonic_ns()
+        return [RxFrame(can_id, data, stamp_ns) for can_id, data in frames]
 
     def _other_frame(self, can_id: int, payload: bytes) -> None:
         if can_id & CAN_ERR_FLAG:
