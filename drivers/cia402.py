@@ -287,6 +287,8 @@ _DOWNLOAD_CS: Final = {1: 0x2F, 2: 0x2B, 3: 0x27, 4: 0x23}
 SDO_DOWNLOAD_OK: Final = 0x60
 SDO_ABORT: Final = 0x80
 SDO_UPLOAD_REQUEST: Final = 0x40
+#: An expedited upload response's command specifier bits (0x43, 0x47, 0x4B, 0x4F by size).
+SDO_UPLOAD_EXPEDITED: Final = 0x42
 
 #: CiA 301 SDO abort codes the messages name.
 SDO_ABORTS: Final[Mapping[int, str]] = MappingProxyType({
@@ -616,7 +618,13 @@ class Cia402Link(DriveLink):
     def _steps(self, table: Mapping[DriveState, Controlword]) -> list[Frame]:
         out = []
         for j, state in enumerate(self._drive):
-            if state is None or self._busy[j]:
+            if self._busy[j]:
+                continue
+            if state is None:
+                # no statusword heard since this link listens: TPDO2 comes on a change only,
+                # and the set-up's (at NMT start) went to the set-up's own connection. Read it
+                self._busy[j] = True
+                out.append(make_sdo_upload_request(self.config.node_ids[j], STATUSWORD, 0))
                 continue
             cw = table.get(state)
             if cw is not None and self._stepped[j] is not state:
@@ -704,8 +712,11 @@ class Cia402Link(DriveLink):
         reply = parse_sdo_response(can_id, data)
         self._busy[j] = False
         if reply.command == SDO_ABORT:
-            self._lost(j, f"SDO write of 0x{reply.index:04x}.{reply.subindex} aborted:"
+            self._lost(j, f"SDO transfer of 0x{reply.index:04x}.{reply.subindex} aborted:"
                           f" {describe_abort(reply.abort_code)}", reply.abort_code)
+        elif reply.command & SDO_UPLOAD_EXPEDITED == SDO_UPLOAD_EXPEDITED and \
+                reply.index == STATUSWORD:  # the statusword read by _steps
+            self._statusword(j, _SW.unpack_from(reply.data)[0])
 
     def _rx_heartbeat(self, j: int, can_id: int, data: bytes, stamp_ns: int) -> None:
         self._size("heartbeat", j, can_id, data, 1)

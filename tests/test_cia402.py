@@ -377,8 +377,25 @@ def test_disarm_zeroes_the_torque_and_quick_stops_to_switch_on_disabled(bench: B
     bench.run(5)
     assert bench.link.state is LinkState.DISARMED
     assert [d.state for d in bench.drives] == [DriveState.SWITCH_ON_DISABLED] * 3
-    controlwords = [bytes(d)[4] for _, side, i, d in bench.wire.log if i == 0x601 and side == "M"]
-    assert controlwords == [0x06, 0x07, 0x0F, 0x02, 0x00]
+    requests = [bytes(d) for _, side, i, d in bench.wire.log if i == 0x601 and side == "M"]
+    # the statusword read first (armed before any TPDO2 was heard), then the controlwords
+    assert requests[0][:4] == bytes([c.SDO_UPLOAD_REQUEST, 0x41, 0x60, 0])
+    assert [r[4] for r in requests[1:]] == [0x06, 0x07, 0x0F, 0x02, 0x00]
+
+
+def test_a_drive_whose_state_is_unknown_is_asked_for_its_statusword(bench: Bench) -> None:
+    """A real run's link starts listening after the set-up: the TPDO2 of the NMT start went
+    to the set-up's connection, and TPDO2 comes again on a change only. Arming reads the
+    statusword by SDO first, then walks each drive from what it said."""
+    bench.link = c.Cia402Link(_config(), leg="right")
+    bench.wire.received(bench.wire.master)  # what the drives said so far: not heard
+    assert bench.link.drive_states() == [None] * 3
+    bench.arm()
+    assert bench.link.state is LinkState.ARMED
+    text = candump(bench.wire.log, c.describe_frame)
+    for node in (1, 2, 3):
+        read = text.index(f"SDO request node {node}: read 0x6041.0")
+        assert read < text.index(f"SDO request node {node}: write 0x6040.0 controlword = 0x0006")
 
 
 def test_a_drive_fault_is_decoded_and_quick_stops_the_others(bench: Bench) -> None:
