@@ -226,8 +226,9 @@ class EmulatorCore:
         return tuple(boards)
 
     def _make_drives(self, slots: Sequence[tuple[int, int]]) -> None:
-        """The drive legs' emulated drives on their ports (one leg per such bus), set up as
-        lock-step runs set them up (:func:`sim_joints.drive_boards.commission`)."""
+        """The drive legs' emulated drives on their ports (one leg per such bus); in lock-step
+        set up as lock-step runs set them up (:func:`sim_joints.drive_boards.commission`), in
+        real time as they power up."""
         robot = self.robot
         first = 0
         for leg, (port_index, _) in zip(robot.legs, slots, strict=True):
@@ -239,10 +240,13 @@ class EmulatorCore:
                                       f" {leg.channel} with another leg: the emulator plays"
                                       " one leg of drives per bus")
                 port.protocol = leg.protocol
-                port.drives = drives_for(leg.drive, [j.tau_max_nm for j in leg.joints])
+                port.drives = drives_for(leg.drive, [j.tau_max_nm for j in leg.joints],
+                                         robot.boards.watchdog_s)
                 self.drive_joints += list(zip(range(first, first + n), port.drives,
                                               strict=True))
-                if isinstance(leg.drive, Cia402Config):
+                # in real time the master sets them up over the bus (drivers.cia402's
+                # configure() through canopen, as `tdarc-hil run` does), as on a robot
+                if self.lockstep and isinstance(leg.drive, Cia402Config):
                     self._startup[port_index] = [
                         frame for drive in port.drives
                         for frame in commission(drive, leg.drive,  # type: ignore[arg-type]
@@ -493,14 +497,22 @@ class EmulatorCore:
         return True
 
     def reply_drives(self, port: Port, now_ns: int) -> None:
-        """A drive port's period, after the physics step: the set-up's frames the first
-        time, the SYNC's TPDOs (CiA 402), then every drive's timers (heartbeats, an ODrive
-        axis's estimates, the watchdogs)."""
+        """A drive port's lock-step period, after the physics step: the set-up's frames the
+        first time, the SYNC's TPDOs (CiA 402), then every drive's timers."""
         startup = self._startup.pop(port.index, None)
         if startup:
             self._send_drive_frames(port, startup)
         if port.protocol == "cia402":
-            self._send_drive_frames(port, deliver(port.drives, cia402.SYNC_ID, b"", now_ns)[0])
+            self.answer_drive_sync(port, now_ns)
+        self.tick_drives(port, now_ns)
+
+    def answer_drive_sync(self, port: Port, now_ns: int) -> None:
+        """A CiA 402 bus's SYNC: every drive's synchronous TPDOs, of the joint state now."""
+        self._send_drive_frames(port, deliver(port.drives, cia402.SYNC_ID, b"", now_ns)[0])
+
+    def tick_drives(self, port: Port, now_ns: int) -> None:
+        """Every drive's timers at ``now_ns``: its boot-up message first, heartbeats, an
+        ODrive axis's cyclic estimates, the watchdogs."""
         for drive in port.drives:
             self._send_drive_frames(port, drive.tick(now_ns))
 

@@ -48,16 +48,18 @@ class RawDrive(Protocol):
     def applied_torque(self, dq_rad_s: float | None = None) -> float: ...
 
 
-def drives_for(config: Cia402Config | OdriveConfig, tau_max_nm: Sequence[float]
-               ) -> list[RawDrive]:
+def drives_for(config: Cia402Config | OdriveConfig, tau_max_nm: Sequence[float],
+               watchdog_s: float = 0.02) -> list[RawDrive]:
     """The emulated drives of one leg, in joint order, with each joint's torque limit
-    ``tau_max_nm`` (joint side, N m; the drive clips motor side)."""
+    ``tau_max_nm`` (joint side, N m; the drive clips motor side). ``watchdog_s`` is a CiA 402
+    drive's RPDO timeout (the config's ``[boards] watchdog_s``, the role the project's own
+    boards give it); an ODrive axis has its own, ``watchdog_timeout_s``."""
     if len(tau_max_nm) != len(config.node_ids):
         raise ConfigError(f"{len(tau_max_nm)} torque limits for {len(config.node_ids)} drives")
     if isinstance(config, Cia402Config):
         return [Cia402Drive(node, axis, rated_torque_mnm=round(rated / config.rated_torque_lsb_nm),
                             encoder_counts_per_rev=counts,
-                            tau_max_nm=tau / axis.gear_ratio)
+                            tau_max_nm=tau / axis.gear_ratio, rpdo_timeout_s=watchdog_s)
                 for node, axis, rated, counts, tau in zip(
                     config.node_ids, config.axes, config.rated_torque_nm,
                     config.encoder_counts_per_rev, tau_max_nm, strict=True)]

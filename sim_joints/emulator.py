@@ -149,11 +149,6 @@ class Emulator:
             noise_rad = plant.encoder_noise_rad
         if not noise_rad >= 0.0:
             raise ConfigError(f"noise_rad = {noise_rad!r} must be >= 0 rad")
-        others = [f"{leg.name} ({leg.protocol})" for leg in robot.legs if leg.drive is not None]
-        if others and not lockstep:
-            raise ConfigError(f"legs {', '.join(others)}: the emulator plays CiA 402 and ODrive"
-                              " drives in lock-step only (demo, compare); in real time it"
-                              " plays the project's own boards")
         self.robot = robot
         self.scenario = scenario
         self.lockstep = lockstep

@@ -6,7 +6,12 @@
 by then, and answers the frames: a SYNC samples the encoders at once and its STATE frames
 leave ``reply_latency_s`` (plus any injected delay) later. The boards' timers run at each
 sub-step's time; what they send (a heartbeat, a watchdog's EMCY) leaves when that sub-step is
-stepped: on a silent bus at most ``MAX_SLEEP_SUBSTEPS`` sub-steps late. Fallen more than
+stepped: on a silent bus at most ``MAX_SLEEP_SUBSTEPS`` sub-steps late. Drives of the other
+protocols (CiA 402, ODrive) take their raw frames as they come; a CiA 402 SYNC is answered at
+once with the drives' TPDOs, and their own timers (heartbeats, an ODrive axis's cyclic
+estimates) run after every sub-step, so that with a bus of drives the loop wakes every
+sub-step. In real time the emulated CiA 402 drives start as after power-on: the master sets
+them up over the bus (``tdarc-hil run`` through canopen). Fallen more than
 :data:`MAX_CATCHUP_SUBSTEPS` behind, it counts an overrun and drops the lost time rather than
 racing to catch up.
 """
@@ -19,7 +24,7 @@ from typing import Final
 
 from drivers import protocol as p
 from sim_joints.core import EmulatorCore
-from sim_joints.ports import FrameWait
+from sim_joints.ports import FrameWait, Port
 
 __all__ = ["MAX_CATCHUP_SUBSTEPS", "MAX_FRAMES_PER_WAKE", "MAX_SLEEP_SUBSTEPS", "RealtimeDriver"]
 
@@ -41,6 +46,7 @@ class RealtimeDriver:
         self.reply_latency_s = reply_latency_s
         self.frames = FrameWait()
         self._wall0_ns = self._lag_ns = self._next_ns = 0
+        self._drive_ports: list[Port] = []
 
     def run(self, stop: threading.Event, until_ns: float) -> None:
         """Serve the buses until ``stop`` is set or the simulated time reaches ``until_ns``."""
@@ -50,7 +56,10 @@ class RealtimeDriver:
         lock = core.lock
         next_frame = self.frames.next_frame
         catch_up = self._catch_up
-        idle_ns = (MAX_SLEEP_SUBSTEPS - 1) * core.sub_ns
+        # drives keep timers of their own (an ODrive axis's estimates every few ms): with a
+        # bus of them the loop wakes every sub-step
+        self._drive_ports = [port for port in ports if port.drives]
+        idle_ns = 0 if self._drive_ports else (MAX_SLEEP_SUBSTEPS - 1) * core.sub_ns
         self._wall0_ns = time.monotonic_ns() - core.t_ns
         self._lag_ns = 0
         self._next_ns = time.monotonic_ns() + core.sub_ns
@@ -73,8 +82,10 @@ class RealtimeDriver:
             while got is not None:
                 port, data, can_id, stamp_ns = got
                 with lock:
-                    frame = core.receive(port, can_id, data)
-                    if frame is not None:
+                    if port.drives:  # raw frames; a CiA 402 SYNC is answered at once
+                        if core.receive_drive(port, can_id, data) and port.protocol == "cia402":
+                            core.answer_drive_sync(port, core.t_ns)
+                    elif (frame := core.receive(port, can_id, data)) is not None:
                         board_ns = stamp_ns - self._wall0_ns - self._lag_ns
                         if isinstance(frame, p.SyncFrame):
                             core.reply(port, frame.counter, board_ns, stamp_ns, latency_ns)
@@ -103,8 +114,11 @@ class RealtimeDriver:
                 self._lag_ns += (behind - 1) * sub_ns
                 next_ns += (behind - 1) * sub_ns
                 behind = 1
+            drive_ports = self._drive_ports
             for _ in range(behind):
                 core.begin_step(core.t_ns)
                 core.step(sub_ns)
+                for port in drive_ports:
+                    core.tick_drives(port, core.t_ns)
         self._next_ns = next_ns + behind * sub_ns
         return time.monotonic_ns()

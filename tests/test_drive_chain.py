@@ -1,4 +1,5 @@
-"""The daemon on CiA 402 drives and ODrive axes: the full chain in one process, in lock-step.
+"""The daemon on CiA 402 drives and ODrive axes: the full chain in one process, in lock-step
+(and once in real time).
 
 The robot configs ``configs/ccub-cia402.toml`` and ``configs/ccub-odrive.toml`` put every leg
 on its drives' protocol; the daemon's cycle runs them through their links
@@ -10,7 +11,9 @@ disarmed to their safe state, a drive's fault is the daemon's with the drive's o
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -346,3 +349,51 @@ def test_the_run_sets_up_each_cia402_drive_by_canopen_before_the_loop() -> None:
                 drive.value(cia402.INTERPOLATION_PERIOD, 2) & 0xFF) == (1, 0xFD)  # 1 x 10^-3 s
         assert drive.value(cia402.PRODUCER_HEARTBEAT) == 100
         assert drive.value(0x1600, 0) == 1 and drive.value(0x1600, 1) == 0x60710010
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("protocol", PROTOCOLS)
+def test_a_real_time_run_sets_up_arms_tracks_and_disarms_the_emulated_drives(
+        protocol: str, tmp_path: Path) -> None:
+    """``tdarc-hil run``'s real-time path against the real-time emulator on python-can's
+    virtual bus, as against a robot: the CiA 402 drives start as after power-on and the run
+    sets them up by canopen over the bus before its loop; then armed, RUNNING on the wall
+    clock, the legs held up and tracked, disarmed to each drive's safe state at the end."""
+    from tdarc_hil.service import runner
+    from tests.helpers.configs import relaxed_config
+
+    cfg = load_robot(relaxed_config(tmp_path, config_path(f"ccub-{protocol}.toml")))
+    cfg = cfg.with_interface(BusInterface.VIRTUAL).with_channels(
+        [f"rt{protocol}{id(tmp_path)}-{leg.name}" for leg in cfg.legs])
+    summary_path = tmp_path / "summary.json"
+    with Emulator(cfg, s1_slow(), lockstep=False) as emu:
+        drives: list[Any] = [drive for port in emu.core.ports for drive in port.drives]
+        if protocol == "cia402":  # nothing set up yet: the run's canopen set-up does it
+            assert cia402.NmtState.OPERATIONAL not in {d.nmt for d in drives}
+        rc = runner.run(cfg, s1_slow(), runner.RunOptions(
+            seconds=3.0, arm=True, summary_path=summary_path))
+        time.sleep(0.3)  # the disarm's last state changes reach the drives
+        stats = emu.stats
+    s = json.loads(summary_path.read_text())
+    assert rc == 0 and s["faults"] == [], s["faults"]
+    assert [c["state"] for c in s["state_changes"]] == ["ARMED", "RUNNING", "DISARMED"]
+    running = s["tracking"]["running_cycles"]
+    assert running > 2000, running  # of 3000 periods; the arming takes the rest
+    for joint, m in s["tracking"]["joints"].items():
+        # lock-step on these drives: under 0.1 deg. On the wall clock of an idle host, one
+        # process: 0.035-0.052 deg on CiA 402, 0.08-0.19 on ODrive, whose estimates come on
+        # their own timer (measured); with other work on both cores the run holds commands
+        # and goes unstable (ankles 8-12 deg RMS): that is not a test's load
+        assert m["rms_error_deg"] < 0.5, (joint, m)
+    assert stats.rx_decode_errors == 0, stats  # (an overrun at start-up is the host's)
+    for drive in drives:
+        assert drive.motor_torque() == 0.0
+        if isinstance(drive, Cia402Drive):
+            assert drive.nmt is cia402.NmtState.OPERATIONAL  # set up over the bus
+            assert drive.value(cia402.MODES_OF_OPERATION) == cia402.MODE_CST
+            # the shutdown's quick stop (its last frame; the disarm request would go on to
+            # SWITCH_ON_DISABLED)
+            assert drive.state is cia402.DriveState.QUICK_STOP_ACTIVE
+        else:
+            assert isinstance(drive, OdriveAxis)
+            assert drive.state is odrive.AxisState.IDLE
