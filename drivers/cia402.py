@@ -536,7 +536,9 @@ class Cia402Link(DriveLink):
 
     Arm: every drive is walked along :data:`ARM_STEPS` by expedited SDO writes of the
     controlword, one outstanding per drive, each sent when the statusword (TPDO2) shows the
-    state it starts from; ARMED when all show OPERATION_ENABLED. Disarm and fault: target
+    state it starts from; ARMED when all show OPERATION_ENABLED. A drive whose statusword the
+    link has not heard (the set-up's TPDO2 went to canopen's connection) is asked for it
+    first, by an expedited SDO read of 0x6041. Disarm and fault: target
     torque 0, then :data:`DISARM_STEPS` (quick stop, disable voltage) to SWITCH_ON_DISABLED.
     Clear: FAULT_RESET to the drives in FAULT. A statusword showing FAULT, an EMCY with a
     non-zero code (decoded into the message), an SDO abort, a heartbeat not OPERATIONAL or
