@@ -10,6 +10,7 @@ Run with ``python -m harness.vcan -- -m vcan -k drives``.
 from __future__ import annotations
 
 import json
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ import pytest
 from drivers import cia402, odrive
 from tdarc_hil.base.resources import config_path
 from tests.helpers.configs import relaxed_config
-from tests.helpers.vcan import VCAN0, VCAN1, Procs, stop_candump
+from tests.helpers.vcan import VCAN0, VCAN1, Procs, stop_candump, wait_running
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -100,44 +101,49 @@ def test_odrive_axes_lockstep_over_vcan(procs: Procs, tmp_path: Path) -> None:
         assert counters["decode_errors"] == 0
 
 
-def test_cia402_drives_in_real_time_over_vcan(procs: Procs, tmp_path: Path) -> None:
+def test_cia402_drives_set_up_and_armed_in_real_time_over_vcan(procs: Procs,
+                                                               tmp_path: Path) -> None:
     """``tdarc-hil run`` and ``sim-joints`` on the wall clock, as on a robot: the CiA 402
     drives start as after power-on and the run sets them up by canopen over the bus before its
     loop (on the wire: every drive to pre-operational, its objects written, started, before
-    the first SYNC); then armed, RUNNING, disarmed at the end, every SYNC answered.
+    the first SYNC), then arms them over the bus: each drive's statusword read by SDO (the
+    set-up's TPDO2 went to canopen's connection), then the controlwords of ARM_STEPS; every
+    SYNC answered.
 
-    Inside UML the loop runs about one period in four at 250 Hz (docs/reliability.md), so the
-    tracking is not judged here (it is natively: ``tests/test_drive_chain.py``), only that the
-    drives held the legs. ODrive axes are not run here: their estimates come on their own
-    timer, and at one period in four the loop does not hold the legs (IMPLAUSIBLE_FEEDBACK
-    within a second, twice in two runs); natively they are (``tests/test_drive_chain.py``)."""
+    The run is stopped once RUNNING. Inside UML the loop runs one period in three or four at
+    250 Hz (docs/reliability.md), where the legs' closed loop is not stable (a CiA 402 run
+    faulted IMPLAUSIBLE_FEEDBACK after a second, once in three runs; ODrive axes, whose
+    estimates come on their own timer, in both of two): the tracking in real time is judged
+    natively, in one process (``tests/test_drive_chain.py``)."""
     cfg = relaxed_config(tmp_path, config_path("ccub-cia402.toml"))
     dump = procs.candump()
     procs.emulator("--config", str(cfg))
     summary_path = tmp_path / "summary.json"
-    daemon = procs.daemon("--config", str(cfg), "--arm", "--seconds", "4", "--summary",
-                          str(summary_path))
-    assert daemon.wait(600) == 0, daemon.text()
+    daemon = procs.daemon("--config", str(cfg), "--arm", "--summary", str(summary_path))
+    wait_running(daemon)  # armed over the bus: every drive in OPERATION ENABLED
+    daemon.popen.send_signal(signal.SIGTERM)
+    assert daemon.wait(120) == 0, daemon.text()
     frames = stop_candump(dump)
     s = json.loads(summary_path.read_text())
     print(f"\nCiA 402 in real time over vcan: {s['cycle']} cycles, {s['overruns']} overruns,"
-          f" {s['skipped_periods']} skipped; {s['tracking']['running_cycles']} RUNNING:"
-          f" {s['tracking']['joints']}")
-    assert s["faults"] == [], s["faults"]
-    assert [c["state"] for c in s["state_changes"]] == ["ARMED", "RUNNING", "DISARMED"]
-    assert s["tracking"]["running_cycles"] > 0
-    for joint, m in s["tracking"]["joints"].items():
-        assert m["rms_tau_nm"] > 0.5, (joint, m)  # the drives held the legs up
+          f" {s['skipped_periods']} skipped, faults {s['faults']}")
+    assert [c["state"] for c in s["state_changes"]][:2] == ["ARMED", "RUNNING"]
     for channel in (VCAN0, VCAN1):
         on_bus = [f for f in frames if f.channel == channel]
         texts = [cia402.describe_frame(f.can_id, f.data) for f in on_bus]
-        first_sync = next(i for i, f in enumerate(on_bus) if f.can_id == cia402.SYNC_ID)
-        setup = texts[:first_sync]
+        first_sync = texts.index("SYNC")
+        setup, loop = texts[:first_sync], texts[first_sync:]
         for node in (1, 2, 3):
             assert f"NMT pre-operational node {node}" in setup, setup
             assert f"NMT start node {node}" in setup, setup
             assert any(t.startswith(f"SDO request node {node}: write 0x6060.0") for t in
                        setup), setup
+            steps = [t.split(": ", 1)[1] for t in loop
+                     if t.startswith(f"SDO request node {node}: ")]
+            assert steps[:4] == ["read 0x6041.0 statusword",
+                                 "write 0x6040.0 controlword = 0x0006",
+                                 "write 0x6040.0 controlword = 0x0007",
+                                 "write 0x6040.0 controlword = 0x000f"], steps
         syncs = texts.count("SYNC")
         for node in (1, 2, 3):  # every SYNC answered (the last ones may be cut off)
             answers = sum(f.can_id == cia402.TPDO1_BASE + node for f in on_bus)
