@@ -157,9 +157,10 @@ def test_enobufs_bursts_are_counted_short_ones_ride_through_long_ones_fault_for_
         if after["state"] == "RUNNING" and after["fault"] is None:
             break
         # what the emulator says of its own stalls (its dropped time) goes with the failure:
-        # a single-CPU guest that the host stalls can starve the emulator for seconds
-        # (10.0 s dropped in a 4.8 s run once, load 1), which faults the run, burst or not.
-        # Only then, and once, the run is made again; a fault with the emulator on time fails
+        # a single-CPU guest that the host stalls can starve the emulator, which faults the
+        # run, burst or not (until MuJoCo's profiling clock was stopped, a system call per
+        # reading here, it dropped 10 s of every 15 s: docs/reliability.md). Only then, and
+        # once, the run is made again; a fault with the emulator on time fails
         emulator = next(proc for proc in reversed(procs.procs) if proc.name == "sim-joints")
         emulator.popen.send_signal(signal.SIGTERM)
         emulator.wait(30)
