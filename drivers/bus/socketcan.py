@@ -149,15 +149,13 @@ class RawSocketBus(CanBus):
             except OSError as err:
                 raise self._os_error("recv", err) from err
             stamp_ns = time.monotonic_ns()
-            can_id, length, payload = _CAN_FRAME.unpack(raw)
-            if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG | CAN_EFF_FLAG):
-                self._other_frame(can_id, payload)
-                if not deadline_ns:
-                    continue
-                left_s = (deadline_ns - stamp_ns) * 1e-9
+            frame = self._data(raw)
+            if frame is None:
+                if deadline_ns:
+                    left_s = (deadline_ns - stamp_ns) * 1e-9
                 continue
             self.stats.rx_frames += 1
-            return RxFrame(can_id, payload[:length], stamp_ns)
+            return RxFrame(frame[0], frame[1], stamp_ns)
 
     def drain(self, max_frames: int = DRAIN_MAX_FRAMES) -> list[RxFrame]:
         """The data frames already queued, at most ``max_frames`` reads (error frames count: a
@@ -165,8 +163,7 @@ class RawSocketBus(CanBus):
         (a clock reading is a system call on some hosts: inside User-Mode Linux, 10-90 us)."""
         if self._closed:
             raise self._closed_error()
-        recv = self._sock.recv
-        unpack = _CAN_FRAME.unpack
+        recv, data = self._sock.recv, self._data
         frames: list[tuple[int, bytes]] = []
         for _ in range(max_frames):
             try:
@@ -175,16 +172,23 @@ class RawSocketBus(CanBus):
                 break
             except OSError as err:
                 raise self._os_error("recv", err) from err
-            can_id, length, payload = unpack(raw)
-            if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG | CAN_EFF_FLAG):
-                self._other_frame(can_id, payload)
-                continue
-            frames.append((can_id, payload[:length]))
+            frame = data(raw)
+            if frame is not None:
+                frames.append(frame)
         if not frames:
             return []
         self.stats.rx_frames += len(frames)
         stamp_ns = time.monotonic_ns()
         return [RxFrame(can_id, data, stamp_ns) for can_id, data in frames]
+
+    def _data(self, raw: bytes) -> tuple[int, bytes] | None:
+        """A read ``struct can_frame`` as (id, data) of a data frame, or None: an error frame
+        (the state and counters follow it), an RTR or extended frame (counted, dropped)."""
+        can_id, length, payload = _CAN_FRAME.unpack(raw)
+        if can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG | CAN_EFF_FLAG):
+            self._other_frame(can_id, payload)
+            return None
+        return can_id, payload[:length]
 
     def _other_frame(self, can_id: int, payload: bytes) -> None:
         if can_id & CAN_ERR_FLAG:
