@@ -46,7 +46,8 @@ class RealtimeDriver:
         self.reply_latency_s = reply_latency_s
         self.frames = FrameWait()
         self._wall0_ns = self._lag_ns = self._next_ns = 0
-        self._drive_ports: list[Port] = []
+        #: the buses of drives, whose timers run after every sub-step
+        self._drive_ports: list[Port] = [port for port in core.ports if port.drives]
 
     def run(self, stop: threading.Event, until_ns: float) -> None:
         """Serve the buses until ``stop`` is set or the simulated time reaches ``until_ns``."""
@@ -58,7 +59,6 @@ class RealtimeDriver:
         catch_up = self._catch_up
         # drives keep timers of their own (an ODrive axis's estimates every few ms): with a
         # bus of them the loop wakes every sub-step
-        self._drive_ports = [port for port in ports if port.drives]
         idle_ns = 0 if self._drive_ports else (MAX_SLEEP_SUBSTEPS - 1) * core.sub_ns
         self._wall0_ns = time.monotonic_ns() - core.t_ns
         self._lag_ns = 0
