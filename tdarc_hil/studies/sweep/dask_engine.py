@@ -43,8 +43,23 @@ log = logging.getLogger(__name__)
 
 #: How long to wait for the scheduler of ``--scheduler`` to answer, and for a first worker, s.
 CONNECT_TIMEOUT_S = 20.0
-#: The local scheduler's settings: no second run queued behind a worker's running one.
-LOCAL_SCHEDULER_CONFIG: dict[str, object] = {"distributed.scheduler.worker-saturation": 1.0}
+#: The local cluster's settings. No second run queued behind a worker's running one (so no
+#: work to steal either). The rest quietens what a long run of pure-Python tasks on as many
+#: workers as cores does not need, and what takes its CPU time: each of them wakes a thread
+#: that must take the GIL or a core from a run. Dask's defaults sample every worker's stacks
+#: every 10 ms for the dashboard's profile (none is served), check each event loop every
+#: 20 ms, read the processes' memory every 100 ms (a run uses some 200 MB, so once a second
+#: still stops a runaway worker in time) and the system every 500 ms. With them, the local
+#: cluster took 55-105 ms of CPU a second beside 2 busy workers, with these 13-15
+#: (``benchmarks/dask_overhead.py``).
+LOCAL_SCHEDULER_CONFIG: dict[str, object] = {
+    "distributed.scheduler.worker-saturation": 1.0,
+    "distributed.scheduler.work-stealing": False,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
 #: Runs submitted ahead per worker thread: the client hands out a run when one comes back.
 #: On the local cluster one, so that a worker's death puts no run at risk but its own (the
 #: scheduler assigns a small batch of tasks to workers at once, queueing only large ones);
@@ -119,7 +134,7 @@ class DaskEngine:
                 self.cluster = distributed.LocalCluster(
                     n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                     dashboard_address="127.0.0.1:0", scheduler_port=0)
-            self.client = distributed.Client(self.cluster)
+                self.client = distributed.Client(self.cluster)
             self.description = f"dask LocalCluster ({n} worker processes)"
         else:
             _probe(self.scheduler)
