@@ -511,15 +511,20 @@ def run_study(spec: TuneSpec, out: Path, runner: Runner,
     for law in laws:
         later.append(("heldout", "", law, heldout_spec(spec, law, winners[law.name]),
                       out / "heldout" / law.name))
+    if spec.midrun_scenario:
+        for law in laws:
+            later.append(("midrun", "", law, midrun_spec(spec, law, winners[law.name]),
+                          out / "midrun" / law.name))
     for var in spec.variations:
         for law in laws:
             later.append(("robust", var.name, law,
                           robust_spec(spec, law, winners[law.name], var),
                           out / "robust" / var.name / law.name))
-    if spec.midrun_scenario:
-        for law in laws:
-            later.append(("midrun", "", law, midrun_spec(spec, law, winners[law.name]),
-                          out / "midrun" / law.name))
+    # the runs go out in this order, the longest first: the phase ends on short runs, so a
+    # worker that finishes early waits for little
+    seconds = {"heldout": spec.heldout_seconds, "midrun": spec.midrun_seconds,
+               "robust": spec.robust_seconds}
+    later.sort(key=lambda job: -seconds[job[0]])
     done = runner([(sweep, folder) for *_, sweep, folder in later])
     heldout: dict[str, list[Mapping[str, Any]]] = {}
     robust: dict[str, dict[str, list[Mapping[str, Any]]]] = {v.name: {} for v in spec.variations}
