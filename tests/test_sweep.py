@@ -398,6 +398,32 @@ def test_the_command_runs_resumes_and_prints_json(
     assert "| TDC | 6 |" in text
 
 
+def _worker_settings() -> dict[str, object]:
+    import dask
+
+    return {key: dask.config.get(key) for key in (
+        "distributed.worker.profile.enabled", "distributed.admin.tick.interval",
+        "distributed.worker.memory.monitor-interval")}
+
+
+def test_the_local_cluster_runs_without_dask_profiler_or_work_stealing(tmp_path: Path) -> None:
+    """The engine's own cluster: its worker processes sample no stacks and tick once a
+    second, its scheduler steals no work, and a sweep still runs on it."""
+    from tdarc_hil.studies.sweep.dask_engine import DaskEngine
+
+    spec = sweep.load_spec(write(tmp_path, PAPER_SPEC.format(T=0.5)))
+    with DaskEngine(workers=1) as engine:
+        settings = list(engine.client.run(_worker_settings).values())
+        extensions = engine.client.run_on_scheduler(
+            lambda dask_scheduler: sorted(dask_scheduler.extensions))
+        report = sweep.run_sweep(spec, tmp_path / "out", engine=engine, plots=False)
+    assert settings == [{"distributed.worker.profile.enabled": False,
+                         "distributed.admin.tick.interval": "1s",
+                         "distributed.worker.memory.monitor-interval": "1s"}]
+    assert "stealing" not in extensions
+    assert (report.ran, report.failed) == (12, 0)
+
+
 def test_an_unreachable_scheduler_is_named_and_nothing_is_begun(
     tmp_path: Path, capsys: pytest.CaptureFixture[str],
 ) -> None:

@@ -47,10 +47,10 @@ CONNECT_TIMEOUT_S = 20.0
 #: work to steal either). The rest quietens what a long run of pure-Python tasks on as many
 #: workers as cores does not need, and what takes its CPU time: each of them wakes a thread
 #: that must take the GIL or a core from a run. Dask's defaults sample every worker's stacks
-#: every 10 ms for the dashboard's profile (none is served), check each event loop every
+#: every 10 ms for the dashboard's profile (nobody looks at it), check each event loop every
 #: 20 ms, read the processes' memory every 100 ms (a run uses some 200 MB, so once a second
 #: still stops a runaway worker in time) and the system every 500 ms. With them, the local
-#: cluster took 55-105 ms of CPU a second beside 2 busy workers, with these 13-15
+#: cluster took 56-102 ms of CPU a second beside 2 busy workers, with these 13-15
 #: (``benchmarks/dask_overhead.py``).
 LOCAL_SCHEDULER_CONFIG: dict[str, object] = {
     "distributed.scheduler.worker-saturation": 1.0,
