@@ -23,6 +23,7 @@ Usage: ``python benchmarks/dask_overhead.py [--workers 2] [--seconds 10]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import os
 import resource
@@ -46,14 +47,12 @@ def study_task(seconds: float) -> Callable[[float], float]:
     """One of the fair study's runs (``seconds`` simulated), prepared here, run by a worker as
     the study's workers run it; the task returns its thread's CPU time."""
     from tdarc_hil.base.resources import resolve_named
-    from tdarc_hil.studies import sweep as sw
     from tdarc_hil.studies import tune
 
     spec = tune.load_tune_spec(resolve_named("fair-s1-slow", "studies"))
-    law = spec.laws[0]
-    rows = [{**tune._base(spec, law, 0, seconds), **tune.candidates(spec, law)[0]}]
-    sweep = sw.expand(sw.spec_of_rows(spec.source, "overhead", "emulator", rows,
-                                      metrics=tune._metrics(), files=spec.files))
+    # a held-out run of TDC with the paper's gains (its winner: nothing to tune), as long as asked
+    one = dataclasses.replace(spec, heldout_seeds=(0,), heldout_seconds=seconds)
+    sweep = tune.heldout_spec(one, spec.laws[0], {})
     run = sweep.runs[0]
     return functools.partial(_timed_execute, sweep.kind, run.key, run.params, sweep.context,
                              sweep.metrics, sweep.function)
